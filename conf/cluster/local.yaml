@@ -1,0 +1,3 @@
+# dask.distributed cluster of the time-domain sweep
+n_workers: 2     # local worker processes (one thread each)
+address: null    # tcp://HOST:PORT of an existing scheduler to use instead

@@ -1,0 +1,30 @@
+# Primary configuration: the paper's defaults (SPEC 1-8). Every key can be
+# overridden on the command line, e.g. `python -m pipeline feed=0.16`.
+defaults:
+  - config_schema          # typed schema (pipeline/config.py): unknown keys and wrong types are refused
+  - structure: slide       # rigid slide on two guideways (paper Table 1)
+  - joint: hertz           # joint law: hertz | linear | tabulated
+  - cutting: grooving      # Ks and cutting-force angle (paper Table 2)
+  - grid: paper            # SLOP grid: spindle speed x chip width
+  - lobes: default         # frequency grid and load step of the lobe cache
+  - slop: default          # linear baseline
+  - figures: paper         # which feeds/loads the paper figures show
+  - timedomain: paper      # nonlinear time-domain sweep
+  - cluster: local         # dask cluster for the sweep
+  - store: default         # where the zarr stores go
+  - override hydra/job_logging: stdout
+  - override hydra/hydra_logging: disabled
+  - _self_
+
+feed: 0.04                 # feed per revolution, mm/rev
+stage: all                 # all | linearize | lobes | slop | figures | timedomain | compare | impact
+
+hydra:
+  job:
+    chdir: false           # relative paths mean the repository root
+  output_subdir: null      # no .hydra/ folders
+  run:
+    dir: outputs/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}

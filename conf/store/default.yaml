@@ -1,0 +1,1 @@
+root: data       # store root (zarr stores and figures)

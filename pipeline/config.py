@@ -1,0 +1,264 @@
+"""Configuration schema, validation and cache keys.
+
+The schema (dataclasses registered with Hydra's ConfigStore as
+``config_schema``) gives every key its type, so Hydra itself rejects an
+unknown key (``fed=0.16``) or a value of the wrong type (``feed=abc``) before
+anything runs. The values themselves live in the YAML files under ``conf/``.
+``validate`` then checks ranges and files and raises ``ConfigError`` naming
+the key and what is allowed.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+from pathlib import Path
+from typing import Any, Optional
+
+from omegaconf import MISSING, DictConfig, OmegaConf
+
+STAGES = ("linearize", "lobes", "slop", "figures", "timedomain", "compare", "impact")
+
+
+class Stage(Enum):
+    all = "all"
+    linearize = "linearize"
+    lobes = "lobes"
+    slop = "slop"
+    figures = "figures"
+    timedomain = "timedomain"
+    compare = "compare"
+    impact = "impact"
+
+
+class JointLawName(Enum):
+    hertz = "hertz"
+    linear = "linear"
+    tabulated = "tabulated"
+
+
+@dataclass
+class StructureConf:
+    mass: float = MISSING  # kg
+    inertia: float = MISSING  # kg m^2
+    l1: float = MISSING  # mm
+    l2: float = MISSING  # mm
+    l3: float = MISSING  # mm
+    b1: float = MISSING  # N s/m
+    b2: float = MISSING  # N s/m
+
+
+@dataclass
+class JointConf:
+    law: JointLawName = MISSING
+    k: float = MISSING  # N/m^1.5 (hertz)
+    preload: float = MISSING  # N (hertz)
+    stiffness: float = MISSING  # N/m (linear)
+    table: Optional[str] = None  # CSV path (tabulated)
+
+
+@dataclass
+class CuttingConf:
+    ks: float = MISSING  # MPa
+    angle: float = MISSING  # deg
+
+
+@dataclass
+class RangeConf:
+    start: float = MISSING
+    stop: float = MISSING
+    step: float = MISSING
+
+
+@dataclass
+class GridConf:
+    spindle_speed: RangeConf = field(default_factory=RangeConf)  # rpm
+    chip_width: RangeConf = field(default_factory=RangeConf)  # mm
+
+
+@dataclass
+class LobesConf:
+    f_min: float = MISSING  # Hz
+    f_max: float = MISSING  # Hz
+    df: float = MISSING  # Hz
+    load_step: float = MISSING  # N
+
+
+@dataclass
+class SlopConf:
+    baseline_load: float = MISSING  # N
+
+
+@dataclass
+class FiguresConf:
+    feeds: list[float] = field(default_factory=list)  # mm/rev, Fig. 17
+    fig5_load: float = MISSING  # N
+    fig10_chip_widths: list[float] = field(default_factory=list)  # mm
+    wide_speed: RangeConf = field(default_factory=RangeConf)  # rpm, Fig. 18
+    dpi: int = MISSING
+
+
+@dataclass
+class TimeDomainConf:
+    dt: float = MISSING  # s
+    groove_depth: float = MISSING  # mm
+    spindle_speed: RangeConf = field(default_factory=RangeConf)  # rpm
+    chip_width: RangeConf = field(default_factory=RangeConf)  # mm
+    chunk: int = MISSING  # cuts per task along chip_width x spindle_speed block edge
+    r1: float = MISSING
+    r0: float = MISSING
+    start: str = MISSING
+
+
+@dataclass
+class ClusterConf:
+    n_workers: int = MISSING
+    address: Optional[str] = None
+
+
+@dataclass
+class StoreConf:
+    root: str = MISSING
+
+
+@dataclass
+class Config:
+    feed: float = MISSING  # mm/rev
+    stage: Stage = Stage.all
+    store: StoreConf = field(default_factory=StoreConf)
+    structure: StructureConf = field(default_factory=StructureConf)
+    joint: JointConf = field(default_factory=JointConf)
+    cutting: CuttingConf = field(default_factory=CuttingConf)
+    grid: GridConf = field(default_factory=GridConf)
+    lobes: LobesConf = field(default_factory=LobesConf)
+    slop: SlopConf = field(default_factory=SlopConf)
+    figures: FiguresConf = field(default_factory=FiguresConf)
+    timedomain: TimeDomainConf = field(default_factory=TimeDomainConf)
+    cluster: ClusterConf = field(default_factory=ClusterConf)
+
+
+def register() -> None:
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name="config_schema", node=Config)
+
+
+class ConfigError(ValueError):
+    """A configuration value outside what is allowed (names the key)."""
+
+
+def _num(cfg: DictConfig, key: str) -> float:
+    value = OmegaConf.select(cfg, key)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"{key}={value!r}: must be a finite number")
+    return float(value)
+
+
+def _positive(cfg, key, what):
+    if _num(cfg, key) <= 0:
+        raise ConfigError(f"{key}={OmegaConf.select(cfg, key)!r}: must be > 0 ({what})")
+
+
+def _range(cfg, key, unit, minimum=0.0):
+    start, stop, step = (_num(cfg, f"{key}.{p}") for p in ("start", "stop", "step"))
+    if step <= 0:
+        raise ConfigError(f"{key}.step={step:g}: must be > 0 {unit}")
+    if stop < start:
+        raise ConfigError(f"{key}: stop={stop:g} is below start={start:g}; the range must be "
+                          f"start <= stop ({unit})")
+    if start <= minimum:
+        raise ConfigError(f"{key}.start={start:g}: must be > {minimum:g} {unit}")
+
+
+def validate(cfg: DictConfig) -> None:
+    """Check every value before any computation; raise ConfigError naming the key."""
+    _positive(cfg, "feed", "feed per revolution in mm/rev")
+    for key, what in [("structure.mass", "kg"), ("structure.inertia", "kg m^2"),
+                      ("structure.l1", "mm"), ("structure.l2", "mm"), ("structure.l3", "mm"),
+                      ("cutting.ks", "specific cutting force in MPa"),
+                      ("lobes.f_min", "Hz"), ("lobes.f_max", "Hz"), ("lobes.df", "Hz"),
+                      ("lobes.load_step", "N")]:
+        _positive(cfg, key, what)
+    for key in ("structure.b1", "structure.b2"):
+        if _num(cfg, key) < 0:
+            raise ConfigError(f"{key}={_num(cfg, key):g}: must be >= 0 N s/m")
+    angle = _num(cfg, "cutting.angle")
+    if not 0 < angle < 90:
+        raise ConfigError(f"cutting.angle={angle:g}: must be between 0 and 90 deg (exclusive)")
+    if _num(cfg, "lobes.f_max") <= _num(cfg, "lobes.f_min"):
+        raise ConfigError("lobes.f_max must be above lobes.f_min (Hz)")
+    law = cfg.joint.law.value if isinstance(cfg.joint.law, Enum) else str(cfg.joint.law)
+    if law == "hertz":
+        _positive(cfg, "joint.preload", "preload force in N")
+        _positive(cfg, "joint.k", "Hertz coefficient in N/m^1.5")
+    elif law == "linear":
+        _positive(cfg, "joint.stiffness", "linear joint stiffness in N/m")
+    elif law == "tabulated":
+        if not cfg.joint.table:
+            raise ConfigError("joint.table: a CSV file is required for joint.law=tabulated")
+        if not Path(cfg.joint.table).is_file():
+            raise ConfigError(f"joint.table={cfg.joint.table!r}: file not found")
+    _range(cfg, "grid.spindle_speed", "rpm")
+    _range(cfg, "grid.chip_width", "mm")
+    _range(cfg, "figures.wide_speed", "rpm")
+    for i, h in enumerate(cfg.figures.feeds):
+        if not isinstance(h, (int, float)) or h <= 0:
+            raise ConfigError(f"figures.feeds[{i}]={h!r}: must be > 0 mm/rev")
+    for i, b in enumerate(cfg.figures.fig10_chip_widths):
+        if not isinstance(b, (int, float)) or b <= 0:
+            raise ConfigError(f"figures.fig10_chip_widths[{i}]={b!r}: must be > 0 mm")
+    if _num(cfg, "slop.baseline_load") < 0:
+        raise ConfigError("slop.baseline_load: must be >= 0 N")
+    if cfg.cluster.n_workers < 1:
+        raise ConfigError(f"cluster.n_workers={cfg.cluster.n_workers}: must be >= 1")
+    if not str(cfg.store.root):
+        raise ConfigError("store.root: must be a directory path")
+
+
+def grid_values(rng) -> "Any":
+    """Points of a start/stop/step range, stop included when on the grid."""
+    import numpy as np
+
+    n = int(math.floor((float(rng.stop) - float(rng.start)) / float(rng.step) + 1e-9)) + 1
+    return np.round(float(rng.start) + float(rng.step) * np.arange(n), 10)
+
+
+def _joint_identity(cfg: DictConfig) -> dict:
+    law = cfg.joint.law.value if isinstance(cfg.joint.law, Enum) else str(cfg.joint.law)
+    if law == "hertz":
+        return {"law": law, "k": float(cfg.joint.k), "preload": float(cfg.joint.preload)}
+    if law == "linear":
+        return {"law": law, "stiffness": float(cfg.joint.stiffness)}
+    digest = hashlib.sha256(Path(cfg.joint.table).read_bytes()).hexdigest()
+    return {"law": law, "table_sha256": digest}
+
+
+def _digest(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def linearization_key(cfg: DictConfig) -> str:
+    """Hash of what the static linearizations depend on: structure, joint law,
+    load grid step (never the feed)."""
+    return _digest({"structure": OmegaConf.to_container(cfg.structure), "joint": _joint_identity(cfg),
+                    "load_step": float(cfg.lobes.load_step)})
+
+
+def lobes_key(cfg: DictConfig) -> str:
+    """Hash of what the lobe surface depends on: the linearizations plus the
+    cutting coefficients, frequency grid and speed grid."""
+    return _digest({"linearization": linearization_key(cfg),
+                    "cutting": OmegaConf.to_container(cfg.cutting),
+                    "frequency": [float(cfg.lobes.f_min), float(cfg.lobes.f_max), float(cfg.lobes.df)],
+                    "spindle_speed": OmegaConf.to_container(cfg.grid.spindle_speed)})
+
+
+def feed_label(feed: float) -> str:
+    """Directory label of a feed: ``feed-0.04`` (shortest repr of the value)."""
+    return f"feed-{float(feed)!r}"
+
+
+def to_yaml(cfg: DictConfig) -> str:
+    return OmegaConf.to_yaml(cfg, resolve=True)

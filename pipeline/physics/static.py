@@ -1,0 +1,167 @@
+"""Static nonlinear analysis: equilibria of the structure under a tool X-force.
+
+Equilibrium: ``R(q, F) = A^T f(A q) - p F = 0`` (joint forces f from the joint
+law, ``A`` the joint matrix, ``p`` the tool vector). The solver is general (it
+uses only ``A``, ``p`` and the law, never the closed-form split, so a
+statically indeterminate structure plugs in the same way):
+
+1. pseudo-arclength continuation of the equilibrium path from the unloaded
+   state ``q = 0, F = 0`` up to the largest requested load; arclength rather
+   than plain load stepping follows a non-monotonic law (tabulated curve)
+   through its folds, where the load turns back;
+2. every crossing of the path with a requested load is polished by Newton's
+   method at that fixed load (vectorized over all crossings);
+3. a solution is statically stable when its tangent stiffness matrix
+   ``A^T diag(k) A`` is positive definite; unstable ones are dropped;
+4. each stable stretch of the path is a *branch*; a load that the path crosses
+   on several stable stretches has several stable solutions, one per branch.
+
+Limitation (documented): equilibria not connected to the unloaded state by the
+path (isolated loops) are not found; for the slide on two guideways every
+equilibrium lies on the path as long as at most one guideway's law folds within
+the load range.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class StaticSolution:
+    """Stable equilibria per branch and load; NaN where a branch has no
+    solution at that load. Shapes: (branch, load, dof|joint)."""
+
+    load: np.ndarray  # (L,) N
+    q: np.ndarray  # (B, L, n_dof) generalized displacements (m, rad)
+    deflection: np.ndarray  # (B, L, J) m
+    joint_force: np.ndarray  # (B, L, J) N
+    stiffness: np.ndarray  # (B, L, J) N/m, tangent
+
+    @property
+    def n_branch(self) -> int:
+        return self.q.shape[0]
+
+
+def _residual(structure, law, q, force):
+    a, p = structure.joint_matrix, structure.tool_vector
+    d = q @ a.T
+    return law.force(d) @ a - np.multiply.outer(force, p)
+
+
+def _tangent(structure, law, q):
+    return structure.stiffness_matrix(law.stiffness(q @ structure.joint_matrix.T))
+
+
+def _trace_path(structure, law, f_max, *, ds_max=0.02, max_steps=20000, tol=1e-12):
+    """Equilibrium path points (q, F) from the origin to F > f_max."""
+    a, p = structure.joint_matrix, structure.tool_vector
+    n = a.shape[1]
+    k0 = _tangent(structure, law, np.zeros(n))
+    q_scale = np.abs(np.linalg.solve(k0, p * f_max)) + 1e-30  # linear response at f_max
+    scale = np.append(q_scale, f_max)  # y = (q, F) / scale
+
+    def resid(y):
+        q, f = y[:n] * q_scale, y[n] * f_max
+        return (law.force(a @ q) @ a - p * f) / f_max
+
+    def jac(y):
+        q = y[:n] * q_scale
+        kt = structure.stiffness_matrix(law.stiffness(a @ q))
+        return np.hstack([kt * q_scale / f_max, -p[:, None]])
+
+    y = np.zeros(n + 1)
+    t = np.append(np.zeros(n), 1.0)
+    ds = ds_max / 4
+    points = [y.copy()]
+    for _ in range(max_steps):
+        j = jac(y)
+        t_new = np.linalg.solve(np.vstack([j, t]), np.append(np.zeros(n), 1.0))
+        t = t_new / np.linalg.norm(t_new)
+        for _attempt in range(30):
+            y_pred = y + ds * t
+            z = y_pred.copy()
+            ok = False
+            for it in range(12):
+                r = np.append(resid(z), t @ (z - y_pred))
+                if np.max(np.abs(r)) < tol:
+                    ok = True
+                    break
+                z = z - np.linalg.solve(np.vstack([jac(z), t]), r)
+            if ok:
+                break
+            ds /= 2
+        else:
+            raise RuntimeError("static continuation failed: the step size fell below any useful value")
+        y = z
+        points.append(y.copy())
+        ds = min(ds * (1.5 if it <= 3 else 1.0), ds_max)
+        if y[n] > 1.0 + 2 * ds_max:
+            break
+    else:
+        raise RuntimeError(f"static continuation did not reach the load {f_max} N in {max_steps} steps")
+    pts = np.array(points) * scale
+    return pts[:, :n], pts[:, n]
+
+
+def _newton_fixed_load(structure, law, q, force, iters=50):
+    for _ in range(iters):
+        r = _residual(structure, law, q, force)
+        kt = _tangent(structure, law, q)
+        dq = np.linalg.solve(kt, r[..., None])[..., 0]
+        q = q - dq
+        if np.all(np.abs(dq) <= 1e-16 + 1e-13 * np.abs(q)):
+            break
+    return q
+
+
+def solve_static(structure, law, loads) -> StaticSolution:
+    """Every stable equilibrium of ``structure`` with joint law ``law`` at each
+    tool X-force in ``loads`` (N, non-negative)."""
+    loads = np.asarray(loads, dtype=float)
+    if loads.ndim != 1 or loads.size == 0:
+        raise ValueError("loads must be a non-empty 1-D array")
+    if np.any(loads < 0):
+        raise ValueError("loads must be >= 0 N")
+    a = structure.joint_matrix
+    n = a.shape[1]
+    f_max = max(float(loads.max()), 1.0)
+    q_path, f_path = _trace_path(structure, law, f_max)
+
+    # stability along the path, and stable stretches numbered in path order
+    kt_path = _tangent(structure, law, q_path)
+    stable_path = np.all(np.linalg.eigvalsh(kt_path) > 0, axis=-1)
+    stretch = np.cumsum(np.r_[stable_path[0], stable_path[1:] & ~stable_path[:-1]]) - 1
+
+    # crossings of the path with each requested load
+    f0, f1 = f_path[:-1, None], f_path[1:, None]
+    lo, hi = np.minimum(f0, f1), np.maximum(f0, f1)
+    seg, li = np.nonzero((lo <= loads) & (loads <= hi) & (hi > lo))
+    # a load hit exactly at a path point is crossed by two segments: keep one
+    exact_end = (loads[li] == f_path[seg + 1]) & (seg + 1 < len(f_path) - 1)
+    seg, li = seg[~exact_end], li[~exact_end]
+    t = (loads[li] - f_path[seg]) / (f_path[seg + 1] - f_path[seg])
+    q_guess = q_path[seg] + t[:, None] * (q_path[seg + 1] - q_path[seg])
+    q_sol = _newton_fixed_load(structure, law, q_guess, loads[li])
+    ok = np.all(np.linalg.eigvalsh(_tangent(structure, law, q_sol)) > 0, axis=-1)
+    ok &= np.all(np.abs(_residual(structure, law, q_sol, loads[li])) <= 1e-8 * np.maximum(loads[li], 1.0)[:, None], axis=-1)
+    # branch of a crossing: the stable stretch it lies on
+    br_of = np.where(stable_path[seg], stretch[seg], stretch[seg + 1])
+    seg, li, q_sol, br_of = seg[ok], li[ok], q_sol[ok], br_of[ok]
+    branches = np.unique(br_of)
+    b_index = np.searchsorted(branches, br_of)
+
+    n_b, n_l, n_j = max(len(branches), 1), loads.size, a.shape[0]
+    q = np.full((n_b, n_l, n), np.nan)
+    q[b_index, li] = q_sol
+    d = q @ a.T
+    with np.errstate(invalid="ignore"):
+        f = law.force(d)
+        k = law.stiffness(d)
+    nan = np.isnan(d)
+    f[nan], k[nan] = np.nan, np.nan
+    missing = np.all(np.isnan(q[..., 0]), axis=0)
+    if missing.any():
+        raise RuntimeError(f"no stable static solution at loads {loads[missing][:5]} N")
+    return StaticSolution(load=loads, q=q, deflection=d, joint_force=f, stiffness=k)
