@@ -165,9 +165,9 @@ def _range(cfg, key, unit, minimum=0.0):
     start, stop, step = (_num(cfg, f"{key}.{p}") for p in ("start", "stop", "step"))
     if step <= 0:
         raise ConfigError(f"{key}.step={step:g}: must be > 0 {unit}")
-    if stop < start:
-        raise ConfigError(f"{key}: stop={stop:g} is below start={start:g}; the range must be "
-                          f"start <= stop ({unit})")
+    if stop <= start:
+        raise ConfigError(f"{key}: stop={stop:g} is not above start={start:g}; the range must "
+                          f"have start < stop ({unit})")
     if start <= minimum:
         raise ConfigError(f"{key}.start={start:g}: must be > {minimum:g} {unit}")
 

@@ -68,7 +68,9 @@ Per-cut outputs
 - ``stable``: SPEC 6 criterion. A = half peak-to-peak of x_P over a window,
   A_first over the first revolution, A_end over the last 5 revolutions, A_prev
   over the 5 before: unstable when A_end > r1 A_first, or when A_end > A_prev
-  and A_end > r0 A_first. A run that produced a non-finite value is unstable
+  and A_end > r0 A_first. Window amplitudes below 1e-13 max_deflection
+  (round-off of x_P) count as zero for the verdict, so a run resting exactly at
+  equilibrium is stable. A run that produced a non-finite value is unstable
   with NaN outputs.
 """
 from __future__ import annotations
@@ -102,6 +104,8 @@ CUT_OUTPUTS = {
 
 _MIN_STEPS_PER_REV = 20
 _MIN_REVS = 11  # first revolution + the two 5-revolution windows
+#: amplitudes below this fraction of max |x_P| are round-off for the verdict
+_ROUNDOFF = 1e-13
 
 
 # ---------------------------------------------------------------------------
@@ -385,6 +389,12 @@ def _simulate_block(st, code, k0, k1, lp, gains, h0, delays, nsteps, dt,
         amp[c] = ae
         a_first[c] = af
         a_prev[c] = ap
+        # amplitudes at the round-off level of x_P count as zero (a run resting
+        # exactly at equilibrium is stable, not "growing" round-off)
+        floor = _ROUNDOFF * mx
+        af = af if af > floor else 0.0
+        ae = ae if ae > floor else 0.0
+        ap = ap if ap > floor else 0.0
         unstable = (ae > r1 * af) or ((ae > ap) and (ae > r0 * af))
         stable[c] = not unstable and math.isfinite(mx)
         p2p = _spectrum_row(xbuf, n + 1, n_dec[c], m_dec, spec[c])
@@ -458,7 +468,7 @@ def static_state(structure, law, tool_force) -> np.ndarray:
 # ---------------------------------------------------------------------------
 def simulate_cuts(structure, law, *, ks, direction, feed, speeds_rpm, chip_widths, dt,
                   groove_depth, r1=1.0, r0=1e-6, start="step", kick=1e-7, q_static=None,
-                  spectrum_revs=20, spectrum_rate=5000.0, flat_tol=1e-9, block=32):
+                  spectrum_revs=20, spectrum_rate=5000.0, flat_tol=1e-12, block=32):
     """Simulate a flat list of grooving cuts (SPEC 6).
 
     Parameters (SI): ``ks`` specific cutting force N/m^2; ``direction`` the

@@ -1,0 +1,114 @@
+"""Tlusty lobes against closed forms (SPEC 4)."""
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+from pipeline.physics.lobes import lobe_envelope, unconditional_limit
+from pipeline.physics.structure import receptance
+
+KS = 3500e6  # N/m^2
+U = 0.5
+
+
+def sdof(k=2e7, zeta=0.03, m=50.0):
+    wn = np.sqrt(k / m)
+    c = 2 * zeta * np.sqrt(k * m)
+    return (lambda w: U / (k - m * w**2 + 1j * c * w)), k, zeta, wn
+
+
+def test_sdof_unconditional_limit_closed_form():
+    g, k, zeta, wn = sdof()
+    f = np.linspace(1, 3 * wn / (2 * np.pi), 200001)
+    b_min = unconditional_limit(g(2 * np.pi * f), KS)
+    # minimum b_lim = 2 k zeta (1 + zeta) / (Ks u)
+    assert b_min == pytest.approx(2 * k * zeta * (1 + zeta) / (KS * U), rel=1e-5)
+
+
+def brute_force_b_lim(g, speed_rpm, f_grid):
+    """Independent evaluation at one speed: every frequency where the regenerative phase
+    condition w T = 2 pi N + eps(w) holds, found by root bracketing, then the exact b_lim."""
+    T = 60.0 / speed_rpm
+    w = 2 * np.pi * f_grid
+    G = g(w)
+    eps = np.mod(2 * np.angle(G) - np.pi, 2 * np.pi)
+    best = np.inf
+    phase = w * T - eps  # must equal 2 pi N
+    for N in range(0, int(phase.max() / (2 * np.pi)) + 2):
+        r = phase - 2 * np.pi * N
+        idx = np.nonzero((r[:-1] * r[1:] < 0) & (G.real[:-1] < 0) & (G.real[1:] < 0))[0]
+        for i in idx:
+            def fn(x):
+                gx = g(x)
+                return x * T - np.mod(2 * np.angle(gx) - np.pi, 2 * np.pi) - 2 * np.pi * N
+            x = brentq(fn, w[i], w[i + 1], xtol=1e-12)
+            best = min(best, -1.0 / (2 * KS * g(x).real))
+    return best
+
+
+def test_sdof_envelope_matches_brute_force():
+    g, k, zeta, wn = sdof()
+    fn = wn / (2 * np.pi)
+    f = np.linspace(0.5 * fn, 3 * fn, 20001)
+    speeds = np.linspace(600.0, 6000.0, 181)
+    b, fc, n = lobe_envelope(g(2 * np.pi * f), f, KS, speeds)
+    ref = np.array([brute_force_b_lim(g, s, f) for s in speeds])
+    finite = np.isfinite(ref)
+    assert finite.mean() > 0.9
+    np.testing.assert_allclose(b[finite], ref[finite], rtol=2e-3)
+    # the envelope never goes below the unconditional limit, and touches it
+    b_min = 2 * k * zeta * (1 + zeta) / (KS * U)
+    assert b.min() >= b_min * (1 - 1e-9)
+    assert b.min() == pytest.approx(b_min, rel=5e-3)
+    # chatter above the natural frequency (Re G < 0 only there for a single mode)
+    assert np.all(fc[np.isfinite(b)] > fn)
+
+
+def test_phase_matches_spec_formula():
+    g, *_ = sdof()
+    w = np.linspace(300, 1500, 50)
+    G = g(w)
+    neg = G.real < 0
+    spec = 2 * np.pi - 2 * np.arctan(G.real / G.imag)
+    ours = np.mod(2 * np.angle(G) - np.pi, 2 * np.pi)
+    np.testing.assert_allclose(ours[neg], spec[neg], rtol=1e-12)
+
+
+@pytest.mark.parametrize("k0", [None, np.array([6.3e7, 4.25e7])], ids=["unloaded", "guideway-2-softened"])
+def test_envelope_converges_in_frequency_step(slide, hertz, k0):
+    """The configured step (conf/lobes/default.yaml) is converged: within the chip-width range of
+    the grid (b_lim < 5.5 mm) a grid 16x finer moves b_lim by < 1 %, and the error falls
+    steadily as the grid is refined (a convergence, not luck)."""
+    from tests.conftest import make_cfg
+
+    default_df = float(make_cfg().lobes.df)
+    k0 = np.full(2, hertz.stiffness(0.0)) if k0 is None else k0
+    speeds = np.arange(3000.0, 6001.0, 12.0)
+
+    def env(df):
+        f = np.arange(20.0, 600.0 + 1e-9, df)
+        return lobe_envelope(U * receptance(slide, k0, 2 * np.pi * f), f, KS, speeds)[0]
+
+    fine = env(default_df / 16)
+    in_range = fine < 5.5e-3
+    steps = [8 * default_df, 4 * default_df, 2 * default_df, default_df]
+    errors = [np.max(np.abs(env(df) / fine - 1)[in_range]) for df in steps]
+    assert errors[-1] < 1e-2
+    assert all(a > b for a, b in zip(errors, errors[1:]))
+
+
+def test_vectorized_over_loads(slide, hertz):
+    k = np.array([[6e7, 6e7], [5.8e7, 4.3e7]])
+    f = np.arange(20.0, 600.0, 0.5)
+    speeds = np.arange(3000.0, 6001.0, 30.0)
+    G = U * receptance(slide, k, 2 * np.pi * f)
+    b, fc, n = lobe_envelope(G, f, KS, speeds)
+    for i in range(2):
+        bi, fi, ni = lobe_envelope(G[i], f, KS, speeds)
+        np.testing.assert_array_equal(b[i], bi)
+        np.testing.assert_array_equal(n[i], ni)
+
+
+def test_nonuniform_speed_grid_refused():
+    f = np.linspace(10, 100, 10)
+    with pytest.raises(ValueError, match="uniform"):
+        lobe_envelope(np.ones(10, complex), f, KS, np.array([1000.0, 1100.0, 1300.0]))

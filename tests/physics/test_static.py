@@ -1,0 +1,72 @@
+"""General static solver vs the closed-form load split (SPEC 2, 5.2)."""
+import numpy as np
+import pytest
+
+from pipeline.physics.joints import LinearJoint
+from pipeline.physics.static import solve_static
+
+from .test_joints import nonmonotonic_table
+
+
+def test_load_split_closed_form(slide):
+    f1, f2 = slide.load_split(100.0)
+    assert f1 == pytest.approx(-52.17, rel=1e-3)  # SPEC: F1 = -0.522 F
+    assert f2 == pytest.approx(152.17, rel=1e-3)  # SPEC: F2 = 1.522 F
+    # guideway 2 reaches the preload-loss force 2^1.5 * 140 N at a tool force of about 260 N
+    assert 2**1.5 * 140 / (f2 / 100.0) == pytest.approx(260.2, rel=1e-3)
+
+
+def test_general_solver_agrees_with_closed_form_split(slide, hertz):
+    loads = np.arange(0.0, 1400.0, 2.5)
+    sol = solve_static(slide, hertz, loads)
+    assert sol.n_branch == 1
+    np.testing.assert_allclose(sol.joint_force[0], slide.load_split(loads), rtol=1e-9, atol=1e-7)
+    expected = np.stack([np.concatenate(hertz.deflections(f)) for f in slide.load_split(loads).T], axis=-1)
+    np.testing.assert_allclose(sol.deflection[0], expected, rtol=1e-8, atol=1e-15)
+    np.testing.assert_allclose(sol.stiffness[0], hertz.stiffness(expected), rtol=1e-8)
+    # equilibrium of the rigid body: sum of forces and moments
+    q = sol.q[0]
+    assert np.allclose(sol.joint_force[0].sum(axis=1), loads, rtol=1e-9)
+    assert np.allclose(-slide.l1 * sol.joint_force[0][:, 0] + slide.l2 * sol.joint_force[0][:, 1],
+                       slide.l3 * loads, rtol=1e-9, atol=1e-9)
+    assert q.shape == (loads.size, 2)
+
+
+def test_linear_law_gives_the_linear_solution(slide):
+    law = LinearJoint(6e7)
+    loads = np.array([0.0, 10.0, 500.0])
+    sol = solve_static(slide, law, loads)
+    k = slide.stiffness_matrix(np.array([6e7, 6e7]))
+    expected = np.linalg.solve(k, np.outer(slide.tool_vector, loads)).T
+    np.testing.assert_allclose(sol.q[0], expected, rtol=1e-12)
+
+
+def test_nonmonotonic_law_yields_every_stable_branch(slide):
+    law = nonmonotonic_table()
+    loads = np.arange(0.0, 500.0, 1.0)
+    sol = solve_static(slide, law, loads)
+    assert sol.n_branch >= 2
+    # independent count: the slide is determinate, so every equilibrium is a pair of roots of the
+    # law at the split forces; stable when both slopes are positive
+    expected = []
+    for f1, f2 in slide.load_split(loads):
+        r1 = [d for d in law.deflections(f1)[0] if law.stiffness(d) > 0]
+        r2 = [d for d in law.deflections(f2)[0] if law.stiffness(d) > 0]
+        expected.append(len(r1) * len(r2))
+    found = np.count_nonzero(~np.isnan(sol.q[..., 0]), axis=0)
+    np.testing.assert_array_equal(found, expected)
+    assert max(expected) >= 2
+    # only statically stable solutions are kept
+    k = sol.stiffness[~np.isnan(sol.stiffness)]
+    assert np.all(k > 0)
+    # every returned solution is an equilibrium at its load
+    ok = ~np.isnan(sol.joint_force[..., 0])
+    np.testing.assert_allclose(sol.joint_force[ok], np.broadcast_to(slide.load_split(loads), sol.joint_force.shape)[ok],
+                               rtol=1e-8, atol=1e-6)
+
+
+def test_bad_loads(slide, hertz):
+    with pytest.raises(ValueError, match=">= 0"):
+        solve_static(slide, hertz, [-1.0])
+    with pytest.raises(ValueError, match="non-empty"):
+        solve_static(slide, hertz, [])

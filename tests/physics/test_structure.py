@@ -1,0 +1,56 @@
+"""Slide model: modes from the eigenproblem vs receptance peaks, SPEC numbers."""
+import numpy as np
+import pytest
+from scipy.linalg import eigh
+from scipy.signal import find_peaks
+
+from pipeline.physics.structure import Slide, modes, receptance
+
+
+def test_unloaded_modes_match_spec(slide, hertz):
+    k0 = np.full(2, hertz.stiffness(0.0))
+    fn, zeta = modes(slide, k0)
+    # SPEC 2: about 76 Hz and 203 Hz, 2.4 % and 6.4 % of critical damping
+    np.testing.assert_allclose(fn, [76.2, 202.9], rtol=2e-3)
+    np.testing.assert_allclose(zeta, [0.024, 0.064], rtol=2e-2)
+
+
+def test_undamped_frequencies_match_generalized_eigenproblem(slide):
+    k = np.array([5.1e7, 4.4e7])
+    undamped = Slide(slide.mass, slide.inertia, slide.l1, slide.l2, slide.l3, 0.0, 0.0)
+    w2 = eigh(slide.stiffness_matrix(k), slide.mass_matrix, eigvals_only=True)
+    fn, zeta = modes(undamped, k)
+    np.testing.assert_allclose(fn, np.sqrt(w2) / (2 * np.pi), rtol=1e-10)
+    np.testing.assert_allclose(zeta, 0.0, atol=1e-12)
+
+
+def test_receptance_peaks_at_the_natural_frequencies(slide):
+    """Light damping: |G_xx| peaks within 0.05 % of the eigenproblem's frequencies."""
+    k = np.array([5.9e7, 4.2e7])
+    light = Slide(slide.mass, slide.inertia, slide.l1, slide.l2, slide.l3, 20.0, 20.0)
+    w2 = eigh(light.stiffness_matrix(k), light.mass_matrix, eigvals_only=True)
+    f = np.linspace(10, 400, 400001)
+    mag = np.abs(receptance(light, k, 2 * np.pi * f))
+    peaks, _ = find_peaks(mag)
+    top = np.sort(f[peaks[np.argsort(mag[peaks])[-2:]]])
+    np.testing.assert_allclose(top, np.sqrt(w2) / (2 * np.pi), rtol=5e-4)
+
+
+def test_receptance_static_limit_is_the_static_compliance(slide):
+    k = np.array([6e7, 6e7])
+    g0 = receptance(slide, k, np.array([0.0]))[0]
+    p = slide.tool_vector
+    assert g0.real == pytest.approx(p @ np.linalg.solve(slide.stiffness_matrix(k), p), rel=1e-12)
+    assert g0.imag == 0.0
+
+
+def test_receptance_vectorizes_over_loads(slide):
+    k = np.array([[6e7, 6e7], [5e7, 4e7], [3e7, 7e7]])
+    w = 2 * np.pi * np.array([50.0, 80.0, 200.0])
+    g = receptance(slide, k, w)
+    assert g.shape == (3, 3)
+    for i in range(3):
+        np.testing.assert_allclose(g[i], receptance(slide, k[i], w), rtol=1e-14)
+        dyn = slide.stiffness_matrix(k[i]) - w[1] ** 2 * slide.mass_matrix + 1j * w[1] * slide.damping_matrix
+        p = slide.tool_vector
+        assert g[i, 1] == pytest.approx(p @ np.linalg.solve(dyn, p), rel=1e-12)

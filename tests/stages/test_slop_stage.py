@@ -1,0 +1,64 @@
+"""SLOP end to end through the stages: limiting cases and the load-grid error (SPEC 5)."""
+import numpy as np
+import pytest
+
+from pipeline.config import grid_values
+from pipeline.physics.cutting import cut_load, direction_factor
+from pipeline.physics.lobes import lobe_envelope
+from pipeline.physics.structure import make_structure, receptance
+from stages import linearize, lobes, slop
+
+
+def run_slop(cfg):
+    for stage in (linearize, lobes, slop):
+        stage.run(cfg)
+    from pipeline.store import path_of
+    import xarray as xr
+    return xr.open_zarr(path_of(cfg, "slop")).load()
+
+
+@pytest.mark.parametrize("feed", [0.02, 0.04, 0.08, 0.16])
+def test_linear_joint_gives_the_linear_lobes_at_every_feed(cfg_factory, feed):
+    cfg = cfg_factory("joint=linear", f"feed={feed}")
+    ds = run_slop(cfg)
+    # independent reference: the Tlusty envelope of the one linear structure, computed directly
+    structure = make_structure(cfg.structure)
+    k = np.full(2, float(cfg.joint.stiffness))
+    f = np.arange(float(cfg.lobes.f_min), float(cfg.lobes.f_max) + 1e-9, float(cfg.lobes.df))
+    speeds = grid_values(cfg.grid.spindle_speed)
+    G = direction_factor(cfg.cutting.angle) * receptance(structure, k, 2 * np.pi * f)
+    b_ref = lobe_envelope(G, f, float(cfg.cutting.ks) * 1e6, speeds)[0] * 1e3
+    chip = ds.chip_width.values
+    np.testing.assert_array_equal(ds.stable.values, chip[:, None] < b_ref[None, :])
+    np.testing.assert_allclose(ds.linear_b_lim.values, b_ref, rtol=1e-12)
+    expected_crit = np.array([chip[np.argmax(chip >= b)] if (chip >= b).any() else np.nan for b in b_ref])
+    np.testing.assert_array_equal(ds.b_crit.values, expected_crit)
+
+
+def exact_map(cfg, feed):
+    """Reference: every chip width linearized and its lobes computed at its exact load."""
+    chip = grid_values(cfg.grid.chip_width)
+    exact_loads = cut_load(chip, feed, cfg.cutting.ks, cfg.cutting.angle)
+    lin = linearize.compute(cfg, exact_loads)
+    lob = lobes.compute(cfg, lin, grid_values(cfg.grid.spindle_speed))
+    b = lob.b_lim.values  # (branch, W, S) at each chip width's own load
+    return np.all(np.where(np.isnan(b), True, chip[None, :, None] < b), axis=0)
+
+
+# feeds whose cut loads fall between the cache's loads (at 0.04 or 0.16 mm/rev every cut load
+# is a multiple of 3.5 N, which the 0.5 N grid holds exactly, and the test could not fail)
+@pytest.mark.parametrize("feed", [0.037, 0.153])
+def test_cache_load_grid_error_is_negligible(cfg_factory, feed):
+    """SPEC 5.6: the SLOP map from the cached load grid (default 0.5 N step, interpolated)
+    differs from evaluating every chip width at its exact load in < 0.2 % of the cells, on the
+    paper's grid (the front edges of the lobes are nearly discontinuous in load)."""
+    cfg = cfg_factory(f"feed={feed}", "lobes.df=0.25", small=False)
+    ds = run_slop(cfg)
+    exact = exact_map(cfg, feed)
+    share = np.mean(ds.stable.values != exact)
+    print(f"feed {feed}: {share:.3%} of {exact.size} cells differ from the exact-load map")
+    assert share < 2e-3
+    # and a coarse load grid does measurably worse: the measure can fail
+    coarse = cfg_factory(f"feed={feed}", "lobes.df=0.25", "lobes.load_step=20", small=False)
+    coarse.store.root = cfg.store.root + "-coarse"
+    assert np.mean(run_slop(coarse).stable.values != exact) > share
