@@ -7,6 +7,7 @@ import sys
 
 import hydra
 from omegaconf import DictConfig
+from omegaconf.errors import MissingMandatoryValue
 
 from pipeline.config import ConfigError, register
 
@@ -19,7 +20,7 @@ def main(cfg: DictConfig) -> None:
 
     try:
         run(cfg)
-    except (ConfigError, FileNotFoundError) as exc:
+    except (ConfigError, FileNotFoundError, MissingMandatoryValue) as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
 

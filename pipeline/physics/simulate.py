@@ -41,13 +41,14 @@ Classical RK4 with fixed step ``dt``. The delayed surface at the stage times
 ``t_n + c dt - T`` (c = 0, 1/2, 1) is interpolated from the stored samples of r by
 4-point (cubic) Lagrange interpolation. Because T and dt are fixed, the
 fractional delay, the stencil offsets and the weights are the same at every
-step, so they are computed once per cut. Cubic (not linear) interpolation is
-used so that the delay term is O(dt^4) accurate like RK4 itself in smooth
-parts of the motion; linear interpolation would add an O(dt^2) error to the
-regenerative term (about 5e-4 of the chatter amplitude per step at 200 Hz and
-dt = 5e-5 s, a damping-like bias that shifts the stability boundary). At the
-kinks of r (tool leaving / re-entering the cut) every scheme drops to first
-order locally; the halving-dt test bounds the effect.
+step, so they are computed once per cut. Cubic rather than linear
+interpolation keeps the error of the delayed term O(dt^4), like RK4 itself, in
+smooth parts of the motion: linear interpolation attenuates the delayed
+oscillation by about f(1-f)(w dt)^2/2 (f the fractional delay), up to 1e-4 at
+80 Hz and 6e-4 at 200 Hz for dt = 5e-5 s, an O(dt^2) error that would dominate
+the RK4 error, for a saving of a few multiply-adds per step. At the kinks of r
+(tool leaving / re-entering the cut) every scheme drops to low order locally;
+the halving-dt test bounds the effect.
 
 The surface history is a flat array of length (steps per revolution + signal
 length) reused from cut to cut; the tool signal x_P is kept for the run (about

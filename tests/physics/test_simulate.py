@@ -22,8 +22,8 @@ def _tables():
     d = np.linspace(-30e-6, 30e-6, 25)
     hz = HertzJoint(7.55e9, 140.0)
     mono = TabulatedJoint(d, hz.force(d))
-    # non-monotonic (softening then stiffening), F(0) = 0
-    f = 4e7 * d - 3e11 * d**2 * np.sign(d) * (np.abs(d) < 15e-6) + 1e16 * d**3
+    # non-monotonic (a falling branch between about 6 and 10 um), F(0) = 0
+    f = 4e7 * d - 5e17 * d**3 + 2e27 * d**5
     return mono, TabulatedJoint(d, f)
 
 
@@ -165,7 +165,8 @@ def test_free_vibration_matches_linearized_modes(slide, hertz):
     X = np.column_stack([y[3 - i:len(y) - 1 - i] for i in range(4)])
     a = np.linalg.lstsq(X, y[4:], rcond=None)[0]
     fit = np.log(np.roots(np.r_[1.0, -a])) / dt
-    fit = np.sort_complex(fit[fit.imag > 0])
+    fit = fit[fit.imag > 0]
+    fit = fit[np.argsort(fit.imag)]
     np.testing.assert_allclose(fit.imag, lam.imag, rtol=1e-5)  # damped frequency
     np.testing.assert_allclose(fit.real, lam.real, rtol=1e-4)  # decay rate = -zeta wn
 

@@ -1,0 +1,76 @@
+"""Every bad value stops the run before any computation, names the key, writes nothing."""
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from pipeline.config import ConfigError
+from pipeline.run import run
+
+from .conftest import CONF, make_cfg
+
+REPO = CONF.parent
+
+
+@pytest.mark.parametrize("override,key", [
+    ("feed=0", "feed"),
+    ("feed=-0.04", "feed"),
+    ("joint.preload=0", "joint.preload"),
+    ("joint.preload=-140", "joint.preload"),
+    ("structure.mass=-85", "structure.mass"),
+    ("grid.spindle_speed.stop=2000", "grid.spindle_speed"),      # reversed range
+    ("grid.spindle_speed.stop=3000", "grid.spindle_speed"),      # empty range
+    ("grid.chip_width.step=0", "grid.chip_width.step"),
+    ("grid.chip_width.step=-0.05", "grid.chip_width.step"),
+    ("cutting.ks=0", "cutting.ks"),
+    ("cutting.angle=95", "cutting.angle"),
+    ("lobes.load_step=0", "lobes.load_step"),
+    ("figures.feeds=[0.04,-1]", "figures.feeds"),
+])
+def test_bad_value_names_the_key_and_writes_nothing(tmp_path, override, key):
+    root = tmp_path / "data"
+    cfg = make_cfg(f"store.root={root}", override)
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        run(cfg, echo=lambda *_: None)
+    assert not root.exists()
+
+
+def test_missing_joint_table(tmp_path):
+    root = tmp_path / "data"
+    cfg = make_cfg(f"store.root={root}", "joint=tabulated", f"joint.table={tmp_path / 'nope.csv'}")
+    with pytest.raises(ConfigError, match="joint.table.*not found"):
+        run(cfg, echo=lambda *_: None)
+    assert not root.exists()
+
+
+def cli(tmp_path, *args):
+    root = tmp_path / "data"
+    proc = subprocess.run([sys.executable, "-m", "pipeline", f"store.root={root}", *args], cwd=REPO,
+                          capture_output=True, text=True, timeout=120)
+    return proc, root
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["fed=0.16"], "fed"),                      # unknown key: refused by the typed schema
+    (["feed=abc"], "feed"),                     # not a number
+    (["feed=-1"], "feed=-1.0: must be > 0"),    # range: our validation
+    (["stage=bogus"], "stage"),
+    (["joint=tabulated"], "joint.table"),       # the CSV is mandatory for this law
+])
+def test_command_line_refuses_bad_input(tmp_path, args, needle):
+    proc, root = cli(tmp_path, *args)
+    assert proc.returncode != 0
+    assert needle in proc.stderr + proc.stdout
+    assert "Traceback" not in proc.stderr
+    assert not root.exists()
+
+
+def test_every_config_group_composes():
+    for group in (CONF).iterdir():
+        if group.is_dir():
+            for option in group.glob("*.yaml"):
+                if option.stem == "tabulated":
+                    continue  # needs a CSV path: covered above
+                cfg = make_cfg(f"{group.name}={option.stem}")
+                assert group.name in cfg

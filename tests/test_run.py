@@ -1,0 +1,94 @@
+"""The runner and the cache: reuse across feeds, stale caches, output lines, the contract."""
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+
+from pipeline.run import plan, run
+from pipeline.store import path_of
+
+from .conftest import CONF
+
+CHECKER = CONF.parents[1] / "shared" / "tools" / "check_contract.py"
+
+
+def quiet(cfg):
+    lines = []
+    return run(cfg, echo=lines.append), lines
+
+
+def test_plan_brings_dependencies_first():
+    assert plan("slop") == ["linearize", "lobes", "slop"]
+    assert plan("linearize") == ["linearize"]
+    assert plan("all")[:3] == ["linearize", "lobes", "slop"]
+
+
+def test_new_feed_computes_only_loads_above_the_cached_maximum(cfg_factory):
+    # small grid: chip widths 0.5..5 mm step 0.1, load step 1 N
+    r1, lines = quiet(cfg_factory("feed=0.04", "stage=slop"))
+    n1 = r1["linearize"].numbers["computed"]
+    assert n1 == int(np.ceil(350 / 1.0)) + 1  # loads 0..350 N (Ks b h sin(beta) at b = 5 mm)
+    assert r1["linearize"].numbers["reused"] == 0
+    # a larger feed: only the loads above 350 N, up to 1400 N, are new
+    r2, _ = quiet(cfg_factory("feed=0.16", "stage=slop"))
+    assert r2["linearize"].numbers == {"computed": 1400 - 350, "reused": n1, "seconds": r2["linearize"].numbers["seconds"]}
+    assert r2["lobes"].numbers["computed"] == 1400 - 350
+    assert r2["lobes"].numbers["reused"] == n1
+    # an equal or lower maximum computes nothing
+    for feed in (0.16, 0.08, 0.02):
+        r3, _ = quiet(cfg_factory(f"feed={feed}", "stage=slop"))
+        assert r3["linearize"].numbers["computed"] == 0
+        assert r3["lobes"].numbers["computed"] == 0
+        assert r3["linearize"].numbers["reused"] == 1401
+    # the reused surface is the one a cold run at that feed computes
+    cold_cfg = cfg_factory("feed=0.08", "stage=slop")
+    cold_cfg.store.root = cold_cfg.store.root + "-cold"
+    quiet(cold_cfg)
+    warm = xr.open_zarr(path_of(cfg_factory("feed=0.08"), "slop")).load()
+    cold = xr.open_zarr(path_of(cold_cfg, "slop")).load()
+    xr.testing.assert_equal(warm.stable, cold.stable)
+    xr.testing.assert_allclose(warm.b_crit, cold.b_crit)
+
+
+def test_changed_structure_never_reuses_a_stale_cache(cfg_factory):
+    quiet(cfg_factory("stage=slop"))
+    r, _ = quiet(cfg_factory("stage=slop", "structure.mass=120"))
+    assert r["linearize"].numbers["reused"] == 0
+    assert r["lobes"].numbers["reused"] == 0
+    assert "cache key changed" in r["linearize"].summary
+    ds = xr.open_zarr(path_of(cfg_factory("structure.mass=120"), "linearization"))
+    assert "mass: 120" in ds.attrs["config"]
+    # the heavier slide has lower natural frequencies than the 85 kg one
+    assert float(ds.natural_frequency.sel(load=0, mode=1)) < 76.0
+    # a cutting coefficient changes the lobes but not the linearizations
+    r, _ = quiet(cfg_factory("stage=slop", "structure.mass=120", "cutting.ks=3000"))
+    assert r["linearize"].numbers["computed"] == 0
+    assert r["lobes"].numbers["reused"] == 0
+
+
+def test_stores_follow_the_contract_and_no_temporary_is_left(cfg_factory, tmp_path):
+    cfg = cfg_factory("stage=slop")
+    quiet(cfg)
+    root = Path(cfg.store.root)
+    assert not list(root.rglob("*.tmp-*")) and not list(root.rglob("*.old-*"))
+    proc = subprocess.run([sys.executable, str(CHECKER), str(root)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout
+    assert ", 0 problems" in proc.stdout
+    lin = xr.open_zarr(path_of(cfg, "linearization"))
+    for name, var in {**lin.data_vars, **lin.coords}.items():
+        assert "units" in var.attrs and "long_name" in var.attrs, name
+    assert "pipeline_version" in lin.attrs and "cache_key" in lin.attrs
+
+
+def test_command_line_prints_each_stage(tmp_path):
+    root = tmp_path / "data"
+    proc = subprocess.run([sys.executable, "-m", "pipeline", f"store.root={root}", "stage=slop",
+                           "grid.spindle_speed.step=60", "grid.chip_width.step=0.25", "lobes.df=1"],
+                          cwd=CONF.parent, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    for stage in ("linearize", "lobes", "slop"):
+        line = next(l for l in proc.stdout.splitlines() if f"[{stage:>10}]" in l)
+        assert " s -> " in line and str(root) in line
+    assert "loads computed" in proc.stdout
