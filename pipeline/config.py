@@ -231,25 +231,25 @@ def _joint_identity(cfg: DictConfig) -> dict:
         return {"law": law, "k": float(cfg.joint.k), "preload": float(cfg.joint.preload)}
     if law == "linear":
         return {"law": law, "stiffness": float(cfg.joint.stiffness)}
-    digest = hashlib.sha256(Path(cfg.joint.table).read_bytes()).hexdigest()
-    return {"law": law, "table_sha256": digest}
+    return {"law": law, "table_sha256": hashlib.sha256(Path(cfg.joint.table).read_bytes()).hexdigest()}
 
 
-def _digest(obj) -> str:
+def digest(obj) -> str:
+    """Short stable hash of a JSON-able object (cache and input keys)."""
     return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def linearization_key(cfg: DictConfig) -> str:
     """Hash of what the static linearizations depend on: structure, joint law,
     load grid step (never the feed)."""
-    return _digest({"structure": OmegaConf.to_container(cfg.structure), "joint": _joint_identity(cfg),
+    return digest({"structure": OmegaConf.to_container(cfg.structure), "joint": _joint_identity(cfg),
                     "load_step": float(cfg.lobes.load_step)})
 
 
 def lobes_key(cfg: DictConfig) -> str:
     """Hash of what the lobe surface depends on: the linearizations plus the
     cutting coefficients, frequency grid and speed grid."""
-    return _digest({"linearization": linearization_key(cfg),
+    return digest({"linearization": linearization_key(cfg),
                     "cutting": OmegaConf.to_container(cfg.cutting),
                     "frequency": [float(cfg.lobes.f_min), float(cfg.lobes.f_max), float(cfg.lobes.df)],
                     "spindle_speed": OmegaConf.to_container(cfg.grid.spindle_speed)})

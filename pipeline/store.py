@@ -72,11 +72,12 @@ def write_atomic(ds: xr.Dataset, path: Path) -> Path:
 
 
 def open_dataset(path: Path) -> xr.Dataset | None:
-    """Open a store if it exists (lazily), else None."""
+    """Open a store if it exists (lazily, without dask: the stages read whole
+    variables, and dask's scheduling would cost more than the reads), else None."""
     path = Path(path)
     if not path.exists():
         return None
-    return xr.open_zarr(path, consolidated=None)
+    return xr.open_zarr(path, consolidated=None, chunks=None)
 
 
 def load(name: str, feed: float | None = None, root: str | Path = "data") -> xr.Dataset:

@@ -86,12 +86,12 @@ def run(cfg) -> StageResult:
     if old is not None and old.attrs.get("cache_key") != key:
         note = f" (cache key changed {old.attrs.get('cache_key')} -> {key}: old surface replaced)"
         old = None
-    old = linearize.with_branch(old).load() if old is not None else None
-    have = set(np.round(old["load"].values, 9)) if old is not None else set()
-    todo = np.array([x not in have for x in np.round(lin["load"].values, 9)])
-    reused = int(old.sizes["load"]) if old is not None else 0
+    have = np.round(old["load"].values, 9) if old is not None else np.array([])
+    todo = ~np.isin(np.round(lin["load"].values, 9), have)
+    reused = int(have.size)
     if not todo.any():
         return StageResult(f"0 loads computed, {reused} reused", [path], {"computed": 0, "reused": reused})
+    old = linearize.with_branch(old).load() if old is not None else None
     speeds = grid_values(cfg.grid.spindle_speed)
     fresh = compute(cfg, lin.isel(load=np.flatnonzero(todo)).load(), speeds)
     full = fresh if old is None else xr.concat([old, fresh], dim="load", join="outer", data_vars="all",

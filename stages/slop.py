@@ -7,7 +7,9 @@ import numpy as np
 import xarray as xr
 
 from pipeline import store
-from pipeline.config import grid_values, lobes_key
+from omegaconf import OmegaConf
+
+from pipeline.config import digest, grid_values, lobes_key
 from pipeline.physics.cutting import cut_load
 from pipeline.physics.slop import stability_map, surface_at_loads
 
@@ -43,17 +45,27 @@ def compute(cfg, lob: xr.Dataset, feed: float, chip_width: np.ndarray) -> xr.Dat
     )
 
 
+def input_key(cfg) -> str:
+    """What the SLOP map of this feed depends on: the lobe surface, feed, chip widths, baseline."""
+    return digest({"lobes": lobes_key(cfg), "feed": float(cfg.feed), "baseline": float(cfg.slop.baseline_load),
+                    "chip_width": OmegaConf.to_container(cfg.grid.chip_width)})
+
+
 def run(cfg) -> StageResult:
     path = store.path_of(cfg, "slop")
+    key = input_key(cfg)
+    old = store.open_dataset(path)
+    if old is not None and old.attrs.get("input_key") == key:
+        return StageResult(f"feed {float(cfg.feed):g} mm/rev: up to date", [path], {"computed": 0})
     lob = lobes_stage.cached(cfg)
     if lob is None:
         raise RuntimeError("the lobe surface is missing or stale: run stage=lobes")
     chip = grid_values(cfg.grid.chip_width)
     ds = compute(cfg, lob.load(), float(cfg.feed), chip)
-    store.stamp(ds, cfg, lobes_key=lobes_key(cfg))
+    store.stamp(ds, cfg, lobes_key=lobes_key(cfg), input_key=key)
     store.write_atomic(ds, path)
     unstable = 1.0 - float(ds.stable.mean())
     return StageResult(
         f"feed {float(cfg.feed):g} mm/rev: {ds.sizes['chip_width']} x {ds.sizes['spindle_speed']} cuts, "
         f"{unstable:.1%} unstable, min b_crit {float(ds.b_crit.min()):.3g} mm", [path],
-        {"unstable_fraction": unstable})
+        {"computed": 1, "unstable_fraction": unstable})

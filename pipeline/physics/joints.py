@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.interpolate import PchipInterpolator
 
 #: kernel codes understood by ``evaluate_kernel_law`` and the simulator
 KERNEL_LINEAR, KERNEL_HERTZ, KERNEL_PPOLY = 0, 1, 2
@@ -102,7 +101,7 @@ class TabulatedJoint:
     deflection: np.ndarray  # m, strictly increasing
     force_table: np.ndarray  # N
     source: str = ""
-    _pp: PchipInterpolator = field(init=False, repr=False, compare=False)
+    _pp: object = field(init=False, repr=False, compare=False)  # scipy PchipInterpolator
 
     def __post_init__(self):
         d = np.asarray(self.deflection, dtype=float)
@@ -115,6 +114,8 @@ class TabulatedJoint:
             raise ValueError(
                 f"joint table {self.source}: deflection must span both sides of 0 "
                 f"(got {d[0]:.3g} .. {d[-1]:.3g} m)")
+        from scipy.interpolate import PchipInterpolator  # imported here: slow, and only this law needs it
+
         pp = PchipInterpolator(d, f, extrapolate=False)
         f0 = float(pp(0.0))
         if abs(f0) > 1e-6 * np.max(np.abs(f)):

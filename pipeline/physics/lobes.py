@@ -50,15 +50,10 @@ def lobe_envelope(G: np.ndarray, freq_hz: np.ndarray, ks: float, speeds_rpm: np.
     else:
         step = 1.0
 
-    inv_b = np.maximum(-2.0 * ks * G2.real, 0.0)  # 1/b_lim; 0 where Re G >= 0 (no chatter)
-    # phase eps = 2 arg(G) - pi (mod 2 pi): the same as SPEC 4's
-    # 2 pi - 2 arctan(Re G / Im G) for Im G < 0, written with arctan2 so that
-    # every quadrant and Im G = 0 are handled
-    frac = np.mod(2.0 * np.arctan2(G2.imag, G2.real) - np.pi, 2 * np.pi) / (2 * np.pi)
     best = np.zeros((n_rows, n_speed))
     best_f = np.full((n_rows, n_speed), np.nan)
     best_n = np.full((n_rows, n_speed), -1, dtype=np.int64)
-    _envelope_kernel(np.ascontiguousarray(inv_b), np.ascontiguousarray(frac), freq,
+    _envelope_kernel(np.ascontiguousarray(G2, dtype=np.complex128), freq, float(ks),
                      float(speeds[0]), float(step), best, best_f, best_n)
     with np.errstate(divide="ignore"):
         b_lim = np.where(best > 0, 1.0 / best, np.inf)
@@ -74,25 +69,32 @@ def unconditional_limit(G: np.ndarray, ks: float) -> np.ndarray:
 
 
 @njit(cache=True)
-def _envelope_kernel(inv_b, frac, freq, n0, dn, best, best_f, best_n):
+def _envelope_kernel(G, freq, ks, n0, dn, best, best_f, best_n):
     """For every segment between two frequency samples with Re G < 0 and every
     lobe N whose speed range meets the grid, interpolate 1/b_lim linearly onto
-    the grid speeds the segment spans and keep the maximum (= smallest b_lim)."""
-    n_rows, n_freq = inv_b.shape
+    the grid speeds the segment spans and keep the maximum (= smallest b_lim).
+
+    1/b_lim = -2 Ks Re G; the phase is eps = 2 arg(G) - pi (mod 2 pi): the same
+    as SPEC 4's 2 pi - 2 arctan(Re G / Im G) for Im G < 0, written with arctan2
+    so that every quadrant and Im G = 0 are handled."""
+    n_rows, n_freq = G.shape
     n_speed = best.shape[1]
     n_last = n0 + dn * (n_speed - 1)
+    two_pi = 2.0 * np.pi
     for r in range(n_rows):
+        a1 = -2.0 * ks * G[r, 0].real
+        e1 = ((2.0 * np.arctan2(G[r, 0].imag, G[r, 0].real) - np.pi) % two_pi) / two_pi
         for i in range(n_freq - 1):
-            a0 = inv_b[r, i]
-            a1 = inv_b[r, i + 1]
+            a0, e0 = a1, e1
+            g = G[r, i + 1]
+            a1 = -2.0 * ks * g.real
+            e1 = ((2.0 * np.arctan2(g.imag, g.real) - np.pi) % two_pi) / two_pi
             if a0 <= 0.0 or a1 <= 0.0:
+                continue
+            if abs(e1 - e0) > 0.5:  # phase wrapped between samples: no valid segment
                 continue
             f0 = freq[i]
             f1 = freq[i + 1]
-            e0 = frac[r, i]
-            e1 = frac[r, i + 1]
-            if abs(e1 - e0) > 0.5:  # phase wrapped between samples: no valid segment
-                continue
             # lobes whose speeds 60 f / (N + e) can fall inside the grid
             n_lo = max(int(60.0 * f0 / n_last - 1.0), 0)
             n_hi = int(60.0 * f1 / n0) + 1

@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 
 @dataclass(frozen=True)
@@ -83,17 +84,26 @@ def receptance(structure: Slide, k: np.ndarray, omega: np.ndarray) -> np.ndarray
     ``k`` has shape (..., 2); ``omega`` (rad/s) shape (n,); the result has
     shape (..., n). The 2x2 inverse is written out (vectorized over the grid).
     """
-    kk = structure.stiffness_matrix(k)[..., None, :, :]  # (..., 1, 2, 2)
-    w = np.asarray(omega, dtype=float)
-    m, bb = structure.mass_matrix, structure.damping_matrix
+    k = np.asarray(k, dtype=float)
+    kk = structure.stiffness_matrix(k.reshape(-1, k.shape[-1]))
+    out = np.empty((kk.shape[0], np.size(omega)), dtype=np.complex128)
+    _receptance_kernel(kk, structure.mass_matrix, structure.damping_matrix, structure.tool_vector,
+                       np.asarray(omega, dtype=float).ravel(), out)
+    return out.reshape(k.shape[:-1] + (np.size(omega),))
 
-    def entry(i, j):
-        return kk[..., i, j] - w**2 * m[i, j] + 1j * w * bb[i, j]
 
-    a, b, c, d = entry(0, 0), entry(0, 1), entry(1, 0), entry(1, 1)
-    p0, p1 = structure.tool_vector
-    det = a * d - b * c
-    return (p0 * p0 * d - p0 * p1 * (b + c) + p1 * p1 * a) / det
+@njit(cache=True)
+def _receptance_kernel(kk, m, bb, p, omega, out):
+    """p^T D^-1 p with D = K - w^2 M + i w B, the 2x2 inverse written out (one pass)."""
+    p0, p1 = p[0], p[1]
+    for r in range(kk.shape[0]):
+        for i in range(omega.size):
+            w = omega[i]
+            a = complex(kk[r, 0, 0] - w * w * m[0, 0], w * bb[0, 0])
+            b = complex(kk[r, 0, 1] - w * w * m[0, 1], w * bb[0, 1])
+            c = complex(kk[r, 1, 0] - w * w * m[1, 0], w * bb[1, 0])
+            d = complex(kk[r, 1, 1] - w * w * m[1, 1], w * bb[1, 1])
+            out[r, i] = (p0 * p0 * d - p0 * p1 * (b + c) + p1 * p1 * a) / (a * d - b * c)
 
 
 def modes(structure: Slide, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

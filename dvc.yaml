@@ -1,0 +1,76 @@
+# `dvc repro` runs the pipeline stage by stage; each stage is `python -m pipeline stage=NAME`
+# with the configuration in conf/ (edit the YAML files there; command-line overrides are
+# not seen by DVC). Zarr stores are `persist: true` (the cache and a half-done sweep must
+# survive a rerun) and `cache: false` (not copied into .dvc/cache chunk by chunk).
+vars:
+  - conf/config.yaml:feed
+  - conf/store/default.yaml:root
+
+stages:
+  linearize:
+    cmd: python -m pipeline stage=linearize
+    deps:
+      - pipeline/physics/joints.py
+      - pipeline/physics/structure.py
+      - pipeline/physics/static.py
+      - pipeline/physics/cutting.py
+      - stages/linearize.py
+    params:
+      - conf/config.yaml:
+          - feed
+      - conf/structure/slide.yaml:
+      - conf/joint/hertz.yaml:
+      - conf/cutting/grooving.yaml:
+      - conf/grid/paper.yaml:
+          - chip_width
+      - conf/lobes/default.yaml:
+          - load_step
+    outs:
+      - ${root}/linearization.zarr:
+          persist: true
+          cache: false
+
+  lobes:
+    cmd: python -m pipeline stage=lobes
+    deps:
+      - ${root}/linearization.zarr
+      - pipeline/physics/lobes.py
+      - pipeline/physics/structure.py
+      - stages/lobes.py
+    params:
+      - conf/cutting/grooving.yaml:
+      - conf/grid/paper.yaml:
+          - spindle_speed
+      - conf/lobes/default.yaml:
+    outs:
+      - ${root}/lobes.zarr:
+          persist: true
+          cache: false
+
+  slop:
+    cmd: python -m pipeline stage=slop
+    deps:
+      - ${root}/lobes.zarr
+      - pipeline/physics/slop.py
+      - stages/slop.py
+    params:
+      - conf/config.yaml:
+          - feed
+      - conf/grid/paper.yaml:
+      - conf/slop/default.yaml:
+    outs:
+      - ${root}/feed-${feed}/slop.zarr:
+          cache: false
+
+  figures:
+    cmd: python -m pipeline stage=figures
+    deps:
+      - ${root}/linearization.zarr
+      - ${root}/lobes.zarr
+      - ${root}/feed-${feed}/slop.zarr
+      - stages/figures.py
+    params:
+      - conf/figures/paper.yaml:
+    outs:
+      - ${root}/feed-${feed}/figures:
+          cache: false
