@@ -32,7 +32,7 @@ def compose(root, *overrides):
 def in_process(root, feed):
     from pipeline.run import run
 
-    cfg = compose(root, f"feed={feed}")
+    cfg = compose(root, f"feed={feed}")  # configuration set-up: not part of the timing
     t0 = time.perf_counter()
     res = run(cfg, echo=lambda *_: None)
     wall = time.perf_counter() - t0

@@ -92,3 +92,24 @@ def test_command_line_prints_each_stage(tmp_path):
         line = next(l for l in proc.stdout.splitlines() if f"[{stage:>10}]" in l)
         assert " s -> " in line and str(root) in line
     assert "loads computed" in proc.stdout
+
+
+def test_notebook_loader_opens_each_dataset_by_name(cfg_factory):
+    import pytest
+
+    import pipeline
+
+    cfg = cfg_factory("stage=slop", "feed=0.08")
+    quiet(cfg)
+    root = cfg.store.root
+    slop = pipeline.load("slop", feed=0.08, root=root)
+    assert slop.stable.dims == ("chip_width", "spindle_speed")
+    assert slop.attrs["feed"] == 0.08
+    assert set(pipeline.load("lobes", root=root).b_lim.dims) == {"load", "spindle_speed"}
+    assert "natural_frequency" in pipeline.load("linearization", root=root)
+    with pytest.raises(ValueError, match="needs the feed"):
+        pipeline.load("slop", root=root)
+    with pytest.raises(FileNotFoundError, match="run `python -m pipeline`"):
+        pipeline.load("slop", feed=0.5, root=root)
+    with pytest.raises(ValueError, match="unknown dataset"):
+        pipeline.load("slopp", root=root)

@@ -1,19 +1,20 @@
 """SLOP end to end through the stages: limiting cases and the load-grid error (SPEC 5)."""
 import numpy as np
 import pytest
+import xarray as xr
 
 from pipeline.config import grid_values
 from pipeline.physics.cutting import cut_load, direction_factor
 from pipeline.physics.lobes import lobe_envelope
+from pipeline.physics.slop import surface_at_loads
 from pipeline.physics.structure import make_structure, receptance
+from pipeline.store import path_of
 from stages import linearize, lobes, slop
 
 
 def run_slop(cfg):
     for stage in (linearize, lobes, slop):
         stage.run(cfg)
-    from pipeline.store import path_of
-    import xarray as xr
     return xr.open_zarr(path_of(cfg, "slop")).load()
 
 
@@ -62,3 +63,28 @@ def test_cache_load_grid_error_is_negligible(cfg_factory, feed):
     coarse = cfg_factory(f"feed={feed}", "lobes.df=0.25", "lobes.load_step=20", small=False)
     coarse.store.root = cfg.store.root + "-coarse"
     assert np.mean(run_slop(coarse).stable.values != exact) > share
+
+
+def test_nonmonotonic_table_through_the_stages(cfg_factory, tmp_path):
+    """A catalogue curve with a snap-through: several stable branches reach the stores, and a
+    cut is SLOP-stable only when it is stable on every branch."""
+    from tests.physics.test_joints import nonmonotonic_table
+
+    law = nonmonotonic_table()
+    csv = tmp_path / "guideway.csv"
+    np.savetxt(csv, np.c_[law.deflection * 1e6, law.force_table], delimiter=",",
+               header="deflection_um,force_N", comments="")
+    cfg = cfg_factory("joint=tabulated", f"joint.table={csv}", "feed=0.08")
+    ds = run_slop(cfg)
+    lin = xr.open_zarr(path_of(cfg, "linearization"))
+    lob = xr.open_zarr(path_of(cfg, "lobes"))
+    assert lin.sizes["branch"] >= 2 and "branch" in lob.b_lim.dims
+    both = lin.stiffness.notnull().all("joint").sum("branch") >= 2
+    assert int(both.sum()) > 0  # loads with two stable equilibria
+    # SLOP verdict = AND over the branches present at each cut's (interpolated) load
+    chip = ds.chip_width.values
+    b_at, _ = surface_at_loads(
+        lob.b_lim.values, lob.chatter_frequency.values, lob["load"].values, ds.cut_load.values)
+    per_branch = np.where(np.isnan(b_at), True, chip[None, :, None] < b_at)
+    np.testing.assert_array_equal(ds.stable.values, per_branch.all(axis=0))
+    assert (per_branch.any(axis=0) & ~per_branch.all(axis=0)).any()  # a branch decides somewhere
