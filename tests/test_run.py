@@ -4,6 +4,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import xarray as xr
 
 from pipeline.run import plan, run
@@ -113,3 +114,18 @@ def test_notebook_loader_opens_each_dataset_by_name(cfg_factory):
         pipeline.load("slop", feed=0.5, root=root)
     with pytest.raises(ValueError, match="unknown dataset"):
         pipeline.load("slopp", root=root)
+
+
+@pytest.mark.slow
+def test_multirun_feeds_share_one_cache(tmp_path):
+    root = tmp_path / "data"
+    proc = subprocess.run([sys.executable, "-m", "pipeline", "-m", "feed=0.08,0.04,0.02", "stage=slop",
+                           f"store.root={root}", "grid.spindle_speed.step=60", "grid.chip_width.step=0.25",
+                           "lobes.df=1"], cwd=CONF.parent, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    for feed in ("0.08", "0.04", "0.02"):
+        assert (root / f"feed-{feed}" / "slop.zarr").is_dir()
+    lines = [l for l in proc.stdout.splitlines() if "[ linearize]" in l]
+    assert len(lines) == 3
+    assert "0 reused" in lines[0]
+    assert all(l.split("]")[1].strip().startswith("0 loads computed") for l in lines[1:])

@@ -1,0 +1,51 @@
+"""`dvc repro` in a copy of the repository (small grid): reproduces everything, a second
+repro does nothing, a changed feed reruns only what depends on it."""
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def sh(cmd, cwd, env):
+    proc = subprocess.run(cmd, cwd=cwd, env=env, shell=True, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc.stdout + proc.stderr
+
+
+def ran(output):
+    return set(re.findall(r"Running stage '([^']+)'", output))
+
+
+@pytest.mark.slow
+def test_dvc_repro(tmp_path):
+    work = tmp_path / "repo"
+    shutil.copytree(REPO, work, ignore=shutil.ignore_patterns(
+        ".venv", "data", ".git", "outputs", "multirun", "__pycache__", "*.egg-info", ".pytest_cache", "dvc.lock"))
+    grid = work / "conf" / "grid" / "paper.yaml"
+    grid.write_text("spindle_speed: {start: 3000.0, stop: 6000.0, step: 60.0}\n"
+                    "chip_width: {start: 0.5, stop: 5.0, step: 0.25}\n")
+    figs = work / "conf" / "figures" / "paper.yaml"
+    figs.write_text(figs.read_text().replace("step: 12.0}", "step: 120.0}"))
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+    dvc = f"{Path(sys.executable).parent / 'dvc'}"
+    sh("git init -q && git add -A && git -c user.email=t@t -c user.name=t commit -qm init", work, env)
+    first = sh(f"{dvc} repro", work, env)
+    assert ran(first) == {"linearize", "lobes", "slop", "figures"}
+    assert (work / "data" / "feed-0.04" / "slop.zarr").is_dir()
+    assert any((work / "data" / "feed-0.04" / "figures").glob("*.png"))
+    second = sh(f"{dvc} repro", work, env)
+    assert ran(second) == set(), second
+    cfg = work / "conf" / "config.yaml"
+    cfg.write_text(cfg.read_text().replace("feed: 0.04 ", "feed: 0.02 "))
+    third = sh(f"{dvc} repro", work, env)
+    # a smaller feed: linearize reruns (its param changed) but computes no load, so the lobe
+    # surface is untouched and `lobes` does not rerun
+    assert ran(third) == {"linearize", "slop", "figures"}, third
+    assert "0 loads computed" in third
+    assert (work / "data" / "feed-0.02" / "slop.zarr").is_dir()
