@@ -10,6 +10,7 @@ defaults:
   - slop: default          # linear baseline
   - figures: paper         # which feeds/loads the paper figures show
   - timedomain: paper      # nonlinear time-domain sweep
+  - impact: hammer         # simulated hammer pulses (Fig. 12)
   - cluster: local         # dask cluster for the sweep
   - store: default         # where the zarr stores go
   - override hydra/job_logging: stdout

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
@@ -113,9 +114,19 @@ class TimeDomainConf:
 
 
 @dataclass
+class ImpactConf:
+    peak_forces: list[float] = field(default_factory=list)  # N, one per pulse
+    durations: list[float] = field(default_factory=list)  # ms, one per pulse
+    dt: float = MISSING  # s
+    length: float = MISSING  # s, record length (the response must decay within it)
+    f_max: float = MISSING  # Hz, highest frequency stored
+
+
+@dataclass
 class ClusterConf:
     n_workers: int = MISSING
     address: Optional[str] = None
+    connect_timeout: float = 5.0  # s, to reach cluster.address before giving up
 
 
 @dataclass
@@ -136,6 +147,7 @@ class Config:
     slop: SlopConf = field(default_factory=SlopConf)
     figures: FiguresConf = field(default_factory=FiguresConf)
     timedomain: TimeDomainConf = field(default_factory=TimeDomainConf)
+    impact: ImpactConf = field(default_factory=ImpactConf)
     cluster: ClusterConf = field(default_factory=ClusterConf)
 
 
@@ -213,8 +225,47 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError("slop.baseline_load: must be >= 0 N")
     if cfg.cluster.n_workers < 1:
         raise ConfigError(f"cluster.n_workers={cfg.cluster.n_workers}: must be >= 1")
+    _positive(cfg, "cluster.connect_timeout", "seconds to reach cluster.address")
+    if cfg.cluster.address is not None and not re.fullmatch(
+            r"([a-z]+://)?(\[[0-9a-fA-F:.]+\]|[^\s/:\[\]]+):\d+", str(cfg.cluster.address)):
+        raise ConfigError(f"cluster.address={cfg.cluster.address!r}: must be tcp://HOST:PORT of a "
+                          "dask scheduler, or null for a local cluster")
+    # time-domain sweep (SPEC 6)
+    _range(cfg, "timedomain.spindle_speed", "rpm")
+    _range(cfg, "timedomain.chip_width", "mm")
+    _positive(cfg, "timedomain.dt", "integration step in s")
+    n_max = float(grid_values(cfg.timedomain.spindle_speed).max())
+    if 60.0 / n_max / _num(cfg, "timedomain.dt") < 20:
+        raise ConfigError(f"timedomain.dt={_num(cfg, 'timedomain.dt'):g}: gives "
+                          f"{60.0 / n_max / _num(cfg, 'timedomain.dt'):.1f} steps per revolution at "
+                          f"{n_max:g} rpm, need at least 20 (dt <= {3.0 / n_max:.3g} s)")
+    _positive(cfg, "timedomain.groove_depth", "groove depth in mm")
+    if _num(cfg, "timedomain.groove_depth") / _num(cfg, "feed") < 11:
+        raise ConfigError(f"timedomain.groove_depth={_num(cfg, 'timedomain.groove_depth'):g} mm at feed="
+                          f"{_num(cfg, 'feed'):g} mm/rev gives fewer than the 11 revolutions the "
+                          "stability criterion needs")
+    if not isinstance(cfg.timedomain.chunk, int) or cfg.timedomain.chunk < 1:
+        raise ConfigError(f"timedomain.chunk={cfg.timedomain.chunk!r}: must be >= 1 (cuts per block edge)")
+    _positive(cfg, "timedomain.r1", "ratio A_end / A_first of the stability criterion")
+    if _num(cfg, "timedomain.r0") < 0:
+        raise ConfigError(f"timedomain.r0={_num(cfg, 'timedomain.r0'):g}: must be >= 0")
+    if cfg.timedomain.start not in ("step", "static"):
+        raise ConfigError(f"timedomain.start={cfg.timedomain.start!r}: allowed are 'step', 'static'")
     if not str(cfg.store.root):
         raise ConfigError("store.root: must be a directory path")
+    # impact (hammer) pulses (SPEC 7)
+    peaks, durations = list(cfg.impact.peak_forces), list(cfg.impact.durations)
+    if not peaks or len(peaks) != len(durations):
+        raise ConfigError(f"impact.peak_forces ({len(peaks)}) and impact.durations ({len(durations)}): "
+                          "need one duration per peak force, at least one pulse")
+    for name, values, unit in (("peak_forces", peaks, "N"), ("durations", durations, "ms")):
+        for i, x in enumerate(values):
+            if not isinstance(x, (int, float)) or x <= 0:
+                raise ConfigError(f"impact.{name}[{i}]={x!r}: must be > 0 {unit}")
+    for key, what in (("impact.dt", "s"), ("impact.length", "s"), ("impact.f_max", "Hz")):
+        _positive(cfg, key, what)
+    if _num(cfg, "impact.length") <= max(durations) * 1e-3:
+        raise ConfigError("impact.length: the record must be longer than the longest pulse (s)")
 
 
 def grid_values(rng) -> "Any":

@@ -14,19 +14,18 @@ NEEDS = {
     "lobes": ["linearize"],
     "slop": ["lobes"],
     "figures": ["slop"],
+    "timedomain": [],
+    "compare": ["slop", "timedomain"],
+    "impact": [],
 }
 #: stages of `stage=all`, in order
-ALL = ["linearize", "lobes", "slop", "figures"]
-PLANNED = {"timedomain": "issue #3", "compare": "issue #4", "impact": "issue #4"}
+ALL = ["linearize", "lobes", "slop", "figures", "timedomain", "compare", "impact"]
 
 
 def plan(stage: str) -> list[str]:
     """The stages to run for ``stage``, dependencies first."""
     if stage == "all":
         return list(ALL)
-    if stage in PLANNED:
-        raise ConfigError(f"stage={stage}: not implemented yet ({PLANNED[stage]}); "
-                          f"available: all, {', '.join(NEEDS)}")
     if stage not in NEEDS:
         raise ConfigError(f"stage={stage!r}: allowed are all, {', '.join(NEEDS)}")
     order: list[str] = []
@@ -56,5 +55,8 @@ def run(cfg: DictConfig, echo=print) -> dict:
         where = ", ".join(str(p) for p in res.outputs)
         echo(f"[{name:>10}] {res.summary} in {res.numbers['seconds']:.2f} s -> {where}")
         results[name] = res
+    from .report import write as write_report
+
+    echo(f"[    report] {write_report(cfg, results)}")
     echo(f"[      done] {stage} in {time.perf_counter() - t_all:.2f} s")
     return results

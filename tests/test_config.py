@@ -27,6 +27,9 @@ REPO = CONF.parent
     ("cutting.angle=95", "cutting.angle"),
     ("lobes.load_step=0", "lobes.load_step"),
     ("figures.feeds=[0.04,-1]", "figures.feeds"),
+    ("impact.peak_forces=[50,500]", "impact.peak_forces"),   # two forces, four durations
+    ("impact.durations=[2,0,2,2]", "impact.durations"),
+    ("impact.length=0.001", "impact.length"),
 ])
 def test_bad_value_names_the_key_and_writes_nothing(tmp_path, override, key):
     root = tmp_path / "data"

@@ -1,0 +1,62 @@
+"""Dask cluster of the sweeps: a local cluster of worker processes, or a Client
+connected to an existing scheduler (``cluster.address``).
+
+``distributed`` is imported inside the functions only, so stages that never
+start a cluster (``stage=slop``) do not pay for its import.
+"""
+from __future__ import annotations
+
+import logging
+from contextlib import contextmanager
+
+from .config import ConfigError
+
+
+class ClusterUnreachable(ConfigError):
+    """``cluster.address`` names no scheduler that answers (a configuration error:
+    the runner prints it without a traceback)."""
+
+
+@contextmanager
+def connect(cfg):
+    """Context manager yielding a ``distributed.Client``.
+
+    ``cluster.address`` null: a ``LocalCluster`` of ``cluster.n_workers`` worker
+    processes with one thread each (the kernel is serial; processes give one
+    core each and the nannies restart a worker that dies), no dashboard, closed
+    when the block ends. ``cluster.address = tcp://HOST:PORT``: a Client of that
+    scheduler (its workers must have this package installed); a scheduler that
+    does not answer within ``cluster.connect_timeout`` seconds raises
+    ``ClusterUnreachable`` naming the address.
+    """
+    from distributed import Client, LocalCluster
+
+    # imported after Hydra set up the root logger, distributed's loggers propagate
+    # to it at INFO: keep them to warnings and errors
+    logging.getLogger("distributed").setLevel(logging.WARNING)
+    address = cfg.cluster.address
+    if address:
+        timeout = float(cfg.cluster.connect_timeout)
+        try:
+            client = Client(str(address), timeout=f"{timeout}s", set_as_default=False)
+        except (OSError, TimeoutError) as exc:
+            raise ClusterUnreachable(
+                f"cluster.address={address!r}: no dask scheduler answered within {timeout:g} s "
+                f"({type(exc).__name__}: {exc}). Start one there (`dask scheduler`, then "
+                f"`dask worker {address}`), fix the address, or set cluster.address=null for a "
+                f"local cluster of cluster.n_workers processes") from None
+        with client:
+            yield client
+        return
+    with LocalCluster(n_workers=int(cfg.cluster.n_workers), threads_per_worker=1, processes=True,
+                      dashboard_address=None, silence_logs=logging.WARNING) as cluster:
+        with Client(cluster, set_as_default=False) as client:
+            yield client
+
+
+def describe(client) -> str:
+    """One phrase for summaries: ``2 local workers`` or ``3 workers at tcp://...``."""
+    n = len(client.nthreads())
+    if client.cluster is not None:
+        return f"{n} local workers"
+    return f"{n} workers at {client.scheduler.address}"

@@ -1,0 +1,46 @@
+"""Impact (modal hammer) response of the nonlinear structure (SPEC 7, paper Fig. 2, 3, 12).
+
+A half-sine force pulse at the tool, the nonlinear response simulated with the
+time-domain integrator, and the compliance |X/F| as the ratio of the Fourier
+transforms of response and force. With a nonlinear joint the compliance
+depends on the pulse: a blow that unloads a guideway softens it and its
+resonance moves down.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .simulate import free_response
+
+
+def half_sine(peak: float, duration: float, dt: float, n_steps: int) -> np.ndarray:
+    """Force samples (N) at t = 0, dt, ..., n_steps dt of a half-sine pulse
+    ``peak sin(pi t / duration)`` for 0 <= t <= duration, zero after."""
+    t = np.arange(n_steps + 1) * dt
+    return np.where(t <= duration, peak * np.sin(np.pi * np.clip(t / duration, 0.0, 1.0)), 0.0)
+
+
+def impact_compliance(structure, law, *, peak: float, duration: float, dt: float, length: float,
+                      f_max: float, pad: int = 8) -> dict:
+    """Simulate one pulse from rest; return the compliance |X/F| (m/N) on the
+    frequency bins up to ``f_max`` (Hz), the peak tool deflection (m), the
+    frequency of the largest compliance peak (Hz) and the residual vibration
+    at the end of the record relative to its maximum.
+
+    The record (``length`` s) must be long enough for the response to decay:
+    then no window is needed and the discrete Fourier transform is the
+    transform of the whole transient; zero-padding ``pad`` times interpolates
+    the spectrum between the 1/length bins.
+    """
+    n_steps = int(round(length / dt))
+    force = half_sine(peak, duration, dt, n_steps)
+    res = free_response(structure, law, q0=np.zeros(2), v0=np.zeros(2), dt=dt, n_steps=n_steps, force=force)
+    x = res["x_p"]
+    n_fft = pad * x.size
+    freqs = np.fft.rfftfreq(n_fft, dt)
+    keep = (freqs > 0) & (freqs <= f_max)
+    compliance = np.abs(np.fft.rfft(x, n_fft)[keep] / np.fft.rfft(force, n_fft)[keep])
+    freqs = freqs[keep]
+    tail = np.abs(x[-max(int(0.05 * x.size), 1):]).max() / max(np.abs(x).max(), 1e-300)
+    return {"frequency": freqs, "compliance": compliance, "max_deflection": float(np.abs(x).max()),
+            "peak_frequency": float(freqs[np.argmax(compliance)]), "residual": float(tail)}

@@ -1,0 +1,98 @@
+"""Comparison stage and the per-feed report, on a synthetic time-domain store whose
+answers are known: SLOP's own map with chosen cuts flipped."""
+import re
+from html.parser import HTMLParser
+
+import numpy as np
+import xarray as xr
+
+from pipeline.config import grid_values
+from pipeline.physics.compare import agreement, first_unstable, fractions
+from pipeline.run import run
+from pipeline.store import path_of, stamp, variable, write_atomic
+from stages import compare
+
+
+def test_agreement_codes_and_boundaries():
+    s = np.array([[True, False], [False, False]])
+    t = np.array([[True, True], [False, True]])
+    np.testing.assert_array_equal(agreement(s, t), [[0, 2], [1, 2]])
+    assert fractions(agreement(s, t)) == {"both_stable": 0.25, "both_unstable": 0.25,
+                                          "slop_only_unstable": 0.5, "timedomain_only_unstable": 0.0}
+    np.testing.assert_array_equal(first_unstable(np.array([1.0, 2.0]), t), [2.0, np.nan])
+
+
+def fake_timedomain(cfg, flip):
+    """A complete time-domain store equal to SLOP on its grid except the cuts in ``flip``."""
+    chip = grid_values(cfg.timedomain.chip_width)
+    speeds = grid_values(cfg.timedomain.spindle_speed)
+    s = compare.slop_on_grid(cfg, chip, speeds)
+    stable = s.stable.values.copy()
+    for i, j in flip:
+        stable[i, j] = ~stable[i, j]
+    freq = np.where(stable, np.nan, np.nan_to_num(s.chatter_frequency.values, nan=80.0) + 2.0)
+    g = ("chip_width", "spindle_speed")
+    shape = stable.shape
+    ds = xr.Dataset({
+        "max_deflection": variable(g, np.full(shape, 1e-5), "m", "max"),
+        "amplitude": variable(g, np.full(shape, 1e-6), "m", "amp"),
+        "chatter_frequency": variable(g, freq, "Hz", "f"),
+        "lost_contact": variable(g, ~stable, "1", "lost"),
+        "stable": variable(g, stable, "1", "stable"),
+        "done": variable(g, np.ones(shape, bool), "1", "done"),
+    }, coords={"chip_width": variable("chip_width", chip, "mm", "chip width"),
+               "spindle_speed": variable("spindle_speed", speeds, "rpm", "spindle speed")})
+    write_atomic(stamp(ds, cfg, input_key="synthetic"), path_of(cfg, "timedomain"))
+    return s, stable
+
+
+def test_compare_stage_counts_the_flipped_cuts(cfg_factory):
+    cfg = cfg_factory("stage=slop", "timedomain.spindle_speed.step=150", "timedomain.chip_width.step=0.5")
+    run(cfg, echo=lambda *_: None)
+    chip = grid_values(cfg.timedomain.chip_width)
+    s, _ = fake_timedomain(cfg, flip=[])
+    unstable_cell = tuple(np.argwhere(~s.stable.values)[0])
+    stable_cell = tuple(np.argwhere(s.stable.values)[0])
+    s, td_stable = fake_timedomain(cfg, flip=[unstable_cell, stable_cell])
+    res = compare.run(cfg)
+    ds = xr.open_zarr(path_of(cfg, "comparison")).load()
+    n = ds.agreement.size
+    assert ds.agreement.dims == ("chip_width", "spindle_speed")
+    assert ds.attrs["fraction_slop_only_unstable"] == 1 / n
+    assert ds.attrs["fraction_timedomain_only_unstable"] == 1 / n
+    assert ds.attrs["agreement_fraction"] == 1 - 2 / n
+    assert int(ds.agreement[unstable_cell]) == 2 and int(ds.agreement[stable_cell]) == 3
+    # boundaries: SLOP's own b_crit, and the flipped map's first unstable width
+    np.testing.assert_array_equal(ds.slop_b_crit.values, s.b_crit.values)
+    np.testing.assert_array_equal(ds.timedomain_b_crit.values, first_unstable(chip, td_stable))
+    # the frequency error where both are unstable is the +2 Hz the fake store added
+    both = ds.agreement.values == 1
+    np.testing.assert_allclose(ds.frequency_error.values[both], -2.0)
+    assert ds.attrs["median_abs_frequency_error_hz"] == 2.0
+    assert "agree" in res.summary and "%" in res.summary
+    for fig in ("fig13_max_deflection", "fig14_slop_vs_timedomain", "fig15_chatter_frequency"):
+        assert (path_of(cfg, "comparison").parent / "figures" / f"{fig}.png").is_file()
+
+
+class _Images(HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.src = []
+
+    def handle_starttag(self, tag, attrs):
+        if tag == "img":
+            self.src.append(dict(attrs)["src"])
+
+
+def test_report_references_only_existing_images(cfg_factory):
+    cfg = cfg_factory("stage=figures")
+    run(cfg, echo=lambda *_: None)
+    report = path_of(cfg, "slop").parent / "report.html"
+    text = report.read_text()
+    parser = _Images()
+    parser.feed(text)
+    assert len(parser.src) == 6
+    for src in parser.src:
+        assert not re.match(r"^[a-z]+://", src)  # offline: relative links only
+        assert (report.parent / src).is_file(), src
+    assert "feed: 0.04" in text and "loads computed" in text
