@@ -71,6 +71,71 @@ stages:
       - stages/figures.py
     params:
       - conf/figures/paper.yaml:
+    outs:   # files, not the folder: the compare and impact stages add their figures beside these
+      - ${root}/feed-${feed}/figures/fig05_linear_lobes.png:
+          cache: false
+      - ${root}/feed-${feed}/figures/fig06_joint_stiffness.png:
+          cache: false
+      - ${root}/feed-${feed}/figures/fig10_slop_synthesis.png:
+          cache: false
+      - ${root}/feed-${feed}/figures/fig16_blim_surface.png:
+          cache: false
+      - ${root}/feed-${feed}/figures/fig17_feeds.png:
+          cache: false
+      - ${root}/feed-${feed}/figures/fig18_wide_range.png:
+          cache: false
+
+  timedomain:
+    cmd: python -m pipeline stage=timedomain
+    deps:
+      - pipeline/physics/simulate.py
+      - pipeline/physics/joints.py
+      - pipeline/physics/structure.py
+      - pipeline/cluster.py
+      - stages/timedomain.py
+    params:
+      - conf/config.yaml:
+          - feed
+      - conf/structure/slide.yaml:
+      - conf/joint/hertz.yaml:
+      - conf/cutting/grooving.yaml:
+      - conf/timedomain/paper.yaml:
     outs:
-      - ${root}/feed-${feed}/figures:
+      - ${root}/feed-${feed}/timedomain.zarr:
+          persist: true    # an interrupted sweep resumes where it stopped
+          cache: false
+
+  compare:
+    cmd: python -m pipeline stage=compare
+    deps:
+      - ${root}/linearization.zarr
+      - ${root}/feed-${feed}/slop.zarr
+      - ${root}/feed-${feed}/timedomain.zarr
+      - pipeline/physics/compare.py
+      - stages/compare.py
+      - stages/compare_figures.py
+    outs:
+      - ${root}/feed-${feed}/comparison.zarr:
+          cache: false
+      - ${root}/feed-${feed}/figures/fig13_max_deflection.png:
+          cache: false
+      - ${root}/feed-${feed}/figures/fig14_slop_vs_timedomain.png:
+          cache: false
+      - ${root}/feed-${feed}/figures/fig15_chatter_frequency.png:
+          cache: false
+
+  impact:
+    cmd: python -m pipeline stage=impact
+    deps:
+      - pipeline/physics/impact.py
+      - pipeline/physics/simulate.py
+      - stages/impact.py
+    params:
+      - conf/structure/slide.yaml:
+      - conf/joint/hertz.yaml:
+      - conf/impact/hammer.yaml:
+    outs:
+      - ${root}/impact.zarr:
+          cache: false
+      - ${root}/feed-${feed}/figures/fig12_impact_compliance.png:
           cache: false

@@ -143,11 +143,8 @@ class TabulatedJoint:
 
     @property
     def monotonic(self) -> bool:
-        return bool(np.all(self._pp.derivative()(self._mid()) > 0) and np.all(np.diff(self.force_table) > 0))
-
-    def _mid(self):
-        d = np.asarray(self.deflection, dtype=float)
-        return 0.5 * (d[1:] + d[:-1])
+        """Strictly increasing data: the shape-preserving cubic is then increasing too."""
+        return bool(np.all(np.diff(self.force_table) > 0))
 
     def _ends(self):
         d = np.asarray(self.deflection, dtype=float)
