@@ -39,6 +39,20 @@ def in_process(root, feed):
     return wall, res["linearize"].numbers["computed"], res["linearize"].numbers["reused"]
 
 
+def synthesis_only(root, feed, repeat=20):
+    """SLOP map of a feed from the loaded surface: the computation without any zarr I/O."""
+    from pipeline.config import grid_values
+    from stages import lobes, slop
+
+    cfg = compose(root, f"feed={feed}")
+    lob = lobes.cached(cfg).load()
+    chip = grid_values(cfg.grid.chip_width)
+    t0 = time.perf_counter()
+    for _ in range(repeat):
+        slop.compute(cfg, lob, feed, chip)
+    return (time.perf_counter() - t0) / repeat
+
+
 def whole_process(root, feed):
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "pipeline", f"store.root={root}", "stage=slop", f"feed={feed}"],
@@ -56,6 +70,7 @@ def main():
                             ("in-process, extend cache", 0.16)]:
             wall, computed, reused = in_process(root, feed)
             rows.append((label, feed, computed, reused, wall))
+        rows.append(("synthesis only, no I/O", 0.08, 0, 2801, synthesis_only(root, 0.08)))
         root = Path(tmp) / "b"
         rows.append(("whole process, cold cache", 0.04, "", "", whole_process(root, 0.04)))
         rows.append(("whole process, warm cache", 0.02, "", "", whole_process(root, 0.02)))

@@ -23,6 +23,9 @@ def main(cfg: DictConfig) -> None:
     except (ConfigError, FileNotFoundError, MissingMandatoryValue) as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
+    except KeyboardInterrupt:
+        print("interrupted: finished work is kept; rerun the same command to go on", file=sys.stderr)
+        sys.exit(130)
 
 
 if __name__ == "__main__":

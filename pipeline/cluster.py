@@ -18,7 +18,7 @@ class ClusterUnreachable(ConfigError):
 
 
 @contextmanager
-def connect(cfg):
+def connect(cfg, preload=()):
     """Context manager yielding a ``distributed.Client``.
 
     ``cluster.address`` null: a ``LocalCluster`` of ``cluster.n_workers`` worker
@@ -27,7 +27,9 @@ def connect(cfg):
     when the block ends. ``cluster.address = tcp://HOST:PORT``: a Client of that
     scheduler (its workers must have this package installed); a scheduler that
     does not answer within ``cluster.connect_timeout`` seconds raises
-    ``ClusterUnreachable`` naming the address.
+    ``ClusterUnreachable`` naming the address. ``preload``: modules the local
+    workers import as they start (while this process is busy), not on their
+    first task.
     """
     from distributed import Client, LocalCluster
 
@@ -49,7 +51,8 @@ def connect(cfg):
             yield client
         return
     with LocalCluster(n_workers=int(cfg.cluster.n_workers), threads_per_worker=1, processes=True,
-                      dashboard_address=None, silence_logs=logging.WARNING) as cluster:
+                      dashboard_address=None, silence_logs=logging.WARNING,
+                      preload=list(preload)) as cluster:
         with Client(cluster, set_as_default=False) as client:
             yield client
 

@@ -240,7 +240,10 @@ def validate(cfg: DictConfig) -> None:
                           f"{60.0 / n_max / _num(cfg, 'timedomain.dt'):.1f} steps per revolution at "
                           f"{n_max:g} rpm, need at least 20 (dt <= {3.0 / n_max:.3g} s)")
     _positive(cfg, "timedomain.groove_depth", "groove depth in mm")
-    if _num(cfg, "timedomain.groove_depth") / _num(cfg, "feed") < 11:
+    from .run import plan  # the feed matters to the groove only when the sweep runs
+
+    stage = cfg.stage.value if isinstance(cfg.stage, Enum) else str(cfg.stage)
+    if "timedomain" in plan(stage) and _num(cfg, "timedomain.groove_depth") / _num(cfg, "feed") < 11:
         raise ConfigError(f"timedomain.groove_depth={_num(cfg, 'timedomain.groove_depth'):g} mm at feed="
                           f"{_num(cfg, 'feed'):g} mm/rev gives fewer than the 11 revolutions the "
                           "stability criterion needs")

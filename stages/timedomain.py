@@ -20,26 +20,41 @@ the store, so region writes never share a chunk.
 2. If it exists, its ``input_key`` (hash of everything the results depend on,
    ``input_parts``) must equal this configuration's. Otherwise the stage REFUSES
    (``ConfigError``, listing the keys that differ); it never mixes results and
-   never replaces the old store: delete the store or use another ``store.root``.
+   never replaces the old store: delete the store or use another ``store.root``
+   (under DVC, whose out is ``persist: true``, delete it before ``dvc repro``
+   after changing one of those parameters).
    The store's own chunk layout is kept (``timedomain.chunk`` only shapes new
    stores).
 3. The blocks with any cut not ``done`` (read from the store) are submitted,
    most expensive first (low speeds have more steps), with ``retries=1``; a
    worker process that dies is replaced by its nanny and its task rerun.
-4. As each block finishes (``distributed.as_completed``) the client writes its
-   data to its region (``to_zarr(region=..., consolidated=False)``) and then, in
-   a second write, its ``done`` cells. An interrupt (Ctrl-C, SIGKILL of the
-   whole process group) can lose at most the blocks in flight; it can never
-   leave a cut marked done without its data. Rerunning the same command
-   computes only the missing blocks; the result is identical to an
-   uninterrupted run because each cut's result depends on its own (n, b) only:
-   ``simulate_cuts`` is called once per spindle speed of the block (its
-   spectral zero-padding depends on the slowest speed of a call).
+4. As each block finishes (``distributed.as_completed``, tqdm bar on stderr)
+   the client writes it to its region of the store's zarr arrays, the data
+   variables first and then, in a separate write, its ``done`` cells (zarr's
+   local store replaces each chunk file atomically). An interrupt (Ctrl-C,
+   SIGKILL of the whole process group) loses at most the blocks in flight and
+   never leaves a cut marked done without its data. Rerunning the same command
+   computes only the blocks not done; the result is identical to an
+   uninterrupted run because each cut's result depends on its own (n, b) only
+   (``simulate_block`` groups cuts by the FFT length of their chatter-frequency
+   window, the one thing a ``simulate_cuts`` call shares among its cuts).
+   The region writes go through zarr directly on the arrays xarray created
+   (same chunks, same data, aligned regions), not through
+   ``Dataset.to_zarr(region=...)``: that re-opens and re-validates the whole
+   store on every call, ~35 ms of client CPU per block against ~11 ms, and on a
+   2-core machine the client shares the cores with the two workers.
 5. Metadata are consolidated once at the end.
 
-The numba kernel is loaded (or compiled and cached, ~25 s cold) in this
-process on one cut before any task runs, so the workers load it from the
-on-disk cache instead of compiling it at the same time.
+Start-up: while the cluster starts (``cluster.address`` null: a LocalCluster of
+``cluster.n_workers`` processes whose workers import this module as they
+start; else a Client of that scheduler), a thread of this process loads the
+numba kernel on one cut (compiling and caching it if the cache is cold, ~25 s)
+and builds the template. No task is submitted before that, so the workers load
+the kernel from the on-disk cache and never compile it, let alone two at once.
+
+Ctrl-C stops the sweep after saying how many cuts are done; the same command
+resumes it. The summary gives the cuts computed and already done, the chunks
+run, and the share of unstable cuts.
 
 This module keeps its top-level imports light (numpy and the simulator): the
 worker processes import it to run ``simulate_block``; xarray, zarr and
@@ -76,14 +91,13 @@ VARIABLES = {
     "a_first": ("f8", "m", "half peak-to-peak of x_P over the first revolution (A_first)"),
     "a_prev": ("f8", "m", "half peak-to-peak of x_P over the 5 revolutions before the last 5 (A_prev)"),
 }
-DONE = ("bool", "1", "the cut is computed and its values are written")
+DONE = ("bool", "1", "the cut is computed and its values are written (elsewhere the variables hold "
+                     "their fill values: NaN, False)")
 
 #: TEST-ONLY hook: when this environment variable names a file path, the first task
 #: that can create that file (O_EXCL) kills its worker process with os._exit, to
 #: test that a dead worker's block is recomputed. Never set it outside the tests.
 TEST_CRASH_ENV = "PIPELINE_TEST_CRASH_ONCE"
-#: phase timings of the last sweep in this process (s), for the benchmark
-TRACE: dict = {}
 
 
 # ---------------------------------------------------------------------------
@@ -218,6 +232,7 @@ def blocks(n_rows: int, n_cols: int, chunk: int) -> list[tuple[slice, slice]]:
 
 
 def template(cfg, chip_width, spindle_speed, chunk: int, key: str):
+    """The store's dataset before any cut: fill values, coordinates, attributes."""
     import xarray as xr
 
     from pipeline import store
@@ -258,19 +273,15 @@ def write_template(ds, path: Path, chunk: int) -> None:
     tmp.rename(path)
 
 
-def _open(path: Path):
-    import xarray as xr
+def _read_store(path: Path) -> tuple[dict, np.ndarray, int]:
+    """(attributes, done, chunk) of an existing store, read with zarr (cheap)."""
+    import zarr
 
-    return xr.open_zarr(path, consolidated=False, chunks=None)
-
-
-def _store_chunk(ds) -> int:
-    chunks = ds["done"].encoding.get("chunks") or ds["done"].encoding.get("preferred_chunks")
-    if isinstance(chunks, dict):
-        chunks = tuple(chunks.values())
-    if chunks and len(set(chunks)) == 1:
-        return int(chunks[0])
-    return int(ds.attrs["chunk"])
+    group = zarr.open_group(str(path), mode="r", zarr_format=3)
+    done = group["done"]
+    chunks = tuple(done.chunks)
+    chunk = int(chunks[0]) if len(set(chunks)) == 1 else int(group.attrs.get("chunk", -1))
+    return dict(group.attrs), np.asarray(done[...], dtype=bool), chunk
 
 
 class BlockWriter:
@@ -321,8 +332,6 @@ def run(cfg) -> StageResult:
     from pipeline import store
 
     validate(cfg)  # the runner did; cheap, and direct calls get the same messages
-    TRACE.clear()
-    t_start = time.perf_counter()
     path = store.path_of(cfg, "timedomain")
     key = input_key(cfg)
     chip_width = grid_values(cfg.timedomain.chip_width)
@@ -332,91 +341,99 @@ def run(cfg) -> StageResult:
     label = f"{feed_label(cfg.feed)}: {chip_width.size} x {spindle_speed.size} cuts"
 
     note = ""
+    done = None
     if path.exists():
-        old = _open(path)
-        if old.attrs.get("input_key") != key:
+        attrs, done, stored_chunk = _read_store(path)
+        if attrs.get("input_key") != key:
             try:
-                stored = json.loads(old.attrs.get("input", "{}"))
+                stored = json.loads(attrs.get("input", "{}"))
             except ValueError:
                 stored = {}
-            diff = _differences(stored, input_parts(cfg)) or ["(the store records no readable inputs)"]
+            diff = _differences(stored, input_parts(cfg)) or ["the store records no readable inputs"]
             raise ConfigError(
-                f"{path} was computed with a different configuration, refusing to mix results: "
-                + "; ".join(diff) + f". Delete {path} to recompute it, or use another store.root.")
-        stored_chunk = _store_chunk(old)
+                f"{path} was computed with a different configuration; refusing to mix results "
+                f"({'; '.join(diff)}). Delete {path} to recompute it, or use another store.root.")
         if stored_chunk != chunk:
-            note = f" (store chunk {stored_chunk} kept, timedomain.chunk={chunk} applies to new stores)"
+            note = f" (the store's chunk {stored_chunk} kept; timedomain.chunk={chunk} shapes new stores only)"
             chunk = stored_chunk
-        done = np.asarray(old["done"].values, dtype=bool)
-    else:
-        done = None
 
     prob = problem(cfg)
     pending = [(r, c) for r, c in blocks(chip_width.size, spindle_speed.size, chunk)
                if done is None or not done[r, c].all()]
     already = 0 if done is None else int(done.sum())
-    computed, steps, workers = 0, 0, "no workers needed"
+    stats = {"computed": 0, "steps": 0, "workers": "no workers needed"}
     if pending:
         pending.sort(key=lambda rc: -_cost(chip_width, spindle_speed, *rc, prob))
-        tmpl = None if done is not None else template(cfg, chip_width, spindle_speed, chunk, key)
-        TRACE["prepare_s"] = time.perf_counter() - t_start
-        computed, steps, workers = _sweep(cfg, path, prob, chip_width, spindle_speed, pending, tmpl, chunk,
-                                          n_total, already)
+        make_template = None
+        if done is None:
+            def make_template():
+                return template(cfg, chip_width, spindle_speed, chunk, key)
+        stats = _sweep(cfg, path, prob, chip_width, spindle_speed, pending, make_template, chunk, n_total,
+                       already)
     if not _consolidated(path):
         import zarr
 
         zarr.consolidate_metadata(str(path))
 
-    ds = _open(path)
-    if os.environ.get("TD_TRACE"): print("TRACE", {k: round(v, 2) for k, v in TRACE.items()}, file=sys.stderr)  # DEBUG
-    done = np.asarray(ds["done"].values, dtype=bool)
-    stable = np.asarray(ds["stable"].values, dtype=bool)
+    _, done, _ = _read_store(path)
+    stable = _read_array(path, "stable")
     n_done = int(done.sum())
     unstable = float(1.0 - stable[done].mean()) if n_done else float("nan")
     n_blocks = len(blocks(chip_width.size, spindle_speed.size, chunk))
-    summary = (f"{label}: {computed} cuts computed, {already} already done, {len(pending)} of {n_blocks} "
-               f"chunks of {chunk} x {chunk} run ({workers}), {unstable:.1%} unstable{note}")
-    return StageResult(summary, [path], {
-        "computed": computed, "already_done": already, "chunks": n_blocks, "chunks_run": len(pending),
-        "cuts": n_total, "done": n_done, "steps": steps, "unstable_fraction": unstable, **TRACE})
+    summary = (f"{label}: {stats['computed']} cuts computed ({stats['steps']:.3g} steps), {already} already "
+               f"done, {len(pending)} of {n_blocks} chunks of {chunk} x {chunk} run ({stats['workers']}), "
+               f"{unstable:.1%} of the cuts unstable{note}")
+    numbers = {"cuts": n_total, "already_done": already, "done": n_done, "chunks": n_blocks,
+               "chunks_run": len(pending), "unstable_fraction": unstable, **stats}
+    return StageResult(summary, [path], numbers)
 
 
-def _catch(errors: list, fn, *args):
+def _read_array(path: Path, name: str) -> np.ndarray:
+    import zarr
+
+    return np.asarray(zarr.open_array(str(path / name), mode="r", zarr_format=3)[...])
+
+
+def _prepare(out: dict, prob, speed_rpm, chip_width_mm, make_template):
+    """Background part of the start-up, while the cluster starts: load the kernel
+    in this process (compiling and caching it if the cache is cold), build the
+    template dataset (imports xarray)."""
     try:
-        fn(*args)
+        warm_kernel(prob, speed_rpm, chip_width_mm)
+        out["template"] = make_template() if make_template is not None else None
     except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
-        errors.append(exc)
+        out["error"] = exc
 
 
-def _sweep(cfg, path, prob, chip_width, spindle_speed, pending, tmpl, chunk, n_total, already):
-    """Run the pending blocks on the cluster; write each as it arrives. ``tmpl``: the
-    template to write first (None: the store exists)."""
+def _sweep(cfg, path, prob, chip_width, spindle_speed, pending, make_template, chunk, n_total, already) -> dict:
+    """Run the pending blocks on the cluster and write each as it arrives.
+    ``make_template``: builds the template to write first (None: the store exists)."""
     from distributed import as_completed
     from tqdm import tqdm
 
     from pipeline.cluster import connect, describe
 
-    # load (or compile and cache, once) the kernel in this process while the workers
-    # start; no task is submitted before it is done, so no worker compiles it
-    errors = []
-    warm = threading.Thread(target=_catch, args=(errors, warm_kernel, prob, float(spindle_speed.max()),
-                                                 float(chip_width.min())), daemon=True)
-    warm.start()
+    prep: dict = {}
+    thread = threading.Thread(target=_prepare, args=(prep, prob, float(spindle_speed.max()),
+                                                     float(chip_width.min()), make_template), daemon=True)
+    thread.start()
     computed = steps = 0
     t0 = time.perf_counter()
-    with connect(cfg) as client:
+    # the local workers import this module as they start; they get no task before
+    # the kernel is loaded here, so they load it from the cache and never compile it
+    with connect(cfg, preload=[__name__]) as client:
         t_up = time.perf_counter()
-        warm.join()
-        if errors:
-            raise errors[0]
-        t_warm = time.perf_counter()
+        thread.join()
+        if "error" in prep:
+            raise prep["error"]
+        t_go = time.perf_counter()
         futures = {}
-        for rank, (rows, cols) in enumerate(pending):
+        for rank, (rows, cols) in enumerate(pending):  # most expensive first
             fut = client.submit(simulate_block, prob, chip_width[rows], spindle_speed[cols], retries=1,
                                 pure=False, priority=len(pending) - rank)
             futures[fut] = (rows, cols)
-        if tmpl is not None:  # while the first blocks run
-            write_template(tmpl, path, chunk)
+        if prep["template"] is not None:  # while the first blocks run
+            write_template(prep["template"], path, chunk)
         writer = BlockWriter(path, chunk)
         bar = tqdm(total=n_total, initial=already, unit="cut", desc=f"timedomain {feed_label(cfg.feed)}",
                    file=sys.stderr, mininterval=0.5, dynamic_ncols=True)
@@ -424,14 +441,17 @@ def _sweep(cfg, path, prob, chip_width, spindle_speed, pending, tmpl, chunk, n_t
             for fut, res in as_completed(futures, loop=client.loop, with_results=True):
                 rows, cols = futures.pop(fut)
                 writer.write(res, rows, cols)
-                n = res["stable"].size
-                computed += n
+                computed += res["stable"].size
                 steps += res["steps"]
-                bar.update(n)
+                bar.update(res["stable"].size)
+        except KeyboardInterrupt:
+            bar.close()
+            print(f"interrupted: {already + computed} of {n_total} cuts are done in {path}; rerun the same "
+                  "command to compute the rest", file=sys.stderr)
+            raise
         finally:
             bar.close()
         workers = describe(client)
         t_end = time.perf_counter()
-    TRACE.update(cluster_start_s=t_up - t0, warm_wait_s=t_warm - t_up, sweep_s=t_end - t_warm,
-                 cluster_close_s=time.perf_counter() - t_end)
-    return computed, steps, workers
+    return {"computed": computed, "steps": steps, "workers": workers, "cluster_start_s": t_up - t0,
+            "prepare_wait_s": t_go - t_up, "sweep_s": t_end - t_go, "cluster_close_s": time.perf_counter() - t_end}

@@ -32,11 +32,17 @@ def test_dvc_repro(tmp_path):
                     "chip_width: {start: 0.5, stop: 5.0, step: 0.25}\n")
     figs = work / "conf" / "figures" / "paper.yaml"
     figs.write_text(figs.read_text().replace("step: 12.0}", "step: 120.0}"))
+    td = work / "conf" / "timedomain" / "paper.yaml"
+    td.write_text(td.read_text().replace("step: 30.0}", "step: 300.0}").replace("step: 0.05}", "step: 0.5}")
+                  .replace("dt: 5.0e-5", "dt: 2.0e-4").replace("chunk: 16", "chunk: 4"))
+    imp = work / "conf" / "impact" / "hammer.yaml"
+    imp.write_text(imp.read_text().replace("length: 1.0", "length: 0.5"))
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
     dvc = f"{Path(sys.executable).parent / 'dvc'}"
     sh("git init -q && git add -A && git -c user.email=t@t -c user.name=t commit -qm init", work, env)
     first = sh(f"{dvc} repro", work, env)
-    assert ran(first) == {"linearize", "lobes", "slop", "figures"}
+    everything = {"linearize", "lobes", "slop", "figures", "timedomain", "compare", "impact"}
+    assert ran(first) == everything
     assert (work / "data" / "feed-0.04" / "slop.zarr").is_dir()
     assert any((work / "data" / "feed-0.04" / "figures").glob("*.png"))
     second = sh(f"{dvc} repro", work, env)
@@ -45,7 +51,8 @@ def test_dvc_repro(tmp_path):
     cfg.write_text(cfg.read_text().replace("feed: 0.04 ", "feed: 0.02 "))
     third = sh(f"{dvc} repro", work, env)
     # a smaller feed: linearize reruns (its param changed) but computes no load, so the lobe
-    # surface is untouched and `lobes` does not rerun
-    assert ran(third) == {"linearize", "slop", "figures"}, third
+    # surface is untouched and `lobes` does not rerun; the feed's own stores are new
+    assert ran(third) == everything - {"lobes"}, third
     assert "0 loads computed" in third
-    assert (work / "data" / "feed-0.02" / "slop.zarr").is_dir()
+    for name in ("slop.zarr", "timedomain.zarr", "comparison.zarr", "report.html"):
+        assert (work / "data" / "feed-0.02" / name).exists(), name

@@ -1,0 +1,228 @@
+"""Speed of the time-domain sweep on the paper's grid, printed as tables.
+
+    python benchmarks/bench_timedomain.py [--repeat 2] [--no-jitcdde]
+
+1. Whole ``python -m pipeline stage=timedomain`` processes (interpreter start,
+   Hydra, cluster start-up with cluster.n_workers local workers, the sweep, zarr
+   writes, exit) on the paper grid: 3000-6000 rpm step 30 x 0.5-5 mm step 0.05
+   (9191 cuts), feed 0.04 mm/rev, groove 2.4 mm (60 revolutions), dt 5e-5 s,
+   each into a fresh temporary store root, numba cache warm; then one rerun on
+   a finished store (everything done: nothing computed, no cluster).
+2. ONE cut of the same equations in a general DDE solver, jitcdde (installed
+   for the benchmark only: ``pip install jitcdde``; skipped with a note when it
+   cannot be imported or compiled), at comparable accuracy, against the
+   pipeline's compiled kernel on the same cut in this process (one core).
+   The paper: 4.9e5 s (ode5) to 2.4e6 s (ode14x) for its grid in MATLAB/Simulink.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from pipeline.physics.joints import HertzJoint  # noqa: E402
+from pipeline.physics.simulate import simulate_cuts  # noqa: E402
+from pipeline.physics.structure import Slide  # noqa: E402
+
+SLIDE = Slide(mass=85.0, inertia=6.0, l1=0.21, l2=0.02, l3=0.14, b1=6e3, b2=6e3)
+HERTZ = HertzJoint(k=7.55e9, preload=140.0)
+KS, U, FEED, DEPTH, DT = 3500e6, math.sin(math.radians(30.0)), 0.04e-3, 2.4e-3, 5e-5
+SPEEDS = np.round(3000.0 + 30.0 * np.arange(101), 10)
+WIDTHS = np.round(0.5 + 0.05 * np.arange(91), 10)
+
+
+def grid_steps() -> int:
+    """Integration steps of the paper grid (simulate_cuts: rint(revolutions * T / dt) per cut)."""
+    per_speed = np.rint(DEPTH / FEED * 60.0 / SPEEDS / DT).astype(np.int64)
+    return int(per_speed.sum()) * WIDTHS.size
+
+
+def whole_process(root: Path) -> tuple[float, str]:
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "pipeline", "stage=timedomain", f"store.root={root}"],
+                          cwd=REPO, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise SystemExit(f"stage=timedomain failed:\n{proc.stdout}\n{proc.stderr}")
+    line = next(l for l in proc.stdout.splitlines() if l.startswith("[timedomain]"))
+    return wall, line
+
+
+def sweep_table(repeat: int) -> None:
+    cores = os.cpu_count() or 1
+    steps = grid_steps()
+    cuts = SPEEDS.size * WIDTHS.size
+    # warm the numba cache (compiles and caches once if cold; the stage would do it too)
+    simulate_cuts(SLIDE, HERTZ, ks=KS, direction=U, feed=FEED, speeds_rpm=[6000.0], chip_widths=[1e-3],
+                  dt=DT, groove_depth=DEPTH)
+    print(f"time-domain sweep, whole `python -m pipeline stage=timedomain` process, paper grid "
+          f"({SPEEDS.size} speeds x {WIDTHS.size} chip widths), feed 0.04 mm/rev, 60 revolutions, "
+          f"dt {DT:g} s, numba cache warm, os.cpu_count() = {cores}")
+    head = f"{'run':<28} {'cuts':>6} {'steps':>13} {'wall s':>7} {'Msteps/s/core':>14} {'cores':>5}"
+    print(head)
+    print("-" * len(head))
+    with tempfile.TemporaryDirectory() as tmp:
+        walls = []
+        for i in range(repeat):
+            root = Path(tmp) / f"run{i}"
+            wall, line = whole_process(root)
+            computed = int(re.search(r"(\d+) cuts computed", line).group(1))
+            assert computed == cuts, line
+            walls.append(wall)
+            print(f"{'fresh store #' + str(i + 1):<28} {cuts:>6} {steps:>13,} {wall:>7.2f} "
+                  f"{steps / wall / cores / 1e6:>14.2f} {cores:>5}")
+        wall, line = whole_process(Path(tmp) / "run0")
+        assert "0 cuts computed" in line, line
+        print(f"{'rerun, all cuts done':<28} {0:>6} {0:>13} {wall:>7.2f} {'-':>14} {cores:>5}")
+    print(f"best fresh run {min(walls):.2f} s = {min(walls) * cores / cuts * 1e3:.2f} core-ms per cut "
+          f"(the paper: 4.9e5 - 2.4e6 s in MATLAB/Simulink)\n")
+
+
+# ---------------------------------------------------------------------------
+# one cut in jitcdde
+# ---------------------------------------------------------------------------
+def jitcdde_model(n_rpm: float, b: float):
+    """The cut's equations for jitcdde. Simplified where a DDE solver cannot follow:
+    the chip is h0 + x_P(t-T) - x_P(t) (the surface of the previous revolution
+    only, no multi-revolution surface memory r(t) = max(-x_P, r(t-T) - h0), which
+    is a difference equation); max(h, 0) is a tanh-smoothed ramp of width 1 nm;
+    the Hertz law drops its contact-loss branch (valid while |d| < x0). On a cut
+    that keeps contact, as the one benchmarked (checked), both models coincide."""
+    from jitcdde import jitcdde, t, y
+    from jitcxde_common.symbolic import conditional
+
+    T = 60.0 / n_rpm
+    k, x0 = HERTZ.k, HERTZ.x0
+    l1, l2, l3 = SLIDE.l1, SLIDE.l2, SLIDE.l3
+    q1, q2, v1, v2 = y(0), y(1), y(2), y(3)
+    xp = q1 + l3 * q2
+    h = FEED + (y(0, t - T) + l3 * y(1, t - T)) - xp  # past x_P = 0: the step entry on a smooth surface
+    force = U * KS * b * conditional(h, 0, 0, h, width=1e-9)
+    d1, d2 = q1 - l1 * q2, q1 + l2 * q2
+    f1 = k * ((x0 + d1) ** 1.5 - (x0 - d1) ** 1.5) + SLIDE.b1 * (v1 - l1 * v2)
+    f2 = k * ((x0 + d2) ** 1.5 - (x0 - d2) ** 1.5) + SLIDE.b2 * (v1 + l2 * v2)
+    rhs = [v1, v2, (force - f1 - f2) / SLIDE.mass, (l3 * force + l1 * f1 - l2 * f2) / SLIDE.inertia]
+    return jitcdde(rhs, max_delay=T, verbose=False), T
+
+
+def jitcdde_run(dde, T: float, rtol: float, sample: bool):
+    """Integrate one cut; x_P on the dt grid (sample) or the end state only. Returns (x_P, seconds)."""
+    import warnings
+
+    n = int(round(DEPTH / FEED * T / DT))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "the spline already contains points", sampling below its step
+        dde.constant_past([0.0, 0.0, 0.0, 0.0], time=0.0)
+        dde.set_integration_parameters(atol=1e-16, rtol=rtol, max_step=T / 4, first_step=1e-7)
+        dde.adjust_diff()
+        t0 = time.perf_counter()
+        if sample:
+            l3 = SLIDE.l3
+            x = np.empty(n + 1)
+            x[0] = 0.0
+            for i in range(1, n + 1):
+                s = dde.integrate(i * DT)
+                x[i] = s[0] + l3 * s[1]
+        else:
+            s = dde.integrate(n * DT)
+            x = np.array([s[0] + SLIDE.l3 * s[1]])
+    return x, time.perf_counter() - t0
+
+
+def metrics(x: np.ndarray, T: float) -> np.ndarray:
+    """max |x_P| and A_first (half peak-to-peak over the first revolution) on the dt grid."""
+    d = int(round(T / DT))
+    return np.array([np.abs(x).max(), 0.5 * np.ptp(x[:d + 1])])
+
+
+def jitcdde_table(n_rpm: float = 3000.0, b_mm: float = 0.5) -> None:
+    b = b_mm * 1e-3
+    kw = dict(ks=KS, direction=U, feed=FEED, groove_depth=DEPTH, speeds_rpm=[n_rpm], chip_widths=[b], dt=DT)
+    ours = simulate_cuts(SLIDE, HERTZ, **kw)
+    print(f"one cut, n = {n_rpm:g} rpm, b = {b_mm:g} mm, dt grid {DT:g} s, 60 revolutions "
+          f"({'stable' if ours['stable'][0] else 'unstable'}, "
+          f"{'loses' if ours['lost_contact'][0] else 'keeps'} contact)")
+    try:
+        import jitcdde  # noqa: F401
+    except ImportError as exc:
+        print(f"jitcdde: not importable ({exc}); `pip install jitcdde` to add this row. Skipped.")
+        return
+    if ours["lost_contact"][0]:
+        print("jitcdde: the chosen cut loses contact, which the DDE model cannot follow. Skipped.")
+        return
+    try:
+        t0 = time.perf_counter()
+        dde, T = jitcdde_model(n_rpm, b)
+        dde.compile_C(simplify=False, verbose=False)
+        compile_s = time.perf_counter() - t0
+    except Exception as exc:  # noqa: BLE001 - any compiler problem: report and skip
+        print(f"jitcdde: model or C compilation failed ({type(exc).__name__}: {exc}). Skipped.")
+        return
+    walls = []
+    for _ in range(20):
+        t0 = time.perf_counter()
+        simulate_cuts(SLIDE, HERTZ, **kw)
+        walls.append(time.perf_counter() - t0)
+    ours_s = min(walls)
+    # accuracy: errors on the dt grid against jitcdde at a tight tolerance (same equations on this cut)
+    ref = metrics(jitcdde_run(dde, T, 1e-11, sample=True)[0], T)
+    ours_m = np.array([ours["max_deflection"][0], ours["a_first"][0]])
+    ours_err = float(np.max(np.abs(ours_m - ref) / ref))
+    print(f"jitcdde (Bogacki-Shampine 3(2), adaptive, Hermite history; C compiled in {compile_s:.1f} s, "
+          f"not counted); error = max relative error of max|x_P| and A_first against jitcdde at rtol 1e-11")
+    head = f"{'solver':<36} {'error':>9} {'s per cut':>10} {'ratio':>8}"
+    print(head)
+    print("-" * len(head))
+    print(f"{'pipeline RK4 + cubic history (numba)':<36} {ours_err:>9.1e} {ours_s:>10.4f} {1.0:>8.1f}")
+    chosen = None
+    for rtol in (1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10):
+        x, wall = jitcdde_run(dde, T, rtol, sample=True)
+        err = float(np.max(np.abs(metrics(x, T) - ref) / ref))
+        print(f"{'jitcdde rtol ' + format(rtol, 'g') + ', sampled every dt':<36} {err:>9.1e} {wall:>10.4f} "
+              f"{wall / ours_s:>8.1f}")
+        if chosen is None and err <= ours_err:
+            chosen = (rtol, wall)
+    if chosen is None:
+        print("no jitcdde tolerance tried reaches the pipeline's accuracy")
+        return
+    rtol, wall = chosen
+    _, bare = jitcdde_run(dde, T, rtol, sample=False)
+    print(f"{'jitcdde rtol ' + format(rtol, 'g') + ', end state only':<36} {'':>9} {bare:>10.4f} "
+          f"{bare / ours_s:>8.1f}")
+    print(f"at comparable accuracy (loosest rtol with error <= the pipeline's: {rtol:g}) one jitcdde cut "
+          f"takes {wall / ours_s:.0f}x the pipeline's time ({bare / ours_s:.0f}x without sampling the output).")
+    print("jitcdde model simplified: chip h0 + x_P(t-T) - x_P(t) (no multi-revolution surface memory), "
+          "max(h, 0) smoothed by tanh over 1 nm, Hertz law without its contact-loss branch; "
+          "identical to the pipeline's equations on this cut, which keeps contact.")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=2, help="fresh-store whole-process runs")
+    ap.add_argument("--no-jitcdde", action="store_true", help="skip the jitcdde comparison")
+    args = ap.parse_args(argv)
+    sweep_table(args.repeat)
+    if not args.no_jitcdde:
+        with tempfile.TemporaryDirectory() as tmp:  # jitcdde writes its compiled module here
+            cwd = os.getcwd()
+            os.chdir(tmp)
+            try:
+                jitcdde_table()
+            finally:
+                os.chdir(cwd)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

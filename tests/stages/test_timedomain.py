@@ -1,0 +1,245 @@
+"""Stage `timedomain`: the store contract, resume after SIGKILL, refusal to mix
+configurations, cluster errors, bad input, a worker dying mid-task (SPEC 6).
+
+The sweeps here are small plumbing grids (a coarse dt where only the plumbing
+matters); the physics of one cut is tested in tests/physics/test_simulate.py.
+"""
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import xarray as xr
+import zarr
+
+import pipeline.cluster
+from pipeline.config import ConfigError
+from pipeline.physics.joints import HertzJoint
+from pipeline.physics.simulate import simulate_cuts
+from pipeline.physics.structure import Slide
+from pipeline.run import run as run_pipeline
+from pipeline.store import path_of
+from stages import timedomain
+
+from ..conftest import CONF, make_cfg
+
+REPO = CONF.parent
+CHECKER = REPO.parent / "shared" / "tools" / "check_contract.py"
+DATA_VARS = [*timedomain.VARIABLES, "done"]
+
+#: 10 chip widths x 11 speeds = 110 cuts in 3 x 3 = 9 blocks of 4 x 4, dt 2e-4 s (50 steps/rev at 6000 rpm)
+PLUMBING = ["timedomain.spindle_speed.step=300", "timedomain.chip_width.step=0.5", "timedomain.chunk=4",
+            "timedomain.dt=2e-4"]
+
+
+def cfg_at(root, *overrides):
+    return make_cfg(f"store.root={root}", "stage=timedomain", *PLUMBING, *overrides)
+
+
+def load(cfg) -> xr.Dataset:
+    return xr.open_zarr(path_of(cfg, "timedomain"), consolidated=True).load()
+
+
+def assert_same_results(a: xr.Dataset, b: xr.Dataset):
+    for name in DATA_VARS:
+        xr.testing.assert_identical(a[name], b[name])
+
+
+def tree(path: Path) -> dict:
+    return {str(p.relative_to(path)): (p.stat().st_mtime_ns, p.read_bytes())
+            for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The plumbing sweep, run once without disturbance: (cfg, result, dataset)."""
+    cfg = cfg_at(tmp_path_factory.mktemp("reference") / "data")
+    res = timedomain.run(cfg)
+    return cfg, res, load(cfg)
+
+
+def test_store_follows_the_contract(reference):
+    cfg, res, ds = reference
+    assert res.numbers["computed"] == 110 and res.numbers["already_done"] == 0
+    assert res.numbers["chunks"] == res.numbers["chunks_run"] == 9
+    proc = subprocess.run([sys.executable, str(CHECKER), cfg.store.root], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout
+    assert dict(ds.sizes) == {"chip_width": 10, "spindle_speed": 11}
+    assert ds.chip_width.attrs["units"] == "mm" and ds.spindle_speed.attrs["units"] == "rpm"
+    np.testing.assert_allclose(ds.spindle_speed, np.arange(3000, 6001, 300))
+    np.testing.assert_allclose(ds.chip_width, np.arange(0.5, 5.01, 0.5))
+    units = {"max_deflection": "m", "amplitude": "m", "chatter_frequency": "Hz", "lost_contact": "1",
+             "stable": "1", "done": "1"}
+    for name, unit in units.items():
+        assert ds[name].dims == ("chip_width", "spindle_speed")
+        assert ds[name].attrs["units"] == unit and ds[name].attrs["long_name"]
+    for name in ("lost_contact", "stable", "done"):
+        assert ds[name].dtype == bool
+    assert ds.attrs["config"].startswith("feed: 0.04") and ds.attrs["pipeline_version"]
+    assert ds.attrs["input_key"] == timedomain.input_key(cfg)
+    assert bool(ds.done.all())
+    assert np.isfinite(ds.max_deflection).all() and np.isfinite(ds.amplitude).all()
+    assert 0 < float(ds.stable.mean()) < 1  # the grid crosses the stability boundary
+    # the zarr chunks are the task blocks, and the metadata are consolidated
+    path = path_of(cfg, "timedomain")
+    for name in DATA_VARS:
+        assert zarr.open_array(str(path / name), mode="r").chunks == (4, 4)
+    assert zarr.open_consolidated(str(path), mode="r") is not None
+    # a rerun finds everything done and starts no cluster
+    again = timedomain.run(cfg)
+    assert again.numbers["computed"] == 0 and again.numbers["already_done"] == 110
+    assert again.numbers["workers"] == "no workers needed"
+
+
+def test_stage_passes_the_physics_in_si_units(reference):
+    """A few stored cuts equal simulate_cuts called directly with the paper's values in SI."""
+    _, _, ds = reference
+    slide = Slide(mass=85.0, inertia=6.0, l1=0.21, l2=0.02, l3=0.14, b1=6e3, b2=6e3)
+    picks = [(0, 0), (4, 3), (9, 10), (6, 7)]
+    n = np.array([float(ds.spindle_speed[j]) for _, j in picks])
+    b = np.array([float(ds.chip_width[i]) for i, _ in picks]) * 1e-3
+    out = simulate_cuts(slide, HertzJoint(k=7.55e9, preload=140.0), ks=3500e6,
+                        direction=math.sin(math.radians(30.0)), feed=0.04e-3, speeds_rpm=n, chip_widths=b,
+                        dt=2e-4, groove_depth=2.4e-3, r1=1.0, r0=1e-6, start="step")
+    for k, (i, j) in enumerate(picks):
+        for name in ("max_deflection", "amplitude", "stable", "lost_contact"):
+            assert ds[name].values[i, j] == out[name][k], (name, i, j)
+
+
+def test_results_do_not_depend_on_the_chunking(reference, tmp_path):
+    _, _, ds = reference
+    cfg = cfg_at(tmp_path / "data", "timedomain.chunk=3")
+    assert timedomain.run(cfg).numbers["chunks"] == 16
+    assert_same_results(load(cfg), ds)
+
+
+def cli(root, *overrides):
+    return [sys.executable, "-m", "pipeline", "stage=timedomain", f"store.root={root}", *overrides]
+
+
+#: slow enough to interrupt: 19 x 21 = 399 cuts in 49 blocks of 3 x 3, 600 revolutions each
+#: (~14 ms per cut, ~3-4 s of sweep on 2 workers)
+SLOW = ["timedomain.spindle_speed.step=150", "timedomain.chip_width.step=0.25", "timedomain.chunk=3",
+        "timedomain.groove_depth=24"]
+
+
+def done_count(path: Path) -> int:
+    try:
+        return int(np.count_nonzero(zarr.open_array(str(path / "done"), mode="r")[...]))
+    except (FileNotFoundError, KeyError, ValueError, OSError):
+        return 0  # template not there yet
+
+
+def live_members(pgid: int) -> list[int]:
+    """Processes of a process group that are not zombies (Linux /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            out.append(int(stat.parent.name))
+    return out
+
+
+def test_sigkill_then_rerun_computes_only_the_rest(tmp_path):
+    root = tmp_path / "data"
+    path = root / "feed-0.04" / "timedomain.zarr"
+    total = 399
+    proc = subprocess.Popen(cli(root, *SLOW), cwd=REPO, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while done_count(path) < total // 5:  # some blocks written
+            assert proc.poll() is None, "the sweep ended before it could be interrupted"
+            assert time.monotonic() < deadline, "no progress"
+            time.sleep(0.05)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the runner, the scheduler and the worker processes
+        proc.wait()
+    killed_at = done_count(path)
+    assert 0 < killed_at < total, killed_at
+    deadline = time.monotonic() + 10
+    while live_members(proc.pid):  # nothing of the group survives (zombies aside)
+        assert time.monotonic() < deadline, live_members(proc.pid)
+        time.sleep(0.1)
+    # done is written per block after its data: every done cut has its data
+    ds = xr.open_zarr(path, consolidated=False).load()
+    assert np.isfinite(ds.max_deflection.values[ds.done.values]).all()
+
+    rerun = subprocess.run(cli(root, *SLOW), cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert rerun.returncode == 0, rerun.stderr
+    m = re.search(r"(\d+) cuts computed .*?, (\d+) already done", rerun.stdout)
+    assert m, rerun.stdout
+    assert (int(m.group(1)), int(m.group(2))) == (total - killed_at, killed_at)
+
+    ref_cfg = make_cfg(f"store.root={tmp_path / 'uninterrupted'}", "stage=timedomain", *SLOW)
+    timedomain.run(ref_cfg)
+    resumed = xr.open_zarr(path, consolidated=True).load()
+    assert bool(resumed.done.all())
+    assert_same_results(resumed, load(ref_cfg))
+
+
+@pytest.mark.parametrize("override,key", [
+    ("timedomain.dt=1e-4", "timedomain.dt"),
+    ("timedomain.spindle_speed.step=250", "timedomain.spindle_speed.step"),
+    ("structure.mass=90", "structure.mass"),
+])
+def test_other_configuration_is_refused_and_the_store_untouched(reference, override, key):
+    cfg, _, _ = reference
+    path = path_of(cfg, "timedomain")
+    before = tree(path)
+    other = cfg_at(cfg.store.root, override)
+    with pytest.raises(ConfigError, match=rf"{re.escape(key)}.*Delete .*store\.root"):
+        timedomain.run(other)
+    assert tree(path) == before
+
+
+def test_unreachable_cluster_address_fails_fast_and_writes_nothing(tmp_path):
+    root = tmp_path / "data"
+    t0 = time.monotonic()
+    proc = subprocess.run(cli(root, *PLUMBING, "cluster.address=tcp://127.0.0.1:1"), cwd=REPO,
+                          capture_output=True, text=True, timeout=60)
+    elapsed = time.monotonic() - t0
+    assert proc.returncode != 0
+    assert "cluster.address='tcp://127.0.0.1:1'" in proc.stderr and "no dask scheduler answered" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert elapsed < 12, elapsed  # 5 s connect timeout + the interpreter's start-up
+    assert not (root / "feed-0.04" / "timedomain.zarr").exists()
+
+
+@pytest.mark.parametrize("override,key", [
+    ("timedomain.dt=1e-3", "timedomain.dt"),                       # 10 steps per revolution at 6000 rpm
+    ("timedomain.chunk=0", "timedomain.chunk"),
+    ("timedomain.spindle_speed.stop=2000", "timedomain.spindle_speed"),  # empty grid
+    ("timedomain.chip_width.step=0", "timedomain.chip_width.step"),
+    ("timedomain.start=kick", "timedomain.start"),
+    ("timedomain.groove_depth=0.2", "timedomain.groove_depth"),     # 5 revolutions
+])
+def test_bad_input_is_refused_before_any_worker_starts(tmp_path, monkeypatch, override, key):
+    def no_cluster(*_, **__):
+        raise AssertionError("a cluster was started")
+
+    monkeypatch.setattr(pipeline.cluster, "connect", no_cluster)
+    root = tmp_path / "data"
+    with pytest.raises(ConfigError, match=re.escape(key)):
+        run_pipeline(cfg_at(root, override), echo=lambda *_: None)
+    assert not root.exists()
+
+
+def test_dead_worker_is_replaced_and_its_block_recomputed(reference, tmp_path, monkeypatch):
+    _, _, ds = reference
+    marker = tmp_path / "crashed"
+    monkeypatch.setenv(timedomain.TEST_CRASH_ENV, str(marker))  # test-only hook: one task os._exit()s
+    cfg = cfg_at(tmp_path / "data")
+    res = timedomain.run(cfg)
+    assert marker.exists()  # a worker process did die mid-task
+    assert res.numbers["computed"] == 110
+    assert_same_results(load(cfg), ds)
