@@ -62,9 +62,7 @@ distributed are imported where the client side needs them.
 """
 from __future__ import annotations
 
-import inspect
 import json
-import math
 import os
 import sys
 import threading
@@ -174,25 +172,6 @@ def _test_crash_hook():
     os._exit(17)
 
 
-def spectral_classes(speeds_rpm, prob: dict) -> np.ndarray:
-    """FFT length ``simulate_cuts`` uses for the chatter frequency of a cut at each
-    speed (its formula, with its default spectrum settings). One call zero-pads
-    all its cuts to the longest of them, so cuts are simulated in groups of equal
-    length: each cut's result then depends on its own (n, b) only, not on the
-    blocking (tests/stages/test_timedomain.py checks this)."""
-    defaults = inspect.signature(simulate_cuts).parameters
-    revs_cfg = float(defaults["spectrum_revs"].default)
-    rate = float(defaults["spectrum_rate"].default)
-    dt = prob["dt"]
-    delays = 60.0 / np.asarray(speeds_rpm, dtype=float) / dt
-    n_rev = prob["groove_depth"] / prob["feed"]
-    nsteps = np.rint(n_rev * delays).astype(np.int64)
-    m_dec = max(1, int(math.floor(1.0 / (dt * rate))))
-    n_dec = np.maximum(np.rint(min(revs_cfg, 0.5 * n_rev) * delays / m_dec).astype(np.int64), 8)
-    n_dec = np.minimum(n_dec, nsteps // m_dec)
-    return 1 << np.ceil(np.log2(2 * n_dec)).astype(np.int64)
-
-
 def simulate_block(prob: dict, chip_widths_mm, speeds_rpm) -> dict:
     """Simulate the block chip_widths x speeds; 2-D arrays (chip_width, spindle_speed)
     of the store's variables, plus ``steps`` (integration steps of the block)."""
@@ -202,15 +181,11 @@ def simulate_block(prob: dict, chip_widths_mm, speeds_rpm) -> dict:
     widths = np.asarray(chip_widths_mm, dtype=float) * 1e-3
     speeds = np.asarray(speeds_rpm, dtype=float)
     out = {name: np.empty((widths.size, speeds.size), dtype=dtype) for name, (dtype, *_) in VARIABLES.items()}
-    steps = 0
-    classes = spectral_classes(speeds, prob)
-    for nfft in np.unique(classes):
-        cols = np.flatnonzero(classes == nfft)
-        ss, bb = np.meshgrid(speeds[cols], widths)  # (width, speed) of the group, row-major
-        res = simulate_cuts(structure, law, speeds_rpm=ss.ravel(), chip_widths=bb.ravel(), **kw)
-        for name in VARIABLES:
-            out[name][:, cols] = res[name].reshape(ss.shape)
-        steps += int(res["n_steps"].sum())
+    ss, bb = np.meshgrid(speeds, widths)  # (width, speed), row-major
+    res = simulate_cuts(structure, law, speeds_rpm=ss.ravel(), chip_widths=bb.ravel(), **kw)
+    for name in VARIABLES:
+        out[name][:] = res[name].reshape(ss.shape)
+    steps = int(res["n_steps"].sum())
     out["steps"] = steps
     return out
 

@@ -557,7 +557,10 @@ def simulate_cuts(structure, law, *, ks, direction, feed, speeds_rpm, chip_width
     revs = np.minimum(spectrum_revs, 0.5 * n_rev)
     n_dec = np.maximum(np.rint(revs * delays / m_dec).astype(np.int64), 8)
     n_dec = np.minimum(n_dec, nsteps // m_dec)
-    nfft = 1 << int(math.ceil(math.log2(2 * int(n_dec.max()))))
+    # each cut is zero-padded to its own length, so that its chatter frequency does not
+    # depend on which other cuts share the call
+    nfft_cut = 1 << np.ceil(np.log2(2 * n_dec)).astype(np.int64)
+    nfft = int(nfft_cut.max())
     fs = 1.0 / (m_dec * dt)
 
     xbuf = np.empty(int(nsteps.max()) + 1)
@@ -582,7 +585,9 @@ def simulate_cuts(structure, law, *, ks, direction, feed, speeds_rpm, chip_width
                         xbuf, rbuf, out["max_deflection"][sl], out["amplitude"][sl],
                         out["a_first"][sl], out["a_prev"][sl], out["lost_contact"][sl],
                         out["stable"][sl], flat[sl], spec[:nb])
-        out["chatter_frequency"][sl] = _peak_frequency(spec[:nb], fs, flat[sl])
+        for n_f in np.unique(nfft_cut[sl]):
+            rows = np.flatnonzero(nfft_cut[sl] == n_f)
+            out["chatter_frequency"][s0 + rows] = _peak_frequency(spec[rows, :n_f], fs, flat[s0 + rows])
     return out
 
 

@@ -247,3 +247,13 @@ def test_zero_width_cut_is_flat_and_stable(slide, hertz):
     assert out["max_deflection"][0] == 0.0 and out["stable"][0] and not out["lost_contact"][0]
     assert np.isnan(out["chatter_frequency"][0])
     assert out["n_steps"][0] == round(DEPTH / FEED * 60.0 / 4000.0 / DT)
+
+
+def test_a_cut_does_not_depend_on_the_other_cuts_of_the_call(slide, hertz):
+    """Each cut's spectrum is zero-padded to its own length: alone or batched with slower
+    (longer) cuts, the same cut gives the same outputs."""
+    kw = dict(ks=3500e6, direction=0.5, feed=0.04e-3, dt=5e-5, groove_depth=2.4e-3)
+    alone = simulate_cuts(slide, hertz, speeds_rpm=[5700.0], chip_widths=[3e-3], **kw)
+    mixed = simulate_cuts(slide, hertz, speeds_rpm=[3000.0, 5700.0, 3300.0], chip_widths=[1e-3, 3e-3, 4e-3], **kw)
+    for name in ("max_deflection", "amplitude", "chatter_frequency", "stable", "lost_contact"):
+        assert mixed[name][1] == alone[name][0], name
