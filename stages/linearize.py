@@ -69,7 +69,8 @@ def compute(cfg, loads: np.ndarray) -> xr.Dataset:
                                  "static tool-point deflection x_P"),
         },
         coords={
-            "branch": v("branch", np.arange(sol.n_branch), "1", "stable static solution branch"),
+            "branch": v("branch", sol.branch, "1",
+                        "stable static solution branch (stable stretch of the equilibrium path, from the unloaded state)"),
             "load": v("load", loads, "N", "tool X-force (static operating point)"),
             "joint": v("joint", np.array([1, 2]), "1", "guideway (1 at -l1, 2 at +l2)"),
             "mode": v("mode", np.array([1, 2]), "1", "mode number, by frequency"),
@@ -103,7 +104,7 @@ def run(cfg, f_max: float | None = None) -> StageResult:
                            {"computed": 0, "reused": reused})
     fresh = compute(cfg, new_loads)
     if old is not None:
-        # the static path is the same from the origin, so branch ids line up
+        # branch ids are path-order numbers from the unloaded state: they line up by value
         full = xr.concat([old.load(), fresh], dim="load", join="outer", data_vars="all", coords="minimal")
         full = full.transpose("branch", "load", ...)
     else:

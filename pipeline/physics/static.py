@@ -13,8 +13,11 @@ statically indeterminate structure plugs in the same way):
    method at that fixed load (vectorized over all crossings);
 3. a solution is statically stable when its tangent stiffness matrix
    ``A^T diag(k) A`` is positive definite; unstable ones are dropped;
-4. each stable stretch of the path is a *branch*; a load that the path crosses
-   on several stable stretches has several stable solutions, one per branch.
+4. each stable stretch of the path is a *branch*, numbered in path order from
+   the unloaded state (0 is the branch of the unloaded slide); the numbers do
+   not depend on which loads are asked for, so solutions computed for
+   different load ranges line up; a load that the path crosses on several
+   stable stretches has several stable solutions, one per branch.
 
 Limitation (documented): equilibria not connected to the unloaded state by the
 path (isolated loops) are not found; for the slide on two guideways every
@@ -38,6 +41,7 @@ class StaticSolution:
     deflection: np.ndarray  # (B, L, J) m
     joint_force: np.ndarray  # (B, L, J) N
     stiffness: np.ndarray  # (B, L, J) N/m, tangent
+    branch: np.ndarray  # (B,) id of each branch: its stable stretch's number along the path from the origin
 
     @property
     def n_branch(self) -> int:
@@ -164,4 +168,5 @@ def solve_static(structure, law, loads) -> StaticSolution:
     missing = np.all(np.isnan(q[..., 0]), axis=0)
     if missing.any():
         raise RuntimeError(f"no stable static solution at loads {loads[missing][:5]} N")
-    return StaticSolution(load=loads, q=q, deflection=d, joint_force=f, stiffness=k)
+    ids = branches if len(branches) else np.array([0])
+    return StaticSolution(load=loads, q=q, deflection=d, joint_force=f, stiffness=k, branch=ids.astype(np.int64))

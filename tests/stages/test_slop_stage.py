@@ -88,3 +88,32 @@ def test_nonmonotonic_table_through_the_stages(cfg_factory, tmp_path):
     per_branch = np.where(np.isnan(b_at), True, chip[None, :, None] < b_at)
     np.testing.assert_array_equal(ds.stable.values, per_branch.all(axis=0))
     assert (per_branch.any(axis=0) & ~per_branch.all(axis=0)).any()  # a branch decides somewhere
+
+
+def test_extending_the_cache_keeps_the_branches_apart(cfg_factory, tmp_path):
+    """A cache grown feed by feed equals one computed at once, branch by branch, also when
+    the new loads reach a second stable branch the old ones did not."""
+    from tests.physics.test_joints import nonmonotonic_table
+
+    law = nonmonotonic_table()
+    csv = tmp_path / "guideway.csv"
+    np.savetxt(csv, np.c_[law.deflection * 1e6, law.force_table], delimiter=",",
+               header="deflection_um,force_N", comments="")
+    grown = [f"joint.table={csv}", "joint=tabulated"]
+    for feed in (0.04, 0.08):  # 0..350 N (both branches), then 350.5..700 N (only the second)
+        linearize.run(cfg_factory(*grown, f"feed={feed}"))
+    at_once = cfg_factory(*grown, "feed=0.08")
+    at_once.store.root = at_once.store.root + "-at-once"
+    linearize.run(at_once)
+    a = xr.open_zarr(path_of(cfg_factory(*grown), "linearization")).load()
+    b = xr.open_zarr(path_of(at_once, "linearization")).load()
+    assert a.sizes["branch"] == 2
+    np.testing.assert_array_equal(a.branch, b.branch)
+    both = a.stiffness.notnull() & b.stiffness.notnull()
+    np.testing.assert_allclose(a.stiffness.where(both), b.stiffness.where(both), rtol=1e-9)
+    np.testing.assert_allclose(a.deflection.where(both), b.deflection.where(both), rtol=1e-9, atol=1e-18)
+    # a solution within a load step of a fold (here 176 N) can be found by one path
+    # discretization and missed by another; nowhere else may the two differ
+    differ = (a.stiffness.notnull() != b.stiffness.notnull()).any("joint")
+    assert int(differ.sum()) <= 2
+    assert np.all(np.abs(a["load"].values[differ.any("branch").values] - 176) <= 1)
