@@ -269,6 +269,45 @@ def validate(cfg: DictConfig) -> None:
         _positive(cfg, key, what)
     if _num(cfg, "impact.length") <= max(durations) * 1e-3:
         raise ConfigError("impact.length: the record must be longer than the longest pulse (s)")
+    dt_max = min(min(durations) * 1e-3 / 20, 1.0 / (20 * _num(cfg, "impact.f_max")))
+    if _num(cfg, "impact.dt") > dt_max:
+        raise ConfigError(f"impact.dt={_num(cfg, 'impact.dt'):g}: must be <= {dt_max:.3g} s (20 steps per "
+                          "shortest pulse and per period of impact.f_max)")
+    # figures
+    if _num(cfg, "figures.fig5_load") < 0:
+        raise ConfigError(f"figures.fig5_load={_num(cfg, 'figures.fig5_load'):g}: must be >= 0 N")
+    if not isinstance(cfg.figures.dpi, int) or not 20 <= cfg.figures.dpi <= 1200:
+        raise ConfigError(f"figures.dpi={cfg.figures.dpi!r}: must be an integer from 20 to 1200")
+    # frequency grid: enough points for the lobes to mean anything
+    n_freq = (_num(cfg, "lobes.f_max") - _num(cfg, "lobes.f_min")) / _num(cfg, "lobes.df")
+    if n_freq < 100:
+        raise ConfigError(f"lobes.df={_num(cfg, 'lobes.df'):g}: gives {n_freq:.0f} frequency steps between "
+                          "lobes.f_min and lobes.f_max; need at least 100 (df <= "
+                          f"{(_num(cfg, 'lobes.f_max') - _num(cfg, 'lobes.f_min')) / 100:g} Hz)")
+    # sizes: refuse grids that would run for hours or exhaust memory
+    _size(cfg, "grid.spindle_speed", "grid.chip_width", 2_000_000)
+    _size(cfg, "timedomain.spindle_speed", "timedomain.chip_width", 200_000)
+    b_max = max(float(grid_values(cfg.grid.chip_width).max()), float(grid_values(cfg.timedomain.chip_width).max()))
+    f_max = b_max * _num(cfg, "feed") * _num(cfg, "cutting.ks") * math.sin(math.radians(angle))
+    n_loads = max(f_max, _num(cfg, "slop.baseline_load")) / _num(cfg, "lobes.load_step")
+    if n_loads > 100_000:
+        raise ConfigError(f"lobes.load_step={_num(cfg, 'lobes.load_step'):g}: the largest cut load "
+                          f"{f_max:.4g} N needs {n_loads:.3g} cached loads; at most 100000 (raise "
+                          "lobes.load_step or lower grid.chip_width.stop / feed)")
+    # a tabulated law must be readable before anything runs
+    if law == "tabulated":
+        from .physics.joints import TabulatedJoint
+
+        try:
+            TabulatedJoint.from_csv(cfg.joint.table)
+        except (ValueError, OSError) as exc:
+            raise ConfigError(f"joint.table={cfg.joint.table!r}: {exc}") from None
+
+
+def _size(cfg, speed_key: str, width_key: str, limit: int) -> None:
+    n = grid_values(OmegaConf.select(cfg, speed_key)).size * grid_values(OmegaConf.select(cfg, width_key)).size
+    if n > limit:
+        raise ConfigError(f"{speed_key} x {width_key}: {n} cuts, at most {limit} (coarser steps or a smaller range)")
 
 
 def grid_values(rng) -> "Any":

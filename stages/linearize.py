@@ -21,10 +21,15 @@ from . import StageResult
 
 
 def max_load(cfg, feeds=None) -> float:
-    """Largest tool X-force (N) any cut of the SLOP grid produces at the feeds."""
-    feeds = [float(cfg.feed)] if feeds is None else [float(h) for h in feeds]
+    """Largest tool X-force (N) the run needs linearized: every cut of the SLOP grid
+    at the feeds, and, for the configured feed, every cut of the time-domain grid
+    (compared with SLOP) and the linear baseline's load."""
     b_max = float(grid_values(cfg.grid.chip_width).max())
-    return float(max(cut_load(b_max, h, cfg.cutting.ks, cfg.cutting.angle) for h in feeds))
+    if feeds is not None:
+        return float(max(cut_load(b_max, float(h), cfg.cutting.ks, cfg.cutting.angle) for h in feeds))
+    b_max = max(b_max, float(grid_values(cfg.timedomain.chip_width).max()))
+    return max(float(cut_load(b_max, float(cfg.feed), cfg.cutting.ks, cfg.cutting.angle)),
+               float(cfg.slop.baseline_load))
 
 
 def load_grid(cfg, f_max: float) -> np.ndarray:

@@ -30,11 +30,32 @@ REPO = CONF.parent
     ("impact.peak_forces=[50,500]", "impact.peak_forces"),   # two forces, four durations
     ("impact.durations=[2,0,2,2]", "impact.durations"),
     ("impact.length=0.001", "impact.length"),
+    ("impact.dt=0.01", "impact.dt"),                   # the 2 ms pulse would not be sampled
+    ("figures.fig5_load=-5", "figures.fig5_load"),
+    ("figures.dpi=0", "figures.dpi"),
+    ("lobes.df=1000", "lobes.df"),                      # one-point frequency grid
+    ("grid.chip_width.stop=100000", "grid.chip_width"),  # 2 million chip widths
+    ("lobes.load_step=0.001", "lobes.load_step"),        # 350000 cached loads
+    ("grid.spindle_speed.step=0.001", "grid.spindle_speed"),  # 3 million speeds x 91 widths
 ])
 def test_bad_value_names_the_key_and_writes_nothing(tmp_path, override, key):
     root = tmp_path / "data"
     cfg = make_cfg(f"store.root={root}", override)
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        run(cfg, echo=lambda *_: None)
+    assert not root.exists()
+
+
+@pytest.mark.parametrize("text,message", [
+    ("x,y\n-1,-1\n0,0\n1,1\n", "header"),
+    ("deflection_um,force_N\n-1,-10\n0,5\n1,10\n", "F\\(0\\) must be 0"),
+])
+def test_unreadable_joint_table(tmp_path, text, message):
+    csv = tmp_path / "bad.csv"
+    csv.write_text(text)
+    root = tmp_path / "data"
+    cfg = make_cfg(f"store.root={root}", "joint=tabulated", f"joint.table={csv}")
+    with pytest.raises(ConfigError, match="joint.table.*" + message):
         run(cfg, echo=lambda *_: None)
     assert not root.exists()
 
@@ -70,10 +91,17 @@ def test_command_line_refuses_bad_input(tmp_path, args, needle):
 
 
 def test_every_config_group_composes():
+    import yaml
+
     for group in (CONF).iterdir():
         if group.is_dir():
             for option in group.glob("*.yaml"):
                 if option.stem == "tabulated":
                     continue  # needs a CSV path: covered above
                 cfg = make_cfg(f"{group.name}={option.stem}")
-                assert group.name in cfg
+                # the group's own values reach the composed configuration
+                for key, value in yaml.safe_load(option.read_text()).items():
+                    got = cfg[group.name][key]
+                    if isinstance(value, str) and isinstance(got, float):
+                        value = float(value)  # YAML 1.1 reads 7.55e9 as a string, OmegaConf as a float
+                    assert getattr(got, "value", got) == value or (value is None and got is None), (group.name, key)
