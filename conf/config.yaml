@@ -25,7 +25,7 @@ hydra:
     chdir: false           # relative paths mean the repository root
   output_subdir: null      # no .hydra/ folders
   run:
-    dir: outputs/${now:%Y-%m-%d_%H-%M-%S}
+    dir: .                 # run in place: with output_subdir null Hydra writes nothing
   sweep:
     dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}

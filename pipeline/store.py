@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import xarray as xr
+from omegaconf import OmegaConf
 
 from . import __version__
 from .config import feed_label, to_yaml
@@ -47,9 +48,15 @@ def variable(dims, data, units: str, long_name: str, **attrs) -> xr.Variable:
     return xr.Variable(dims, np.asarray(data), attrs={"units": units, "long_name": long_name, **attrs})
 
 
-def stamp(ds: xr.Dataset, cfg, **attrs) -> xr.Dataset:
-    """Attach the resolved configuration, the package version and extra attributes."""
-    ds.attrs.update({"config": to_yaml(cfg), "pipeline_version": __version__, **attrs})
+def stamp(ds: xr.Dataset, cfg, *, per_feed: bool = True, **attrs) -> xr.Dataset:
+    """Attach the resolved configuration, the package version and extra attributes.
+    Stores that do not depend on the feed (``per_feed=False``: the caches, the
+    impact test) get the configuration without ``feed`` and ``stage``, which
+    would only name whichever run wrote them last."""
+    config = cfg
+    if not per_feed:
+        config = OmegaConf.masked_copy(cfg, [k for k in cfg.keys() if k not in ("feed", "stage")])
+    ds.attrs.update({"config": to_yaml(config), "pipeline_version": __version__, **attrs})
     return ds
 
 
@@ -58,6 +65,7 @@ def write_atomic(ds: xr.Dataset, path: Path) -> Path:
     only once the new one is complete."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    recover(path)
     tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
     old = path.with_name(f"{path.name}.old-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -71,10 +79,37 @@ def write_atomic(ds: xr.Dataset, path: Path) -> Path:
     return path
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def recover(path: Path) -> None:
+    """Clean up after a writer that died between its two renames: put a complete
+    old store back if the real name is missing, and remove the leftovers
+    (``.tmp-PID``: incomplete; ``.old-PID``: replaced) of dead processes."""
+    path = Path(path)
+    for kind in ("old", "tmp"):
+        for p in sorted(path.parent.glob(f"{path.name}.{kind}-*")):
+            pid = p.name.rsplit("-", 1)[-1]
+            if not pid.isdigit() or _alive(int(pid)):
+                continue
+            if kind == "old" and not path.exists():
+                p.rename(path)
+            else:
+                shutil.rmtree(p, ignore_errors=True)
+
+
 def open_dataset(path: Path) -> xr.Dataset | None:
     """Open a store if it exists (lazily, without dask: the stages read whole
     variables, and dask's scheduling would cost more than the reads), else None."""
     path = Path(path)
+    recover(path)
     if not path.exists():
         return None
     return xr.open_zarr(path, consolidated=None, chunks=None)

@@ -104,7 +104,7 @@ def run(cfg) -> StageResult:
         ds = old.load()
         note = "up to date"
     else:
-        ds = store.stamp(compute(cfg), cfg, input_key=key)
+        ds = store.stamp(compute(cfg), cfg, per_feed=False, input_key=key)
         store.write_atomic(ds, path)
         note = f"{ds.sizes['pulse']} pulses simulated"
     plot(ds, figure, int(cfg.figures.dpi))

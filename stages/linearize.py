@@ -117,7 +117,7 @@ def run(cfg, f_max: float | None = None) -> StageResult:
     for name in full.variables:
         src = fresh if name in fresh.variables else old
         full[name].attrs = dict(src[name].attrs)
-    store.stamp(full, cfg, cache_key=key, load_step=float(cfg.lobes.load_step))
+    store.stamp(full, cfg, per_feed=False, cache_key=key, load_step=float(cfg.lobes.load_step))
     store.write_atomic(without_single_branch(full), path)
     return StageResult(
         f"{new_loads.size} loads computed ({new_loads[0]:g}..{new_loads[-1]:g} N), {reused} reused{note}",

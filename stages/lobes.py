@@ -101,7 +101,7 @@ def run(cfg) -> StageResult:
     full["lobe_number"] = full.lobe_number.fillna(-1).astype(np.int64)
     full["lobe_number"].attrs = dict(fresh.lobe_number.attrs)
     full = full.transpose("branch", "load", "spindle_speed")
-    store.stamp(full, cfg, cache_key=key, linearization_key=lin.attrs["cache_key"])
+    store.stamp(full, cfg, per_feed=False, cache_key=key, linearization_key=lin.attrs["cache_key"])
     store.write_atomic(linearize.without_single_branch(full), path)
     return StageResult(f"{int(todo.sum())} loads computed, {reused} reused{note}", [path],
                        {"computed": int(todo.sum()), "reused": reused})

@@ -81,6 +81,10 @@ def test_stores_follow_the_contract_and_no_temporary_is_left(cfg_factory, tmp_pa
     for name, var in {**lin.data_vars, **lin.coords}.items():
         assert "units" in var.attrs and "long_name" in var.attrs, name
     assert "pipeline_version" in lin.attrs and "cache_key" in lin.attrs
+    # the cache is not keyed by the feed, and its configuration does not name one
+    assert not any(line.startswith(("feed:", "stage:")) for line in lin.attrs["config"].splitlines())
+    slop_cfg = xr.open_zarr(path_of(cfg, "slop")).attrs["config"]
+    assert "feed: 0.04" in slop_cfg.splitlines()
 
 
 def test_command_line_prints_each_stage(tmp_path):
@@ -129,3 +133,21 @@ def test_multirun_feeds_share_one_cache(tmp_path):
     assert len(lines) == 3
     assert "0 reused" in lines[0]
     assert all(l.split("]")[1].strip().startswith("0 loads computed") for l in lines[1:])
+
+
+def test_a_writer_killed_between_its_renames_loses_nothing(cfg_factory):
+    """The window of write_atomic where the old store is moved aside and the new one
+    not yet in place: the next run restores the old store and drops the leftovers."""
+    import shutil
+
+    cfg = cfg_factory("stage=slop")
+    quiet(cfg)
+    path = path_of(cfg, "slop")
+    dead = 2**22 + 12345  # a PID that is not running
+    path.rename(path.with_name(f"{path.name}.old-{dead}"))
+    shutil.copytree(path.with_name(f"{path.name}.old-{dead}"), path.with_name(f"{path.name}.tmp-{dead}"))
+    from pipeline.store import open_dataset
+
+    restored = open_dataset(path)
+    assert restored is not None and "stable" in restored
+    assert not list(path.parent.glob("slop.zarr.*-*"))
