@@ -1,3 +1,5 @@
+# A tabulated joint law's CSV (joint.table) is not a declared dependency: after editing
+# it, `dvc repro --force linearize` (or delete the caches).
 # `dvc repro` runs the pipeline stage by stage; each stage is `python -m pipeline stage=NAME`
 # with the configuration in conf/ (edit the YAML files there; command-line overrides are
 # not seen by DVC). Zarr stores are `persist: true` (the cache and a half-done sweep must
@@ -10,14 +12,17 @@ stages:
   linearize:
     cmd: python -m pipeline stage=linearize
     deps:
+      - pipeline/config.py
+      - pipeline/store.py
+      - pipeline/run.py
       - pipeline/physics/joints.py
       - pipeline/physics/structure.py
       - pipeline/physics/static.py
       - pipeline/physics/cutting.py
       - stages/linearize.py
+      - conf/joint              # every joint law file (which one is used: config.yaml's defaults)
     params:
-      - conf/config.yaml:
-          - feed
+      - conf/config.yaml:       # the whole file: feed, and the defaults list choosing the groups
       - conf/structure/slide.yaml:
       - conf/joint/hertz.yaml:
       - conf/cutting/grooving.yaml:
@@ -33,6 +38,9 @@ stages:
   lobes:
     cmd: python -m pipeline stage=lobes
     deps:
+      - pipeline/config.py
+      - pipeline/store.py
+      - pipeline/run.py
       - ${root}/linearization.zarr
       - pipeline/physics/lobes.py
       - pipeline/physics/structure.py
@@ -50,6 +58,9 @@ stages:
   slop:
     cmd: python -m pipeline stage=slop
     deps:
+      - pipeline/config.py
+      - pipeline/store.py
+      - pipeline/run.py
       - ${root}/lobes.zarr
       - pipeline/physics/slop.py
       - stages/slop.py
@@ -65,10 +76,14 @@ stages:
   figures:
     cmd: python -m pipeline stage=figures
     deps:
+      - pipeline/config.py
+      - pipeline/store.py
+      - pipeline/run.py
       - ${root}/linearization.zarr
       - ${root}/lobes.zarr
       - ${root}/feed-${feed}/slop.zarr
       - stages/figures.py
+      - pipeline/physics
     params:
       - conf/figures/paper.yaml:
     outs:   # files, not the folder: the compare and impact stages add their figures beside these
@@ -88,14 +103,17 @@ stages:
   timedomain:
     cmd: python -m pipeline stage=timedomain
     deps:
+      - pipeline/config.py
+      - pipeline/store.py
+      - pipeline/run.py
       - pipeline/physics/simulate.py
       - pipeline/physics/joints.py
       - pipeline/physics/structure.py
       - pipeline/cluster.py
       - stages/timedomain.py
+      - conf/joint
     params:
       - conf/config.yaml:
-          - feed
       - conf/structure/slide.yaml:
       - conf/joint/hertz.yaml:
       - conf/cutting/grooving.yaml:
@@ -108,6 +126,9 @@ stages:
   compare:
     cmd: python -m pipeline stage=compare
     deps:
+      - pipeline/config.py
+      - pipeline/store.py
+      - pipeline/run.py
       - ${root}/linearization.zarr
       - ${root}/feed-${feed}/slop.zarr
       - ${root}/feed-${feed}/timedomain.zarr
@@ -127,9 +148,15 @@ stages:
   impact:
     cmd: python -m pipeline stage=impact
     deps:
+      - pipeline/config.py
+      - pipeline/store.py
+      - pipeline/run.py
       - pipeline/physics/impact.py
       - pipeline/physics/simulate.py
       - stages/impact.py
+      - pipeline/physics/joints.py
+      - pipeline/physics/structure.py
+      - conf/joint
     params:
       - conf/structure/slide.yaml:
       - conf/joint/hertz.yaml:

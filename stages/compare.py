@@ -16,6 +16,7 @@ from pipeline import store
 from pipeline.config import digest
 from pipeline.physics import compare as cmp
 from pipeline.physics.cutting import cut_load
+from pipeline.physics.slop import smallest_unstable
 
 from . import StageResult
 from . import linearize, lobes, slop
@@ -43,7 +44,7 @@ def compute(cfg, td: xr.Dataset) -> xr.Dataset:
     codes = cmp.agreement(s.stable.values, td_stable)
     frac = cmp.fractions(codes)
     b_slop = s.b_crit.values
-    b_td = cmp.first_unstable(chip, td_stable)
+    b_td = smallest_unstable(chip, td_stable)
     distance = b_slop - b_td
     both = codes == cmp.BOTH_UNSTABLE
     f_err = np.where(both, s.chatter_frequency.values - td.chatter_frequency.values, np.nan)
@@ -62,16 +63,20 @@ def compute(cfg, td: xr.Dataset) -> xr.Dataset:
             "timedomain_b_crit": v(("spindle_speed",), b_td, "mm",
                                    "time-domain boundary: smallest unstable chip width"),
             "boundary_distance": v(("spindle_speed",), distance, "mm",
-                                   "SLOP boundary minus time-domain boundary (negative: SLOP conservative)"),
+                                   "SLOP boundary minus time-domain boundary (negative: SLOP conservative; "
+                                   "NaN where either has no unstable width in range)"),
         },
         coords={"chip_width": td.chip_width.variable, "spindle_speed": td.spindle_speed.variable},
     )
     ok = np.isfinite(distance)
+    one_sided = int(np.sum(np.isfinite(b_slop) != np.isfinite(b_td)))  # a boundary in range for one only
     ds.attrs.update({f"fraction_{k}": v_ for k, v_ in frac.items()})
     ds.attrs.update({
         "agreement_fraction": frac["both_stable"] + frac["both_unstable"],
         "mean_abs_boundary_distance_mm": float(np.mean(np.abs(distance[ok]))) if ok.any() else float("nan"),
         "mean_boundary_distance_mm": float(np.mean(distance[ok])) if ok.any() else float("nan"),
+        "speeds_with_both_boundaries": int(ok.sum()),
+        "speeds_with_one_boundary": one_sided,
         "median_abs_frequency_error_hz": float(np.nanmedian(np.abs(f_err))) if both.any() else float("nan"),
         "mean_abs_frequency_error_hz": float(np.nanmean(np.abs(f_err))) if both.any() else float("nan"),
         "feed": float(cfg.feed), "feed_units": "mm/rev",
@@ -109,6 +114,7 @@ def run(cfg) -> StageResult:
                f"(both stable {a['fraction_both_stable']:.1%}, both unstable {a['fraction_both_unstable']:.1%}), "
                f"SLOP-only unstable {a['fraction_slop_only_unstable']:.1%}, "
                f"time-domain-only unstable {a['fraction_timedomain_only_unstable']:.1%}; "
-               f"mean |boundary distance| {a['mean_abs_boundary_distance_mm']:.3f} mm, "
+               f"mean |boundary distance| {a['mean_abs_boundary_distance_mm']:.3f} mm over "
+               f"{a['speeds_with_both_boundaries']} speeds ({a['speeds_with_one_boundary']} with one boundary only), "
                f"median |frequency error| {a['median_abs_frequency_error_hz']:.1f} Hz")
     return StageResult(summary, [path, *figs], {k: v for k, v in a.items() if k.startswith(("fraction", "mean", "median", "agreement"))})

@@ -35,7 +35,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
 from pipeline import store
-from pipeline.config import grid_values, lobes_key
+from pipeline.config import grid_values
 from pipeline.physics.cutting import cut_load, direction_factor
 from pipeline.physics.joints import HertzJoint, LinearJoint, make_joint
 from pipeline.physics.structure import make_structure, receptance
@@ -485,10 +485,7 @@ def fig16(cfg, surf: Surfaces, path: Path, dpi: int) -> Path:
 def slop_key(cfg, feed: float) -> tuple[str, str]:
     """(attribute, value) a slop.zarr of ``feed`` made from this configuration
     carries: the slop stage's input key (lobes, feed, chip widths, baseline)."""
-    if hasattr(slop_stage, "input_key"):
-        sub = OmegaConf.merge(cfg, {"feed": float(feed)})
-        return "input_key", slop_stage.input_key(sub)
-    return "lobes_key", lobes_key(cfg)
+    return "input_key", slop_stage.input_key(OmegaConf.merge(cfg, {"feed": float(feed)}))
 
 
 def feed_maps(cfg, surf: Surfaces, feeds) -> dict[float, tuple[xr.Dataset, str]]:

@@ -13,9 +13,8 @@ from omegaconf import OmegaConf
 
 from pipeline import store
 from pipeline.config import digest, linearization_key
-from pipeline.physics.impact import half_sine, impact_compliance
+from pipeline.physics.impact import impact_compliance
 from pipeline.physics.joints import HertzJoint, make_joint
-from pipeline.physics.simulate import free_response
 from pipeline.physics.structure import make_structure, modes, receptance
 
 from . import StageResult
@@ -36,10 +35,7 @@ def compute(cfg) -> xr.Dataset:
         if r["residual"] > 1e-2:
             raise RuntimeError(f"impact.length={length} s: the response to the {peak:g} N pulse has not "
                                f"decayed ({r['residual']:.1%} of its maximum at the end); use a longer record")
-        n = int(round(length / dt))
-        q = free_response(structure, law, q0=np.zeros(2), v0=np.zeros(2), dt=dt, n_steps=n,
-                          force=half_sine(peak, dur, dt, n))["q"]
-        joint_max.append(np.abs(q @ structure.joint_matrix.T).max(axis=0))
+        joint_max.append(r["max_joint_deflection"])
         rows.append(r)
         freq = r["frequency"]
     k0 = law.stiffness(np.zeros(2))

@@ -36,8 +36,7 @@ the store, so region writes never share a chunk.
    never leaves a cut marked done without its data. Rerunning the same command
    computes only the blocks not done; the result is identical to an
    uninterrupted run because each cut's result depends on its own (n, b) only
-   (``simulate_block`` groups cuts by the FFT length of their chatter-frequency
-   window, the one thing a ``simulate_cuts`` call shares among its cuts).
+   (``simulate_cuts`` zero-pads each cut's spectrum to its own length).
    The region writes go through zarr directly on the arrays xarray created
    (same chunks, same data, aligned regions), not through
    ``Dataset.to_zarr(region=...)``: that re-opens and re-validates the whole

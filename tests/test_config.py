@@ -1,7 +1,6 @@
 """Every bad value stops the run before any computation, names the key, writes nothing."""
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 

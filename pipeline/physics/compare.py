@@ -30,10 +30,3 @@ def fractions(codes: np.ndarray) -> dict[str, float]:
     """Share of the cuts in each category."""
     codes = np.asarray(codes)
     return {name: float(np.mean(codes == i)) for i, name in enumerate(MEANINGS)}
-
-
-def first_unstable(chip_width: np.ndarray, stable: np.ndarray) -> np.ndarray:
-    """Smallest unstable chip width per speed (column), NaN where all are stable."""
-    stable = np.asarray(stable, dtype=bool)
-    idx = np.argmax(~stable, axis=0)
-    return np.where((~stable).any(axis=0), np.asarray(chip_width, dtype=float)[idx], np.nan)

@@ -24,8 +24,9 @@ def impact_compliance(structure, law, *, peak: float, duration: float, dt: float
                       f_max: float, pad: int = 8) -> dict:
     """Simulate one pulse from rest; return the compliance |X/F| (m/N) on the
     frequency bins up to ``f_max`` (Hz), the peak tool deflection (m), the
-    frequency of the largest compliance peak (Hz) and the residual vibration
-    at the end of the record relative to its maximum.
+    largest deflection of each joint (m), the frequency of the largest
+    compliance peak (Hz) and the residual vibration at the end of the record
+    relative to its maximum.
 
     The record (``length`` s) must be long enough for the response to decay:
     then no window is needed and the discrete Fourier transform is the
@@ -42,5 +43,7 @@ def impact_compliance(structure, law, *, peak: float, duration: float, dt: float
     compliance = np.abs(np.fft.rfft(x, n_fft)[keep] / np.fft.rfft(force, n_fft)[keep])
     freqs = freqs[keep]
     tail = np.abs(x[-max(int(0.05 * x.size), 1):]).max() / max(np.abs(x).max(), 1e-300)
+    joints = np.abs(res["q"] @ np.asarray(structure.joint_matrix).T).max(axis=0)
     return {"frequency": freqs, "compliance": compliance, "max_deflection": float(np.abs(x).max()),
-            "peak_frequency": float(freqs[np.argmax(compliance)]), "residual": float(tail)}
+            "max_joint_deflection": joints, "peak_frequency": float(freqs[np.argmax(compliance)]),
+            "residual": float(tail)}

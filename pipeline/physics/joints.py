@@ -198,7 +198,6 @@ def evaluate_kernel_law(code: int, params: np.ndarray, d: float) -> tuple[float,
     x = params[1:n + 2]
     c = params[n + 2:].reshape(n, 4)
     if d <= x[0]:
-        i, t = 0, 0.0
         f, s = c[0, 3], c[0, 2]
         return f + s * (d - x[0]), s
     if d >= x[-1]:

@@ -444,24 +444,19 @@ def _positive(name, value):
 
 def static_state(structure, law, tool_force) -> np.ndarray:
     """Static equilibrium q (shape (..., 2)) of the structure under tool X-forces
-    (N): closed-form joint forces from ``structure.load_split``, joint deflections
-    from ``law.deflections`` (the statically stable root, stiffness > 0, of
-    smallest magnitude when there are several), q = A^-1 d."""
+    (N), from the general static solver of the linearizations
+    (``static.solve_static``); where a load has several stable equilibria, the
+    one on the branch of the unloaded structure (the lowest branch number)."""
+    from .static import solve_static
+
     f = np.asarray(tool_force, dtype=float)
-    split = structure.load_split(f.ravel())  # (n, 2)
-    d = np.empty_like(split)
-    for j in range(split.shape[1]):
-        roots = law.deflections(split[:, j])
-        for i, rts in enumerate(roots):
-            rts = np.asarray(rts, dtype=float)
-            ok = rts[np.asarray(law.stiffness(rts)) > 0] if rts.size else rts
-            if ok.size == 0:
-                raise ValueError(f"law: no statically stable deflection for joint force "
-                                 f"{split[i, j]:.6g} N")
-            d[i, j] = ok[np.argmin(np.abs(ok))]
-    a = np.asarray(structure.joint_matrix, dtype=float)
-    q = np.linalg.solve(a, d.T).T
-    return q.reshape(f.shape + (2,))
+    loads, inverse = np.unique(f.ravel(), return_inverse=True)
+    if np.any(loads < 0):
+        raise ValueError("tool_force: the static start needs loads >= 0 N")
+    sol = solve_static(structure, law, loads)
+    first = np.argmax(~np.isnan(sol.q[..., 0]), axis=0)  # lowest branch present at each load
+    q = sol.q[first, np.arange(loads.size)]
+    return q[inverse].reshape(f.shape + (2,))
 
 
 # ---------------------------------------------------------------------------

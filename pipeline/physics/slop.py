@@ -59,7 +59,12 @@ def stability_map(chip_width, b_lim_at, chatter_frequency_at):
     crit = np.nanargmin(np.where(np.isnan(b_lim_at), np.inf, b_lim_at), axis=0)
     freq = np.take_along_axis(np.asarray(chatter_frequency_at, dtype=float), crit[None], 0)[0]
     freq = np.where(stable, np.nan, freq)
+    return stable, freq, smallest_unstable(chip_width, stable)
+
+
+def smallest_unstable(chip_width, stable) -> np.ndarray:
+    """Boundary of a stability map (chip_width, speed): the smallest unstable chip
+    width per speed, NaN where every chip width is stable."""
+    stable = np.asarray(stable, dtype=bool)
     first = np.argmax(~stable, axis=0)
-    any_unstable = np.any(~stable, axis=0)
-    b_crit = np.where(any_unstable, np.asarray(chip_width, dtype=float)[first], np.nan)
-    return stable, freq, b_crit
+    return np.where((~stable).any(axis=0), np.asarray(chip_width, dtype=float)[first], np.nan)

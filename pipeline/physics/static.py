@@ -156,7 +156,7 @@ def solve_static(structure, law, loads) -> StaticSolution:
     branches = np.unique(br_of)
     b_index = np.searchsorted(branches, br_of)
 
-    n_b, n_l, n_j = max(len(branches), 1), loads.size, a.shape[0]
+    n_b, n_l = max(len(branches), 1), loads.size
     q = np.full((n_b, n_l, n), np.nan)
     q[b_index, li] = q_sol
     d = q @ a.T

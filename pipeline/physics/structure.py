@@ -107,7 +107,7 @@ def _receptance_kernel(kk, m, bb, p, omega, out):
 
 
 def modes(structure: Slide, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Damped natural frequencies (Hz) and damping ratios (1) of the
+    """Undamped natural frequencies |lambda|/2pi (Hz) and damping ratios (1) of the
     linearization with joint stiffnesses ``k`` (..., 2), sorted by frequency,
     from the state-space eigenproblem."""
     k = np.asarray(k, dtype=float)

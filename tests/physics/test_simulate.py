@@ -198,6 +198,10 @@ def test_rest_position_equals_static_load_split(slide, hertz, force):
     if force > 2**1.5 * hertz.preload * (slide.l1 + slide.l2) / (slide.l1 + slide.l3):
         assert d[1] > hertz.x0  # one ball row of guideway 2 unloaded
     np.testing.assert_allclose(static_state(slide, hertz, force), q, rtol=1e-12)
+    # and the general static solver of the SLOP linearizations gives the same rest position
+    from pipeline.physics.static import solve_static
+
+    np.testing.assert_allclose(out["q"][-1], solve_static(slide, hertz, [force]).q[0, 0], rtol=1e-6)
 
 
 # --------------------------------------------------------------------------- (e)

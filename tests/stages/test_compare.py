@@ -7,7 +7,8 @@ import numpy as np
 import xarray as xr
 
 from pipeline.config import grid_values
-from pipeline.physics.compare import agreement, first_unstable, fractions
+from pipeline.physics.compare import agreement, fractions
+from pipeline.physics.slop import smallest_unstable
 from pipeline.run import run
 from pipeline.store import path_of, stamp, variable, write_atomic
 from stages import compare
@@ -19,7 +20,7 @@ def test_agreement_codes_and_boundaries():
     np.testing.assert_array_equal(agreement(s, t), [[0, 2], [1, 2]])
     assert fractions(agreement(s, t)) == {"both_stable": 0.25, "both_unstable": 0.25,
                                           "slop_only_unstable": 0.5, "timedomain_only_unstable": 0.0}
-    np.testing.assert_array_equal(first_unstable(np.array([1.0, 2.0]), t), [2.0, np.nan])
+    np.testing.assert_array_equal(smallest_unstable(np.array([1.0, 2.0]), t), [2.0, np.nan])
 
 
 def fake_timedomain(cfg, flip):
@@ -64,12 +65,17 @@ def test_compare_stage_counts_the_flipped_cuts(cfg_factory):
     assert int(ds.agreement[unstable_cell]) == 2 and int(ds.agreement[stable_cell]) == 3
     # boundaries: SLOP's own b_crit, and the flipped map's first unstable width
     np.testing.assert_array_equal(ds.slop_b_crit.values, s.b_crit.values)
-    np.testing.assert_array_equal(ds.timedomain_b_crit.values, first_unstable(chip, td_stable))
+    np.testing.assert_array_equal(ds.timedomain_b_crit.values, smallest_unstable(chip, td_stable))
     # the frequency error where both are unstable is the +2 Hz the fake store added
     both = ds.agreement.values == 1
     np.testing.assert_allclose(ds.frequency_error.values[both], -2.0)
     assert ds.attrs["median_abs_frequency_error_hz"] == 2.0
     assert "agree" in res.summary and "%" in res.summary
+    assert ds.attrs["speeds_with_one_boundary"] == int(np.sum(np.isnan(ds.slop_b_crit) != np.isnan(ds.timedomain_b_crit)))
+    # SLOP on the time-domain grid is the stored SLOP map wherever the two grids share cuts
+    stored = xr.open_zarr(path_of(cfg, "slop")).stable.sel(
+        chip_width=ds.chip_width, spindle_speed=ds.spindle_speed, method="nearest").values
+    np.testing.assert_array_equal(ds.slop_stable.values, stored)
     for fig in ("fig13_max_deflection", "fig14_slop_vs_timedomain", "fig15_chatter_frequency"):
         assert (path_of(cfg, "comparison").parent / "figures" / f"{fig}.png").is_file()
 

@@ -27,3 +27,4 @@ def test_resonance_falls_as_the_pulse_grows_past_preload_loss(cfg_factory):
     assert (path_of(cfg, "impact").parent / "feed-0.04" / "figures" / "fig12_impact_compliance.png").is_file()
     # a second run with the same configuration reuses the store
     assert impact.run(cfg).summary.startswith("up to date")
+    assert f"{fpk[-1]:.2f} Hz" in res.summary
