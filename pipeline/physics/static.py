@@ -131,7 +131,9 @@ def solve_static(structure, law, loads) -> StaticSolution:
     a = structure.joint_matrix
     n = a.shape[1]
     f_max = max(float(loads.max()), 1.0)
-    q_path, f_path = _trace_path(structure, law, f_max)
+    # a law that folds needs a fine path near its folds, where a stable solution exists
+    # only up to the fold load: 0.2 % of the load range per step instead of 2 %
+    q_path, f_path = _trace_path(structure, law, f_max, ds_max=0.02 if law.monotonic else 0.002)
 
     # stability along the path, and stable stretches numbered in path order
     kt_path = _tangent(structure, law, q_path)
