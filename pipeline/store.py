@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import shutil
 import warnings
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -77,6 +78,34 @@ def write_atomic(ds: xr.Dataset, path: Path) -> Path:
     tmp.rename(path)
     shutil.rmtree(old, ignore_errors=True)
     return path
+
+
+@contextmanager
+def exclusive(path: Path):
+    """Hold an advisory lock beside ``path`` for the block; a second process
+    asking for the same store is refused at once (the lock dies with its holder,
+    SIGKILL included)."""
+    import fcntl
+
+    from .config import ConfigError
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(path.name + ".lock"), "a+") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            raise ConfigError(f"{path} is being written by another run (pid {fh.read().strip() or '?'}); "
+                              "wait for it to finish or use another store.root") from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(str(os.getpid()))
+        fh.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 def _alive(pid: int) -> bool:

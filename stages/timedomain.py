@@ -307,6 +307,13 @@ def run(cfg) -> StageResult:
 
     validate(cfg)  # the runner did; cheap, and direct calls get the same messages
     path = store.path_of(cfg, "timedomain")
+    with store.exclusive(path):  # one sweep at a time per store
+        return _run(cfg, path)
+
+
+def _run(cfg, path) -> StageResult:
+    from pipeline import store
+
     key = input_key(cfg)
     chip_width = grid_values(cfg.timedomain.chip_width)
     spindle_speed = grid_values(cfg.timedomain.spindle_speed)

@@ -151,3 +151,26 @@ def test_a_writer_killed_between_its_renames_loses_nothing(cfg_factory):
     restored = open_dataset(path)
     assert restored is not None and "stable" in restored
     assert not list(path.parent.glob("slop.zarr.*-*"))
+
+
+def test_a_second_writer_of_the_same_sweep_store_is_refused(tmp_path):
+    import pytest
+
+    from pipeline.config import ConfigError
+    from pipeline.store import exclusive
+
+    target = tmp_path / "feed-0.04" / "timedomain.zarr"
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time; from pipeline.store import exclusive\n"
+        f"with exclusive({str(target)!r}):\n    print('locked', flush=True); time.sleep(30)")],
+        stdout=subprocess.PIPE, text=True, cwd=CONF.parent)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(ConfigError, match="being written by another run"):
+            with exclusive(target):
+                pass
+    finally:
+        holder.kill()
+        holder.wait()
+    with exclusive(target):  # released when its holder died
+        pass
