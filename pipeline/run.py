@@ -58,5 +58,7 @@ def run(cfg: DictConfig, echo=print) -> dict:
     from .report import write as write_report
 
     echo(f"[    report] {write_report(cfg, results)}")
+    if "compare" in results:  # the answer of the validation, last on the screen
+        echo(f"[   summary] SLOP vs time domain at feed {float(cfg.feed):g} mm/rev: {results['compare'].summary}")
     echo(f"[      done] {stage} in {time.perf_counter() - t_all:.2f} s")
     return results

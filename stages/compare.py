@@ -84,8 +84,13 @@ def compute(cfg, td: xr.Dataset) -> xr.Dataset:
     return ds
 
 
+#: version of this stage's output: bump it when the dataset changes, so that older
+#: stores are recomputed instead of being taken as up to date
+FORMAT = 2
+
+
 def input_key(cfg, td: xr.Dataset) -> str:
-    return digest({"slop": slop.input_key(cfg), "timedomain": td.attrs.get("input_key")})
+    return digest({"slop": slop.input_key(cfg), "timedomain": td.attrs.get("input_key"), "format": FORMAT})
 
 
 def run(cfg) -> StageResult:
