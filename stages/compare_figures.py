@@ -7,30 +7,21 @@ from pathlib import Path
 
 import numpy as np
 
+from matplotlib.figure import Figure
+
 from pipeline import store
 
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _edges(x):
-    x = np.asarray(x, dtype=float)
-    d = np.diff(x)
-    return np.concatenate([[x[0] - d[0] / 2], x[:-1] + d / 2, [x[-1] + d[-1] / 2]])
+from .figures import cell_edges as _edges
+from .figures import save_figure
 
 
 def fig13(ds, td, path: Path, dpi: int):
-    plt = _plt()
     from matplotlib.colors import LogNorm
+    from mpl_toolkits.mplot3d import Axes3D  # noqa: F401  (registers the 3d projection)
+
     n, b = td.spindle_speed.values, td.chip_width.values
     z = td.max_deflection.values * 1e6
-    fig = plt.figure(figsize=(13, 5))
+    fig = Figure(figsize=(13, 5))
     ax = fig.add_subplot(1, 2, 1)
     m = ax.pcolormesh(_edges(n), _edges(b), z, shading="flat", cmap="magma",
                       norm=LogNorm(vmin=max(np.nanmin(z[z > 0]), 1e-3), vmax=np.nanmax(z)))
@@ -47,18 +38,17 @@ def fig13(ds, td, path: Path, dpi: int):
     ax3.set_title("3D view (paper Fig. 13)")
     fig.suptitle(f"Fig. 13: time-domain maximal deflection, feed {float(ds.attrs['feed']):g} mm/rev")
     fig.tight_layout()
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
+    save_figure(fig, path, dpi)
 
 
 def fig14(ds, td, path: Path, dpi: int):
-    plt = _plt()
     from matplotlib.colors import ListedColormap
     from matplotlib.patches import Patch
 
     n, b = ds.spindle_speed.values, ds.chip_width.values
     colours = ["#cfe8cf", "#f2b8b5", "#ffe08a", "#9ecae1"]
-    fig, ax = plt.subplots(figsize=(10, 6))
+    fig = Figure(figsize=(10, 6))
+    ax = fig.subplots()
     ax.pcolormesh(_edges(n), _edges(b), ds.agreement.values, cmap=ListedColormap(colours),
                   vmin=-0.5, vmax=3.5, shading="flat")
     # boundaries drawn between the last stable and the first unstable cell of each speed
@@ -80,18 +70,17 @@ def fig14(ds, td, path: Path, dpi: int):
                  f"(agree {a['agreement_fraction']:.1%}, mean |boundary distance| "
                  f"{a['mean_abs_boundary_distance_mm']:.2f} mm)")
     fig.tight_layout()
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
+    save_figure(fig, path, dpi)
 
 
 def fig15(ds, td, path: Path, dpi: int):
-    plt = _plt()
     n, b = ds.spindle_speed.values, ds.chip_width.values
     f_slop = ds.slop_chatter_frequency.values
     f_td = np.where(td.stable.values.astype(bool), np.nan, td.chatter_frequency.values)
     both = np.concatenate([f_slop[np.isfinite(f_slop)], f_td[np.isfinite(f_td)]])
     lo, hi = (np.percentile(both, [1, 99]) if both.size else (0, 1))
-    fig, axes = plt.subplots(1, 2, figsize=(13, 5.5), sharey=True, layout="constrained")
+    fig = Figure(figsize=(13, 5.5), layout="constrained")
+    axes = fig.subplots(1, 2, sharey=True)
     for ax, z, title in ((axes[0], f_slop, "(a) SLOP"), (axes[1], f_td, "(b) time domain")):
         m = ax.pcolormesh(_edges(n), _edges(b), z, vmin=lo, vmax=hi, cmap="viridis", shading="flat")
         ax.set_xlabel("spindle speed [rpm]")
@@ -101,8 +90,7 @@ def fig15(ds, td, path: Path, dpi: int):
     fig.suptitle(f"Fig. 15: chatter frequency of the unstable cuts, feed {float(ds.attrs['feed']):g} mm/rev "
                  f"(white: stable); median |SLOP - time domain| where both are unstable "
                  f"{ds.attrs['median_abs_frequency_error_hz']:.1f} Hz")
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
+    save_figure(fig, path, dpi)
 
 
 def draw(cfg, ds, td) -> list[Path]:

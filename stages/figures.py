@@ -161,7 +161,7 @@ class Surfaces:
 # ---------------------------------------------------------------------------
 # helpers
 
-def _edges(x) -> np.ndarray:
+def cell_edges(x) -> np.ndarray:
     """Cell edges of a grid of centres (for pcolormesh)."""
     x = np.asarray(x, dtype=float)
     if x.size == 1:
@@ -172,14 +172,14 @@ def _edges(x) -> np.ndarray:
 
 def _shade_map(ax, slop_ds: xr.Dataset, alpha=1.0, zorder=0):
     """The SLOP stable/unstable map as background cells."""
-    ax.pcolormesh(_edges(slop_ds.spindle_speed.values), _edges(slop_ds.chip_width.values),
+    ax.pcolormesh(cell_edges(slop_ds.spindle_speed.values), cell_edges(slop_ds.chip_width.values),
                   slop_ds.stable.values.astype(float), cmap=STABILITY_CMAP, vmin=0, vmax=1,
                   alpha=alpha, shading="flat", zorder=zorder, rasterized=True)
 
 
 def _chip_ylim(chip, top=None):
     """Chip-width axis over the SLOP grid cells (the map is not defined below its first width)."""
-    e = _edges(chip)
+    e = cell_edges(chip)
     return (float(e[0]), float(e[-1]) if top is None else max(float(e[-1]), top))
 
 
@@ -192,7 +192,9 @@ def _feed_text(h: float) -> str:
     return f"{float(h):g} mm/rev"
 
 
-def _save(fig: Figure, path: Path, dpi: int) -> Path:
+def save_figure(fig: Figure, path: Path, dpi: int) -> Path:
+    """Write a PNG atomically (temporary file, then rename) and free the figure;
+    every figure of the pipeline goes through here."""
     tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.png")
     fig.savefig(tmp, dpi=dpi, format="png")
     os.replace(tmp, path)
@@ -271,7 +273,7 @@ def fig05(cfg, surf: Surfaces, path: Path, dpi: int) -> Path:
                  f"{branch_note}\n"
                  f"(static operating point; at feed {_feed_text(cfg.feed)} this is the cut b = {chip_eq:.2f} mm)")
     ax.legend(loc="upper left", fontsize=8, framealpha=0.9)
-    return _save(fig, path, dpi)
+    return save_figure(fig, path, dpi)
 
 
 def _stiffness_at(cfg, surf: Surfaces, load: float) -> np.ndarray:
@@ -366,7 +368,7 @@ def fig06(cfg, surf: Surfaces, path: Path, dpi: int) -> Path:
     for ax in (ax_k, ax_f):
         ax.grid(alpha=0.3)
         ax.set_xlim(d[0] * 1e6, d[-1] * 1e6)
-    return _save(fig, path, dpi)
+    return save_figure(fig, path, dpi)
 
 
 def fig10(cfg, surf: Surfaces, slop_ds: xr.Dataset, path: Path, dpi: int) -> Path:
@@ -398,7 +400,7 @@ def fig10(cfg, surf: Surfaces, slop_ds: xr.Dataset, path: Path, dpi: int) -> Pat
         # the stripes: this diagram's stable/unstable verdict inside its band of chip widths
         band = np.linspace(lo, hi, 25)
         verdict = (band[:, None] < b_lim[None, :]).astype(float)
-        ax.pcolormesh(_edges(speeds), np.linspace(lo, hi, 26), verdict,
+        ax.pcolormesh(cell_edges(speeds), np.linspace(lo, hi, 26), verdict,
                       cmap=ListedColormap([STRIPE_UNSTABLE, STRIPE_STABLE]), vmin=0, vmax=1, shading="flat",
                       zorder=1, rasterized=True)
         ax.axhline(lo, color=col, lw=0.6, zorder=2)
@@ -421,7 +423,7 @@ def fig10(cfg, surf: Surfaces, slop_ds: xr.Dataset, path: Path, dpi: int) -> Pat
                  f"{c:.0f} N per mm of chip width), and the synthesized SLOP map")
     ax.title.set_fontsize(10)
     ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, fontsize=8)
-    return _save(fig, path, dpi)
+    return save_figure(fig, path, dpi)
 
 
 def fig16(cfg, surf: Surfaces, path: Path, dpi: int) -> Path:
@@ -439,7 +441,7 @@ def fig16(cfg, surf: Surfaces, path: Path, dpi: int) -> Path:
     branch_note = f" - branch 0 of {n_branch} static branches" if n_branch > 1 else ""
     fig = Figure(figsize=(15, 6.2), layout="constrained")
     ax = fig.add_subplot(1, 2, 1)
-    mesh = ax.pcolormesh(_edges(speeds), _edges(loads), np.ma.masked_invalid(np.where(np.isinf(b), vmax * 10, b)),
+    mesh = ax.pcolormesh(cell_edges(speeds), cell_edges(loads), np.ma.masked_invalid(np.where(np.isinf(b), vmax * 10, b)),
                          cmap=cmap, vmin=0, vmax=vmax, shading="flat", rasterized=True)
     cb = fig.colorbar(mesh, ax=ax, extend="max", pad=0.01)
     cb.set_label(f"b_lim [mm] (above {vmax:g} mm: pink; none: white)")
@@ -479,7 +481,7 @@ def fig16(cfg, surf: Surfaces, path: Path, dpi: int) -> Path:
     fig.suptitle(f"Fig. 16  Surface of the per-load lobe diagrams b_lim(F_x, n) from lobes.zarr "
                  f"(loads 0-{loads[-1]:g} N, step {float(cfg.lobes.load_step):g} N){branch_note}; "
                  f"overlay for feed {_feed_text(cfg.feed)}")
-    return _save(fig, path, dpi)
+    return save_figure(fig, path, dpi)
 
 
 def slop_key(cfg, feed: float) -> tuple[str, str]:
@@ -540,7 +542,7 @@ def fig17(cfg, maps: dict, path: Path, dpi: int) -> Path:
                                                        "stable cells above it are islands")],
                loc="outside lower center", ncol=3, fontsize=8)
     fig.suptitle("Fig. 17  SLOP lobe diagrams for different feeds (same structure, joint law and lobe cache)")
-    return _save(fig, path, dpi)
+    return save_figure(fig, path, dpi)
 
 
 def fig18(cfg, surf: Surfaces, path: Path, dpi: int) -> Path:
@@ -561,7 +563,7 @@ def fig18(cfg, surf: Surfaces, path: Path, dpi: int) -> Path:
            title=f"Fig. 18  SLOP at feed {_feed_text(feed)} vs linear stability lobes, "
                  f"{wide[0]:g}-{wide[-1]:g} rpm (step {float(cfg.figures.wide_speed.step):g} rpm)")
     ax.legend(handles=handles, loc="upper left", fontsize=8, framealpha=0.9)
-    return _save(fig, path, dpi)
+    return save_figure(fig, path, dpi)
 
 
 # ---------------------------------------------------------------------------

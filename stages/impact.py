@@ -64,12 +64,12 @@ def compute(cfg) -> xr.Dataset:
 
 
 def plot(ds: xr.Dataset, path, dpi: int) -> None:
-    import matplotlib
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from .figures import save_figure
 
-    fig, ax = plt.subplots(figsize=(8, 5))
+    fig = Figure(figsize=(8, 5))
+    ax = fig.subplots()
     f = ds.frequency.values
     for i in ds.pulse.values:
         row = ds.sel(pulse=i)
@@ -87,8 +87,7 @@ def plot(ds: xr.Dataset, path, dpi: int) -> None:
     ax.legend(fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
+    save_figure(fig, path, dpi)
 
 
 def run(cfg) -> StageResult:

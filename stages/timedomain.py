@@ -312,8 +312,6 @@ def run(cfg) -> StageResult:
 
 
 def _run(cfg, path) -> StageResult:
-    from pipeline import store
-
     key = input_key(cfg)
     chip_width = grid_values(cfg.timedomain.chip_width)
     spindle_speed = grid_values(cfg.timedomain.spindle_speed)
