@@ -1,0 +1,75 @@
+"""Hashes of every stored value under a store root, to prove that a change of
+the code left the results bit-identical.
+
+    python benchmarks/store_hashes.py ROOT [--out FILE]          # print / write the hashes
+    python benchmarks/store_hashes.py ROOT --check FILE          # compare with a recorded file
+
+Every zarr store under ROOT is opened with xarray; every variable (data and
+coordinates) is hashed from its values (dtype, shape and bytes; NaNs made
+canonical, so a NaN fill value and a computed NaN hash alike). Attributes are
+not hashed (they carry dates, versions and keys that a refactor may change).
+The key of a store is its path relative to ROOT.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def array_hash(values) -> str:
+    a = np.asarray(values)
+    if a.dtype.kind == "f":
+        a = np.where(np.isnan(a), np.nan, a).astype(a.dtype)  # one NaN bit pattern
+        a = np.where(a == 0, 0.0, a).astype(a.dtype)          # -0.0 and 0.0 alike
+    elif a.dtype.kind in "OUS":
+        a = np.asarray([str(x) for x in a.ravel()])
+        return hashlib.sha256(("|".join(a.tolist()) + str(a.shape)).encode()).hexdigest()[:20]
+    h = hashlib.sha256(f"{a.dtype.str}{a.shape}".encode())
+    h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:20]
+
+
+def store_hashes(root: str | Path) -> dict[str, dict[str, str]]:
+    import xarray as xr
+
+    root = Path(root)
+    out = {}
+    for path in sorted(root.rglob("*.zarr")):
+        if not (path / "zarr.json").is_file() or ".tmp-" in path.name or ".old-" in path.name:
+            continue
+        ds = xr.open_zarr(path, consolidated=None, chunks=None).load()
+        out[str(path.relative_to(root))] = {name: array_hash(ds[name].values) for name in sorted(ds.variables)}
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("root")
+    ap.add_argument("--out")
+    ap.add_argument("--check")
+    args = ap.parse_args(argv)
+    got = store_hashes(args.root)
+    if args.out:
+        Path(args.out).write_text(json.dumps(got, indent=1, sort_keys=True) + "\n")
+    if args.check:
+        want = json.loads(Path(args.check).read_text())
+        bad = []
+        for store, variables in want.items():
+            for name, h in variables.items():
+                if got.get(store, {}).get(name) != h:
+                    bad.append(f"{store}:{name}")
+        print(f"{sum(len(v) for v in want.values())} values compared, {len(bad)} differ"
+              + (": " + ", ".join(bad) if bad else ""))
+        return 1 if bad else 0
+    if not args.out:
+        print(json.dumps(got, indent=1, sort_keys=True))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
