@@ -1,9 +1,9 @@
-# Primary configuration: the paper's defaults (SPEC 1-8). Every key can be
-# overridden on the command line, e.g. `python -m pipeline feed=0.16`.
+# Primary configuration: the paper's defaults. Every key can be overridden on the
+# command line, e.g. `python -m pipeline feed=0.16`; `-m` runs a sweep over any keys.
 defaults:
   - config_schema          # typed schema (pipeline/config.py): unknown keys and wrong types are refused
   - structure: slide       # rigid slide on two guideways (paper Table 1)
-  - joint: hertz           # joint law: hertz | linear | tabulated
+  - joint: hertz           # joint law: hertz | linear | tabulated (each its own keys)
   - cutting: grooving      # Ks and cutting-force angle (paper Table 2)
   - grid: paper            # SLOP grid: spindle speed x chip width
   - lobes: default         # frequency grid and load step of the lobe cache
@@ -11,14 +11,16 @@ defaults:
   - figures: paper         # which feeds/loads the paper figures show
   - timedomain: paper      # nonlinear time-domain sweep
   - impact: hammer         # simulated hammer pulses (Fig. 12)
-  - cluster: local         # dask cluster for the sweep
-  - store: default         # where the zarr stores go
+  - cluster: local         # dask cluster for the sweeps
+  - store: default         # where the experiment store is
+  - limits: default        # what a run may cost before it is refused
   - override hydra/job_logging: stdout
   - override hydra/hydra_logging: disabled
   - _self_
 
 feed: 0.04                 # feed per revolution, mm/rev
-stage: all                 # all | linearize | lobes | slop | figures | timedomain | compare | impact
+stage: all                 # all, or one stage (it brings what it needs up to date first)
+alone: false               # true: run only `stage` (DVC does); its inputs must exist
 
 hydra:
   job:
@@ -27,5 +29,5 @@ hydra:
   run:
     dir: .                 # run in place: with output_subdir null Hydra writes nothing
   sweep:
-    dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}
+    dir: .                 # multiruns in place too: results go to the experiment store
+    subdir: .

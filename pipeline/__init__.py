@@ -3,14 +3,33 @@
 Notebook use::
 
     import pipeline
-    slop = pipeline.load("slop", feed=0.04)          # xarray.Dataset
-    slop.stable.plot()
+    slop = pipeline.load("slop", feed=0.04)                       # the default experiment
+    other = pipeline.load("slop", feed=0.04, **{"cutting.ks": 2000})
+    pipeline.experiments()                                        # every experiment, as a DataFrame
+    pipeline.stack("slop", along="cutting.ks", feed=0.04).b_crit  # b_crit over cutting.ks
 """
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 
-def load(name, feed=None, root="data"):
-    """Open a dataset of the store by name (and feed): see ``pipeline.store.load``."""
-    from .store import load as _load
+def load(name, feed=None, root=None, **params):
+    """Open one dataset (``linearization``, ``lobes``, ``impact``, or per feed
+    ``slop``, ``timedomain``, ``comparison``, ``robust``) of the experiment with
+    ``params`` ({dotted configuration key: value}; the defaults for the rest).
+    The store root: ``root``, else ``$SLOP_STORE``, else the project's ``data/``."""
+    from .experiments import load as _load
 
-    return _load(name, feed=feed, root=root)
+    return _load(name, feed=feed, root=root, **params)
+
+
+def experiments(root=None):
+    """Every experiment and feed of the store (pandas DataFrame)."""
+    from .experiments import table
+
+    return table(root)
+
+
+def stack(name, along, feed=None, root=None, **params):
+    """One dataset of every experiment that differs in ``along``, stacked along it."""
+    from .experiments import stack as _stack
+
+    return _stack(name, along, feed=feed, root=root, **params)

@@ -1,8 +1,17 @@
-"""Command line: ``python -m pipeline [key=value ...]`` (Hydra).
+"""Command line.
+
+    python -m pipeline [key=value ...]        run (Hydra; -m for a multirun over any keys)
+    python -m pipeline list [--root R]        the experiments of the store, with their numbers and size
+    python -m pipeline gc [--root R] [--remove ID ...] [--older-than DAYS] [--dry-run]
+    python -m pipeline check [ROOT]           check a store root against the dataset contract
+    python -m pipeline dvc                    print dvc.yaml as derived from the stage declarations
 
 Kept free of side effects at import time beyond registering the schema:
 dask worker processes re-import ``__main__``.
 """
+from __future__ import annotations
+
+import argparse
 import sys
 
 import hydra
@@ -14,18 +23,94 @@ from pipeline.config import ConfigError, register
 register()
 
 
+def _exit_error(exc) -> None:
+    print(f"error: {exc}", file=sys.stderr)
+    sys.exit(2)
+
+
 @hydra.main(config_path="../conf", config_name="config", version_base=None)
-def main(cfg: DictConfig) -> None:
+def hydra_main(cfg: DictConfig) -> None:
+    from pipeline.experiments import Catalog  # noqa: F401  (imported before the run: a clear error if broken)
     from pipeline.run import run
+    from pipeline.store import DamagedStore, StoreBusy
 
     try:
         run(cfg)
-    except (ConfigError, FileNotFoundError, MissingMandatoryValue) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
+    except (ConfigError, FileNotFoundError, MissingMandatoryValue, DamagedStore, StoreBusy) as exc:
+        _exit_error(exc)
     except KeyboardInterrupt:
         print("interrupted: finished work is kept; rerun the same command to go on", file=sys.stderr)
         sys.exit(130)
+
+
+def cmd_list(argv) -> int:
+    from pipeline.experiments import table
+
+    ap = argparse.ArgumentParser(prog="python -m pipeline list", description="the experiments of the store")
+    ap.add_argument("--root", default=None, help="store root (default: $SLOP_STORE or the project's data/)")
+    args = ap.parse_args(argv)
+    df = table(args.root)
+    print(f"store {df.attrs['root']}: {df['experiment'].nunique() if len(df) else 0} experiments, "
+          f"{df.attrs['total_bytes'] / 1e6:.1f} MB" + (" (catalogue rebuilt from the stores)" if df.attrs["rebuilt"]
+                                                      else ""))
+    if len(df):
+        cols = ["experiment", "feed", "differs", "complete", "incomplete", "unstable_share", "min_b_crit_mm",
+                "agreement", "size_mb", "path"]
+        with __import__("pandas").option_context("display.width", 200, "display.max_colwidth", 60):
+            print(df[cols].to_string(index=False, float_format=lambda x: f"{x:.4g}"))
+    return 0
+
+
+def cmd_gc(argv) -> int:
+    from pipeline.experiments import gc
+
+    ap = argparse.ArgumentParser(prog="python -m pipeline gc",
+                                 description="remove experiments (never one being written)")
+    ap.add_argument("--root", default=None)
+    ap.add_argument("--remove", nargs="*", default=[], help="experiment ids or folder names")
+    ap.add_argument("--older-than", type=float, default=None, metavar="DAYS",
+                    help="remove experiments not updated for DAYS days")
+    ap.add_argument("--dry-run", action="store_true")
+    args = ap.parse_args(argv)
+    if not args.remove and args.older_than is None:
+        cmd_list(["--root", args.root] if args.root else [])
+        print("name experiments with --remove ID ... or an age with --older-than DAYS")
+        return 0
+    gc(args.root, remove=args.remove, older_than_days=args.older_than, dry_run=args.dry_run)
+    return 0
+
+
+def cmd_check(argv) -> int:
+    from pipeline.contract import main as contract_main
+
+    return contract_main(argv)
+
+
+def cmd_dvc(argv) -> int:
+    from pipeline.dvc import render
+
+    print(render(), end="")
+    return 0
+
+
+SUBCOMMANDS = {"list": cmd_list, "gc": cmd_gc, "check": cmd_check, "dvc": cmd_dvc}
+
+
+def main() -> None:
+    argv = sys.argv[1:]
+    if argv and argv[0] in SUBCOMMANDS:
+        try:
+            sys.exit(SUBCOMMANDS[argv[0]](argv[1:]))
+        except (ConfigError, FileNotFoundError, ValueError) as exc:
+            _exit_error(exc)
+    from pipeline.config import unknown_override_keys
+
+    bad = unknown_override_keys([a for a in argv if not a.startswith("-")])
+    if bad:
+        key, near = bad[0]
+        _exit_error(ConfigError(f"{key}: not a configuration key" + (f"; did you mean {near}?" if near else "")
+                                + " (README: command-line keys; `+key=value` cannot add keys either)"))
+    hydra_main()
 
 
 if __name__ == "__main__":

@@ -57,6 +57,14 @@ def connect(cfg, preload=()):
             yield client
 
 
+def quiet_shutdown() -> None:
+    """Before closing the cluster after Ctrl-C: silence what distributed would
+    print about the connections and workers it tears down (one message for the
+    user, not fifty lines of tracebacks)."""
+    for name in ("distributed", "tornado", "asyncio"):
+        logging.getLogger(name).setLevel(logging.CRITICAL + 1)
+
+
 def describe(client) -> str:
     """One phrase for summaries: ``2 local workers`` or ``3 workers at tcp://...``."""
     n = len(client.nthreads())

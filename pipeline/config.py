@@ -1,69 +1,54 @@
-"""Configuration schema, validation and cache keys.
+"""Configuration schema and the checks of its values.
 
-The schema (dataclasses registered with Hydra's ConfigStore as
-``config_schema``) gives every key its type, so Hydra itself rejects an
-unknown key (``fed=0.16``) or a value of the wrong type (``feed=abc``) before
-anything runs. The values themselves live in the YAML files under ``conf/``.
-``validate`` then checks ranges and files and raises ``ConfigError`` naming
-the key and what is allowed.
+The schema (dataclasses registered with Hydra's ConfigStore) gives every key
+its type, so Hydra refuses a value of the wrong type (``feed=abc``) before
+anything runs; ``check_keys`` refuses keys outside the schema, also those
+added with ``+key=value``. The values themselves live in the YAML files under
+``conf/``. ``check_values`` checks ranges (every element of a list like a
+scalar) and raises ``ConfigError`` naming the key and what is allowed.
+
+The joint law's group (``joint``) has one schema per law: the ``Config`` of
+each law class in ``pipeline.physics.joints``, so a law's file carries only the
+keys that law uses. Physical plausibility (a mass that gives no vibration, a
+preload that puts the balls metres deep) is checked where the model is built
+(``pipeline.model``), the cost of a run in ``pipeline.cost``.
+
+This module imports nothing else of the package but the joint-law registry.
 """
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 import re
-from dataclasses import dataclass, field
-from enum import Enum
+from dataclasses import MISSING as _NO_DEFAULT, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Optional
 
-from omegaconf import MISSING, DictConfig, OmegaConf
+import numpy as np
+from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 
-STAGES = ("linearize", "lobes", "slop", "figures", "timedomain", "compare", "impact")
-
-
-class Stage(Enum):
-    all = "all"
-    linearize = "linearize"
-    lobes = "lobes"
-    slop = "slop"
-    figures = "figures"
-    timedomain = "timedomain"
-    compare = "compare"
-    impact = "impact"
+CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
 
 
-class JointLawName(Enum):
-    hertz = "hertz"
-    linear = "linear"
-    tabulated = "tabulated"
+class ConfigError(ValueError):
+    """A configuration value outside what is allowed (names the key)."""
 
 
 @dataclass
 class StructureConf:
     mass: float = MISSING  # kg
     inertia: float = MISSING  # kg m^2
-    l1: float = MISSING  # mm
-    l2: float = MISSING  # mm
-    l3: float = MISSING  # mm
+    l1: float = MISSING  # mm, guideway 1 at -l1
+    l2: float = MISSING  # mm, guideway 2 at +l2
+    l3: float = MISSING  # mm, tool at +l3
     b1: float = MISSING  # N s/m
     b2: float = MISSING  # N s/m
-
-
-@dataclass
-class JointConf:
-    law: JointLawName = MISSING
-    k: float = MISSING  # N/m^1.5 (hertz)
-    preload: float = MISSING  # N (hertz)
-    stiffness: float = MISSING  # N/m (linear)
-    table: Optional[str] = None  # CSV path (tabulated)
 
 
 @dataclass
 class CuttingConf:
     ks: float = MISSING  # MPa
     angle: float = MISSING  # deg
+    workpiece_diameter: float = MISSING  # mm, for the cutting speed v_c = pi D n of the removal rate
 
 
 @dataclass
@@ -110,7 +95,9 @@ class TimeDomainConf:
     chunk: int = MISSING  # cuts per task along chip_width x spindle_speed block edge
     r1: float = MISSING
     r0: float = MISSING
-    start: str = MISSING
+    start: str = MISSING  # step | static
+    kick: float = MISSING  # um, tool displacement added to the static start
+    early_stop: bool = False  # stop a cut once its verdict can no longer change
 
 
 @dataclass
@@ -135,12 +122,20 @@ class StoreConf:
 
 
 @dataclass
+class LimitsConf:
+    memory_gib: float = MISSING  # largest array a stage may allocate
+    hours: float = MISSING  # estimated wall time of the run
+    announce_s: float = MISSING  # say what a run expects when it will take longer than this
+
+
+@dataclass
 class Config:
     feed: float = MISSING  # mm/rev
-    stage: Stage = Stage.all
+    stage: str = "all"
+    alone: bool = False  # run only `stage` (as DVC does); refuse when its inputs are missing
     store: StoreConf = field(default_factory=StoreConf)
     structure: StructureConf = field(default_factory=StructureConf)
-    joint: JointConf = field(default_factory=JointConf)
+    joint: Any = MISSING  # the chosen law's own schema (joint=NAME)
     cutting: CuttingConf = field(default_factory=CuttingConf)
     grid: GridConf = field(default_factory=GridConf)
     lobes: LobesConf = field(default_factory=LobesConf)
@@ -149,18 +144,115 @@ class Config:
     timedomain: TimeDomainConf = field(default_factory=TimeDomainConf)
     impact: ImpactConf = field(default_factory=ImpactConf)
     cluster: ClusterConf = field(default_factory=ClusterConf)
+    limits: LimitsConf = field(default_factory=LimitsConf)
 
 
 def register() -> None:
+    """Register the schema with Hydra's ConfigStore: the whole configuration as
+    ``config_schema``, each joint law's as ``joint/schema_<law>`` (its YAML file
+    names it in its defaults list) and, for a law without a YAML file under
+    ``conf/joint`` (one defined elsewhere, e.g. in a test), as ``joint/<law>``."""
     from hydra.core.config_store import ConfigStore
 
-    ConfigStore.instance().store(name="config_schema", node=Config)
+    from .physics.joints import LAWS
+
+    cs = ConfigStore.instance()
+    cs.store(name="config_schema", node=Config)
+    for name, law in LAWS.items():
+        cs.store(group="joint", name=f"schema_{name}", node=law.Config)
+        if not (CONF_DIR / "joint" / f"{name}.yaml").is_file():
+            cs.store(group="joint", name=name, node=law.Config)
 
 
-class ConfigError(ValueError):
-    """A configuration value outside what is allowed (names the key)."""
+# ---------------------------------------------------------------------------
+# keys
+# ---------------------------------------------------------------------------
+def _schema_of(cfg) -> dict:
+    """Nested dict of the keys the schema allows (None for a leaf)."""
+    from .physics.joints import LAWS
+
+    def walk(dc) -> dict:
+        out = {}
+        for f in fields(dc):
+            default = f.default_factory() if f.default_factory is not _NO_DEFAULT else None
+            out[f.name] = walk(type(default)) if is_dataclass(default) else None
+        return out
+
+    allowed = walk(Config)
+    law = LAWS.get(str(OmegaConf.select(cfg, "joint.law", default="")))
+    allowed["joint"] = walk(law.Config) if law is not None else None
+    return allowed
 
 
+def check_keys(cfg: DictConfig) -> None:
+    """Refuse keys outside the schema (Hydra accepts ``+key=value`` for any key),
+    a joint law that is not registered, and keys of another law."""
+    from .physics.joints import LAWS
+
+    law = OmegaConf.select(cfg, "joint.law", default=None)
+    if law not in LAWS:
+        raise ConfigError(f"joint.law={law!r}: allowed are {', '.join(sorted(LAWS))} (choose with joint=NAME)")
+
+    def walk(node, allowed, prefix):
+        for key in node.keys():
+            full = f"{prefix}{key}"
+            if key not in allowed:
+                others = [n for n, c in LAWS.items() if n != law and key in {f.name for f in fields(c.Config)}]
+                hint = (f" (a key of joint={'|'.join(others)}; this run uses joint={law})" if prefix == "joint."
+                        and others else "")
+                raise ConfigError(f"{full}: not a configuration key{hint}; allowed under "
+                                  f"{prefix.rstrip('.') or 'the top level'}: {', '.join(sorted(allowed))}")
+            if isinstance(allowed[key], dict) and isinstance(node[key], DictConfig):
+                walk(node[key], allowed[key], full + ".")
+
+    walk(cfg, _schema_of(cfg), "")
+
+
+def unknown_override_keys(overrides: list[str]) -> list[tuple[str, str]]:
+    """(key, suggestion) of command-line overrides whose key is not in the schema:
+    read before Hydra composes, so that ``fed=0.16`` gets our message (with
+    ``feed`` as the suggestion) rather than Hydra's hint to write ``+fed=0.16``."""
+    import difflib
+
+    from .physics.joints import LAWS
+
+    allowed = _schema_of(OmegaConf.create({}))
+    joint_keys = set().union(*({f.name for f in fields(c.Config)} for c in LAWS.values()))
+    groups = {p.name for p in CONF_DIR.iterdir() if p.is_dir()}
+    out = []
+    for item in overrides:
+        key = item.lstrip("+~").split("=", 1)[0].strip()
+        if "=" not in item or key.startswith("hydra") or not key:
+            continue
+        parts = key.split(".")
+        node, ok = allowed, True
+        for i, part in enumerate(parts):
+            if parts[0] == "joint" and i == 1:
+                ok = part in joint_keys and len(parts) == 2
+                break
+            if not isinstance(node, dict) or part not in node:
+                ok = part in groups and i == 0 and len(parts) == 1
+                break
+            node = node[part]
+        if not ok:
+            flat = [k for k in _flat_keys(allowed)] + sorted(groups)
+            near = difflib.get_close_matches(key, flat, n=1)
+            out.append((key, near[0] if near else ""))
+    return out
+
+
+def _flat_keys(tree: dict, prefix="") -> list[str]:
+    out = []
+    for k, v in tree.items():
+        out.append(prefix + k)
+        if isinstance(v, dict):
+            out += _flat_keys(v, f"{prefix}{k}.")
+    return out
+
+
+# ---------------------------------------------------------------------------
+# values
+# ---------------------------------------------------------------------------
 def _num(cfg: DictConfig, key: str) -> float:
     value = OmegaConf.select(cfg, key)
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
@@ -182,16 +274,43 @@ def _range(cfg, key, unit, minimum=0.0):
                           f"have start < stop ({unit})")
     if start <= minimum:
         raise ConfigError(f"{key}.start={start:g}: must be > {minimum:g} {unit}")
+    if (stop - start) / step > 1e7:
+        raise ConfigError(f"{key}: {(stop - start) / step:.3g} points from {start:g} to {stop:g} in steps of "
+                          f"{step:g} {unit}; at most 1e7 (a coarser step or a smaller range)")
 
 
-def validate(cfg: DictConfig) -> None:
-    """Check every value before any computation; raise ConfigError naming the key."""
+def _positive_list(cfg, key, unit, *, allow_empty=True):
+    values = OmegaConf.select(cfg, key)
+    if not isinstance(values, (list, ListConfig)):
+        raise ConfigError(f"{key}={values!r}: must be a list of numbers in {unit}")
+    if not allow_empty and len(values) == 0:
+        raise ConfigError(f"{key}: must have at least one value ({unit})")
+    for i, x in enumerate(values):
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) or x <= 0:
+            raise ConfigError(f"{key}[{i}]={x!r}: must be a finite number > 0 {unit}")
+
+
+def _finite_leaves(node, prefix=""):
+    """Every number anywhere in the configuration is finite (lists included)."""
+    items = node.items() if isinstance(node, DictConfig) else enumerate(node)
+    for k, v in items:
+        key = f"{prefix}{k}" if isinstance(node, DictConfig) else f"{prefix.rstrip('.')}[{k}]"
+        if isinstance(v, (DictConfig, ListConfig)):
+            _finite_leaves(v, key + ".")
+        elif isinstance(v, float) and not math.isfinite(v):
+            raise ConfigError(f"{key}={v!r}: must be a finite number")
+
+
+def check_values(cfg: DictConfig, stages: list[str]) -> None:
+    """Check every value before any computation; raise ConfigError naming the key.
+    ``stages``: the stages this run will execute (some checks apply to them only)."""
+    _finite_leaves(cfg)
     _positive(cfg, "feed", "feed per revolution in mm/rev")
     for key, what in [("structure.mass", "kg"), ("structure.inertia", "kg m^2"),
                       ("structure.l1", "mm"), ("structure.l2", "mm"), ("structure.l3", "mm"),
                       ("cutting.ks", "specific cutting force in MPa"),
                       ("lobes.f_min", "Hz"), ("lobes.f_max", "Hz"), ("lobes.df", "Hz"),
-                      ("lobes.load_step", "N")]:
+                      ("lobes.load_step", "N"), ("cutting.workpiece_diameter", "mm")]:
         _positive(cfg, key, what)
     for key in ("structure.b1", "structure.b2"):
         if _num(cfg, key) < 0:
@@ -201,36 +320,21 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(f"cutting.angle={angle:g}: must be between 0 and 90 deg (exclusive)")
     if _num(cfg, "lobes.f_max") <= _num(cfg, "lobes.f_min"):
         raise ConfigError("lobes.f_max must be above lobes.f_min (Hz)")
-    law = cfg.joint.law.value if isinstance(cfg.joint.law, Enum) else str(cfg.joint.law)
-    if law == "hertz":
-        _positive(cfg, "joint.preload", "preload force in N")
-        _positive(cfg, "joint.k", "Hertz coefficient in N/m^1.5")
-    elif law == "linear":
-        _positive(cfg, "joint.stiffness", "linear joint stiffness in N/m")
-    elif law == "tabulated":
-        if not cfg.joint.table:
-            raise ConfigError("joint.table: a CSV file is required for joint.law=tabulated")
-        if not Path(cfg.joint.table).is_file():
-            raise ConfigError(f"joint.table={cfg.joint.table!r}: file not found")
     _range(cfg, "grid.spindle_speed", "rpm")
     _range(cfg, "grid.chip_width", "mm")
     _range(cfg, "figures.wide_speed", "rpm")
-    for i, h in enumerate(cfg.figures.feeds):
-        if not isinstance(h, (int, float)) or h <= 0:
-            raise ConfigError(f"figures.feeds[{i}]={h!r}: must be > 0 mm/rev")
-    for i, b in enumerate(cfg.figures.fig10_chip_widths):
-        if not isinstance(b, (int, float)) or b <= 0:
-            raise ConfigError(f"figures.fig10_chip_widths[{i}]={b!r}: must be > 0 mm")
+    _positive_list(cfg, "figures.feeds", "mm/rev")
+    _positive_list(cfg, "figures.fig10_chip_widths", "mm")
     if _num(cfg, "slop.baseline_load") < 0:
         raise ConfigError("slop.baseline_load: must be >= 0 N")
-    if cfg.cluster.n_workers < 1:
-        raise ConfigError(f"cluster.n_workers={cfg.cluster.n_workers}: must be >= 1")
+    if not isinstance(cfg.cluster.n_workers, int) or cfg.cluster.n_workers < 1:
+        raise ConfigError(f"cluster.n_workers={cfg.cluster.n_workers}: must be an integer >= 1")
     _positive(cfg, "cluster.connect_timeout", "seconds to reach cluster.address")
     if cfg.cluster.address is not None and not re.fullmatch(
             r"([a-z]+://)?(\[[0-9a-fA-F:.]+\]|[^\s/:\[\]]+):\d+", str(cfg.cluster.address)):
         raise ConfigError(f"cluster.address={cfg.cluster.address!r}: must be tcp://HOST:PORT of a "
                           "dask scheduler, or null for a local cluster")
-    # time-domain sweep (SPEC 6)
+    # time-domain sweep
     _range(cfg, "timedomain.spindle_speed", "rpm")
     _range(cfg, "timedomain.chip_width", "mm")
     _positive(cfg, "timedomain.dt", "integration step in s")
@@ -240,10 +344,7 @@ def validate(cfg: DictConfig) -> None:
                           f"{60.0 / n_max / _num(cfg, 'timedomain.dt'):.1f} steps per revolution at "
                           f"{n_max:g} rpm, need at least 20 (dt <= {3.0 / n_max:.3g} s)")
     _positive(cfg, "timedomain.groove_depth", "groove depth in mm")
-    from .run import plan  # the feed matters to the groove only when the sweep runs
-
-    stage = cfg.stage.value if isinstance(cfg.stage, Enum) else str(cfg.stage)
-    if "timedomain" in plan(stage) and _num(cfg, "timedomain.groove_depth") / _num(cfg, "feed") < 11:
+    if "timedomain" in stages and _num(cfg, "timedomain.groove_depth") / _num(cfg, "feed") < 11:
         raise ConfigError(f"timedomain.groove_depth={_num(cfg, 'timedomain.groove_depth'):g} mm at feed="
                           f"{_num(cfg, 'feed'):g} mm/rev gives fewer than the 11 revolutions the "
                           "stability criterion needs")
@@ -254,17 +355,17 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(f"timedomain.r0={_num(cfg, 'timedomain.r0'):g}: must be >= 0")
     if cfg.timedomain.start not in ("step", "static"):
         raise ConfigError(f"timedomain.start={cfg.timedomain.start!r}: allowed are 'step', 'static'")
+    if _num(cfg, "timedomain.kick") < 0:
+        raise ConfigError(f"timedomain.kick={_num(cfg, 'timedomain.kick'):g}: must be >= 0 um")
     if not str(cfg.store.root):
         raise ConfigError("store.root: must be a directory path")
-    # impact (hammer) pulses (SPEC 7)
+    # impact (hammer) pulses
     peaks, durations = list(cfg.impact.peak_forces), list(cfg.impact.durations)
-    if not peaks or len(peaks) != len(durations):
+    _positive_list(cfg, "impact.peak_forces", "N", allow_empty=False)
+    _positive_list(cfg, "impact.durations", "ms", allow_empty=False)
+    if len(peaks) != len(durations):
         raise ConfigError(f"impact.peak_forces ({len(peaks)}) and impact.durations ({len(durations)}): "
-                          "need one duration per peak force, at least one pulse")
-    for name, values, unit in (("peak_forces", peaks, "N"), ("durations", durations, "ms")):
-        for i, x in enumerate(values):
-            if not isinstance(x, (int, float)) or x <= 0:
-                raise ConfigError(f"impact.{name}[{i}]={x!r}: must be > 0 {unit}")
+                          "need one duration per peak force")
     for key, what in (("impact.dt", "s"), ("impact.length", "s"), ("impact.f_max", "Hz")):
         _positive(cfg, key, what)
     if _num(cfg, "impact.length") <= max(durations) * 1e-3:
@@ -284,68 +385,14 @@ def validate(cfg: DictConfig) -> None:
         raise ConfigError(f"lobes.df={_num(cfg, 'lobes.df'):g}: gives {n_freq:.0f} frequency steps between "
                           "lobes.f_min and lobes.f_max; need at least 100 (df <= "
                           f"{(_num(cfg, 'lobes.f_max') - _num(cfg, 'lobes.f_min')) / 100:g} Hz)")
-    # sizes: refuse grids that would run for hours or exhaust memory
-    _size(cfg, "grid.spindle_speed", "grid.chip_width", 2_000_000)
-    _size(cfg, "timedomain.spindle_speed", "timedomain.chip_width", 200_000)
-    b_max = max(float(grid_values(cfg.grid.chip_width).max()), float(grid_values(cfg.timedomain.chip_width).max()))
-    f_max = b_max * _num(cfg, "feed") * _num(cfg, "cutting.ks") * math.sin(math.radians(angle))
-    n_loads = max(f_max, _num(cfg, "slop.baseline_load")) / _num(cfg, "lobes.load_step")
-    if n_loads > 100_000:
-        raise ConfigError(f"lobes.load_step={_num(cfg, 'lobes.load_step'):g}: the largest cut load "
-                          f"{f_max:.4g} N needs {n_loads:.3g} cached loads; at most 100000 (raise "
-                          "lobes.load_step or lower grid.chip_width.stop / feed)")
-    # a tabulated law must be readable before anything runs
-    if law == "tabulated":
-        from .physics.joints import TabulatedJoint
-
-        try:
-            TabulatedJoint.from_csv(cfg.joint.table)
-        except (ValueError, OSError) as exc:
-            raise ConfigError(f"joint.table={cfg.joint.table!r}: {exc}") from None
+    for key, what in (("limits.memory_gib", "GiB"), ("limits.hours", "h"), ("limits.announce_s", "s")):
+        _positive(cfg, key, what)
 
 
-def _size(cfg, speed_key: str, width_key: str, limit: int) -> None:
-    n = grid_values(OmegaConf.select(cfg, speed_key)).size * grid_values(OmegaConf.select(cfg, width_key)).size
-    if n > limit:
-        raise ConfigError(f"{speed_key} x {width_key}: {n} cuts, at most {limit} (coarser steps or a smaller range)")
-
-
-def grid_values(rng) -> "Any":
+def grid_values(rng) -> np.ndarray:
     """Points of a start/stop/step range, stop included when on the grid."""
-    import numpy as np
-
     n = int(math.floor((float(rng.stop) - float(rng.start)) / float(rng.step) + 1e-9)) + 1
     return np.round(float(rng.start) + float(rng.step) * np.arange(n), 10)
-
-
-def _joint_identity(cfg: DictConfig) -> dict:
-    law = cfg.joint.law.value if isinstance(cfg.joint.law, Enum) else str(cfg.joint.law)
-    if law == "hertz":
-        return {"law": law, "k": float(cfg.joint.k), "preload": float(cfg.joint.preload)}
-    if law == "linear":
-        return {"law": law, "stiffness": float(cfg.joint.stiffness)}
-    return {"law": law, "table_sha256": hashlib.sha256(Path(cfg.joint.table).read_bytes()).hexdigest()}
-
-
-def digest(obj) -> str:
-    """Short stable hash of a JSON-able object (cache and input keys)."""
-    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
-
-
-def linearization_key(cfg: DictConfig) -> str:
-    """Hash of what the static linearizations depend on: structure, joint law,
-    load grid step (never the feed)."""
-    return digest({"structure": OmegaConf.to_container(cfg.structure), "joint": _joint_identity(cfg),
-                    "load_step": float(cfg.lobes.load_step)})
-
-
-def lobes_key(cfg: DictConfig) -> str:
-    """Hash of what the lobe surface depends on: the linearizations plus the
-    cutting coefficients, frequency grid and speed grid."""
-    return digest({"linearization": linearization_key(cfg),
-                    "cutting": OmegaConf.to_container(cfg.cutting),
-                    "frequency": [float(cfg.lobes.f_min), float(cfg.lobes.f_max), float(cfg.lobes.df)],
-                    "spindle_speed": OmegaConf.to_container(cfg.grid.spindle_speed)})
 
 
 def feed_label(feed: float) -> str:
@@ -355,3 +402,44 @@ def feed_label(feed: float) -> str:
 
 def to_yaml(cfg: DictConfig) -> str:
     return OmegaConf.to_yaml(cfg, resolve=True)
+
+
+def plain(value):
+    """A configuration value as plain JSON-able Python (ints of float keys as floats)."""
+    if isinstance(value, (DictConfig, ListConfig)):
+        value = OmegaConf.to_container(value, resolve=True)
+    if isinstance(value, dict):
+        return {k: plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [plain(v) for v in value]
+    if hasattr(value, "value") and not isinstance(value, (int, float, str)):  # an Enum
+        return value.value
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return value
+    if isinstance(value, (int, float)):
+        return float(value)
+    return value
+
+
+def compose(overrides=()) -> DictConfig:
+    """The configuration of ``conf/`` with ``overrides``, as the command line
+    composes it (for notebooks, tests and the store's notion of the defaults)."""
+    from hydra import compose as hydra_compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    register()
+    if GlobalHydra.instance().is_initialized():  # inside a Hydra app or an initialize() block
+        return hydra_compose(config_name="config", overrides=list(overrides))
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
+        return hydra_compose(config_name="config", overrides=list(overrides))
+
+
+#: units of the configuration keys users vary (listings, stacked datasets, studies)
+UNITS = {
+    "feed": "mm/rev", "structure.mass": "kg", "structure.inertia": "kg m^2", "structure.l1": "mm",
+    "structure.l2": "mm", "structure.l3": "mm", "structure.b1": "N s/m", "structure.b2": "N s/m",
+    "joint.k": "N/m^1.5", "joint.preload": "N", "joint.stiffness": "N/m", "cutting.ks": "MPa",
+    "cutting.angle": "deg", "cutting.workpiece_diameter": "mm", "lobes.f_min": "Hz", "lobes.f_max": "Hz",
+    "lobes.df": "Hz", "lobes.load_step": "N", "slop.baseline_load": "N", "timedomain.dt": "s",
+    "timedomain.groove_depth": "mm", "timedomain.r1": "1", "timedomain.r0": "1", "timedomain.kick": "um",
+}

@@ -1,112 +1,139 @@
-"""Per-feed HTML report (feed-<h>/report.html), readable offline.
+"""Reports: one self-contained HTML page per experiment and feed
+(``feed-<h>/report.html``: every figure embedded, readable when copied or
+mailed), and an index of every experiment at the store root (``index.html``).
 
-Every run appends what its stages did to ``feed-<h>/stages.json`` (the last
-result of each stage, with its wall time and date) and rewrites the report from
-it: the configuration, the summary numbers of every stage (loads computed vs
-reused, SLOP and comparison fractions, impact resonances), timings, and every
-figure of that feed (relative links into ``figures/``).
+Each report is built from the stores' own records: a stage's line, a section
+of numbers or a figure whose recorded key differs from what this run's
+configuration gives is marked as made from another configuration. Nothing in
+a report comes from another experiment: it reads only its experiment's folder.
+Templates: ``pipeline/templates/*.html.j2`` (Jinja2, autoescaped).
 """
 from __future__ import annotations
 
-import html
+import base64
 import json
+import math
+import os
 import time
 from pathlib import Path
 
 from . import __version__, store
 from .config import to_yaml
-
-CAPTIONS = {
-    "fig05": "Fig. 5: linear lobe diagram at one load",
-    "fig06": "Fig. 6: joint stiffness vs deflection",
-    "fig10": "Fig. 10: per-load lobe diagrams and the synthesized SLOP map",
-    "fig12": "Fig. 12: simulated impact compliances",
-    "fig13": "Fig. 13: time-domain maximal deflection",
-    "fig14": "Fig. 14: SLOP vs time domain",
-    "fig15": "Fig. 15: chatter-frequency maps, SLOP and time domain",
-    "fig16": "Fig. 16: surface b_lim(load, spindle speed)",
-    "fig17": "Fig. 17: SLOP for several feeds",
-    "fig18": "Fig. 18: SLOP vs linear lobes over a wide speed range",
-}
+from .context import Context
 
 
-def _jsonable(numbers: dict) -> dict:
-    out = {}
-    for k, v in numbers.items():
+def _env():
+    from jinja2 import Environment, FileSystemLoader, select_autoescape
+
+    return Environment(loader=FileSystemLoader(Path(__file__).parent / "templates"),
+                       autoescape=select_autoescape(["html", "j2"]))
+
+
+def _pct(x):
+    return "" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * float(x):.2f} %"
+
+
+def _num(x, unit):
+    return "" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{float(x):.3f} {unit}"
+
+
+def _attrs(path: Path) -> dict:
+    try:
+        return json.loads((path / "zarr.json").read_text()).get("attributes", {})
+    except (OSError, ValueError):
+        return {}
+
+
+def sections(ctx: Context) -> list[dict]:
+    """Numbers of the feed's stores, each marked when its key is not this run's."""
+    out = []
+    cmp_path = ctx.output("compare")
+    a = _attrs(cmp_path)
+    if a:
+        rows = [("agreement (both stable + both unstable)", _pct(a.get("agreement_fraction"))),
+                ("both stable", _pct(a.get("fraction_both_stable"))),
+                ("both unstable", _pct(a.get("fraction_both_unstable"))),
+                ("SLOP-only unstable (conservative)", _pct(a.get("fraction_slop_only_unstable"))),
+                ("time-domain-only unstable (missed chatter)", _pct(a.get("fraction_timedomain_only_unstable"))),
+                ("mean |boundary distance|", _num(a.get("mean_abs_boundary_distance_mm"), "mm")),
+                ("mean boundary distance (SLOP - time domain)", _num(a.get("mean_boundary_distance_mm"), "mm")),
+                ("median |chatter-frequency error|", _num(a.get("median_abs_frequency_error_hz"), "Hz"))]
+        out.append({"title": "SLOP vs time domain", "rows": rows,
+                    "stale": "" if a.get("input_key") == ctx.key("compare") else "comparison.zarr"})
+    s = _attrs(ctx.output("slop"))
+    if s:
+        h = json.loads(s.get("headline", "{}"))
+        out.insert(0, {"title": "SLOP map", "rows": [("unstable share of the grid", _pct(h.get("unstable_share"))),
+                                                     ("smallest b_crit", _num(h.get("min_b_crit_mm"), "mm"))],
+                       "stale": "" if s.get("input_key") == ctx.key("slop") else "slop.zarr"})
+    return out
+
+
+def write(ctx: Context, results: dict | None = None) -> Path:
+    """Rewrite the report of the run's experiment and feed."""
+    from .experiments import default_params, differing, describe
+    from .plotting import registry
+
+    feed_dir = ctx.feed_dir()
+    try:
+        log = store.read_json(feed_dir / "stages.json", default={})
+    except store.DamagedStore:
+        log = {}
+    stages = []
+    for name, entry in log.items():
         try:
-            json.dumps(v)
-            out[k] = v
-        except TypeError:
-            out[k] = float(v) if hasattr(v, "__float__") else str(v)
-    return out
+            current = ctx.key(name)
+        except KeyError:
+            current = None
+        stages.append({"name": name, "summary": entry.get("summary", ""), "seconds": entry.get("seconds") or 0.0,
+                       "when": entry.get("when", ""), "stale": entry.get("key") not in (None, current)})
+    figures = []
+    folder = feed_dir / "figures"
+    for spec in registry().values():
+        p = folder / f"{spec.name}.png"
+        if not p.is_file():
+            continue
+        rec = {}
+        try:
+            rec = store.read_json(folder / f".{spec.stage}-figures.json", default={}) or {}
+        except store.DamagedStore:
+            pass
+        key = ctx.key(spec.stage)
+        stale = bool(rec) and not str(rec.get("key", "")).startswith(key)
+        figures.append({"name": spec.name, "caption": spec.caption, "stale": stale,
+                        "data": base64.b64encode(p.read_bytes()).decode()})
+    from .experiments import identity_params
+
+    params = identity_params(ctx.cfg)
+    defaults = default_params()
+    diff = differing(params, defaults)
+    page = _env().get_template("report.html.j2").render(
+        feed=f"{ctx.feed:g}", experiment_id=ctx.experiment_id, experiment_text=describe(diff),
+        root=str(ctx.root), version=__version__, written=time.strftime("%Y-%m-%d %H:%M:%S"),
+        index_link=os.path.relpath(ctx.root / "index.html", feed_dir),
+        differing=[(k, v, defaults.get(k, "")) for k, v in diff.items()],
+        stages=stages, sections=sections(ctx), figures=figures, config=to_yaml(ctx.cfg))
+    return store.write_text(feed_dir / "report.html", page)
 
 
-def record(cfg, results: dict) -> Path:
-    """Merge this run's stage results into feed-<h>/stages.json."""
-    path = store.feed_dir(cfg) / "stages.json"
-    log = json.loads(path.read_text()) if path.exists() else {}
-    now = time.strftime("%Y-%m-%d %H:%M:%S")
-    for name, res in results.items():
-        log[name] = {"summary": res.summary, "seconds": res.numbers.get("seconds"), "when": now,
-                     "outputs": [str(p) for p in res.outputs], "numbers": _jsonable(res.numbers)}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(log, indent=1))
-    return path
+def write_index(root: Path) -> Path:
+    """The experiment index at the store root."""
+    from .experiments import table
+
+    df = table(root)
+    rows = []
+    for r in df.to_dict("records"):
+        report = Path(r["path"]) / "report.html"
+        rows.append({"experiment": r["experiment"], "differs": r["differs"],
+                     "feed": "" if math.isnan(r["feed"]) else f"{r['feed']:g}", "complete": r["complete"],
+                     "unstable": _pct(r["unstable_share"]), "b_crit": _num(r["min_b_crit_mm"], ""),
+                     "agreement": _pct(r["agreement"]),
+                     "link": os.path.relpath(report, root) if report.is_file() else ""})
+    size = df.attrs.get("total_bytes", 0)
+    page = _env().get_template("index.html.j2").render(
+        root=str(root), rows=rows, size=f"{size / 1e6:.1f} MB", written=time.strftime("%Y-%m-%d %H:%M:%S"),
+        studies=[])
+    return store.write_text(Path(root) / "index.html", page)
 
 
-def write(cfg, results: dict) -> Path:
-    """Record ``results`` and rewrite the report of the current feed."""
-    log = json.loads(record(cfg, results).read_text())
-    feed_dir = store.feed_dir(cfg)
-    esc = html.escape
-    rows = "".join(
-        f"<tr><td>{esc(name)}</td><td>{esc(entry['summary'])}</td>"
-        f"<td class=n>{entry['seconds']:.2f}</td><td>{esc(entry['when'])}</td></tr>"
-        for name, entry in log.items() if entry.get("seconds") is not None)
-    figures = sorted((feed_dir / "figures").glob("*.png"))
-    figs = "".join(
-        f"<figure><img src=\"figures/{esc(p.name)}\" alt=\"{esc(p.stem)}\">"
-        f"<figcaption>{esc(CAPTIONS.get(p.stem[:5], p.stem))} ({esc(p.name)})</figcaption></figure>"
-        for p in figures)
-    comparison = store.open_dataset(store.path_of(cfg, "comparison"))
-    numbers = ""
-    if comparison is not None:
-        a = comparison.attrs
-        items = [("agreement (both stable + both unstable)", a.get("agreement_fraction"), "%"),
-                 ("both stable", a.get("fraction_both_stable"), "%"),
-                 ("both unstable", a.get("fraction_both_unstable"), "%"),
-                 ("SLOP-only unstable (conservative)", a.get("fraction_slop_only_unstable"), "%"),
-                 ("time-domain-only unstable (missed chatter)", a.get("fraction_timedomain_only_unstable"), "%"),
-                 ("mean |boundary distance|", a.get("mean_abs_boundary_distance_mm"), "mm"),
-                 ("mean boundary distance (SLOP - time domain)", a.get("mean_boundary_distance_mm"), "mm"),
-                 ("median |chatter-frequency error|", a.get("median_abs_frequency_error_hz"), "Hz")]
-        numbers = "<h2>SLOP vs time domain</h2><table>" + "".join(
-            f"<tr><td>{esc(label)}</td><td class=n>"
-            + (f"{100 * value:.2f} %" if unit == "%" else f"{value:.3f} {unit}") + "</td></tr>"
-            for label, value, unit in items if value is not None) + "</table>"
-    page = f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8">
-<title>SLOP report, feed {float(cfg.feed):g} mm/rev</title>
-<style>
-body {{ font-family: sans-serif; margin: 2em; max-width: 1300px; }}
-table {{ border-collapse: collapse; margin-bottom: 1.5em; }}
-td, th {{ border: 1px solid #ccc; padding: 4px 8px; vertical-align: top; font-size: 90%; }}
-td.n {{ text-align: right; white-space: nowrap; }}
-figure {{ margin: 1.5em 0; }} img {{ max-width: 100%; border: 1px solid #ddd; }}
-pre {{ background: #f6f6f6; padding: 1em; font-size: 85%; }}
-</style></head><body>
-<h1>SLOP report: feed {float(cfg.feed):g} mm/rev</h1>
-<p>pipeline {esc(__version__)}, written {esc(time.strftime('%Y-%m-%d %H:%M:%S'))}; store root
-<code>{esc(str(store.root(cfg)))}</code>.</p>
-<h2>Stages (last run of each)</h2>
-<table><tr><th>stage</th><th>what it did</th><th>wall s</th><th>when</th></tr>{rows}</table>
-{numbers}
-<h2>Figures</h2>
-{figs or '<p>No figures yet: run stage=figures.</p>'}
-<h2>Configuration of this run</h2>
-<pre>{esc(to_yaml(cfg))}</pre>
-</body></html>
-"""
-    out = feed_dir / "report.html"
-    out.write_text(page)
-    return out
+__all__ = ["write", "write_index", "to_yaml"]

@@ -1,64 +1,160 @@
-"""Run stages in dependency order, timing each and printing what it did."""
+"""Run stages in dependency order, timing each and printing what it did.
+
+``run(cfg)``: check every key and value, build the model (the SI door),
+estimate the cost, find or create the experiment, then run the stages of
+``stage=`` (``stages.plan``), record each in the catalogue and the feed's
+``stages.json``, and write the reports. Nothing is computed or written before
+all the checks have passed.
+"""
 from __future__ import annotations
 
-import importlib
+import json
+import sys
 import time
 
 from omegaconf import DictConfig
 
-from .config import ConfigError, validate
+from . import store
+from .config import ConfigError, check_keys, check_values
+from .context import Context
+from .experiments import Catalog, find_root, in_use, store_record
+from .model import build
+from .physics import SolverError
+from .surface import ModelError
 
-#: stage -> the stages it needs up to date first
-NEEDS = {
-    "linearize": [],
-    "lobes": ["linearize"],
-    "slop": ["lobes"],
-    "figures": ["slop"],
-    "timedomain": [],
-    "compare": ["slop", "timedomain"],
-    "impact": [],
-}
-#: stages of `stage=all`, in order
-ALL = ["linearize", "lobes", "slop", "figures", "timedomain", "compare", "impact"]
+#: numbers of a stage result that the catalogue keeps (the experiment listing's headline numbers)
+HEADLINE = ("unstable_share", "min_b_crit_mm", "agreement", "unsafe_share", "done_share")
 
 
-def plan(stage: str) -> list[str]:
-    """The stages to run for ``stage``, dependencies first."""
-    if stage == "all":
-        return list(ALL)
-    if stage not in NEEDS:
-        raise ConfigError(f"stage={stage!r}: allowed are all, {', '.join(NEEDS)}")
-    order: list[str] = []
+def prepare(cfg: DictConfig, echo=print) -> tuple[list[str], object]:
+    """Every check before any work: (the stages to run, the model)."""
+    from stages import plan, registry
 
-    def visit(name):
-        for dep in NEEDS[name]:
-            visit(dep)
-        if name not in order:
-            order.append(name)
+    from . import cost
 
-    visit(stage)
-    return order
+    stages = plan(str(cfg.stage), alone=bool(cfg.alone))
+    check_keys(cfg)
+    check_values(cfg, stages)
+    decl = registry()
+    model = build(cfg, integrator=any(decl[s].integrates for s in stages))
+    cost.check(cfg, stages, model, echo=echo)
+    return stages, model
+
+
+def context(cfg: DictConfig, model=None, echo=print) -> Context:
+    """The run context of ``cfg`` (its experiment found or created)."""
+    if model is None:
+        model = build(cfg)
+    root = find_root(str(cfg.store.root))
+    eid, folder, _ = Catalog(root).ensure(cfg)
+    return Context(cfg=cfg, model=model, root=root, experiment_dir=folder, experiment_id=eid, echo=echo)
 
 
 def run(cfg: DictConfig, echo=print) -> dict:
     """Validate ``cfg`` and run its stage with what it needs; returns the
     StageResult of every stage run, by name."""
-    validate(cfg)
-    stage = cfg.stage.value if hasattr(cfg.stage, "value") else str(cfg.stage)
+    from stages import registry
+
+    stages, model = prepare(cfg, echo=echo)
+    ctx = context(cfg, model, echo=echo)
+    decl = registry()
+    catalog = Catalog(ctx.root)
     results = {}
     t_all = time.perf_counter()
-    for name in plan(stage):
-        module = importlib.import_module(f"stages.{name}")
-        t0 = time.perf_counter()
-        res = module.run(cfg)
-        res.numbers["seconds"] = time.perf_counter() - t0
-        where = ", ".join(str(p) for p in res.outputs)
-        echo(f"[{name:>10}] {res.summary} in {res.numbers['seconds']:.2f} s -> {where}")
-        results[name] = res
-    from .report import write as write_report
+    with in_use(ctx.root, ctx.experiment_id):
+        for name in stages:
+            t0 = time.perf_counter()
+            try:
+                res = decl[name].run(ctx)
+            except (ModelError, SolverError) as exc:
+                raise ConfigError(f"stage {name}: {exc} (model: {model_text(cfg)})") from None
+            res.numbers["seconds"] = time.perf_counter() - t0
+            for note in ctx.notes:
+                echo(f"[{name:>10}] note: {note}")
+            ctx.notes.clear()
+            where = ", ".join(_short(p, ctx) for p in res.outputs[:3]) + (" ..." if len(res.outputs) > 3 else "")
+            echo(f"[{name:>10}] {res.summary} in {res.numbers['seconds']:.2f} s -> {where}")
+            results[name] = res
+            _record(ctx, catalog, decl[name], res)
+            if cfg.alone:
+                _dvc_record(ctx, decl[name], res)
+        from .report import write as write_report, write_index
 
-    echo(f"[    report] {write_report(cfg, results)}")
+        echo(f"[    report] {write_report(ctx, results)}")
+        write_index(ctx.root)
     if "compare" in results:  # the answer of the validation, last on the screen
-        echo(f"[   summary] SLOP vs time domain at feed {float(cfg.feed):g} mm/rev: {results['compare'].summary}")
-    echo(f"[      done] {stage} in {time.perf_counter() - t_all:.2f} s")
+        echo(f"[   summary] SLOP vs time domain at feed {ctx.feed:g} mm/rev: {results['compare'].summary}")
+    echo(f"[      done] {cfg.stage} in {time.perf_counter() - t_all:.2f} s (experiment {ctx.experiment_id}, "
+         f"{_short(ctx.experiment_dir, ctx) or ctx.root})")
     return results
+
+
+def _short(path, ctx: Context) -> str:
+    return str(path)
+
+
+def model_text(cfg) -> str:
+    s, j = cfg.structure, dict(cfg.joint)
+    return (f"structure.mass={s.mass:g} kg, structure.inertia={s.inertia:g} kg m^2, "
+            + ", ".join(f"joint.{k}={v}" for k, v in j.items()))
+
+
+def _record(ctx: Context, catalog: Catalog, stage, res) -> None:
+    """The stage's catalogue entry and its line in the feed's stages.json."""
+    numbers = {k: float(res.numbers[k]) for k in HEADLINE if k in res.numbers}
+    outputs = [p for p in res.outputs if str(p).endswith(".zarr")]
+    info = store_record(outputs[0], ctx.key(stage.name), numbers, complete=bool(res.numbers.get("complete", True))) \
+        if outputs else {"key": ctx.key(stage.name), "complete": True, "numbers": numbers, "bytes": 0}
+    if stage.per_feed or stage.name in ("impact",):
+        caches = {"linearization": ctx.output("linearize"), "lobes": ctx.output("lobes")} \
+            if stage.name == "slop" else None
+        catalog.record(ctx.experiment_id, stage.name, ctx.feed if stage.per_feed else None, info, caches)
+    log_path = ctx.feed_dir() / "stages.json"
+    try:
+        log = store.read_json(log_path, default={})
+    except store.DamagedStore as exc:
+        ctx.echo(f"[{stage.name:>10}] note: {exc}; started afresh")
+        log = {}
+    log[stage.name] = {"summary": res.summary, "seconds": res.numbers.get("seconds"),
+                       "when": time.strftime("%Y-%m-%d %H:%M:%S"), "key": ctx.key(stage.name),
+                       "outputs": [str(p) for p in res.outputs], "numbers": _jsonable(res.numbers)}
+    store.write_text(log_path, json.dumps(log, indent=1))
+
+
+def _jsonable(numbers: dict) -> dict:
+    out = {}
+    for k, v in numbers.items():
+        try:
+            json.dumps(v)
+            out[k] = v
+        except TypeError:
+            out[k] = float(v) if hasattr(v, "__float__") else str(v)
+    return out
+
+
+def _dvc_record(ctx: Context, stage, res) -> None:
+    """Under DVC (``alone=true``): ``<root>/dvc/<stage>.json``, the stage's
+    DVC output: what it wrote and the content of it (manifest checksums), with
+    no time stamps, so that an unchanged result leaves DVC's view unchanged."""
+    from .context import digest
+
+    written = {}
+    for p in res.outputs:
+        p = store.Path(p)
+        if str(p).endswith(".zarr") and p.exists():
+            try:
+                written[str(p.relative_to(ctx.root))] = digest(store.read_manifest(p)["files"])
+            except store.DamagedStore:
+                written[str(p.relative_to(ctx.root))] = "unverifiable"
+        elif p.is_file():
+            written[str(p.relative_to(ctx.root))] = store.crc32c(p.read_bytes())
+    rec = {"stage": stage.name, "experiment": ctx.experiment_id, "key": ctx.key(stage.name), "written": written}
+    store.write_text(ctx.root / "dvc" / f"{stage.name}.json", json.dumps(rec, indent=1, sort_keys=True) + "\n")
+    if stage.metrics is not None:
+        for path, content in stage.metrics(ctx).items():
+            store.write_text(path, content)
+
+
+def main_error(exc: BaseException) -> int:
+    print(f"error: {exc}", file=sys.stderr)
+    return 2

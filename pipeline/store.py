@@ -1,78 +1,165 @@
-"""Store I/O: paths of the contract's datasets, atomic writes, attributes.
+"""Store I/O: datasets that can prove they are whole, written atomically,
+guarded by locks.
 
-Every dataset carries ``config`` (the resolved configuration as YAML),
-``pipeline_version`` and, for the cache, the key it was made with. Small
-stores are written whole to a temporary directory beside the target and moved
-into place, so a crash never leaves a half-written store under the real name.
+Integrity
+---------
+Every array chunk carries a CRC-32C checksum (zarr's ``crc32c`` codec after
+``zstd``): a flipped bit makes the read fail instead of returning another
+number. Every store written whole (``write_atomic``) carries
+``manifest.json``: the size and CRC-32C of every file it consists of, written
+last. ``verify`` checks the manifest: a deleted chunk (which zarr would
+silently read as the fill value), a truncated or garbage ``zarr.json`` and a
+flipped bit anywhere are each reported as ``DamagedStore`` naming the store
+and the file. The time-domain sweep, written region by region, keeps a
+manifest of its metadata and writes every chunk of a finished block
+(``write_empty_chunks``), so that its stage can check the blocks it marked
+done (``pipeline/sweep.py``).
+
+Atomic writes
+-------------
+A store is written to ``<name>.tmp-<pid>`` beside its target and moved into
+place with renames (the old one to ``<name>.old-<pid>`` first, removed last),
+so a store exists whole or not at all under its real name. Small files
+(JSON, HTML) are written to a temporary file and renamed (``write_text``).
+
+Locks
+-----
+``lock(path)`` holds ``<path>.lock`` (``filelock``: fcntl on POSIX, msvcrt on
+Windows; never follows a symlink; the lock file is removed on release) while a
+store is checked, computed and written; a reader that must not see a store
+swapped under it loads it eagerly under the same lock. Leftovers of a writer
+that died between its renames are cleaned up under the lock (``recover``).
 """
 from __future__ import annotations
 
+import json
 import os
 import shutil
+import sys
 import warnings
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
-import xarray as xr
-from omegaconf import OmegaConf
-
-from . import __version__
-from .config import feed_label, to_yaml
 
 # zarr 3 warns on every consolidated write that consolidation is not yet in the
 # v3 spec; the stores are read by this package and xarray, which support it
-warnings.filterwarnings("ignore", message="Consolidated metadata is currently not part", category=UserWarning)
+warnings.filterwarnings("ignore", message="Consolidated metadata is currently not part")
 
-LINEARIZATION = "linearization.zarr"
-LOBES = "lobes.zarr"
-PER_FEED = {"slop": "slop.zarr", "timedomain": "timedomain.zarr", "comparison": "comparison.zarr"}
-
-
-def root(cfg) -> Path:
-    return Path(str(cfg.store.root))
+MANIFEST = "manifest.json"
+MANIFEST_FORMAT = 1
 
 
-def feed_dir(cfg, feed: float | None = None) -> Path:
-    return root(cfg) / feed_label(cfg.feed if feed is None else feed)
+class DamagedStore(RuntimeError):
+    """A store that cannot prove it is whole (names the store and the file)."""
+
+    def __init__(self, path, file: str, reason: str):
+        self.path, self.file, self.reason = Path(path), file, reason
+        super().__init__(f"{path} is damaged: {file}: {reason}")
 
 
-def path_of(cfg, name: str, feed: float | None = None) -> Path:
-    """Path of a dataset by contract name: linearization, lobes, impact, slop,
-    timedomain, comparison (the last three per feed)."""
-    if name in PER_FEED:
-        return feed_dir(cfg, feed) / PER_FEED[name]
-    return root(cfg) / f"{name}.zarr"
+class StoreBusy(RuntimeError):
+    """Another run holds the lock of a store."""
 
 
-def variable(dims, data, units: str, long_name: str, **attrs) -> xr.Variable:
+# ---------------------------------------------------------------------------
+# datasets
+# ---------------------------------------------------------------------------
+def variable(dims, data, units: str, long_name: str, **attrs):
+    import xarray as xr
+
     return xr.Variable(dims, np.asarray(data), attrs={"units": units, "long_name": long_name, **attrs})
 
 
-def stamp(ds: xr.Dataset, cfg, *, per_feed: bool = True, **attrs) -> xr.Dataset:
-    """Attach the resolved configuration, the package version and extra attributes.
-    Stores that do not depend on the feed (``per_feed=False``: the caches, the
-    impact test) get the configuration without ``feed`` and ``stage``, which
-    would only name whichever run wrote them last."""
-    config = cfg
-    if not per_feed:
-        config = OmegaConf.masked_copy(cfg, [k for k in cfg.keys() if k not in ("feed", "stage")])
-    ds.attrs.update({"config": to_yaml(config), "pipeline_version": __version__, **attrs})
-    return ds
+def checksummed_encoding(ds) -> dict:
+    """zarr encoding of every numeric or boolean variable: zstd, then a CRC-32C
+    checksum per chunk."""
+    from zarr.codecs import Crc32cCodec, ZstdCodec
+
+    enc = {}
+    for name in ds.variables:
+        if ds[name].dtype.kind in "biuf":
+            enc[name] = {"compressors": [ZstdCodec(level=0), Crc32cCodec()]}
+    return enc
 
 
-def write_atomic(ds: xr.Dataset, path: Path) -> Path:
-    """Write ``ds`` as a complete zarr v3 store at ``path``, replacing any old one
-    only once the new one is complete."""
+def crc32c(data: bytes) -> int:
+    import google_crc32c
+
+    return int(google_crc32c.value(data))
+
+
+def _files(path: Path) -> list[Path]:
+    return sorted(p for p in path.rglob("*") if p.is_file() and p.name != MANIFEST)
+
+
+def manifest_entries(path: Path, files=None) -> dict:
+    """{relative path: [size, crc32c]} of the files of a store."""
+    path = Path(path)
+    return {p.relative_to(path).as_posix(): [p.stat().st_size, crc32c(p.read_bytes())]
+            for p in (_files(path) if files is None else files)}
+
+
+def write_manifest(path: Path, entries: dict | None = None, **extra) -> None:
+    entries = manifest_entries(path) if entries is None else entries
+    write_text(Path(path) / MANIFEST, json.dumps({"format": MANIFEST_FORMAT, "files": entries, **extra},
+                                                 sort_keys=True))
+
+
+def read_manifest(path: Path) -> dict:
+    path = Path(path)
+    try:
+        man = json.loads((path / MANIFEST).read_text())
+        if not isinstance(man, dict) or not isinstance(man.get("files"), dict):
+            raise ValueError("no file list")
+    except FileNotFoundError:
+        raise DamagedStore(path, MANIFEST, "missing: the store was not written completely, or by an older "
+                                           "version of the pipeline") from None
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise DamagedStore(path, MANIFEST, f"unreadable ({exc})") from None
+    return man
+
+
+def verify(path: Path, *, only: list[str] | None = None) -> dict:
+    """Check every file of the manifest (or the files ``only``); raise
+    ``DamagedStore`` naming the first file that is missing, of another size or
+    whose checksum differs. Returns the manifest."""
+    path = Path(path)
+    man = read_manifest(path)
+    for rel, entry in sorted(man["files"].items()):
+        if only is None or rel in only:
+            check_file(path, rel, entry)
+    return man
+
+
+def check_file(path: Path, rel: str, entry) -> None:
+    """One manifest entry: ``[size, crc32c]``, or a list of such pairs any of
+    which may match (a file being replaced by a rename)."""
+    options = entry if entry and isinstance(entry[0], list) else [entry]
+    try:
+        data = (Path(path) / rel).read_bytes()
+    except FileNotFoundError:
+        raise DamagedStore(path, rel, "missing") from None
+    if not any(len(data) == size for size, _ in options):
+        raise DamagedStore(path, rel, f"{len(data)} bytes, written with {options[-1][0]}")
+    if not any(len(data) == size and crc32c(data) == crc for size, crc in options):
+        raise DamagedStore(path, rel, "checksum differs from the one written (the file was changed)")
+
+
+def write_atomic(ds, path: Path) -> Path:
+    """Write ``ds`` as a complete, checksummed zarr v3 store at ``path``,
+    replacing any old one only once the new one is complete. Call it holding
+    ``lock(path)``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     recover(path)
     tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
     old = path.with_name(f"{path.name}.old-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
-    for name in ds.variables:  # strings of coordinates etc. are fine; drop stale encodings
+    for name in ds.variables:  # drop encodings inherited from a store the data came from
         ds[name].encoding = {}
-    ds.to_zarr(tmp, mode="w", zarr_format=3, consolidated=True)
+    ds.to_zarr(tmp, mode="w", zarr_format=3, consolidated=True, encoding=checksummed_encoding(ds))
+    write_manifest(tmp)
     if path.exists():
         path.rename(old)
     tmp.rename(path)
@@ -80,97 +167,103 @@ def write_atomic(ds: xr.Dataset, path: Path) -> Path:
     return path
 
 
-@contextmanager
-def exclusive(path: Path):
-    """Hold an advisory lock beside ``path`` for the block; a second process
-    asking for the same store is refused at once (the lock dies with its holder,
-    SIGKILL included)."""
-    import fcntl
+def recover(path: Path) -> list[str]:
+    """Clean up after a writer that died between its renames (call it holding
+    the store's lock, so no live writer is between them): put a complete old
+    store back if the real name is missing, and remove the leftovers
+    (``.tmp-*``: incomplete; ``.old-*``: replaced). Returns what it did."""
+    path = Path(path)
+    done = []
+    for kind in ("old", "tmp"):
+        for p in sorted(path.parent.glob(f"{path.name}.{kind}-*")):
+            if kind == "old" and not path.exists():
+                p.rename(path)
+                done.append(f"restored {path.name} from {p.name}")
+            else:
+                shutil.rmtree(p, ignore_errors=True)
+                done.append(f"removed {p.name}")
+    return done
 
-    from .config import ConfigError
+
+def open_dataset(path: Path, *, eager: bool = True, check: bool = True):
+    """Open a store if it exists, else None; ``check``: verify it first
+    (``DamagedStore`` if it cannot prove it is whole); ``eager``: load every
+    variable into memory (the store may be replaced after this returns)."""
+    import xarray as xr
+
+    path = Path(path)
+    if not path.exists():
+        return None
+    if check:
+        verify(path)
+    try:
+        ds = xr.open_zarr(path, consolidated=None, chunks=None)
+        return ds.load() if eager else ds
+    except (ValueError, KeyError, OSError) as exc:
+        raise DamagedStore(path, "zarr.json", f"cannot be opened as a zarr dataset ({type(exc).__name__}: "
+                                              f"{exc})") from None
+
+
+# ---------------------------------------------------------------------------
+# small files
+# ---------------------------------------------------------------------------
+def write_text(path: Path, text: str | bytes) -> Path:
+    """Write a file atomically (temporary file beside it, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    if isinstance(text, bytes):
+        tmp.write_bytes(text)
+    else:
+        tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+    return path
+
+
+def read_json(path: Path, default=None):
+    """A JSON file, or ``default`` when it is missing; ``DamagedStore`` when it
+    is not JSON (truncated, garbage)."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return default
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise DamagedStore(path.parent, path.name, f"not readable JSON ({exc})") from None
+
+
+# ---------------------------------------------------------------------------
+# locks
+# ---------------------------------------------------------------------------
+def _lock_path(path: Path) -> Path:
+    lock_file = Path(f"{path}.lock")
+    if lock_file.is_symlink():
+        raise StoreBusy(f"{lock_file} is a symbolic link; refusing to use it as a lock (remove it)")
+    return lock_file
+
+
+@contextmanager
+def lock(path: Path, *, wait: float = 600.0, what: str = "", echo=None):
+    """Hold the lock of the store at ``path`` for the block. ``wait``: seconds to
+    wait for another holder (0: refuse at once with ``StoreBusy``); ``echo``
+    says once that this run waits."""
+    from filelock import FileLock, Timeout
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path.with_name(path.name + ".lock"), "a+") as fh:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            fh.seek(0)
-            raise ConfigError(f"{path} is being written by another run (pid {fh.read().strip() or '?'}); "
-                              "wait for it to finish or use another store.root") from None
-        fh.seek(0)
-        fh.truncate()
-        fh.write(str(os.getpid()))
-        fh.flush()
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
-
-
-def _alive(pid: int) -> bool:
+    flock = FileLock(_lock_path(path), timeout=wait, thread_local=False)
     try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def recover(path: Path) -> None:
-    """Clean up after a writer that died between its two renames: put a complete
-    old store back if the real name is missing, and remove the leftovers
-    (``.tmp-PID``: incomplete; ``.old-PID``: replaced) of dead processes."""
-    path = Path(path)
-    for kind in ("old", "tmp"):
-        for p in sorted(path.parent.glob(f"{path.name}.{kind}-*")):
-            pid = p.name.rsplit("-", 1)[-1]
-            if not pid.isdigit() or _alive(int(pid)):
-                continue
-            if kind == "old" and not path.exists():
-                p.rename(path)
-            else:
-                shutil.rmtree(p, ignore_errors=True)
-
-
-def open_dataset(path: Path) -> xr.Dataset | None:
-    """Open a store if it exists (lazily, without dask: the stages read whole
-    variables, and dask's scheduling would cost more than the reads), else None."""
-    path = Path(path)
-    recover(path)
-    if not path.exists():
-        return None
-    return xr.open_zarr(path, consolidated=None, chunks=None)
-
-
-def load(name: str, feed: float | None = None, root: str | Path = "data") -> xr.Dataset:
-    """One-line loader for notebooks: ``pipeline.load("slop", feed=0.04)``.
-
-    ``name`` is one of linearization, lobes, impact (no feed) or slop,
-    timedomain, comparison (per feed).
-    """
-    root = Path(root)
-    if name in PER_FEED:
-        if feed is None:
-            raise ValueError(f"load({name!r}) needs the feed, e.g. feed=0.04")
-        path = root / feed_label(feed) / PER_FEED[name]
-    elif name in ("linearization", "lobes", "impact"):
-        path = root / f"{name}.zarr"
-    else:
-        raise ValueError(f"unknown dataset {name!r}: allowed are linearization, lobes, impact, "
-                         + ", ".join(PER_FEED))
-    if not path.exists():
-        raise FileNotFoundError(f"{path} does not exist: run `python -m pipeline` first")
-    return xr.open_zarr(path, consolidated=None)
-
-
-def feeds_in_store(root_dir: str | Path) -> list[float]:
-    """Feeds that have a SLOP store under the root, sorted."""
-    out = []
-    for p in Path(root_dir).glob("feed-*/slop.zarr"):
+        flock.acquire(timeout=0)
+    except Timeout:
+        if wait <= 0:
+            raise StoreBusy(f"{path} is being written by another run{what}; wait for it to finish or use "
+                            "another store.root") from None
+        (echo or (lambda m: print(m, file=sys.stderr)))(f"waiting for {path} (held by another run)")
         try:
-            out.append(float(p.parent.name[len("feed-"):]))
-        except ValueError:
-            continue
-    return sorted(out)
+            flock.acquire(timeout=wait)
+        except Timeout:
+            raise StoreBusy(f"{path} stayed locked by another run for {wait:g} s") from None
+    try:
+        yield
+    finally:
+        flock.release()

@@ -6,40 +6,43 @@ speeds; the lobe surface is computed at those speeds from the cached
 linearizations), not resampled from the SLOP picture. Per cut: the agreement
 category; per speed: both boundaries and their distance (mm); where both are
 unstable: the chatter-frequency error (Hz). Summary fractions are attributes.
+Under DVC it also writes the fractions as DVC metrics and both boundaries
+as DVC plots (``<root>/dvc/``).
 """
 from __future__ import annotations
+
+import json
 
 import numpy as np
 import xarray as xr
 
-from pipeline import store
-from pipeline.config import digest
+from pipeline import store, sweep
+from pipeline.context import Context, existing
+from pipeline.model import feed
 from pipeline.physics import compare as cmp
-from pipeline.physics.cutting import cut_load
 from pipeline.physics.slop import smallest_unstable
+from pipeline.plotting import draw_recorded
+from pipeline.plotting.validation import CompareInputs
+from pipeline.store import variable
 
-from . import StageResult
-from . import linearize, lobes, slop
+from . import Stage, StageResult
+from .linearize import cached as cached_linearization, surface
+from .timedomain import VARIABLES
 
 
-def slop_on_grid(cfg, chip_width: np.ndarray, spindle_speed: np.ndarray) -> xr.Dataset:
+def slop_on_grid(ctx: Context, chip_width: np.ndarray, spindle_speed: np.ndarray) -> xr.Dataset:
     """SLOP map of the current feed on the given grid (in memory)."""
-    lin = linearize.cached(cfg)
+    lin = cached_linearization(ctx)
     if lin is None:
-        raise RuntimeError("the linearization cache is missing or stale: run stage=linearize")
-    need = float(cut_load(np.max(chip_width), float(cfg.feed), cfg.cutting.ks, cfg.cutting.angle))
-    lin = lin.load()
-    if float(lin["load"].max()) < need:
-        raise RuntimeError(f"the linearization cache reaches {float(lin['load'].max()):g} N, "
-                           f"the time-domain grid needs {need:g} N: run stage=linearize")
-    lob = lobes.compute(cfg, lin, spindle_speed)
-    return slop.compute(cfg, lob, float(cfg.feed), chip_width)
+        raise RuntimeError("the linearization cache is missing: run stage=linearize")
+    surf = surface(ctx, lin=lin)
+    return surf.slop(feed(ctx.cfg), chip_width, float(ctx.cfg.slop.baseline_load), speeds=spindle_speed)
 
 
-def compute(cfg, td: xr.Dataset) -> xr.Dataset:
+def compute(ctx: Context, td: xr.Dataset) -> xr.Dataset:
     chip = td.chip_width.values
     speeds = td.spindle_speed.values
-    s = slop_on_grid(cfg, chip, speeds)
+    s = slop_on_grid(ctx, chip, speeds)
     td_stable = td.stable.values.astype(bool)
     codes = cmp.agreement(s.stable.values, td_stable)
     frac = cmp.fractions(codes)
@@ -48,23 +51,22 @@ def compute(cfg, td: xr.Dataset) -> xr.Dataset:
     distance = b_slop - b_td
     both = codes == cmp.BOTH_UNSTABLE
     f_err = np.where(both, s.chatter_frequency.values - td.chatter_frequency.values, np.nan)
-    v = store.variable
     g = ("chip_width", "spindle_speed")
     ds = xr.Dataset(
         {
-            "agreement": v(g, codes, "1", "SLOP vs time domain per cut",
-                           flag_values=list(range(4)), flag_meanings=" ".join(cmp.MEANINGS)),
-            "slop_stable": v(g, s.stable.values, "1", "SLOP verdict on the time-domain grid"),
-            "slop_chatter_frequency": v(g, s.chatter_frequency.values, "Hz",
-                                        "SLOP chatter frequency on the time-domain grid (NaN where stable)"),
-            "frequency_error": v(g, f_err, "Hz",
-                                 "SLOP minus time-domain chatter frequency where both are unstable"),
-            "slop_b_crit": v(("spindle_speed",), b_slop, "mm", "SLOP boundary: smallest unstable chip width"),
-            "timedomain_b_crit": v(("spindle_speed",), b_td, "mm",
-                                   "time-domain boundary: smallest unstable chip width"),
-            "boundary_distance": v(("spindle_speed",), distance, "mm",
-                                   "SLOP boundary minus time-domain boundary (negative: SLOP conservative; "
-                                   "NaN where either has no unstable width in range)"),
+            "agreement": variable(g, codes, "1", "SLOP vs time domain per cut",
+                                  flag_values=list(range(4)), flag_meanings=" ".join(cmp.MEANINGS)),
+            "slop_stable": variable(g, s.stable.values, "1", "SLOP verdict on the time-domain grid"),
+            "slop_chatter_frequency": variable(g, s.chatter_frequency.values, "Hz",
+                                               "SLOP chatter frequency on the time-domain grid (NaN where stable)"),
+            "frequency_error": variable(g, f_err, "Hz", "SLOP minus time-domain chatter frequency where both "
+                                                        "are unstable"),
+            "slop_b_crit": variable(("spindle_speed",), b_slop, "mm", "SLOP boundary: smallest unstable chip width"),
+            "timedomain_b_crit": variable(("spindle_speed",), b_td, "mm",
+                                          "time-domain boundary: smallest unstable chip width"),
+            "boundary_distance": variable(("spindle_speed",), distance, "mm",
+                                          "SLOP boundary minus time-domain boundary (negative: SLOP conservative; "
+                                          "NaN where either has no unstable width in range)"),
         },
         coords={"chip_width": td.chip_width.variable, "spindle_speed": td.spindle_speed.variable},
     )
@@ -79,47 +81,70 @@ def compute(cfg, td: xr.Dataset) -> xr.Dataset:
         "speeds_with_one_boundary": one_sided,
         "median_abs_frequency_error_hz": float(np.nanmedian(np.abs(f_err))) if both.any() else float("nan"),
         "mean_abs_frequency_error_hz": float(np.nanmean(np.abs(f_err))) if both.any() else float("nan"),
-        "feed": float(cfg.feed), "feed_units": "mm/rev",
     })
     return ds
 
 
-#: version of this stage's output: bump it when the dataset changes, so that older
-#: stores are recomputed instead of being taken as up to date
-FORMAT = 2
-
-
-def input_key(cfg, td: xr.Dataset) -> str:
-    return digest({"slop": slop.input_key(cfg), "timedomain": td.attrs.get("input_key"), "format": FORMAT})
-
-
-def run(cfg) -> StageResult:
-    path = store.path_of(cfg, "comparison")
-    td = store.open_dataset(store.path_of(cfg, "timedomain"))
-    if td is None:
+def read_sweep(ctx: Context) -> xr.Dataset:
+    """The feed's time-domain store in memory, checked and complete."""
+    path = ctx.output("timedomain")
+    if not path.exists():
         raise RuntimeError("no time-domain sweep for this feed: run stage=timedomain")
-    td = td.load()
-    if not bool(td.done.values.all()):
-        raise RuntimeError(f"the time-domain sweep is incomplete ({int(td.done.sum())}/{td.done.size} cuts "
-                           "done): rerun stage=timedomain to finish it")
-    key = input_key(cfg, td)
-    old = store.open_dataset(path)
-    if old is not None and old.attrs.get("input_key") == key:
-        ds = old.load()
-        note = "up to date; "
-    else:
-        ds = store.stamp(compute(cfg, td), cfg, input_key=key)
-        store.write_atomic(ds, path)
-        note = ""
-    from . import compare_figures
+    with store.lock(path, wait=0, what=" (a time-domain sweep is running)"):
+        st = sweep.state(path, VARIABLES)
+        if st.attrs.get("input_key") != ctx.key("timedomain"):
+            raise RuntimeError(f"{path} was made from other inputs: run stage=timedomain")
+        if not bool(st.done.all()):
+            raise RuntimeError(f"the time-domain sweep is incomplete ({int(st.done.sum())}/{st.done.size} cuts "
+                               "done" + (f", {len(st.damaged)} damaged blocks" if st.damaged else "")
+                               + "): rerun stage=timedomain to finish it")
+        return xr.open_zarr(path, consolidated=None, chunks=None).load()
 
-    figs = compare_figures.draw(cfg, ds, td)
+
+def summary(ds) -> str:
     a = ds.attrs
-    summary = (f"{note}{ds.agreement.size} cuts: agree {a['agreement_fraction']:.1%} "
-               f"(both stable {a['fraction_both_stable']:.1%}, both unstable {a['fraction_both_unstable']:.1%}), "
-               f"SLOP-only unstable {a['fraction_slop_only_unstable']:.1%}, "
-               f"time-domain-only unstable {a['fraction_timedomain_only_unstable']:.1%}; "
-               f"mean |boundary distance| {a['mean_abs_boundary_distance_mm']:.3f} mm over "
-               f"{a['speeds_with_both_boundaries']} speeds ({a['speeds_with_one_boundary']} with one boundary only), "
-               f"median |frequency error| {a['median_abs_frequency_error_hz']:.1f} Hz")
-    return StageResult(summary, [path, *figs], {k: v for k, v in a.items() if k.startswith(("fraction", "mean", "median", "agreement"))})
+    return (f"{ds.agreement.size} cuts: agree {a['agreement_fraction']:.1%} "
+            f"(both stable {a['fraction_both_stable']:.1%}, both unstable {a['fraction_both_unstable']:.1%}), "
+            f"SLOP-only unstable {a['fraction_slop_only_unstable']:.1%}, "
+            f"time-domain-only unstable {a['fraction_timedomain_only_unstable']:.1%}; "
+            f"mean |boundary distance| {a['mean_abs_boundary_distance_mm']:.3f} mm over "
+            f"{a['speeds_with_both_boundaries']} speeds ({a['speeds_with_one_boundary']} with one boundary only), "
+            f"median |frequency error| {a['median_abs_frequency_error_hz']:.1f} Hz")
+
+
+def run(ctx: Context) -> StageResult:
+    path = ctx.output("compare")
+    td = read_sweep(ctx)
+    with store.lock(path):
+        ds, note = existing(ctx, "compare", path)
+        up = ds is not None
+        if not up:
+            ds = compute(ctx, td)
+            ds = ctx.stamp(ds, "compare", headline=json.dumps({"agreement": ds.attrs["agreement_fraction"]}))
+            store.write_atomic(ds, path)
+    dpi = int(ctx.cfg.figures.dpi)
+    figs, _ = draw_recorded("compare", f"{ctx.key('compare')}-dpi{dpi}", lambda: CompareInputs(ds, td),
+                            ctx.feed_dir() / "figures", dpi)
+    a = ds.attrs
+    numbers = {k: v for k, v in a.items() if k.startswith(("fraction", "mean", "median", "agreement"))}
+    numbers["agreement"] = a["agreement_fraction"]
+    return StageResult(("up to date; " if up else "") + summary(ds) + (f" ({note})" if note else ""),
+                       [path, *figs], numbers)
+
+
+def dvc_files(ctx: Context) -> dict:
+    """DVC's metrics (the fractions) and plots (the boundaries per speed)."""
+    ds = store.open_dataset(ctx.output("compare"))
+    a = ds.attrs
+    metrics = {k: float(a[k]) for k in sorted(a) if k.startswith(("fraction_", "mean_", "median_"))
+               or k == "agreement_fraction"}
+    rows = ["spindle_speed_rpm,slop_b_crit_mm,timedomain_b_crit_mm"]
+    for n, bs, bt in zip(ds.spindle_speed.values, ds.slop_b_crit.values, ds.timedomain_b_crit.values):
+        rows.append(f"{n:g},{'' if np.isnan(bs) else f'{bs:g}'},{'' if np.isnan(bt) else f'{bt:g}'}")
+    return {"dvc/metrics.json": json.dumps({"feed": ctx.feed, **metrics}, indent=1, sort_keys=True) + "\n",
+            "dvc/boundaries.csv": "\n".join(rows) + "\n"}
+
+
+STAGE = Stage(
+    name="compare", run=run, store="comparison", needs=("slop", "timedomain"), format=3,
+    dvc_metrics=("dvc/metrics.json",), dvc_plots=("dvc/boundaries.csv",), dvc_files=dvc_files)

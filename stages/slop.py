@@ -1,71 +1,67 @@
-"""Stage `slop`: the SLOP stability map of one feed from the cached lobe
-surface (feed-<h>/slop.zarr): stable(chip_width, spindle_speed), the chatter
-frequency, b_crit per speed and the linear baseline."""
+"""Stage `slop`: the SLOP stability map of one feed from the lobe surface
+(feed-<h>/slop.zarr): stable(chip_width, spindle_speed), the chatter
+frequency, b_crit per speed and the linear baseline, plus ``slop.csv``
+beside it (b_crit and the linear lobes per speed, for spreadsheets)."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
-import xarray as xr
 
 from pipeline import store
-from omegaconf import OmegaConf
+from pipeline.config import grid_values
+from pipeline.context import Context, existing
+from pipeline.model import feed
 
-from pipeline.config import digest, grid_values, lobes_key
-from pipeline.physics.cutting import cut_load
-from pipeline.physics.slop import stability_map, surface_at_loads
-
-from . import StageResult
-from . import lobes as lobes_stage
-
-
-def compute(cfg, lob: xr.Dataset, feed: float, chip_width: np.ndarray) -> xr.Dataset:
-    """SLOP map of ``feed`` (mm/rev) over ``chip_width`` (mm) x the surface's speeds."""
-    b_lim = lob.b_lim.transpose("branch", "load", "spindle_speed").values
-    f_ch = lob.chatter_frequency.transpose("branch", "load", "spindle_speed").values
-    loads = lob["load"].values
-    cut = cut_load(chip_width, feed, cfg.cutting.ks, cfg.cutting.angle)
-    b_at, f_at = surface_at_loads(b_lim, f_ch, loads, cut)
-    stable, freq, b_crit = stability_map(chip_width, b_at, f_at)
-    base_b, _ = surface_at_loads(b_lim, f_ch, loads, [float(cfg.slop.baseline_load)])
-    v = store.variable
-    w, s = ("chip_width",), ("spindle_speed",)
-    return xr.Dataset(
-        {
-            "stable": v(w + s, stable, "1", "SLOP verdict: stable on every static branch"),
-            "chatter_frequency": v(w + s, freq, "Hz", "SLOP chatter frequency (NaN where stable)"),
-            "b_crit": v(s, b_crit, "mm", "smallest unstable chip width (NaN: none in range)"),
-            "linear_b_lim": v(s, base_b[0, 0], "mm",
-                              f"linear lobes at the baseline load {float(cfg.slop.baseline_load):g} N"),
-            "cut_load": v(w, cut, "N", "static tool X-force of the cut, Ks b h sin(beta)"),
-        },
-        coords={
-            "chip_width": v(w, chip_width, "mm", "chip width"),
-            "spindle_speed": lob.spindle_speed.variable,
-        },
-        attrs={"feed": float(feed), "feed_units": "mm/rev"},
-    )
+from . import Stage, StageResult
+from .linearize import cached as cached_linearization, surface
+from .lobes import cached as cached_lobes
 
 
-def input_key(cfg) -> str:
-    """What the SLOP map of this feed depends on: the lobe surface, feed, chip widths, baseline."""
-    return digest({"lobes": lobes_key(cfg), "feed": float(cfg.feed), "baseline": float(cfg.slop.baseline_load),
-                    "chip_width": OmegaConf.to_container(cfg.grid.chip_width)})
+def headline(ds) -> dict:
+    b = ds.b_crit.values
+    return {"unstable_share": float(1.0 - float(ds.stable.mean())),
+            "min_b_crit_mm": float(np.nanmin(b)) if np.isfinite(b).any() else float("nan")}
 
 
-def run(cfg) -> StageResult:
-    path = store.path_of(cfg, "slop")
-    key = input_key(cfg)
-    old = store.open_dataset(path)
-    if old is not None and old.attrs.get("input_key") == key:
-        return StageResult(f"feed {float(cfg.feed):g} mm/rev: up to date", [path], {"computed": 0})
-    lob = lobes_stage.cached(cfg)
-    if lob is None:
-        raise RuntimeError("the lobe surface is missing or stale: run stage=lobes")
-    chip = grid_values(cfg.grid.chip_width)
-    ds = compute(cfg, lob.load(), float(cfg.feed), chip)
-    store.stamp(ds, cfg, lobes_key=lobes_key(cfg), input_key=key)
-    store.write_atomic(ds, path)
-    unstable = 1.0 - float(ds.stable.mean())
-    return StageResult(
-        f"feed {float(cfg.feed):g} mm/rev: {ds.sizes['chip_width']} x {ds.sizes['spindle_speed']} cuts, "
-        f"{unstable:.1%} unstable, min b_crit {float(ds.b_crit.min()):.3g} mm", [path],
-        {"computed": 1, "unstable_fraction": unstable})
+def summary(ctx: Context, ds, note="") -> str:
+    h = headline(ds)
+    return (f"feed {ctx.feed:g} mm/rev: {ds.sizes['chip_width']} x {ds.sizes['spindle_speed']} cuts, "
+            f"{h['unstable_share']:.1%} unstable, min b_crit {h['min_b_crit_mm']:.3g} mm{note}")
+
+
+def export_csv(ds, path):
+    """b_crit and linear_b_lim per speed as CSV (mm, rpm), for spreadsheets."""
+    lines = ["# SLOP limits at feed %g mm/rev; b_crit: smallest unstable chip width (empty: none in range)"
+             % float(ds.attrs["feed"]), "spindle_speed_rpm,b_crit_mm,linear_b_lim_mm"]
+    for n, b, lin in zip(ds.spindle_speed.values, ds.b_crit.values, ds.linear_b_lim.values):
+        lines.append(f"{n:g},{'' if np.isnan(b) else f'{b:g}'},{'' if not np.isfinite(lin) else f'{lin:.6g}'}")
+    return store.write_text(path, "\n".join(lines) + "\n")
+
+
+def run(ctx: Context) -> StageResult:
+    path = ctx.output("slop")
+    csv = path.with_suffix(".csv")
+    with store.lock(path):
+        old, note = existing(ctx, "slop", path)
+        if old is not None:
+            if not csv.exists():
+                export_csv(old, csv)
+            return StageResult(f"feed {ctx.feed:g} mm/rev: up to date", [path, csv],
+                               {"computed": 0, **headline(old)})
+        surf = surface(ctx, lin=cached_linearization(ctx), lobes=cached_lobes(ctx))
+        cfg = ctx.cfg
+        ds = surf.slop(feed(cfg), grid_values(cfg.grid.chip_width), float(cfg.slop.baseline_load))
+        caches = {"linearization": ctx.output("linearize").relative_to(ctx.root).as_posix(),
+                  "lobes": ctx.output("lobes").relative_to(ctx.root).as_posix()}
+        ds = ctx.stamp(ds, "slop", headline=json.dumps(headline(ds)), caches=json.dumps(caches))
+        store.write_atomic(ds, path)
+        export_csv(ds, csv)
+    return StageResult(summary(ctx, ds, f" ({note})" if note else ""), [path, csv],
+                       {"computed": 1, **headline(ds), "in_memory_lobe_loads": surf.computed["lobe_loads"]})
+
+
+STAGE = Stage(
+    name="slop", run=run, store="slop", needs=("lobes",),
+    outputs=lambda ctx: [ctx.feed_dir() / "slop.zarr", ctx.feed_dir() / "slop.csv"],
+    params=("feed", "grid.chip_width", "slop.baseline_load"), format=2)

@@ -1,7 +1,10 @@
-# Force-deflection curve from a CSV (header deflection_um|deflection_m,force_N|force_kN),
-# measured from the preloaded equilibrium (F(0) = 0); monotonic or not.
+# A force-deflection curve from a CSV, measured from the preloaded equilibrium (F(0) = 0);
+# monotonic or not. Columns are found by their names, in any order: one deflection column
+# (deflection_um, Deflection [mm], d / nm, ...) and one force column (force_N, Force [kN], ...).
+defaults:
+  - schema_tabulated  # this law's keys and types (pipeline/physics/joints.py, TabulatedJoint.Config)
+  - _self_
 law: tabulated
-k: 7.55e9        # unused by this law
-preload: 140.0   # unused by this law
-stiffness: 5.995e7   # unused by this law
 table: ???       # path to the CSV, e.g. joint.table=my_guideway.csv
+mirror: false    # true: the table is one-sided (compression, d >= 0, as catalogues print it); mirror
+                 # it, F(-d) = -F(d), for the guideway's two opposed ball rows

@@ -1,35 +1,137 @@
 """Joint laws: restoring force of one guideway as a function of its deflection.
 
-Every law offers the same interface (SI units: deflection in m, force in N):
+Every law is one class deriving from ``JointLaw`` (SI units: deflection in m,
+force in N) and registers itself by its ``name``. A law carries:
 
-- ``force(d)``      restoring force F(d), vectorized;
-- ``stiffness(d)``  tangent stiffness dF/dd in N/m, vectorized;
-- ``deflections(f)`` every deflection d with F(d) = f (a list per force value);
-- ``monotonic``     True when F is strictly increasing (one static solution);
-- ``kernel``        ``(code, params)``: a flat float64 description that the
-  compiled time-domain kernel evaluates (see ``evaluate_kernel_law``).
+- ``Config``: the schema of its configuration group (``conf/joint/<name>.yaml``
+  names it in its defaults list); only the keys this law uses;
+- ``from_config(values)``: the law from its configuration values (a plain dict,
+  SI already), checking its own parameters (``ParameterError`` names the key);
+- ``identity(values)``: what a cache key is made of (the table's content, not
+  its path, for a tabulated law);
+- the numpy form: ``force(d)``, ``stiffness(d)`` (tangent dF/dd, N/m),
+  ``deflections(f)`` (every d with F(d) = f), ``monotonic``;
+- ``kernel``: ``(code, params)``, its compiled twin for the time-domain
+  integrator: one of the named codes of ``kernel_laws`` with a flat float64
+  parameter vector (a new law maps onto a code there, often exactly onto the
+  piecewise cubic, or adds one to that file);
+- figure hints: ``describe()`` (one line with units), ``plot_half_span(d)``,
+  ``landmarks()`` (deflections worth marking), ``landmark_forces()``
+  (joint forces worth marking), ``table_points()``.
 
-Laws: ``HertzJoint`` (preloaded Hertzian guideway, SPEC 1), ``LinearJoint`` and
-``TabulatedJoint`` (a force-deflection curve, e.g. from a manufacturer's
+Laws here: ``HertzJoint`` (preloaded Hertzian guideway, paper eq. 4-6),
+``LinearJoint`` (the degenerate case: SLOP == linear lobes) and
+``TabulatedJoint`` (a force-deflection curve, e.g. a manufacturer's
 catalogue, monotonic or not).
 """
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
-#: kernel codes understood by ``evaluate_kernel_law`` and the simulator
-KERNEL_LINEAR, KERNEL_HERTZ, KERNEL_PPOLY = 0, 1, 2
+from . import ParameterError
+from .kernel_laws import HERTZ, LINEAR, PPOLY, evaluate_kernel_law  # noqa: F401  (re-exported)
+
+#: compatibility names of the kernel codes (the codes live in ``kernel_laws``)
+KERNEL_LINEAR, KERNEL_HERTZ, KERNEL_PPOLY = LINEAR, HERTZ, PPOLY
+
+#: every registered law by name (filled by ``JointLaw.__init_subclass__``)
+LAWS: dict[str, type["JointLaw"]] = {}
+
+_MISSING = "???"  # OmegaConf's marker of a mandatory value
+
+
+class JointLaw:
+    """Base of the joint laws; see the module docstring for the interface."""
+
+    name: ClassVar[str] = ""
+    Config: ClassVar[type]
+    monotonic: bool = True
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if cls.__dict__.get("name"):
+            LAWS[cls.name] = cls
+
+    # -- configuration -------------------------------------------------------
+    @classmethod
+    def from_config(cls, values: dict) -> "JointLaw":
+        return cls(**{k: v for k, v in values.items() if k != "law"})
+
+    @classmethod
+    def identity(cls, values: dict) -> dict:
+        return {k: (float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else v)
+                for k, v in values.items()}
+
+    # -- numpy form ------------------------------------------------------------
+    def force(self, d):
+        raise NotImplementedError
+
+    def stiffness(self, d):
+        raise NotImplementedError
+
+    def deflections(self, f):
+        """Every deflection d with F(d) = f, a 1-D array per force value (a
+        strictly increasing law: one each, by bracketed Newton)."""
+        f = np.atleast_1d(np.asarray(f, dtype=float))
+        return [np.array([d]) for d in _invert_monotonic(self, f)]
+
+    @property
+    def kernel(self) -> tuple[int, np.ndarray]:
+        raise NotImplementedError
+
+    # -- figures ---------------------------------------------------------------
+    def describe(self) -> str:
+        return self.name
+
+    def plot_half_span(self, d_op) -> float:
+        """Half width (m) of the deflection range worth plotting around the
+        operating deflections ``d_op``."""
+        return max(1.5 * float(np.nanmax(np.abs(d_op))) if np.size(d_op) else 0.0, 1e-6)
+
+    def landmarks(self) -> list[tuple[float, str]]:
+        return []
+
+    def landmark_forces(self) -> list[tuple[float, str]]:
+        return []
+
+    def table_points(self):
+        return None
+
+
+def _positive(key, value, unit, lo=0.0, hi=np.inf):
+    v = float(value)
+    if not np.isfinite(v) or v <= lo:
+        raise ParameterError(key, f"{value!r}: must be a finite number > {lo:g} {unit}")
+    if v > hi:
+        raise ParameterError(key, f"{value!r}: implausible, at most {hi:g} {unit}")
+    return v
 
 
 @dataclass(frozen=True)
-class LinearJoint:
-    """Linear spring ``F = k d`` (the degenerate case: SLOP == linear lobes)."""
+class LinearJoint(JointLaw):
+    """Linear spring ``F = k d``."""
+
+    name: ClassVar[str] = "linear"
+
+    @dataclass
+    class Config:
+        law: str = "linear"
+        stiffness: float = 5.995083e7  # N/m
 
     k: float  # N/m
     monotonic: bool = True
+
+    def __post_init__(self):
+        _positive("stiffness", self.k, "N/m", hi=1e13)
+
+    @classmethod
+    def from_config(cls, values):
+        return cls(k=float(values["stiffness"]))
 
     def force(self, d):
         return self.k * np.asarray(d, dtype=float)
@@ -42,20 +144,40 @@ class LinearJoint:
 
     @property
     def kernel(self):
-        return KERNEL_LINEAR, np.array([self.k], dtype=float)
+        return LINEAR, np.array([self.k], dtype=float)
+
+    def describe(self):
+        return f"linear joint: k = {self.k / 1e6:.4g} N/µm"
 
 
 @dataclass(frozen=True)
-class HertzJoint:
-    """Two preloaded ball rows in opposition (paper eq. 4-6, SPEC 1).
+class HertzJoint(JointLaw):
+    """Two preloaded ball rows in opposition (paper eq. 4-6).
 
     ``k`` is the Hertz coefficient in N/m^1.5, ``preload`` the preload force
     Fp in N; the preload deflection is ``x0 = (Fp/k)^(2/3)``.
     """
 
+    name: ClassVar[str] = "hertz"
+
+    @dataclass
+    class Config:
+        law: str = "hertz"
+        k: float = 7.55e9  # N/m^1.5
+        preload: float = 140.0  # N
+
     k: float  # N/m^1.5
     preload: float  # N
     monotonic: bool = True
+
+    def __post_init__(self):
+        _positive("k", self.k, "N/m^1.5")
+        _positive("preload", self.preload, "N")
+        x0 = self.x0
+        if not 1e-9 <= x0 <= 1e-3:
+            raise ParameterError(
+                "preload", f"{self.preload:g} N with k = {self.k:g} N/m^1.5 gives a preload deflection "
+                f"x0 = (Fp/k)^(2/3) = {x0:.3g} m; a ball guideway's lies between 1 nm and 1 mm")
 
     @property
     def x0(self) -> float:
@@ -81,22 +203,39 @@ class HertzJoint:
         down = np.clip(x0 - d, 0.0, None)
         return 1.5 * self.k * (np.sqrt(up) + np.sqrt(down))
 
-    def deflections(self, f):
-        f = np.atleast_1d(np.asarray(f, dtype=float))
-        return [np.array([d]) for d in _invert_monotonic(self, f)]
-
     @property
     def kernel(self):
-        return KERNEL_HERTZ, np.array([self.k, self.x0], dtype=float)
+        return HERTZ, np.array([self.k, self.x0], dtype=float)
+
+    def describe(self):
+        return (f"Hertz guideway: k = {self.k:.3g} N/m^1.5, preload Fp = {self.preload:g} N, "
+                f"x0 = {self.x0 * 1e6:.2f} µm")
+
+    def plot_half_span(self, d_op):
+        return max(3.0 * self.x0, 1.3 * float(np.nanmax(np.abs(d_op))) if np.size(d_op) else 0.0)
+
+    def landmarks(self):
+        return [(-self.x0, ""), (self.x0, f"d = ±x0 = ±{self.x0 * 1e6:.2f} µm: preload lost (one ball row unloaded)")]
+
+    def landmark_forces(self):
+        return [(self.preload_loss_force, "loses preload")]
 
 
 @dataclass(frozen=True)
-class TabulatedJoint:
+class TabulatedJoint(JointLaw):
     """Force-deflection curve through tabulated points (shape-preserving
     piecewise cubic, continuous with a continuous slope; linear beyond the
     table with the end slopes). Non-monotonic curves are allowed: their
     falling parts are statically unstable and the static solver finds every
     stable branch."""
+
+    name: ClassVar[str] = "tabulated"
+
+    @dataclass
+    class Config:
+        law: str = "tabulated"
+        table: str = _MISSING  # CSV path
+        mirror: bool = False  # a one-sided (compression) curve: F(-d) = -F(d)
 
     deflection: np.ndarray  # m, strictly increasing
     force_table: np.ndarray  # N
@@ -107,39 +246,42 @@ class TabulatedJoint:
         d = np.asarray(self.deflection, dtype=float)
         f = np.asarray(self.force_table, dtype=float)
         if d.ndim != 1 or d.shape != f.shape or d.size < 3:
-            raise ValueError(f"joint table {self.source}: needs at least 3 (deflection, force) rows")
+            raise ParameterError("table", f"{self.source}: needs at least 3 (deflection, force) rows")
         if np.any(np.diff(d) <= 0):
-            raise ValueError(f"joint table {self.source}: deflection must be strictly increasing")
+            raise ParameterError("table", f"{self.source}: deflection must be strictly increasing")
         if not (d[0] < 0 < d[-1]):
-            raise ValueError(
-                f"joint table {self.source}: deflection must span both sides of 0 "
-                f"(got {d[0]:.3g} .. {d[-1]:.3g} m)")
+            raise ParameterError("table", f"{self.source}: deflection must span both sides of 0 "
+                                          f"(got {d[0]:.3g} .. {d[-1]:.3g} m)")
         from scipy.interpolate import PchipInterpolator  # imported here: slow, and only this law needs it
 
         pp = PchipInterpolator(d, f, extrapolate=False)
         f0 = float(pp(0.0))
         if abs(f0) > 1e-6 * np.max(np.abs(f)):
-            raise ValueError(
-                f"joint table {self.source}: force at zero deflection is {f0:.4g} N; the table is "
-                "measured from the preloaded equilibrium, so F(0) must be 0")
+            raise ParameterError("table", f"{self.source}: force at zero deflection is {f0:.4g} N; the table is "
+                                          "measured from the preloaded equilibrium, so F(0) must be 0")
         object.__setattr__(self, "_pp", pp)
+        slope0 = float(pp.derivative()(0.0))
+        if slope0 <= 0:
+            raise ParameterError("table", f"{self.source}: the force falls at zero deflection (slope "
+                                          f"{slope0:.3g} N/m): the unloaded slide would be statically unstable")
 
     @classmethod
-    def from_csv(cls, path: str | Path) -> "TabulatedJoint":
-        """Read a CSV with a header naming the units: ``deflection_um`` or
-        ``deflection_m``, and ``force_N`` or ``force_kN``."""
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"joint table not found: {path}")
-        with path.open() as fh:
-            header = [h.strip() for h in fh.readline().split(",")]
-        scales = {"deflection_um": 1e-6, "deflection_m": 1.0, "force_N": 1.0, "force_kN": 1e3}
-        if len(header) != 2 or header[0] not in scales or header[1] not in scales:
-            raise ValueError(
-                f"joint table {path}: header must be 'deflection_um|deflection_m,force_N|force_kN', "
-                f"got {','.join(header)!r}")
-        data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
-        return cls(data[:, 0] * scales[header[0]], data[:, 1] * scales[header[1]], source=str(path))
+    def from_csv(cls, path: str | Path, *, mirror: bool = False) -> "TabulatedJoint":
+        """Read the curve from a CSV (see ``pipeline.joint_table``)."""
+        from pipeline.joint_table import read_joint_table
+
+        d, f = read_joint_table(path, mirror=mirror)
+        return cls(d, f, source=str(path))
+
+    @classmethod
+    def from_config(cls, values):
+        return cls.from_csv(values["table"], mirror=bool(values.get("mirror", False)))
+
+    @classmethod
+    def identity(cls, values):
+        path = Path(str(values["table"]))
+        return {"law": cls.name, "mirror": bool(values.get("mirror", False)),
+                "table_sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
 
     @property
     def monotonic(self) -> bool:
@@ -178,38 +320,20 @@ class TabulatedJoint:
 
     @property
     def kernel(self):
-        """Piecewise cubic in local coordinates: params = [n, breaks(n+1), c(4*n)]
-        plus linear extrapolation data taken from the end pieces."""
+        """Piecewise cubic in local coordinates: params = [n, breaks(n+1), c(4*n)],
+        linear beyond the breaks with the end slopes."""
         pp = self._pp
         n = pp.c.shape[1]
-        return KERNEL_PPOLY, np.concatenate([[n], pp.x, pp.c.T.ravel()]).astype(float)
+        return PPOLY, np.concatenate([[n], pp.x, pp.c.T.ravel()]).astype(float)
 
+    def describe(self):
+        return f"tabulated joint law ({Path(self.source).name or 'table'}, {len(self.deflection)} points)"
 
-def evaluate_kernel_law(code: int, params: np.ndarray, d: float) -> tuple[float, float]:
-    """Force and tangent stiffness from a kernel description (reference
-    implementation in plain Python; the simulator compiles the same formulas)."""
-    if code == KERNEL_LINEAR:
-        return params[0] * d, params[0]
-    if code == KERNEL_HERTZ:
-        k, x0 = params
-        up, down = max(x0 + d, 0.0), max(x0 - d, 0.0)
-        return k * (up**1.5 - down**1.5), 1.5 * k * (up**0.5 + down**0.5)
-    n = int(params[0])
-    x = params[1:n + 2]
-    c = params[n + 2:].reshape(n, 4)
-    if d <= x[0]:
-        f, s = c[0, 3], c[0, 2]
-        return f + s * (d - x[0]), s
-    if d >= x[-1]:
-        i, t = n - 1, x[-1] - x[-2]
-        a, b, cc, e = c[i]
-        f = ((a * t + b) * t + cc) * t + e
-        s = (3 * a * t + 2 * b) * t + cc
-        return f + s * (d - x[-1]), s
-    i = int(np.searchsorted(x, d, side="right") - 1)
-    t = d - x[i]
-    a, b, cc, e = c[i]
-    return ((a * t + b) * t + cc) * t + e, (3 * a * t + 2 * b) * t + cc
+    def plot_half_span(self, d_op):
+        return max(abs(float(self.deflection[0])), abs(float(self.deflection[-1])))
+
+    def table_points(self):
+        return np.asarray(self.deflection), np.asarray(self.force_table)
 
 
 def _invert_monotonic(law, f: np.ndarray) -> np.ndarray:
@@ -235,15 +359,3 @@ def _invert_monotonic(law, f: np.ndarray) -> np.ndarray:
             return d_new
         d = d_new
     return d
-
-
-def make_joint(cfg) -> HertzJoint | LinearJoint | TabulatedJoint:
-    """Build the joint law named by ``cfg.law`` ("hertz", "linear", "tabulated")."""
-    law = getattr(cfg.law, "value", str(cfg.law))  # an Enum from the typed config, or a str
-    if law == "hertz":
-        return HertzJoint(k=float(cfg.k), preload=float(cfg.preload))
-    if law == "linear":
-        return LinearJoint(k=float(cfg.stiffness))
-    if law == "tabulated":
-        return TabulatedJoint.from_csv(cfg.table)
-    raise ValueError(f"joint.law={law!r}: allowed are 'hertz', 'linear', 'tabulated'")

@@ -116,3 +116,23 @@ def _envelope_kernel(G, freq, ks, n0, dn, best, best_f, best_n):
                         best[r, j] = v
                         best_f[r, j] = f0 + t * (f1 - f0)
                         best_n[r, j] = lobe
+
+
+def individual_lobes(G: np.ndarray, freq_hz: np.ndarray, ks: float, speed_range) -> list:
+    """Lobes N = 0, 1, ... of one linearization as ``(N, speed rpm, b_lim m)``
+    curves over the frequency grid (the same formulas as the envelope), only
+    those reaching ``speed_range`` (rpm); b_lim is NaN where Re G >= 0 or the
+    phase wraps between two samples."""
+    G = np.asarray(G)
+    freq = np.asarray(freq_hz, dtype=float)
+    with np.errstate(divide="ignore"):
+        b = np.where(G.real < 0, -1.0 / (2 * ks * G.real), np.nan)
+    frac = np.mod(2.0 * np.arctan2(G.imag, G.real) - np.pi, 2 * np.pi) / (2 * np.pi)
+    b[np.r_[False, np.abs(np.diff(frac)) > 0.5]] = np.nan
+    lo, hi = speed_range
+    out = []
+    for lobe in range(0, int(60 * freq[-1] / lo) + 2):
+        n = 60 * freq / (lobe + frac)
+        if ((n >= lo) & (n <= hi) & np.isfinite(b)).any():
+            out.append((lobe, n, b))
+    return out

@@ -30,6 +30,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import SolverError
+from .structure import assemble
+
 
 @dataclass
 class StaticSolution:
@@ -55,7 +58,7 @@ def _residual(structure, law, q, force):
 
 
 def _tangent(structure, law, q):
-    return structure.stiffness_matrix(law.stiffness(q @ structure.joint_matrix.T))
+    return assemble(structure, law.stiffness(q @ structure.joint_matrix.T))
 
 
 def _trace_path(structure, law, f_max, *, ds_max=0.02, max_steps=20000, tol=1e-12):
@@ -72,7 +75,7 @@ def _trace_path(structure, law, f_max, *, ds_max=0.02, max_steps=20000, tol=1e-1
 
     def jac(y):
         q = y[:n] * q_scale
-        kt = structure.stiffness_matrix(law.stiffness(a @ q))
+        kt = assemble(structure, law.stiffness(a @ q))
         return np.hstack([kt * q_scale / f_max, -p[:, None]])
 
     y = np.zeros(n + 1)
@@ -97,14 +100,14 @@ def _trace_path(structure, law, f_max, *, ds_max=0.02, max_steps=20000, tol=1e-1
                 break
             ds /= 2
         else:
-            raise RuntimeError("static continuation failed: the step size fell below any useful value")
+            raise SolverError("static continuation failed: the step size fell below any useful value")
         y = z
         points.append(y.copy())
         ds = min(ds * (1.5 if it <= 3 else 1.0), ds_max)
         if y[n] > 1.0 + 2 * ds_max:
             break
     else:
-        raise RuntimeError(f"static continuation did not reach the load {f_max} N in {max_steps} steps")
+        raise SolverError(f"static continuation did not reach the load {f_max:g} N in {max_steps} steps")
     pts = np.array(points) * scale
     return pts[:, :n], pts[:, n]
 
@@ -169,6 +172,6 @@ def solve_static(structure, law, loads) -> StaticSolution:
     f[nan], k[nan] = np.nan, np.nan
     missing = np.all(np.isnan(q[..., 0]), axis=0)
     if missing.any():
-        raise RuntimeError(f"no stable static solution at loads {loads[missing][:5]} N")
+        raise SolverError(f"no stable static solution at loads {loads[missing][:5]} N")
     ids = branches if len(branches) else np.array([0])
     return StaticSolution(load=loads, q=q, deflection=d, joint_force=f, stiffness=k, branch=ids.astype(np.int64))

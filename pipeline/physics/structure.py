@@ -1,10 +1,17 @@
-"""Rigid slide on two guideways (SPEC 2, paper eq. 7-14).
+"""Structures: what a machine structure must say about itself, and the rigid
+slide on two guideways (paper eq. 7-14).
 
-Generalized coordinates ``q = [x, theta]`` (m, rad). Joint deflections are
-``d = A q`` with one row of ``A`` per joint; the tool deflection is
-``x_P = p . q``. Every matrix below follows from ``A``, ``p`` and the joint
-stiffnesses/damping, so a structure with other joints only needs its own
-``A``, ``p`` and ``M``.
+A structure (``Structure`` protocol) has ``n_dof`` generalized coordinates q,
+joints with deflections ``d = A q`` (``joint_matrix`` A, one row per joint,
+labelled by ``joint_labels``), a tool deflection ``x_P = p . q``
+(``tool_vector`` p), a ``mass_matrix`` M and viscous joint dampers
+``damping`` b. Everything else follows from these: the tangent stiffness
+matrix ``A^T diag(k) A``, the damping matrix, the tool-point receptance and
+the modes, for any number of DOFs and joints. The static solver needs only A,
+p and the joint law, so a statically indeterminate structure plugs in.
+
+What is still 2-DOF-only: the compiled time-domain integrators (unrolled for
+two DOFs and two joints); ``integrable`` says whether a structure fits them.
 
 All functions broadcast over leading axes of the joint stiffness array
 ``k`` (shape ``(..., n_joints)``), so a whole load grid is handled at once.
@@ -12,13 +19,57 @@ All functions broadcast over leading axes of the joint stiffness array
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numba import njit
 
+from . import ParameterError
+
+#: DOFs and joints of the compiled time-domain integrators
+INTEGRATOR_DOFS, INTEGRATOR_JOINTS = 2, 2
+
+
+@runtime_checkable
+class Structure(Protocol):
+    n_dof: int
+    joint_labels: tuple[str, ...]
+
+    @property
+    def joint_matrix(self) -> np.ndarray: ...
+
+    @property
+    def tool_vector(self) -> np.ndarray: ...
+
+    @property
+    def mass_matrix(self) -> np.ndarray: ...
+
+    @property
+    def damping(self) -> np.ndarray: ...
+
+
+def assemble(structure, joint_values) -> np.ndarray:
+    """``A^T diag(c) A`` for joint coefficients c (stiffness or damping),
+    shape (..., J) -> (..., n, n)."""
+    a = np.asarray(structure.joint_matrix, dtype=float)
+    c = np.asarray(joint_values, dtype=float)
+    return np.einsum("ji,...j,jk->...ik", a, c, a)
+
+
+def integrable(structure) -> str | None:
+    """None if the compiled integrators handle ``structure``, else why not."""
+    a = np.asarray(structure.joint_matrix)
+    if a.shape != (INTEGRATOR_JOINTS, INTEGRATOR_DOFS):
+        return (f"the compiled time-domain integrators handle {INTEGRATOR_DOFS} DOFs and "
+                f"{INTEGRATOR_JOINTS} joints; this structure has {a.shape[1]} DOFs and {a.shape[0]} joints")
+    return None
+
 
 @dataclass(frozen=True)
 class Slide:
+    """Rigid slide on two guideways: q = [x, theta] (m, rad), guideway 1 at
+    -l1, guideway 2 at +l2, the tool at +l3 from the centre of gravity."""
+
     mass: float  # kg
     inertia: float  # kg m^2
     l1: float  # m, guideway 1 at -l1
@@ -26,6 +77,19 @@ class Slide:
     l3: float  # m, tool tip at +l3
     b1: float  # N s/m
     b2: float  # N s/m
+
+    n_dof = 2
+    joint_labels = ("guideway 1 at -l1", "guideway 2 at +l2")
+
+    def __post_init__(self):
+        for key, value, unit, hi in (("mass", self.mass, "kg", 1e6), ("inertia", self.inertia, "kg m^2", 1e6),
+                                     ("l1", self.l1, "m", 100.0), ("l2", self.l2, "m", 100.0),
+                                     ("l3", self.l3, "m", 100.0)):
+            if not (np.isfinite(value) and 0 < value <= hi):
+                raise ParameterError(key, f"{value!r} {unit}: must be > 0 and at most {hi:g} {unit}")
+        for key, value in (("b1", self.b1), ("b2", self.b2)):
+            if not (np.isfinite(value) and 0 <= value <= 1e9):
+                raise ParameterError(key, f"{value!r} N s/m: must be between 0 and 1e9 N s/m")
 
     @property
     def joint_matrix(self) -> np.ndarray:
@@ -48,21 +112,17 @@ class Slide:
 
     @property
     def n_joints(self) -> int:
-        return 2
+        return len(self.joint_labels)
 
     def assemble(self, joint_values: np.ndarray) -> np.ndarray:
-        """``A^T diag(c) A`` for joint coefficients c (stiffness or damping),
-        shape (..., 2) -> (..., 2, 2)."""
-        a = self.joint_matrix
-        c = np.asarray(joint_values, dtype=float)
-        return np.einsum("ji,...j,jk->...ik", a, c, a)
+        return assemble(self, joint_values)
 
     def stiffness_matrix(self, k: np.ndarray) -> np.ndarray:
-        return self.assemble(k)
+        return assemble(self, k)
 
     @property
     def damping_matrix(self) -> np.ndarray:
-        return self.assemble(self.damping)
+        return assemble(self, self.damping)
 
     def load_split(self, tool_force) -> np.ndarray:
         """Closed-form joint forces of the statically determinate slide,
@@ -72,24 +132,27 @@ class Slide:
         return f * np.array([(self.l2 - self.l3) / s, (self.l1 + self.l3) / s])
 
 
-def make_structure(cfg) -> Slide:
-    """Build the slide from the ``structure`` config group (lengths in mm there)."""
-    return Slide(mass=float(cfg.mass), inertia=float(cfg.inertia), l1=float(cfg.l1) * 1e-3,
-                 l2=float(cfg.l2) * 1e-3, l3=float(cfg.l3) * 1e-3, b1=float(cfg.b1), b2=float(cfg.b2))
-
-
-def receptance(structure: Slide, k: np.ndarray, omega: np.ndarray) -> np.ndarray:
+def receptance(structure, k: np.ndarray, omega: np.ndarray) -> np.ndarray:
     """Tool-point receptance G_xx(w) = p^T (K - w^2 M + i w B)^-1 p in m/N.
 
-    ``k`` has shape (..., 2); ``omega`` (rad/s) shape (n,); the result has
-    shape (..., n). The 2x2 inverse is written out (vectorized over the grid).
+    ``k`` has shape (..., J); ``omega`` (rad/s) shape (n,); the result has
+    shape (..., n). Two DOFs: the 2x2 inverse written out in a compiled loop
+    (the fast path); more DOFs: a batched linear solve.
     """
     k = np.asarray(k, dtype=float)
-    kk = structure.stiffness_matrix(k.reshape(-1, k.shape[-1]))
-    out = np.empty((kk.shape[0], np.size(omega)), dtype=np.complex128)
-    _receptance_kernel(kk, structure.mass_matrix, structure.damping_matrix, structure.tool_vector,
-                       np.asarray(omega, dtype=float).ravel(), out)
-    return out.reshape(k.shape[:-1] + (np.size(omega),))
+    omega = np.asarray(omega, dtype=float).ravel()
+    kk = assemble(structure, k.reshape(-1, k.shape[-1]))
+    m = np.asarray(structure.mass_matrix, dtype=float)
+    bb = assemble(structure, structure.damping)
+    p = np.asarray(structure.tool_vector, dtype=float)
+    if p.size == 2:
+        out = np.empty((kk.shape[0], omega.size), dtype=np.complex128)
+        _receptance_kernel(kk, m, bb, p, omega, out)
+    else:
+        dyn = (kk[:, None] - (omega**2)[None, :, None, None] * m + 1j * omega[None, :, None, None] * bb)
+        rhs = np.broadcast_to(p.astype(complex), dyn.shape[:-1])[..., None]
+        out = (np.linalg.solve(dyn, rhs)[..., 0] @ p)
+    return out.reshape(k.shape[:-1] + (omega.size,))
 
 
 @njit(cache=True)
@@ -106,14 +169,14 @@ def _receptance_kernel(kk, m, bb, p, omega, out):
             out[r, i] = (p0 * p0 * d - p0 * p1 * (b + c) + p1 * p1 * a) / (a * d - b * c)
 
 
-def modes(structure: Slide, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def modes(structure, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Undamped natural frequencies |lambda|/2pi (Hz) and damping ratios (1) of the
-    linearization with joint stiffnesses ``k`` (..., 2), sorted by frequency,
+    linearization with joint stiffnesses ``k`` (..., J), sorted by frequency,
     from the state-space eigenproblem."""
     k = np.asarray(k, dtype=float)
-    kk = structure.stiffness_matrix(k)
-    m_inv = np.linalg.inv(structure.mass_matrix)
-    bb = structure.damping_matrix
+    kk = assemble(structure, k)
+    m_inv = np.linalg.inv(np.asarray(structure.mass_matrix, dtype=float))
+    bb = assemble(structure, structure.damping)
     n = kk.shape[-1]
     shape = kk.shape[:-2]
     state = np.zeros(shape + (2 * n, 2 * n))

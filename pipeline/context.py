@@ -1,0 +1,176 @@
+"""What a stage gets: the configuration, the SI model, where its experiment
+lives, and the keys of every store, derived from the stage declarations.
+
+Keys
+----
+One place, one style: a stage's inputs are ``{"format": its format, "params":
+the values of its declared configuration keys, "needs": the keys of the
+stages it needs, ...its extra inputs}``; its key is a short hash of them.
+Every store records both (``input`` as JSON, ``input_key``), so a rebuild or a
+refusal can say exactly what changed (``differences``). The joint law enters
+by its identity (a table by its content, not its path).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+from omegaconf import DictConfig, OmegaConf
+
+from .config import feed_label, plain
+from .model import Model, law_identity
+
+
+def digest(obj) -> str:
+    """Short stable hash of a JSON-able object."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def param_value(cfg: DictConfig, key: str):
+    """The value of a declared configuration key in a key: plain JSON; the joint
+    group (or any key in it) by the law's identity."""
+    if key == "joint" or key.startswith("joint."):
+        ident = law_identity(cfg)
+        return ident if key == "joint" else ident.get(key.split(".", 1)[1])
+    return plain(OmegaConf.select(cfg, key))
+
+
+def flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def differences(old: dict, new: dict) -> list[str]:
+    """What differs between two recorded inputs, key by key, readable."""
+    a, b = flat(old or {}), flat(new or {})
+    return [f"{k}: {a.get(k, '(absent)')!r} in the store, {b.get(k, '(absent)')!r} now"
+            for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+
+
+@dataclass
+class Context:
+    cfg: DictConfig
+    model: Model
+    root: Path
+    experiment_dir: Path
+    experiment_id: str
+    echo: Callable = print
+    notes: list = field(default_factory=list)
+
+    # -- the configuration ------------------------------------------------------
+    @property
+    def feed(self) -> float:
+        """Feed per revolution, mm/rev."""
+        return float(self.cfg.feed)
+
+    def with_feed(self, feed: float) -> "Context":
+        cfg = OmegaConf.merge(self.cfg, {"feed": float(feed)})
+        return replace(self, cfg=cfg)
+
+    # -- places -------------------------------------------------------------------
+    def feed_dir(self, feed: float | None = None) -> Path:
+        return self.experiment_dir / feed_label(self.feed if feed is None else feed)
+
+    def output(self, stage: str) -> Path:
+        """The store of a stage for this configuration (where its declaration says)."""
+        from stages import registry
+
+        return registry()[stage].store_path(self)
+
+    # -- keys -----------------------------------------------------------------------
+    def inputs(self, stage: str) -> dict:
+        from stages import registry
+
+        st = registry()[stage]
+        parts = {"format": st.format,
+                 "params": {p: param_value(self.cfg, p) for p in (*st.params, *st.display)},
+                 "needs": {dep: self.key(dep) for dep in st.needs}}
+        if st.inputs is not None:
+            parts.update(st.inputs(self))
+        return parts
+
+    def key(self, stage: str) -> str:
+        return digest(self.inputs(stage))
+
+    def stamp(self, ds, stage: str, *, per_feed: bool | None = None, **attrs):
+        """Attach the inputs and key of ``stage``, the configuration it was made
+        from and the package version. A store shared across feeds gets the
+        configuration without ``feed`` and ``stage`` (it would only name
+        whichever run wrote it last)."""
+        from stages import registry
+
+        from . import __version__
+        from .config import to_yaml
+
+        st = registry()[stage]
+        per_feed = st.per_feed if per_feed is None else per_feed
+        config = self.cfg
+        if not per_feed:
+            config = OmegaConf.masked_copy(self.cfg, [k for k in self.cfg.keys()
+                                                       if k not in ("feed", "stage", "alone")])
+        inputs = self.inputs(stage)
+        ds.attrs.update({"config": to_yaml(config), "pipeline_version": __version__, "stage": stage,
+                         "format": st.format, "input_key": digest(inputs),
+                         "input": json.dumps(inputs, sort_keys=True), **attrs})
+        ds.attrs["experiment"] = self.experiment_id
+        if per_feed:
+            from .store import variable
+
+            ds = ds.assign_coords(feed=variable((), self.feed, "mm/rev", "feed per revolution"))
+            ds.attrs.update({"feed": self.feed, "feed_units": "mm/rev"})
+        return ds
+
+
+def existing(ctx: Context, stage: str, path: Path):
+    """``(dataset, note)``: the store at ``path`` loaded into memory when it is
+    whole and was made with this stage's inputs (key and format), else
+    ``(None, why not)``: missing, damaged (naming the file) or made from other
+    inputs (naming what differs). Call it holding the store's lock."""
+    from . import store
+
+    for line in store.recover(path):
+        ctx.notes.append(f"{path.name}: {line} (left by a run that died)")
+    if not Path(path).exists():
+        return None, ""
+    try:
+        ds = store.open_dataset(path)
+    except store.DamagedStore as exc:
+        return None, f"{exc}; rebuilt"
+    if ds.attrs.get("input_key") == ctx.key(stage):
+        return ds, ""
+    try:
+        old = json.loads(ds.attrs.get("input", "{}"))
+    except ValueError:
+        old = {}
+    diff = differences(old, ctx.inputs(stage)) or ["the store records no readable inputs"]
+    return None, f"{Path(path).name} was made from other inputs ({'; '.join(diff[:4])}); rebuilt"
+
+
+def nearest(ctx: Context, stage: str) -> str:
+    """For a new shared cache: how it differs from the closest cache of the same
+    stage already in the store (so the user sees why nothing was reused)."""
+    from stages import registry
+
+    folder = ctx.root / "cache" / registry()[stage].store
+    mine = ctx.inputs(stage)
+    best = None
+    for p in sorted(folder.glob("*.zarr")) if folder.is_dir() else []:
+        try:
+            attrs = json.loads((p / "zarr.json").read_text()).get("attributes", {})
+            other = json.loads(attrs.get("input", "{}"))
+        except (OSError, ValueError):
+            continue
+        diff = differences(other, mine)
+        if diff and (best is None or len(diff) < len(best[1])):
+            best = (p.name, diff)
+    if best is None:
+        return ""
+    return f" (new cache: {best[0]} differs in {'; '.join(best[1][:3])})"

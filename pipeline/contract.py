@@ -1,0 +1,165 @@
+"""Check a store root against the dataset contract (``docs/contract.md``).
+
+    python -m pipeline check [ROOT]        (or python -m pipeline.contract [ROOT]; default: the store root)
+
+One line per problem and a closing summary line (``N stores checked, M
+problems``); exit 1 when any point fails, 0 when all hold, 2 when there is
+nothing to check. Checked: every store can prove it is whole (its manifest;
+for a sweep, its metadata and every block marked done), the dimensions,
+variables and units of its kind, ``units`` and ``long_name`` on every
+variable and coordinate, the recorded configuration, version, inputs, key and
+format; the catalogue is readable and names every experiment folder.
+Nothing is changed (a damaged sweep block is only reported).
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+G = ("chip_width", "spindle_speed")
+
+#: the contract, by store name: required dims and variables (dims, units; None: any unit)
+CONTRACT = {
+    "linearization": {"dims": {"load", "joint", "mode"}, "vars": {
+        "joint_force": (("load", "joint"), "N"), "deflection": (("load", "joint"), "m"),
+        "stiffness": (("load", "joint"), "N/m"), "natural_frequency": (("load", "mode"), "Hz"),
+        "damping_ratio": (("load", "mode"), "1"), "tool_deflection": (("load",), "m")}},
+    "lobes": {"dims": {"load", "spindle_speed"}, "vars": {
+        "b_lim": (("load", "spindle_speed"), "mm"), "chatter_frequency": (("load", "spindle_speed"), "Hz"),
+        "lobe_number": (("load", "spindle_speed"), "1"), "unconditional_b_lim": (("load",), "mm")}},
+    "slop": {"dims": set(G), "vars": {
+        "stable": (G, "1"), "chatter_frequency": (G, "Hz"), "b_crit": (("spindle_speed",), "mm"),
+        "linear_b_lim": (("spindle_speed",), "mm"), "cut_load": (("chip_width",), "N")}},
+    "timedomain": {"dims": set(G), "vars": {
+        "max_deflection": (G, "m"), "amplitude": (G, "m"), "chatter_frequency": (G, "Hz"),
+        "lost_contact": (G, "1"), "stable": (G, "1"), "a_first": (G, "m"), "a_prev": (G, "m"), "done": (G, "1")}},
+    "comparison": {"dims": set(G), "vars": {
+        "agreement": (G, "1"), "slop_stable": (G, "1"), "slop_chatter_frequency": (G, "Hz"),
+        "frequency_error": (G, "Hz"), "slop_b_crit": (("spindle_speed",), "mm"),
+        "timedomain_b_crit": (("spindle_speed",), "mm"), "boundary_distance": (("spindle_speed",), "mm")}},
+    "impact": {"dims": {"pulse", "frequency"}, "vars": {
+        "compliance": (("pulse", "frequency"), "m/N"), "peak_force": (("pulse",), "N"),
+        "duration": (("pulse",), "s"), "peak_frequency": (("pulse",), "Hz"), "max_deflection": (("pulse",), "m"),
+        "linear_compliance": (("frequency",), "m/N")}},
+    "robust": {"dims": set(G), "vars": {
+        "local_stable": (G, "1"), "chatter_coexists": (G, "1"), "zone": (G, "1"),
+        "critical_perturbation": (G, "m"), "chatter_amplitude": (G, "m"), "chatter_frequency": (G, "Hz"),
+        "done": (G, "1")}},
+}
+COORD_UNITS = {"load": "N", "spindle_speed": "rpm", "chip_width": "mm", "feed": "mm/rev"}
+ATTRS = ("config", "pipeline_version", "input", "input_key", "format", "stage")
+#: stores written block by block (a sweep): checked by their metadata and done blocks
+SWEEPS = {"timedomain", "robust"}
+
+
+def _kind(path: Path) -> str | None:
+    name = path.name[:-len(".zarr")]
+    if path.parent.parent.name == "cache":
+        return {"linearization": "linearization", "lobes": "lobes"}.get(path.parent.name)
+    return name if name in CONTRACT else None
+
+
+def check_store(path: Path, kind: str) -> list[str]:
+    import xarray as xr
+
+    from . import store, sweep
+
+    spec = CONTRACT[kind]
+    problems = []
+    try:
+        if kind in SWEEPS:
+            variables = [v for v in spec["vars"] if v != "done"]
+            st = sweep.state(path, variables, repair=False)
+            for (rows, cols), names in st.damaged:
+                problems.append(f"{path}: block chip_width[{rows.start}:{rows.stop}], spindle_speed"
+                                f"[{cols.start}:{cols.stop}] is marked done but damaged ({', '.join(names)}); "
+                                "the next run of its stage recomputes it")
+        else:
+            store.verify(path)
+        ds = xr.open_zarr(path, consolidated=None, chunks=None)
+    except store.DamagedStore as exc:
+        return [str(exc)]
+    except Exception as exc:  # noqa: BLE001 - report any failure to open
+        return [f"{path}: cannot be opened as a zarr dataset ({type(exc).__name__}: {exc})"]
+    missing = spec["dims"] - set(ds.dims)
+    if missing:
+        problems.append(f"{path}: missing dims {sorted(missing)}")
+    for name, unit in COORD_UNITS.items():
+        if name in ds.coords and ds[name].attrs.get("units") != unit:
+            problems.append(f"{path}: coordinate {name} units {ds[name].attrs.get('units')!r}, expected {unit!r}")
+    for name, (dims, unit) in spec["vars"].items():
+        if name not in ds.variables:
+            problems.append(f"{path}: missing variable {name}")
+            continue
+        if not set(dims) <= set(ds[name].dims):
+            problems.append(f"{path}: {name} has dims {ds[name].dims}, expected to include {list(dims)}")
+        if unit is not None and ds[name].attrs.get("units") != unit:
+            problems.append(f"{path}: {name} units {ds[name].attrs.get('units')!r}, expected {unit!r}")
+    for name, var in ds.variables.items():
+        for attr in ("units", "long_name"):
+            if attr not in var.attrs:
+                problems.append(f"{path}: {name} has no {attr}")
+        if "flag_values" in var.attrs and "flag_meanings" not in var.attrs:
+            problems.append(f"{path}: {name} has flag_values but no flag_meanings")
+    for attr in ATTRS:
+        if attr not in ds.attrs:
+            problems.append(f"{path}: no {attr!r} attribute")
+    try:
+        json.loads(ds.attrs.get("input", "{}"))
+    except ValueError:
+        problems.append(f"{path}: attribute 'input' is not JSON")
+    return problems
+
+
+def check(root: Path) -> tuple[int, list[str]]:
+    """(stores checked, problems) of a store root."""
+    from .experiments import CATALOG, EXPERIMENT
+    from .store import DamagedStore, read_json
+
+    root = Path(root)
+    found = sorted((p, _kind(p)) for p in root.rglob("*.zarr")
+                   if p.is_dir() and ".tmp-" not in p.name and ".old-" not in p.name and ".meta-" not in p.name)
+    found = [(p, k) for p, k in found if k is not None]
+    problems = []
+    for path, kind in found:
+        problems += check_store(path, kind)
+    if (root / CATALOG).exists() or found:
+        try:
+            cat = read_json(root / CATALOG)
+            if cat is None:
+                problems.append(f"{root / CATALOG}: missing (the next run rebuilds it from the stores)")
+            else:
+                dirs = {e["dir"] for e in cat.get("experiments", {}).values()}
+                for exp in [root / EXPERIMENT, *(root / "experiments").glob(f"*/{EXPERIMENT}")]:
+                    if exp.exists():
+                        rel = exp.parent.relative_to(root).as_posix() or "."
+                        if rel not in dirs:
+                            problems.append(f"{exp}: experiment not in the catalogue (the next run adds it)")
+        except DamagedStore as exc:
+            problems.append(f"{exc} (the next run rebuilds it from the stores)")
+        except (KeyError, AttributeError, TypeError):
+            problems.append(f"{root / CATALOG}: not a catalogue")
+    return len(found), problems
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    from .experiments import find_root
+
+    root = find_root(argv[0] if argv else None)
+    if not root.is_dir():
+        print(f"check: no store at {root}")
+        return 2
+    n, problems = check(root)
+    if not n:
+        print(f"check: no contract stores under {root}")
+        return 2
+    for line in problems:
+        print(line)
+    print(f"check: {n} stores checked, {len(problems)} problems")
+    return 1 if problems else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,149 @@
+"""What a run will cost, estimated before any work, and the limits.
+
+For every stage the run will execute: the memory of its largest array and
+its wall time at the measured rate. A run beyond ``limits.memory_gib`` or
+``limits.hours`` is refused, naming the keys that drive the estimate, the
+estimate and the limit; raise the limit key for a run that really is that
+big. A run expected to take longer than ``limits.announce_s`` says so first.
+
+Rates: the time-domain integrators' throughput is the one the last sweep of
+this store measured (``<root>/rates.json``), else a conservative default;
+the static analysis and the lobes cost a measured time per load and per
+frequency sample (this machine, 2026: 0.6 ms per load; 0.4 us per
+frequency sample and load).
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .config import ConfigError, grid_values
+
+#: integration steps per second per worker when the store has not measured it yet
+DEFAULT_STEPS_PER_S = 15e6
+STATIC_S_PER_LOAD = 1e-3
+LOBES_S_PER_SAMPLE = 5e-7
+GIB = 2.0**30
+
+
+@dataclass
+class Cost:
+    stage: str
+    what: str
+    keys: str  # the configuration keys that drive it
+    bytes: float
+    seconds: float
+
+
+def steps_per_second(root) -> float:
+    try:
+        return float(json.loads((Path(root) / "rates.json").read_text())["steps_per_second_per_worker"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return DEFAULT_STEPS_PER_S
+
+
+def record_rate(root, steps: float, seconds: float, workers: int) -> None:
+    """Note the throughput a sweep measured (for the next estimates)."""
+    from .store import write_text
+
+    if steps > 1e7 and seconds > 0 and workers > 0:
+        write_text(Path(root) / "rates.json", json.dumps({"steps_per_second_per_worker": steps / seconds / workers}))
+
+
+def sweep_steps(speeds_rpm, n_widths: int, revolutions: float, dt: float) -> float:
+    return float(np.sum(revolutions * 60.0 / (np.asarray(speeds_rpm) * dt))) * n_widths
+
+
+def estimate(cfg, stages: list[str], model) -> list[Cost]:
+    from .model import cut_loads, feed, frequencies
+
+    out = []
+    step = float(cfg.lobes.load_step)
+    n_freq = int(frequencies(cfg).size) if "lobes" in stages or "figures" in stages or "compare" in stages else 0
+    chip = grid_values(cfg.grid.chip_width)
+    speeds = grid_values(cfg.grid.spindle_speed)
+    b_max = max(float(chip.max()), float(grid_values(cfg.timedomain.chip_width).max()))
+    f_run = max(float(cut_loads(model, b_max, feed(cfg))), float(cfg.slop.baseline_load))
+    loads = f_run / step
+    if "figures" in stages:
+        f_fig = max([float(cut_loads(model, chip.max(), feed(cfg, h))) for h in cfg.figures.feeds] + [f_run])
+        on_grid = abs(float(cfg.figures.fig5_load) / step - round(float(cfg.figures.fig5_load) / step)) < 1e-9
+        if on_grid:
+            f_fig = max(f_fig, float(cfg.figures.fig5_load))
+        if f_fig / step > loads:
+            out.append(Cost("figures", f"{f_fig / step:.3g} linearizations up to {f_fig:.4g} N",
+                            "figures.fig5_load, figures.feeds, lobes.load_step", f_fig / step * 200,
+                            f_fig / step * STATIC_S_PER_LOAD))
+        wide = grid_values(cfg.figures.wide_speed)
+        out.append(Cost("figures", f"SLOP over {wide.size} x {chip.size} cuts", "figures.wide_speed, grid.chip_width",
+                        wide.size * chip.size * 8 * 4, 2 * chip.size * n_freq * LOBES_S_PER_SAMPLE))
+    if {"linearize", "lobes", "slop"} & set(stages):
+        out.append(Cost("linearize", f"{loads:.3g} cached loads up to {f_run:.4g} N",
+                        "lobes.load_step, grid.chip_width, feed, cutting.ks", loads * 200, loads * STATIC_S_PER_LOAD))
+    if "lobes" in stages:
+        block = min(256.0, loads + 1)
+        out.append(Cost("lobes", f"{loads:.3g} loads x {n_freq} frequencies x {speeds.size} speeds",
+                        "lobes.df, lobes.f_min, lobes.f_max, lobes.load_step, grid.spindle_speed",
+                        max(block * n_freq * 16 * 3, (loads + 1) * speeds.size * 8 * 4),
+                        (loads + 1) * n_freq * LOBES_S_PER_SAMPLE))
+    if "slop" in stages:
+        out.append(Cost("slop", f"{chip.size} x {speeds.size} cuts", "grid.chip_width, grid.spindle_speed",
+                        chip.size * speeds.size * 8 * 8, chip.size * speeds.size * 1e-7))
+    workers = max(int(cfg.cluster.n_workers), 1)
+    rate = steps_per_second(cfg.store.root)
+    if "timedomain" in stages:
+        td_speeds = grid_values(cfg.timedomain.spindle_speed)
+        td_chip = grid_values(cfg.timedomain.chip_width)
+        revs = float(cfg.timedomain.groove_depth) / float(cfg.feed)
+        steps = sweep_steps(td_speeds, td_chip.size, revs, float(cfg.timedomain.dt))
+        per_cut = revs * 60.0 / (float(td_speeds.min()) * float(cfg.timedomain.dt))
+        chunk = int(cfg.timedomain.chunk)
+        out.append(Cost("timedomain", f"{td_chip.size * td_speeds.size} cuts, {steps:.3g} integration steps "
+                                      f"({per_cut:.3g} per cut at {td_speeds.min():g} rpm)",
+                        "timedomain.dt, timedomain.groove_depth / feed, timedomain.spindle_speed, "
+                        "timedomain.chip_width", per_cut * 8 * (chunk + 4), steps / (rate * workers)))
+    if "impact" in stages:
+        n = float(cfg.impact.length) / float(cfg.impact.dt)
+        pulses = len(cfg.impact.peak_forces)
+        out.append(Cost("impact", f"{pulses} pulses of {n:.3g} steps", "impact.length, impact.dt",
+                        n * 8 * 8 * 2, pulses * n / rate * 2))
+    return out
+
+
+def check(cfg, stages: list[str], model, echo=print) -> list[Cost]:
+    """Refuse a run beyond the limits; announce a long one."""
+    costs = estimate(cfg, stages, model)
+    mem_limit = float(cfg.limits.memory_gib) * GIB
+    for c in costs:
+        if not math.isfinite(c.bytes) or c.bytes > mem_limit:
+            raise ConfigError(
+                f"{c.keys}: stage {c.stage} would need about {c.bytes / GIB:.3g} GiB for its largest array "
+                f"({c.what}); the limit is limits.memory_gib={float(cfg.limits.memory_gib):g} GiB (raise it if "
+                "this machine has the memory)")
+    total = sum(c.seconds for c in costs)
+    if not math.isfinite(total) or total > float(cfg.limits.hours) * 3600:
+        worst = max(costs, key=lambda c: c.seconds)
+        raise ConfigError(
+            f"{worst.keys}: stage {worst.stage} would take about {_duration(worst.seconds)} ({worst.what}, "
+            f"at the measured rates); the limit is limits.hours={float(cfg.limits.hours):g} h (raise it for a run "
+            "that really is that long)")
+    if total > float(cfg.limits.announce_s):
+        parts = "; ".join(f"{c.stage}: {c.what}, about {_duration(c.seconds)}" for c in costs if c.seconds > 1)
+        echo(f"[  estimate] this run will take about {_duration(total)} ({parts})")
+    return costs
+
+
+def _duration(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "forever"
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.0f} min"
+    if seconds < 86400 * 3:
+        return f"{seconds / 3600:.1f} h"
+    return f"{seconds / 86400:.3g} days"

@@ -1,0 +1,524 @@
+"""The experiment store: every configuration's results side by side, found by
+its parameters, never overwritten.
+
+Identity
+--------
+An experiment is the set of results of one configuration. Its identity is
+the values of every configuration key a stage's result depends on (the union
+of the stages' declared ``params``, the joint law by its identity), except
+the feed: the feeds of one experiment live side by side in its folder, as
+``feed-<h>/``. Two runs with the same identity are the same experiment and
+reuse what exists; a new identity adds an experiment and never touches
+another one's results. ``figures.*`` keys are not part of it (they shape
+only the pictures, which are redrawn when they change).
+
+Layout (see ``docs/contract.md``)
+---------------------------------
+::
+
+    <root>/catalog.json               the catalogue (rebuilt from the stores when missing or damaged)
+    <root>/index.html                 every experiment with its parameters and numbers
+    <root>/cache/linearization/<key>.zarr   shared by every experiment with that structure and joint law
+    <root>/cache/lobes/<key>.zarr           ... and those cutting coefficients and grids
+    <root>/experiment.json, feed-<h>/, impact.zarr    the experiment of the defaults in conf/
+    <root>/experiments/<name>/...                     every other experiment, named by what differs
+
+An experiment's folder is chosen once, when it is created: the root for the
+first experiment whose parameters are conf/'s defaults, else
+``experiments/<key=value+key=value>`` of the parameters that differ from the
+defaults (with ``-<id>`` when that name is taken).
+
+Catalogue
+---------
+``catalog.json`` lists every experiment: identity, folder, parameters, and per
+feed which stages are complete with their headline numbers and sizes. It is
+written atomically under its lock after each stage; listing reads only it.
+If it is missing or damaged it is rebuilt from the experiments' own
+``experiment.json`` and their stores' attributes.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+from . import store
+from .config import ConfigError, UNITS, feed_label
+
+CATALOG = "catalog.json"
+EXPERIMENT = "experiment.json"
+FORMAT = 1
+ENV_ROOT = "SLOP_STORE"
+
+
+# ---------------------------------------------------------------------------
+# identity
+# ---------------------------------------------------------------------------
+def identity_keys() -> list[str]:
+    """Configuration keys of the identity: every stage's params but the feed."""
+    from stages import registry
+
+    keys = {p for st in registry().values() for p in st.params}
+    return sorted(keys - {"feed"})
+
+
+def identity_params(cfg) -> dict:
+    """The flat {dotted key: value} identity of a configuration."""
+    from .context import flat, param_value
+
+    values = {}
+    for key in identity_keys():
+        v = param_value(cfg, key)
+        if isinstance(v, dict):
+            values.update(flat(v, f"{key}."))
+        else:
+            values[key] = v
+    return dict(sorted(values.items()))
+
+
+def experiment_id(params: dict) -> str:
+    from .context import digest
+
+    return digest(params)[:12]
+
+
+_DEFAULTS: dict = {}
+
+
+def default_params() -> dict:
+    """The identity of conf/'s defaults (composed once per process)."""
+    if "params" not in _DEFAULTS:
+        from .config import compose
+
+        _DEFAULTS["params"] = identity_params(compose())
+    return _DEFAULTS["params"]
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
+        return a == b or abs(a - b) <= 1e-12 * max(abs(a), abs(b))
+    return a == b
+
+
+def differing(params: dict, reference: dict) -> dict:
+    """The parameters of ``params`` that differ from ``reference``."""
+    return {k: v for k, v in params.items() if k not in reference or not _same(v, reference[k])}
+
+
+def _text(value) -> str:
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, str) and len(value) == 64 and all(c in "0123456789abcdef" for c in value):
+        return value[:8]  # a content hash
+    return str(value)
+
+
+def describe(diff: dict) -> str:
+    """``cutting.ks=2000, joint.preload=105`` (or ``defaults``)."""
+    return ", ".join(f"{k}={_text(v)}" for k, v in diff.items()) or "defaults"
+
+
+def _folder_name(diff: dict) -> tuple[str, bool]:
+    """(folder name, complete): the differing parameters; cut at 64 characters."""
+    name = "+".join(f"{k}={_text(v)}" for k, v in diff.items()) or "defaults"
+    safe = "".join(c if c.isalnum() or c in "=.+-_" else "_" for c in name)
+    return (safe, True) if len(safe) <= 64 else (safe[:64], False)
+
+
+# ---------------------------------------------------------------------------
+# the store root
+# ---------------------------------------------------------------------------
+def find_root(root=None) -> Path:
+    """The store root: ``root`` if given, else the environment variable
+    ``SLOP_STORE``, else ``data/`` of the project folder found upward from the
+    current directory (the one with ``conf/config.yaml``), else ``./data``."""
+    import os
+
+    if root is not None:
+        return _local(root)
+    if os.environ.get(ENV_ROOT):
+        return _local(os.environ[ENV_ROOT])
+    here = Path.cwd().resolve()
+    for d in (here, *here.parents):
+        if (d / "conf" / "config.yaml").is_file() and (d / "pipeline").is_dir():
+            return d / "data"
+    return here / "data"
+
+
+def _local(root) -> Path:
+    """A local path from a path or a ``file://`` URL; other URLs are refused
+    here (the store writes with renames and file locks, which object stores do
+    not have: see README, "Object storage")."""
+    text = str(root)
+    if text.startswith("file://"):
+        return Path(text[len("file://"):])
+    if "://" in text:
+        raise ConfigError(f"store.root={text!r}: only local folders (or file:// URLs) can hold a store that "
+                          "the pipeline writes; open stores on object storage read-only with "
+                          "pipeline.open_remote (README, 'Object storage')")
+    return Path(text)
+
+
+# ---------------------------------------------------------------------------
+# the catalogue
+# ---------------------------------------------------------------------------
+class Catalog:
+    """The experiments of one store root (``catalog.json``)."""
+
+    def __init__(self, root):
+        self.root = Path(root)
+        self.path = self.root / CATALOG
+
+    # -- reading ------------------------------------------------------------------
+    def read(self) -> dict:
+        """The catalogue; rebuilt in memory when missing or damaged (``rebuilt``
+        is then set in it)."""
+        try:
+            cat = store.read_json(self.path)
+            if cat is not None and (cat.get("format") != FORMAT or not isinstance(cat.get("experiments"), dict)):
+                cat = None
+        except store.DamagedStore:
+            cat = None
+        if cat is None:
+            cat = self.rebuild()
+            cat["rebuilt"] = True
+        return cat
+
+    def rebuild(self) -> dict:
+        """The catalogue from the experiments' ``experiment.json`` and their stores' attributes."""
+        exps = {}
+        candidates = [self.root / EXPERIMENT, *sorted((self.root / "experiments").glob(f"*/{EXPERIMENT}"))]
+        for path in candidates:
+            try:
+                info = store.read_json(path)
+            except store.DamagedStore:
+                continue
+            if not info or "id" not in info:
+                continue
+            folder = path.parent
+            entry = {"dir": folder.relative_to(self.root).as_posix() or ".", "params": info["params"],
+                     "created": info.get("created", ""), "updated": info.get("created", ""),
+                     "feeds": {}, "stages": {}, "caches": {}}
+            for zarr_dir in sorted(folder.glob("*.zarr")) + sorted(folder.glob("feed-*/*.zarr")):
+                attrs = _attrs(zarr_dir)
+                if not attrs or "stage" not in attrs:
+                    continue
+                record = {"key": attrs.get("input_key"), "complete": bool(attrs.get("complete", True)),
+                          "numbers": json.loads(attrs.get("headline", "{}")), "bytes": _size(zarr_dir)}
+                entry["caches"].update(json.loads(attrs.get("caches", "{}")))
+                if zarr_dir.parent.name.startswith("feed-"):
+                    feed = zarr_dir.parent.name[len("feed-"):]
+                    entry["feeds"].setdefault(feed, {})[attrs["stage"]] = record
+                else:
+                    entry["stages"][attrs["stage"]] = record
+            exps[info["id"]] = entry
+        caches = {p.relative_to(self.root).as_posix(): _size(p) for p in sorted(self.root.glob("cache/*/*.zarr"))}
+        return {"format": FORMAT, "experiments": exps, "caches": caches}
+
+    def write(self, cat: dict) -> None:
+        cat = {k: v for k, v in cat.items() if k != "rebuilt"}
+        store.write_text(self.path, json.dumps(cat, indent=1, sort_keys=True))
+
+    @contextmanager
+    def editing(self):
+        """Read-modify-write under the catalogue's lock."""
+        with store.lock(self.path, wait=60):
+            cat = self.read()
+            yield cat
+            self.write(cat)
+
+    # -- experiments --------------------------------------------------------------
+    def ensure(self, cfg) -> tuple[str, Path, bool]:
+        """(id, folder, created) of the experiment of ``cfg``, created if new."""
+        params = identity_params(cfg)
+        eid = experiment_id(params)
+        with self.editing() as cat:
+            exps = cat["experiments"]
+            if eid in exps:
+                return eid, self.root / exps[eid]["dir"], False
+            diff = differing(params, default_params())
+            taken = {e["dir"] for e in exps.values()}
+            if not diff and "." not in taken and not (self.root / EXPERIMENT).exists():
+                rel = "."
+            else:
+                name, whole = _folder_name(diff)
+                rel = f"experiments/{name}"
+                if not whole or rel in taken or (self.root / rel / EXPERIMENT).exists():
+                    rel = f"{rel}-{eid}"
+            folder = self.root / rel
+            now = time.strftime("%Y-%m-%dT%H:%M:%S")
+            store.write_text(folder / EXPERIMENT, json.dumps(
+                {"id": eid, "params": params, "created": now}, indent=1, sort_keys=True))
+            exps[eid] = {"dir": rel, "params": params, "created": now, "updated": now,
+                         "feeds": {}, "stages": {}, "caches": {}}
+            return eid, folder, True
+
+    def record(self, eid: str, stage: str, feed: float | None, info: dict, caches: dict | None = None) -> None:
+        """Note a finished stage of an experiment (``feed`` None: not per feed);
+        ``caches``: {name: path} of the shared caches it used."""
+        with self.editing() as cat:
+            entry = cat["experiments"].get(eid)
+            if entry is None:
+                return
+            if feed is None:
+                entry["stages"][stage] = info
+            else:
+                entry["feeds"].setdefault(repr(float(feed)), {})[stage] = info
+            for name, path in (caches or {}).items():
+                rel = Path(path).relative_to(self.root).as_posix()
+                entry["caches"][name] = rel
+                cat.setdefault("caches", {})[rel] = _size(Path(path)) if Path(path).exists() else 0
+            entry["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+
+
+def _attrs(path: Path) -> dict:
+    try:
+        meta = json.loads((path / "zarr.json").read_text())
+        return meta.get("attributes", {})
+    except (OSError, ValueError):
+        return {}
+
+
+def _size(path: Path) -> int:
+    try:
+        man = store.read_manifest(path)
+        return int(sum(size for size, _ in man["files"].values()))
+    except store.DamagedStore:
+        return int(sum(p.stat().st_size for p in path.rglob("*") if p.is_file()))
+
+
+def store_record(path: Path, key: str, numbers: dict, complete: bool = True) -> dict:
+    """What the catalogue keeps of one store."""
+    return {"key": key, "complete": complete, "numbers": numbers, "bytes": _size(path) if path.exists() else 0}
+
+
+@contextmanager
+def in_use(root: Path, eid: str):
+    """Held by every run of the experiment (shared); ``gc`` needs it exclusively."""
+    from filelock import ReadWriteLock
+
+    locks = Path(root) / ".locks"
+    locks.mkdir(parents=True, exist_ok=True)
+    with ReadWriteLock(locks / f"{eid}.db", is_singleton=False).read_lock():
+        yield
+
+
+# ---------------------------------------------------------------------------
+# finding experiments (notebooks, command line)
+# ---------------------------------------------------------------------------
+def table(root=None):
+    """Every experiment and feed of the store as a pandas DataFrame (one row per
+    experiment and feed): identity, folder, the parameters that differ from
+    the defaults (one column each and ``differs``), the complete and the
+    incomplete stages, headline numbers and size. Reads only the catalogue."""
+    import pandas as pd
+
+    root = find_root(root)
+    cat = Catalog(root).read()
+    defaults = default_params()
+    rows = []
+    for eid, e in sorted(cat["experiments"].items(), key=lambda kv: (kv[1]["dir"] != ".", kv[1]["dir"])):
+        diff = differing(e["params"], defaults)
+        shared = {name: rec for name, rec in e.get("stages", {}).items()}
+        feeds = e.get("feeds") or {"": {}}
+        for feed, stages in sorted(feeds.items()):
+            allst = {**shared, **stages}
+            nums = {}
+            for rec in allst.values():
+                nums.update(rec.get("numbers", {}))
+            rows.append({
+                "experiment": eid, "path": str(root / e["dir"] / (feed_label(float(feed)) if feed else "")),
+                "feed": float(feed) if feed else np.nan, "differs": describe(diff), **diff,
+                "complete": " ".join(s for s, r in allst.items() if r.get("complete")),
+                "incomplete": " ".join(s for s, r in allst.items() if not r.get("complete")),
+                "unstable_share": nums.get("unstable_share", np.nan),
+                "min_b_crit_mm": nums.get("min_b_crit_mm", np.nan),
+                "agreement": nums.get("agreement", np.nan),
+                "unsafe_share": nums.get("unsafe_share", np.nan),
+                "size_mb": sum(r.get("bytes", 0) for r in stages.values()) / 1e6,
+                "updated": e.get("updated", ""),
+            })
+    df = pd.DataFrame(rows)
+    df.attrs["root"] = str(root)
+    df.attrs["rebuilt"] = bool(cat.get("rebuilt"))
+    df.attrs["total_bytes"] = total_size(root, cat)
+    return df
+
+
+def total_size(root: Path, cat: dict) -> int:
+    """Bytes of every store in the catalogue, caches included (from the catalogue)."""
+    n = 0
+    for e in cat["experiments"].values():
+        n += sum(r.get("bytes", 0) for r in e.get("stages", {}).values())
+        n += sum(r.get("bytes", 0) for st in e.get("feeds", {}).values() for r in st.values())
+    return n + sum(cat.get("caches", {}).values())
+
+
+def select(root, params: dict) -> tuple[str, dict]:
+    """(id, entry) of the one experiment matching ``params`` ({dotted key:
+    value}): the experiment of the defaults with those values if it exists,
+    else the only one whose parameters match them; refuses naming the
+    parameters that tell several matches apart, or listing what exists."""
+    cat = Catalog(root).read()
+    exps = cat["experiments"]
+    if not exps:
+        raise FileNotFoundError(f"no experiment in the store {root}: run `python -m pipeline` first")
+    defaults = default_params()
+    unknown = [k for k in params if k not in defaults]
+    if unknown:
+        raise ValueError(f"unknown parameter(s) {unknown}: an experiment is found by its configuration keys, "
+                         f"e.g. {', '.join(list(defaults)[:4])}, ...")
+    target = {**defaults, **params}
+    eid = experiment_id(target)
+    if eid in exps:
+        return eid, exps[eid]
+    matches = {i: e for i, e in exps.items() if all(_same(e["params"].get(k), v) for k, v in params.items())}
+    if len(matches) == 1:
+        return next(iter(matches.items()))
+    if not matches:
+        listing = "; ".join(f"{i}: {describe(differing(e['params'], defaults))}" for i, e in exps.items())
+        raise FileNotFoundError(f"no experiment with {describe(params)} in {root}; the store has: {listing}")
+    keys = sorted({k for e in matches.values() for k, v in e["params"].items()
+                   if any(not _same(v, o["params"].get(k)) for o in matches.values())})
+    raise ValueError(f"{len(matches)} experiments match {describe(params)}; they differ in {', '.join(keys)}: "
+                     f"give those too (e.g. **{{{keys[0]!r}: ...}})")
+
+
+def path_in(root: Path, entry: dict, name: str, feed: float | None) -> Path:
+    """Path of the dataset ``name`` of an experiment entry."""
+    from stages import registry
+
+    stages = registry()
+    stage_of = {"comparison": "compare"}
+    stage = stage_of.get(name, name)
+    if name in ("linearization", "lobes"):
+        rel = entry.get("caches", {}).get(name)
+        if rel is None:
+            raise FileNotFoundError(f"the experiment has no {name} cache yet: run its stages first")
+        return root / rel
+    if stage not in stages:
+        raise ValueError(f"unknown dataset {name!r}: allowed are linearization, lobes, slop, timedomain, "
+                         "comparison, impact")
+    folder = root / entry["dir"]
+    if not stages[stage].per_feed:
+        return folder / f"{name}.zarr"
+    feeds = sorted(float(f) for f in entry.get("feeds", {}))
+    if feed is None:
+        raise ValueError(f"load({name!r}) needs the feed, e.g. feed={feeds[0] if feeds else 0.04}"
+                         + (f" (this experiment has feeds {', '.join(f'{f:g}' for f in feeds)} mm/rev)"
+                            if feeds else ""))
+    path = folder / feed_label(feed) / f"{name}.zarr"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist: the experiment has feeds "
+                                f"{', '.join(f'{f:g}' for f in feeds) or 'none yet'} mm/rev; run "
+                                f"`python -m pipeline feed={feed:g}` with its parameters")
+    return path
+
+
+def load(name: str, feed: float | None = None, root=None, **params):
+    """Open one dataset of one experiment (lazily, after checking the store is whole)."""
+    import xarray as xr
+
+    root = find_root(root)
+    _, entry = select(root, params)
+    path = path_in(root, entry, name, feed)
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist: run `python -m pipeline` first")
+    store.verify(path)
+    return xr.open_zarr(path, consolidated=None)
+
+
+def stack(name: str, along: str, feed: float | None = None, root=None, variables=None, **params):
+    """One dataset of every experiment matching ``params`` that differ in
+    ``along`` (a configuration key), stacked along it as a labelled coordinate
+    (named by its last part, e.g. ``ks`` for ``cutting.ks``, with units)."""
+    import xarray as xr
+
+    root = find_root(root)
+    cat = Catalog(root).read()
+    defaults = default_params()
+    if along not in defaults:
+        raise ValueError(f"along={along!r}: not a parameter of the experiments (e.g. cutting.ks, joint.preload)")
+    fixed = {k: v for k, v in defaults.items() if k != along}
+    fixed.update(params)
+    members = [(e["params"][along], e) for e in cat["experiments"].values()
+               if all(_same(e["params"].get(k), v) for k, v in fixed.items())]
+    if not members:
+        raise FileNotFoundError(f"no experiments with {describe(params) if params else 'the defaults'} "
+                                f"that differ in {along}")
+    parts = []
+    for value, entry in sorted(members, key=lambda m: m[0]):
+        path = path_in(root, entry, name, feed)
+        store.verify(path)
+        ds = xr.open_zarr(path, consolidated=None)
+        if variables is not None:
+            ds = ds[list(variables)]
+        parts.append(ds.expand_dims({along.split(".")[-1]: [value]}))
+    out = xr.concat(parts, dim=along.split(".")[-1], combine_attrs="drop_conflicts")
+    coord = along.split(".")[-1]
+    out[coord].attrs.update({"units": UNITS.get(along, "1"), "long_name": f"configuration key {along}"})
+    return out
+
+
+# ---------------------------------------------------------------------------
+# housekeeping
+# ---------------------------------------------------------------------------
+def gc(root=None, *, remove=(), older_than_days: float | None = None, dry_run: bool = False,
+       echo=print) -> list[str]:
+    """Remove the experiments named in ``remove`` (ids or folder names) and those
+    not updated for ``older_than_days``; never one being written (its in-use
+    lock is held). Caches no remaining experiment uses are removed with them."""
+    from filelock import ReadWriteLock, Timeout
+
+    root = find_root(root)
+    catalog = Catalog(root)
+    removed = []
+    with catalog.editing() as cat:
+        exps = cat["experiments"]
+        now = time.time()
+        for eid, e in list(exps.items()):
+            named = eid in remove or e["dir"] in remove or Path(e["dir"]).name in remove
+            old = False
+            if older_than_days is not None and e.get("updated"):
+                age = now - time.mktime(time.strptime(e["updated"], "%Y-%m-%dT%H:%M:%S"))
+                old = age > older_than_days * 86400
+            if not (named or old):
+                continue
+            (root / ".locks").mkdir(parents=True, exist_ok=True)
+            rw = ReadWriteLock(root / ".locks" / f"{eid}.db", is_singleton=False)
+            try:
+                with rw.write_lock(timeout=0, blocking=False):
+                    if not dry_run:
+                        _remove_experiment(root, e)
+                        del exps[eid]
+            except Timeout:
+                echo(f"skipped {eid} ({e['dir']}): a run is writing it")
+                continue
+            removed.append(eid)
+            echo(f"{'would remove' if dry_run else 'removed'} {eid} ({e['dir']})")
+        used = {rel for e in exps.values() for rel in e.get("caches", {}).values()}
+        for kind in ("linearization", "lobes"):
+            for p in sorted((root / "cache" / kind).glob("*.zarr")):
+                rel = p.relative_to(root).as_posix()
+                if removed and rel not in used and not dry_run:
+                    with store.lock(p, wait=0):
+                        shutil.rmtree(p)
+                    cat.get("caches", {}).pop(rel, None)
+                    echo(f"removed unused cache {rel}")
+    return removed
+
+
+def _remove_experiment(root: Path, entry: dict) -> None:
+    folder = root / entry["dir"]
+    if entry["dir"] == ".":
+        for p in [*folder.glob("feed-*"), *folder.glob("*.zarr"), folder / EXPERIMENT]:
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+    else:
+        shutil.rmtree(folder, ignore_errors=True)

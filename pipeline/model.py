@@ -1,0 +1,158 @@
+"""SI at one door: the physical model and the settings of each computation,
+built from the configuration.
+
+This is the only place that converts the units users type (mm, MPa, ms, um,
+degrees, mm/rev) into SI, and the only place where configuration objects meet
+physics: everything under ``pipeline.physics`` receives the plain SI objects
+and numbers made here. Grids stay in the units of their coordinates (chip
+width mm, spindle speed rpm, load N) because that is how they are stored; the
+physics gets them through ``mm`` (m) where it needs lengths.
+
+Each parameter object checks itself (``ParameterError``); here the error gets
+its configuration group, so the user reads ``structure.mass: ...``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from omegaconf import OmegaConf
+
+from .config import ConfigError
+from .physics import ParameterError
+from .physics.cutting import Cutting
+from .physics.joints import LAWS, JointLaw
+from .physics.structure import Slide, integrable, modes
+
+
+@dataclass(frozen=True)
+class Model:
+    """The slide, its joint law and the cutting process, in SI."""
+
+    structure: Slide
+    law: JointLaw
+    cutting: Cutting
+
+
+def _group_error(group: str, exc: ParameterError) -> ConfigError:
+    return ConfigError(f"{group}.{exc}")
+
+
+def structure(cfg) -> Slide:
+    s = cfg.structure
+    try:
+        return Slide(mass=float(s.mass), inertia=float(s.inertia), l1=float(s.l1) * 1e-3,
+                     l2=float(s.l2) * 1e-3, l3=float(s.l3) * 1e-3, b1=float(s.b1), b2=float(s.b2))
+    except ParameterError as exc:
+        message = exc.message
+        if exc.key in ("l1", "l2", "l3"):  # in the unit the user typed
+            message = f"{float(s[exc.key]):g} mm: must be > 0 and at most 100000 mm"
+        raise ConfigError(f"structure.{exc.key}: {message}") from None
+
+
+def joint_values(cfg) -> dict:
+    """The joint group as a plain dict (the law's own keys)."""
+    return OmegaConf.to_container(cfg.joint, resolve=True)
+
+
+def law_class(cfg) -> type[JointLaw]:
+    name = str(cfg.joint.law)
+    if name not in LAWS:
+        raise ConfigError(f"joint.law={name!r}: allowed are {', '.join(sorted(LAWS))}")
+    return LAWS[name]
+
+
+def law(cfg) -> JointLaw:
+    cls = law_class(cfg)
+    try:
+        return cls.from_config(joint_values(cfg))
+    except ParameterError as exc:
+        raise _group_error("joint", exc) from None
+    except FileNotFoundError as exc:
+        raise ConfigError(f"joint.table: file not found ({exc.filename or exc})") from None
+    except (ValueError, OSError) as exc:
+        raise ConfigError(f"joint.table: {exc}") from None
+
+
+def law_identity(cfg) -> dict:
+    """What the joint law contributes to a key (the table's content for a table)."""
+    try:
+        return law_class(cfg).identity(joint_values(cfg))
+    except OSError as exc:
+        raise ConfigError(f"joint.table: cannot be read ({exc})") from None
+
+
+def direction(cfg) -> float:
+    """u = sin(beta) from cutting.angle (deg)."""
+    return float(np.sin(np.deg2rad(float(cfg.cutting.angle))))
+
+
+def cutting(cfg) -> Cutting:
+    try:
+        return Cutting(ks=float(cfg.cutting.ks) * 1e6, direction=direction(cfg))
+    except ParameterError as exc:
+        raise _group_error("cutting", exc) from None
+
+
+def build(cfg, *, integrator: bool = False) -> Model:
+    """The model of ``cfg``; ``integrator``: it will be integrated in time (the
+    compiled integrators' limits are checked now, not in a worker)."""
+    model = Model(structure=structure(cfg), law=law(cfg), cutting=cutting(cfg))
+    k0 = model.law.stiffness(np.zeros(len(model.structure.joint_labels)))
+    fn, zeta = modes(model.structure, k0)
+    if not (np.all(np.isfinite(fn)) and np.all(np.isfinite(zeta)) and fn.min() >= 0.1 and fn.max() <= 1e6):
+        raise ConfigError(
+            f"structure and joint: the unloaded slide has natural frequencies {np.round(fn, 6).tolist()} Hz and "
+            f"damping ratios {np.round(zeta, 6).tolist()}; a machine slide's lie between 0.1 Hz and 1 MHz "
+            "(check structure.mass, structure.inertia, the dampers and the joint law)")
+    if integrator:
+        why = integrable(model.structure)
+        if why:
+            raise ConfigError(f"structure: {why}")
+    return model
+
+
+# ---------------------------------------------------------------------------
+# numbers of the computations, in SI
+# ---------------------------------------------------------------------------
+def mm(values) -> np.ndarray:
+    """Lengths typed in mm (grids, chip widths) in m."""
+    return np.asarray(values, dtype=float) * 1e-3
+
+
+def feed(cfg, h_mm: float | None = None) -> float:
+    """Feed per revolution in m/rev (``cfg.feed`` or ``h_mm`` mm/rev)."""
+    return float(cfg.feed if h_mm is None else h_mm) * 1e-3
+
+
+def cut_loads(model: Model, chip_width_mm, feed_m: float) -> np.ndarray:
+    """Static tool X-forces (N) of the cuts of a chip-width grid (mm)."""
+    return model.cutting.load(mm(chip_width_mm), feed_m)
+
+
+def frequencies(cfg) -> np.ndarray:
+    """Chatter-frequency grid of the lobes (Hz)."""
+    f0, f1, df = float(cfg.lobes.f_min), float(cfg.lobes.f_max), float(cfg.lobes.df)
+    return f0 + df * np.arange(int(np.floor((f1 - f0) / df + 1e-9)) + 1)
+
+
+def sweep(cfg, h_mm: float | None = None) -> dict:
+    """Keyword arguments (SI) of the time-domain simulation shared by every cut
+    of a sweep at the configured feed (or ``h_mm``)."""
+    td = cfg.timedomain
+    c = cutting(cfg)
+    return {"ks": c.ks, "direction": c.direction, "feed": feed(cfg, h_mm), "dt": float(td.dt),
+            "groove_depth": float(td.groove_depth) * 1e-3, "r1": float(td.r1), "r0": float(td.r0),
+            "start": str(td.start), "kick": float(td.kick) * 1e-6, "early_stop": bool(td.early_stop)}
+
+
+def pulses(cfg) -> tuple[np.ndarray, np.ndarray]:
+    """Hammer pulses: peak forces (N) and durations (s)."""
+    return (np.asarray(cfg.impact.peak_forces, dtype=float),
+            np.asarray(cfg.impact.durations, dtype=float) * 1e-3)
+
+
+def cutting_speed(cfg, spindle_speed_rpm) -> np.ndarray:
+    """Cutting speed v_c = pi D n (m/s) on the workpiece diameter cutting.workpiece_diameter (mm)."""
+    return math.pi * float(cfg.cutting.workpiece_diameter) * 1e-3 * np.asarray(spindle_speed_rpm) / 60.0

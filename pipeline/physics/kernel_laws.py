@@ -1,0 +1,155 @@
+"""The compiled twins of the joint laws: the force (and tangent stiffness) the
+time-domain integrators evaluate at every stage of every step.
+
+A law describes itself to the kernels as ``(code, params)`` (``JointLaw.kernel``):
+
+=========  =====  ====================================================  =========================
+name       code   params                                                force F(d)
+=========  =====  ====================================================  =========================
+LINEAR     0      [k]                                                   k d
+HERTZ      1      [k, x0]                                               k ((x0+d)+^1.5 - (x0-d)+^1.5)
+PPOLY      2      [n, breaks x_0..x_n, 4 coefficients per piece]        piecewise cubic, linear beyond
+=========  =====  ====================================================  =========================
+
+PPOLY's piece i is ``((a t + b) t + c) t + e`` with ``t = d - x_i`` (scipy's
+``PPoly`` layout); beyond the breaks it continues linearly with the end
+slopes. A new law maps onto one of these codes (a polynomial spring is one
+PPOLY piece over a wide range) or adds its code here, in this one file:
+the njit functions, the Python reference ``evaluate_kernel_law`` and the
+integrators' dispatch all read the named codes below.
+
+Everything here is compiled with ``cache=True`` and ``inline="always"`` so
+that the integrators specialise the law into their loops.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+LINEAR, HERTZ, PPOLY = 0, 1, 2
+CODES = {"linear": LINEAR, "hertz": HERTZ, "ppoly": PPOLY}
+
+
+# ---------------------------------------------------------------------------
+# compiled
+# ---------------------------------------------------------------------------
+@njit(cache=True, error_model="numpy", inline="always")
+def _cubic(lp, o, t):
+    """Value and slope of the cubic whose coefficients start at lp[o], at t."""
+    a, b, c, e = lp[o], lp[o + 1], lp[o + 2], lp[o + 3]
+    return ((a * t + b) * t + c) * t + e, (3.0 * a * t + 2.0 * b) * t + c
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def ppoly_eval(lp, d):
+    n = int(lp[0])
+    cb = n + 2  # offset of the coefficients
+    x_first = lp[1]
+    x_last = lp[n + 1]
+    if d <= x_first:
+        s = lp[cb + 2]
+        return lp[cb + 3] + s * (d - x_first), s
+    if d >= x_last:
+        f, s = _cubic(lp, cb + 4 * (n - 1), x_last - lp[n])
+        return f + s * (d - x_last), s
+    lo = 0
+    hi = n  # x[lo] <= d < x[hi]
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if lp[1 + mid] <= d:
+            lo = mid
+        else:
+            hi = mid
+    return _cubic(lp, cb + 4 * lo, d - lp[1 + lo])
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def law_eval(code, k0, k1, lp, d):
+    """(force, stiffness) of the law ``code``; k0, k1 = params[0], params[1]
+    pre-extracted (the integrators keep them in registers)."""
+    if code == HERTZ:
+        up = k1 + d
+        if up < 0.0:
+            up = 0.0
+        dn = k1 - d
+        if dn < 0.0:
+            dn = 0.0
+        su = math.sqrt(up)
+        sd = math.sqrt(dn)
+        return k0 * (up * su - dn * sd), 1.5 * k0 * (su + sd)
+    if code == LINEAR:
+        return k0 * d, k0
+    return ppoly_eval(lp, d)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def law_force(code, k0, k1, lp, d):
+    """Force only (what the equations of motion need)."""
+    if code == HERTZ:
+        up = k1 + d
+        if up < 0.0:
+            up = 0.0
+        dn = k1 - d
+        if dn < 0.0:
+            dn = 0.0
+        return k0 * (up * math.sqrt(up) - dn * math.sqrt(dn))
+    if code == LINEAR:
+        return k0 * d
+    return ppoly_eval(lp, d)[0]
+
+
+@njit(cache=True)
+def _kernel_law_eval(code, params, d):
+    k0 = params[0]
+    k1 = params[1] if params.shape[0] > 1 else 0.0
+    return law_eval(code, k0, k1, params, d)
+
+
+def kernel_law_eval(code: int, params: np.ndarray, d: float) -> tuple[float, float]:
+    """The compiled twin called from Python: (force N, stiffness N/m)."""
+    if code not in CODES.values():
+        raise ValueError(f"code={code!r}: unknown joint kernel code (known: {CODES})")
+    return _kernel_law_eval(int(code), np.ascontiguousarray(params, dtype=np.float64), float(d))
+
+
+def law_args(law) -> tuple[int, float, float, np.ndarray]:
+    """``(code, k0, k1, params)`` of a law for the integrators, checked."""
+    code, params = law.kernel
+    code = int(code)
+    if code not in CODES.values():
+        raise ValueError(f"law: unknown kernel code {code}")
+    lp = np.ascontiguousarray(params, dtype=np.float64)
+    if lp.size == 0 or not np.all(np.isfinite(lp)):
+        raise ValueError("law: kernel parameters must be finite and non-empty")
+    return code, float(lp[0]), float(lp[1]) if lp.size > 1 else 0.0, lp
+
+
+# ---------------------------------------------------------------------------
+# reference (plain Python): what the compiled twin must equal
+# ---------------------------------------------------------------------------
+def evaluate_kernel_law(code: int, params: np.ndarray, d: float) -> tuple[float, float]:
+    """Force and tangent stiffness from a kernel description, in plain Python."""
+    if code == LINEAR:
+        return params[0] * d, params[0]
+    if code == HERTZ:
+        k, x0 = params
+        up, down = max(x0 + d, 0.0), max(x0 - d, 0.0)
+        return k * (up**1.5 - down**1.5), 1.5 * k * (up**0.5 + down**0.5)
+    n = int(params[0])
+    x = params[1:n + 2]
+    c = params[n + 2:].reshape(n, 4)
+
+    def cubic(i, t):
+        a, b, cc, e = c[i]
+        return ((a * t + b) * t + cc) * t + e, (3 * a * t + 2 * b) * t + cc
+
+    if d <= x[0]:
+        f, s = c[0, 3], c[0, 2]
+        return f + s * (d - x[0]), s
+    if d >= x[-1]:
+        f, s = cubic(n - 1, x[-1] - x[-2])
+        return f + s * (d - x[-1]), s
+    i = int(np.searchsorted(x, d, side="right") - 1)
+    return cubic(i, d - x[i])

@@ -1,0 +1,154 @@
+"""The figures, registered once.
+
+Every figure is a function decorated with ``@figure(name, caption, stage)``
+in a module of this package: ``name`` is its file stem, ``caption`` what the
+report says under it, ``stage`` the stage that draws it (and whose DVC
+outputs it is). The function takes the stage's inputs object and returns a
+matplotlib ``Figure``; ``draw`` saves it atomically. The report, the stages
+and ``dvc.yaml`` read this registry (``figures_of``).
+"""
+from __future__ import annotations
+
+import importlib
+import os
+import pkgutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class FigureSpec:
+    name: str  # file stem, e.g. fig05_linear_lobes
+    caption: str
+    stage: str
+    draw: Callable  # (inputs) -> matplotlib.figure.Figure
+
+
+_REGISTRY: dict[str, FigureSpec] = {}
+
+
+def figure(name: str, caption: str, stage: str):
+    def register(fn):
+        if name in _REGISTRY and _REGISTRY[name].draw.__qualname__ != fn.__qualname__:
+            raise RuntimeError(f"figure {name!r} registered twice")
+        _REGISTRY[name] = FigureSpec(name, caption, stage, fn)
+        return fn
+    return register
+
+
+def registry() -> dict[str, FigureSpec]:
+    """Every figure, by name (importing every module of this package once)."""
+    for mod in pkgutil.iter_modules(__path__):
+        importlib.import_module(f"{__name__}.{mod.name}")
+    return dict(sorted(_REGISTRY.items()))
+
+
+def figures_of(stage: str) -> list[FigureSpec]:
+    return [f for f in registry().values() if f.stage == stage]
+
+
+def save_figure(fig, path: Path, dpi: int) -> Path:
+    """Write a PNG atomically (temporary file, then rename) and free the figure."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.png")
+    fig.savefig(tmp, dpi=dpi, format="png")
+    os.replace(tmp, path)
+    fig.clf()
+    return path
+
+
+def draw(stage: str, inputs, folder: Path, dpi: int) -> list[Path]:
+    """Draw every figure of ``stage`` into ``folder``."""
+    return [save_figure(spec.draw(inputs), Path(folder) / f"{spec.name}.png", dpi) for spec in figures_of(stage)]
+
+
+def _record(stage: str, folder: Path) -> Path:
+    return Path(folder) / f".{stage}-figures.json"
+
+
+def drawn(stage: str, key: str, folder: Path) -> bool:
+    """The figures of ``stage`` in ``folder`` were drawn from inputs with this
+    ``key`` and are intact (each file's checksum as recorded)."""
+    from ..store import DamagedStore, crc32c, read_json
+
+    try:
+        rec = read_json(_record(stage, folder))
+    except DamagedStore:
+        return False
+    if not rec or rec.get("key") != key:
+        return False
+    names = {f"{spec.name}.png" for spec in figures_of(stage)}
+    if set(rec.get("files", {})) != names:
+        return False
+    for name, crc in rec["files"].items():
+        p = Path(folder) / name
+        if not p.is_file() or crc32c(p.read_bytes()) != crc:
+            return False
+    return True
+
+
+def draw_recorded(stage: str, key: str, make_inputs, folder: Path, dpi: int) -> tuple[list[Path], bool]:
+    """Draw the figures of ``stage`` unless ``drawn`` (then nothing is computed:
+    ``make_inputs`` is not called); returns (paths, drawn now)."""
+    import json
+
+    from ..store import crc32c, write_text
+
+    folder = Path(folder)
+    paths = [folder / f"{spec.name}.png" for spec in figures_of(stage)]
+    if drawn(stage, key, folder):
+        return paths, False
+    paths = draw(stage, make_inputs(), folder, dpi)
+    write_text(_record(stage, folder), json.dumps(
+        {"key": key, "files": {p.name: crc32c(p.read_bytes()) for p in paths}}, indent=1, sort_keys=True))
+    return paths, True
+
+
+# ---------------------------------------------------------------------------
+# shared helpers of the figure modules
+# ---------------------------------------------------------------------------
+STABLE_C, UNSTABLE_C = "#cfe3f7", "#e6e6e6"  # light blue / light grey (paper: blue stable, grey unstable)
+STRIPE_STABLE, STRIPE_UNSTABLE = "#7fb2e5", "#9a9a9a"
+
+
+def cell_edges(x) -> np.ndarray:
+    """Cell edges of a grid of centres (for pcolormesh)."""
+    x = np.asarray(x, dtype=float)
+    if x.size == 1:
+        return np.array([x[0] - 0.5, x[0] + 0.5])
+    mid = 0.5 * (x[1:] + x[:-1])
+    return np.r_[x[0] - (mid[0] - x[0]), mid, x[-1] + (x[-1] - mid[-1])]
+
+
+def stability_cmap():
+    from matplotlib.colors import ListedColormap
+
+    return ListedColormap([UNSTABLE_C, STABLE_C])
+
+
+def shade_map(ax, slop_ds, alpha=1.0, zorder=0):
+    """A SLOP stable/unstable map as background cells."""
+    ax.pcolormesh(cell_edges(slop_ds.spindle_speed.values), cell_edges(slop_ds.chip_width.values),
+                  slop_ds.stable.values.astype(float), cmap=stability_cmap(), vmin=0, vmax=1,
+                  alpha=alpha, shading="flat", zorder=zorder, rasterized=True)
+
+
+def chip_ylim(chip, top=None):
+    """Chip-width axis over the grid cells (a map is not defined below its first width)."""
+    e = cell_edges(chip)
+    return (float(e[0]), float(e[-1]) if top is None else max(float(e[-1]), top))
+
+
+def map_legend_handles():
+    from matplotlib.patches import Patch
+
+    return [Patch(facecolor=STABLE_C, edgecolor="none", label="SLOP stable"),
+            Patch(facecolor=UNSTABLE_C, edgecolor="none", label="SLOP unstable")]
+
+
+def feed_text(h: float) -> str:
+    return f"{float(h):g} mm/rev"

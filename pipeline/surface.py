@@ -1,0 +1,290 @@
+"""The lobe surface: linearizations of the model at the loads of a grid, the
+lobe diagram of each, and the SLOP map of a feed from them.
+
+Every stage, figure, comparison and study gets its maps from here:
+
+- ``linearize(model, loads)``: static equilibria and their linearizations;
+- ``lobe_diagrams(model, lin, frequencies, speeds)``: b_lim(load, n) with its
+  chatter frequency and lobe number;
+- ``slop_map(model, lobes, feed, chip_width, baseline_load)``: the SLOP map;
+- ``LobeSurface``: the cached surface of one model, read once, grown in
+  memory where a computation needs more (more loads, other speeds), with
+  ``computed`` telling what had to be computed; ``grow`` is the one routine
+  that extends a cache by new loads.
+
+Loads are N, chip widths mm and speeds rpm (the coordinates as stored);
+b_lim is stored in mm. The physics underneath works in SI.
+
+SLOP maps of a feed need the surface only at the cache-grid loads that
+bracket its cuts' loads (``bracketing_loads``): the interpolation reads
+exactly those two neighbours, so the map equals one made from the full
+surface (a test checks it), at a fraction of the cost.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import xarray as xr
+
+from .model import Model, cut_loads
+from .physics import SolverError
+from .physics.lobes import lobe_envelope, unconditional_limit
+from .physics.slop import stability_map, surface_at_loads
+from .physics.static import solve_static
+from .physics.structure import modes, receptance
+from .store import variable
+
+#: loads per vectorized block of the lobe computation (bounds the receptance grid's memory)
+BLOCK = 256
+
+
+class ModelError(ValueError):
+    """The model has no answer where one is asked (names the loads)."""
+
+
+def load_grid(step: float, f_max: float) -> np.ndarray:
+    """Cache loads 0, step, 2 step, ... up to the first multiple >= f_max (N)."""
+    n = int(math.ceil(f_max / step - 1e-9))
+    return np.round(np.arange(n + 1) * step, 9)
+
+
+def with_branch(ds: xr.Dataset) -> xr.Dataset:
+    """The dataset with an explicit ``branch`` dim (stores omit it when there is one branch)."""
+    if "branch" in ds.dims:
+        return ds
+    return ds.expand_dims(branch=[0]).transpose("branch", ...)
+
+
+def without_single_branch(ds: xr.Dataset) -> xr.Dataset:
+    if ds.sizes.get("branch", 0) == 1:
+        return ds.isel(branch=0, drop=True)
+    return ds
+
+
+# ---------------------------------------------------------------------------
+# the three computations
+# ---------------------------------------------------------------------------
+def linearize(model: Model, loads: np.ndarray) -> xr.Dataset:
+    """Linearizations at ``loads`` (N) as a dataset with a ``branch`` dim."""
+    structure, law = model.structure, model.law
+    try:
+        sol = solve_static(structure, law, loads)
+    except SolverError as exc:
+        raise ModelError(f"static analysis at {np.min(loads):g}..{np.max(loads):g} N: {exc}") from None
+    k = sol.stiffness
+    good = ~np.isnan(k).any(axis=-1)
+    n_modes = structure.n_dof
+    fn = np.full(k.shape[:-1] + (n_modes,), np.nan)
+    zeta = np.full_like(fn, np.nan)
+    fn[good], zeta[good] = modes(structure, k[good])
+    dims_j, dims_m = ("branch", "load", "joint"), ("branch", "load", "mode")
+    return xr.Dataset(
+        {
+            "joint_force": variable(dims_j, sol.joint_force, "N", "joint restoring force at the static equilibrium"),
+            "deflection": variable(dims_j, sol.deflection, "m", "joint deflection at the static equilibrium"),
+            "stiffness": variable(dims_j, k, "N/m", "joint tangent stiffness dF/dd (the linearization)"),
+            "natural_frequency": variable(dims_m, fn, "Hz", "undamped natural frequency of the linearized structure"),
+            "damping_ratio": variable(dims_m, zeta, "1", "modal damping ratio of the linearized structure"),
+            "tool_deflection": variable(("branch", "load"), sol.q @ structure.tool_vector, "m",
+                                        "static tool-point deflection x_P"),
+        },
+        coords={
+            "branch": variable("branch", sol.branch, "1", "stable static solution branch (stable stretch of "
+                                                          "the equilibrium path, from the unloaded state)"),
+            "load": variable("load", loads, "N", "tool X-force (static operating point)"),
+            "joint": variable("joint", np.arange(1, len(structure.joint_labels) + 1), "1",
+                              "joint: " + "; ".join(f"{i} {lab}" for i, lab in
+                                                    enumerate(structure.joint_labels, 1))),
+            "mode": variable("mode", np.arange(1, n_modes + 1), "1", "mode number, by frequency"),
+        },
+    )
+
+
+def lobe_diagrams(model: Model, lin: xr.Dataset, frequencies: np.ndarray, speeds: np.ndarray) -> xr.Dataset:
+    """Lobe surface over (branch, load, spindle_speed) from a linearization dataset."""
+    lin = with_branch(lin)
+    omega = 2 * np.pi * frequencies
+    u, ks = model.cutting.direction, model.cutting.ks
+    k = np.asarray(lin.stiffness.transpose("branch", "load", "joint").values)
+    n_b, n_l = k.shape[:2]
+    b_lim = np.full((n_b, n_l, speeds.size), np.nan)
+    f_ch = np.full_like(b_lim, np.nan)
+    lobe = np.full(b_lim.shape, -1, dtype=np.int64)
+    b_min = np.full((n_b, n_l), np.nan)
+    flat_k = k.reshape(-1, k.shape[-1])
+    present = np.flatnonzero(~np.isnan(flat_k).any(axis=-1))
+    for start in range(0, present.size, BLOCK):
+        rows = present[start:start + BLOCK]
+        G = u * receptance(model.structure, flat_k[rows], omega)
+        b, f, n = lobe_envelope(G, frequencies, ks, speeds)
+        bi, li = np.unravel_index(rows, (n_b, n_l))
+        b_lim[bi, li], f_ch[bi, li], lobe[bi, li] = b * 1e3, f, n
+        b_min[bi, li] = unconditional_limit(G, ks) * 1e3
+    dims = ("branch", "load", "spindle_speed")
+    return xr.Dataset(
+        {
+            "b_lim": variable(dims, b_lim, "mm", "limiting chip width of the linearization (lower lobe envelope)"),
+            "chatter_frequency": variable(dims, f_ch, "Hz", "chatter frequency of the critical lobe"),
+            "lobe_number": variable(dims, lobe, "1", "critical lobe number N (-1: none)"),
+            "unconditional_b_lim": variable(("branch", "load"), b_min, "mm",
+                                            "unconditional stability limit (minimum of b_lim over frequency)"),
+        },
+        coords={
+            "branch": lin.branch.variable,
+            "load": lin["load"].variable,
+            "spindle_speed": variable("spindle_speed", speeds, "rpm", "spindle speed"),
+        },
+    )
+
+
+def slop_map(model: Model, lob: xr.Dataset, feed: float, chip_width: np.ndarray,
+             baseline_load: float) -> xr.Dataset:
+    """SLOP map of ``feed`` (m/rev) over ``chip_width`` (mm) x the surface's speeds,
+    with the linear baseline at ``baseline_load`` (N)."""
+    lob = with_branch(lob)
+    b_lim = lob.b_lim.transpose("branch", "load", "spindle_speed").values
+    f_ch = lob.chatter_frequency.transpose("branch", "load", "spindle_speed").values
+    loads = lob["load"].values
+    cut = cut_loads(model, chip_width, feed)
+    b_at, f_at = surface_at_loads(b_lim, f_ch, loads, cut)
+    stable, freq, b_crit = stability_map(chip_width, b_at, f_at)
+    base_b, _ = surface_at_loads(b_lim, f_ch, loads, [float(baseline_load)])
+    w, s = ("chip_width",), ("spindle_speed",)
+    return xr.Dataset(
+        {
+            "stable": variable(w + s, stable, "1", "SLOP verdict: stable on every static branch"),
+            "chatter_frequency": variable(w + s, freq, "Hz", "SLOP chatter frequency (NaN where stable)"),
+            "b_crit": variable(s, b_crit, "mm", "smallest unstable chip width (NaN: none in range)"),
+            "linear_b_lim": variable(s, base_b[0, 0], "mm",
+                                     f"linear lobes at the baseline load {float(baseline_load):g} N"),
+            "cut_load": variable(w, cut, "N", "static tool X-force of the cut, Ks b h sin(beta)"),
+        },
+        coords={"chip_width": variable(w, chip_width, "mm", "chip width"),
+                "spindle_speed": lob.spindle_speed.variable},
+    )
+
+
+def grow(old: xr.Dataset | None, fresh: xr.Dataset) -> xr.Dataset:
+    """A cache (``branch``, ``load``, ...) extended by ``fresh`` loads: concatenated
+    along ``load`` (branch ids are path-order numbers from the unloaded state,
+    so they line up by value), sorted, attributes of the fresh data."""
+    if old is None:
+        return fresh
+    full = xr.concat([with_branch(old), fresh], dim="load", join="outer", data_vars="all",
+                     coords="minimal").sortby("load")
+    for name in full.variables:
+        src = fresh if name in fresh.variables else old
+        full[name].attrs = dict(src[name].attrs)
+    if "lobe_number" in full:
+        full["lobe_number"] = full.lobe_number.fillna(-1).astype(np.int64)
+        full["lobe_number"].attrs = dict(fresh.lobe_number.attrs)
+    order = [d for d in ("branch", "load") if d in full.dims]
+    return full.transpose(*order, ...)
+
+
+def _same(a, b) -> bool:
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    return a.shape == b.shape and np.allclose(a, b, rtol=0, atol=1e-9)
+
+
+class LobeSurface:
+    """The linearizations and lobe diagrams of one model on its cache's load
+    grid: from the caches where they have them, computed in memory where not
+    (never written by this class). ``computed`` counts what had to be computed.
+
+    ``lin`` and ``lobes``: the cache datasets (in memory) or None; ``speeds``:
+    the speed grid of the lobe cache (rpm); ``frequencies`` Hz; ``load_step`` N.
+    """
+
+    def __init__(self, model: Model, *, load_step: float, frequencies: np.ndarray, speeds: np.ndarray,
+                 lin: xr.Dataset | None = None, lobes: xr.Dataset | None = None):
+        self.model = model
+        self.load_step = float(load_step)
+        self.frequencies = np.asarray(frequencies, dtype=float)
+        self.speeds = np.asarray(speeds, dtype=float)
+        self.lin = with_branch(lin) if lin is not None else None
+        self.lob = with_branch(lobes) if lobes is not None else None
+        if self.lob is not None and not _same(self.lob.spindle_speed.values, self.speeds):
+            raise ValueError("the lobe cache's speeds are not this surface's speed grid")
+        self._memo: list[tuple[np.ndarray, xr.Dataset]] = []  # (speeds, lobes computed in memory)
+        self.computed = {"linearizations": 0, "lobe_loads": 0}
+
+    # -- linearizations ---------------------------------------------------------
+    def linearization(self, f_max: float) -> xr.Dataset:
+        """Linearizations on the grid up to ``f_max`` N: every grid load above
+        the cached maximum is computed (so static branches are numbered as in
+        the cache)."""
+        need = load_grid(self.load_step, f_max)
+        top = float(self.lin["load"].max()) if self.lin is not None else -np.inf
+        new = need[need > top + 1e-9]
+        if new.size:
+            fresh = linearize(self.model, new)
+            self.computed["linearizations"] += int(new.size)
+            self.lin = grow(self.lin, fresh)
+        return self.lin
+
+    # -- lobe diagrams ------------------------------------------------------------
+    def lobes(self, loads, speeds=None) -> xr.Dataset:
+        """Lobe surface (branch, load, spindle_speed) at grid ``loads`` (N) on
+        ``speeds`` (rpm; default the cache's), from the cache where it has them,
+        else computed (and kept for the next call)."""
+        speeds = self.speeds if speeds is None else np.asarray(speeds, dtype=float)
+        loads = np.unique(np.round(np.asarray(loads, dtype=float), 9))
+        pieces, todo = [], loads
+        sources = [self.lob] if self.lob is not None and _same(speeds, self.speeds) else []
+        sources += [ds for sp, ds in self._memo if _same(sp, speeds)]
+        for src in sources:
+            have = np.round(src["load"].values, 9)
+            hit = np.isin(have, todo)
+            if hit.any():
+                pieces.append(src.isel(load=np.flatnonzero(hit)))
+                todo = todo[~np.isin(todo, have)]
+        if todo.size:
+            lin = self.linearization(float(todo.max()))
+            idx = np.flatnonzero(np.isin(np.round(lin["load"].values, 9), todo))
+            if idx.size != todo.size:
+                raise ValueError(f"loads {todo[:5]} N are not on the cache grid (step {self.load_step:g} N)")
+            fresh = lobe_diagrams(self.model, lin.isel(load=idx), self.frequencies, speeds)
+            self.computed["lobe_loads"] += int(idx.size)
+            self._remember(speeds, fresh)
+            pieces.append(fresh)
+        if len(pieces) == 1:
+            return pieces[0]
+        out = xr.concat(pieces, dim="load", join="outer", data_vars="all", coords="minimal").sortby("load")
+        return out.transpose("branch", "load", "spindle_speed", ...)
+
+    def _remember(self, speeds, ds):
+        for i, (sp, old) in enumerate(self._memo):
+            if _same(sp, speeds):
+                self._memo[i] = (sp, xr.concat([old, ds], dim="load", join="outer", data_vars="all",
+                                               coords="minimal").sortby("load"))
+                return
+        self._memo.append((speeds, ds))
+
+    def lobes_at(self, load: float, speeds=None) -> xr.Dataset:
+        """Lobe diagram at one load (N), on the grid or not."""
+        if abs(load / self.load_step - round(load / self.load_step)) < 1e-9:
+            return self.lobes([round(load / self.load_step) * self.load_step], speeds)
+        speeds = self.speeds if speeds is None else np.asarray(speeds, dtype=float)
+        self.computed["linearizations"] += 1
+        self.computed["lobe_loads"] += 1
+        return lobe_diagrams(self.model, linearize(self.model, np.array([float(load)])), self.frequencies, speeds)
+
+    # -- SLOP maps ------------------------------------------------------------------
+    def bracketing_loads(self, at) -> np.ndarray:
+        """The grid loads that ``surface_at_loads`` interpolates between for the
+        loads ``at`` (N)."""
+        at = np.atleast_1d(np.asarray(at, dtype=float))
+        grid = load_grid(self.load_step, float(at.max()))
+        if grid.size == 1:
+            return grid
+        hi = np.clip(np.searchsorted(grid, at, side="left"), 1, grid.size - 1)
+        return grid[np.unique(np.r_[hi - 1, hi])]
+
+    def slop(self, feed: float, chip_width, baseline_load: float, speeds=None) -> xr.Dataset:
+        """SLOP map of ``feed`` (m/rev) over ``chip_width`` (mm)."""
+        chip = np.asarray(chip_width, dtype=float)
+        at = np.append(cut_loads(self.model, chip, feed), float(baseline_load))
+        lob = self.lobes(self.bracketing_loads(at), speeds)
+        return slop_map(self.model, lob, feed, chip, baseline_load)

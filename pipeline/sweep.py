@@ -1,0 +1,287 @@
+"""Sweeps over a (chip_width, spindle_speed) grid on a dask cluster, written
+block by block into a zarr store that resumes after any interruption.
+
+Blocks, regions, resume
+-----------------------
+The grid is cut into blocks of ``chunk`` x ``chunk`` cuts. A block is one
+task on the cluster (``pipeline.cluster.connect``) and exactly one zarr chunk
+of every variable, so region writes never share a chunk.
+
+1. A new store's template (coordinates, attributes, every variable with fill
+   values, no data chunks) is written to a temporary directory with a
+   manifest of its metadata files and renamed into place: the store exists
+   whole or not at all.
+2. As each block finishes (``distributed.as_completed``, tqdm bar on stderr)
+   the client writes it to its region of the zarr arrays, the data first and
+   then, in a separate write, its ``done`` cells. Every chunk of a finished
+   block is written, also one equal to the fill value (``write_empty_chunks``),
+   and carries a CRC-32C checksum.
+3. Resuming, ``state`` checks the store before trusting it: the metadata
+   against the manifest (a damaged ``zarr.json`` is refused, naming it), and
+   every block marked done: each variable's chunk file must exist and read
+   back with a matching checksum. A damaged block is marked not done and
+   computed again.
+4. Metadata are consolidated once at the end and the manifest updated.
+
+The tasks run ``task(problem, chip_widths_mm, speeds_rpm) -> dict`` of 2-D
+arrays; each cut's result depends on its own (n, b) only, so a resumed sweep
+is identical to an uninterrupted one.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+DIMS = ("chip_width", "spindle_speed")
+DONE = ("bool", "1", "the cut is computed and its values are written (elsewhere the variables hold "
+                     "their fill values: NaN, False)")
+
+
+def blocks(n_rows: int, n_cols: int, chunk: int) -> list[tuple[slice, slice]]:
+    """(chip_width slice, spindle_speed slice) of every block, row-major."""
+    return [(slice(r, min(r + chunk, n_rows)), slice(c, min(c + chunk, n_cols)))
+            for r in range(0, n_rows, chunk) for c in range(0, n_cols, chunk)]
+
+
+def template(variables: dict, chip_width, spindle_speed):
+    """The store's dataset before any cut: fill values and coordinates
+    (``variables``: name -> (dtype, units, long_name); ``done`` is added)."""
+    import xarray as xr
+
+    from .store import variable
+
+    shape = (chip_width.size, spindle_speed.size)
+    data = {}
+    for name, (dtype, units, long_name) in {**variables, "done": DONE}.items():
+        fill = np.nan if dtype == "f8" else (-1 if dtype.startswith("i") else False)
+        data[name] = variable(DIMS, np.full(shape, fill, dtype=dtype), units, long_name)
+    return xr.Dataset(data, coords={
+        "chip_width": variable(("chip_width",), chip_width, "mm", "chip width"),
+        "spindle_speed": variable(("spindle_speed",), spindle_speed, "rpm", "spindle speed"),
+    })
+
+
+def write_template(ds, path: Path, chunk: int) -> None:
+    """Write the template (metadata, coordinates, fill values) atomically."""
+    from .store import checksummed_encoding, manifest_entries, write_manifest
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    enc = checksummed_encoding(ds)
+    for name in ds.data_vars:
+        enc.setdefault(name, {})["chunks"] = (chunk, chunk)
+        if ds[name].dtype.kind == "f":
+            enc[name]["_FillValue"] = np.nan
+    # zarr 3 writes no chunk equal to the fill value: this writes metadata and coordinates only
+    ds.to_zarr(tmp, mode="w", zarr_format=3, consolidated=False, encoding=enc)
+    write_manifest(tmp, manifest_entries(tmp, [p for p in tmp.rglob("*") if p.is_file()]))
+    tmp.rename(path)
+
+
+def _chunk_file(path: Path, name: str, i: int, j: int) -> Path:
+    return path / name / "c" / str(i) / str(j)
+
+
+class SweepState:
+    """What an existing sweep store holds: attributes, ``done`` per cut, chunk,
+    and the blocks found damaged (already marked not done)."""
+
+    def __init__(self, attrs, done, chunk, damaged):
+        self.attrs, self.done, self.chunk, self.damaged = attrs, done, chunk, damaged
+
+
+def state(path: Path, variables, *, repair: bool = True) -> SweepState:
+    """Check an existing sweep store and read its state (see the module
+    docstring, step 3); ``repair``: mark the damaged blocks not done in the
+    store (else only report them). Raises ``DamagedStore`` for damaged metadata."""
+    import zarr
+
+    from .store import DamagedStore, check_file, read_manifest
+
+    path = Path(path)
+    man = read_manifest(path)
+    for rel, entry in man["files"].items():
+        if rel.endswith("zarr.json"):  # data chunks are checked by their checksums on read
+            check_file(path, rel, entry)
+    try:
+        group = zarr.open_group(str(path), mode="r", zarr_format=3)
+        done_arr = group["done"]
+        chunk = int(done_arr.chunks[0])
+        n_rows, n_cols = (int(x) for x in done_arr.shape)
+    except (ValueError, KeyError, OSError) as exc:
+        raise DamagedStore(path, "zarr.json", f"cannot be opened ({type(exc).__name__}: {exc})") from None
+    done = np.zeros((n_rows, n_cols), dtype=bool)
+    unreadable = []
+    for rows, cols in blocks(n_rows, n_cols, chunk):
+        try:
+            done[rows, cols] = np.asarray(done_arr[rows, cols], dtype=bool)
+        except Exception:  # noqa: BLE001 - a damaged done chunk: its block is not done
+            unreadable.append(((rows, cols), ["done"]))
+    damaged = list(unreadable)
+    for rows, cols in blocks(n_rows, n_cols, chunk):
+        if not done[rows, cols].any():
+            continue
+        i, j = rows.start // chunk, cols.start // chunk
+        bad = [name for name in (*variables, "done") if not _chunk_file(path, name, i, j).is_file()]
+        if not bad:
+            for name in variables:
+                try:
+                    group[name][rows, cols]
+                except Exception:  # noqa: BLE001 - checksum mismatch or undecodable chunk
+                    bad.append(name)
+        if bad or not done[rows, cols].all():
+            damaged.append(((rows, cols), bad or ["done"]))
+            done[rows, cols] = False
+    if damaged and repair:
+        g = zarr.open_group(str(path), mode="r+", zarr_format=3)
+        arr = g["done"].with_config({"write_empty_chunks": True})
+        for (rows, cols), _ in damaged:
+            arr[rows, cols] = np.zeros((rows.stop - rows.start, cols.stop - cols.start), dtype=bool)
+    return SweepState(dict(group.attrs), done, chunk, damaged)
+
+
+class BlockWriter:
+    """Region writes of finished blocks into the store's zarr arrays (opened once).
+
+    Each block is one zarr chunk of every variable (its start is a multiple of
+    the chunk), so writes never share a chunk. The data variables are written
+    first, then the block's ``done`` cells: a cut is never marked done without
+    its data (zarr's local store writes each chunk file atomically). Every
+    chunk is written, also one equal to the fill value."""
+
+    def __init__(self, path: Path, variables, chunk: int):
+        import zarr
+
+        group = zarr.open_group(str(path), mode="r+", zarr_format=3)
+        self.names = list(variables)
+        self.arrays = {name: group[name].with_config({"write_empty_chunks": True}) for name in (*variables, "done")}
+        self.chunk = chunk
+        for name, arr in self.arrays.items():
+            if tuple(arr.chunks) != (chunk, chunk):
+                raise RuntimeError(f"{path}/{name}: zarr chunks {arr.chunks}, expected ({chunk}, {chunk})")
+
+    def write(self, res: dict, rows: slice, cols: slice) -> None:
+        if rows.start % self.chunk or cols.start % self.chunk:
+            raise ValueError(f"block {rows}, {cols} is not aligned to the chunk {self.chunk}")
+        for name in self.names:
+            self.arrays[name][rows, cols] = res[name]
+        shape = (rows.stop - rows.start, cols.stop - cols.start)
+        self.arrays["done"][rows, cols] = np.ones(shape, dtype=bool)  # after the data
+
+
+def finish(path: Path, **attrs) -> None:
+    """Set attributes and consolidate the metadata (once, at the end) without a
+    moment where the store's root ``zarr.json`` disagrees with its manifest: the
+    new root metadata is made on a copy of the metadata, the manifest first
+    allows the old and the new root file, the new one replaces the old with a
+    rename, then the manifest records it alone."""
+    import zarr
+
+    from .store import crc32c, manifest_entries, read_manifest, write_manifest, write_text
+
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.meta-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    for meta in path.rglob("zarr.json"):
+        target = tmp / meta.relative_to(path)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(meta, target)
+    group = zarr.open_group(str(tmp), mode="r+", zarr_format=3)
+    if attrs:
+        group.attrs.update(attrs)
+    zarr.consolidate_metadata(str(tmp))
+    new_root = (tmp / "zarr.json").read_bytes()
+    entries = read_manifest(path)["files"]
+    old_root = entries.get("zarr.json")
+    entries["zarr.json"] = [old_root, [len(new_root), crc32c(new_root)]] if old_root else \
+        [len(new_root), crc32c(new_root)]
+    write_manifest(path, entries)
+    write_text(path / "zarr.json", new_root)
+    write_manifest(path, manifest_entries(path, list(path.rglob("zarr.json"))))
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+def read(path: Path, name: str) -> np.ndarray:
+    import zarr
+
+    return np.asarray(zarr.open_array(str(path / name), mode="r", zarr_format=3)[...])
+
+
+# ---------------------------------------------------------------------------
+# the cluster loop
+# ---------------------------------------------------------------------------
+class Background:
+    """Work of this process while the cluster starts: ``warm()`` loads (or
+    compiles) the kernels once, so that the workers load them from the cache
+    and never compile them; ``prepare()`` builds what the first write needs
+    (its result is ``result()``)."""
+
+    def __init__(self, warm=None, prepare=None):
+        self.box: dict = {}
+
+        def work():
+            try:
+                if warm is not None:
+                    warm()
+                self.box["prepared"] = prepare() if prepare is not None else None
+            except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
+                self.box["error"] = exc
+
+        self.thread = threading.Thread(target=work, daemon=True)
+        self.thread.start()
+
+    def result(self):
+        self.thread.join()
+        if "error" in self.box:
+            raise self.box["error"]
+        return self.box.get("prepared")
+
+
+def run_blocks(client, task, problem, chip_width, spindle_speed, pending, writer, *, label: str,
+               n_total: int, already: int, cost=None) -> dict:
+    """Run ``task`` on the pending blocks on ``client`` and ``writer.write``
+    each as it arrives (most expensive first)."""
+    from distributed import as_completed
+    from tqdm import tqdm
+
+    from .cluster import describe
+
+    if cost is not None:
+        pending = sorted(pending, key=lambda rc: -cost(*rc))
+    computed = steps = 0
+    t_go = time.perf_counter()
+    futures = {}
+    for rank, (rows, cols) in enumerate(pending):
+        fut = client.submit(task, problem, chip_width[rows], spindle_speed[cols], retries=1, pure=False,
+                            priority=len(pending) - rank)
+        futures[fut] = (rows, cols)
+    bar = tqdm(total=n_total, initial=already, unit="cut", desc=label, file=sys.stderr, mininterval=0.5,
+               dynamic_ncols=True)
+    try:
+        for fut, res in as_completed(futures, loop=client.loop, with_results=True):
+            rows, cols = futures.pop(fut)
+            writer.write(res, rows, cols)
+            n = (rows.stop - rows.start) * (cols.stop - cols.start)
+            computed += n
+            steps += int(res.get("steps", 0))
+            bar.update(n)
+    except KeyboardInterrupt:
+        bar.close()
+        from .cluster import quiet_shutdown
+
+        quiet_shutdown()
+        print(f"interrupted: {already + computed} of {n_total} cuts are done; rerun the same command "
+              "to compute the rest", file=sys.stderr)
+        raise
+    finally:
+        bar.close()
+    return {"computed": computed, "steps": steps, "workers": describe(client), "n_workers": len(client.nthreads()),
+            "sweep_s": time.perf_counter() - t_go}

@@ -1,0 +1,297 @@
+"""Reading tabulated joint laws from CSV files (pipeline.joint_table)."""
+import re
+import warnings
+
+import numpy as np
+import pytest
+
+from pipeline.joint_table import JointTableError, read_joint_table
+from pipeline.physics.joints import TabulatedJoint
+
+#: a small symmetric curve, deflection in um and force in N
+D_UM = [-2.0, -1.0, 0.0, 1.0, 2.0]
+F_N = [-110.0, -60.0, 0.0, 60.0, 110.0]
+
+
+def write(tmp_path, text, name="joint.csv", encoding="utf-8"):
+    path = tmp_path / name
+    path.write_text(text, encoding=encoding)
+    return path
+
+
+def table(header="deflection_um,force_N", rows=None, sep=","):
+    rows = rows if rows is not None else [(f"{d:g}", f"{f:g}") for d, f in zip(D_UM, F_N)]
+    return "\n".join([header] + [sep.join(row) for row in rows]) + "\n"
+
+
+def refused(path, match, **kw):
+    with pytest.raises(JointTableError, match=match) as info:
+        read_joint_table(path, **kw)
+    message = str(info.value)
+    assert str(path) in message  # every refusal names the file
+    return message
+
+
+def expected():
+    return np.array(D_UM) * 1e-6, np.array(F_N)
+
+
+def test_reads_si_float64_arrays(tmp_path):
+    d, f = read_joint_table(write(tmp_path, table()))
+    assert d.dtype == f.dtype == np.float64
+    np.testing.assert_array_equal(d, expected()[0])
+    np.testing.assert_array_equal(f, expected()[1])
+    TabulatedJoint(d, f)  # the physics accepts what the reader returns
+
+
+def test_swapped_columns_read_by_name(tmp_path):
+    normal = read_joint_table(write(tmp_path, table(), "normal.csv"))
+    rows = [(f"{f:g}", f"{d:g}") for d, f in zip(D_UM, F_N)]
+    swapped = read_joint_table(write(tmp_path, table("force_N,deflection_um", rows), "swapped.csv"))
+    for a, b in zip(normal, swapped):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("header,message", [
+    ("force_N,force_kN", r"2 force columns: 'force_N' \(column 1\), 'force_kN' \(column 2\)"),
+    ("deflection_m,deflection_um", r"2 deflection columns: 'deflection_m' \(column 1\), 'deflection_um'"),
+    ("deflection_um,deflection_um", "2 deflection columns"),
+])
+def test_two_columns_of_one_kind_refused(tmp_path, header, message):
+    refused(write(tmp_path, table(header)), "line 1: header: " + message)
+
+
+def test_missing_force_column_refused(tmp_path):
+    text = "deflection_um\n-1\n0\n1\n"
+    refused(write(tmp_path, text), "line 1: header: no force column")
+
+
+def test_extra_column_refused_by_name(tmp_path):
+    rows = [(f"{d:g}", f"{f:g}", "20") for d, f in zip(D_UM, F_N)]
+    refused(write(tmp_path, table("deflection_um,force_N,temperature_C", rows)),
+            r"header column 3 'temperature_C' is neither a deflection nor a force column.*"
+            "extra columns are not allowed")
+
+
+def test_byte_order_mark(tmp_path):
+    d, f = read_joint_table(write(tmp_path, table("deflection_um,force_kN"), encoding="utf-8-sig"))
+    np.testing.assert_array_equal(d, expected()[0])
+    np.testing.assert_array_equal(f, expected()[1] * 1e3)
+
+
+def test_stray_byte_order_mark_is_shown_escaped(tmp_path):
+    message = refused(write(tmp_path, "# exported\n\ufeff" + table()), "line 2: header column 1")
+    assert r"'\ufeffdeflection_um'" in message
+
+
+def test_semicolon_and_decimal_commas(tmp_path):
+    rows = [(f"{d:g}".replace(".", ","), f"{f / 1e3:g}".replace(".", ",")) for d, f in zip(D_UM, F_N)]
+    path = write(tmp_path, table("Deflection [um];Force [kN]", rows, sep=";"))
+    np.testing.assert_allclose(read_joint_table(path), expected(), rtol=1e-15)
+
+
+def test_tab_separator_and_short_names(tmp_path):
+    path = write(tmp_path, table("d_um\tF_N", sep="\t", rows=[(f"{d:g}", f"{f:g}") for d, f in zip(D_UM, F_N)]))
+    np.testing.assert_array_equal(read_joint_table(path)[1], expected()[1])
+
+
+@pytest.mark.parametrize("header,scale_d,scale_f", [
+    ("Deflection [um],Force [kN]", 1e-6, 1e3),
+    ("deflection (µm),force (kN)", 1e-6, 1e3),   # micro sign U+00B5
+    ("Deflection [μm],Force [N]", 1e-6, 1.0),    # Greek mu U+03BC
+    ("  DEFLECTION_MM , force_n  ", 1e-3, 1.0),
+    ("Deflection / nm,Force / kN", 1e-9, 1e3),
+    ("deflection (micron),force_N", 1e-6, 1.0),
+    ("deflection_m,force_N", 1.0, 1.0),
+])
+def test_header_forms(tmp_path, header, scale_d, scale_f):
+    values = [(0.5e-3 / scale_d * x, 100.0 / scale_f * x) for x in (-1.0, -0.5, 0.0, 0.5, 1.0)]
+    path = write(tmp_path, table(header, [(repr(d), repr(f)) for d, f in values]))
+    d, f = read_joint_table(path)
+    np.testing.assert_allclose(d, 0.5e-3 * np.array([-1, -0.5, 0, 0.5, 1]), rtol=1e-12)
+    np.testing.assert_allclose(f, 100.0 * np.array([-1, -0.5, 0, 0.5, 1]), rtol=1e-12)
+
+
+def test_comment_lines_and_blank_rows(tmp_path):
+    text = ("# catalogue curve, rail size 25; preload class Z1\n"
+            + table().replace("\n0,0\n", "\n# the equilibrium\n\n0,0 # F(0)\n")
+            + ",\n")  # an empty row as spreadsheets export it
+    d, f = read_joint_table(write(tmp_path, text))
+    np.testing.assert_array_equal(d, expected()[0])
+    np.testing.assert_array_equal(f, expected()[1])
+
+
+def test_row_numbers_count_comment_and_blank_lines(tmp_path):
+    rows = [("-2", "-110"), ("-1", "-60"), ("0", "0"), ("1", "sixty"), ("2", "110")]
+    text = "# comment\n\n" + table(rows=rows).replace("\n0,0\n", "\n# note\n0,0\n")
+    # line 1 comment, 2 blank, 3 header, 4-5 rows, 6 comment, 7 row, 8 the bad row
+    refused(write(tmp_path, text), "line 8: column 'force_N': 'sixty' is not a number")
+
+
+def test_trailing_separator_column_ignored(tmp_path):
+    text = table().replace("\n", ",\n")
+    np.testing.assert_array_equal(read_joint_table(write(tmp_path, text))[1], expected()[1])
+
+
+def test_header_only(tmp_path):
+    refused(write(tmp_path, "deflection_um,force_N\n"), "line 1: no data rows after the header")
+
+
+def test_fewer_than_three_rows(tmp_path):
+    refused(write(tmp_path, table(rows=[("-1", "-60"), ("1", "60")])), "lines 2-3: 2 data rows; need at least 3")
+
+
+def test_empty_file(tmp_path):
+    refused(write(tmp_path, "# nothing here\n\n"), "empty file")
+
+
+def test_falling_force_refused(tmp_path):
+    rows = [(f"{d:g}", f"{-f:g}") for d, f in zip(D_UM, F_N)]
+    refused(write(tmp_path, table(rows=rows)), "falling table.*statically unstable")
+
+
+def test_snap_through_away_from_equilibrium_allowed(tmp_path):
+    rows = [("-3", "-150"), ("-1", "-60"), ("0", "0"), ("1", "60"), ("2", "50"), ("3", "120")]
+    d, f = read_joint_table(write(tmp_path, table(rows=rows)))
+    assert np.any(np.diff(f) < 0)
+
+
+def test_huge_forces_refused_without_overflow(tmp_path):
+    rows = [(f"{d:g}", f"{f * 1e200:g}") for d, f in zip(D_UM, F_N)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no overflow RuntimeWarning on the way
+        message = refused(write(tmp_path, table("deflection_um,force_kN", rows)),
+                          "line 2: column 'force_kN': '-1.1e\\+202' is an implausible magnitude")
+    assert "|force| <= 1e+07 N" in message
+
+
+def test_huge_deflection_refused(tmp_path):
+    # micrometre values under a metre header
+    refused(write(tmp_path, table("deflection_m,force_N")), "line 2: column 'deflection_m'.*implausible")
+
+
+def test_tiny_deflection_refused(tmp_path):
+    rows = [(f"{d * 1e-6:g}", f"{f:g}") for d, f in zip(D_UM, F_N)]  # metre values under a um header
+    refused(write(tmp_path, table(rows=rows)), "largest \\|deflection\\| is 2e-12 m")
+
+
+def test_non_numeric_cell_names_row_and_column(tmp_path):
+    rows = [("-2", "-110"), ("-1", "-60"), ("0", "zero"), ("1", "60"), ("2", "110")]
+    refused(write(tmp_path, table(rows=rows)), "line 4: column 'force_N': 'zero' is not a number")
+
+
+def test_unicode_minus_is_named(tmp_path):
+    rows = [("\u22122", "-110"), ("-1", "-60"), ("0", "0"), ("1", "60"), ("2", "110")]
+    refused(write(tmp_path, table(rows=rows)), "line 2: .*U\\+2212 MINUS SIGN")
+
+
+@pytest.mark.parametrize("cell", ["", "#N/A"])
+def test_empty_cell(tmp_path, cell):
+    rows = [("-2", "-110"), ("-1", cell), ("0", "0"), ("1", "60"), ("2", "110")]
+    refused(write(tmp_path, table(rows=rows)), "line 3: column 'force_N': empty or missing cell")
+
+
+def test_missing_and_extra_cells(tmp_path):
+    rows = [("-2", "-110"), ("-1",), ("0", "0"), ("1", "60"), ("2", "110")]
+    refused(write(tmp_path, table(rows=rows), "short.csv"), "line 3: column 'force_N': empty or missing")
+    rows = [("-2", "-110"), ("-1", "-60"), ("0", "0", "7"), ("1", "60"), ("2", "110")]
+    refused(write(tmp_path, table(rows=rows), "long.csv"), "line 4: 3 cells, the header has 2")
+
+
+@pytest.mark.parametrize("cell", ["inf", "-Infinity", "nan", "1e999"])
+def test_non_finite_value(tmp_path, cell):
+    rows = [("-2", "-110"), ("-1", "-60"), ("0", "0"), ("1", cell), ("2", "110")]
+    refused(write(tmp_path, table(rows=rows)), f"line 5: column 'force_N': {re.escape(repr(cell))} is not a finite")
+
+
+def test_deflection_not_strictly_increasing_names_the_row(tmp_path):
+    rows = [("-2", "-110"), ("-1", "-60"), ("0", "0"), ("0", "1"), ("2", "110")]
+    refused(write(tmp_path, table(rows=rows)), "line 5: deflection must be strictly increasing.*line 4")
+
+
+def test_force_at_zero_deflection_must_be_zero(tmp_path):
+    rows = [("-2", "-110"), ("-1", "-60"), ("0", "5"), ("1", "60"), ("2", "110")]
+    refused(write(tmp_path, table(rows=rows)), "line 4: force at zero deflection is 5 N.*F\\(0\\) must be 0")
+    rows = [("-2", "-110"), ("1", "70"), ("2", "110")]  # interpolated between the rows around 0
+    refused(write(tmp_path, table(rows=rows), "between.csv"), "lines 2-3: force at zero deflection is .* N \\(interpolated\\)")
+
+
+def test_one_sided_without_mirror_hints_at_mirror(tmp_path):
+    rows = [(f"{d:g}", f"{f:g}") for d, f in zip(D_UM, F_N) if d >= 0]
+    message = refused(write(tmp_path, table(rows=rows)), "every deflection is >= 0")
+    assert "mirror=True" in message and "joint.mirror=true" in message
+
+
+def test_mirror_of_one_sided_curve(tmp_path):
+    rows = [("0", "0"), ("1", "60"), ("2.5", "130"), ("4", "180")]
+    d, f = read_joint_table(write(tmp_path, table(rows=rows)), mirror=True)
+    assert len(d) == len(f) == 2 * len(rows) - 1
+    assert np.all(np.diff(d) > 0)
+    np.testing.assert_array_equal(d, -d[::-1])
+    np.testing.assert_array_equal(f, -f[::-1])  # F(-d) = -F(d)
+    np.testing.assert_allclose(d[3:], [0.0, 1e-6, 2.5e-6, 4e-6], rtol=1e-15)
+    np.testing.assert_array_equal(f[3:], [0.0, 60.0, 130.0, 180.0])
+    TabulatedJoint(d, f)
+
+
+def test_mirror_of_two_sided_table_refused(tmp_path):
+    refused(write(tmp_path, table()), "mirror=True .*already|spans both sides", mirror=True)
+
+
+def test_mirror_needs_the_origin(tmp_path):
+    rows = [("1", "60"), ("2", "110"), ("3", "150")]
+    refused(write(tmp_path, table(rows=rows)), "line 2: mirror=True needs the curve to start at deflection 0",
+            mirror=True)
+    rows = [("0", "3"), ("2", "110"), ("3", "150")]
+    refused(write(tmp_path, table(rows=rows), "offset.csv"), "line 2: force at zero deflection is 3 N",
+            mirror=True)
+
+
+@pytest.mark.parametrize("header,quantity,unit", [
+    ("deflection_in,force_N", "deflection", "unknown unit 'in'"),
+    ("deflection_um,Force [lbf]", "force", "unknown unit 'lbf'"),
+    ("deflection,force_N", "deflection", "no unit"),
+])
+def test_unknown_or_missing_unit_lists_the_allowed_ones(tmp_path, header, quantity, unit):
+    message = refused(write(tmp_path, table(header)), f"line 1: header column .*: {unit}")
+    allowed = "m, mm, um (also µm, μm, micron), nm" if quantity == "deflection" else "N, kN"
+    assert f"allowed {quantity} units: {allowed}" in message
+
+
+def test_missing_header_hinted(tmp_path):
+    text = table().split("\n", 1)[1]
+    refused(write(tmp_path, text), "line 1: header column 1 '-2' .*is the header missing")
+
+
+def test_not_utf8(tmp_path):
+    path = tmp_path / "latin.csv"
+    path.write_bytes("# export\ndeflection (\u00b5m),force_N\n-1,-60\n0,0\n1,60\n".encode("cp1252"))
+    refused(path, "line 2: the file is not UTF-8")
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="not found"):
+        read_joint_table(tmp_path / "nope.csv")
+
+
+SECRET = "987654.321"  # a distinctive value in rows that are not at fault
+
+
+@pytest.mark.parametrize("bad_row,message", [
+    (("0", "not-a-number"), "'not-a-number' is not a number"),
+    (("0", ""), "empty or missing cell"),
+    (("-5", "0"), "deflection must be strictly increasing"),
+    (("0", "1e300"), "implausible magnitude"),
+])
+def test_messages_do_not_echo_other_rows(tmp_path, bad_row, message):
+    rows = [("-4", "-" + SECRET), ("-3", "-1000"), bad_row, ("3", "1000"), ("4", SECRET)]
+    text = "# " + SECRET + " in a comment\n" + table(rows=rows)
+    found = refused(write(tmp_path, text), "line 5: .*" + message)
+    assert SECRET not in found
+    assert "1000" not in found
+
+
+def test_long_field_is_truncated(tmp_path):
+    rows = [("-2", "-110"), ("-1", "x" * 500), ("0", "0"), ("1", "60"), ("2", "110")]
+    message = refused(write(tmp_path, table(rows=rows)), "line 3: column 'force_N'")
+    assert "x" * 41 not in message and "(500 characters)" in message
