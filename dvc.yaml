@@ -1,168 +1,290 @@
-# A tabulated joint law's CSV (joint.table) is not a declared dependency: after editing
-# it, `dvc repro --force linearize` (or delete the caches).
-# `dvc repro` runs the pipeline stage by stage; each stage is `python -m pipeline stage=NAME`
-# with the configuration in conf/ (edit the YAML files there; command-line overrides are
-# not seen by DVC). Zarr stores are `persist: true` (the cache and a half-done sweep must
-# survive a rerun) and `cache: false` (not copied into .dvc/cache chunk by chunk).
+# Generated from the stage declarations (stages/*.py) by `python -m pipeline dvc > dvc.yaml`;
+# tests/test_dvc.py checks that it is current. Each stage runs alone (alone=true) and records what
+# it wrote in <root>/dvc/<stage>.json; the datasets live in the experiment store (README, DVC).
+
 vars:
-  - conf/config.yaml:feed
   - conf/store/default.yaml:root
 
 stages:
   linearize:
-    cmd: python -m pipeline stage=linearize
+    cmd: python -m pipeline stage=linearize alone=true
     deps:
+      - pipeline/__init__.py
       - pipeline/config.py
-      - pipeline/store.py
-      - pipeline/run.py
-      - pipeline/physics/joints.py
-      - pipeline/physics/structure.py
-      - pipeline/physics/static.py
+      - pipeline/context.py
+      - pipeline/experiments.py
+      - pipeline/joint_table.py
+      - pipeline/model.py
+      - pipeline/physics/__init__.py
       - pipeline/physics/cutting.py
+      - pipeline/physics/joints.py
+      - pipeline/physics/kernel_laws.py
+      - pipeline/physics/lobes.py
+      - pipeline/physics/slop.py
+      - pipeline/physics/static.py
+      - pipeline/physics/structure.py
+      - pipeline/store.py
+      - pipeline/surface.py
+      - stages/__init__.py
       - stages/linearize.py
-      - conf/joint              # every joint law file (which one is used: config.yaml's defaults)
+      - conf/joint
     params:
-      - conf/config.yaml:       # the whole file: feed, and the defaults list choosing the groups
+      - conf/config.yaml:
+          - defaults
+          - feed
       - conf/structure/slide.yaml:
       - conf/joint/hertz.yaml:
-      - conf/cutting/grooving.yaml:
-      - conf/grid/paper.yaml:
-          - chip_width
+      - conf/joint/linear.yaml:
+      - conf/joint/tabulated.yaml:
       - conf/lobes/default.yaml:
           - load_step
+      - conf/grid/paper.yaml:
+          - chip_width
+      - conf/timedomain/paper.yaml:
+          - chip_width
+      - conf/slop/default.yaml:
+          - baseline_load
+      - conf/cutting/grooving.yaml:
+          - ks
+          - angle
     outs:
-      - ${root}/linearization.zarr:
-          persist: true
+      - ${root}/dvc/linearize.json:
           cache: false
 
   lobes:
-    cmd: python -m pipeline stage=lobes
+    cmd: python -m pipeline stage=lobes alone=true
     deps:
+      - pipeline/__init__.py
       - pipeline/config.py
-      - pipeline/store.py
-      - pipeline/run.py
-      - ${root}/linearization.zarr
+      - pipeline/context.py
+      - pipeline/experiments.py
+      - pipeline/joint_table.py
+      - pipeline/model.py
+      - pipeline/physics/__init__.py
+      - pipeline/physics/cutting.py
+      - pipeline/physics/joints.py
+      - pipeline/physics/kernel_laws.py
       - pipeline/physics/lobes.py
+      - pipeline/physics/slop.py
+      - pipeline/physics/static.py
       - pipeline/physics/structure.py
+      - pipeline/store.py
+      - pipeline/surface.py
+      - stages/__init__.py
+      - stages/linearize.py
       - stages/lobes.py
+      - ${root}/dvc/linearize.json
     params:
+      - conf/config.yaml:
+          - defaults
       - conf/cutting/grooving.yaml:
+          - ks
+          - angle
+      - conf/lobes/default.yaml:
+          - f_min
+          - f_max
+          - df
       - conf/grid/paper.yaml:
           - spindle_speed
-      - conf/lobes/default.yaml:
     outs:
-      - ${root}/lobes.zarr:
-          persist: true
+      - ${root}/dvc/lobes.json:
           cache: false
 
   slop:
-    cmd: python -m pipeline stage=slop
+    cmd: python -m pipeline stage=slop alone=true
     deps:
+      - pipeline/__init__.py
       - pipeline/config.py
-      - pipeline/store.py
-      - pipeline/run.py
-      - ${root}/lobes.zarr
+      - pipeline/context.py
+      - pipeline/experiments.py
+      - pipeline/joint_table.py
+      - pipeline/model.py
+      - pipeline/physics/__init__.py
+      - pipeline/physics/cutting.py
+      - pipeline/physics/joints.py
+      - pipeline/physics/kernel_laws.py
+      - pipeline/physics/lobes.py
       - pipeline/physics/slop.py
+      - pipeline/physics/static.py
+      - pipeline/physics/structure.py
+      - pipeline/store.py
+      - pipeline/surface.py
+      - stages/__init__.py
+      - stages/linearize.py
+      - stages/lobes.py
       - stages/slop.py
+      - ${root}/dvc/lobes.json
     params:
       - conf/config.yaml:
+          - defaults
           - feed
       - conf/grid/paper.yaml:
+          - chip_width
       - conf/slop/default.yaml:
+          - baseline_load
     outs:
-      - ${root}/feed-${feed}/slop.zarr:
+      - ${root}/dvc/slop.json:
           cache: false
 
   figures:
-    cmd: python -m pipeline stage=figures
+    cmd: python -m pipeline stage=figures alone=true
     deps:
+      - pipeline/__init__.py
       - pipeline/config.py
+      - pipeline/context.py
+      - pipeline/experiments.py
+      - pipeline/joint_table.py
+      - pipeline/model.py
+      - pipeline/physics/__init__.py
+      - pipeline/physics/cutting.py
+      - pipeline/physics/joints.py
+      - pipeline/physics/kernel_laws.py
+      - pipeline/physics/lobes.py
+      - pipeline/physics/slop.py
+      - pipeline/physics/static.py
+      - pipeline/physics/structure.py
+      - pipeline/plotting/__init__.py
+      - pipeline/plotting/paper.py
       - pipeline/store.py
-      - pipeline/run.py
-      - ${root}/linearization.zarr
-      - ${root}/lobes.zarr
-      - ${root}/feed-${feed}/slop.zarr
+      - pipeline/surface.py
+      - stages/__init__.py
       - stages/figures.py
-      - pipeline/physics
+      - stages/linearize.py
+      - stages/lobes.py
+      - ${root}/dvc/slop.json
     params:
+      - conf/config.yaml:
+          - defaults
       - conf/figures/paper.yaml:
-    outs:   # files, not the folder: the compare and impact stages add their figures beside these
-      - ${root}/feed-${feed}/figures/fig05_linear_lobes.png:
-          cache: false
-      - ${root}/feed-${feed}/figures/fig06_joint_stiffness.png:
-          cache: false
-      - ${root}/feed-${feed}/figures/fig10_slop_synthesis.png:
-          cache: false
-      - ${root}/feed-${feed}/figures/fig16_blim_surface.png:
-          cache: false
-      - ${root}/feed-${feed}/figures/fig17_feeds.png:
-          cache: false
-      - ${root}/feed-${feed}/figures/fig18_wide_range.png:
+    outs:
+      - ${root}/dvc/figures.json:
           cache: false
 
   timedomain:
-    cmd: python -m pipeline stage=timedomain
+    cmd: python -m pipeline stage=timedomain alone=true
     deps:
-      - pipeline/config.py
-      - pipeline/store.py
-      - pipeline/run.py
-      - pipeline/physics/simulate.py
-      - pipeline/physics/joints.py
-      - pipeline/physics/structure.py
+      - pipeline/__init__.py
       - pipeline/cluster.py
+      - pipeline/config.py
+      - pipeline/context.py
+      - pipeline/cost.py
+      - pipeline/experiments.py
+      - pipeline/joint_table.py
+      - pipeline/model.py
+      - pipeline/physics/__init__.py
+      - pipeline/physics/cutting.py
+      - pipeline/physics/joints.py
+      - pipeline/physics/kernel_laws.py
+      - pipeline/physics/simulate.py
+      - pipeline/physics/static.py
+      - pipeline/physics/structure.py
+      - pipeline/store.py
+      - pipeline/sweep.py
+      - stages/__init__.py
       - stages/timedomain.py
       - conf/joint
     params:
       - conf/config.yaml:
+          - defaults
+          - feed
       - conf/structure/slide.yaml:
       - conf/joint/hertz.yaml:
+      - conf/joint/linear.yaml:
+      - conf/joint/tabulated.yaml:
       - conf/cutting/grooving.yaml:
+          - ks
+          - angle
       - conf/timedomain/paper.yaml:
+          - dt
+          - groove_depth
+          - spindle_speed
+          - chip_width
+          - r1
+          - r0
+          - start
+          - kick
+          - early_stop
     outs:
-      - ${root}/feed-${feed}/timedomain.zarr:
-          persist: true    # an interrupted sweep resumes where it stopped
+      - ${root}/dvc/timedomain.json:
           cache: false
 
   compare:
-    cmd: python -m pipeline stage=compare
+    cmd: python -m pipeline stage=compare alone=true
     deps:
+      - pipeline/__init__.py
+      - pipeline/cluster.py
       - pipeline/config.py
-      - pipeline/store.py
-      - pipeline/run.py
-      - ${root}/linearization.zarr
-      - ${root}/feed-${feed}/slop.zarr
-      - ${root}/feed-${feed}/timedomain.zarr
+      - pipeline/context.py
+      - pipeline/cost.py
+      - pipeline/experiments.py
+      - pipeline/joint_table.py
+      - pipeline/model.py
+      - pipeline/physics/__init__.py
       - pipeline/physics/compare.py
+      - pipeline/physics/cutting.py
+      - pipeline/physics/joints.py
+      - pipeline/physics/kernel_laws.py
+      - pipeline/physics/lobes.py
+      - pipeline/physics/simulate.py
+      - pipeline/physics/slop.py
+      - pipeline/physics/static.py
+      - pipeline/physics/structure.py
+      - pipeline/plotting/__init__.py
+      - pipeline/plotting/validation.py
+      - pipeline/store.py
+      - pipeline/surface.py
+      - pipeline/sweep.py
+      - stages/__init__.py
       - stages/compare.py
-      - stages/compare_figures.py
+      - stages/linearize.py
+      - stages/timedomain.py
+      - ${root}/dvc/slop.json
+      - ${root}/dvc/timedomain.json
+    params:
+      - conf/config.yaml:
+          - defaults
     outs:
-      - ${root}/feed-${feed}/comparison.zarr:
+      - ${root}/dvc/compare.json:
           cache: false
-      - ${root}/feed-${feed}/figures/fig13_max_deflection.png:
+    metrics:
+      - ${root}/dvc/metrics.json:
           cache: false
-      - ${root}/feed-${feed}/figures/fig14_slop_vs_timedomain.png:
+    plots:
+      - ${root}/dvc/boundaries.csv:
           cache: false
-      - ${root}/feed-${feed}/figures/fig15_chatter_frequency.png:
-          cache: false
+          x: spindle_speed_rpm
 
   impact:
-    cmd: python -m pipeline stage=impact
+    cmd: python -m pipeline stage=impact alone=true
     deps:
+      - pipeline/__init__.py
       - pipeline/config.py
-      - pipeline/store.py
-      - pipeline/run.py
+      - pipeline/context.py
+      - pipeline/experiments.py
+      - pipeline/joint_table.py
+      - pipeline/model.py
+      - pipeline/physics/__init__.py
+      - pipeline/physics/cutting.py
       - pipeline/physics/impact.py
-      - pipeline/physics/simulate.py
-      - stages/impact.py
       - pipeline/physics/joints.py
+      - pipeline/physics/kernel_laws.py
+      - pipeline/physics/simulate.py
+      - pipeline/physics/static.py
       - pipeline/physics/structure.py
+      - pipeline/plotting/__init__.py
+      - pipeline/store.py
+      - stages/__init__.py
+      - stages/impact.py
       - conf/joint
     params:
+      - conf/config.yaml:
+          - defaults
+          - feed
       - conf/structure/slide.yaml:
       - conf/joint/hertz.yaml:
+      - conf/joint/linear.yaml:
+      - conf/joint/tabulated.yaml:
       - conf/impact/hammer.yaml:
     outs:
-      - ${root}/impact.zarr:
-          cache: false
-      - ${root}/feed-${feed}/figures/fig12_impact_compliance.png:
+      - ${root}/dvc/impact.json:
           cache: false

@@ -57,6 +57,14 @@ def connect(cfg, preload=()):
             yield client
 
 
+def probe(cfg) -> None:
+    """Reach ``cluster.address`` (if set) once and let go: a scheduler that does
+    not answer is refused before anything is written."""
+    if cfg.cluster.address:
+        with connect(cfg):
+            pass
+
+
 def quiet_shutdown() -> None:
     """Before closing the cluster after Ctrl-C: silence what distributed would
     print about the connections and workers it tears down (one message for the

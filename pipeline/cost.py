@@ -28,6 +28,8 @@ DEFAULT_STEPS_PER_S = 15e6
 STATIC_S_PER_LOAD = 1e-3
 LOBES_S_PER_SAMPLE = 5e-7
 GIB = 2.0**30
+#: what decides the largest load of a run
+LOADS_KEYS = "lobes.load_step, grid.chip_width, timedomain.chip_width, feed, cutting.ks"
 
 
 @dataclass
@@ -69,6 +71,19 @@ def estimate(cfg, stages: list[str], model) -> list[Cost]:
     b_max = max(float(chip.max()), float(grid_values(cfg.timedomain.chip_width).max()))
     f_run = max(float(cut_loads(model, b_max, feed(cfg))), float(cfg.slop.baseline_load))
     loads = f_run / step
+    if {"linearize", "lobes", "slop"} & set(stages):
+        out.append(Cost("linearize", f"{loads:.3g} cached loads up to {f_run:.4g} N", LOADS_KEYS, loads * 200,
+                        loads * STATIC_S_PER_LOAD))
+    if "lobes" in stages:
+        block = min(256.0, loads + 1)
+        out.append(Cost("lobes", f"{loads:.3g} loads x {n_freq} frequencies x {speeds.size} speeds",
+                        f"lobes.df, lobes.f_min, lobes.f_max, grid.spindle_speed, {LOADS_KEYS}",
+                        # the receptance block, or the surface with the copies its growth makes
+                        max(block * n_freq * 16 * 3, (loads + 1) * speeds.size * 8 * 4 * 3),
+                        (loads + 1) * n_freq * LOBES_S_PER_SAMPLE))
+    if "slop" in stages:
+        out.append(Cost("slop", f"{chip.size} x {speeds.size} cuts", "grid.chip_width, grid.spindle_speed",
+                        chip.size * speeds.size * 8 * 8, chip.size * speeds.size * 1e-7))
     if "figures" in stages:
         f_fig = max([float(cut_loads(model, chip.max(), feed(cfg, h))) for h in cfg.figures.feeds] + [f_run])
         on_grid = abs(float(cfg.figures.fig5_load) / step - round(float(cfg.figures.fig5_load) / step)) < 1e-9
@@ -76,23 +91,11 @@ def estimate(cfg, stages: list[str], model) -> list[Cost]:
             f_fig = max(f_fig, float(cfg.figures.fig5_load))
         if f_fig / step > loads:
             out.append(Cost("figures", f"{f_fig / step:.3g} linearizations up to {f_fig:.4g} N",
-                            "figures.fig5_load, figures.feeds, lobes.load_step", f_fig / step * 200,
+                            f"figures.fig5_load, figures.feeds, {LOADS_KEYS}", f_fig / step * 200,
                             f_fig / step * STATIC_S_PER_LOAD))
         wide = grid_values(cfg.figures.wide_speed)
         out.append(Cost("figures", f"SLOP over {wide.size} x {chip.size} cuts", "figures.wide_speed, grid.chip_width",
                         wide.size * chip.size * 8 * 4, 2 * chip.size * n_freq * LOBES_S_PER_SAMPLE))
-    if {"linearize", "lobes", "slop"} & set(stages):
-        out.append(Cost("linearize", f"{loads:.3g} cached loads up to {f_run:.4g} N",
-                        "lobes.load_step, grid.chip_width, feed, cutting.ks", loads * 200, loads * STATIC_S_PER_LOAD))
-    if "lobes" in stages:
-        block = min(256.0, loads + 1)
-        out.append(Cost("lobes", f"{loads:.3g} loads x {n_freq} frequencies x {speeds.size} speeds",
-                        "lobes.df, lobes.f_min, lobes.f_max, lobes.load_step, grid.spindle_speed",
-                        max(block * n_freq * 16 * 3, (loads + 1) * speeds.size * 8 * 4),
-                        (loads + 1) * n_freq * LOBES_S_PER_SAMPLE))
-    if "slop" in stages:
-        out.append(Cost("slop", f"{chip.size} x {speeds.size} cuts", "grid.chip_width, grid.spindle_speed",
-                        chip.size * speeds.size * 8 * 8, chip.size * speeds.size * 1e-7))
     workers = max(int(cfg.cluster.n_workers), 1)
     rate = steps_per_second(cfg.store.root)
     if "timedomain" in stages:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+from pathlib import Path
 
 from omegaconf import DictConfig
 
@@ -38,6 +39,10 @@ def prepare(cfg: DictConfig, echo=print) -> tuple[list[str], object]:
     decl = registry()
     model = build(cfg, integrator=any(decl[s].integrates for s in stages))
     cost.check(cfg, stages, model, echo=echo)
+    if any(decl[s].integrates and decl[s].per_feed for s in stages):  # a sweep on the cluster
+        from .cluster import probe
+
+        probe(cfg)
     return stages, model
 
 
@@ -140,7 +145,7 @@ def _dvc_record(ctx: Context, stage, res) -> None:
 
     written = {}
     for p in res.outputs:
-        p = store.Path(p)
+        p = Path(p)
         if str(p).endswith(".zarr") and p.exists():
             try:
                 written[str(p.relative_to(ctx.root))] = digest(store.read_manifest(p)["files"])
@@ -150,9 +155,9 @@ def _dvc_record(ctx: Context, stage, res) -> None:
             written[str(p.relative_to(ctx.root))] = store.crc32c(p.read_bytes())
     rec = {"stage": stage.name, "experiment": ctx.experiment_id, "key": ctx.key(stage.name), "written": written}
     store.write_text(ctx.root / "dvc" / f"{stage.name}.json", json.dumps(rec, indent=1, sort_keys=True) + "\n")
-    if stage.metrics is not None:
-        for path, content in stage.metrics(ctx).items():
-            store.write_text(path, content)
+    if stage.dvc_files is not None:
+        for rel, content in stage.dvc_files(ctx).items():
+            store.write_text(ctx.root / rel, content)
 
 
 def main_error(exc: BaseException) -> int:

@@ -45,6 +45,8 @@ import numpy as np
 # zarr 3 warns on every consolidated write that consolidation is not yet in the
 # v3 spec; the stores are read by this package and xarray, which support it
 warnings.filterwarnings("ignore", message="Consolidated metadata is currently not part")
+# ... and that manifest.json (ours, beside the zarr metadata) is not a zarr node
+warnings.filterwarnings("ignore", message="Object at manifest.json is not recognized")
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = 1

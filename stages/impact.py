@@ -82,4 +82,5 @@ def run(ctx: Context) -> StageResult:
 
 STAGE = Stage(
     name="impact", run=run, store="impact", scope="experiment",
-    integrates=True, params=("structure", "joint", "impact"), format=2)
+    integrates=True, params=("structure", "joint", "impact"), format=2,
+    covers=("feed",))  # Fig. 12 is drawn into the feed's figures folder

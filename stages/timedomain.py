@@ -65,9 +65,13 @@ def _test_crash_hook():
 
 
 def simulate_block(prob: dict, chip_widths_mm, speeds_rpm) -> dict:
-    """Simulate the block chip_widths x speeds; 2-D arrays (chip_width, spindle_speed)
-    of the store's variables, plus ``steps`` (integration steps of the block)."""
+    """Simulate the block chip_widths x speeds (the task of a worker); 2-D arrays
+    (chip_width, spindle_speed) of the store's variables, plus ``steps``."""
     _test_crash_hook()
+    return simulate(prob, chip_widths_mm, speeds_rpm)
+
+
+def simulate(prob: dict, chip_widths_mm, speeds_rpm) -> dict:
     kw = dict(prob)
     structure, law = kw.pop("structure"), kw.pop("law")
     kw.pop("early_stop", None)
@@ -82,7 +86,7 @@ def simulate_block(prob: dict, chip_widths_mm, speeds_rpm) -> dict:
 
 def warm_kernel(prob: dict, speed_rpm: float, chip_width_mm: float) -> None:
     """Load (or compile and cache) the kernel with one cut in this process."""
-    simulate_block(prob, [chip_width_mm], [speed_rpm])
+    simulate(prob, [chip_width_mm], [speed_rpm])
 
 
 def dask_setup(worker):  # noqa: ARG001 - called by distributed in each worker that preloads this module

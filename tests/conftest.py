@@ -1,14 +1,15 @@
-"""Shared fixtures: the paper's structure and joint law, and composed configs."""
+"""Shared fixtures: the paper's structure and joint law, composed configs, and
+helpers to run stages and find their stores."""
 from pathlib import Path
 
 import pytest
-from hydra import compose, initialize_config_dir
 
-from pipeline.config import register
+from pipeline.config import compose, register
 from pipeline.physics.joints import HertzJoint
 from pipeline.physics.structure import Slide
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
+REPO = CONF.parent
 register()
 
 #: overrides that make a whole run small and fast (tests only)
@@ -27,8 +28,7 @@ def hertz():
 
 
 def make_cfg(*overrides):
-    with initialize_config_dir(config_dir=str(CONF), version_base=None):
-        return compose(config_name="config", overrides=list(overrides))
+    return compose(list(overrides))
 
 
 @pytest.fixture
@@ -36,3 +36,32 @@ def cfg_factory(tmp_path):
     def factory(*overrides, small=True):
         return make_cfg(f"store.root={tmp_path / 'data'}", *(SMALL if small else []), *overrides)
     return factory
+
+
+def context(cfg):
+    """The run context of ``cfg`` (its experiment found or created)."""
+    from pipeline.run import context as make_context
+
+    return make_context(cfg, echo=lambda *_: None)
+
+
+def run_stages(cfg, *names):
+    """Run the named stages in order on ``cfg``'s experiment; their results by name."""
+    from stages import registry
+
+    ctx = context(cfg)
+    return {name: registry()[name].run(ctx) for name in names}
+
+
+def store_path(cfg, name: str) -> Path:
+    """Path of a dataset (by its store name: slop, lobes, comparison, ...) of ``cfg``'s experiment."""
+    from stages import registry
+
+    stage = {st.store: st.name for st in registry().values() if st.store}.get(name, name)
+    return context(cfg).output(stage)
+
+
+def open_store(cfg, name: str):
+    import xarray as xr
+
+    return xr.open_zarr(store_path(cfg, name), consolidated=None, chunks=None).load()

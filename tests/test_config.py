@@ -100,6 +100,8 @@ def test_every_config_group_composes():
                 cfg = make_cfg(f"{group.name}={option.stem}")
                 # the group's own values reach the composed configuration
                 for key, value in yaml.safe_load(option.read_text()).items():
+                    if key == "defaults":  # the group's schema, not a value
+                        continue
                     got = cfg[group.name][key]
                     if isinstance(value, str) and isinstance(got, float):
                         value = float(value)  # YAML 1.1 reads 7.55e9 as a string, OmegaConf as a float

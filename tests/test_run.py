@@ -7,12 +7,10 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from pipeline.run import plan, run
-from pipeline.store import path_of
+from pipeline.run import run
+from stages import plan
 
-from .conftest import CONF
-
-CHECKER = CONF.parents[1] / "shared" / "tools" / "check_contract.py"
+from .conftest import CONF, open_store, run_stages, store_path
 
 
 def quiet(cfg):
@@ -47,19 +45,22 @@ def test_new_feed_computes_only_loads_above_the_cached_maximum(cfg_factory):
     cold_cfg = cfg_factory("feed=0.08", "stage=slop")
     cold_cfg.store.root = cold_cfg.store.root + "-cold"
     quiet(cold_cfg)
-    warm = xr.open_zarr(path_of(cfg_factory("feed=0.08"), "slop")).load()
-    cold = xr.open_zarr(path_of(cold_cfg, "slop")).load()
+    warm = open_store(cfg_factory("feed=0.08"), "slop")
+    cold = open_store(cold_cfg, "slop")
     xr.testing.assert_equal(warm.stable, cold.stable)
     xr.testing.assert_allclose(warm.b_crit, cold.b_crit)
 
 
 def test_changed_structure_never_reuses_a_stale_cache(cfg_factory):
     quiet(cfg_factory("stage=slop"))
+    first = store_path(cfg_factory(), "linearization")
     r, _ = quiet(cfg_factory("stage=slop", "structure.mass=120"))
     assert r["linearize"].numbers["reused"] == 0
     assert r["lobes"].numbers["reused"] == 0
-    assert "cache key changed" in r["linearize"].summary
-    ds = xr.open_zarr(path_of(cfg_factory("structure.mass=120"), "linearization"))
+    # a new cache beside the first, which stays (another experiment uses it); the run says why
+    assert "new cache" in r["linearize"].summary and "structure" in r["linearize"].summary
+    assert store_path(cfg_factory("structure.mass=120"), "linearization") != first and first.is_dir()
+    ds = open_store(cfg_factory("structure.mass=120"), "linearization")
     assert "mass: 120" in ds.attrs["config"]
     # the heavier slide has lower natural frequencies than the 85 kg one
     assert float(ds.natural_frequency.sel(load=0, mode=1)) < 76.0
@@ -74,16 +75,17 @@ def test_stores_follow_the_contract_and_no_temporary_is_left(cfg_factory, tmp_pa
     quiet(cfg)
     root = Path(cfg.store.root)
     assert not list(root.rglob("*.tmp-*")) and not list(root.rglob("*.old-*"))
-    proc = subprocess.run([sys.executable, str(CHECKER), str(root)], capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, "-m", "pipeline", "check", str(root)], capture_output=True, text=True,
+                          cwd=CONF.parent)
     assert proc.returncode == 0, proc.stdout
     assert ", 0 problems" in proc.stdout
-    lin = xr.open_zarr(path_of(cfg, "linearization"))
+    lin = open_store(cfg, "linearization")
     for name, var in {**lin.data_vars, **lin.coords}.items():
         assert "units" in var.attrs and "long_name" in var.attrs, name
-    assert "pipeline_version" in lin.attrs and "cache_key" in lin.attrs
+    assert "pipeline_version" in lin.attrs and "input_key" in lin.attrs
     # the cache is not keyed by the feed, and its configuration does not name one
     assert not any(line.startswith(("feed:", "stage:")) for line in lin.attrs["config"].splitlines())
-    slop_cfg = xr.open_zarr(path_of(cfg, "slop")).attrs["config"]
+    slop_cfg = open_store(cfg, "slop").attrs["config"]
     assert "feed: 0.04" in slop_cfg.splitlines()
 
 
@@ -114,7 +116,7 @@ def test_notebook_loader_opens_each_dataset_by_name(cfg_factory):
     assert "natural_frequency" in pipeline.load("linearization", root=root)
     with pytest.raises(ValueError, match="needs the feed"):
         pipeline.load("slop", root=root)
-    with pytest.raises(FileNotFoundError, match="run `python -m pipeline`"):
+    with pytest.raises(FileNotFoundError, match="run `python -m pipeline"):
         pipeline.load("slop", feed=0.5, root=root)
     with pytest.raises(ValueError, match="unknown dataset"):
         pipeline.load("slopp", root=root)
@@ -127,8 +129,11 @@ def test_multirun_feeds_share_one_cache(tmp_path):
                            f"store.root={root}", "grid.spindle_speed.step=60", "grid.chip_width.step=0.25",
                            "lobes.df=1"], cwd=CONF.parent, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
+    from .conftest import make_cfg
+
     for feed in ("0.08", "0.04", "0.02"):
-        assert (root / f"feed-{feed}" / "slop.zarr").is_dir()
+        assert store_path(make_cfg(f"feed={feed}", f"store.root={root}", "grid.spindle_speed.step=60",
+                                   "grid.chip_width.step=0.25", "lobes.df=1"), "slop").is_dir()
     lines = [l for l in proc.stdout.splitlines() if "[ linearize]" in l]
     assert len(lines) == 3
     assert "0 reused" in lines[0]
@@ -142,35 +147,34 @@ def test_a_writer_killed_between_its_renames_loses_nothing(cfg_factory):
 
     cfg = cfg_factory("stage=slop")
     quiet(cfg)
-    path = path_of(cfg, "slop")
+    path = store_path(cfg, "slop")
     dead = 2**22 + 12345  # a PID that is not running
     path.rename(path.with_name(f"{path.name}.old-{dead}"))
     shutil.copytree(path.with_name(f"{path.name}.old-{dead}"), path.with_name(f"{path.name}.tmp-{dead}"))
-    from pipeline.store import open_dataset
-
-    restored = open_dataset(path)
-    assert restored is not None and "stable" in restored
+    res = run_stages(cfg, "slop")["slop"]  # restores the old store under its lock, finds it up to date
+    assert "up to date" in res.summary
+    restored = open_store(cfg, "slop")
+    assert "stable" in restored
     assert not list(path.parent.glob("slop.zarr.*-*"))
 
 
 def test_a_second_writer_of_the_same_sweep_store_is_refused(tmp_path):
     import pytest
 
-    from pipeline.config import ConfigError
-    from pipeline.store import exclusive
+    from pipeline.store import StoreBusy, lock
 
     target = tmp_path / "feed-0.04" / "timedomain.zarr"
     holder = subprocess.Popen([sys.executable, "-c", (
-        "import sys, time; from pipeline.store import exclusive\n"
-        f"with exclusive({str(target)!r}):\n    print('locked', flush=True); time.sleep(30)")],
+        "import sys, time; from pipeline.store import lock\n"
+        f"with lock({str(target)!r}, wait=0):\n    print('locked', flush=True); time.sleep(30)")],
         stdout=subprocess.PIPE, text=True, cwd=CONF.parent)
     try:
         assert holder.stdout.readline().strip() == "locked"
-        with pytest.raises(ConfigError, match="being written by another run"):
-            with exclusive(target):
+        with pytest.raises(StoreBusy, match="being written by another run"):
+            with lock(target, wait=0):
                 pass
     finally:
         holder.kill()
         holder.wait()
-    with exclusive(target):  # released when its holder died
+    with lock(target, wait=0):  # released when its holder died
         pass

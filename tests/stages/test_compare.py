@@ -1,6 +1,7 @@
 """Comparison stage and the per-feed report, on a synthetic time-domain store whose
 answers are known: SLOP's own map with chosen cuts flipped."""
 import re
+import shutil
 from html.parser import HTMLParser
 
 import numpy as np
@@ -10,8 +11,12 @@ from pipeline.config import grid_values
 from pipeline.physics.compare import agreement, fractions
 from pipeline.physics.slop import smallest_unstable
 from pipeline.run import run
-from pipeline.store import path_of, stamp, variable, write_atomic
+from pipeline import sweep
+from pipeline.store import lock, variable
 from stages import compare
+from stages.timedomain import VARIABLES
+
+from ..conftest import context, open_store, run_stages, store_path
 
 
 def test_agreement_codes_and_boundaries():
@@ -27,7 +32,8 @@ def fake_timedomain(cfg, flip):
     """A complete time-domain store equal to SLOP on its grid except the cuts in ``flip``."""
     chip = grid_values(cfg.timedomain.chip_width)
     speeds = grid_values(cfg.timedomain.spindle_speed)
-    s = compare.slop_on_grid(cfg, chip, speeds)
+    ctx = context(cfg)
+    s = compare.slop_on_grid(ctx, chip, speeds)
     stable = s.stable.values.copy()
     for i, j in flip:
         stable[i, j] = ~stable[i, j]
@@ -37,13 +43,23 @@ def fake_timedomain(cfg, flip):
     ds = xr.Dataset({
         "max_deflection": variable(g, np.full(shape, 1e-5), "m", "max"),
         "amplitude": variable(g, np.full(shape, 1e-6), "m", "amp"),
+        "a_first": variable(g, np.full(shape, 1e-6), "m", "A_first"),
+        "a_prev": variable(g, np.full(shape, 1e-6), "m", "A_prev"),
         "chatter_frequency": variable(g, freq, "Hz", "f"),
         "lost_contact": variable(g, ~stable, "1", "lost"),
         "stable": variable(g, stable, "1", "stable"),
         "done": variable(g, np.ones(shape, bool), "1", "done"),
     }, coords={"chip_width": variable("chip_width", chip, "mm", "chip width"),
                "spindle_speed": variable("spindle_speed", speeds, "rpm", "spindle speed")})
-    write_atomic(stamp(ds, cfg, input_key="synthetic"), path_of(cfg, "timedomain"))
+    path = ctx.output("timedomain")
+    with lock(path):  # written the way the sweep writes it: a template, then every block
+        shutil.rmtree(path, ignore_errors=True)
+        template = sweep.template(VARIABLES, chip, speeds)
+        sweep.write_template(ctx.stamp(template, "timedomain"), path, 4)
+        writer = sweep.BlockWriter(path, VARIABLES, 4)
+        for rows, cols in sweep.blocks(chip.size, speeds.size, 4):
+            writer.write({k: ds[k].values[rows, cols] for k in VARIABLES}, rows, cols)
+        sweep.finish(path, complete=True)
     return s, stable
 
 
@@ -55,8 +71,8 @@ def test_compare_stage_counts_the_flipped_cuts(cfg_factory):
     unstable_cell = tuple(np.argwhere(~s.stable.values)[0])
     stable_cell = tuple(np.argwhere(s.stable.values)[0])
     s, td_stable = fake_timedomain(cfg, flip=[unstable_cell, stable_cell])
-    res = compare.run(cfg)
-    ds = xr.open_zarr(path_of(cfg, "comparison")).load()
+    res = run_stages(cfg, "compare")["compare"]
+    ds = open_store(cfg, "comparison")
     n = ds.agreement.size
     assert ds.agreement.dims == ("chip_width", "spindle_speed")
     assert ds.attrs["fraction_slop_only_unstable"] == 1 / n
@@ -73,11 +89,11 @@ def test_compare_stage_counts_the_flipped_cuts(cfg_factory):
     assert "agree" in res.summary and "%" in res.summary
     assert ds.attrs["speeds_with_one_boundary"] == int(np.sum(np.isnan(ds.slop_b_crit) != np.isnan(ds.timedomain_b_crit)))
     # SLOP on the time-domain grid is the stored SLOP map wherever the two grids share cuts
-    stored = xr.open_zarr(path_of(cfg, "slop")).stable.sel(
+    stored = open_store(cfg, "slop").stable.sel(
         chip_width=ds.chip_width, spindle_speed=ds.spindle_speed, method="nearest").values
     np.testing.assert_array_equal(ds.slop_stable.values, stored)
     for fig in ("fig13_max_deflection", "fig14_slop_vs_timedomain", "fig15_chatter_frequency"):
-        assert (path_of(cfg, "comparison").parent / "figures" / f"{fig}.png").is_file()
+        assert (store_path(cfg, "comparison").parent / "figures" / f"{fig}.png").is_file()
 
 
 class _Images(HTMLParser):
@@ -90,15 +106,20 @@ class _Images(HTMLParser):
             self.src.append(dict(attrs)["src"])
 
 
-def test_report_references_only_existing_images(cfg_factory):
+def test_report_is_one_file_with_its_figures_embedded(cfg_factory, tmp_path):
+    import base64
+    import shutil
+
     cfg = cfg_factory("stage=figures")
     run(cfg, echo=lambda *_: None)
-    report = path_of(cfg, "slop").parent / "report.html"
-    text = report.read_text()
+    report = store_path(cfg, "slop").parent / "report.html"
+    mailed = tmp_path / "mailed.html"  # a copy far from the store still shows everything
+    shutil.copy(report, mailed)
+    text = mailed.read_text()
     parser = _Images()
     parser.feed(text)
     assert len(parser.src) == 6
     for src in parser.src:
-        assert not re.match(r"^[a-z]+://", src)  # offline: relative links only
-        assert (report.parent / src).is_file(), src
+        assert src.startswith("data:image/png;base64,"), src[:40]  # embedded: no link to follow
+        assert base64.b64decode(src.split(",", 1)[1])[:8] == b"\x89PNG\r\n\x1a\n"
     assert "feed: 0.04" in text and "loads computed" in text

@@ -9,35 +9,35 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hydra import compose, initialize_config_dir
 from matplotlib.image import imread
 
-from pipeline import store
-from pipeline.config import register
-from stages import figures, linearize, lobes, slop
+from pipeline.config import grid_values
+from pipeline.model import feed as feed_m
+from pipeline.plotting import figures_of
+from stages import figures, lobes
 
-CONF = Path(__file__).resolve().parents[2] / "conf"
-register()
+from ..conftest import context, open_store, run_stages
+from ..conftest import make_cfg as compose_cfg
+
+NAMES = [f.name for f in figures_of("figures")]
 
 #: small grids: 51 speeds x 19 chip widths, 581 frequencies, Fig. 18 on 111 speeds
 SMALL = ["grid.spindle_speed.step=60", "grid.chip_width.step=0.25", "figures.wide_speed.step=100", "lobes.df=1.0"]
 
 
 def make_cfg(root: Path, *overrides):
-    with initialize_config_dir(config_dir=str(CONF), version_base=None):
-        return compose(config_name="config", overrides=[f"store.root={root}", *SMALL, *overrides])
+    return compose_cfg(f"store.root={root}", *SMALL, *overrides)
 
 
 def run_upstream(cfg):
-    for stage in (linearize, lobes, slop):
-        stage.run(cfg)
+    run_stages(cfg, "linearize", "lobes", "slop")
 
 
 def snapshot(root: Path) -> str:
     """Hash of every file under the zarr stores: path, size, mtime and content."""
     h = hashlib.sha256()
     for p in sorted(root.rglob("*")):
-        if p.is_file() and ".zarr" in p.as_posix():
+        if p.is_file() and ".zarr/" in p.as_posix():  # inside a store (not its lock file)
             st = p.stat()
             h.update(f"{p.relative_to(root)}|{st.st_size}|{st.st_mtime_ns}".encode())
             h.update(p.read_bytes())
@@ -52,17 +52,17 @@ def made(tmp_path_factory):
     run_upstream(cfg)
     before = snapshot(root)
     stores_before = sorted(p.relative_to(root) for p in root.rglob("*.zarr"))
-    result = figures.run(cfg)
+    result = run_stages(cfg, "figures")["figures"]
     return {"cfg": cfg, "root": root, "result": result, "before": before, "after": snapshot(root),
             "stores_before": stores_before,
             "stores_after": sorted(p.relative_to(root) for p in root.rglob("*.zarr"))}
 
 
 def test_every_figure_is_a_png(made):
-    out = store.feed_dir(made["cfg"]) / "figures"
+    out = context(made["cfg"]).feed_dir() / "figures"
     assert made["result"].outputs == [out]
-    assert made["result"].numbers["figures"] == len(figures.NAMES) == 6
-    for name in figures.NAMES:
+    assert made["result"].numbers["figures"] == len(NAMES) == 6
+    for name in NAMES:
         path = out / f"{name}.png"
         assert path.is_file(), path
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -71,7 +71,10 @@ def test_every_figure_is_a_png(made):
         assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 100
         assert img[..., :3].std() > 0.05, f"{path} is nearly uniform"
     # no stray temporary files
-    assert sorted(p.name for p in out.iterdir()) == sorted(f"{n}.png" for n in figures.NAMES)
+    assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == sorted(f"{n}.png" for n in NAMES)
+    # and a second run with the same inputs draws nothing
+    again = run_stages(made["cfg"], "figures")["figures"]
+    assert again.numbers["figures"] == 0 and "up to date" in again.summary
 
 
 def test_stores_are_not_written(made):
@@ -83,15 +86,17 @@ def test_other_feeds_computed_in_memory(made):
     cfg = made["cfg"]
     assert made["result"].numbers["in_memory_feeds"] == 3  # 0.02, 0.08, 0.16 (0.04 is in the store)
     assert made["result"].numbers["linearizations"] > 0  # 0.16 mm/rev needs loads above the cache
-    assert store.feeds_in_store(store.root(cfg)) == [0.04]
+    assert [p.parent.name for p in context(cfg).experiment_dir.glob("feed-*/slop.zarr")] == ["feed-0.04"]
 
 
 def test_bracketing_loads_give_the_stage_map(made):
     """The in-memory SLOP map of the current feed (surface only at the loads
     that bracket the cuts) equals the slop stage's map (full surface)."""
     cfg = made["cfg"]
-    ref = store.open_dataset(store.path_of(cfg, "slop")).load()
-    mine = figures.Surfaces(cfg).slop(float(cfg.feed))
+    ctx = context(cfg)
+    ref = open_store(cfg, "slop")
+    surf = figures.surface(ctx, lin=figures.cached_linearization(ctx), lobes=figures.cached_lobes(ctx))
+    mine = surf.slop(feed_m(cfg), grid_values(cfg.grid.chip_width), float(cfg.slop.baseline_load))
     np.testing.assert_array_equal(mine.stable.values, ref.stable.values)
     np.testing.assert_array_equal(mine.b_crit.values, ref.b_crit.values)
     np.testing.assert_array_equal(mine.linear_b_lim.values, ref.linear_b_lim.values)
@@ -102,27 +107,25 @@ def test_fig17_extension_matches_slop_stage(made, tmp_path):
     """Feed 0.16 mm/rev (loads up to 1400 N, the cache holds 0..350 N): the
     figures stage's in-memory extension gives the same b_crit and map as
     extending the cache with the pipeline stages and running stage=slop."""
-    cfg = made["cfg"]
-    surf = figures.Surfaces(cfg)
-    maps = figures.feed_maps(cfg, surf, [0.16])
-    mine, source = maps[0.16]
+    cfg = make_cfg(made["root"], "figures.feeds=[0.16]")
+    inp = figures.paper_inputs(context(cfg))
+    mine, source = inp.maps[0.16]
     assert source == "memory"
-    assert surf.computed["linearizations"] == 2100  # 350.5 .. 1400 N in steps of 0.5 N
-    assert float(surf.lin["load"].max()) == 1400.0
+    assert inp.surf.computed["linearizations"] == 2100  # 350.5 .. 1400 N in steps of 0.5 N
+    assert float(inp.surf.lin["load"].max()) == 1400.0
 
     root = tmp_path / "data"
     shutil.copytree(made["root"], root)
     cfg16 = make_cfg(root, "feed=0.16")
     run_upstream(cfg16)
-    ref = store.open_dataset(store.path_of(cfg16, "slop")).load()
+    ref = open_store(cfg16, "slop")
     assert float(ref.cut_load.max()) == pytest.approx(1400.0)
     np.testing.assert_array_equal(mine.b_crit.values, ref.b_crit.values)
     np.testing.assert_array_equal(mine.stable.values, ref.stable.values)
     assert np.isfinite(ref.b_crit.values).any()
 
     # and once the 0.16 store exists, Fig. 17 takes it from the store
-    maps = figures.feed_maps(make_cfg(root), figures.Surfaces(make_cfg(root)), [0.16])
-    assert maps[0.16][1] == "store"
+    assert figures.paper_inputs(context(make_cfg(root, "figures.feeds=[0.16]"))).maps[0.16][1] == "store"
 
 
 def test_other_joint_laws(tmp_path):
@@ -136,9 +139,9 @@ def test_other_joint_laws(tmp_path):
                             ("fold", ["joint=tabulated", f"joint.table={table}"])]:
         cfg = make_cfg(tmp_path / name, *overrides, "figures.feeds=[0.04]")
         run_upstream(cfg)
-        res = figures.run(cfg)
+        res = run_stages(cfg, "figures")["figures"]
         assert res.numbers["figures"] == 6
-        for n in figures.NAMES:
-            assert (store.feed_dir(cfg) / "figures" / f"{n}.png").stat().st_size > 20_000
+        for n in NAMES:
+            assert (context(cfg).feed_dir() / "figures" / f"{n}.png").stat().st_size > 20_000
         if name == "fold":
-            assert lobes.cached(cfg).sizes["branch"] == 2
+            assert lobes.cached(context(cfg)).sizes["branch"] == 2

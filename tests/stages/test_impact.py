@@ -1,16 +1,14 @@
 """Simulated hammer test (SPEC 7): the resonance falls once a blow unloads a guideway."""
 import numpy as np
-import xarray as xr
 
-from pipeline.store import path_of
-from stages import impact
+from ..conftest import context, open_store, run_stages
 
 
 def test_resonance_falls_as_the_pulse_grows_past_preload_loss(cfg_factory):
     cfg = cfg_factory("impact.peak_forces=[20,1000,2000,3000]", "impact.durations=[2,2,2,2]",
                       "impact.length=0.8")
-    res = impact.run(cfg)
-    ds = xr.open_zarr(path_of(cfg, "impact")).load()
+    res = run_stages(cfg, "impact")["impact"]
+    ds = open_store(cfg, "impact")
     f0 = ds.attrs["linear_natural_frequency_hz"][0]
     fpk = ds.peak_frequency.values
     # a light tap keeps both guideways preloaded and rings at the linearization's first mode
@@ -24,7 +22,7 @@ def test_resonance_falls_as_the_pulse_grows_past_preload_loss(cfg_factory):
     assert ds.preload_lost[1:].all()
     assert np.all(np.diff(fpk) < 0)
     assert fpk[-1] < f0 - 1.0
-    assert (path_of(cfg, "impact").parent / "feed-0.04" / "figures" / "fig12_impact_compliance.png").is_file()
+    assert (context(cfg).feed_dir() / "figures" / "fig12_impact_compliance.png").is_file()
     # a second run with the same configuration reuses the store
-    assert impact.run(cfg).summary.startswith("up to date")
+    assert run_stages(cfg, "impact")["impact"].summary.startswith("up to date")
     assert f"{fpk[-1]:.2f} Hz" in res.summary

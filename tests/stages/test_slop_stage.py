@@ -3,19 +3,19 @@ import numpy as np
 import pytest
 import xarray as xr
 
+from pipeline import model
 from pipeline.config import grid_values
-from pipeline.physics.cutting import cut_load, direction_factor
 from pipeline.physics.lobes import lobe_envelope
 from pipeline.physics.slop import surface_at_loads
-from pipeline.physics.structure import make_structure, receptance
-from pipeline.store import path_of
-from stages import linearize, lobes, slop
+from pipeline.physics.structure import receptance
+from pipeline.surface import linearize, lobe_diagrams
+
+from ..conftest import open_store, run_stages
 
 
 def run_slop(cfg):
-    for stage in (linearize, lobes, slop):
-        stage.run(cfg)
-    return xr.open_zarr(path_of(cfg, "slop")).load()
+    run_stages(cfg, "linearize", "lobes", "slop")
+    return open_store(cfg, "slop")
 
 
 @pytest.mark.parametrize("feed", [0.02, 0.04, 0.08, 0.16])
@@ -23,11 +23,11 @@ def test_linear_joint_gives_the_linear_lobes_at_every_feed(cfg_factory, feed):
     cfg = cfg_factory("joint=linear", f"feed={feed}")
     ds = run_slop(cfg)
     # independent reference: the Tlusty envelope of the one linear structure, computed directly
-    structure = make_structure(cfg.structure)
+    structure = model.structure(cfg)
     k = np.full(2, float(cfg.joint.stiffness))
     f = np.arange(float(cfg.lobes.f_min), float(cfg.lobes.f_max) + 1e-9, float(cfg.lobes.df))
     speeds = grid_values(cfg.grid.spindle_speed)
-    G = direction_factor(cfg.cutting.angle) * receptance(structure, k, 2 * np.pi * f)
+    G = np.sin(np.radians(float(cfg.cutting.angle))) * receptance(structure, k, 2 * np.pi * f)
     b_ref = lobe_envelope(G, f, float(cfg.cutting.ks) * 1e6, speeds)[0] * 1e3
     chip = ds.chip_width.values
     np.testing.assert_array_equal(ds.stable.values, chip[:, None] < b_ref[None, :])
@@ -39,9 +39,10 @@ def test_linear_joint_gives_the_linear_lobes_at_every_feed(cfg_factory, feed):
 def exact_map(cfg, feed):
     """Reference: every chip width linearized and its lobes computed at its exact load."""
     chip = grid_values(cfg.grid.chip_width)
-    exact_loads = cut_load(chip, feed, cfg.cutting.ks, cfg.cutting.angle)
-    lin = linearize.compute(cfg, exact_loads)
-    lob = lobes.compute(cfg, lin, grid_values(cfg.grid.spindle_speed))
+    m = model.build(cfg)
+    exact_loads = model.cut_loads(m, chip, model.feed(cfg, feed))
+    lin = linearize(m, exact_loads)
+    lob = lobe_diagrams(m, lin, model.frequencies(cfg), grid_values(cfg.grid.spindle_speed))
     b = lob.b_lim.values  # (branch, W, S) at each chip width's own load
     return np.all(np.where(np.isnan(b), True, chip[None, :, None] < b), axis=0)
 
@@ -61,7 +62,6 @@ def test_cache_load_grid_error_is_negligible(cfg_factory, feed):
     assert share < 2e-3
     # and a coarse load grid does measurably worse: the measure can fail
     coarse = cfg_factory(f"feed={feed}", "lobes.df=0.25", "lobes.load_step=20", small=False)
-    coarse.store.root = cfg.store.root + "-coarse"
     assert np.mean(run_slop(coarse).stable.values != exact) > share
 
 
@@ -76,8 +76,8 @@ def test_nonmonotonic_table_through_the_stages(cfg_factory, tmp_path):
                header="deflection_um,force_N", comments="")
     cfg = cfg_factory("joint=tabulated", f"joint.table={csv}", "feed=0.08")
     ds = run_slop(cfg)
-    lin = xr.open_zarr(path_of(cfg, "linearization"))
-    lob = xr.open_zarr(path_of(cfg, "lobes"))
+    lin = open_store(cfg, "linearization")
+    lob = open_store(cfg, "lobes")
     assert lin.sizes["branch"] >= 2 and "branch" in lob.b_lim.dims
     both = lin.stiffness.notnull().all("joint").sum("branch") >= 2
     assert int(both.sum()) > 0  # loads with two stable equilibria
@@ -101,12 +101,12 @@ def test_extending_the_cache_keeps_the_branches_apart(cfg_factory, tmp_path):
                header="deflection_um,force_N", comments="")
     grown = [f"joint.table={csv}", "joint=tabulated"]
     for feed in (0.04, 0.08):  # 0..350 N (both branches), then 350.5..700 N (only the second)
-        linearize.run(cfg_factory(*grown, f"feed={feed}"))
+        run_stages(cfg_factory(*grown, f"feed={feed}"), "linearize")
     at_once = cfg_factory(*grown, "feed=0.08")
     at_once.store.root = at_once.store.root + "-at-once"
-    linearize.run(at_once)
-    a = xr.open_zarr(path_of(cfg_factory(*grown), "linearization")).load()
-    b = xr.open_zarr(path_of(at_once, "linearization")).load()
+    run_stages(at_once, "linearize")
+    a = open_store(cfg_factory(*grown), "linearization")
+    b = open_store(at_once, "linearization")
     assert a.sizes["branch"] == 2
     np.testing.assert_array_equal(a.branch, b.branch)
     both = a.stiffness.notnull() & b.stiffness.notnull()

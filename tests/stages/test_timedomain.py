@@ -24,13 +24,10 @@ from pipeline.physics.joints import HertzJoint
 from pipeline.physics.simulate import simulate_cuts
 from pipeline.physics.structure import Slide
 from pipeline.run import run as run_pipeline
-from pipeline.store import path_of
 from stages import timedomain
 
-from ..conftest import CONF, make_cfg
+from ..conftest import REPO, context, make_cfg, store_path
 
-REPO = CONF.parent
-CHECKER = REPO.parent / "shared" / "tools" / "check_contract.py"
 DATA_VARS = [*timedomain.VARIABLES, "done"]
 
 #: 10 chip widths x 11 speeds = 110 cuts in 3 x 3 = 9 blocks of 4 x 4, dt 2e-4 s (50 steps/rev at 6000 rpm)
@@ -42,8 +39,12 @@ def cfg_at(root, *overrides):
     return make_cfg(f"store.root={root}", "stage=timedomain", *PLUMBING, *overrides)
 
 
+def run_sweep(cfg):
+    return timedomain.STAGE.run(context(cfg))
+
+
 def load(cfg) -> xr.Dataset:
-    return xr.open_zarr(path_of(cfg, "timedomain"), consolidated=True).load()
+    return xr.open_zarr(store_path(cfg, "timedomain"), consolidated=True).load()
 
 
 def assert_same_results(a: xr.Dataset, b: xr.Dataset):
@@ -60,7 +61,7 @@ def tree(path: Path) -> dict:
 def reference(tmp_path_factory):
     """The plumbing sweep, run once without disturbance: (cfg, result, dataset)."""
     cfg = cfg_at(tmp_path_factory.mktemp("reference") / "data")
-    res = timedomain.run(cfg)
+    res = run_sweep(cfg)
     return cfg, res, load(cfg)
 
 
@@ -68,8 +69,10 @@ def test_store_follows_the_contract(reference):
     cfg, res, ds = reference
     assert res.numbers["computed"] == 110 and res.numbers["already_done"] == 0
     assert res.numbers["chunks"] == res.numbers["chunks_run"] == 9
-    proc = subprocess.run([sys.executable, str(CHECKER), cfg.store.root], capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, "-m", "pipeline", "check", cfg.store.root], capture_output=True,
+                          text=True, cwd=REPO)
     assert proc.returncode == 0, proc.stdout
+    assert ", 0 problems" in proc.stdout
     assert dict(ds.sizes) == {"chip_width": 10, "spindle_speed": 11}
     assert ds.chip_width.attrs["units"] == "mm" and ds.spindle_speed.attrs["units"] == "rpm"
     np.testing.assert_allclose(ds.spindle_speed, np.arange(3000, 6001, 300))
@@ -82,17 +85,17 @@ def test_store_follows_the_contract(reference):
     for name in ("lost_contact", "stable", "done"):
         assert ds[name].dtype == bool
     assert ds.attrs["config"].startswith("feed: 0.04") and ds.attrs["pipeline_version"]
-    assert ds.attrs["input_key"] == timedomain.input_key(cfg)
+    assert ds.attrs["input_key"] == context(cfg).key("timedomain")
     assert bool(ds.done.all())
     assert np.isfinite(ds.max_deflection).all() and np.isfinite(ds.amplitude).all()
     assert 0 < float(ds.stable.mean()) < 1  # the grid crosses the stability boundary
     # the zarr chunks are the task blocks, and the metadata are consolidated
-    path = path_of(cfg, "timedomain")
+    path = store_path(cfg, "timedomain")
     for name in DATA_VARS:
         assert zarr.open_array(str(path / name), mode="r").chunks == (4, 4)
     assert zarr.open_consolidated(str(path), mode="r") is not None
     # a rerun finds everything done and starts no cluster
-    again = timedomain.run(cfg)
+    again = run_sweep(cfg)
     assert again.numbers["computed"] == 0 and again.numbers["already_done"] == 110
     assert again.numbers["workers"] == "no workers needed"
 
@@ -115,7 +118,7 @@ def test_stage_passes_the_physics_in_si_units(reference):
 def test_results_do_not_depend_on_the_chunking(reference, tmp_path):
     _, _, ds = reference
     cfg = cfg_at(tmp_path / "data", "timedomain.chunk=3")
-    assert timedomain.run(cfg).numbers["chunks"] == 16
+    assert run_sweep(cfg).numbers["chunks"] == 16
     assert_same_results(load(cfg), ds)
 
 
@@ -151,7 +154,7 @@ def live_members(pgid: int) -> list[int]:
 
 def test_sigkill_then_rerun_computes_only_the_rest(tmp_path):
     root = tmp_path / "data"
-    path = root / "feed-0.04" / "timedomain.zarr"
+    path = store_path(make_cfg(f"store.root={root}", "stage=timedomain", *SLOW), "timedomain")
     total = 399
     proc = subprocess.Popen(cli(root, *SLOW), cwd=REPO, start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -181,24 +184,35 @@ def test_sigkill_then_rerun_computes_only_the_rest(tmp_path):
     assert (int(m.group(1)), int(m.group(2))) == (total - killed_at, killed_at)
 
     ref_cfg = make_cfg(f"store.root={tmp_path / 'uninterrupted'}", "stage=timedomain", *SLOW)
-    timedomain.run(ref_cfg)
+    run_sweep(ref_cfg)
     resumed = xr.open_zarr(path, consolidated=True).load()
     assert bool(resumed.done.all())
     assert_same_results(resumed, load(ref_cfg))
 
 
-@pytest.mark.parametrize("override,key", [
-    ("timedomain.dt=1e-4", "timedomain.dt"),
-    ("timedomain.spindle_speed.step=250", "timedomain.spindle_speed.step"),
-    ("structure.mass=90", "structure.mass"),
-])
-def test_other_configuration_is_refused_and_the_store_untouched(reference, override, key):
+@pytest.mark.parametrize("override", ["timedomain.dt=1e-4", "timedomain.spindle_speed.step=250",
+                                      "structure.mass=90"])
+def test_another_configuration_is_another_experiment(reference, override):
+    """Results of another configuration go to their own experiment; the first sweep is untouched."""
     cfg, _, _ = reference
-    path = path_of(cfg, "timedomain")
+    path = store_path(cfg, "timedomain")
     before = tree(path)
     other = cfg_at(cfg.store.root, override)
-    with pytest.raises(ConfigError, match=rf"{re.escape(key)}.*Delete .*store\.root"):
-        timedomain.run(other)
+    assert store_path(other, "timedomain") != path
+    assert context(other).experiment_id != context(cfg).experiment_id
+    assert tree(path) == before
+
+
+def test_a_store_of_another_format_is_refused_and_untouched(reference, monkeypatch):
+    """Within one experiment, a sweep written by another version of the stage is refused with the reason."""
+    import dataclasses
+
+    cfg, _, _ = reference
+    path = store_path(cfg, "timedomain")
+    before = tree(path)
+    monkeypatch.setattr(timedomain, "STAGE", dataclasses.replace(timedomain.STAGE, format=99))
+    with pytest.raises(ConfigError, match=r"format.*99 now.*Delete .*store\.root"):
+        run_sweep(cfg)
     assert tree(path) == before
 
 
@@ -212,7 +226,8 @@ def test_unreachable_cluster_address_fails_fast_and_writes_nothing(tmp_path):
     assert "cluster.address='tcp://127.0.0.1:1'" in proc.stderr and "no dask scheduler answered" in proc.stderr
     assert "Traceback" not in proc.stderr
     assert elapsed < 12, elapsed  # 5 s connect timeout + the interpreter's start-up
-    assert not (root / "feed-0.04" / "timedomain.zarr").exists()
+    assert not list(root.rglob("timedomain.zarr*"))  # no store, no lock file
+    assert not list(root.rglob("*.lock"))
 
 
 @pytest.mark.parametrize("override,key", [
@@ -239,7 +254,7 @@ def test_dead_worker_is_replaced_and_its_block_recomputed(reference, tmp_path, m
     marker = tmp_path / "crashed"
     monkeypatch.setenv(timedomain.TEST_CRASH_ENV, str(marker))  # test-only hook: one task os._exit()s
     cfg = cfg_at(tmp_path / "data")
-    res = timedomain.run(cfg)
+    res = run_sweep(cfg)
     assert marker.exists()  # a worker process did die mid-task
     assert res.numbers["computed"] == 110
     assert_same_results(load(cfg), ds)
