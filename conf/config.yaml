@@ -29,5 +29,5 @@ hydra:
   run:
     dir: .                 # run in place: with output_subdir null Hydra writes nothing
   sweep:
-    dir: .                 # multiruns in place too: results go to the experiment store
+    dir: multirun          # Hydra's multirun.yaml only (git-ignored); results go to the experiment store
     subdir: .

@@ -121,6 +121,16 @@ def mm(values) -> np.ndarray:
     return np.asarray(values, dtype=float) * 1e-3
 
 
+def to_mm(values_m) -> np.ndarray:
+    """Lengths in m as the stores keep chip widths and b_lim: mm."""
+    return np.asarray(values_m, dtype=float) * 1e3
+
+
+def to_um(value_m: float) -> float:
+    """A deflection in m, in um (for texts)."""
+    return float(value_m) * 1e6
+
+
 def feed(cfg, h_mm: float | None = None) -> float:
     """Feed per revolution in m/rev (``cfg.feed`` or ``h_mm`` mm/rev)."""
     return float(cfg.feed if h_mm is None else h_mm) * 1e-3

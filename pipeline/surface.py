@@ -27,7 +27,7 @@ import math
 import numpy as np
 import xarray as xr
 
-from .model import Model, cut_loads
+from .model import Model, cut_loads, to_mm
 from .physics import SolverError
 from .physics.lobes import lobe_envelope, unconditional_limit
 from .physics.slop import stability_map, surface_at_loads
@@ -119,8 +119,8 @@ def lobe_diagrams(model: Model, lin: xr.Dataset, frequencies: np.ndarray, speeds
         G = u * receptance(model.structure, flat_k[rows], omega)
         b, f, n = lobe_envelope(G, frequencies, ks, speeds)
         bi, li = np.unravel_index(rows, (n_b, n_l))
-        b_lim[bi, li], f_ch[bi, li], lobe[bi, li] = b * 1e3, f, n
-        b_min[bi, li] = unconditional_limit(G, ks) * 1e3
+        b_lim[bi, li], f_ch[bi, li], lobe[bi, li] = to_mm(b), f, n
+        b_min[bi, li] = to_mm(unconditional_limit(G, ks))
     dims = ("branch", "load", "spindle_speed")
     return xr.Dataset(
         {
@@ -288,3 +288,47 @@ class LobeSurface:
         at = np.append(cut_loads(self.model, chip, feed), float(baseline_load))
         lob = self.lobes(self.bracketing_loads(at), speeds)
         return slop_map(self.model, lob, feed, chip, baseline_load)
+
+
+# ---------------------------------------------------------------------------
+# the surface of a run: its caches and what it needs
+# ---------------------------------------------------------------------------
+def max_load(ctx, feeds=None) -> float:
+    """Largest tool X-force (N) a run needs linearized: every cut of the SLOP grid
+    at the feeds (mm/rev), and, for the configured feed, every cut of the
+    time-domain grid (compared with SLOP) and the linear baseline's load."""
+    from .config import grid_values
+    from .model import feed
+
+    cfg = ctx.cfg
+    b_max = float(grid_values(cfg.grid.chip_width).max())
+    if feeds is not None:
+        return float(max(cut_loads(ctx.model, b_max, feed(cfg, h)) for h in feeds))
+    b_max = max(b_max, float(grid_values(cfg.timedomain.chip_width).max()))
+    return max(float(cut_loads(ctx.model, b_max, feed(cfg))), float(cfg.slop.baseline_load))
+
+
+def cached(ctx, stage: str):
+    """A cache of the run (``linearize`` or ``lobes``) in memory when it exists
+    whole and with the run's key, else None (read under the cache's lock, so
+    it is never seen half replaced)."""
+    from . import store
+    from .context import existing
+
+    path = ctx.output(stage)
+    with store.lock(path):
+        ds, _ = existing(ctx, stage, path)
+    return ds
+
+
+def of_run(ctx, lin="cache", lobes="cache") -> LobeSurface:
+    """The lobe surface of a run: over its caches (``"cache"``), the datasets
+    given, or none (None)."""
+    from .config import grid_values
+    from .model import frequencies
+
+    cfg = ctx.cfg
+    lin = cached(ctx, "linearize") if isinstance(lin, str) else lin
+    lobes = cached(ctx, "lobes") if isinstance(lobes, str) else lobes
+    return LobeSurface(ctx.model, load_step=float(cfg.lobes.load_step), frequencies=frequencies(cfg),
+                       speeds=grid_values(cfg.grid.spindle_speed), lin=lin, lobes=lobes)

@@ -25,17 +25,17 @@ from pipeline.plotting import draw_recorded
 from pipeline.plotting.validation import CompareInputs
 from pipeline.store import variable
 
+from pipeline.surface import of_run
+from pipeline.timedomain import VARIABLES
+
 from . import Stage, StageResult
-from .linearize import cached as cached_linearization, surface
-from .timedomain import VARIABLES
 
 
 def slop_on_grid(ctx: Context, chip_width: np.ndarray, spindle_speed: np.ndarray) -> xr.Dataset:
     """SLOP map of the current feed on the given grid (in memory)."""
-    lin = cached_linearization(ctx)
-    if lin is None:
+    surf = of_run(ctx, lobes=None)
+    if surf.lin is None:
         raise RuntimeError("the linearization cache is missing: run stage=linearize")
-    surf = surface(ctx, lin=lin)
     return surf.slop(feed(ctx.cfg), chip_width, float(ctx.cfg.slop.baseline_load), speeds=spindle_speed)
 
 

@@ -19,9 +19,9 @@ from pipeline.model import feed as feed_m
 from pipeline.plotting import draw_recorded, figures_of
 from pipeline.plotting.paper import PaperInputs
 
+from pipeline.surface import max_load, of_run
+
 from . import Stage, StageResult
-from .linearize import cached as cached_linearization, max_load, surface
-from .lobes import cached as cached_lobes
 
 
 def shown_feeds(ctx: Context) -> list[float]:
@@ -39,10 +39,9 @@ def paper_inputs(ctx: Context) -> PaperInputs:
         slop_ds, note = existing(ctx, "slop", slop_path)
     if slop_ds is None:
         raise RuntimeError(f"{slop_path} is missing or stale{': ' + note if note else ''}: run stage=slop")
-    lin, lob = cached_linearization(ctx), cached_lobes(ctx)
-    if lin is None or lob is None:
+    surf = of_run(ctx)
+    if surf.lin is None or surf.lob is None:
         raise RuntimeError("the linearization/lobe cache is missing: run stage=lobes")
-    surf = surface(ctx, lin=lin, lobes=lob)
     cfg = ctx.cfg
     chip = grid_values(cfg.grid.chip_width)
     base = float(cfg.slop.baseline_load)

@@ -12,7 +12,7 @@ import xarray as xr
 
 from pipeline import store
 from pipeline.context import Context, existing
-from pipeline.model import pulses
+from pipeline.model import pulses, to_um
 from pipeline.physics.impact import impact_compliance
 from pipeline.physics.structure import modes, receptance
 from pipeline.plotting import draw_recorded
@@ -53,7 +53,7 @@ def compute(ctx: Context) -> xr.Dataset:
     marks = [abs(x) for x, _ in law.landmarks() if x > 0]
     if marks:  # the law has a deflection where it changes character (Hertz: preload lost at x0)
         data["preload_lost"] = variable(p, (np.array(joint_max) > min(marks)).any(axis=1), "1",
-                                        f"a joint passed {min(marks) * 1e6:.3g} um during the response "
+                                        f"a joint passed {to_um(min(marks)):.3g} um during the response "
                                         f"({law.landmarks()[-1][1]})")
     return xr.Dataset(data, coords={
         "pulse": variable(p, np.arange(peaks.size), "1", "pulse number"),

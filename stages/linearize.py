@@ -7,39 +7,10 @@ loads up to F computes only the grid loads above the cached maximum."""
 from __future__ import annotations
 
 from pipeline import store
-from pipeline.config import grid_values
 from pipeline.context import Context, existing, nearest
-from pipeline.model import cut_loads, feed, frequencies
-from pipeline.surface import LobeSurface, without_single_branch
+from pipeline.surface import max_load, of_run, without_single_branch
 
 from . import Stage, StageResult
-
-
-def max_load(ctx: Context, feeds=None) -> float:
-    """Largest tool X-force (N) the run needs linearized: every cut of the SLOP grid
-    at the feeds, and, for the configured feed, every cut of the time-domain grid
-    (compared with SLOP) and the linear baseline's load."""
-    cfg = ctx.cfg
-    b_max = float(grid_values(cfg.grid.chip_width).max())
-    if feeds is not None:
-        return float(max(cut_loads(ctx.model, b_max, feed(cfg, h)) for h in feeds))
-    b_max = max(b_max, float(grid_values(cfg.timedomain.chip_width).max()))
-    return max(float(cut_loads(ctx.model, b_max, feed(cfg))), float(cfg.slop.baseline_load))
-
-
-def surface(ctx: Context, lin=None, lobes=None) -> LobeSurface:
-    """The lobe surface of this configuration over the given caches."""
-    cfg = ctx.cfg
-    return LobeSurface(ctx.model, load_step=float(cfg.lobes.load_step), frequencies=frequencies(cfg),
-                       speeds=grid_values(cfg.grid.spindle_speed), lin=lin, lobes=lobes)
-
-
-def cached(ctx: Context):
-    """The linearization cache of this configuration in memory, or None."""
-    path = ctx.output("linearize")
-    with store.lock(path):
-        ds, _ = existing(ctx, "linearize", path)
-    return ds
 
 
 def run(ctx: Context) -> StageResult:
@@ -48,7 +19,7 @@ def run(ctx: Context) -> StageResult:
         old, note = existing(ctx, "linearize", path)
         if old is None and not note:
             note = nearest(ctx, "linearize")
-        surf = surface(ctx, lin=old)
+        surf = of_run(ctx, lin=old, lobes=None)
         lin = surf.linearization(max_load(ctx))
         n_new = surf.computed["linearizations"]
         reused = lin.sizes["load"] - n_new

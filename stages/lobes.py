@@ -8,22 +8,13 @@ from __future__ import annotations
 
 from pipeline import store
 from pipeline.context import Context, existing, nearest
-from pipeline.surface import without_single_branch
+from pipeline.surface import cached, of_run, without_single_branch
 
 from . import Stage, StageResult
-from .linearize import cached as cached_linearization, surface
-
-
-def cached(ctx: Context):
-    """The lobe cache of this configuration in memory, or None."""
-    path = ctx.output("lobes")
-    with store.lock(path):
-        ds, _ = existing(ctx, "lobes", path)
-    return ds
 
 
 def run(ctx: Context) -> StageResult:
-    lin = cached_linearization(ctx)
+    lin = cached(ctx, "linearize")
     if lin is None:
         raise RuntimeError("the linearization cache is missing: run stage=linearize")
     path = ctx.output("lobes")
@@ -31,7 +22,7 @@ def run(ctx: Context) -> StageResult:
         old, note = existing(ctx, "lobes", path)
         if old is None and not note:
             note = nearest(ctx, "lobes")
-        surf = surface(ctx, lin=lin, lobes=old)
+        surf = of_run(ctx, lin=lin, lobes=old)
         lob = surf.lobes(lin["load"].values)
         n_new = surf.computed["lobe_loads"]
         if n_new:

@@ -13,9 +13,9 @@ from pipeline.config import grid_values
 from pipeline.context import Context, existing
 from pipeline.model import feed
 
+from pipeline.surface import of_run
+
 from . import Stage, StageResult
-from .linearize import cached as cached_linearization, surface
-from .lobes import cached as cached_lobes
 
 
 def headline(ds) -> dict:
@@ -49,7 +49,7 @@ def run(ctx: Context) -> StageResult:
                 export_csv(old, csv)
             return StageResult(f"feed {ctx.feed:g} mm/rev: up to date", [path, csv],
                                {"computed": 0, **headline(old)})
-        surf = surface(ctx, lin=cached_linearization(ctx), lobes=cached_lobes(ctx))
+        surf = of_run(ctx)
         cfg = ctx.cfg
         ds = surf.slop(feed(cfg), grid_values(cfg.grid.chip_width), float(cfg.slop.baseline_load))
         caches = {"linearization": ctx.output("linearize").relative_to(ctx.root).as_posix(),

@@ -17,95 +17,17 @@ of a store before resuming, the cluster loop) is ``pipeline.sweep``.
 - Ctrl-C stops the sweep after saying how many cuts are done; the same
   command resumes it.
 
-This module keeps its top-level imports light (numpy and the simulator): the
-worker processes import it to run ``simulate_block``.
+The task the workers run, and the store's variables: ``pipeline.timedomain``.
 """
 from __future__ import annotations
 
 import json
-import os
-import signal
 
 import numpy as np
 
-from pipeline.physics.simulate import simulate_cuts
+from pipeline.timedomain import VARIABLES, problem, simulate_block, warm_kernel
 
 from . import Stage, StageResult
-
-#: data variables of the store: name -> (dtype, units, long_name); ``done`` is written last
-VARIABLES = {
-    "max_deflection": ("f8", "m", "maximal tool deflection |x_P| over the cut"),
-    "amplitude": ("f8", "m", "vibration amplitude at the end: half peak-to-peak of x_P over the last 5 revolutions"),
-    "chatter_frequency": ("f8", "Hz", "dominant spectral peak of x_P at the end of the cut (NaN when flat)"),
-    "lost_contact": ("bool", "1", "the tool left the cut (chip thickness <= 0) at some step"),
-    "stable": ("bool", "1", "stable verdict of the criterion (r1, r0 in the dataset attributes)"),
-    "a_first": ("f8", "m", "half peak-to-peak of x_P over the first revolution (A_first)"),
-    "a_prev": ("f8", "m", "half peak-to-peak of x_P over the 5 revolutions before the last 5 (A_prev)"),
-}
-
-#: TEST-ONLY hook: when this environment variable names a file path, the first task
-#: that can create that file (O_EXCL) kills its worker process with os._exit, to
-#: test that a dead worker's block is recomputed. Never set it outside the tests.
-TEST_CRASH_ENV = "PIPELINE_TEST_CRASH_ONCE"
-
-
-# ---------------------------------------------------------------------------
-# the task (runs in the worker processes)
-# ---------------------------------------------------------------------------
-def _test_crash_hook():
-    marker = os.environ.get(TEST_CRASH_ENV)
-    if not marker:
-        return
-    try:
-        fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-    except FileExistsError:
-        return
-    os.close(fd)
-    os._exit(17)
-
-
-def simulate_block(prob: dict, chip_widths_mm, speeds_rpm) -> dict:
-    """Simulate the block chip_widths x speeds (the task of a worker); 2-D arrays
-    (chip_width, spindle_speed) of the store's variables, plus ``steps``."""
-    _test_crash_hook()
-    return simulate(prob, chip_widths_mm, speeds_rpm)
-
-
-def simulate(prob: dict, chip_widths_mm, speeds_rpm) -> dict:
-    kw = dict(prob)
-    structure, law = kw.pop("structure"), kw.pop("law")
-    kw.pop("early_stop", None)
-    widths = np.asarray(chip_widths_mm, dtype=float) * 1e-3
-    speeds = np.asarray(speeds_rpm, dtype=float)
-    ss, bb = np.meshgrid(speeds, widths)  # (width, speed), row-major
-    res = simulate_cuts(structure, law, speeds_rpm=ss.ravel(), chip_widths=bb.ravel(), **kw)
-    out = {name: res[name].reshape(ss.shape).astype(dtype) for name, (dtype, *_) in VARIABLES.items()}
-    out["steps"] = int(res["n_steps"].sum())
-    return out
-
-
-def warm_kernel(prob: dict, speed_rpm: float, chip_width_mm: float) -> None:
-    """Load (or compile and cache) the kernel with one cut in this process."""
-    simulate(prob, [chip_width_mm], [speed_rpm])
-
-
-def dask_setup(worker):  # noqa: ARG001 - called by distributed in each worker that preloads this module
-    """Workers ignore Ctrl-C: the client stops the sweep and closes them."""
-    try:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-    except ValueError:  # not the main thread of the worker process
-        pass
-
-
-# ---------------------------------------------------------------------------
-# the stage
-# ---------------------------------------------------------------------------
-def problem(ctx) -> dict:
-    """Keyword arguments of the simulation (SI) shared by every cut of the sweep."""
-    from pipeline.model import sweep
-
-    return {"structure": ctx.model.structure, "law": ctx.model.law, **sweep(ctx.cfg)}
-
 
 def _cost(chip_width, spindle_speed, prob):
     n_rev = prob["groove_depth"] / prob["feed"]
@@ -188,7 +110,7 @@ def run(ctx) -> StageResult:
                                                                float(chip_width.min())),
                                       prepare=make_template if not path.exists() else None)
         # the cluster first: an unreachable cluster.address fails before any file is made
-        with connect(cfg, preload=[__name__]) as client:
+        with connect(cfg, preload=["pipeline.timedomain"]) as client:
             with store.lock(path, wait=0, what=" (a time-domain sweep)"):
                 done, chunk, note = read_state()
                 pending = pending_of(done, chunk)

@@ -14,7 +14,7 @@ from pipeline.run import run
 from pipeline import sweep
 from pipeline.store import lock, variable
 from stages import compare
-from stages.timedomain import VARIABLES
+from pipeline.timedomain import VARIABLES
 
 from ..conftest import context, open_store, run_stages, store_path
 

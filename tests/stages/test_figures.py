@@ -14,7 +14,8 @@ from matplotlib.image import imread
 from pipeline.config import grid_values
 from pipeline.model import feed as feed_m
 from pipeline.plotting import figures_of
-from stages import figures, lobes
+from pipeline.surface import cached, of_run
+from stages import figures
 
 from ..conftest import context, open_store, run_stages
 from ..conftest import make_cfg as compose_cfg
@@ -95,8 +96,7 @@ def test_bracketing_loads_give_the_stage_map(made):
     cfg = made["cfg"]
     ctx = context(cfg)
     ref = open_store(cfg, "slop")
-    surf = figures.surface(ctx, lin=figures.cached_linearization(ctx), lobes=figures.cached_lobes(ctx))
-    mine = surf.slop(feed_m(cfg), grid_values(cfg.grid.chip_width), float(cfg.slop.baseline_load))
+    mine = of_run(ctx).slop(feed_m(cfg), grid_values(cfg.grid.chip_width), float(cfg.slop.baseline_load))
     np.testing.assert_array_equal(mine.stable.values, ref.stable.values)
     np.testing.assert_array_equal(mine.b_crit.values, ref.b_crit.values)
     np.testing.assert_array_equal(mine.linear_b_lim.values, ref.linear_b_lim.values)
@@ -144,4 +144,4 @@ def test_other_joint_laws(tmp_path):
         for n in NAMES:
             assert (context(cfg).feed_dir() / "figures" / f"{n}.png").stat().st_size > 20_000
         if name == "fold":
-            assert lobes.cached(context(cfg)).sizes["branch"] == 2
+            assert cached(context(cfg), "lobes").sizes["branch"] == 2

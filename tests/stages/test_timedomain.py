@@ -24,6 +24,7 @@ from pipeline.physics.joints import HertzJoint
 from pipeline.physics.simulate import simulate_cuts
 from pipeline.physics.structure import Slide
 from pipeline.run import run as run_pipeline
+from pipeline.timedomain import TEST_CRASH_ENV
 from stages import timedomain
 
 from ..conftest import REPO, context, make_cfg, store_path
@@ -252,7 +253,7 @@ def test_bad_input_is_refused_before_any_worker_starts(tmp_path, monkeypatch, ov
 def test_dead_worker_is_replaced_and_its_block_recomputed(reference, tmp_path, monkeypatch):
     _, _, ds = reference
     marker = tmp_path / "crashed"
-    monkeypatch.setenv(timedomain.TEST_CRASH_ENV, str(marker))  # test-only hook: one task os._exit()s
+    monkeypatch.setenv(TEST_CRASH_ENV, str(marker))  # test-only hook: one task os._exit()s
     cfg = cfg_at(tmp_path / "data")
     res = run_sweep(cfg)
     assert marker.exists()  # a worker process did die mid-task
