@@ -71,7 +71,6 @@ stages:
       - pipeline/store.py
       - pipeline/surface.py
       - stages/__init__.py
-      - stages/linearize.py
       - stages/lobes.py
       - ${root}/dvc/linearize.json
     params:
@@ -110,8 +109,6 @@ stages:
       - pipeline/store.py
       - pipeline/surface.py
       - stages/__init__.py
-      - stages/linearize.py
-      - stages/lobes.py
       - stages/slop.py
       - ${root}/dvc/lobes.json
     params:
@@ -149,8 +146,6 @@ stages:
       - pipeline/surface.py
       - stages/__init__.py
       - stages/figures.py
-      - stages/linearize.py
-      - stages/lobes.py
       - ${root}/dvc/slop.json
     params:
       - conf/config.yaml:
@@ -180,6 +175,7 @@ stages:
       - pipeline/physics/structure.py
       - pipeline/store.py
       - pipeline/sweep.py
+      - pipeline/timedomain.py
       - stages/__init__.py
       - stages/timedomain.py
       - conf/joint
@@ -215,7 +211,6 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
-      - pipeline/cost.py
       - pipeline/experiments.py
       - pipeline/joint_table.py
       - pipeline/model.py
@@ -234,10 +229,9 @@ stages:
       - pipeline/store.py
       - pipeline/surface.py
       - pipeline/sweep.py
+      - pipeline/timedomain.py
       - stages/__init__.py
       - stages/compare.py
-      - stages/linearize.py
-      - stages/timedomain.py
       - ${root}/dvc/slop.json
       - ${root}/dvc/timedomain.json
     params:

@@ -107,8 +107,8 @@ def main() -> None:
 
     bad = unknown_override_keys([a for a in argv if not a.startswith("-")])
     if bad:
-        key, near = bad[0]
-        _exit_error(ConfigError(f"{key}: not a configuration key" + (f"; did you mean {near}?" if near else "")
+        key, hint = bad[0]
+        _exit_error(ConfigError(f"{key}: not a configuration key" + (f"; {hint}" if hint else "")
                                 + " (README: command-line keys; `+key=value` cannot add keys either)"))
     hydra_main()
 

@@ -209,35 +209,50 @@ def check_keys(cfg: DictConfig) -> None:
 
 
 def unknown_override_keys(overrides: list[str]) -> list[tuple[str, str]]:
-    """(key, suggestion) of command-line overrides whose key is not in the schema:
-    read before Hydra composes, so that ``fed=0.16`` gets our message (with
-    ``feed`` as the suggestion) rather than Hydra's hint to write ``+fed=0.16``."""
+    """(key, hint) of command-line overrides whose key is not in the schema, read
+    before Hydra composes, so that ``fed=0.16`` gets our message (suggesting
+    ``feed``) rather than Hydra's hint to write ``+fed=0.16``, and a key of
+    another joint law (``joint.table`` with the Hertz law) names the law that
+    has it."""
     import difflib
+
+    import yaml
 
     from .physics.joints import LAWS
 
     allowed = _schema_of(OmegaConf.create({}))
-    joint_keys = set().union(*({f.name for f in fields(c.Config)} for c in LAWS.values()))
     groups = {p.name for p in CONF_DIR.iterdir() if p.is_dir()}
+    law = None
+    for item in overrides:  # the joint law of this run: joint=NAME, else the default of config.yaml
+        if item.split("=", 1)[0].lstrip("+~") == "joint" and "=" in item:
+            law = item.split("=", 1)[1].strip()
+    if law is None:
+        defaults = yaml.safe_load((CONF_DIR / "config.yaml").read_text()).get("defaults", [])
+        law = next((d["joint"] for d in defaults if isinstance(d, dict) and "joint" in d), "hertz")
     out = []
     for item in overrides:
         key = item.lstrip("+~").split("=", 1)[0].strip()
         if "=" not in item or key.startswith("hydra") or not key:
             continue
         parts = key.split(".")
+        if parts[0] == "joint" and len(parts) > 1:
+            mine = {f.name for f in fields(LAWS[law].Config)} if law in LAWS else set()
+            if len(parts) == 2 and parts[1] in mine:
+                continue
+            others = [n for n, c in LAWS.items() if parts[1] in {f.name for f in fields(c.Config)}]
+            hint = (f"a key of joint={'|'.join(others)}; this run uses joint={law} (choose the law with "
+                    f"joint=NAME)" if others else f"joint={law} has the keys {', '.join(sorted(mine))}")
+            out.append((key, hint))
+            continue
         node, ok = allowed, True
         for i, part in enumerate(parts):
-            if parts[0] == "joint" and i == 1:
-                ok = part in joint_keys and len(parts) == 2
-                break
             if not isinstance(node, dict) or part not in node:
                 ok = part in groups and i == 0 and len(parts) == 1
                 break
             node = node[part]
         if not ok:
-            flat = [k for k in _flat_keys(allowed)] + sorted(groups)
-            near = difflib.get_close_matches(key, flat, n=1)
-            out.append((key, near[0] if near else ""))
+            near = difflib.get_close_matches(key, _flat_keys(allowed) + sorted(groups), n=1)
+            out.append((key, f"did you mean {near[0]}?" if near else ""))
     return out
 
 

@@ -61,11 +61,12 @@ def sweep_steps(speeds_rpm, n_widths: int, revolutions: float, dt: float) -> flo
 
 
 def estimate(cfg, stages: list[str], model) -> list[Cost]:
-    from .model import cut_loads, feed, frequencies
+    from .model import cut_loads, feed
 
     out = []
     step = float(cfg.lobes.load_step)
-    n_freq = int(frequencies(cfg).size) if "lobes" in stages or "figures" in stages or "compare" in stages else 0
+    lob = cfg.lobes  # the frequency grid's size, counted without making it
+    n_freq = math.floor((float(lob.f_max) - float(lob.f_min)) / float(lob.df) + 1e-9) + 1
     chip = grid_values(cfg.grid.chip_width)
     speeds = grid_values(cfg.grid.spindle_speed)
     b_max = max(float(chip.max()), float(grid_values(cfg.timedomain.chip_width).max()))

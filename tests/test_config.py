@@ -106,3 +106,67 @@ def test_every_config_group_composes():
                     if isinstance(value, str) and isinstance(got, float):
                         value = float(value)  # YAML 1.1 reads 7.55e9 as a string, OmegaConf as a float
                     assert getattr(got, "value", got) == value or (value is None and got is None), (group.name, key)
+
+
+@pytest.mark.parametrize("override,key", [
+    ("timedomain.dt=1e-12", "timedomain.dt"),               # TiB of signal, years of integration
+    ("lobes.df=1e-5", "lobes.df"),                          # 221 GiB of receptance
+    ("figures.wide_speed.step=1e-4", "figures.wide_speed"),
+    ("impact.length=1e5", "impact.length"),
+    ("lobes.f_max=1e9", "lobes.f_max"),
+    ("figures.fig5_load=1e7", "figures.fig5_load"),         # 2e7 linearizations
+    ("timedomain.groove_depth=1e6", "timedomain.groove_depth"),
+    ("structure.mass=1e300", "structure.mass"),             # 0 Hz modes, NaN damping
+    ("joint.preload=1e12", "joint.preload"),                # balls metres deep
+    ("joint.k=1e300", r"k = 1e\+300"),
+    ("figures.feeds=[nan]", r"figures.feeds\[0\]"),
+    ("impact.peak_forces=[nan]", r"impact.peak_forces\[0\]"),
+    ("figures.fig10_chip_widths=[nan]", r"figures.fig10_chip_widths\[0\]"),
+    ("+foo=1", "foo"),
+])
+def test_costly_implausible_or_unknown_input_is_refused_before_any_work(tmp_path, override, key):
+    root = tmp_path / "data"
+    cfg = make_cfg(f"store.root={root}", override)
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.") if "\\" not in key else key):
+        run(cfg, echo=lambda *_: None)
+    assert not root.exists()
+
+
+def test_a_long_run_says_what_it_expects_and_the_limit_can_be_raised(tmp_path):
+    from pipeline import cost
+    from pipeline.model import build
+
+    cfg = make_cfg(f"store.root={tmp_path}", "timedomain.dt=1e-7", "stage=timedomain")
+    said = []
+    cost.check(cfg, ["timedomain"], build(cfg), echo=said.append)
+    assert said and "this run will take about" in said[0] and "timedomain" in said[0]
+    huge = make_cfg(f"store.root={tmp_path}", "timedomain.dt=1e-9", "stage=timedomain")
+    with pytest.raises(ConfigError, match=r"limits\.(hours|memory_gib)"):
+        cost.check(huge, ["timedomain"], build(huge), echo=said.append)
+    raised = make_cfg(f"store.root={tmp_path}", "timedomain.dt=1e-9", "stage=timedomain", "limits.hours=1e4",
+                      "limits.memory_gib=1000")
+    cost.check(raised, ["timedomain"], build(raised), echo=said.append)  # accepted with the limit raised
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["joint.table=x.csv"], "a key of joint=tabulated; this run uses joint=hertz"),
+    (["joint=linear", "joint.preload=100"], "a key of joint=hertz; this run uses joint=linear"),
+    (["+fed=0.16"], "fed: not a configuration key"),
+    (["fed=0.16"], "did you mean feed?"),
+])
+def test_keys_of_another_law_or_outside_the_schema_are_refused_on_the_command_line(tmp_path, args, needle):
+    proc, root = cli(tmp_path, *args)
+    assert proc.returncode == 2
+    assert needle in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not root.exists()
+
+
+def test_a_solver_failure_names_the_model_not_a_traceback(tmp_path):
+    """A table whose force saturates has no equilibrium above its top force: a clear error."""
+    table = tmp_path / "flat.csv"
+    table.write_text("deflection_um,force_N\n-20,-300\n-10,-290\n0,0\n10,290\n20,300\n")
+    proc, root = cli(tmp_path, "stage=slop", "joint=tabulated", f"joint.table={table}")
+    assert proc.returncode == 2, proc.stderr
+    assert "static" in proc.stderr and "joint.table" in proc.stderr
+    assert "Traceback" not in proc.stderr

@@ -176,8 +176,8 @@ class HertzJoint(JointLaw):
         x0 = self.x0
         if not 1e-9 <= x0 <= 1e-3:
             raise ParameterError(
-                "preload", f"{self.preload:g} N with k = {self.k:g} N/m^1.5 gives a preload deflection "
-                f"x0 = (Fp/k)^(2/3) = {x0:.3g} m; a ball guideway's lies between 1 nm and 1 mm")
+                "preload", f"{self.preload:g} N with k = {self.k:g} N/m^1.5 (the keys preload and k) gives a "
+                f"preload deflection x0 = (Fp/k)^(2/3) = {x0:.3g} m; a ball guideway's lies between 1 nm and 1 mm")
 
     @property
     def x0(self) -> float:

@@ -1,0 +1,299 @@
+"""The house: stages declared once and everything derived from the
+declarations, no stage importing another, a new joint law or structure
+plugging in without touching other files, and results bit-identical to the
+code before the restructuring."""
+from __future__ import annotations
+
+import ast
+import json
+import sys
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+import pytest
+
+from pipeline.physics.joints import JointLaw, LinearJoint
+from pipeline.physics.kernel_laws import PPOLY
+from pipeline.physics.structure import Slide, integrable, receptance
+from stages import MODULES, plan, registry
+
+from .conftest import REPO, SMALL, context, make_cfg, open_store, run_stages
+
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+
+# --------------------------------------------------------------------------- declarations
+def test_every_stage_module_is_declared_and_the_order_respects_the_needs():
+    on_disk = sorted(p.stem for p in (REPO / "stages").glob("*.py") if p.stem != "__init__")
+    assert sorted(MODULES) == on_disk
+    stages = registry()
+    order = plan("all")
+    for name, st in stages.items():
+        for dep in st.needs:
+            assert order.index(dep) < order.index(name), (dep, name)
+    assert plan("compare") == ["linearize", "lobes", "slop", "timedomain", "compare"]
+    assert plan("compare", alone=True) == ["compare"]
+
+
+def test_stage_choices_come_from_the_declarations(tmp_path):
+    from pipeline.config import ConfigError
+    from pipeline.run import run
+
+    with pytest.raises(ConfigError) as err:
+        run(make_cfg(f"store.root={tmp_path}", "stage=bogus"), echo=lambda *_: None)
+    for name in registry():
+        assert name in str(err.value)
+
+
+def test_dvc_yaml_is_derived_from_the_declarations():
+    from pipeline.dvc import render
+
+    assert (REPO / "dvc.yaml").read_text() == render(), "run `python -m pipeline dvc > dvc.yaml`"
+    import yaml
+
+    dvc = yaml.safe_load(render())
+    assert list(dvc["stages"]) == list(registry())
+    for name, st in registry().items():
+        entry = dvc["stages"][name]
+        assert entry["cmd"] == f"python -m pipeline stage={name} alone=true"
+        assert f"stages/{name}.py" in entry["deps"]
+        for dep in st.needs:
+            assert f"${{root}}/dvc/{dep}.json" in entry["deps"]
+
+
+def test_every_figure_belongs_to_a_declared_stage():
+    from pipeline.plotting import registry as figures
+
+    figs = figures()
+    assert len(figs) >= 10
+    for spec in figs.values():
+        assert spec.stage in registry(), spec
+        assert spec.caption.startswith("Fig.")
+
+
+def test_no_stage_imports_another_stage():
+    for path in (REPO / "stages").glob("*.py"):
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom):
+                mod = node.module or ""
+                if node.level == 1:
+                    assert mod == "" and {a.name for a in node.names} <= {"Stage", "StageResult"}, (path, mod)
+                assert not mod.startswith("stages."), (path, mod)
+            if isinstance(node, ast.Import):
+                assert not any(a.name.startswith("stages") for a in node.names), path
+
+
+# --------------------------------------------------------------------------- a new joint law
+@dataclass(frozen=True)
+class CubicJoint(JointLaw):
+    """A cubic-stiffening spring F = k1 d + k3 d^3, defined here only."""
+
+    name: ClassVar[str] = "cubic"
+
+    @dataclass
+    class Config:
+        law: str = "cubic"
+        k1: float = 5.995083e7  # N/m
+        k3: float = 0.0  # N/m^3
+
+    k1: float
+    k3: float
+
+    def force(self, d):
+        d = np.asarray(d, dtype=float)
+        return self.k1 * d + self.k3 * d**3
+
+    def stiffness(self, d):
+        d = np.asarray(d, dtype=float)
+        return self.k1 + 3 * self.k3 * d**2
+
+    @property
+    def kernel(self):
+        """Two cubic pieces about 0 (exact: a cubic is its own piecewise cubic), +-100 um."""
+        half = 1e-4
+        # local polynomial of the left piece about x = -half: F(-half + t)
+        a, b = self.k3, -3 * self.k3 * half
+        c = self.k1 + 3 * self.k3 * half**2
+        e = -(self.k1 * half + self.k3 * half**3)
+        left = [a, b, c, e]
+        right = [self.k3, 0.0, self.k1, 0.0]
+        return PPOLY, np.array([2, -half, 0.0, half, *left, *right], dtype=float)
+
+
+def test_a_new_joint_law_runs_through_every_stage_without_touching_another_file(cfg_factory):
+    """Defined in this module alone: the cubic law with k3 = 0 is the linear spring, so its
+    SLOP map and its time-domain sweep equal joint=linear's exactly (a limiting case)."""
+    from pipeline.config import register
+
+    register()  # the law's schema as the config group option joint=cubic
+    sweep = ["timedomain.spindle_speed.step=750", "timedomain.chip_width.step=1.5", "timedomain.chunk=2",
+             "timedomain.dt=2e-4"]
+    cubic = cfg_factory("joint=cubic", *sweep)
+    linear = cfg_factory("joint=linear", *sweep)
+    names = ("linearize", "lobes", "slop", "timedomain")
+    res = run_stages(cubic, *names)
+    run_stages(linear, *names)
+    assert res["timedomain"].numbers["computed"] > 0
+    a, b = open_store(cubic, "slop"), open_store(linear, "slop")
+    for var in ("stable", "chatter_frequency", "b_crit"):  # the linearizations are exactly k1
+        np.testing.assert_array_equal(a[var].values, b[var].values, err_msg=f"slop.{var}")
+    # the kernel's left piece is anchored at -100 um: its force differs from k1 d in the last bits,
+    # which the chatter orbits amplify; the verdicts and the decaying cuts agree
+    a, b = open_store(cubic, "timedomain"), open_store(linear, "timedomain")
+    np.testing.assert_array_equal(a.stable.values, b.stable.values)
+    calm = a.stable.values
+    np.testing.assert_allclose(a.max_deflection.values[calm], b.max_deflection.values[calm], rtol=1e-9)
+    # and a stiffening law changes the answer (the test can fail)
+    stiff = cfg_factory("joint=cubic", "joint.k3=1e20", *sweep)
+    run_stages(stiff, "linearize", "lobes", "slop")
+    assert not np.array_equal(open_store(stiff, "slop").b_crit.values, open_store(linear, "slop").b_crit.values)
+
+
+def test_the_cubic_kernel_twin_equals_its_numpy_form():
+    from pipeline.physics.kernel_laws import kernel_law_eval
+
+    law = CubicJoint(k1=6e7, k3=3e20)
+    code, params = law.kernel
+    for d in np.linspace(-50e-6, 50e-6, 101):
+        f, k = kernel_law_eval(code, params, d)
+        assert f == pytest.approx(float(law.force(d)), rel=1e-9, abs=1e-9)
+        assert k == pytest.approx(float(law.stiffness(d)), rel=1e-9)
+
+
+def test_a_key_of_another_law_is_refused(tmp_path):
+    from pipeline.config import ConfigError
+    from pipeline.run import run
+
+    for args in (["joint.table=x.csv"], ["joint=linear", "+joint.k=1"]):
+        with pytest.raises((ConfigError, Exception)) as err:
+            run(make_cfg(f"store.root={tmp_path / 'd'}", *args), echo=lambda *_: None)
+        assert "joint." in str(err.value)
+        assert not (tmp_path / "d").exists()
+
+
+# --------------------------------------------------------------------------- structures
+@dataclass(frozen=True)
+class Chain3:
+    """A 3-DOF chain of masses on three springs (the protocol, nothing else)."""
+
+    n_dof = 3
+    joint_labels = ("ground-1", "1-2", "2-3")
+
+    @property
+    def joint_matrix(self):
+        return np.array([[1.0, 0, 0], [-1.0, 1, 0], [0, -1.0, 1]])
+
+    @property
+    def tool_vector(self):
+        return np.array([0.0, 0.0, 1.0])
+
+    @property
+    def mass_matrix(self):
+        return np.diag([20.0, 5.0, 1.0])
+
+    @property
+    def damping(self):
+        return np.array([800.0, 200.0, 50.0])
+
+
+def test_receptance_for_any_number_of_dofs_and_the_two_dof_fast_path():
+    omega = 2 * np.pi * np.linspace(10, 600, 300)
+    k = np.array([[5e7, 2e7, 1e7], [6e7, 2e7, 1e7]])
+    s = Chain3()
+    a, p = s.joint_matrix, s.tool_vector
+    for row in range(2):
+        K = a.T @ np.diag(k[row]) @ a
+        B = a.T @ np.diag(s.damping) @ a
+        direct = np.array([p @ np.linalg.solve(K - w**2 * s.mass_matrix + 1j * w * B, p) for w in omega])
+        np.testing.assert_allclose(receptance(s, k[row], omega), direct, rtol=1e-12)
+    slide = Slide(mass=85.0, inertia=6.0, l1=0.21, l2=0.02, l3=0.14, b1=6e3, b2=6e3)
+    ks = np.array([6e7, 4e7])
+    a, p = slide.joint_matrix, slide.tool_vector
+    K, B = a.T @ np.diag(ks) @ a, a.T @ np.diag(slide.damping) @ a
+    direct = np.array([p @ np.linalg.solve(K - w**2 * slide.mass_matrix + 1j * w * B, p) for w in omega])
+    np.testing.assert_allclose(receptance(slide, ks, omega), direct, rtol=1e-12)
+
+
+def test_a_three_dof_structure_linearizes_and_has_lobes_but_the_integrator_refuses_it(monkeypatch):
+    from pipeline import model
+    from pipeline.config import ConfigError
+    from pipeline.model import Model
+    from pipeline.physics.cutting import Cutting
+    from pipeline.surface import lobe_diagrams, linearize, slop_map
+
+    m = Model(structure=Chain3(), law=LinearJoint(k=4e7), cutting=Cutting(ks=3.5e9, direction=0.5))
+    lin = linearize(m, np.array([0.0, 200.0, 400.0]))
+    assert lin.sizes["mode"] == 3 and lin.sizes["joint"] == 3
+    lob = lobe_diagrams(m, lin, np.linspace(20, 800, 3001), np.linspace(3000, 6000, 31))
+    assert np.isfinite(lob.b_lim.values).any()
+    slop = slop_map(m, lob, 0.04e-3, np.linspace(0.5, 5, 10), 0.0)
+    assert slop.stable.dtype == bool
+    assert "2 DOFs and 2 joints; this structure has 3 DOFs and 3 joints" in integrable(Chain3())
+    monkeypatch.setattr(model, "structure", lambda cfg: Chain3())
+    monkeypatch.setattr(model, "law", lambda cfg: LinearJoint(k=4e7))
+    with pytest.raises(ConfigError, match="2 DOFs and 2 joints"):
+        model.build(make_cfg(), integrator=True)
+
+
+# --------------------------------------------------------------------------- behaviour kept
+#: the run of tests/fixtures/baseline_small_hashes.json (made by the code before the restructuring)
+BASELINE = [*SMALL, "timedomain.spindle_speed.step=300", "timedomain.chip_width.step=0.5", "timedomain.chunk=4",
+            "timedomain.dt=1e-4"]
+
+
+def test_results_are_bit_identical_to_the_code_before(tmp_path):
+    """Every value of every store of a small default-like run at feeds 0.04 and 0.16 equals the
+    hashes recorded by the code before the restructuring, except ``cut_load``: it is now
+    computed in SI (u Ks b h in Pa m m instead of MPa mm mm) and differs in its last bit in
+    about half the chip widths; no other stored value changes."""
+    from pipeline.run import run
+    from store_hashes import store_hashes
+
+    root = tmp_path / "data"
+    for feed in (0.04, 0.16):
+        run(make_cfg(f"store.root={root}", *BASELINE, f"feed={feed}"), echo=lambda *_: None)
+    want = json.loads((REPO / "tests" / "fixtures" / "baseline_small_hashes.json").read_text())
+    got = store_hashes(root)
+    ctx = context(make_cfg(f"store.root={root}", *BASELINE))
+    exp = ctx.experiment_dir.relative_to(root).as_posix()
+    where = {"linearization.zarr": ctx.output("linearize").relative_to(root).as_posix(),
+             "lobes.zarr": ctx.output("lobes").relative_to(root).as_posix()}
+    compared, differ = 0, []
+    for old, variables in want.items():
+        new = where.get(old, f"{exp}/{old}")
+        for name, h in variables.items():
+            if name == "cut_load":
+                continue
+            compared += 1
+            if got.get(new, {}).get(name) != h:
+                differ.append(f"{old}:{name}")
+    assert compared > 60 and not differ, differ
+    # cut_load: the same loads to the last bit or one unit in the last place
+    slop = open_store(make_cfg(f"store.root={root}", *BASELINE), "slop")
+    old_way = 0.5 * 3500.0 * slop.chip_width.values * 0.04  # u Ks[MPa] b[mm] h[mm] = N
+    np.testing.assert_allclose(slop.cut_load.values, old_way, rtol=2.3e-16, atol=0)
+
+
+def test_a_rerun_with_the_same_inputs_computes_and_writes_nothing(cfg_factory):
+    from pipeline.run import run
+
+    sweep = ["timedomain.spindle_speed.step=750", "timedomain.chip_width.step=1.5", "timedomain.chunk=2",
+             "timedomain.dt=2e-4"]
+    cfg = cfg_factory(*sweep)
+    run(cfg, echo=lambda *_: None)
+    root = context(cfg).root
+
+    def files():
+        return {p: p.stat().st_mtime_ns for p in root.rglob("*") if p.is_file() and ".zarr/" in p.as_posix()
+                or p.suffix == ".png"}
+
+    before = files()
+    again = run(cfg, echo=lambda *_: None)
+    assert files() == before
+    assert again["linearize"].numbers["computed"] == 0 and again["lobes"].numbers["computed"] == 0
+    assert again["slop"].numbers["computed"] == 0 and again["timedomain"].numbers["computed"] == 0
+    assert "up to date" in again["figures"].summary and again["figures"].numbers["figures"] == 0
+    for name in ("compare", "impact"):
+        assert "up to date" in again[name].summary, name
