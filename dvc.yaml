@@ -10,9 +10,10 @@ stages:
     cmd: python -m pipeline stage=linearize alone=true
     deps:
       - pipeline/__init__.py
+      - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
-      - pipeline/experiments.py
+      - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
       - pipeline/physics/__init__.py
@@ -25,6 +26,7 @@ stages:
       - pipeline/physics/structure.py
       - pipeline/store.py
       - pipeline/surface.py
+      - pipeline/sweep.py
       - stages/__init__.py
       - stages/linearize.py
       - conf/joint
@@ -55,9 +57,10 @@ stages:
     cmd: python -m pipeline stage=lobes alone=true
     deps:
       - pipeline/__init__.py
+      - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
-      - pipeline/experiments.py
+      - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
       - pipeline/physics/__init__.py
@@ -70,6 +73,7 @@ stages:
       - pipeline/physics/structure.py
       - pipeline/store.py
       - pipeline/surface.py
+      - pipeline/sweep.py
       - stages/__init__.py
       - stages/lobes.py
       - ${root}/dvc/linearize.json
@@ -93,9 +97,10 @@ stages:
     cmd: python -m pipeline stage=slop alone=true
     deps:
       - pipeline/__init__.py
+      - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
-      - pipeline/experiments.py
+      - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
       - pipeline/physics/__init__.py
@@ -108,6 +113,7 @@ stages:
       - pipeline/physics/structure.py
       - pipeline/store.py
       - pipeline/surface.py
+      - pipeline/sweep.py
       - stages/__init__.py
       - stages/slop.py
       - ${root}/dvc/lobes.json
@@ -127,9 +133,10 @@ stages:
     cmd: python -m pipeline stage=figures alone=true
     deps:
       - pipeline/__init__.py
+      - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
-      - pipeline/experiments.py
+      - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
       - pipeline/physics/__init__.py
@@ -144,6 +151,7 @@ stages:
       - pipeline/plotting/paper.py
       - pipeline/store.py
       - pipeline/surface.py
+      - pipeline/sweep.py
       - stages/__init__.py
       - stages/figures.py
       - ${root}/dvc/slop.json
@@ -163,7 +171,7 @@ stages:
       - pipeline/config.py
       - pipeline/context.py
       - pipeline/cost.py
-      - pipeline/experiments.py
+      - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
       - pipeline/physics/__init__.py
@@ -211,7 +219,7 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
-      - pipeline/experiments.py
+      - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
       - pipeline/physics/__init__.py
@@ -252,9 +260,10 @@ stages:
     cmd: python -m pipeline stage=impact alone=true
     deps:
       - pipeline/__init__.py
+      - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
-      - pipeline/experiments.py
+      - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
       - pipeline/physics/__init__.py
@@ -267,6 +276,7 @@ stages:
       - pipeline/physics/structure.py
       - pipeline/plotting/__init__.py
       - pipeline/store.py
+      - pipeline/sweep.py
       - stages/__init__.py
       - stages/impact.py
       - conf/joint

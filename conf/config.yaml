@@ -31,3 +31,6 @@ hydra:
   sweep:
     dir: multirun          # Hydra's multirun.yaml only (git-ignored); results go to the experiment store
     subdir: .
+  callbacks:
+    summary:               # every job's closing line at the end of a multirun
+      _target_: pipeline.run.MultirunSummary

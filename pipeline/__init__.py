@@ -16,20 +16,28 @@ def load(name, feed=None, root=None, **params):
     ``slop``, ``timedomain``, ``comparison``, ``robust``) of the experiment with
     ``params`` ({dotted configuration key: value}; the defaults for the rest).
     The store root: ``root``, else ``$SLOP_STORE``, else the project's ``data/``."""
-    from .experiments import load as _load
+    from .experiment_store import load as _load
 
     return _load(name, feed=feed, root=root, **params)
 
 
 def experiments(root=None):
     """Every experiment and feed of the store (pandas DataFrame)."""
-    from .experiments import table
+    from .experiment_store import table
 
     return table(root)
 
 
 def stack(name, along, feed=None, root=None, **params):
     """One dataset of every experiment that differs in ``along``, stacked along it."""
-    from .experiments import stack as _stack
+    from .experiment_store import stack as _stack
 
     return _stack(name, along, feed=feed, root=root, **params)
+
+
+def open_remote(url):
+    """Open a store copied to object storage (``s3://``, ``gs://``, ...: any fsspec
+    URL) read-only, after checking it is whole."""
+    from .store import open_url
+
+    return open_url(url)

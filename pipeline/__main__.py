@@ -29,22 +29,33 @@ def _exit_error(exc) -> None:
 
 
 @hydra.main(config_path="../conf", config_name="config", version_base=None)
-def hydra_main(cfg: DictConfig) -> None:
-    from pipeline.experiments import Catalog  # noqa: F401  (imported before the run: a clear error if broken)
+def hydra_main(cfg: DictConfig) -> str:
+    """One run; returns its closing line (a multirun prints every job's at the end,
+    ``pipeline.run.MultirunSummary``). In a multirun a job's error is printed and
+    the other jobs go on."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
     from pipeline.run import run
     from pipeline.store import DamagedStore, StoreBusy
 
+    lines = []
     try:
-        run(cfg)
+        run(cfg, echo=lambda line: (print(line, flush=True), lines.append(line)))
     except (ConfigError, FileNotFoundError, MissingMandatoryValue, DamagedStore, StoreBusy) as exc:
+        if HydraConfig.get().mode == RunMode.MULTIRUN:
+            print(f"error: {exc}", file=sys.stderr)
+            return f"FAILED: {exc}"
         _exit_error(exc)
     except KeyboardInterrupt:
         print("interrupted: finished work is kept; rerun the same command to go on", file=sys.stderr)
         sys.exit(130)
+    done = [line for line in lines if line.startswith(("[   summary]", "[      done]"))]
+    return " ".join(line.split("]", 1)[1].strip() for line in done)
 
 
 def cmd_list(argv) -> int:
-    from pipeline.experiments import table
+    from pipeline.experiment_store import table
 
     ap = argparse.ArgumentParser(prog="python -m pipeline list", description="the experiments of the store")
     ap.add_argument("--root", default=None, help="store root (default: $SLOP_STORE or the project's data/)")
@@ -62,7 +73,7 @@ def cmd_list(argv) -> int:
 
 
 def cmd_gc(argv) -> int:
-    from pipeline.experiments import gc
+    from pipeline.experiment_store import gc
 
     ap = argparse.ArgumentParser(prog="python -m pipeline gc",
                                  description="remove experiments (never one being written)")

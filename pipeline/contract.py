@@ -114,7 +114,7 @@ def check_store(path: Path, kind: str) -> list[str]:
 
 def check(root: Path) -> tuple[int, list[str]]:
     """(stores checked, problems) of a store root."""
-    from .experiments import CATALOG, EXPERIMENT
+    from .experiment_store import CATALOG, EXPERIMENT
     from .store import DamagedStore, read_json
 
     root = Path(root)
@@ -145,7 +145,7 @@ def check(root: Path) -> tuple[int, list[str]]:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    from .experiments import find_root
+    from .experiment_store import find_root
 
     root = find_root(argv[0] if argv else None)
     if not root.is_dir():

@@ -71,7 +71,7 @@ def sections(ctx: Context) -> list[dict]:
 
 def write(ctx: Context, results: dict | None = None) -> Path:
     """Rewrite the report of the run's experiment and feed."""
-    from .experiments import default_params, differing, describe
+    from .experiment_store import default_params, differing, describe
     from .plotting import registry
 
     feed_dir = ctx.feed_dir()
@@ -102,7 +102,7 @@ def write(ctx: Context, results: dict | None = None) -> Path:
         stale = bool(rec) and not str(rec.get("key", "")).startswith(key)
         figures.append({"name": spec.name, "caption": spec.caption, "stale": stale,
                         "data": base64.b64encode(p.read_bytes()).decode()})
-    from .experiments import identity_params
+    from .experiment_store import identity_params
 
     params = identity_params(ctx.cfg)
     defaults = default_params()
@@ -118,7 +118,7 @@ def write(ctx: Context, results: dict | None = None) -> Path:
 
 def write_index(root: Path) -> Path:
     """The experiment index at the store root."""
-    from .experiments import table
+    from .experiment_store import table
 
     df = table(root)
     rows = []

@@ -18,7 +18,7 @@ from omegaconf import DictConfig
 from . import store
 from .config import ConfigError, check_keys, check_values
 from .context import Context
-from .experiments import Catalog, find_root, in_use, store_record
+from .experiment_store import Catalog, find_root, in_use, store_record
 from .model import build
 from .physics import SolverError
 from .surface import ModelError
@@ -110,10 +110,8 @@ def _record(ctx: Context, catalog: Catalog, stage, res) -> None:
     outputs = [p for p in res.outputs if str(p).endswith(".zarr")]
     info = store_record(outputs[0], ctx.key(stage.name), numbers, complete=bool(res.numbers.get("complete", True))) \
         if outputs else {"key": ctx.key(stage.name), "complete": True, "numbers": numbers, "bytes": 0}
-    if stage.per_feed or stage.name in ("impact",):
-        caches = {"linearization": ctx.output("linearize"), "lobes": ctx.output("lobes")} \
-            if stage.name == "slop" else None
-        catalog.record(ctx.experiment_id, stage.name, ctx.feed if stage.per_feed else None, info, caches)
+    caches = {stage.store: outputs[0]} if stage.scope == "cache" and outputs else None
+    catalog.record(ctx.experiment_id, stage.name, ctx.feed if stage.per_feed else None, info, caches)
     log_path = ctx.feed_dir() / "stages.json"
     try:
         log = store.read_json(log_path, default={})
@@ -163,3 +161,38 @@ def _dvc_record(ctx: Context, stage, res) -> None:
 def main_error(exc: BaseException) -> int:
     print(f"error: {exc}", file=sys.stderr)
     return 2
+
+
+try:
+    from hydra.experimental.callback import Callback as _HydraCallback
+except ImportError:  # pragma: no cover
+    _HydraCallback = object
+
+
+class MultirunSummary(_HydraCallback):
+    """Hydra callback (conf/config.yaml): at the end of a multirun, every job's
+    overrides and closing line, and exit 2 if a job failed."""
+
+    def __init__(self):
+        self.lines: list[str] = []
+        self.failed = 0
+
+    def on_job_end(self, config, job_return, **kwargs) -> None:
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.types import RunMode
+
+        if HydraConfig.get().mode != RunMode.MULTIRUN:
+            return
+        try:
+            text = str(job_return.return_value)
+        except BaseException as exc:  # noqa: BLE001 - the job raised: report it with the others
+            text = f"FAILED: {type(exc).__name__}: {exc}"
+        self.failed += text.startswith("FAILED")
+        self.lines.append(f"#{len(self.lines)} {' '.join(job_return.overrides) or '(defaults)'}: {text}")
+
+    def on_multirun_end(self, config, **kwargs) -> None:
+        print(f"[  multirun] {len(self.lines)} jobs" + (f", {self.failed} failed" if self.failed else ""), flush=True)
+        for line in self.lines:
+            print(f"[  multirun] {line}", flush=True)
+        if self.failed:
+            sys.exit(2)

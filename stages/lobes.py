@@ -2,13 +2,15 @@
 surface b_lim(load, spindle_speed) with its chatter frequency.
 
 A cache shared like the linearizations (``cache/lobes/<key>.zarr``; key: the
-linearization cache, cutting coefficients, frequency and speed grids): only
-loads not yet in the store are computed."""
+linearization cache, cutting coefficients, frequency and speed grids): of the
+loads this run needs, only those not yet in the store are computed."""
 from __future__ import annotations
+
+import numpy as np
 
 from pipeline import store
 from pipeline.context import Context, existing, nearest
-from pipeline.surface import cached, of_run, without_single_branch
+from pipeline.surface import cached, load_grid, max_load, of_run, without_single_branch
 
 from . import Stage, StageResult
 
@@ -20,10 +22,14 @@ def run(ctx: Context) -> StageResult:
     path = ctx.output("lobes")
     with store.lock(path):
         old, note = existing(ctx, "lobes", path)
-        if old is None and not note:
-            note = nearest(ctx, "lobes")
+        if old is None and not note and nearest(ctx, "lobes"):
+            ctx.notes.append(nearest(ctx, "lobes"))  # why nothing was reused: said, not stored
+        note = f" ({note})" if note else ""
         surf = of_run(ctx, lin=lin, lobes=old)
-        lob = surf.lobes(lin["load"].values)
+        # the loads this run needs, and those the cache holds already (kept)
+        need = load_grid(float(ctx.cfg.lobes.load_step), max_load(ctx))
+        have = old["load"].values if old is not None else need[:0]
+        lob = surf.lobes(np.union1d(need, have))
         n_new = surf.computed["lobe_loads"]
         if n_new:
             store.write_atomic(ctx.stamp(without_single_branch(lob), "lobes"), path)

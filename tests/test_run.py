@@ -54,11 +54,12 @@ def test_new_feed_computes_only_loads_above_the_cached_maximum(cfg_factory):
 def test_changed_structure_never_reuses_a_stale_cache(cfg_factory):
     quiet(cfg_factory("stage=slop"))
     first = store_path(cfg_factory(), "linearization")
-    r, _ = quiet(cfg_factory("stage=slop", "structure.mass=120"))
+    r, lines = quiet(cfg_factory("stage=slop", "structure.mass=120"))
     assert r["linearize"].numbers["reused"] == 0
     assert r["lobes"].numbers["reused"] == 0
     # a new cache beside the first, which stays (another experiment uses it); the run says why
-    assert "new cache" in r["linearize"].summary and "structure" in r["linearize"].summary
+    note = next(line for line in lines if line.startswith("[ linearize] note:"))
+    assert "new cache" in note and "structure.mass" in note
     assert store_path(cfg_factory("structure.mass=120"), "linearization") != first and first.is_dir()
     ds = open_store(cfg_factory("structure.mass=120"), "linearization")
     assert "mass: 120" in ds.attrs["config"]

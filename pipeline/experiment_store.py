@@ -159,7 +159,7 @@ def _local(root) -> Path:
     if "://" in text:
         raise ConfigError(f"store.root={text!r}: only local folders (or file:// URLs) can hold a store that "
                           "the pipeline writes; open stores on object storage read-only with "
-                          "pipeline.open_remote (README, 'Object storage')")
+                          "pipeline.open_remote(URL) (README, 'Object storage')")
     return Path(text)
 
 
@@ -443,13 +443,18 @@ def stack(name: str, along: str, feed: float | None = None, root=None, variables
     defaults = default_params()
     if along not in defaults:
         raise ValueError(f"along={along!r}: not a parameter of the experiments (e.g. cutting.ks, joint.preload)")
-    fixed = {k: v for k, v in defaults.items() if k != along}
-    fixed.update(params)
     members = [(e["params"][along], e) for e in cat["experiments"].values()
-               if all(_same(e["params"].get(k), v) for k, v in fixed.items())]
+               if all(_same(e["params"].get(k), v) for k, v in params.items())]
     if not members:
-        raise FileNotFoundError(f"no experiments with {describe(params) if params else 'the defaults'} "
-                                f"that differ in {along}")
+        raise FileNotFoundError(f"no experiments with {describe(params)} in {root}")
+    varying = sorted({k for _, e in members for k, v in e["params"].items() if k != along
+                      and any(not _same(v, o["params"].get(k)) for _, o in members)})
+    if varying:
+        raise ValueError(f"the experiments with {describe(params) if params else 'any parameters'} also differ in "
+                         f"{', '.join(varying)}: fix those too (e.g. **{{{varying[0]!r}: ...}})")
+    values = [v for v, _ in members]
+    if len(set(values)) != len(values):
+        raise ValueError(f"several experiments have the same {along}; fix the parameters that tell them apart")
     parts = []
     for value, entry in sorted(members, key=lambda m: m[0]):
         path = path_in(root, entry, name, feed)

@@ -1,0 +1,231 @@
+"""The experiment store: configurations side by side, found by their parameters,
+never overwritten; the catalogue, the listing, stacking, reports per
+experiment and the index, housekeeping, multiruns over any key, store roots
+as URLs."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import pipeline
+from pipeline.experiment_store import gc
+from pipeline.run import run
+
+from .conftest import REPO, context, make_cfg, open_store, store_path
+
+#: a whole run in a few seconds: small SLOP grid, a 2 x 2-block sweep at a coarse step
+QUICK = ["grid.spindle_speed.step=60", "grid.chip_width.step=0.25", "lobes.df=1", "figures.wide_speed.step=500",
+         "timedomain.spindle_speed.step=750", "timedomain.chip_width.step=1.5", "timedomain.chunk=2",
+         "timedomain.dt=2e-4", "impact.length=0.5", "figures.dpi=40"]
+
+
+def quiet(cfg):
+    return run(cfg, echo=lambda *_: None)
+
+
+def cli(*args, timeout=600):
+    return subprocess.run([sys.executable, "-m", "pipeline", *args], cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_experiments_live_side_by_side_and_share_their_caches(tmp_path):
+    root = tmp_path / "data"
+    base = [f"store.root={root}", *QUICK, "stage=slop"]
+    quiet(make_cfg(*base))
+    quiet(make_cfg(*base, "cutting.ks=2000"))
+    quiet(make_cfg(*base, "joint.preload=280"))
+    a, b, c = (make_cfg(*base), make_cfg(*base, "cutting.ks=2000"), make_cfg(*base, "joint.preload=280"))
+    ids = {context(x).experiment_id for x in (a, b, c)}
+    assert len(ids) == 3
+    # ks changes the lobes, not the linearizations: one linearization cache for a and b
+    assert store_path(a, "linearization") == store_path(b, "linearization") != store_path(c, "linearization")
+    assert len({store_path(x, "lobes") for x in (a, b, c)}) == 3
+    # going back to the first configuration reuses everything and changes nothing
+    before = open_store(a, "slop")
+    res = quiet(make_cfg(*base))
+    assert res["slop"].summary.endswith("up to date") and res["linearize"].numbers["computed"] == 0
+    np.testing.assert_array_equal(open_store(a, "slop").stable.values, before.stable.values)
+    assert not np.array_equal(open_store(b, "slop").stable.values, before.stable.values)
+
+
+def test_the_default_experiment_lives_at_the_root(tmp_path):
+    """The shipped defaults' results keep the simple paths notebook users type."""
+    from pipeline.experiment_store import identity_params
+
+    root = tmp_path / "data"
+    cfg = make_cfg(f"store.root={root}", "stage=linearize")
+    ctx = context(cfg)
+    assert ctx.experiment_dir == root
+    assert ctx.output("slop") == root / "feed-0.04" / "slop.zarr"
+    assert ctx.output("impact") == root / "impact.zarr"
+    assert json.loads((root / "experiment.json").read_text())["params"] == identity_params(cfg)
+
+
+def test_found_by_parameters_listed_and_stacked(tmp_path):
+    root = tmp_path / "data"
+    for ks in (2000, 3500):
+        quiet(make_cfg(f"store.root={root}", *QUICK, "stage=slop", f"cutting.ks={ks}"))
+    df = pipeline.experiments(root=root)
+    assert len(df) == 2 and set(df["cutting.ks"].fillna(3500.0)) == {2000.0, 3500.0}
+    assert (df["complete"].str.contains("slop")).all()
+    assert df.attrs["total_bytes"] > 0
+    assert all(np.isfinite(df.unstable_share)) and all(np.isfinite(df.min_b_crit_mm))
+    slow = pipeline.load("slop", feed=0.04, root=root, **{"cutting.ks": 2000})
+    assert "cutting:\n  ks: 2000.0" in slow.attrs["config"] or "ks: 2000" in slow.attrs["config"]
+    # the defaults of the rest are taken: these two differ from conf/ only in the grids and ks
+    with pytest.raises(ValueError, match="differ in cutting.ks"):
+        pipeline.load("slop", feed=0.04, root=root, **{"grid.chip_width.step": 0.25})
+    with pytest.raises(FileNotFoundError, match="no experiment with cutting.ks=1000"):
+        pipeline.load("slop", feed=0.04, root=root, **{"cutting.ks": 1000})
+    with pytest.raises(FileNotFoundError, match="feeds 0.04 mm/rev"):
+        pipeline.load("slop", feed=0.16, root=root, **{"cutting.ks": 2000})
+    with pytest.raises(ValueError, match="unknown parameter"):
+        pipeline.load("slop", feed=0.04, root=root, **{"cutting.kss": 2000})
+    stacked = pipeline.stack("slop", along="cutting.ks", feed=0.04, root=root)
+    assert stacked.b_crit.dims == ("ks", "spindle_speed")
+    assert stacked.ks.attrs["units"] == "MPa" and list(stacked.ks.values) == [2000.0, 3500.0]
+    np.testing.assert_array_equal(stacked.b_crit.sel(ks=2000).values, slow.b_crit.values)
+    # a larger cutting coefficient is less stable: the lower b_crit
+    assert np.nanmean(stacked.b_crit.sel(ks=3500)) < np.nanmean(stacked.b_crit.sel(ks=2000))
+    listing = cli("list", "--root", str(root))
+    assert listing.returncode == 0 and "2 experiments" in listing.stdout and "cutting.ks=2000" in listing.stdout
+
+
+def test_the_catalogue_is_rebuilt_from_the_stores_when_missing_or_damaged(tmp_path):
+    root = tmp_path / "data"
+    for ks in (2000, 3500):
+        quiet(make_cfg(f"store.root={root}", *QUICK, "stage=slop", f"cutting.ks={ks}"))
+    want = pipeline.experiments(root=root).drop(columns=["updated", "size_mb"])
+    for damage in ("delete", "truncate"):
+        cat = root / "catalog.json"
+        if damage == "delete":
+            cat.unlink()
+        else:
+            cat.write_text(cat.read_text()[:50])
+        got = pipeline.experiments(root=root)
+        assert got.attrs["rebuilt"]
+        got = got.drop(columns=["updated", "size_mb"])
+        assert sorted(got.experiment) == sorted(want.experiment)
+        np.testing.assert_allclose(sorted(got.unstable_share), sorted(want.unstable_share))
+        quiet(make_cfg(f"store.root={root}", *QUICK, "stage=slop", "cutting.ks=2000"))  # writes it anew
+        assert not pipeline.experiments(root=root).attrs["rebuilt"]
+
+
+def test_reports_per_experiment_and_the_index(tmp_path):
+    root = tmp_path / "data"
+    for ks in (2000, 3500):
+        quiet(make_cfg(f"store.root={root}", *QUICK, "stage=figures", f"cutting.ks={ks}"))
+    index = (root / "index.html").read_text()
+    links = [line.split('href="', 1)[1].split('"', 1)[0] for line in index.splitlines() if 'href="' in line]
+    assert len(links) == 2
+    for link, ks in zip(sorted(links), ("2000", "3500")):
+        page = (root / link).read_text()
+        assert (root / link).is_file()
+        assert f"ks: {ks}.0" in page  # its own configuration
+        other = "3500" if ks == "2000" else "2000"
+        assert f"ks: {other}.0" not in page  # nothing from the other experiment
+    assert "cutting.ks=2000" in index
+
+
+def test_gc_removes_what_is_named_or_old_but_never_an_experiment_being_written(tmp_path):
+    root = tmp_path / "data"
+    cfgs = [make_cfg(f"store.root={root}", *QUICK, "stage=slop", f"cutting.ks={ks}") for ks in (2000, 2500, 3000)]
+    for cfg in cfgs:
+        quiet(cfg)
+    ids = [context(c).experiment_id for c in cfgs]
+    folders = [context(c).experiment_dir for c in cfgs]
+    lobes = [store_path(c, "lobes") for c in cfgs]
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import time; from pipeline.experiment_store import in_use\n"
+        f"with in_use({str(root)!r}, {ids[1]!r}):\n    print('held', flush=True); time.sleep(30)")],
+        stdout=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        said = []
+        removed = gc(root, remove=[ids[0], ids[1]], echo=said.append)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert removed == [ids[0]]
+    assert any("skipped" in s and ids[1] in s for s in said)
+    assert not folders[0].exists() and folders[1].exists() and folders[2].exists()
+    assert not lobes[0].exists() and lobes[1].exists()  # its own lobe cache went with it
+    assert ids[0] not in set(pipeline.experiments(root=root).experiment)
+    # by age: nothing is older than a day; everything is older than no time at all
+    assert gc(root, older_than_days=1, echo=said.append) == []
+    assert sorted(gc(root, older_than_days=0, echo=said.append)) == sorted(ids[1:])
+    assert len(pipeline.experiments(root=root)) == 0
+
+
+@pytest.mark.slow
+def test_a_two_by_two_multirun_of_the_whole_pipeline(tmp_path):
+    root = tmp_path / "data"
+    args = ["-m", "cutting.ks=2000,3500", "joint.preload=105,140", f"store.root={root}", *QUICK]
+    first = cli(*args)
+    assert first.returncode == 0, first.stderr[-3000:]
+    assert first.stdout.count("[  multirun] #") == 4
+    df = pipeline.experiments(root=root)
+    assert len(df) == 4
+    for _, row in df.iterrows():
+        assert "compare" in row.complete and "impact" in row.complete
+    for ks in (2000, 3500):
+        for fp in (105, 140):
+            cfg = make_cfg(f"store.root={root}", *QUICK, f"cutting.ks={ks}", f"joint.preload={fp}")
+            recorded = open_store(cfg, "comparison").attrs["config"]
+            assert f"ks: {ks}.0" in recorded and f"preload: {fp}.0" in recorded
+    # caches shared where the key allows: one linearization per preload, one lobe surface per job
+    assert len(list((root / "cache" / "linearization").glob("*.zarr"))) == 2
+    assert len(list((root / "cache" / "lobes").glob("*.zarr"))) == 4
+    again = cli(*args)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert " 0 cuts computed" in again.stdout and "loads computed, " in again.stdout
+    for line in again.stdout.splitlines():
+        if line.startswith(("[ linearize]", "[     lobes]")):
+            assert line.split("]", 1)[1].strip().startswith("0 loads computed"), line
+        if line.startswith(("[      slop]", "[   compare]", "[    impact]")):
+            assert "up to date" in line, line
+
+
+def test_store_roots_as_urls(tmp_path):
+    """A file:// root is a local store; a store copied to other storage opens read-only and is checked."""
+    import fsspec
+
+    root = tmp_path / "data"
+    cfg = make_cfg(f"store.root=file://{root}", *QUICK, "stage=slop")
+    quiet(cfg)
+    assert (root / "catalog.json").is_file()
+    path = store_path(make_cfg(f"store.root={root}", *QUICK), "slop")
+    mem = fsspec.filesystem("memory")
+    mem.put(str(path), "/copies/slop.zarr", recursive=True)
+    ds = pipeline.open_remote("memory://copies/slop.zarr")
+    np.testing.assert_array_equal(ds.stable.values, open_store(cfg, "slop").stable.values)
+    chunk = next(p for p in mem.find("/copies/slop.zarr") if "/stable/c/" in p)
+    data = bytearray(mem.cat_file(chunk))
+    data[-1] ^= 1
+    mem.pipe_file(chunk, bytes(data))
+    with pytest.raises(pipeline.store.DamagedStore, match="stable/c/"):
+        pipeline.open_remote("memory://copies/slop.zarr")
+    from pipeline.config import ConfigError
+
+    with pytest.raises(ConfigError, match="only local folders"):
+        quiet(make_cfg("store.root=s3://bucket/data", *QUICK, "stage=slop"))
+
+
+def test_the_root_is_found_from_a_notebook_folder_and_by_the_environment(tmp_path, monkeypatch):
+    from pipeline.experiment_store import find_root
+
+    project = tmp_path / "project"
+    (project / "conf").mkdir(parents=True)
+    (project / "conf" / "config.yaml").write_text("feed: 0.04\n")
+    (project / "pipeline").mkdir()
+    (project / "notebooks" / "deep").mkdir(parents=True)
+    monkeypatch.chdir(project / "notebooks" / "deep")
+    monkeypatch.delenv("SLOP_STORE", raising=False)
+    assert find_root() == project / "data"
+    monkeypatch.setenv("SLOP_STORE", str(tmp_path / "elsewhere"))
+    assert find_root() == tmp_path / "elsewhere"
+    assert find_root(tmp_path / "given") == tmp_path / "given"
