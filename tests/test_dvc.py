@@ -56,3 +56,15 @@ def test_dvc_repro(tmp_path):
     assert "0 loads computed" in third
     for name in ("slop.zarr", "timedomain.zarr", "comparison.zarr", "report.html"):
         assert (work / "data" / "feed-0.02" / name).exists(), name
+    # a DVC experiment with another feed, its metrics and plots
+    exp = sh(f"{dvc} exp run -S conf/config.yaml:feed=0.08", work, env)
+    assert "Running stage 'compare'" in exp
+    import json
+
+    metrics = json.loads(sh(f"{dvc} metrics show --json", work, env))
+    found = json.dumps(metrics)
+    assert '"agreement_fraction"' in found and '"feed": 0.08' in found
+    shown = sh(f"{dvc} exp show --no-pager --csv", work, env)
+    assert "agreement_fraction" in shown and "0.08" in shown
+    plots = sh(f"{dvc} plots show --json", work, env)
+    assert "boundaries.csv" in plots
