@@ -42,15 +42,11 @@ CONTRACT = {
         "compliance": (("pulse", "frequency"), "m/N"), "peak_force": (("pulse",), "N"),
         "duration": (("pulse",), "s"), "peak_frequency": (("pulse",), "Hz"), "max_deflection": (("pulse",), "m"),
         "linear_compliance": (("frequency",), "m/N")}},
-    "robust": {"dims": set(G), "vars": {
-        "local_stable": (G, "1"), "chatter_coexists": (G, "1"), "zone": (G, "1"),
-        "critical_perturbation": (G, "m"), "chatter_amplitude": (G, "m"), "chatter_frequency": (G, "Hz"),
-        "done": (G, "1")}},
 }
 COORD_UNITS = {"load": "N", "spindle_speed": "rpm", "chip_width": "mm", "feed": "mm/rev"}
 ATTRS = ("config", "pipeline_version", "input", "input_key", "format", "stage")
 #: stores written block by block (a sweep): checked by their metadata and done blocks
-SWEEPS = {"timedomain", "robust"}
+SWEEPS = {"timedomain"}
 
 
 def _kind(path: Path) -> str | None:
