@@ -112,8 +112,17 @@ def write(ctx: Context, results: dict | None = None) -> Path:
         root=str(ctx.root), version=__version__, written=time.strftime("%Y-%m-%d %H:%M:%S"),
         index_link=os.path.relpath(ctx.root / "index.html", feed_dir),
         differing=[(k, v, defaults.get(k, "")) for k, v in diff.items()],
-        stages=stages, sections=sections(ctx), figures=figures, config=to_yaml(ctx.cfg))
+        stages=stages, sections=sections(ctx), figures=figures, config=to_yaml(_experiment_config(ctx.cfg)))
     return store.write_text(feed_dir / "report.html", page)
+
+
+def _experiment_config(cfg):
+    """The configuration of the experiment and feed, without what only says how
+    this run was started (``stage``, ``alone``: under DVC the last stage run
+    would otherwise name the whole report)."""
+    from omegaconf import OmegaConf
+
+    return OmegaConf.masked_copy(cfg, [k for k in cfg.keys() if k not in ("stage", "alone")])
 
 
 def write_index(root: Path) -> Path:

@@ -62,6 +62,7 @@ def run(cfg: DictConfig, echo=print) -> dict:
 
     stages, model = prepare(cfg, echo=echo)
     ctx = context(cfg, model, echo=echo)
+    _announce_compile(echo)
     decl = registry()
     catalog = Catalog(ctx.root)
     results = {}
@@ -77,7 +78,7 @@ def run(cfg: DictConfig, echo=print) -> dict:
             for note in ctx.notes:
                 echo(f"[{name:>10}] note: {note}")
             ctx.notes.clear()
-            where = ", ".join(_short(p, ctx) for p in res.outputs[:3]) + (" ..." if len(res.outputs) > 3 else "")
+            where = ", ".join(str(p) for p in res.outputs[:3]) + (" ..." if len(res.outputs) > 3 else "")
             echo(f"[{name:>10}] {res.summary} in {res.numbers['seconds']:.2f} s -> {where}")
             results[name] = res
             _record(ctx, catalog, decl[name], res)
@@ -90,12 +91,15 @@ def run(cfg: DictConfig, echo=print) -> dict:
     if "compare" in results:  # the answer of the validation, last on the screen
         echo(f"[   summary] SLOP vs time domain at feed {ctx.feed:g} mm/rev: {results['compare'].summary}")
     echo(f"[      done] {cfg.stage} in {time.perf_counter() - t_all:.2f} s (experiment {ctx.experiment_id}, "
-         f"{_short(ctx.experiment_dir, ctx) or ctx.root})")
+         f"{ctx.experiment_dir})")
     return results
 
 
-def _short(path, ctx: Context) -> str:
-    return str(path)
+def _announce_compile(echo) -> None:
+    """Say once, on a first run, that the compiled kernels are being built."""
+    cache = Path(__file__).parent / "physics" / "__pycache__"
+    if not any(cache.glob("*.nbi")):
+        echo("[   compile] first run: compiling the numerical kernels (once; they are cached for later runs)")
 
 
 def model_text(cfg) -> str:
