@@ -91,7 +91,7 @@ class Context:
 
         st = registry()[stage]
         parts = {"format": st.format,
-                 "params": {p: param_value(self.cfg, p) for p in (*st.params, *st.display)},
+                 "params": {p: param_value(self.cfg, p) for p in (*st.params, *st.private)},
                  "needs": {dep: self.key(dep) for dep in st.needs}}
         if st.inputs is not None:
             parts.update(st.inputs(self))
@@ -173,4 +173,4 @@ def nearest(ctx: Context, stage: str) -> str:
             best = (p.name, diff)
     if best is None:
         return ""
-    return f" (new cache: {best[0]} differs in {'; '.join(best[1][:3])})"
+    return f"new cache: the closest one, {best[0]}, differs in {'; '.join(best[1][:3])}"

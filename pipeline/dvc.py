@@ -6,7 +6,7 @@ DVC output is its record ``<root>/dvc/<stage>.json`` (what it wrote and a
 digest of the content, no time stamps), on which the stages that need it
 depend; the datasets themselves live in the experiment store, which DVC does
 not copy. Params: the configuration keys the stage declares (its key, what
-decides a cache's coverage, its display keys), found in the files of
+decides a cache's coverage, its private keys), found in the files of
 ``conf/``; the defaults list of ``conf/config.yaml`` (which option of each
 group) for every stage. Code deps: the repository modules the stage imports,
 followed through the imports. A test checks the committed ``dvc.yaml``
@@ -71,7 +71,7 @@ def code_deps(start: Path) -> list[str]:
 def _params(stage) -> dict[str, list[str] | None]:
     """{conf file: keys (None: the whole file)} of a stage's configuration keys."""
     out: dict[str, list | None] = {"conf/config.yaml": ["defaults"]}
-    for key in (*stage.params, *stage.covers, *stage.display):
+    for key in (*stage.params, *stage.covers, *stage.private):
         group, _, rest = key.partition(".")
         folder = CONF / group
         if not folder.is_dir():  # a top-level key of config.yaml

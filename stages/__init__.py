@@ -44,8 +44,11 @@ class Stage:
     needs: tuple[str, ...] = ()
     #: configuration keys (dotted; a group stands for all its keys) the result depends on
     params: tuple[str, ...] = ()
-    #: keys that shape only how results are shown (figures): in the stage's key, not in the identity
-    display: tuple[str, ...] = ()
+    #: keys that configure only this stage's own output, not results other stages use (how figures
+    #: look, a study's definition): in the stage's key, not in the experiment identity
+    private: tuple[str, ...] = ()
+    #: run by stage=all (a stage that needs its own configuration, like a study, is run by name)
+    in_all: bool = True
     #: keys that decide how much of a cache a run computes (not its key): for DVC's params
     covers: tuple[str, ...] = ()
     #: version of what the stage writes; bump it when its datasets change
@@ -94,7 +97,7 @@ def plan(stage: str, *, alone: bool = False) -> list[str]:
 
     stages = registry()
     if stage == "all":
-        return list(stages)
+        return [name for name, st in stages.items() if st.in_all]
     if stage not in stages:
         raise ConfigError(f"stage={stage!r}: allowed are all, {', '.join(stages)}")
     if alone:

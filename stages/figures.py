@@ -7,7 +7,7 @@ figure needs beyond the caches (other feeds' loads, the wide speed range of
 Fig. 18, a load off the cache grid) is computed in memory by the lobe-surface
 library. Fig. 17 shows ``figures.feeds`` and every feed of the experiment,
 from their slop.zarr where it is up to date, else computed in memory. A rerun
-with the same inputs (the display keys, the SLOP key of every feed shown) and
+with the same inputs (its private keys, the SLOP key of every feed shown) and
 intact files draws nothing.
 """
 from __future__ import annotations
@@ -81,5 +81,5 @@ def run(ctx: Context) -> StageResult:
 
 
 STAGE = Stage(
-    name="figures", run=run, needs=("slop",), display=("figures",), inputs=inputs,
+    name="figures", run=run, needs=("slop",), private=("figures",), inputs=inputs,
     outputs=lambda ctx: [ctx.feed_dir() / "figures" / f"{f.name}.png" for f in figures_of("figures")])
