@@ -3,6 +3,10 @@ the code left the results bit-identical.
 
     python benchmarks/store_hashes.py ROOT [--out FILE]          # print / write the hashes
     python benchmarks/store_hashes.py ROOT --check FILE          # compare with a recorded file
+    python benchmarks/store_hashes.py --run --check benchmarks/baseline_full_hashes.json
+        # run the default pipeline and feed=0.16 into a temporary root and compare with the hashes
+        # recorded by the code before the restructuring (git 7b55618^: stores at the root, caches as
+        # linearization.zarr / lobes.zarr); cut_load is expected to differ in its last bit (SI)
 
 Every zarr store under ROOT is opened with xarray; every variable (data and
 coordinates) is hashed from its values (dtype, shape and bytes; NaNs made
@@ -49,11 +53,24 @@ def store_hashes(root: str | Path) -> dict[str, dict[str, str]]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("root")
+    ap.add_argument("root", nargs="?")
     ap.add_argument("--out")
     ap.add_argument("--check")
+    ap.add_argument("--run", action="store_true", help="run the default pipeline and feed=0.16 first")
     args = ap.parse_args(argv)
+    if args.run:
+        import subprocess
+        import tempfile
+
+        args.root = args.root or tempfile.mkdtemp(prefix="slop-identity-")
+        for feed in ("0.04", "0.16"):
+            subprocess.run([sys.executable, "-m", "pipeline", f"store.root={args.root}", f"feed={feed}"],
+                           cwd=Path(__file__).resolve().parents[1], check=True, capture_output=True)
     got = store_hashes(args.root)
+    for old, prefix in (("linearization.zarr", "cache/linearization/"), ("lobes.zarr", "cache/lobes/")):
+        caches = [k for k in got if k.startswith(prefix)]
+        if len(caches) == 1:  # the layout of the experiment store: one cache of each kind here
+            got[old] = got[caches[0]]
     if args.out:
         Path(args.out).write_text(json.dumps(got, indent=1, sort_keys=True) + "\n")
     if args.check:
