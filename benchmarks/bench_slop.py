@@ -42,14 +42,17 @@ def in_process(root, feed):
 def synthesis_only(root, feed, repeat=20):
     """SLOP map of a feed from the loaded surface: the computation without any zarr I/O."""
     from pipeline.config import grid_values
-    from stages import lobes, slop
+    from pipeline.model import feed as feed_m
+    from pipeline.run import context
+    from pipeline.surface import cached, slop_map
 
     cfg = compose(root, f"feed={feed}")
-    lob = lobes.cached(cfg).load()
+    ctx = context(cfg, echo=lambda *_: None)
+    lob = cached(ctx, "lobes")
     chip = grid_values(cfg.grid.chip_width)
     t0 = time.perf_counter()
     for _ in range(repeat):
-        slop.compute(cfg, lob, feed, chip)
+        slop_map(ctx.model, lob, feed_m(cfg), chip, 0.0)
     return (time.perf_counter() - t0) / repeat
 
 

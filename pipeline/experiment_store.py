@@ -89,13 +89,36 @@ def experiment_id(params: dict) -> str:
 _DEFAULTS: dict = {}
 
 
-def default_params() -> dict:
-    """The identity of conf/'s defaults (composed once per process)."""
-    if "params" not in _DEFAULTS:
+def conf_digest() -> str:
+    """A hash of every file of conf/ (what the defaults are made of)."""
+    import hashlib
+
+    from . import __version__
+    from .config import CONF_DIR
+
+    h = hashlib.sha256(__version__.encode())
+    for p in sorted(CONF_DIR.rglob("*.yaml")):
+        h.update(p.relative_to(CONF_DIR).as_posix().encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def default_params(cat: dict | None = None) -> dict:
+    """The identity of conf/'s defaults: composed once per process, or taken from
+    the catalogue ``cat`` when it recorded them for the same conf/ files (so a
+    listing needs neither Hydra nor the stage modules)."""
+    digest = conf_digest()
+    if _DEFAULTS.get("conf") == digest:
+        return _DEFAULTS["params"]
+    recorded = (cat or {}).get("defaults") or {}
+    if recorded.get("conf") == digest:
+        params = recorded["params"]
+    else:
         from .config import compose
 
-        _DEFAULTS["params"] = identity_params(compose())
-    return _DEFAULTS["params"]
+        params = identity_params(compose())
+    _DEFAULTS.update(conf=digest, params=params)
+    return params
 
 
 def _same(a, b) -> bool:
@@ -221,6 +244,8 @@ class Catalog:
 
     def write(self, cat: dict) -> None:
         cat = {k: v for k, v in cat.items() if k != "rebuilt"}
+        if "conf" in _DEFAULTS:  # what conf/'s defaults are, for listings without Hydra
+            cat["defaults"] = {"conf": _DEFAULTS["conf"], "params": _DEFAULTS["params"]}
         store.write_text(self.path, json.dumps(cat, indent=1, sort_keys=True))
 
     @contextmanager
@@ -319,7 +344,7 @@ def table(root=None):
 
     root = find_root(root)
     cat = Catalog(root).read()
-    defaults = default_params()
+    defaults = default_params(cat)
     rows = []
     for eid, e in sorted(cat["experiments"].items(), key=lambda kv: (kv[1]["dir"] != ".", kv[1]["dir"])):
         diff = differing(e["params"], defaults)
@@ -367,7 +392,7 @@ def select(root, params: dict) -> tuple[str, dict]:
     exps = cat["experiments"]
     if not exps:
         raise FileNotFoundError(f"no experiment in the store {root}: run `python -m pipeline` first")
-    defaults = default_params()
+    defaults = default_params(cat)
     unknown = [k for k in params if k not in defaults]
     if unknown:
         raise ValueError(f"unknown parameter(s) {unknown}: an experiment is found by its configuration keys, "
@@ -440,7 +465,7 @@ def stack(name: str, along: str, feed: float | None = None, root=None, variables
 
     root = find_root(root)
     cat = Catalog(root).read()
-    defaults = default_params()
+    defaults = default_params(cat)
     if along not in defaults:
         raise ValueError(f"along={along!r}: not a parameter of the experiments (e.g. cutting.ks, joint.preload)")
     members = [(e["params"][along], e) for e in cat["experiments"].values()
