@@ -50,8 +50,11 @@ def connect(cfg, preload=()):
         with client:
             yield client
         return
+    # the dashboard on any free port (never a clash with another run's); the workers' own logs
+    # silenced: a task's error comes back to the client as its exception, and what workers log while
+    # the cluster is torn down after Ctrl-C is noise
     with LocalCluster(n_workers=int(cfg.cluster.n_workers), threads_per_worker=1, processes=True,
-                      dashboard_address=None, silence_logs=logging.WARNING,
+                      dashboard_address=":0", silence_logs=logging.CRITICAL,
                       preload=list(preload)) as cluster:
         with Client(cluster, set_as_default=False) as client:
             yield client
