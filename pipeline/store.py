@@ -11,9 +11,9 @@ last. ``verify`` checks the manifest: a deleted chunk (which zarr would
 silently read as the fill value), a truncated or garbage ``zarr.json`` and a
 flipped bit anywhere are each reported as ``DamagedStore`` naming the store
 and the file. The time-domain sweep, written region by region, keeps a
-manifest of its metadata and writes every chunk of a finished block
-(``write_empty_chunks``), so that its stage can check the blocks it marked
-done (``pipeline/sweep.py``).
+manifest of its metadata and coordinates and writes every chunk of a
+finished block (``write_empty_chunks``), so that its stage (and ``verify``)
+can check the blocks it marked done (``pipeline/sweep.py``).
 
 Atomic writes
 -------------
@@ -24,8 +24,9 @@ so a store exists whole or not at all under its real name. Small files
 
 Locks
 -----
-``lock(path)`` holds ``<path>.lock`` (``filelock``: fcntl on POSIX, msvcrt on
-Windows; never follows a symlink; the lock file is removed on release) while a
+``lock(path)`` holds ``<path>.lock`` (``filelock``: flock on POSIX, msvcrt on
+Windows; a symlink there is refused; the lock file stays in place on release,
+so that every waiter locks the same inode) while a
 store is checked, computed and written; a reader that must not see a store
 swapped under it loads it eagerly under the same lock. Leftovers of a writer
 that died between its renames are cleaned up under the lock (``recover``).
@@ -125,13 +126,30 @@ def read_manifest(path: Path) -> dict:
 def verify(path: Path, *, only: list[str] | None = None) -> dict:
     """Check every file of the manifest (or the files ``only``); raise
     ``DamagedStore`` naming the first file that is missing, of another size or
-    whose checksum differs. Returns the manifest."""
+    whose checksum differs. A sweep store (written block by block, its data
+    chunks not in the manifest: ``pipeline.sweep``) is checked by its blocks
+    marked done too (nothing is changed). Returns the manifest."""
     path = Path(path)
     man = read_manifest(path)
     for rel, entry in sorted(man["files"].items()):
         if only is None or rel in only:
             check_file(path, rel, entry)
+    if only is None and _is_sweep(man):
+        from . import sweep
+
+        st = sweep.state(path, None, repair=False)
+        if st.damaged:
+            raise DamagedStore(path, sweep.damaged_file(st), f"missing or unreadable chunk of a finished block "
+                                                             f"({len(st.damaged)} damaged block(s); the next "
+                                                             "run of its stage recomputes them)")
     return man
+
+
+def _is_sweep(man: dict) -> bool:
+    """A store written block by block: marked so, or (written before the mark)
+    with a ``done`` array and none of its chunks in the manifest."""
+    files = man["files"]
+    return bool(man.get("sweep")) or ("done/zarr.json" in files and not any(r.startswith("done/c/") for r in files))
 
 
 def check_file(path: Path, rel: str, entry) -> None:
@@ -146,6 +164,33 @@ def check_file(path: Path, rel: str, entry) -> None:
         raise DamagedStore(path, rel, f"{len(data)} bytes, written with {options[-1][0]}")
     if not any(len(data) == size and crc32c(data) == crc for size, crc in options):
         raise DamagedStore(path, rel, "checksum differs from the one written (the file was changed)")
+
+
+def open_url(url: str, *, check: bool = True):
+    """Open a store at an fsspec URL (``s3://``, ``gs://``, ``memory://``,
+    ``file://``...) read-only and lazily, after checking its manifest through
+    the same filesystem (a whole store written by this pipeline and copied
+    there). Writing to object storage is not supported: see README."""
+    import fsspec
+    import xarray as xr
+
+    fs, root = fsspec.core.url_to_fs(url)
+    if check:
+        try:
+            man = json.loads(fs.cat_file(f"{root}/{MANIFEST}"))
+        except FileNotFoundError:
+            raise DamagedStore(url, MANIFEST, "missing") from None
+        except ValueError as exc:
+            raise DamagedStore(url, MANIFEST, f"unreadable ({exc})") from None
+        for rel, entry in sorted(man["files"].items()):
+            options = entry if entry and isinstance(entry[0], list) else [entry]
+            try:
+                data = fs.cat_file(f"{root}/{rel}")
+            except FileNotFoundError:
+                raise DamagedStore(url, rel, "missing") from None
+            if not any(len(data) == size and crc32c(data) == crc for size, crc in options):
+                raise DamagedStore(url, rel, "size or checksum differs from the one written")
+    return xr.open_zarr(url, consolidated=None)
 
 
 def write_atomic(ds, path: Path) -> Path:

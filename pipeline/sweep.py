@@ -17,11 +17,14 @@ of every variable, so region writes never share a chunk.
    block is written, also one equal to the fill value (``write_empty_chunks``),
    and carries a CRC-32C checksum.
 3. Resuming, ``state`` checks the store before trusting it: the metadata
-   against the manifest (a damaged ``zarr.json`` is refused, naming it), and
+   and coordinates against the manifest (a damaged ``zarr.json`` is refused,
+   naming it), and
    every block marked done: each variable's chunk file must exist and read
    back with a matching checksum. A damaged block is marked not done and
    computed again.
-4. Metadata are consolidated once at the end and the manifest updated.
+4. Metadata are consolidated once at the end and the manifest updated
+   (it keeps the coordinates' entries and the ``sweep`` mark, by which
+   ``store.verify``, e.g. in ``pipeline.load``, checks the done blocks too).
 
 The tasks run ``task(problem, chip_widths_mm, speeds_rpm) -> dict`` of 2-D
 arrays; each cut's result depends on its own (n, b) only, so a resumed sweep
@@ -82,7 +85,9 @@ def write_template(ds, path: Path, chunk: int) -> None:
             enc[name]["_FillValue"] = np.nan
     # zarr 3 writes no chunk equal to the fill value: this writes metadata and coordinates only
     ds.to_zarr(tmp, mode="w", zarr_format=3, consolidated=False, encoding=enc)
-    write_manifest(tmp, manifest_entries(tmp, [p for p in tmp.rglob("*") if p.is_file()]))
+    # the files of the template (metadata and coordinates) never change until ``finish``; ``sweep``
+    # marks the store as one whose data chunks are checked block by block (``state``, ``store.verify``)
+    write_manifest(tmp, manifest_entries(tmp, [p for p in tmp.rglob("*") if p.is_file()]), sweep=True)
     tmp.rename(path)
 
 
@@ -98,24 +103,41 @@ class SweepState:
         self.attrs, self.done, self.chunk, self.damaged = attrs, done, chunk, damaged
 
 
+def data_variables(group) -> list[str]:
+    """The variables of a sweep store written block by block: every array
+    shaped and chunked like ``done`` (but ``done``)."""
+    done = group["done"]
+    return sorted(name for name, arr in group.arrays()
+                  if name != "done" and arr.shape == done.shape and arr.chunks == done.chunks)
+
+
+def damaged_file(st: SweepState) -> str:
+    """The chunk file (relative path) of the first damaged block of ``st``."""
+    (rows, cols), names = st.damaged[0]
+    return f"{names[0]}/c/{rows.start // st.chunk}/{cols.start // st.chunk}"
+
+
 def state(path: Path, variables, *, repair: bool = True) -> SweepState:
     """Check an existing sweep store and read its state (see the module
     docstring, step 3); ``repair``: mark the damaged blocks not done in the
-    store (else only report them). Raises ``DamagedStore`` for damaged metadata."""
+    store (else only report them). Raises ``DamagedStore`` for damaged
+    metadata or coordinates. ``variables``: the data variables (None: every
+    array shaped like ``done``)."""
     import zarr
 
     from .store import DamagedStore, check_file, read_manifest
 
     path = Path(path)
     man = read_manifest(path)
-    for rel, entry in man["files"].items():
-        if rel.endswith("zarr.json"):  # data chunks are checked by their checksums on read
-            check_file(path, rel, entry)
+    for rel, entry in man["files"].items():  # metadata and coordinates (data chunks: below, by block)
+        check_file(path, rel, entry)
     try:
         group = zarr.open_group(str(path), mode="r", zarr_format=3)
         done_arr = group["done"]
         chunk = int(done_arr.chunks[0])
         n_rows, n_cols = (int(x) for x in done_arr.shape)
+        if variables is None:
+            variables = data_variables(group)
     except (ValueError, KeyError, OSError) as exc:
         raise DamagedStore(path, "zarr.json", f"cannot be opened ({type(exc).__name__}: {exc})") from None
     done = np.zeros((n_rows, n_cols), dtype=bool)
@@ -126,6 +148,13 @@ def state(path: Path, variables, *, repair: bool = True) -> SweepState:
         except Exception:  # noqa: BLE001 - a damaged done chunk: its block is not done
             unreadable.append(((rows, cols), ["done"]))
     damaged = list(unreadable)
+    whole = set()  # variables whose every chunk decodes with a matching checksum (one read each)
+    for name in variables:
+        try:
+            group[name][...]
+            whole.add(name)
+        except Exception:  # noqa: BLE001 - some chunk is damaged: found block by block below
+            pass
     for rows, cols in blocks(n_rows, n_cols, chunk):
         if not done[rows, cols].any():
             continue
@@ -133,6 +162,8 @@ def state(path: Path, variables, *, repair: bool = True) -> SweepState:
         bad = [name for name in (*variables, "done") if not _chunk_file(path, name, i, j).is_file()]
         if not bad:
             for name in variables:
+                if name in whole:
+                    continue
                 try:
                     group[name][rows, cols]
                 except Exception:  # noqa: BLE001 - checksum mismatch or undecodable chunk
@@ -199,13 +230,17 @@ def finish(path: Path, **attrs) -> None:
         group.attrs.update(attrs)
     zarr.consolidate_metadata(str(tmp))
     new_root = (tmp / "zarr.json").read_bytes()
-    entries = read_manifest(path)["files"]
+    man = read_manifest(path)
+    extra = {k: v for k, v in man.items() if k not in ("files", "format")}
+    entries = man["files"]
     old_root = entries.get("zarr.json")
     entries["zarr.json"] = [old_root, [len(new_root), crc32c(new_root)]] if old_root else \
         [len(new_root), crc32c(new_root)]
-    write_manifest(path, entries)
+    write_manifest(path, entries, **extra)
     write_text(path / "zarr.json", new_root)
-    write_manifest(path, manifest_entries(path, list(path.rglob("zarr.json"))))
+    # the metadata as now, and the template's other files (coordinates) as recorded when it was written
+    kept = {rel: entry for rel, entry in entries.items() if not rel.endswith("zarr.json")}
+    write_manifest(path, {**kept, **manifest_entries(path, list(path.rglob("zarr.json")))}, **extra)
     shutil.rmtree(tmp, ignore_errors=True)
 
 

@@ -17,8 +17,9 @@ def run(ctx: Context) -> StageResult:
     path = ctx.output("linearize")
     with store.lock(path):
         old, note = existing(ctx, "linearize", path)
-        if old is None and not note:
-            note = nearest(ctx, "linearize")
+        if old is None and not note and nearest(ctx, "linearize"):
+            ctx.notes.append(nearest(ctx, "linearize"))  # why nothing was reused: said, not stored
+        note = f" ({note})" if note else ""
         surf = of_run(ctx, lin=old, lobes=None)
         lin = surf.linearization(max_load(ctx))
         n_new = surf.computed["linearizations"]

@@ -52,6 +52,7 @@ def run(ctx) -> StageResult:
     n_total = chip_width.size * spindle_speed.size
     label = f"{feed_label(ctx.feed)}: {chip_width.size} x {spindle_speed.size} cuts"
     prob = problem(ctx)
+    found = []  # the damage found by read_state: once repaired, the store reads clean the next time
 
     def read_state():
         """(done, chunk, note) of the store (call it holding the lock), refusing
@@ -76,6 +77,9 @@ def run(ctx) -> StageResult:
             note = (f" ({len(st.damaged)} damaged block(s), e.g. {', '.join(names)} of the block at chip_width "
                     f"{chip_width[rows.start]:g} mm, spindle_speed {spindle_speed[cols.start]:g} rpm: marked not "
                     "done and recomputed)")
+            found.append(note)
+        elif found:
+            note = found[0]
         if st.chunk != chunk:
             note += f" (the store's chunk {st.chunk} kept; timedomain.chunk={chunk} shapes new stores only)"
         return st.done, st.chunk, note

@@ -1,0 +1,374 @@
+"""Damaged stores are never read as good data.
+
+Each damage users hit (a deleted chunk file, which zarr would read as the fill
+value; a flipped bit in a compressed chunk; a truncated or garbage
+``zarr.json``; a truncated ``feed-<h>/stages.json``) is done to a copy of an
+undamaged store root, for a cache store (``linearization``, ``lobes``) and for
+the sweep store (``timedomain``). Then:
+
+- ``pipeline.load`` and the contract check (``python -m pipeline check``)
+  report it, naming the store and the file;
+- the next run either gives the right answer, bit-identical to an undamaged
+  run (a cache is rebuilt and the run says so; a sweep's damaged blocks are
+  marked not done and recomputed), or refuses with ``DamagedStore`` naming the
+  store and the file, and leaves the store as it was.
+
+Also: ``report.html`` and ``stages.json`` are written atomically.
+
+Small grids throughout; the sweep is a plumbing grid (coarse dt) as in
+tests/stages/test_timedomain.py.
+"""
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import xarray as xr
+
+import pipeline
+from pipeline import contract, store
+from pipeline.run import run
+from pipeline.store import DamagedStore
+from pipeline.timedomain import VARIABLES
+
+from .conftest import REPO, context, make_cfg, store_path
+
+#: the cache grid: 19 chip widths x 51 speeds, loads every 2 N (0..350 N at feed 0.04)
+CACHE = ["grid.spindle_speed.step=60", "grid.chip_width.step=0.25", "lobes.df=1", "lobes.load_step=2"]
+#: 10 chip widths x 11 speeds = 110 cuts in 3 x 3 blocks of 4 x 4 (the last row and column of blocks smaller)
+PLUMBING = ["timedomain.spindle_speed.step=300", "timedomain.chip_width.step=0.5", "timedomain.chunk=4",
+            "timedomain.dt=2e-4"]
+SWEEP_VARS = [*VARIABLES, "done"]
+
+
+def cfg_at(root, *overrides):
+    return make_cfg(f"store.root={root}", *CACHE, *PLUMBING, *overrides)
+
+
+def quiet(cfg):
+    lines = []
+    return run(cfg, echo=lines.append), lines
+
+
+def copy_root(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst, symlinks=True)
+    return dst
+
+
+def data_of(path: Path) -> xr.Dataset:
+    return xr.open_zarr(path, consolidated=None, chunks=None).load()
+
+
+def assert_same_data(a: xr.Dataset, b: xr.Dataset, names=None):
+    """Bit-identical values (NaN where NaN) and coordinates of the variables ``names`` (default: all)."""
+    if names is None:
+        assert sorted(a.data_vars) == sorted(b.data_vars)
+        names = list(a.data_vars)
+    for name in names:
+        xr.testing.assert_identical(a[name].reset_coords(drop=True), b[name].reset_coords(drop=True))
+
+
+def tree(path: Path) -> dict:
+    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+# -- the damages ---------------------------------------------------------------
+def delete(store_dir: Path, rel: str) -> str:
+    (store_dir / rel).unlink()
+    return rel
+
+
+def flip_bit(store_dir: Path, rel: str) -> str:
+    f = store_dir / rel
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2] ^= 0x10
+    f.write_bytes(bytes(data))
+    return rel
+
+
+def truncate(store_dir: Path, rel: str) -> str:
+    f = store_dir / rel
+    data = f.read_bytes()
+    f.write_bytes(data[: len(data) // 2])
+    return rel
+
+
+def garbage(store_dir: Path, rel: str) -> str:
+    f = store_dir / rel
+    f.write_bytes(b"\x00\x9f not json {" + b"x" * 40)
+    return rel
+
+
+DAMAGE = {"deleted chunk": delete, "flipped bit": flip_bit, "truncated zarr.json": truncate,
+          "garbage zarr.json": garbage}
+
+
+def reported(root: Path, path: Path, rel: str, kind: str, capsys, **load_args):
+    """``pipeline.load`` and the contract check (its command-line entry) both name the store and the file."""
+    with pytest.raises(DamagedStore) as info:
+        pipeline.load(kind, root=root, **load_args)
+    assert info.value.path == path and info.value.file == rel, info.value
+    assert str(path) in str(info.value) and rel in str(info.value)
+    capsys.readouterr()
+    assert contract.main([str(root)]) == 1
+    out = capsys.readouterr().out
+    line = next((ln for ln in out.splitlines() if str(path) in ln), "")
+    assert line and (rel in line or "marked done but damaged" in line), out
+
+
+# ---------------------------------------------------------------------------
+# caches: rebuilt, and the run says so
+# ---------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def caches(tmp_path_factory):
+    """``base``: a root after stage=slop feed=0.04; ``ref``: a copy of it after feed=0.03 too (no damage);
+    ``fresh``: a root where only feed=0.03 ran (its linearization cache: loads 0..max of feed 0.03 at once)."""
+    tmp = tmp_path_factory.mktemp("caches")
+    base = tmp / "base" / "data"
+    quiet(cfg_at(base, "stage=slop", "feed=0.04"))
+    ref = copy_root(base, tmp / "ref" / "data")
+    res, _ = quiet(cfg_at(ref, "stage=slop", "feed=0.03"))
+    fresh = tmp / "fresh" / "data"
+    quiet(cfg_at(fresh, "stage=slop", "feed=0.03"))
+    return {"base": base, "ref": ref, "fresh": fresh, "numbers": res["slop"].numbers}
+
+
+#: (store, stage, damage, file)
+CACHE_CASES = [
+    ("lobes", "lobes", "deleted chunk", "b_lim/c/0/0"),
+    ("lobes", "lobes", "flipped bit", "b_lim/c/0/0"),
+    ("lobes", "lobes", "truncated zarr.json", "zarr.json"),
+    ("lobes", "lobes", "garbage zarr.json", "b_lim/zarr.json"),
+    ("linearization", "linearize", "deleted chunk", "stiffness/c/0/0"),
+    ("linearization", "linearize", "flipped bit", "stiffness/c/0/0"),
+    ("linearization", "linearize", "truncated zarr.json", "zarr.json"),
+    ("linearization", "linearize", "garbage zarr.json", "load/zarr.json"),
+]
+
+
+@pytest.mark.parametrize("name,stage,damage,rel", CACHE_CASES,
+                         ids=[f"{c[0]}-{c[2].replace(' ', '-')}" for c in CACHE_CASES])
+def test_damaged_cache_is_reported_then_rebuilt_with_the_same_answer(caches, tmp_path, capsys, name, stage,
+                                                                     damage, rel):
+    root = copy_root(caches["base"], tmp_path / "data")
+    cfg = cfg_at(root, "stage=slop", "feed=0.03")
+    path = store_path(cfg, name)
+    DAMAGE[damage](path, rel)
+    reported(root, path, rel, name, capsys)
+
+    res, lines = quiet(cfg)
+    # the run says which store was damaged, in which file, and that it rebuilt it
+    line = next(ln for ln in lines if ln.startswith(f"[{stage:>10}]"))
+    assert f"{path} is damaged: {rel}" in line and "rebuilt" in line, line
+    assert res[stage].numbers["reused"] == 0
+    store.verify(path)  # whole again
+    # the right answer: the SLOP map of an undamaged run, bit for bit, and its headline numbers
+    slop = store_path(cfg, "slop")
+    assert_same_data(data_of(slop), data_of(store_path(cfg_at(caches["ref"], "feed=0.03"), "slop")))
+    for key in ("unstable_share", "min_b_crit_mm"):
+        assert res["slop"].numbers[key] == caches["numbers"][key]
+    # the rebuilt cache holds what an undamaged run computes: the lobes of the cached linearizations at
+    # this run's loads, or the linearizations of this run's loads computed at once
+    rebuilt = data_of(path)
+    if name == "lobes":
+        ref = data_of(store_path(cfg_at(caches["ref"]), name))
+        assert_same_data(rebuilt, ref.sel(load=rebuilt["load"].values))
+    else:
+        assert_same_data(rebuilt, data_of(store_path(cfg_at(caches["fresh"]), name)))
+    # and nothing is left to report
+    assert contract.check(root)[1] == []
+    again, lines = quiet(cfg)
+    assert again[stage].numbers["computed"] == 0 and " is damaged" not in " ".join(lines)
+
+
+def test_damaged_manifest_of_a_cache_is_rebuilt(caches, tmp_path):
+    root = copy_root(caches["base"], tmp_path / "data")
+    cfg = cfg_at(root, "stage=slop", "feed=0.03")
+    path = store_path(cfg, "lobes")
+    truncate(path, "manifest.json")
+    res, lines = quiet(cfg)
+    assert any(f"{path} is damaged: manifest.json" in ln and "rebuilt" in ln for ln in lines), lines
+    store.verify(path)
+    assert_same_data(data_of(store_path(cfg, "slop")), data_of(store_path(cfg_at(caches["ref"], "feed=0.03"),
+                                                                          "slop")))
+
+
+def test_truncated_stages_log_of_a_cache_run_is_started_afresh(caches, tmp_path):
+    """A truncated ``feed-<h>/stages.json`` no longer fails every later run of that feed."""
+    root = copy_root(caches["base"], tmp_path / "data")
+    cfg = cfg_at(root, "stage=slop", "feed=0.04")
+    log = context(cfg).feed_dir() / "stages.json"
+    truncate(log.parent, log.name)
+    res, lines = quiet(cfg)
+    assert any("stages.json" in ln and "started afresh" in ln for ln in lines), lines
+    entries = json.loads(log.read_text())
+    assert {"linearize", "lobes", "slop"} <= set(entries)
+    assert entries["slop"]["key"] == context(cfg).key("slop")
+    assert res["slop"].numbers["computed"] == 0  # the stores themselves were whole
+    assert (log.parent / "report.html").is_file()
+    assert contract.check(root)[1] == []
+
+
+def test_report_and_stages_log_are_written_atomically(caches, tmp_path, monkeypatch):
+    root = copy_root(caches["base"], tmp_path / "data")
+    cfg = cfg_at(root, "stage=slop", "feed=0.04")
+    feed_dir = context(cfg).feed_dir()
+    finals = {"report.html", "stages.json"}
+    through = []
+    real_write_text = store.write_text
+
+    def spy(path, text):
+        through.append(Path(path).name)
+        return real_write_text(path, text)
+
+    def direct(self, *args, **kwargs):
+        assert self.name not in finals, f"{self} written in place"
+        return real_path_write(self, *args, **kwargs)
+
+    real_path_write = Path.write_text
+    monkeypatch.setattr(store, "write_text", spy)
+    monkeypatch.setattr(Path, "write_text", direct)
+    quiet(cfg)
+    assert finals <= set(through)
+
+    # a writer that dies before its rename leaves the old files whole
+    before = {n: (feed_dir / n).read_bytes() for n in finals}
+    real_replace = os.replace
+
+    def dies(src, dst, *args, **kwargs):
+        if Path(dst).name in finals:
+            raise OSError("no space left on device")
+        return real_replace(src, dst, *args, **kwargs)
+
+    monkeypatch.setattr(os, "replace", dies)
+    with pytest.raises(OSError, match="no space left"):
+        quiet(cfg)
+    assert {n: (feed_dir / n).read_bytes() for n in finals} == before
+    json.loads(before["stages.json"])
+
+
+# ---------------------------------------------------------------------------
+# the sweep: damaged blocks recomputed, damaged metadata refused
+# ---------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def sweeps(tmp_path_factory):
+    """``base``: a root after stage=timedomain (complete); ``ref``: a copy after stage=compare too."""
+    tmp = tmp_path_factory.mktemp("sweeps")
+    base = tmp / "base" / "data"
+    quiet(cfg_at(base, "stage=timedomain"))
+    ref = copy_root(base, tmp / "ref" / "data")
+    res, _ = quiet(cfg_at(ref, "stage=compare"))
+    return {"base": base, "ref": ref, "agreement": res["compare"].numbers["agreement"]}
+
+
+def sweep_of(root) -> Path:
+    return store_path(cfg_at(root), "timedomain")
+
+
+#: (damage, file, cuts in its block): block (1, 1) has 4 x 4 cuts, block (2, 2) 2 x 3, block (0, 2) 4 x 3
+BLOCK_CASES = [
+    ("deleted chunk", "stable/c/1/1", 16),
+    ("deleted chunk", "max_deflection/c/2/2", 6),
+    ("flipped bit", "amplitude/c/2/2", 6),
+    ("flipped bit", "done/c/0/2", 12),
+]
+
+
+@pytest.mark.parametrize("damage,rel,cuts", BLOCK_CASES,
+                         ids=[f"{c[0].replace(' ', '-')}-{c[1].split('/')[0]}" for c in BLOCK_CASES])
+def test_damaged_sweep_block_is_reported_then_recomputed(sweeps, tmp_path, capsys, damage, rel, cuts):
+    root = copy_root(sweeps["base"], tmp_path / "data")
+    path = sweep_of(root)
+    DAMAGE[damage](path, rel)
+    reported(root, path, rel, "timedomain", capsys, feed=0.04)
+
+    res, lines = quiet(cfg_at(root, "stage=timedomain"))
+    td = res["timedomain"]
+    assert "damaged block(s)" in td.summary and rel.split("/")[0] in td.summary, td.summary
+    assert "marked not done and recomputed" in td.summary
+    assert (td.numbers["computed"], td.numbers["already_done"]) == (cuts, 110 - cuts)
+    assert td.numbers["complete"]
+    # the right answer: the undamaged sweep, bit for bit
+    assert_same_data(data_of(path), data_of(sweep_of(sweeps["base"])), SWEEP_VARS)
+    store.verify(path)
+    assert contract.check(root)[1] == []
+
+
+def test_deleted_stable_chunk_no_longer_changes_the_agreement(sweeps, tmp_path):
+    """The issue's case: one deleted chunk of ``stable`` left those cuts "already done" and the
+    comparison used the fill value (False: unstable) there."""
+    root = copy_root(sweeps["base"], tmp_path / "data")
+    delete(sweep_of(root), "stable/c/0/0")
+    res, _ = quiet(cfg_at(root, "stage=compare"))
+    assert res["timedomain"].numbers["computed"] == 16
+    assert res["compare"].numbers["agreement"] == sweeps["agreement"]
+    cmp_path = store_path(cfg_at(root), "comparison")
+    assert_same_data(data_of(cmp_path), data_of(store_path(cfg_at(sweeps["ref"]), "comparison")))
+
+
+#: metadata and coordinates of the sweep: not recomputable block by block, so refused
+META_CASES = [
+    ("truncated zarr.json", "zarr.json"),
+    ("garbage zarr.json", "stable/zarr.json"),
+    ("deleted chunk", "spindle_speed/c/0"),  # a coordinate: zarr would read NaN speeds
+    ("flipped bit", "chip_width/c/0"),
+    ("truncated zarr.json", "manifest.json"),
+]
+
+
+@pytest.mark.parametrize("damage,rel", META_CASES, ids=[f"{c[0].replace(' ', '-')}-{c[1]}" for c in META_CASES])
+def test_damaged_sweep_metadata_is_refused_naming_the_store_and_the_file(sweeps, tmp_path, capsys, damage, rel):
+    root = copy_root(sweeps["base"], tmp_path / "data")
+    path = sweep_of(root)
+    DAMAGE[damage](path, rel)
+    reported(root, path, rel, "timedomain", capsys, feed=0.04)
+    before = tree(path)
+    with pytest.raises(DamagedStore) as info:
+        quiet(cfg_at(root, "stage=timedomain"))
+    assert info.value.path == path and info.value.file == rel
+    assert str(path) in str(info.value) and rel in str(info.value)
+    assert tree(path) == before  # refused: nothing changed
+    # the comparison refuses it too, rather than reading fill values
+    with pytest.raises(DamagedStore, match=rel.replace(".", r"\.")):
+        quiet(cfg_at(root, "stage=compare"))
+
+
+def test_command_line_refuses_a_truncated_sweep_zarr_json_without_a_traceback(sweeps, tmp_path):
+    root = copy_root(sweeps["base"], tmp_path / "data")
+    path = sweep_of(root)
+    truncate(path, "zarr.json")
+    proc = subprocess.run([sys.executable, "-m", "pipeline", "stage=timedomain", f"store.root={root}", *CACHE,
+                           *PLUMBING], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert f"error: {path} is damaged: zarr.json" in proc.stderr
+    assert "Traceback" not in proc.stderr and "JSONDecodeError" not in proc.stderr
+    check = subprocess.run([sys.executable, "-m", "pipeline", "check", str(root)], cwd=REPO, capture_output=True,
+                           text=True, timeout=60)
+    assert check.returncode == 1 and f"{path} is damaged: zarr.json" in check.stdout, check.stdout
+
+
+def test_truncated_stages_log_of_a_sweep_run_is_started_afresh(sweeps, tmp_path):
+    root = copy_root(sweeps["base"], tmp_path / "data")
+    cfg = cfg_at(root, "stage=timedomain")
+    log = context(cfg).feed_dir() / "stages.json"
+    truncate(log.parent, log.name)
+    res, lines = quiet(cfg)
+    assert any("stages.json" in ln and "started afresh" in ln for ln in lines), lines
+    assert res["timedomain"].numbers["computed"] == 0 and res["timedomain"].numbers["complete"]
+    entries = json.loads(log.read_text())
+    assert entries["timedomain"]["key"] == context(cfg).key("timedomain")
+    assert_same_data(data_of(sweep_of(root)), data_of(sweep_of(sweeps["base"])), SWEEP_VARS)
+
+
+def test_undamaged_sweep_loads_and_checks_clean(sweeps):
+    """The checks above do not cry wolf: the undamaged stores verify and load."""
+    root = sweeps["ref"]
+    ds = pipeline.load("timedomain", feed=0.04, root=root)
+    assert bool(ds.done.all()) and np.isfinite(ds.spindle_speed.values).all()
+    assert contract.check(root)[1] == []
+    man = store.read_manifest(sweep_of(root))
+    assert man.get("sweep") is True and "spindle_speed/c/0" in man["files"]  # kept by finish
