@@ -117,15 +117,16 @@ def _record(ctx: Context, catalog: Catalog, stage, res) -> None:
     caches = {stage.store: outputs[0]} if stage.scope == "cache" and outputs else None
     catalog.record(ctx.experiment_id, stage.name, ctx.feed if stage.per_feed else None, info, caches)
     log_path = ctx.feed_dir() / "stages.json"
-    try:
-        log = store.read_json(log_path, default={})
-    except store.DamagedStore as exc:
-        ctx.echo(f"[{stage.name:>10}] note: {exc}; started afresh")
-        log = {}
-    log[stage.name] = {"summary": res.summary, "seconds": res.numbers.get("seconds"),
-                       "when": time.strftime("%Y-%m-%d %H:%M:%S"), "key": ctx.key(stage.name),
-                       "outputs": [str(p) for p in res.outputs], "numbers": _jsonable(res.numbers)}
-    store.write_text(log_path, json.dumps(log, indent=1))
+    with store.lock(log_path, wait=60):  # two runs of one feed never drop each other's line
+        try:
+            log = store.read_json(log_path, default={})
+        except store.DamagedStore as exc:
+            ctx.echo(f"[{stage.name:>10}] note: {exc}; started afresh")
+            log = {}
+        log[stage.name] = {"summary": res.summary, "seconds": res.numbers.get("seconds"),
+                           "when": time.strftime("%Y-%m-%d %H:%M:%S"), "key": ctx.key(stage.name),
+                           "outputs": [str(p) for p in res.outputs], "numbers": _jsonable(res.numbers)}
+        store.write_text(log_path, json.dumps(log, indent=1))
 
 
 def _jsonable(numbers: dict) -> dict:
@@ -154,7 +155,7 @@ def _dvc_record(ctx: Context, stage, res) -> None:
             except store.DamagedStore:
                 written[str(p.relative_to(ctx.root))] = "unverifiable"
         elif p.is_file():
-            written[str(p.relative_to(ctx.root))] = store.crc32c(p.read_bytes())
+            written[str(p.relative_to(ctx.root))] = store.file_hash(p.read_bytes())
     rec = {"stage": stage.name, "experiment": ctx.experiment_id, "key": ctx.key(stage.name), "written": written}
     store.write_text(ctx.root / "dvc" / f"{stage.name}.json", json.dumps(rec, indent=1, sort_keys=True) + "\n")
     if stage.dvc_files is not None:

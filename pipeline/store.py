@@ -17,8 +17,9 @@ can check the blocks it marked done (``pipeline/sweep.py``).
 
 Atomic writes
 -------------
-A store is written to ``<name>.tmp-<pid>`` beside its target and moved into
-place with renames (the old one to ``<name>.old-<pid>`` first, removed last),
+A store is written to ``<name>.tmp-<random>`` beside its target and moved into
+place with renames (the old one to ``<name>.old-<random>`` first, removed last;
+unpredictable names, so nothing planted there is followed),
 so a store exists whole or not at all under its real name. Small files
 (JSON, HTML) are written to a temporary file and renamed (``write_text``).
 
@@ -50,7 +51,9 @@ warnings.filterwarnings("ignore", message="Consolidated metadata is currently no
 warnings.filterwarnings("ignore", message="Object at manifest.json is not recognized")
 
 MANIFEST = "manifest.json"
-MANIFEST_FORMAT = 1
+#: 2: files hashed with BLAKE2b (a chunk ends with its own CRC-32C, so the CRC-32C of a whole
+#: chunk file is the same constant for every intact chunk and cannot tell two chunks apart)
+MANIFEST_FORMAT = 2
 
 
 class DamagedStore(RuntimeError):
@@ -86,6 +89,13 @@ def checksummed_encoding(ds) -> dict:
     return enc
 
 
+def file_hash(data: bytes) -> str:
+    """The manifest's hash of a file's bytes (BLAKE2b, 64 bits)."""
+    import hashlib
+
+    return hashlib.blake2b(data, digest_size=8).hexdigest()
+
+
 def crc32c(data: bytes) -> int:
     import google_crc32c
 
@@ -97,9 +107,9 @@ def _files(path: Path) -> list[Path]:
 
 
 def manifest_entries(path: Path, files=None) -> dict:
-    """{relative path: [size, crc32c]} of the files of a store."""
+    """{relative path: [size, hash]} of the files of a store."""
     path = Path(path)
-    return {p.relative_to(path).as_posix(): [p.stat().st_size, crc32c(p.read_bytes())]
+    return {p.relative_to(path).as_posix(): [p.stat().st_size, file_hash(p.read_bytes())]
             for p in (_files(path) if files is None else files)}
 
 
@@ -115,6 +125,9 @@ def read_manifest(path: Path) -> dict:
         man = json.loads((path / MANIFEST).read_text())
         if not isinstance(man, dict) or not isinstance(man.get("files"), dict):
             raise ValueError("no file list")
+        if man.get("format") != MANIFEST_FORMAT:
+            raise DamagedStore(path, MANIFEST, f"format {man.get('format')!r}, written by another version of "
+                                               f"the pipeline (this one reads format {MANIFEST_FORMAT})")
     except FileNotFoundError:
         raise DamagedStore(path, MANIFEST, "missing: the store was not written completely, or by an older "
                                            "version of the pipeline") from None
@@ -162,7 +175,7 @@ def check_file(path: Path, rel: str, entry) -> None:
         raise DamagedStore(path, rel, "missing") from None
     if not any(len(data) == size for size, _ in options):
         raise DamagedStore(path, rel, f"{len(data)} bytes, written with {options[-1][0]}")
-    if not any(len(data) == size and crc32c(data) == crc for size, crc in options):
+    if not any(len(data) == size and file_hash(data) == h for size, h in options):
         raise DamagedStore(path, rel, "checksum differs from the one written (the file was changed)")
 
 
@@ -188,8 +201,24 @@ def open_url(url: str, *, check: bool = True):
                 data = fs.cat_file(f"{root}/{rel}")
             except FileNotFoundError:
                 raise DamagedStore(url, rel, "missing") from None
-            if not any(len(data) == size and crc32c(data) == crc for size, crc in options):
+            if not any(len(data) == size and file_hash(data) == h for size, h in options):
                 raise DamagedStore(url, rel, "size or checksum differs from the one written")
+        if _is_sweep(man):  # its data chunks: every chunk of a finished block there and readable
+            ds = xr.open_zarr(url, consolidated=None)
+            done = np.asarray(ds["done"].values, dtype=bool)
+            chunk = ds["done"].encoding.get("chunks", done.shape)
+            for i in range(0, done.shape[0], chunk[0]):
+                for j in range(0, done.shape[1], chunk[1]):
+                    if not done[i:i + chunk[0], j:j + chunk[1]].any():
+                        continue
+                    for name in ds.data_vars:
+                        rel = f"{name}/c/{i // chunk[0]}/{j // chunk[1]}"
+                        if not fs.exists(f"{root}/{rel}"):
+                            raise DamagedStore(url, rel, "missing chunk of a finished block")
+                        try:
+                            ds[name][i:i + chunk[0], j:j + chunk[1]].values
+                        except ValueError as exc:
+                            raise DamagedStore(url, rel, f"unreadable ({exc})") from None
     return xr.open_zarr(url, consolidated=None)
 
 
@@ -200,28 +229,38 @@ def write_atomic(ds, path: Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     recover(path)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    old = path.with_name(f"{path.name}.old-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
+    tmp = fresh_dir(path, "tmp")
     for name in ds.variables:  # drop encodings inherited from a store the data came from
         ds[name].encoding = {}
     ds.to_zarr(tmp, mode="w", zarr_format=3, consolidated=True, encoding=checksummed_encoding(ds))
     write_manifest(tmp)
+    old = None
     if path.exists():
+        old = fresh_dir(path, "old")
+        os.rmdir(old)
         path.rename(old)
     tmp.rename(path)
-    shutil.rmtree(old, ignore_errors=True)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
     return path
+
+
+def fresh_dir(path: Path, kind: str) -> Path:
+    """A new empty folder ``<name>.<kind>-<random>`` beside ``path``."""
+    import tempfile
+
+    return Path(tempfile.mkdtemp(dir=Path(path).parent, prefix=f"{Path(path).name}.{kind}-"))
 
 
 def recover(path: Path) -> list[str]:
     """Clean up after a writer that died between its renames (call it holding
     the store's lock, so no live writer is between them): put a complete old
     store back if the real name is missing, and remove the leftovers
-    (``.tmp-*``: incomplete; ``.old-*``: replaced). Returns what it did."""
+    (``.tmp-*``: incomplete; ``.old-*``: replaced; ``.meta-*``: a sweep's metadata
+    being consolidated). Returns what it did."""
     path = Path(path)
     done = []
-    for kind in ("old", "tmp"):
+    for kind in ("old", "tmp", "meta"):
         for p in sorted(path.parent.glob(f"{path.name}.{kind}-*")):
             if kind == "old" and not path.exists():
                 p.rename(path)
@@ -256,14 +295,18 @@ def open_dataset(path: Path, *, eager: bool = True, check: bool = True):
 # ---------------------------------------------------------------------------
 def write_text(path: Path, text: str | bytes) -> Path:
     """Write a file atomically (temporary file beside it, then rename)."""
+    import tempfile
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    if isinstance(text, bytes):
-        tmp.write_bytes(text)
-    else:
-        tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.tmp-")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(text if isinstance(text, bytes) else text.encode("utf-8"))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
     return path
 
 

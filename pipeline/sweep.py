@@ -73,11 +73,10 @@ def template(variables: dict, chip_width, spindle_speed):
 
 def write_template(ds, path: Path, chunk: int) -> None:
     """Write the template (metadata, coordinates, fill values) atomically."""
-    from .store import checksummed_encoding, manifest_entries, write_manifest
+    from .store import checksummed_encoding, fresh_dir, manifest_entries, write_manifest
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
+    tmp = fresh_dir(path, "tmp")
     enc = checksummed_encoding(ds)
     for name in ds.data_vars:
         enc.setdefault(name, {})["chunks"] = (chunk, chunk)
@@ -216,11 +215,10 @@ def finish(path: Path, **attrs) -> None:
     rename, then the manifest records it alone."""
     import zarr
 
-    from .store import crc32c, manifest_entries, read_manifest, write_manifest, write_text
+    from .store import file_hash, fresh_dir, manifest_entries, read_manifest, write_manifest, write_text
 
     path = Path(path)
-    tmp = path.with_name(f"{path.name}.meta-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
+    tmp = fresh_dir(path, "meta")
     for meta in path.rglob("zarr.json"):
         target = tmp / meta.relative_to(path)
         target.parent.mkdir(parents=True, exist_ok=True)
@@ -234,8 +232,8 @@ def finish(path: Path, **attrs) -> None:
     extra = {k: v for k, v in man.items() if k not in ("files", "format")}
     entries = man["files"]
     old_root = entries.get("zarr.json")
-    entries["zarr.json"] = [old_root, [len(new_root), crc32c(new_root)]] if old_root else \
-        [len(new_root), crc32c(new_root)]
+    entries["zarr.json"] = [old_root, [len(new_root), file_hash(new_root)]] if old_root else \
+        [len(new_root), file_hash(new_root)]
     write_manifest(path, entries, **extra)
     write_text(path / "zarr.json", new_root)
     # the metadata as now, and the template's other files (coordinates) as recorded when it was written

@@ -73,7 +73,7 @@ def _record(stage: str, folder: Path) -> Path:
 def drawn(stage: str, key: str, folder: Path) -> bool:
     """The figures of ``stage`` in ``folder`` were drawn from inputs with this
     ``key`` and are intact (each file's checksum as recorded)."""
-    from ..store import DamagedStore, crc32c, read_json
+    from ..store import DamagedStore, file_hash, read_json
 
     try:
         rec = read_json(_record(stage, folder))
@@ -86,7 +86,7 @@ def drawn(stage: str, key: str, folder: Path) -> bool:
         return False
     for name, crc in rec["files"].items():
         p = Path(folder) / name
-        if not p.is_file() or crc32c(p.read_bytes()) != crc:
+        if not p.is_file() or file_hash(p.read_bytes()) != crc:
             return False
     return True
 
@@ -96,7 +96,7 @@ def draw_recorded(stage: str, key: str, make_inputs, folder: Path, dpi: int) -> 
     ``make_inputs`` is not called); returns (paths, drawn now)."""
     import json
 
-    from ..store import crc32c, write_text
+    from ..store import file_hash, write_text
 
     folder = Path(folder)
     paths = [folder / f"{spec.name}.png" for spec in figures_of(stage)]
@@ -104,7 +104,7 @@ def draw_recorded(stage: str, key: str, make_inputs, folder: Path, dpi: int) -> 
         return paths, False
     paths = draw(stage, make_inputs(), folder, dpi)
     write_text(_record(stage, folder), json.dumps(
-        {"key": key, "files": {p.name: crc32c(p.read_bytes()) for p in paths}}, indent=1, sort_keys=True))
+        {"key": key, "files": {p.name: file_hash(p.read_bytes()) for p in paths}}, indent=1, sort_keys=True))
     return paths, True
 
 
