@@ -47,8 +47,8 @@ def hydra_main(cfg: DictConfig) -> str:
             print(f"error: {exc}", file=sys.stderr)
             return f"FAILED: {exc}"
         _exit_error(exc)
-    except KeyboardInterrupt:
-        print("interrupted: finished work is kept; rerun the same command to go on", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        print(str(exc) or "interrupted: finished work is kept; rerun the same command to go on", file=sys.stderr)
         sys.exit(130)
     done = [line for line in lines if line.startswith(("[   summary]", "[      done]"))]
     return " ".join(line.split("]", 1)[1].strip() for line in done)

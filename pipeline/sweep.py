@@ -251,6 +251,11 @@ def read(path: Path, name: str) -> np.ndarray:
 # ---------------------------------------------------------------------------
 # the cluster loop
 # ---------------------------------------------------------------------------
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C during a sweep: its message says what is done (printed once, by the
+    command line)."""
+
+
 class Background:
     """Work of this process while the cluster starts: ``warm()`` loads (or
     compiles) the kernels once, so that the workers load them from the cache
@@ -311,9 +316,8 @@ def run_blocks(client, task, problem, chip_width, spindle_speed, pending, writer
         from .cluster import quiet_shutdown
 
         quiet_shutdown()
-        print(f"interrupted: {already + computed} of {n_total} cuts are done; rerun the same command "
-              "to compute the rest", file=sys.stderr)
-        raise
+        raise Interrupted(f"interrupted: {already + computed} of {n_total} cuts are done and kept; rerun the "
+                          "same command to compute the rest") from None
     finally:
         bar.close()
     return {"computed": computed, "steps": steps, "workers": describe(client), "n_workers": len(client.nthreads()),

@@ -259,3 +259,22 @@ def test_dead_worker_is_replaced_and_its_block_recomputed(reference, tmp_path, m
     assert marker.exists()  # a worker process did die mid-task
     assert res.numbers["computed"] == 110
     assert_same_results(load(cfg), ds)
+
+
+def test_ctrl_c_prints_one_message_and_keeps_the_work(tmp_path):
+    root = tmp_path / "data"
+    path = store_path(make_cfg(f"store.root={root}", "stage=timedomain", *SLOW), "timedomain")
+    proc = subprocess.Popen(cli(root, *SLOW), cwd=REPO, start_new_session=True, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while done_count(path) < 40:
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in a terminal sends: the whole process group
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130
+    lines = [line for line in err.replace("\r", "\n").splitlines() if line.strip() and "cut/s" not in line
+             and not line.startswith("timedomain feed")]
+    assert len(lines) == 1, lines
+    assert re.match(r"interrupted: \d+ of 399 cuts are done and kept; rerun the same command", lines[0])
+    assert done_count(path) >= 40
