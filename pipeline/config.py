@@ -129,6 +129,22 @@ class LimitsConf:
 
 
 @dataclass
+class StudyConf:
+    """A design or uncertainty study (``stage=study study=NAME``; ``pipeline/study.py``, docs/studies.md)."""
+    name: str = "none"  # the dataset: <experiment>/studies/<name>.zarr
+    kind: str = "none"  # none | grid | montecarlo
+    parameters: Any = field(default_factory=dict)  # {group: {key: definition}}: the varied configuration keys
+    samples: int = 0  # montecarlo: samples (with sensitivity: the base N of Saltelli's design)
+    seed: int = 0  # montecarlo: seed of the sampling
+    sampling: str = "lhs"  # montecarlo: random | lhs | sobol
+    sensitivity: bool = False  # montecarlo: Sobol indices (SALib, Saltelli's design)
+    confidence: float = 0.95  # montecarlo: the recommended cut is stable with at least this probability
+    interval: str = "wilson"  # montecarlo: wilson | clopper-pearson, the 95 % interval of probability_stable
+    cut_chip_width: Optional[float] = None  # mm, montecarlo: the cut whose probability is reported (None: ...
+    cut_spindle_speed: Optional[float] = None  # rpm, ... the base configuration's most productive stable cut)
+
+
+@dataclass
 class Config:
     feed: float = MISSING  # mm/rev
     stage: str = "all"
@@ -145,6 +161,7 @@ class Config:
     impact: ImpactConf = field(default_factory=ImpactConf)
     cluster: ClusterConf = field(default_factory=ClusterConf)
     limits: LimitsConf = field(default_factory=LimitsConf)
+    study: StudyConf = field(default_factory=StudyConf)
 
 
 def register() -> None:
@@ -235,6 +252,8 @@ def unknown_override_keys(overrides: list[str]) -> list[tuple[str, str]]:
         if "=" not in item or key.startswith("hydra") or not key:
             continue
         parts = key.split(".")
+        if parts[:2] == ["study", "parameters"]:  # a study's definitions: checked by pipeline.study
+            continue
         if parts[0] == "joint" and len(parts) > 1:
             mine = {f.name for f in fields(LAWS[law].Config)} if law in LAWS else set()
             if len(parts) == 2 and parts[1] in mine:
@@ -402,6 +421,10 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
                           f"{(_num(cfg, 'lobes.f_max') - _num(cfg, 'lobes.f_min')) / 100:g} Hz)")
     for key, what in (("limits.memory_gib", "GiB"), ("limits.hours", "h"), ("limits.announce_s", "s")):
         _positive(cfg, key, what)
+    if "study" in stages:  # the study's definition, its values and its cost (pipeline/study.py; imported by
+        import importlib  # name, so that only the study stage's code depends on it: dvc.yaml's deps)
+
+        importlib.import_module("pipeline.study").check(cfg)
 
 
 def grid_values(rng) -> np.ndarray:
@@ -415,8 +438,15 @@ def feed_label(feed: float) -> str:
     return f"feed-{float(feed)!r}"
 
 
-def to_yaml(cfg: DictConfig) -> str:
-    return OmegaConf.to_yaml(cfg, resolve=True)
+def to_yaml(cfg: DictConfig, drop=()) -> str:
+    """The resolved configuration as YAML (without the top-level keys ``drop``);
+    the same text as ``OmegaConf.to_yaml``, made by the C YAML dumper."""
+    import yaml
+
+    tree = OmegaConf.to_container(cfg, resolve=True)
+    for key in drop:
+        tree.pop(key, None)
+    return yaml.dump(tree, sort_keys=False, Dumper=getattr(yaml, "CSafeDumper", yaml.SafeDumper))
 
 
 def plain(value):
@@ -457,4 +487,5 @@ UNITS = {
     "cutting.angle": "deg", "cutting.workpiece_diameter": "mm", "lobes.f_min": "Hz", "lobes.f_max": "Hz",
     "lobes.df": "Hz", "lobes.load_step": "N", "slop.baseline_load": "N", "timedomain.dt": "s",
     "timedomain.groove_depth": "mm", "timedomain.r1": "1", "timedomain.r0": "1", "timedomain.kick": "um",
+    "impact.dt": "s", "impact.length": "s", "impact.f_max": "Hz",
 }

@@ -64,6 +64,7 @@ class Context:
     experiment_id: str
     echo: Callable = print
     notes: list = field(default_factory=list)
+    _inputs: dict = field(default_factory=dict, repr=False)  # memo: the configuration does not change
 
     # -- the configuration ------------------------------------------------------
     @property
@@ -73,7 +74,7 @@ class Context:
 
     def with_feed(self, feed: float) -> "Context":
         cfg = OmegaConf.merge(self.cfg, {"feed": float(feed)})
-        return replace(self, cfg=cfg)
+        return replace(self, cfg=cfg, _inputs={})
 
     # -- places -------------------------------------------------------------------
     def feed_dir(self, feed: float | None = None) -> Path:
@@ -87,6 +88,11 @@ class Context:
 
     # -- keys -----------------------------------------------------------------------
     def inputs(self, stage: str) -> dict:
+        if stage not in self._inputs:
+            self._inputs[stage] = self._make_inputs(stage)
+        return self._inputs[stage]
+
+    def _make_inputs(self, stage: str) -> dict:
         from stages import registry
 
         st = registry()[stage]
@@ -112,12 +118,9 @@ class Context:
 
         st = registry()[stage]
         per_feed = st.per_feed if per_feed is None else per_feed
-        config = self.cfg
-        if not per_feed:
-            config = OmegaConf.masked_copy(self.cfg, [k for k in self.cfg.keys()
-                                                       if k not in ("feed", "stage", "alone")])
         inputs = self.inputs(stage)
-        ds.attrs.update({"config": to_yaml(config), "pipeline_version": __version__, "stage": stage,
+        config = to_yaml(self.cfg, drop=() if per_feed else ("feed", "stage", "alone"))
+        ds.attrs.update({"config": config, "pipeline_version": __version__, "stage": stage,
                          "format": st.format, "input_key": digest(inputs),
                          "input": json.dumps(inputs, sort_keys=True), **attrs})
         ds.attrs["experiment"] = self.experiment_id

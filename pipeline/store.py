@@ -271,23 +271,59 @@ def recover(path: Path) -> list[str]:
     return done
 
 
+#: stores this process has verified and loaded: path -> (what its files looked like, dataset)
+_LOADED: dict[str, tuple[tuple, object]] = {}
+_LOADED_MAX = 6
+
+
+def _file_state(path: Path, man: dict) -> tuple:
+    """Size and modification time of every file of a store (a change of any: read it again)."""
+    out = []
+    for rel in sorted(man["files"]):
+        try:
+            st = (path / rel).stat()
+        except FileNotFoundError:
+            return ()
+        out.append((rel, st.st_size, st.st_mtime_ns))
+    m = (path / MANIFEST).stat()
+    return (m.st_size, m.st_mtime_ns, *out)
+
+
 def open_dataset(path: Path, *, eager: bool = True, check: bool = True):
     """Open a store if it exists, else None; ``check``: verify it first
     (``DamagedStore`` if it cannot prove it is whole); ``eager``: load every
-    variable into memory (the store may be replaced after this returns)."""
+    variable into memory (the store may be replaced after this returns).
+
+    A store written whole that this process verified and loaded before, and
+    whose files have not changed since (size and modification time of each),
+    is not read again (a second feed in one process, a multirun)."""
     import xarray as xr
 
     path = Path(path)
     if not path.exists():
         return None
+    state = None
     if check:
+        man = read_manifest(path)
+        state = _file_state(path, man) if eager and not _is_sweep(man) else None
+        hit = _LOADED.get(str(path))
+        if state and hit is not None and hit[0] == state:  # verified and loaded before, unchanged since
+            return hit[1].copy(deep=False)
         verify(path)
     try:
         ds = xr.open_zarr(path, consolidated=None, chunks=None)
-        return ds.load() if eager else ds
+        if not eager:
+            return ds
+        ds = ds.load()
     except (ValueError, KeyError, OSError) as exc:
         raise DamagedStore(path, "zarr.json", f"cannot be opened as a zarr dataset ({type(exc).__name__}: "
                                               f"{exc})") from None
+    if state:
+        if len(_LOADED) >= _LOADED_MAX:
+            _LOADED.pop(next(iter(_LOADED)))
+        _LOADED[str(path)] = (state, ds)
+        return ds.copy(deep=False)
+    return ds
 
 
 # ---------------------------------------------------------------------------
