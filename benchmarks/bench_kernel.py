@@ -1,16 +1,26 @@
-"""Throughput of the compiled time-domain kernel (pipeline.physics.simulate).
+"""Throughput of the time-domain engines: the lane engine (pipeline.physics.lanes)
+against the scalar engine (pipeline.physics.simulate), measured in one run.
 
-    python benchmarks/bench_kernel.py [--cuts 200] [--repeat 3]
+    python benchmarks/bench_kernel.py [--speed-step 150] [--feed 0.04] [--repeat 3]
 
-Runs a sample of cuts spread over the paper's time-domain grid (3000-6000 rpm
-step 30 x 0.5-5 mm step 0.05 mm, feed 0.04 mm/rev, groove 2.4 mm, dt 5e-5 s)
-in ONE process (one core: the kernel is serial, parallelism comes from dask
-worker processes), after a warm-up call that loads or compiles the kernel, and
-prints a table of cuts, integration steps, wall time and steps per second.
+Workload: a slice of the paper's time-domain grid, every chip width (0.5-5 mm
+step 0.05 mm) at every ``--speed-step`` rpm of 3000-6000 rpm (default 150:
+21 speeds, 1911 cuts), feed 0.04 mm/rev, groove 2.4 mm, dt 5e-5 s, Slide of
+the paper. Rows: joint law (Hertz; the Hertz law tabulated at 41 points over
++-20 um; linear with the Hertz stiffness at zero load) x start (step,
+static). One process, one thread: M steps/s per core. A step is one RK4
+step of one cut (padding lanes are not counted). Both engines are warmed up
+(compiled or loaded from the cache) before timing; the scalar engine runs
+once per row, the lane engine ``--repeat`` times (best time); the wall time
+includes everything ``simulate_cuts*`` does (static equilibria of the static
+start, verdicts, spectra, FFTs). The last column says whether the two engines
+gave bit-identical outputs. A last line shows what ``early_stop=True`` saves
+on the Hertz / step row (same cuts; only the verdicts are compared).
 """
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -21,66 +31,108 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline.physics.joints import HertzJoint, LinearJoint, TabulatedJoint  # noqa: E402
+from pipeline.physics.lanes import LANES, simulate_cuts_lanes  # noqa: E402
 from pipeline.physics.simulate import simulate_cuts  # noqa: E402
 from pipeline.physics.structure import Slide  # noqa: E402
 
 SLIDE = Slide(mass=85.0, inertia=6.0, l1=0.21, l2=0.02, l3=0.14, b1=6e3, b2=6e3)
 HERTZ = HertzJoint(k=7.55e9, preload=140.0)
-CUT = dict(ks=3500e6, direction=0.5, feed=0.04e-3, groove_depth=2.4e-3)
 
 
-def paper_sample(n_cuts: int, seed: int = 0):
-    speeds = np.arange(3000.0, 6000.0 + 1e-9, 30.0)  # 101
-    widths = np.arange(0.5e-3, 5.0e-3 + 1e-12, 0.05e-3)  # 91
-    ss, bb = np.meshgrid(speeds, widths, indexing="ij")
-    pick = np.random.default_rng(seed).choice(ss.size, size=min(n_cuts, ss.size), replace=False)
-    return ss.ravel()[pick], bb.ravel()[pick], ss.size
+def simd_width() -> str:
+    """Widest SIMD instruction set of this machine, from /proc/cpuinfo."""
+    try:
+        flags = next(line.split(":", 1)[1].split() for line in open("/proc/cpuinfo") if line.startswith("flags"))
+    except (OSError, StopIteration):
+        return "unknown"
+    if "avx512f" in flags:
+        return "AVX-512 (8 doubles)"
+    if "avx2" in flags:
+        return "AVX2 (4 doubles)"
+    if "sse2" in flags:
+        return "SSE2 (2 doubles)"
+    return "none"
+
+
+def grid_slice(speed_step: float):
+    speeds = np.round(np.arange(3000.0, 6000.0 + 1e-9, speed_step), 10)
+    widths = np.round(0.5 + 0.05 * np.arange(91), 10) * 1e-3
+    ss, bb = np.meshgrid(speeds, widths)
+    return ss.ravel(), bb.ravel()
+
+
+def identical(a: dict, b: dict) -> bool:
+    return all(np.array_equal(a[k], b[k], equal_nan=True) for k in a)
+
+
+def timed(fn, repeat):
+    best, out = math.inf, None
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t)
+    return best, out
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cuts", type=int, default=200)
-    ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--dt", type=float, default=5e-5)
+    ap.add_argument("--speed-step", type=float, default=150.0, help="rpm between the sampled speeds")
+    ap.add_argument("--feed", type=float, default=0.04, help="mm/rev")
+    ap.add_argument("--repeat", type=int, default=3, help="runs of the lane engine (best time)")
+    ap.add_argument("--laws", default="hertz,table,linear")
+    ap.add_argument("--starts", default="step,static")
+    ap.add_argument("--no-early", action="store_true", help="skip the early_stop row")
     args = ap.parse_args(argv)
 
-    speeds, widths, grid_size = paper_sample(args.cuts)
-    d = np.linspace(-40e-6, 40e-6, 41)
-    cases = [
-        ("hertz", HERTZ, "step"),
-        ("hertz", HERTZ, "static"),
-        ("linear", LinearJoint(3.0 * HERTZ.k * np.sqrt(HERTZ.x0)), "step"),
-        ("tabulated (Hertz, 41 pts)", TabulatedJoint(d, HERTZ.force(d)), "step"),
-    ]
+    speeds, widths = grid_slice(args.speed_step)
+    d = np.linspace(-20e-6, 20e-6, 41)
+    laws = {
+        "hertz": HERTZ,
+        "table": TabulatedJoint(d, HERTZ.force(d)),
+        "linear": LinearJoint(3.0 * HERTZ.k * math.sqrt(HERTZ.x0)),
+    }
+    cut = dict(ks=3500e6, direction=math.sin(math.radians(30.0)), feed=args.feed * 1e-3, dt=5e-5,
+               groove_depth=2.4e-3)
+    rows = [(law, start) for law in args.laws.split(",") for start in args.starts.split(",")]
+    full = None
+
     t0 = time.perf_counter()
-    for _, law, start in cases:  # warm-up: load the cached kernel (or compile it)
-        simulate_cuts(SLIDE, law, dt=args.dt, speeds_rpm=speeds[:2], chip_widths=widths[:2], start=start, **CUT)
+    for law, start in rows:  # warm-up: compile or load both engines for every law / start
+        for engine in (simulate_cuts, simulate_cuts_lanes):
+            engine(SLIDE, laws[law], speeds_rpm=speeds[:3], chip_widths=widths[:3], start=start, **cut)
     warm = time.perf_counter() - t0
 
-    print(f"time-domain kernel: {speeds.size} cuts sampled from the {grid_size}-cut paper grid, "
-          f"dt = {args.dt:g} s, feed 0.04 mm/rev, groove 2.4 mm; one process; "
-          f"os.cpu_count() = {os.cpu_count()}; warm-up (cache load / compile) {warm:.2f} s")
-    head = f"{'law':<26} {'start':<7} {'cuts':>5} {'steps':>11} {'wall s':>8} {'Msteps/s/core':>14} {'ms/cut':>7}"
+    print(f"os.cpu_count() = {os.cpu_count()}, SIMD: {simd_width()}, lanes per group: {LANES}; "
+          f"one process, one thread; warm-up {warm:.1f} s")
+    print(f"workload: {speeds.size} cuts of the paper grid ({np.unique(speeds).size} speeds x 91 widths), "
+          f"feed {args.feed:g} mm/rev, dt 5e-5 s")
+    head = (f"{'law':<7} {'start':<7} {'steps':>12} {'lanes s':>8} {'lanes M/s':>10} {'scalar s':>9} "
+            f"{'scalar M/s':>11} {'lanes/scalar':>13} {'identical':>10}")
     print(head)
     print("-" * len(head))
-    hertz_rate = None
-    for name, law, start in cases:
-        walls = []
-        for _ in range(args.repeat):
-            t = time.perf_counter()
-            out = simulate_cuts(SLIDE, law, dt=args.dt, speeds_rpm=speeds, chip_widths=widths, start=start, **CUT)
-            walls.append(time.perf_counter() - t)
-        steps = int(out["n_steps"].sum())
-        wall = min(walls)
-        rate = steps / wall
-        if name == "hertz" and start == "step":
-            hertz_rate = rate
-        print(f"{name:<26} {start:<7} {speeds.size:>5} {steps:>11,} {wall:>8.3f} {rate / 1e6:>14.2f} "
-              f"{1e3 * wall / speeds.size:>7.2f}")
-    full_steps = grid_size * steps / speeds.size
-    print(f"\nfull paper grid ({grid_size} cuts, ~{full_steps:.3g} steps, Hertz): "
-          f"~{full_steps / hertz_rate:.0f} core-seconds "
-          f"(~{full_steps / hertz_rate / (os.cpu_count() or 1):.0f} s on {os.cpu_count()} cores)")
+    for law, start in rows:
+        kw = dict(cut, speeds_rpm=speeds, chip_widths=widths, start=start)
+        t_lanes, out = timed(lambda: simulate_cuts_lanes(SLIDE, laws[law], **kw), args.repeat)
+        t_scalar, ref = timed(lambda: simulate_cuts(SLIDE, laws[law], **kw), 1)
+        steps = int(ref["n_steps"].sum())
+        print(f"{law:<7} {start:<7} {steps:>12,} {t_lanes:>8.3f} {steps / t_lanes / 1e6:>10.1f} "
+              f"{t_scalar:>9.3f} {steps / t_scalar / 1e6:>11.1f} {t_scalar / t_lanes:>13.2f} "
+              f"{'yes' if identical(ref, out) else 'NO':>10}", flush=True)
+        if law == "hertz" and start == "step":
+            full = (t_lanes, out)
+
+    if full is not None and not args.no_early:
+        t_full, out = full
+        kw = dict(cut, speeds_rpm=speeds, chip_widths=widths, start="step")
+        simulate_cuts_lanes(SLIDE, HERTZ, early_stop=True, **dict(kw, speeds_rpm=speeds[:3], chip_widths=widths[:3]))
+        t_early, early = timed(lambda: simulate_cuts_lanes(SLIDE, HERTZ, early_stop=True, **kw), args.repeat)
+        steps_full, steps_early = int(out["n_steps"].sum()), int(early["n_steps"].sum())
+        n_early = int(np.sum(early["n_steps"] < out["n_steps"]))
+        same = np.array_equal(early["stable"], out["stable"])
+        print(f"\nearly_stop (hertz, step): {n_early} of {speeds.size} cuts ended early, "
+              f"{steps_early:,} of {steps_full:,} steps integrated ({1 - steps_early / steps_full:.1%} fewer), "
+              f"{t_early:.3f} s vs {t_full:.3f} s: saving {1 - t_early / t_full:.1%} of the wall time; "
+              f"verdicts {'identical' if same else 'DIFFERENT'}")
     return 0
 
 

@@ -1,0 +1,1034 @@
+"""Lane engine: the time-domain chatter simulation of ``simulate.simulate_cuts``
+with cuts integrated in SIMD lockstep, bit-identical to the scalar engine.
+
+Same model, same arguments, same outputs bit for bit (see ``simulate`` for the
+model, the starts and the outputs). Entry point: ``simulate_cuts_lanes``.
+
+Lanes
+-----
+A *group* of ``LANES`` (16) cuts is integrated together: one pass of the step
+loop advances every lane by one RK4 step, and the loops over the lanes have a
+compile-time trip count and no branches (the contact test ``h > 0``, the
+clamps ``max(., 0)`` of the Hertz law, the window updates are selects), so
+LLVM vectorizes them: 2 vectors of 8 doubles with AVX-512 (the kernels ask
+for 512-bit vectors, see ``_simd_hints``), 4 of 4 with AVX2.
+
+Cuts are grouped by spindle speed: ``simulate_cuts_lanes`` sorts them by
+delay ``T/dt`` and cuts the sorted list into groups of ``LANES``, so a group
+holds the cuts of one speed, or at a speed boundary the last cuts of one speed
+and the first of the next (one delay per lane; the group runs to its largest
+step count and each lane's outputs stop at its own). Only the last group is
+padded with copies of a cut, whose results are discarded; no group is padded
+per speed (91 chip widths per speed would waste 5 lanes of 96).
+
+Layout
+------
+- ``S``: per-lane state and parameters, one row of ``LANES`` doubles per
+  quantity (q, q', gain, delayed surface, Lagrange weights, window bounds and
+  running min / max, lost contact, max |x_P|, joint-law intervals), in one
+  flat array indexed ``row * LANES + lane`` with compile-time row numbers, so
+  the lane loops touch one base pointer at constant offsets.
+- ``R``: the surface memory r, a ring buffer ``R[slot * LANES + lane]`` of a
+  power-of-two number of slots > steps per revolution + 3 (L1/L2 resident).
+  Lane l keeps r(step m) in slot ``m + OFF[l]`` with ``OFF[l] = 1 - jb_l``
+  (``jb_l = floor(1/2 - T_l/dt)`` its stencil offset), so that at step n the
+  4-point stencils of *every* lane are the same slots n..n+3 (t + dt/2) and
+  n..n+4 (t + dt, one slot later where ``floor(1 - T/dt) = jb + 1``): whole
+  vector loads, no gathers. The new r of a step goes to one slot per lane (one
+  vector store when the group has one speed, 16 scalar stores otherwise).
+- ``X``: x_P of every lane over the union of the lanes' last spectral
+  windows; max |x_P| and the half peak-to-peak of the three criterion windows
+  are updated on the fly with per-lane bounds.
+
+Bit-identity
+------------
+Each lane evaluates exactly the scalar expressions of ``simulate._run_cut``,
+``_rk4_step``, ``_accel``, ``_cut_force`` and ``_law_force`` in their order
+(including ``0.0 + force``, the products with zero entries of the inverse
+mass matrix, the left-to-right Lagrange sums, the ``d <= x_first`` /
+``d >= x_last`` tests of the tabulated law); the weights and window bounds are
+computed by the same compiled expressions. Numba compiles without
+``fastmath``, so LLVM neither reassociates nor contracts a*b + c into an FMA
+(there is no ``vfmadd`` in the kernels); IEEE add, sub, mul, div and sqrt are
+correctly rounded in vector and scalar form alike, and a select yields what
+the scalar branch yields. The running window extrema use the comparisons of
+``simulate._half_p2p`` in the same sample order. The spectral window repeats
+``simulate._spectrum_row`` per lane (sums in the scalar order, vectorized over
+the lanes that share a window; the Hann window is precomputed by the same
+expression and libm ``cos``); the verdict repeats ``simulate._simulate_block``
+and the peak is ``simulate._peak_frequency``, each cut zero-padded to its own
+length.
+
+The tabulated (piecewise-cubic) law needs the interval of each deflection;
+the scalar code bisects. A lane keeps, per joint, the interval of its previous
+evaluation and its bounds, moves it by at most one interval (one new bound is
+gathered, the other is the old one), gathers the 4 coefficients of the new
+interval and checks the bracket ``x_i <= d < x_(i+1)``; the interval that
+passes is unique, so it is the one bisection finds (the linear extensions
+beyond the table are two more intervals, see ``_force``). A lane whose
+deflection crossed more than one break within one stage (about 1 % of the
+lane-steps on the paper grid with a 1 um table: violent chatter) fails the
+check, and its step is redone in scalar form with the scalar law from the
+state kept before the step.
+
+Machine code
+------------
+On AVX-512 the step loop is vectorized 8 doubles wide (zmm): 16 ``vsqrtpd``
+per 8 lanes for the Hertz law (2 joints x 2 rows x 4 stages), no ``vfmadd``
+(checked with ``dispatcher.inspect_asm``), 40 ``vgatherqpd`` per 8 lanes for
+the tabulated law. The Hertz kernel is bound by the divider: 16 square roots
+per step at about 0.9 ns per zmm element on the development machine, i.e.
+about 14.4 ns per step; the kernel runs within a few per cent of that.
+
+Early decisions
+---------------
+``early_stop=True`` ends a group before its last revolution once every lane
+in it is *decided unstable* (or through its own run). Stated bound: a lane is
+decided after 5 consecutive revolutions (of round(T/dt) steps, after the
+first one) in each of which the tool lost contact and the half peak-to-peak
+of x_P exceeded 2 r1 A_first; the engine assumes such a chatter vibration
+keeps an amplitude above r1 A_first to the end of the run, i.e. that the
+scalar criterion would say unstable (A_end > r1 A_first). This is an
+empirical bound, not a proof; on the paper grids (feeds 0.04 and 0.16 mm/rev,
+step and static starts) it changes no verdict. Stable verdicts are never
+decided early. For cuts ended early: ``stable`` False and ``lost_contact``
+True (as the full run), ``a_first`` identical, ``n_steps`` the steps
+integrated, ``max_deflection`` the max up to then, ``amplitude`` the half
+peak-to-peak over the qualifying revolutions, ``a_prev`` and
+``chatter_frequency`` NaN. Every other cut keeps all outputs bit for bit.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
+
+from .joints import KERNEL_HERTZ, KERNEL_LINEAR, KERNEL_PPOLY
+from .simulate import (_MIN_REVS, _MIN_STEPS_PER_REV, _ROUNDOFF, _law_args, _peak_frequency,
+                       _positive, _structure_tuple, static_state)
+
+__all__ = ["simulate_cuts_lanes", "LANES"]
+
+#: cuts integrated in lockstep (a compile-time constant of the kernels)
+LANES = 16
+_L = LANES
+_C = 1  # ring slot of r(step 0 + jb) (see the module docstring)
+_IDX = 0x3FFFFFFF  # masks that keep indices provably >= 0 (no wraparound test)
+
+_JIT = dict(cache=True, nogil=True, error_model="numpy", boundscheck=False)
+
+
+@intrinsic
+def _simd_hints(typingctx):
+    """Attributes of the function being compiled (an intrinsic is lowered into
+    its caller): ``noalias`` on the data pointers of its array arguments (the
+    callers pass distinct arrays; without it the vectorizer cannot prove that
+    the gathers of the joint table or the ring loads do not alias the lane
+    state) and ``prefer-vector-width=512`` (LLVM's default for AVX-512 cores
+    is 256 bits)."""
+    def codegen(context, builder, signature, args):
+        fn = builder.function
+        for a in fn.args:
+            if isinstance(a.type, ir.PointerType) and a.name.startswith("arg.") and a.name.endswith(".4"):
+                a.add_attribute("noalias")
+        set.add(fn.attributes, '"prefer-vector-width"="512"')
+        return context.get_dummy_value()
+    return types.none(), codegen
+
+
+@intrinsic
+def _always_inline(typingctx):
+    """Mark the function being compiled ``alwaysinline`` for LLVM. The lane
+    helpers are compiled once each (a numba-level inline copies their IR at
+    every call site and makes compilation very slow) and LLVM inlines them
+    into the kernels, where the law code is a constant and the lane loops
+    vectorize."""
+    def codegen(context, builder, signature, args):
+        builder.function.attributes.add("alwaysinline")
+        return context.get_dummy_value()
+    return types.none(), codegen
+
+
+# rows of the lane state S (each LANES doubles)
+_Q1, _Q2, _V1, _V2 = 0, 1, 2, 3              # state
+_N1, _N2, _N3, _N4 = 4, 5, 6, 7              # state after the step (tabulated law)
+_GAIN, _RD, _RDB, _RDC, _RNEW = 8, 9, 10, 11, 12  # gain, delayed surface, new r
+_LO1, _XL1, _XH1, _LO2, _XL2, _XH2, _OK = 13, 14, 15, 16, 17, 18, 19  # law intervals
+_LOST, _MX, _XP, _XF = 20, 21, 22, 23        # lost contact, max |x_P|, x_P now, at the end
+_AFL, _AFH, _APL, _APH, _AEL, _AEH = 24, 25, 26, 27, 28, 29  # window min / max
+_WB0, _WB1, _WB2, _WB3, _WC0, _WC1, _WC2, _WC3, _SH = 30, 31, 32, 33, 34, 35, 36, 37, 38
+_NL, _W1, _IAP, _IAE = 39, 40, 41, 42        # per-lane sample bounds (as doubles)
+_ACC, _SY, _YM, _ST, _P2P, _DONE = 43, 44, 45, 46, 47, 48  # spectral windows
+_CUT, _PH, _RLO, _RHI, _RLOST, _NG, _THR, _QLO, _QHI, _DEC = 49, 50, 51, 52, 53, 54, 55, 56, 57, 58  # early stop
+_NROWS = 59
+#: early stop: a lane is decided unstable after this many consecutive revolutions
+#: with lost contact and half peak-to-peak > _EARLY_GAIN * r1 * A_first
+_EARLY_REVS = 5
+_EARLY_GAIN = 2.0
+
+
+# ---------------------------------------------------------------------------
+# per-lane arithmetic: the scalar expressions of simulate.py, in their order
+# ---------------------------------------------------------------------------
+@njit(**_JIT)
+def _force(code, k0, k1, tab, pc, d, lo, xl, xh):
+    """Joint force of one lane: (force, interval, its bounds, verified).
+
+    code 1 Hertz, 0 linear (the expressions of simulate._law_force).
+
+    Piecewise cubic: ``tab`` has rows of 8 (lb, ub, a, b, c, e, origin, 0); the
+    interval i in -1..n is row i + 1 with bounds [lb, ub): i = -1 the linear
+    extension left of the table ((-inf, x_first), origin x_first, a = b = 0,
+    c, e its slope and value), 0..n-1 the table intervals (origin = lb = x_i),
+    n the right extension ([x_last, inf), origin x_last); row n + 2 has lb =
+    inf. ((a t + b) t + c) t + e with t = d - origin is the scalar expression
+    on every row (on the extensions ((0 t + 0) t + c) t + e = e + c t exactly
+    for finite t; at d = x_first, interval 0 gives e, as the scalar left
+    extension does).
+
+    code 2: the interval ``lo`` with bounds [xl, xh) moved by at most one; of
+    the new bounds one is known (xl or xh) and the other is gathered, and the
+    bracket lb <= d < ub verifies the move (a move by more, an infinite or a
+    NaN deflection fails it: the caller redoes the step with code 3).
+    code 3: simulate._ppoly_eval, with a branchless bisection (the same
+    interval: the bracket is unique)."""
+    _always_inline()
+    if code == 1:
+        up = k1 + d
+        if up < 0.0:
+            up = 0.0
+        dn = k1 - d
+        if dn < 0.0:
+            dn = 0.0
+        return k0 * (up * math.sqrt(up) - dn * math.sqrt(dn)), lo, xl, xh, True
+    if code == 0:
+        return k0 * d, lo, xl, xh, True
+    n, x_first, x_last, f_l, s_l, f_r, s_r, nit = pc
+    if code == 2:
+        i = lo
+        if d < xl:
+            i = lo - 1
+        if d >= xh:
+            i = lo + 1
+        if i < -1:
+            i = -1
+        if i > n:
+            i = n
+        k = lo + 1  # row whose lb is the unknown new bound (any row when staying)
+        if i < lo:
+            k = lo
+        if i > lo:
+            k = lo + 3
+        g = tab[(8 * k) & _IDX]
+        lb = xl
+        ub = xh
+        if i < lo:
+            lb = g
+            ub = xl
+        if i > lo:
+            lb = xh
+            ub = g
+        ok = (lb <= d) & (d < ub) & (d > -np.inf)
+        x0 = lb
+        if i == -1:
+            x0 = ub
+        o = (8 * (i + 1)) & _IDX
+        t = d - x0
+        return ((tab[o + 2] * t + tab[o + 3]) * t + tab[o + 4]) * t + tab[o + 5], i, lb, ub, ok
+    # code 3: the scalar law
+    if d <= x_first:
+        i = -1
+        f = f_l + s_l * (d - x_first)
+    elif d >= x_last:
+        i = n
+        f = f_r + s_r * (d - x_last)
+    else:  # x_first < d < x_last or NaN: the interval with x_i <= d < x_(i+1) (NaN: 0)
+        i = 0
+        for k in range(nit):
+            j = i + (1 << (nit - 1 - k))
+            if j <= n - 1:
+                if tab[(8 * (j + 1)) & _IDX] <= d:
+                    i = j
+        o = (8 * (i + 1)) & _IDX
+        t = d - tab[o + 6]
+        f = ((tab[o + 2] * t + tab[o + 3]) * t + tab[o + 4]) * t + tab[o + 5]
+    o = (8 * (i + 1)) & _IDX
+    return f, i, tab[o], tab[o + 1], True
+
+
+@njit(**_JIT)
+def _accel(st, code, k0, k1, tab, pc, q1, q2, v1, v2, force, j1):
+    _always_inline()
+    lo1, xl1, xh1, lo2, xl2, xh2, ok = j1
+    d1 = st[4] * q1 + st[5] * q2
+    d2 = st[6] * q1 + st[7] * q2
+    F1, lo1, xl1, xh1, ok1 = _force(code, k0, k1, tab, pc, d1, lo1, xl1, xh1)
+    F2, lo2, xl2, xh2, ok2 = _force(code, k0, k1, tab, pc, d2, lo2, xl2, xh2)
+    f1 = F1 + st[10] * (st[4] * v1 + st[5] * v2)
+    f2 = F2 + st[11] * (st[6] * v1 + st[7] * v2)
+    g1 = st[8] * force - (st[4] * f1 + st[6] * f2)
+    g2 = st[9] * force - (st[5] * f1 + st[7] * f2)
+    return (st[0] * g1 + st[1] * g2, st[2] * g1 + st[3] * g2,
+            (lo1, xl1, xh1, lo2, xl2, xh2, ok & ok1 & ok2))
+
+
+@njit(**_JIT)
+def _cut_force(st, gain, h0, q1, q2, rdel):
+    _always_inline()
+    h = h0 - (st[8] * q1 + st[9] * q2) - rdel
+    f = gain * h
+    if not h > 0.0:
+        f = 0.0
+    return f
+
+
+@njit(**_JIT)
+def _step(st, code, k0, k1, tab, pc, q1, q2, v1, v2, dt, gain, h0, ra, rb, rc, j):
+    """One RK4 step of one lane (simulate._rk4_step without external force);
+    j = the law intervals (lo1, xl1, xh1, lo2, xl2, xh2, verified)."""
+    _always_inline()
+    hdt = 0.5 * dt
+    a1, a2, j = _accel(st, code, k0, k1, tab, pc, q1, q2, v1, v2,
+                       0.0 + _cut_force(st, gain, h0, q1, q2, ra), j)
+    q1b = q1 + hdt * v1
+    q2b = q2 + hdt * v2
+    v1b = v1 + hdt * a1
+    v2b = v2 + hdt * a2
+    b1, b2, j = _accel(st, code, k0, k1, tab, pc, q1b, q2b, v1b, v2b,
+                       0.0 + _cut_force(st, gain, h0, q1b, q2b, rb), j)
+    q1c = q1 + hdt * v1b
+    q2c = q2 + hdt * v2b
+    v1c = v1 + hdt * b1
+    v2c = v2 + hdt * b2
+    c1, c2, j = _accel(st, code, k0, k1, tab, pc, q1c, q2c, v1c, v2c,
+                       0.0 + _cut_force(st, gain, h0, q1c, q2c, rb), j)
+    q1d = q1 + dt * v1c
+    q2d = q2 + dt * v2c
+    v1d = v1 + dt * c1
+    v2d = v2 + dt * c2
+    e1, e2, j = _accel(st, code, k0, k1, tab, pc, q1d, q2d, v1d, v2d,
+                       0.0 + _cut_force(st, gain, h0, q1d, q2d, rc), j)
+    s = dt / 6.0
+    return (q1 + s * (v1 + 2.0 * (v1b + v1c) + v1d),
+            q2 + s * (v2 + 2.0 * (v2b + v2c) + v2d),
+            v1 + s * (a1 + 2.0 * (b1 + c1) + e1),
+            v2 + s * (a2 + 2.0 * (b2 + c2) + e2), j)
+
+
+@njit(**_JIT)
+def _lagrange4(f):
+    _always_inline()
+    return (-f * (f - 1.0) * (f - 2.0) / 6.0,
+            (f + 1.0) * (f - 1.0) * (f - 2.0) / 2.0,
+            -(f + 1.0) * f * (f - 2.0) / 2.0,
+            (f + 1.0) * f * (f - 1.0) / 6.0)
+
+
+@njit(**_JIT)
+def _load_j(S, l):
+    _always_inline()
+    L = _L
+    return (int(S[_LO1 * L + l]), S[_XL1 * L + l], S[_XH1 * L + l],
+            int(S[_LO2 * L + l]), S[_XL2 * L + l], S[_XH2 * L + l], True)
+
+
+@njit(**_JIT)
+def _store_j(S, l, j):
+    _always_inline()
+    L = _L
+    lo1, xl1, xh1, lo2, xl2, xh2, ok = j
+    S[_LO1 * L + l] = lo1
+    S[_XL1 * L + l] = xl1
+    S[_XH1 * L + l] = xh1
+    S[_LO2 * L + l] = lo2
+    S[_XL2 * L + l] = xl2
+    S[_XH2 * L + l] = xh2
+    S[_OK * L + l] = 1.0 if ok else 0.0
+
+
+@njit(**_JIT)
+def _finish(S, l, q1, q2, v1, v2, rdc, fi, h0, p0, p1, early, r1):
+    """After the step of lane l: new state, x_P, new surface r (to the RNEW
+    row), lost contact, max |x_P| (both up to the lane's own last step)."""
+    _always_inline()
+    L = _L
+    S[_Q1 * L + l] = q1
+    S[_Q2 * L + l] = q2
+    S[_V1 * L + l] = v1
+    S[_V2 * L + l] = v2
+    xp = p0 * q1 + p1 * q2
+    cut = h0 - xp - rdc > 0.0
+    S[_RNEW * L + l] = -xp if cut else rdc - h0
+    S[_CUT * L + l] = 1.0 if cut else 0.0
+    S[_RD * L + l] = rdc
+    act = fi <= S[_NL * L + l]
+    lost = S[_LOST * L + l]
+    if act & (not cut):
+        lost = 1.0
+    S[_LOST * L + l] = lost
+    v = abs(xp)
+    mx = S[_MX * L + l]
+    if act & (v > mx):
+        mx = v
+    S[_MX * L + l] = mx
+    S[_XP * L + l] = xp
+    xf = S[_XF * L + l]
+    if act:
+        xf = xp
+    S[_XF * L + l] = xf
+    if early:
+        _early_lane(S, l, fi, r1)
+
+
+# ---------------------------------------------------------------------------
+# one group of LANES cuts
+# ---------------------------------------------------------------------------
+@njit(**_JIT)
+def _setup(st, code, k0, k1, tab, pc, h0, delays, nsteps, gains, q0, r_init, S, R, OFF):
+    """Per-lane parameters (Lagrange weights and stencil shift, ring offsets,
+    window bounds as in simulate._run_cut / _simulate_block), the start (q' =
+    0), the surface history r_init and the quantities of sample 0. Returns
+    (last sample of the first-revolution window, first sample of the
+    previous-5-revolutions window) over the lanes."""
+    L = _L
+    pm = (R.shape[0] // L - 1) & _IDX
+    af_end = 0
+    ap_start = 1 << 62
+    for l in range(L):
+        d = delays[l]
+        n = nsteps[l]
+        jb = int(math.floor(0.5 - d))
+        fb = (0.5 - d) - jb
+        jc = int(math.floor(1.0 - d))
+        fc = (1.0 - d) - jc
+        wb0, wb1, wb2, wb3 = _lagrange4(fb)
+        wc0, wc1, wc2, wc3 = _lagrange4(fc)
+        S[_WB0 * L + l] = wb0
+        S[_WB1 * L + l] = wb1
+        S[_WB2 * L + l] = wb2
+        S[_WB3 * L + l] = wb3
+        S[_WC0 * L + l] = wc0
+        S[_WC1 * L + l] = wc1
+        S[_WC2 * L + l] = wc2
+        S[_WC3 * L + l] = wc3
+        S[_SH * L + l] = jc - jb  # 0 or 1
+        OFF[l] = _C - jb
+        w1 = int(round(d))
+        w5 = int(round(5.0 * d))
+        S[_NL * L + l] = n
+        S[_W1 * L + l] = w1
+        S[_IAP * L + l] = n - 2 * w5
+        S[_IAE * L + l] = n - w5
+        af_end = max(af_end, w1)
+        ap_start = min(ap_start, n - 2 * w5)
+        q1 = q0[l, 0]
+        q2 = q0[l, 1]
+        S[_Q1 * L + l] = q1
+        S[_Q2 * L + l] = q2
+        S[_V1 * L + l] = 0.0
+        S[_V2 * L + l] = 0.0
+        S[_GAIN * L + l] = gains[l]
+        rd = r_init[l]
+        S[_RD * L + l] = rd
+        for s in range(pm + 1):
+            R[s * L + l] = rd
+        p0 = st[8]
+        p1 = st[9]
+        xp = p0 * q1 + p1 * q2
+        S[_LOST * L + l] = 1.0 if (h0 - xp - rd) <= 0.0 else 0.0
+        r = -xp
+        if rd - h0 > r:
+            r = rd - h0
+        R[((OFF[l]) & pm) * L + l] = r  # r(step 0)
+        v = abs(xp)
+        S[_MX * L + l] = v if v > 0.0 else 0.0
+        S[_XP * L + l] = xp
+        S[_XF * L + l] = xp
+        S[_AFL * L + l] = xp
+        S[_AFH * L + l] = xp
+        S[_CUT * L + l] = 1.0
+        S[_PH * L + l] = 0.0
+        S[_RLO * L + l] = xp
+        S[_RHI * L + l] = xp
+        S[_RLOST * L + l] = 0.0
+        S[_NG * L + l] = 0.0
+        S[_THR * L + l] = np.inf
+        S[_QLO * L + l] = np.inf
+        S[_QHI * L + l] = -np.inf
+        S[_DEC * L + l] = 0.0
+        j = (0, 0.0, 0.0, 0, 0.0, 0.0, True)
+        if code == KERNEL_PPOLY:  # start intervals by bisection
+            _, lo1, xl1, xh1, _ = _force(3, k0, k1, tab, pc, st[4] * q1 + st[5] * q2, 0, 0.0, 0.0)
+            _, lo2, xl2, xh2, _ = _force(3, k0, k1, tab, pc, st[6] * q1 + st[7] * q2, 0, 0.0, 0.0)
+            j = (lo1, xl1, xh1, lo2, xl2, xh2, True)
+        _store_j(S, l, j)
+    return af_end, ap_start
+
+
+@njit(inline="always", **_JIT)
+def _integrate(st, code, k0, k1, tab, pc, h0, dt, n_max, off0, af_end, ap_start, i_lo,
+               early, r1, r0, S, R, X, OFF):
+    """Integrate all lanes for n_max steps (off0 >= 0: every lane has ring
+    offset off0). Returns the number of steps done."""
+    L = _L
+    pm = (R.shape[0] // L - 1) & _IDX
+    p0 = st[8]
+    p1 = st[9]
+    for n in range(n_max):
+        s0 = (n & pm) * L
+        s1 = ((n + 1) & pm) * L
+        s2 = ((n + 2) & pm) * L
+        s3 = ((n + 3) & pm) * L
+        s4 = ((n + 4) & pm) * L
+        i = n + 1  # sample index of x_P after the step
+        fi = float(i)
+        for l in range(L):
+            r0_ = R[s0 + l]
+            r1_ = R[s1 + l]
+            r2_ = R[s2 + l]
+            r3_ = R[s3 + l]
+            r4_ = R[s4 + l]
+            rdb = (S[_WB0 * L + l] * r0_ + S[_WB1 * L + l] * r1_ + S[_WB2 * L + l] * r2_
+                   + S[_WB3 * L + l] * r3_)
+            sh = S[_SH * L + l] != 0.0
+            rdc = (S[_WC0 * L + l] * (r1_ if sh else r0_) + S[_WC1 * L + l] * (r2_ if sh else r1_)
+                   + S[_WC2 * L + l] * (r3_ if sh else r2_) + S[_WC3 * L + l] * (r4_ if sh else r3_))
+            q1, q2, v1, v2, j = _step(st, code, k0, k1, tab, pc,
+                                      S[_Q1 * L + l], S[_Q2 * L + l], S[_V1 * L + l], S[_V2 * L + l],
+                                      dt, S[_GAIN * L + l], h0, S[_RD * L + l], rdb, rdc,
+                                      _load_j(S, l))
+            if code == KERNEL_PPOLY:  # keep the old state until the intervals are verified
+                S[_N1 * L + l] = q1
+                S[_N2 * L + l] = q2
+                S[_N3 * L + l] = v1
+                S[_N4 * L + l] = v2
+                S[_RDB * L + l] = rdb
+                S[_RDC * L + l] = rdc
+                _store_j(S, l, j)
+            else:
+                _finish(S, l, q1, q2, v1, v2, rdc, fi, h0, p0, p1, early, r1)
+        if code == KERNEL_PPOLY:
+            for l in range(L):  # an interval moved by more than one: redo by bisection
+                if S[_OK * L + l] == 0.0:
+                    q1, q2, v1, v2, j = _step(st, 3, k0, k1, tab, pc,
+                                              S[_Q1 * L + l], S[_Q2 * L + l], S[_V1 * L + l],
+                                              S[_V2 * L + l], dt, S[_GAIN * L + l], h0, S[_RD * L + l],
+                                              S[_RDB * L + l], S[_RDC * L + l], _load_j(S, l))
+                    S[_N1 * L + l] = q1
+                    S[_N2 * L + l] = q2
+                    S[_N3 * L + l] = v1
+                    S[_N4 * L + l] = v2
+                    _store_j(S, l, j)
+            for l in range(L):
+                _finish(S, l, S[_N1 * L + l], S[_N2 * L + l], S[_N3 * L + l], S[_N4 * L + l],
+                        S[_RDC * L + l], fi, h0, p0, p1, early, r1)
+        # r of this step into each lane's ring slot
+        if off0 >= 0:
+            w = ((i + off0) & pm) * L
+            for l in range(L):
+                R[w + l] = S[_RNEW * L + l]
+        else:
+            for l in range(L):
+                R[((i + OFF[l]) & pm) * L + l] = S[_RNEW * L + l]
+        # criterion windows (per-lane bounds; skipped where no lane has one)
+        if i <= af_end:
+            for l in range(L):
+                v = S[_XP * L + l]
+                m = fi <= S[_W1 * L + l]
+                lo = S[_AFL * L + l]
+                hi = S[_AFH * L + l]
+                S[_AFL * L + l] = v if m & (v < lo) else lo
+                S[_AFH * L + l] = v if m & (v > hi) else hi
+        if i >= ap_start:
+            for l in range(L):
+                v = S[_XP * L + l]
+                iap = S[_IAP * L + l]
+                iae = S[_IAE * L + l]
+                lo = S[_APL * L + l]
+                hi = S[_APH * L + l]
+                first = fi == iap
+                m = (fi > iap) & (fi <= iae)
+                S[_APL * L + l] = v if first | (m & (v < lo)) else lo
+                S[_APH * L + l] = v if first | (m & (v > hi)) else hi
+                lo = S[_AEL * L + l]
+                hi = S[_AEH * L + l]
+                first = fi == iae
+                m = (fi > iae) & (fi <= S[_NL * L + l])
+                S[_AEL * L + l] = v if first | (m & (v < lo)) else lo
+                S[_AEH * L + l] = v if first | (m & (v > hi)) else hi
+        if i >= i_lo:
+            k = ((i - i_lo) & _IDX) * L
+            for l in range(L):
+                X[k + l] = S[_XP * L + l]
+        if early:
+            if (i & 63) == 0:  # every lane decided (or through its own run): stop the group
+                settled = True
+                for l in range(L):
+                    if S[_DEC * L + l] == 0.0 and fi < S[_NL * L + l]:
+                        settled = False
+                if settled:
+                    return i
+    return n_max
+
+
+@njit(**_JIT)
+def _early_lane(S, l, fi, r1):
+    """Per-revolution bookkeeping of early_stop for lane l after the step to
+    sample fi (revolutions of round(T/dt) steps, counted from the end of the
+    first one): min / max of x_P and lost contact within the revolution; a
+    revolution qualifies when the tool lost contact in it and its half
+    peak-to-peak exceeds _EARLY_GAIN * r1 * A_first; a lane is decided after
+    _EARLY_REVS consecutive qualifying revolutions (QLO, QHI: the extrema over
+    them)."""
+    _always_inline()
+    L = _L
+    v = S[_XP * L + l]
+    w1 = S[_W1 * L + l]
+    act = fi <= S[_NL * L + l]
+    thr = S[_THR * L + l]
+    if fi == w1 + 1.0:  # the first revolution (samples 0..w1) is complete: A_first is known
+        thr = _EARLY_GAIN * r1 * (0.5 * (S[_AFH * L + l] - S[_AFL * L + l]))
+    S[_THR * L + l] = thr
+    lo = S[_RLO * L + l]
+    hi = S[_RHI * L + l]
+    lo = v if v < lo else lo
+    hi = v if v > hi else hi
+    lostr = S[_RLOST * L + l]
+    if S[_CUT * L + l] == 0.0:
+        lostr = 1.0
+    ph = S[_PH * L + l] + 1.0
+    end = (ph >= w1) & (fi > w1 + 1.0)
+    qual = end & act & (lostr != 0.0) & (0.5 * (hi - lo) > thr)
+    ng = S[_NG * L + l]
+    qlo = S[_QLO * L + l]
+    qhi = S[_QHI * L + l]
+    if end:
+        ng = ng + 1.0 if qual else 0.0
+        qlo = (lo if lo < qlo else qlo) if qual else np.inf
+        qhi = (hi if hi > qhi else qhi) if qual else -np.inf
+    if end | (fi <= w1 + 1.0):  # a new revolution
+        lo = v
+        hi = v
+        lostr = 0.0
+        ph = 0.0
+    S[_RLO * L + l] = lo
+    S[_RHI * L + l] = hi
+    S[_RLOST * L + l] = lostr
+    S[_PH * L + l] = ph
+    S[_NG * L + l] = ng
+    S[_QLO * L + l] = qlo
+    S[_QHI * L + l] = qhi
+    dec = S[_DEC * L + l]
+    if ng >= _EARLY_REVS:
+        dec = 1.0
+    S[_DEC * L + l] = dec
+
+
+@njit(**_JIT)
+def _hann(n_dec, win):
+    """The Hann window of simulate._spectrum_row (same expression)."""
+    for j in range(n_dec):
+        win[j] = 0.5 - 0.5 * math.cos(2.0 * math.pi * (j + 0.5) / n_dec)
+
+
+@njit(**_JIT)
+def _spectra(lane, n_dec, m_dec, i_lo, done, S, X, Y, wins, win_of, row0, spec):
+    """simulate._spectrum_row of every real lane (peak-to-peak to the P2P row,
+    windowed rows to spec[row0 + l]). Lanes with the same window (start and
+    length; all lanes of a one-speed group) are block-averaged and detrended
+    together, vectorized over the lanes with each lane's sums in the scalar
+    order; the Hann window is precomputed (the same values)."""
+    L = _L
+    m = m_dec
+    inv_m = 1.0 / m
+    for l in range(L):  # padding and early-stopped lanes have no spectral window
+        S[_DONE * L + l] = 0.0 if lane[l] >= 0 and done >= S[_NL * L + l] else 1.0
+    for l0 in range(L):
+        if S[_DONE * L + l0] != 0.0:
+            continue
+        nd = n_dec[lane[l0]]
+        j0 = int(S[_NL * L + l0]) + 1 - nd * m - i_lo  # X row of the window start
+        for l in range(L):
+            S[_SY * L + l] = 0.0
+        for j in range(nd):
+            b = ((j0 + j * m) & _IDX) * L
+            for l in range(L):
+                S[_ACC * L + l] = 0.0
+            for i in range(m):
+                for l in range(L):
+                    S[_ACC * L + l] += X[b + i * L + l]
+            o = (j & _IDX) * L
+            for l in range(L):
+                y = S[_ACC * L + l] * inv_m
+                Y[o + l] = y
+                S[_SY * L + l] += y
+        tm = 0.5 * (nd - 1)
+        for l in range(L):
+            S[_YM * L + l] = S[_SY * L + l] / nd
+            S[_ST * L + l] = 0.0
+        stt = 0.0
+        for j in range(nd):
+            t = j - tm
+            o = (j & _IDX) * L
+            for l in range(L):
+                S[_ST * L + l] += t * (Y[o + l] - S[_YM * L + l])
+            stt += t * t
+        for l in range(l0, L):
+            if S[_DONE * L + l] != 0.0:
+                continue
+            c = lane[l]
+            if n_dec[c] != nd or int(S[_NL * L + l]) + 1 - nd * m - i_lo != j0:
+                continue
+            S[_DONE * L + l] = 1.0
+            win = wins[win_of[c]:win_of[c] + nd]
+            row = spec[row0 + l]
+            st = S[_ST * L + l]
+            ym = S[_YM * L + l]
+            slope = st / stt if stt > 0.0 else 0.0
+            lo = np.inf
+            hi = -np.inf
+            for j in range(nd):
+                y = Y[j * L + l] - ym - slope * (j - tm)
+                if y < lo:
+                    lo = y
+                if y > hi:
+                    hi = y
+                row[j] = y * win[j]
+            for j in range(nd, row.shape[0]):
+                row[j] = 0.0
+            S[_P2P * L + l] = hi - lo
+
+
+@njit(**_JIT)
+def _verdicts(lane, n_dec, m_dec, i_lo, done, r1, r0, flat_tol, S, X, Y, wins, win_of, row0,
+              max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
+    """Outputs of the real lanes (lane[l] >= 0: cut index) from the lane state,
+    as simulate._simulate_block; spectral rows to spec[row0 + l]. A lane whose
+    run was ended early (done < its steps) is decided unstable (early_stop)."""
+    L = _L
+    _spectra(lane, n_dec, m_dec, i_lo, done, S, X, Y, wins, win_of, row0, spec)
+    for l in range(L):
+        c = lane[l]
+        if c < 0:
+            continue
+        if done < S[_NL * L + l]:  # early stop (see simulate_cuts_lanes)
+            n_out[c] = done
+            lost[c] = S[_LOST * L + l] != 0.0
+            max_defl[c] = S[_MX * L + l]
+            amp[c] = 0.5 * (S[_QHI * L + l] - S[_QLO * L + l])
+            a_first[c] = 0.5 * (S[_AFH * L + l] - S[_AFL * L + l])
+            a_prev[c] = np.nan
+            stable[c] = False
+            flat[c] = True
+            row = spec[row0 + l]
+            for j in range(row.shape[0]):
+                row[j] = 0.0
+            continue
+        lost[c] = S[_LOST * L + l] != 0.0
+        if not math.isfinite(S[_XF * L + l]):
+            max_defl[c] = np.nan
+            amp[c] = np.nan
+            a_first[c] = np.nan
+            a_prev[c] = np.nan
+            stable[c] = False
+            flat[c] = True
+            row = spec[row0 + l]
+            for j in range(row.shape[0]):
+                row[j] = 0.0
+            continue
+        mx = S[_MX * L + l]
+        if not math.isfinite(mx):
+            mx = np.nan
+        af = 0.5 * (S[_AFH * L + l] - S[_AFL * L + l])
+        ae = 0.5 * (S[_AEH * L + l] - S[_AEL * L + l])
+        ap = 0.5 * (S[_APH * L + l] - S[_APL * L + l])
+        max_defl[c] = mx
+        amp[c] = ae
+        a_first[c] = af
+        a_prev[c] = ap
+        floor = _ROUNDOFF * mx
+        af = af if af > floor else 0.0
+        ae = ae if ae > floor else 0.0
+        ap = ap if ap > floor else 0.0
+        unstable = (ae > r1 * af) or ((ae > ap) and (ae > r0 * af))
+        stable[c] = not unstable and math.isfinite(mx)
+        flat[c] = not (S[_P2P * L + l] > flat_tol * mx)
+
+
+@njit(inline="always", **_JIT)
+def _run_groups(st, code, early, law, cuts, prm, work, outs):
+    """Set up, integrate and judge the groups (rows of cut indices, -1 =
+    padding); spectral rows of group g to spec[g * LANES:]."""
+    k0, k1, tab, pc = law
+    groups, delays, nsteps, gains, q0, r_init, n_dec = cuts
+    h0, dt, m_dec, r1, r0, flat_tol = prm
+    S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l = work
+    max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out = outs
+    L = _L
+    done = 0
+    for g in range(groups.shape[0]):
+        lane = groups[g]
+        n_max = 0
+        i_lo = 1 << 62
+        for l in range(L):
+            c = lane[l] if lane[l] >= 0 else lane[0]
+            d_l[l] = delays[c]
+            n_l[l] = nsteps[c]
+            g_l[l] = gains[c]
+            q_l[l, 0] = q0[c, 0]
+            q_l[l, 1] = q0[c, 1]
+            r_l[l] = r_init[c]
+            n_max = max(n_max, nsteps[c])
+            i_lo = min(i_lo, nsteps[c] + 1 - n_dec[c] * m_dec)
+        af_end, ap_start = _setup(st, code, k0, k1, tab, pc, h0, d_l, n_l, g_l, q_l, r_l, S, R, OFF)
+        off0 = OFF[0]
+        for l in range(L):
+            if OFF[l] != off0:
+                off0 = -1
+        n_done = _integrate(st, code, k0, k1, tab, pc, h0, dt, n_max, off0, af_end, ap_start, i_lo,
+                            early, r1, r0, S, R, X, OFF)
+        done += n_done
+        _verdicts(lane, n_dec, m_dec, i_lo, n_done, r1, r0, flat_tol, S, X, Y, wins, win_of, g * L,
+                  max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out)
+    return done
+
+
+# one compiled kernel per law and early_stop (constants inside each, so their
+# branches fold away; only the kernels in use are compiled); the array
+# arguments must be distinct buffers (noalias, see _simd_hints)
+@njit(**_JIT)
+def _groups_hertz(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0, r_init,
+                  n_dec, m_dec, r1, r0, flat_tol, S, R, X, Y, OFF, wins, win_of,
+                  d_l, n_l, g_l, q_l, r_l, max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
+    _simd_hints()
+    return _run_groups(st, KERNEL_HERTZ, False, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
+                       (h0, dt, m_dec, r1, r0, flat_tol), (S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l),
+                       (max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out))
+
+
+@njit(**_JIT)
+def _groups_hertz_early(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0, r_init,
+                        n_dec, m_dec, r1, r0, flat_tol, S, R, X, Y, OFF, wins, win_of,
+                        d_l, n_l, g_l, q_l, r_l, max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
+    _simd_hints()
+    return _run_groups(st, KERNEL_HERTZ, True, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
+                       (h0, dt, m_dec, r1, r0, flat_tol), (S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l),
+                       (max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out))
+
+
+@njit(**_JIT)
+def _groups_linear(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0, r_init,
+                   n_dec, m_dec, r1, r0, flat_tol, S, R, X, Y, OFF, wins, win_of,
+                   d_l, n_l, g_l, q_l, r_l, max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
+    _simd_hints()
+    return _run_groups(st, KERNEL_LINEAR, False, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
+                       (h0, dt, m_dec, r1, r0, flat_tol), (S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l),
+                       (max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out))
+
+
+@njit(**_JIT)
+def _groups_linear_early(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0, r_init,
+                         n_dec, m_dec, r1, r0, flat_tol, S, R, X, Y, OFF, wins, win_of,
+                         d_l, n_l, g_l, q_l, r_l, max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
+    _simd_hints()
+    return _run_groups(st, KERNEL_LINEAR, True, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
+                       (h0, dt, m_dec, r1, r0, flat_tol), (S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l),
+                       (max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out))
+
+
+@njit(**_JIT)
+def _groups_ppoly(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0, r_init,
+                  n_dec, m_dec, r1, r0, flat_tol, S, R, X, Y, OFF, wins, win_of,
+                  d_l, n_l, g_l, q_l, r_l, max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
+    _simd_hints()
+    return _run_groups(st, KERNEL_PPOLY, False, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
+                       (h0, dt, m_dec, r1, r0, flat_tol), (S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l),
+                       (max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out))
+
+
+@njit(**_JIT)
+def _groups_ppoly_early(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0, r_init,
+                        n_dec, m_dec, r1, r0, flat_tol, S, R, X, Y, OFF, wins, win_of,
+                        d_l, n_l, g_l, q_l, r_l, max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
+    _simd_hints()
+    return _run_groups(st, KERNEL_PPOLY, True, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
+                       (h0, dt, m_dec, r1, r0, flat_tol), (S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l),
+                       (max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out))
+
+
+_KERNELS = {(KERNEL_HERTZ, False): _groups_hertz, (KERNEL_HERTZ, True): _groups_hertz_early,
+            (KERNEL_LINEAR, False): _groups_linear, (KERNEL_LINEAR, True): _groups_linear_early,
+            (KERNEL_PPOLY, False): _groups_ppoly, (KERNEL_PPOLY, True): _groups_ppoly_early}
+
+
+# ---------------------------------------------------------------------------
+# public API
+# ---------------------------------------------------------------------------
+def _ppoly_table(code, lp):
+    """The rows of 8 of a piecewise-cubic kernel law (see ``_force``) and its
+    constants (n, x_first, x_last, f_left, s_left, f_right, s_right, bisection
+    steps), computed as the scalar ``_ppoly_eval`` computes them."""
+    if code != KERNEL_PPOLY:
+        return np.zeros(8), (1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0)
+    n = int(lp[0])
+    if n < 1 or lp.size < 5 * n + 2:
+        raise ValueError("law: malformed piecewise-cubic kernel parameters")
+    x = lp[1:n + 2]
+    c = lp[n + 2:n + 2 + 4 * n].reshape(n, 4)
+    t = float(x[n]) - float(x[n - 1])
+    a, b, cc, e = (float(v) for v in c[n - 1])
+    f_r = ((a * t + b) * t + cc) * t + e  # Python floats: IEEE double, no FMA
+    s_r = (3.0 * a * t + 2.0 * b) * t + cc
+    f_l, s_l = float(c[0, 3]), float(c[0, 2])
+    tab = np.zeros((n + 3, 8))
+    tab[0, :7] = [-np.inf, x[0], 0.0, 0.0, s_l, f_l, x[0]]
+    tab[1:n + 1, 0] = x[:-1]
+    tab[1:n + 1, 1] = x[1:]
+    tab[1:n + 1, 2:6] = c
+    tab[1:n + 1, 6] = x[:-1]
+    tab[n + 1, :7] = [x[n], np.inf, 0.0, 0.0, s_r, f_r, x[n]]
+    tab[n + 2, :2] = [np.inf, np.inf]
+    nit = max(1, int(n - 1).bit_length())  # steps of 2^k covering 0..n-1
+    return tab.ravel(), (n, float(x[0]), float(x[n]), f_l, s_l, f_r, s_r, nit)
+
+
+def simulate_cuts_lanes(structure, law, *, ks, direction, feed, speeds_rpm, chip_widths, dt,
+                        groove_depth, r1=1.0, r0=1e-6, start="step", kick=1e-7, q_static=None,
+                        spectrum_revs=20, spectrum_rate=5000.0, flat_tol=1e-12, block=32,
+                        early_stop=False):
+    """``simulate.simulate_cuts`` with the cuts in SIMD lanes: same arguments
+    (``block`` is accepted and unused), same returned dict, bit for bit
+    (module docstring). Cuts may come in any order and mix of speeds.
+
+    ``early_stop`` (default False): end a group of cuts once all of them are
+    decided unstable (module docstring, "Early decisions": the bound used and
+    the outputs that then differ).
+    """
+    st = _structure_tuple(structure)
+    code, k0, k1, lp = _law_args(law)
+    ks = _positive("ks", ks)
+    u = float(direction)
+    if not math.isfinite(u):
+        raise ValueError(f"direction={direction!r}: must be finite")
+    h0 = _positive("feed", feed)
+    dt = _positive("dt", dt)
+    depth = _positive("groove_depth", groove_depth)
+    r1 = float(r1)
+    r0 = float(r0)
+    if not (math.isfinite(r1) and r1 > 0 and math.isfinite(r0) and r0 >= 0):
+        raise ValueError(f"r1={r1!r}, r0={r0!r}: need r1 > 0 and r0 >= 0")
+    speeds = np.atleast_1d(np.asarray(speeds_rpm, dtype=float))
+    widths = np.atleast_1d(np.asarray(chip_widths, dtype=float))
+    if speeds.ndim != 1 or speeds.size == 0:
+        raise ValueError("speeds_rpm: need a non-empty 1-D array")
+    if widths.ndim != 1 or widths.size == 0:
+        raise ValueError("chip_widths: need a non-empty 1-D array")
+    if speeds.shape != widths.shape:
+        raise ValueError(f"speeds_rpm {speeds.shape} and chip_widths {widths.shape}: "
+                         "need the same length (one entry per cut)")
+    if not np.all(np.isfinite(speeds) & (speeds > 0)):
+        raise ValueError("speeds_rpm: must be positive and finite")
+    if not np.all(np.isfinite(widths) & (widths >= 0)):
+        raise ValueError("chip_widths: must be non-negative and finite")
+    delays = 60.0 / speeds / dt
+    if delays.min() < _MIN_STEPS_PER_REV:
+        raise ValueError(
+            f"dt={dt!r}: gives {delays.min():.1f} steps per revolution at {speeds.max():g} rpm, "
+            f"need at least {_MIN_STEPS_PER_REV}")
+    n_rev = depth / h0
+    if n_rev < _MIN_REVS:
+        raise ValueError(f"groove_depth={groove_depth!r} / feed={feed!r}: {n_rev:.3g} revolutions, "
+                         f"the stability criterion needs at least {_MIN_REVS}")
+    if start not in ("step", "static"):
+        raise ValueError(f"start={start!r}: allowed are 'step', 'static'")
+    spectrum_revs = float(spectrum_revs)
+    if not spectrum_revs > 0:
+        raise ValueError(f"spectrum_revs={spectrum_revs!r}: must be positive")
+    spectrum_rate = _positive("spectrum_rate", spectrum_rate)
+    if int(block) < 1:
+        raise ValueError(f"block={block!r}: must be >= 1")
+
+    n_cuts = speeds.size
+    nsteps = np.rint(n_rev * delays).astype(np.int64)
+    if nsteps.max() + delays.max() >= _IDX // 64:
+        raise ValueError(f"dt={dt!r}: {int(nsteps.max())} steps per cut, too many for the lane engine's indices")
+    gains = u * ks * widths
+    q0 = np.zeros((n_cuts, 2))
+    r_init = np.zeros(n_cuts)
+    if start == "static":
+        if q_static is None:
+            qs = static_state(structure, law, gains * h0)
+        else:
+            qs = np.asarray(q_static, dtype=float)
+            if qs.shape != (n_cuts, 2) or not np.all(np.isfinite(qs)):
+                raise ValueError(f"q_static: need a finite ({n_cuts}, 2) array, got {qs.shape}")
+        p = np.asarray(structure.tool_vector, dtype=float)
+        r_init = -(qs @ p)  # rest: h = h0 - x_P0 - r = h0
+        q0 = qs + float(kick) * p / (p @ p)
+    q0 = np.ascontiguousarray(q0)
+
+    m_dec = max(1, int(math.floor(1.0 / (dt * spectrum_rate))))
+    revs = np.minimum(spectrum_revs, 0.5 * n_rev)
+    n_dec = np.maximum(np.rint(revs * delays / m_dec).astype(np.int64), 8)
+    n_dec = np.minimum(n_dec, nsteps // m_dec)
+    nfft_cut = 1 << np.ceil(np.log2(2 * n_dec)).astype(np.int64)
+    fs = 1.0 / (m_dec * dt)
+    tab, pc = _ppoly_table(code, lp)
+
+    out = {
+        "max_deflection": np.empty(n_cuts),
+        "amplitude": np.empty(n_cuts),
+        "chatter_frequency": np.full(n_cuts, np.nan),
+        "lost_contact": np.zeros(n_cuts, dtype=np.bool_),
+        "stable": np.zeros(n_cuts, dtype=np.bool_),
+        "a_first": np.empty(n_cuts),
+        "a_prev": np.empty(n_cuts),
+        "n_steps": nsteps.copy(),
+    }
+    L = _L
+    kernel = _KERNELS[code, bool(early_stop)]
+    S = np.zeros(_NROWS * L)
+    OFF = np.zeros(L, dtype=np.int64)
+    slots = 1 << int(math.ceil(math.log2(math.ceil(delays.max()) + 8)))
+    R = np.empty(slots * L)
+    i_spec = nsteps + 1 - n_dec * m_dec
+    X = np.empty((int((nsteps - i_spec).max()) + 2 + int(nsteps.max() - nsteps.min())) * L)
+    Y = np.empty(int(n_dec.max()) * L)
+    # Hann windows, one per window length, end to end; win_of[c]: start of cut c's
+    nd_values, inverse = np.unique(n_dec, return_inverse=True)
+    starts = np.concatenate([[0], np.cumsum(nd_values)])
+    wins = np.zeros(int(starts[-1]))
+    for k, nd in enumerate(nd_values):
+        _hann(int(nd), wins[starts[k]:starts[k + 1]])
+    win_of = np.ascontiguousarray(starts[:-1][inverse.ravel()], dtype=np.int64)
+    d_l, n_l, g_l, q_l, r_l = (np.empty(L), np.empty(L, dtype=np.int64), np.empty(L), np.empty((L, 2)),
+                               np.empty(L))
+    flat = np.zeros(n_cuts, dtype=np.bool_)
+    # groups: LANES consecutive cuts in the order of their delay (one speed, or
+    # two neighbouring speeds at a boundary); the last group padded (-1)
+    n_groups = -(-n_cuts // L)
+    groups = np.full(n_groups * L, -1, dtype=np.int64)
+    groups[:n_cuts] = np.argsort(delays, kind="stable")
+    groups = groups.reshape(n_groups, L)
+    per_call = 32  # groups per compiled call (spectral rows for their FFT)
+    spec = np.zeros((per_call * L, int(nfft_cut.max())))
+    args = (st, k0, k1, tab, pc, h0, dt)
+    for g0 in range(0, n_groups, per_call):
+        gs = np.ascontiguousarray(groups[g0:g0 + per_call])
+        kernel(*args, gs, delays, nsteps, gains, q0, r_init, n_dec, m_dec, r1, r0, float(flat_tol),
+               S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l,
+               out["max_deflection"], out["amplitude"], out["a_first"], out["a_prev"],
+               out["lost_contact"], out["stable"], flat, spec, out["n_steps"])
+        cuts = gs.ravel()
+        real = np.flatnonzero(cuts >= 0)
+        nfr = nfft_cut[cuts[real]]
+        for nf in np.unique(nfr):
+            rows = real[nfr == nf]
+            if rows[-1] - rows[0] + 1 == rows.size:  # contiguous (the usual case): a view, no copy
+                rows = slice(rows[0], rows[-1] + 1)
+            c = cuts[rows]
+            out["chatter_frequency"][c] = _peak_frequency(spec[rows, :nf], fs, flat[c])
+    return out

@@ -1,0 +1,173 @@
+"""The lane engine (pipeline.physics.lanes) against the scalar engine
+(pipeline.physics.simulate): every output of every cut bit-identical."""
+import math
+
+import numpy as np
+import pytest
+
+from pipeline.physics.joints import HertzJoint, LinearJoint, TabulatedJoint
+from pipeline.physics.lanes import LANES, simulate_cuts_lanes
+from pipeline.physics.simulate import CUT_OUTPUTS, simulate_cuts
+
+KS = 3500e6  # N/m^2
+U = math.sin(math.radians(30.0))
+DEPTH = 2.4e-3  # m
+DT = 1e-4  # s (coarser than the paper's 5e-5: fast, still >= 100 steps per revolution)
+
+
+def _subgrid():
+    """A few hundred cuts of the paper grid: 8 of its speeds x every 3rd width."""
+    speeds = np.round(3000.0 + 30.0 * np.array([0, 9, 23, 40, 57, 71, 88, 100]), 10)
+    widths = np.round(0.5 + 0.05 * np.arange(0, 91, 3), 10) * 1e-3
+    ss, bb = np.meshgrid(speeds, widths)
+    return ss.ravel(), bb.ravel()
+
+
+def _args(speeds, widths, feed_mm, start, **kw):
+    return dict(ks=KS, direction=U, feed=feed_mm * 1e-3, speeds_rpm=speeds, chip_widths=widths,
+                dt=DT, groove_depth=DEPTH, start=start, **kw)
+
+
+def _assert_identical(ref, out):
+    assert set(out) == set(ref) == set(CUT_OUTPUTS)
+    for k in ref:
+        a, b = ref[k], out[k]
+        assert b.dtype == a.dtype and b.shape == a.shape, k
+        if not np.array_equal(b, a, equal_nan=True):
+            same = (a == b) | (np.isnan(a) & np.isnan(b)) if a.dtype.kind == "f" else a == b
+            raise AssertionError(f"{k}: {np.sum(~same)} of {a.size} cuts differ")
+
+
+@pytest.fixture(scope="module")
+def table_law(tmp_path_factory):
+    """The Hertz law tabulated at 41 points over +-20 um, through a CSV file."""
+    hz = HertzJoint(k=7.55e9, preload=140.0)
+    d = np.linspace(-20e-6, 20e-6, 41)
+    path = tmp_path_factory.mktemp("law") / "hertz_table.csv"
+    np.savetxt(path, np.c_[d * 1e6, hz.force(d)], delimiter=",", header="deflection_um,force_N",
+               comments="", fmt="%.10g")
+    return TabulatedJoint.from_csv(path)
+
+
+@pytest.mark.parametrize("feed_mm", [0.04, 0.16])
+@pytest.mark.parametrize("start", ["step", "static"])
+def test_hertz_bit_identical(slide, hertz, feed_mm, start):
+    speeds, widths = _subgrid()
+    args = _args(speeds, widths, feed_mm, start)
+    ref = simulate_cuts(slide, hertz, **args)
+    out = simulate_cuts_lanes(slide, hertz, **args)
+    _assert_identical(ref, out)
+    # the subgrid exercises both verdicts, lost contact and flat spectra
+    assert 0 < ref["stable"].sum() < ref["stable"].size
+    assert ref["lost_contact"].any() or start == "static"
+
+
+@pytest.mark.parametrize("start", ["step", "static"])
+def test_tabulated_bit_identical(slide, table_law, start):
+    speeds, widths = _subgrid()
+    args = _args(speeds, widths, 0.04, start)
+    _assert_identical(simulate_cuts(slide, table_law, **args), simulate_cuts_lanes(slide, table_law, **args))
+
+
+def test_fine_table_falls_back_to_bisection(slide):
+    """A table with breaks 0.1 um apart: deflections cross several breaks in
+    one stage, those lanes redo the step by bisection, and still match."""
+    hz = HertzJoint(k=7.55e9, preload=140.0)
+    d = np.linspace(-20e-6, 20e-6, 401)
+    law = TabulatedJoint(d, hz.force(d))
+    speeds = np.repeat([3000.0, 4470.0], 24)
+    widths = np.tile(np.linspace(1e-3, 5e-3, 24), 2)
+    args = _args(speeds, widths, 0.16, "step")
+    _assert_identical(simulate_cuts(slide, law, **args), simulate_cuts_lanes(slide, law, **args))
+
+
+def test_linear_bit_identical(slide):
+    law = LinearJoint(k=5.995083e7)
+    speeds, widths = _subgrid()
+    args = _args(speeds, widths, 0.04, "step")
+    _assert_identical(simulate_cuts(slide, law, **args), simulate_cuts_lanes(slide, law, **args))
+
+
+def test_mixed_speeds_random_order(slide, hertz):
+    """Cuts of many speeds (off the paper grid too) in random order, and
+    widths 0 (no cutting at all) and a repeated cut."""
+    rng = np.random.default_rng(7)
+    speeds = np.concatenate([rng.choice([3000.0, 3450.0, 5010.0], 60), rng.uniform(3000.0, 6000.0, 45),
+                             [4000.0, 4000.0]])
+    widths = np.concatenate([rng.uniform(0.0, 5e-3, 105), [0.0, 2e-3]])
+    widths[:3] = 0.0
+    perm = rng.permutation(speeds.size)
+    speeds, widths = speeds[perm], widths[perm]
+    for start in ("step", "static"):
+        args = _args(speeds, widths, 0.16, start)
+        _assert_identical(simulate_cuts(slide, hertz, **args), simulate_cuts_lanes(slide, hertz, **args))
+
+
+@pytest.mark.parametrize("n_cuts", [1, LANES - 1, LANES + 5, 3 * LANES + 7])
+def test_group_not_multiple_of_lanes(slide, hertz, n_cuts):
+    """One speed with a cut count that is not a multiple of the lane count
+    (padding lanes are discarded), plus a second speed of 5 cuts."""
+    speeds = np.concatenate([np.full(n_cuts, 4170.0), np.full(5, 5580.0)])
+    widths = np.concatenate([np.linspace(0.5e-3, 5e-3, n_cuts), np.linspace(1e-3, 3e-3, 5)])
+    args = _args(speeds, widths, 0.16, "step")
+    _assert_identical(simulate_cuts(slide, hertz, **args), simulate_cuts_lanes(slide, hertz, **args))
+
+
+def test_options_pass_through(slide, hertz):
+    """Non-default criterion, spectrum and q_static arguments."""
+    speeds, widths = _subgrid()
+    speeds, widths = speeds[::4], widths[::4]
+    qs = np.column_stack([np.linspace(-1e-6, 1e-6, speeds.size), np.zeros(speeds.size)])
+    args = _args(speeds, widths, 0.16, "static", r1=1.5, r0=0.5, kick=3e-7, q_static=qs,
+                 spectrum_revs=4, spectrum_rate=2000.0, flat_tol=1e-9)
+    _assert_identical(simulate_cuts(slide, hertz, **args), simulate_cuts_lanes(slide, hertz, **args))
+
+
+@pytest.mark.parametrize("kw, name", [
+    (dict(dt=1e-3), "dt"),
+    (dict(feed=0.0), "feed"),
+    (dict(groove_depth=0.2e-3), "groove_depth"),
+    (dict(speeds_rpm=[4000.0, 5000.0], chip_widths=[1e-3]), "speeds_rpm"),
+    (dict(chip_widths=[-1e-3, 1e-3]), "chip_widths"),
+    (dict(start="kick"), "start"),
+])
+def test_bad_inputs(slide, hertz, kw, name):
+    args = dict(ks=KS, direction=U, feed=0.04e-3, groove_depth=DEPTH, dt=5e-5,
+                speeds_rpm=[6000.0, 3000.0], chip_widths=[1e-3, 2e-3])
+    args.update(kw)
+    with pytest.raises(ValueError, match=name):
+        simulate_cuts_lanes(slide, hertz, **args)
+
+
+def test_early_stop_small(slide, hertz):
+    """early_stop: the same verdicts; cuts ended early are unstable, lost
+    contact, have fewer steps, NaN a_prev and chatter frequency; the others
+    keep every output bit for bit."""
+    speeds, widths = _subgrid()
+    args = _args(speeds, widths, 0.04, "step")
+    ref = simulate_cuts_lanes(slide, hertz, **args)
+    out = simulate_cuts_lanes(slide, hertz, early_stop=True, **args)
+    assert np.array_equal(out["stable"], ref["stable"])
+    early = out["n_steps"] < ref["n_steps"]
+    assert early.any()
+    assert not out["stable"][early].any() and out["lost_contact"][early].all()
+    assert np.isnan(out["a_prev"][early]).all() and np.isnan(out["chatter_frequency"][early]).all()
+    assert np.array_equal(out["a_first"], ref["a_first"])
+    assert np.all(out["max_deflection"][early] <= ref["max_deflection"][early])
+    for k in ref:
+        assert np.array_equal(out[k][~early], ref[k][~early], equal_nan=True), k
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("feed_mm", [0.04, 0.16])
+def test_early_stop_same_verdicts_paper_grid(slide, hertz, feed_mm):
+    """On the paper grid (9191 cuts, dt 5e-5 s, step start) early_stop changes
+    no verdict."""
+    speeds = np.round(3000.0 + 30.0 * np.arange(101), 10)
+    widths = np.round(0.5 + 0.05 * np.arange(91), 10) * 1e-3
+    ss, bb = np.meshgrid(speeds, widths)
+    args = dict(_args(ss.ravel(), bb.ravel(), feed_mm, "step"), dt=5e-5)
+    ref = simulate_cuts_lanes(slide, hertz, **args)
+    out = simulate_cuts_lanes(slide, hertz, early_stop=True, **args)
+    assert np.array_equal(out["stable"], ref["stable"])
+    assert out["n_steps"].sum() < ref["n_steps"].sum()
