@@ -32,7 +32,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from pipeline.physics.joints import HertzJoint  # noqa: E402
-from pipeline.physics.simulate import simulate_cuts  # noqa: E402
+from pipeline.physics.cut import simulate_cuts  # noqa: E402
 from pipeline.physics.structure import Slide  # noqa: E402
 
 SLIDE = Slide(mass=85.0, inertia=6.0, l1=0.21, l2=0.02, l3=0.14, b1=6e3, b2=6e3)

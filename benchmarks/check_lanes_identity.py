@@ -19,6 +19,7 @@ import math
 import sys
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -26,9 +27,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline.physics.joints import HertzJoint, TabulatedJoint  # noqa: E402
-from pipeline.physics.lanes import simulate_cuts_lanes  # noqa: E402
-from pipeline.physics.simulate import simulate_cuts  # noqa: E402
+from pipeline.physics import cut  # noqa: E402
 from pipeline.physics.structure import Slide  # noqa: E402
+
+simulate_cuts = partial(cut.simulate_cuts, engine="scalar")  # the reference
+simulate_cuts_lanes = partial(cut.simulate_cuts, engine="lanes")
 
 SLIDE = Slide(mass=85.0, inertia=6.0, l1=0.21, l2=0.02, l3=0.14, b1=6e3, b2=6e3)
 HERTZ = HertzJoint(k=7.55e9, preload=140.0)

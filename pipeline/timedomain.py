@@ -15,7 +15,7 @@ import signal
 import numpy as np
 
 from .model import mm
-from .physics.simulate import simulate_cuts
+from .physics.cut import simulate_cuts
 
 #: data variables of the store: name -> (dtype, units, long_name); ``done`` is written last
 VARIABLES = {
@@ -59,7 +59,6 @@ def simulate_block(prob: dict, chip_widths_mm, speeds_rpm) -> dict:
 def simulate(prob: dict, chip_widths_mm, speeds_rpm) -> dict:
     kw = dict(prob)
     structure, law = kw.pop("structure"), kw.pop("law")
-    kw.pop("early_stop", None)
     widths = mm(chip_widths_mm)
     speeds = np.asarray(speeds_rpm, dtype=float)
     ss, bb = np.meshgrid(speeds, widths)  # (width, speed), row-major

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .simulate import free_response
+from .integrator import free_response
 
 
 def half_sine(peak: float, duration: float, dt: float, n_steps: int) -> np.ndarray:

@@ -34,10 +34,7 @@ from typing import ClassVar
 import numpy as np
 
 from . import ParameterError
-from .kernel_laws import HERTZ, LINEAR, PPOLY, evaluate_kernel_law  # noqa: F401  (re-exported)
-
-#: compatibility names of the kernel codes (the codes live in ``kernel_laws``)
-KERNEL_LINEAR, KERNEL_HERTZ, KERNEL_PPOLY = LINEAR, HERTZ, PPOLY
+from .kernel_laws import HERTZ, LINEAR, PPOLY
 
 #: every registered law by name (filled by ``JointLaw.__init_subclass__``)
 LAWS: dict[str, type["JointLaw"]] = {}

@@ -28,6 +28,8 @@ import math
 import numpy as np
 from numba import njit
 
+from .simd import always_inline
+
 LINEAR, HERTZ, PPOLY = 0, 1, 2
 CODES = {"linear": LINEAR, "hertz": HERTZ, "ppoly": PPOLY}
 
@@ -153,3 +155,126 @@ def evaluate_kernel_law(code: int, params: np.ndarray, d: float) -> tuple[float,
         return f + s * (d - x[-1]), s
     i = int(np.searchsorted(x, d, side="right") - 1)
     return cubic(i, d - x[i])
+
+# ---------------------------------------------------------------------------
+# the lane engine's form of the same laws (pipeline/physics/lanes.py)
+# ---------------------------------------------------------------------------
+#: PPOLY evaluated by bisection (the lane engine's fallback when a deflection
+#: crossed more than one break within one stage)
+PPOLY_BISECT = 3
+#: masks that keep the lane engine's indices provably >= 0 (no wraparound test)
+LANE_IDX = 0x3FFFFFFF
+
+
+@njit(cache=True, nogil=True, error_model="numpy", boundscheck=False)
+def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh):
+    """Joint force of one lane: (force, interval, its bounds, verified).
+
+    HERTZ, LINEAR: the expressions of ``law_force``.
+
+    Piecewise cubic: ``tab`` has rows of 8 (lb, ub, a, b, c, e, origin, 0); the
+    interval i in -1..n is row i + 1 with bounds [lb, ub): i = -1 the linear
+    extension left of the table ((-inf, x_first), origin x_first, a = b = 0,
+    c, e its slope and value), 0..n-1 the table intervals (origin = lb = x_i),
+    n the right extension ([x_last, inf), origin x_last); row n + 2 has lb =
+    inf. ((a t + b) t + c) t + e with t = d - origin is the scalar expression
+    on every row (on the extensions ((0 t + 0) t + c) t + e = e + c t exactly
+    for finite t; at d = x_first, interval 0 gives e, as the scalar left
+    extension does).
+
+    PPOLY: the interval ``lo`` with bounds [xl, xh) moved by at most one; of
+    the new bounds one is known (xl or xh) and the other is gathered, and the
+    bracket lb <= d < ub verifies the move (a move by more, an infinite or a
+    NaN deflection fails it: the caller redoes the step with PPOLY_BISECT).
+    PPOLY_BISECT: ``ppoly_eval``, with a branchless bisection (the same
+    interval: the bracket is unique)."""
+    always_inline()
+    if code == HERTZ:
+        up = k1 + d
+        if up < 0.0:
+            up = 0.0
+        dn = k1 - d
+        if dn < 0.0:
+            dn = 0.0
+        return k0 * (up * math.sqrt(up) - dn * math.sqrt(dn)), lo, xl, xh, True
+    if code == LINEAR:
+        return k0 * d, lo, xl, xh, True
+    n, x_first, x_last, f_l, s_l, f_r, s_r, nit = pc
+    if code == PPOLY:
+        i = lo
+        if d < xl:
+            i = lo - 1
+        if d >= xh:
+            i = lo + 1
+        if i < -1:
+            i = -1
+        if i > n:
+            i = n
+        k = lo + 1  # row whose lb is the unknown new bound (any row when staying)
+        if i < lo:
+            k = lo
+        if i > lo:
+            k = lo + 3
+        g = tab[(8 * k) & LANE_IDX]
+        lb = xl
+        ub = xh
+        if i < lo:
+            lb = g
+            ub = xl
+        if i > lo:
+            lb = xh
+            ub = g
+        ok = (lb <= d) & (d < ub) & (d > -np.inf)
+        x0 = lb
+        if i == -1:
+            x0 = ub
+        o = (8 * (i + 1)) & LANE_IDX
+        t = d - x0
+        return ((tab[o + 2] * t + tab[o + 3]) * t + tab[o + 4]) * t + tab[o + 5], i, lb, ub, ok
+    # PPOLY_BISECT: the scalar law's interval
+    if d <= x_first:
+        i = -1
+        f = f_l + s_l * (d - x_first)
+    elif d >= x_last:
+        i = n
+        f = f_r + s_r * (d - x_last)
+    else:  # x_first < d < x_last or NaN: the interval with x_i <= d < x_(i+1) (NaN: 0)
+        i = 0
+        for k in range(nit):
+            j = i + (1 << (nit - 1 - k))
+            if j <= n - 1:
+                if tab[(8 * (j + 1)) & LANE_IDX] <= d:
+                    i = j
+        o = (8 * (i + 1)) & LANE_IDX
+        t = d - tab[o + 6]
+        f = ((tab[o + 2] * t + tab[o + 3]) * t + tab[o + 4]) * t + tab[o + 5]
+    o = (8 * (i + 1)) & LANE_IDX
+    return f, i, tab[o], tab[o + 1], True
+
+
+def lane_table(code, lp):
+    """The rows of 8 of a piecewise-cubic kernel law (see ``lane_force``) and its
+    constants (n, x_first, x_last, f_left, s_left, f_right, s_right, bisection
+    steps), computed as the scalar ``ppoly_eval`` computes them."""
+    if code != PPOLY:
+        return np.zeros(8), (1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0)
+    n = int(lp[0])
+    if n < 1 or lp.size < 5 * n + 2:
+        raise ValueError("law: malformed piecewise-cubic kernel parameters")
+    x = lp[1:n + 2]
+    c = lp[n + 2:n + 2 + 4 * n].reshape(n, 4)
+    t = float(x[n]) - float(x[n - 1])
+    a, b, cc, e = (float(v) for v in c[n - 1])
+    f_r = ((a * t + b) * t + cc) * t + e  # Python floats: IEEE double, no FMA
+    s_r = (3.0 * a * t + 2.0 * b) * t + cc
+    f_l, s_l = float(c[0, 3]), float(c[0, 2])
+    tab = np.zeros((n + 3, 8))
+    tab[0, :7] = [-np.inf, x[0], 0.0, 0.0, s_l, f_l, x[0]]
+    tab[1:n + 1, 0] = x[:-1]
+    tab[1:n + 1, 1] = x[1:]
+    tab[1:n + 1, 2:6] = c
+    tab[1:n + 1, 6] = x[:-1]
+    tab[n + 1, :7] = [x[n], np.inf, 0.0, 0.0, s_r, f_r, x[n]]
+    tab[n + 2, :2] = [np.inf, np.inf]
+    nit = max(1, int(n - 1).bit_length())  # steps of 2^k covering 0..n-1
+    return tab.ravel(), (n, float(x[0]), float(x[n]), f_l, s_l, f_r, s_r, nit)

@@ -1,8 +1,8 @@
-"""Lane engine: the time-domain chatter simulation of ``simulate.simulate_cuts``
+"""Lane engine: the time-domain chatter simulation of ``cut.simulate_cuts``
 with cuts integrated in SIMD lockstep, bit-identical to the scalar engine.
 
-Same model, same arguments, same outputs bit for bit (see ``simulate`` for the
-model, the starts and the outputs). Entry point: ``simulate_cuts_lanes``.
+Same model, same arguments, same outputs bit for bit (see ``cut`` for the
+model, the starts and the outputs). Entry point: ``run_lanes``.
 
 Lanes
 -----
@@ -13,7 +13,7 @@ clamps ``max(., 0)`` of the Hertz law, the window updates are selects), so
 LLVM vectorizes them: 2 vectors of 8 doubles with AVX-512 (the kernels ask
 for 512-bit vectors, see ``_simd_hints``), 4 of 4 with AVX2.
 
-Cuts are grouped by spindle speed: ``simulate_cuts_lanes`` sorts them by
+Cuts are grouped by spindle speed: ``run_lanes`` sorts them by
 delay ``T/dt`` and cuts the sorted list into groups of ``LANES``, so a group
 holds the cuts of one speed, or at a speed boundary the last cuts of one speed
 and the first of the next (one delay per lane; the group runs to its largest
@@ -42,7 +42,7 @@ Layout
 
 Bit-identity
 ------------
-Each lane evaluates exactly the scalar expressions of ``simulate._run_cut``,
+Each lane evaluates exactly the scalar expressions of ``cut._run_cut``,
 ``_rk4_step``, ``_accel``, ``_cut_force`` and ``_law_force`` in their order
 (including ``0.0 + force``, the products with zero entries of the inverse
 mass matrix, the left-to-right Lagrange sums, the ``d <= x_first`` /
@@ -52,11 +52,11 @@ computed by the same compiled expressions. Numba compiles without
 (there is no ``vfmadd`` in the kernels); IEEE add, sub, mul, div and sqrt are
 correctly rounded in vector and scalar form alike, and a select yields what
 the scalar branch yields. The running window extrema use the comparisons of
-``simulate._half_p2p`` in the same sample order. The spectral window repeats
-``simulate._spectrum_row`` per lane (sums in the scalar order, vectorized over
+``cut._half_p2p`` in the same sample order. The spectral window repeats
+``cut._spectrum_row`` per lane (sums in the scalar order, vectorized over
 the lanes that share a window; the Hann window is precomputed by the same
-expression and libm ``cos``); the verdict repeats ``simulate._simulate_block``
-and the peak is ``simulate._peak_frequency``, each cut zero-padded to its own
+expression and libm ``cos``); the verdict repeats ``cut._simulate_block``
+and the peak is ``cut.peak_frequency``, each cut zero-padded to its own
 length.
 
 The tabulated (piecewise-cubic) law needs the interval of each deflection;
@@ -102,54 +102,21 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from llvmlite import ir
-from numba import njit, types
-from numba.extending import intrinsic
+from numba import njit
 
-from .joints import KERNEL_HERTZ, KERNEL_LINEAR, KERNEL_PPOLY
-from .simulate import (_MIN_REVS, _MIN_STEPS_PER_REV, _ROUNDOFF, _law_args, _peak_frequency,
-                       _positive, _structure_tuple, static_state)
+from .cut import _ROUNDOFF, CutProblem, empty_outputs, peak_frequency
+from .integrator import lagrange4
+from .kernel_laws import HERTZ, LANE_IDX as _IDX, LINEAR, PPOLY, PPOLY_BISECT, lane_force, lane_table
+from .simd import always_inline, vector_hints
 
-__all__ = ["simulate_cuts_lanes", "LANES"]
+__all__ = ["run_lanes", "LANES"]
 
 #: cuts integrated in lockstep (a compile-time constant of the kernels)
 LANES = 16
 _L = LANES
 _C = 1  # ring slot of r(step 0 + jb) (see the module docstring)
-_IDX = 0x3FFFFFFF  # masks that keep indices provably >= 0 (no wraparound test)
 
 _JIT = dict(cache=True, nogil=True, error_model="numpy", boundscheck=False)
-
-
-@intrinsic
-def _simd_hints(typingctx):
-    """Attributes of the function being compiled (an intrinsic is lowered into
-    its caller): ``noalias`` on the data pointers of its array arguments (the
-    callers pass distinct arrays; without it the vectorizer cannot prove that
-    the gathers of the joint table or the ring loads do not alias the lane
-    state) and ``prefer-vector-width=512`` (LLVM's default for AVX-512 cores
-    is 256 bits)."""
-    def codegen(context, builder, signature, args):
-        fn = builder.function
-        for a in fn.args:
-            if isinstance(a.type, ir.PointerType) and a.name.startswith("arg.") and a.name.endswith(".4"):
-                a.add_attribute("noalias")
-        set.add(fn.attributes, '"prefer-vector-width"="512"')
-        return context.get_dummy_value()
-    return types.none(), codegen
-
-
-@intrinsic
-def _always_inline(typingctx):
-    """Mark the function being compiled ``alwaysinline`` for LLVM. The lane
-    helpers are compiled once each (a numba-level inline copies their IR at
-    every call site and makes compilation very slow) and LLVM inlines them
-    into the kernels, where the law code is a constant and the lane loops
-    vectorize."""
-    def codegen(context, builder, signature, args):
-        builder.function.attributes.add("alwaysinline")
-        return context.get_dummy_value()
-    return types.none(), codegen
 
 
 # rows of the lane state S (each LANES doubles)
@@ -171,102 +138,16 @@ _EARLY_GAIN = 2.0
 
 
 # ---------------------------------------------------------------------------
-# per-lane arithmetic: the scalar expressions of simulate.py, in their order
+# per-lane arithmetic: the scalar engine's expressions (cut, integrator, kernel_laws), in their order
 # ---------------------------------------------------------------------------
 @njit(**_JIT)
-def _force(code, k0, k1, tab, pc, d, lo, xl, xh):
-    """Joint force of one lane: (force, interval, its bounds, verified).
-
-    code 1 Hertz, 0 linear (the expressions of simulate._law_force).
-
-    Piecewise cubic: ``tab`` has rows of 8 (lb, ub, a, b, c, e, origin, 0); the
-    interval i in -1..n is row i + 1 with bounds [lb, ub): i = -1 the linear
-    extension left of the table ((-inf, x_first), origin x_first, a = b = 0,
-    c, e its slope and value), 0..n-1 the table intervals (origin = lb = x_i),
-    n the right extension ([x_last, inf), origin x_last); row n + 2 has lb =
-    inf. ((a t + b) t + c) t + e with t = d - origin is the scalar expression
-    on every row (on the extensions ((0 t + 0) t + c) t + e = e + c t exactly
-    for finite t; at d = x_first, interval 0 gives e, as the scalar left
-    extension does).
-
-    code 2: the interval ``lo`` with bounds [xl, xh) moved by at most one; of
-    the new bounds one is known (xl or xh) and the other is gathered, and the
-    bracket lb <= d < ub verifies the move (a move by more, an infinite or a
-    NaN deflection fails it: the caller redoes the step with code 3).
-    code 3: simulate._ppoly_eval, with a branchless bisection (the same
-    interval: the bracket is unique)."""
-    _always_inline()
-    if code == 1:
-        up = k1 + d
-        if up < 0.0:
-            up = 0.0
-        dn = k1 - d
-        if dn < 0.0:
-            dn = 0.0
-        return k0 * (up * math.sqrt(up) - dn * math.sqrt(dn)), lo, xl, xh, True
-    if code == 0:
-        return k0 * d, lo, xl, xh, True
-    n, x_first, x_last, f_l, s_l, f_r, s_r, nit = pc
-    if code == 2:
-        i = lo
-        if d < xl:
-            i = lo - 1
-        if d >= xh:
-            i = lo + 1
-        if i < -1:
-            i = -1
-        if i > n:
-            i = n
-        k = lo + 1  # row whose lb is the unknown new bound (any row when staying)
-        if i < lo:
-            k = lo
-        if i > lo:
-            k = lo + 3
-        g = tab[(8 * k) & _IDX]
-        lb = xl
-        ub = xh
-        if i < lo:
-            lb = g
-            ub = xl
-        if i > lo:
-            lb = xh
-            ub = g
-        ok = (lb <= d) & (d < ub) & (d > -np.inf)
-        x0 = lb
-        if i == -1:
-            x0 = ub
-        o = (8 * (i + 1)) & _IDX
-        t = d - x0
-        return ((tab[o + 2] * t + tab[o + 3]) * t + tab[o + 4]) * t + tab[o + 5], i, lb, ub, ok
-    # code 3: the scalar law
-    if d <= x_first:
-        i = -1
-        f = f_l + s_l * (d - x_first)
-    elif d >= x_last:
-        i = n
-        f = f_r + s_r * (d - x_last)
-    else:  # x_first < d < x_last or NaN: the interval with x_i <= d < x_(i+1) (NaN: 0)
-        i = 0
-        for k in range(nit):
-            j = i + (1 << (nit - 1 - k))
-            if j <= n - 1:
-                if tab[(8 * (j + 1)) & _IDX] <= d:
-                    i = j
-        o = (8 * (i + 1)) & _IDX
-        t = d - tab[o + 6]
-        f = ((tab[o + 2] * t + tab[o + 3]) * t + tab[o + 4]) * t + tab[o + 5]
-    o = (8 * (i + 1)) & _IDX
-    return f, i, tab[o], tab[o + 1], True
-
-
-@njit(**_JIT)
 def _accel(st, code, k0, k1, tab, pc, q1, q2, v1, v2, force, j1):
-    _always_inline()
+    always_inline()
     lo1, xl1, xh1, lo2, xl2, xh2, ok = j1
     d1 = st[4] * q1 + st[5] * q2
     d2 = st[6] * q1 + st[7] * q2
-    F1, lo1, xl1, xh1, ok1 = _force(code, k0, k1, tab, pc, d1, lo1, xl1, xh1)
-    F2, lo2, xl2, xh2, ok2 = _force(code, k0, k1, tab, pc, d2, lo2, xl2, xh2)
+    F1, lo1, xl1, xh1, ok1 = lane_force(code, k0, k1, tab, pc, d1, lo1, xl1, xh1)
+    F2, lo2, xl2, xh2, ok2 = lane_force(code, k0, k1, tab, pc, d2, lo2, xl2, xh2)
     f1 = F1 + st[10] * (st[4] * v1 + st[5] * v2)
     f2 = F2 + st[11] * (st[6] * v1 + st[7] * v2)
     g1 = st[8] * force - (st[4] * f1 + st[6] * f2)
@@ -277,7 +158,7 @@ def _accel(st, code, k0, k1, tab, pc, q1, q2, v1, v2, force, j1):
 
 @njit(**_JIT)
 def _cut_force(st, gain, h0, q1, q2, rdel):
-    _always_inline()
+    always_inline()
     h = h0 - (st[8] * q1 + st[9] * q2) - rdel
     f = gain * h
     if not h > 0.0:
@@ -287,9 +168,9 @@ def _cut_force(st, gain, h0, q1, q2, rdel):
 
 @njit(**_JIT)
 def _step(st, code, k0, k1, tab, pc, q1, q2, v1, v2, dt, gain, h0, ra, rb, rc, j):
-    """One RK4 step of one lane (simulate._rk4_step without external force);
+    """One RK4 step of one lane (integrator.rk4_step without external force);
     j = the law intervals (lo1, xl1, xh1, lo2, xl2, xh2, verified)."""
-    _always_inline()
+    always_inline()
     hdt = 0.5 * dt
     a1, a2, j = _accel(st, code, k0, k1, tab, pc, q1, q2, v1, v2,
                        0.0 + _cut_force(st, gain, h0, q1, q2, ra), j)
@@ -319,17 +200,8 @@ def _step(st, code, k0, k1, tab, pc, q1, q2, v1, v2, dt, gain, h0, ra, rb, rc, j
 
 
 @njit(**_JIT)
-def _lagrange4(f):
-    _always_inline()
-    return (-f * (f - 1.0) * (f - 2.0) / 6.0,
-            (f + 1.0) * (f - 1.0) * (f - 2.0) / 2.0,
-            -(f + 1.0) * f * (f - 2.0) / 2.0,
-            (f + 1.0) * f * (f - 1.0) / 6.0)
-
-
-@njit(**_JIT)
 def _load_j(S, l):
-    _always_inline()
+    always_inline()
     L = _L
     return (int(S[_LO1 * L + l]), S[_XL1 * L + l], S[_XH1 * L + l],
             int(S[_LO2 * L + l]), S[_XL2 * L + l], S[_XH2 * L + l], True)
@@ -337,7 +209,7 @@ def _load_j(S, l):
 
 @njit(**_JIT)
 def _store_j(S, l, j):
-    _always_inline()
+    always_inline()
     L = _L
     lo1, xl1, xh1, lo2, xl2, xh2, ok = j
     S[_LO1 * L + l] = lo1
@@ -353,7 +225,7 @@ def _store_j(S, l, j):
 def _finish(S, l, q1, q2, v1, v2, rdc, fi, h0, p0, p1, early, r1):
     """After the step of lane l: new state, x_P, new surface r (to the RNEW
     row), lost contact, max |x_P| (both up to the lane's own last step)."""
-    _always_inline()
+    always_inline()
     L = _L
     S[_Q1 * L + l] = q1
     S[_Q2 * L + l] = q2
@@ -389,7 +261,7 @@ def _finish(S, l, q1, q2, v1, v2, rdc, fi, h0, p0, p1, early, r1):
 @njit(**_JIT)
 def _setup(st, code, k0, k1, tab, pc, h0, delays, nsteps, gains, q0, r_init, S, R, OFF):
     """Per-lane parameters (Lagrange weights and stencil shift, ring offsets,
-    window bounds as in simulate._run_cut / _simulate_block), the start (q' =
+    window bounds as in cut._run_cut / _simulate_block), the start (q' =
     0), the surface history r_init and the quantities of sample 0. Returns
     (last sample of the first-revolution window, first sample of the
     previous-5-revolutions window) over the lanes."""
@@ -404,8 +276,8 @@ def _setup(st, code, k0, k1, tab, pc, h0, delays, nsteps, gains, q0, r_init, S, 
         fb = (0.5 - d) - jb
         jc = int(math.floor(1.0 - d))
         fc = (1.0 - d) - jc
-        wb0, wb1, wb2, wb3 = _lagrange4(fb)
-        wc0, wc1, wc2, wc3 = _lagrange4(fc)
+        wb0, wb1, wb2, wb3 = lagrange4(fb)
+        wc0, wc1, wc2, wc3 = lagrange4(fc)
         S[_WB0 * L + l] = wb0
         S[_WB1 * L + l] = wb1
         S[_WB2 * L + l] = wb2
@@ -460,9 +332,9 @@ def _setup(st, code, k0, k1, tab, pc, h0, delays, nsteps, gains, q0, r_init, S, 
         S[_QHI * L + l] = -np.inf
         S[_DEC * L + l] = 0.0
         j = (0, 0.0, 0.0, 0, 0.0, 0.0, True)
-        if code == KERNEL_PPOLY:  # start intervals by bisection
-            _, lo1, xl1, xh1, _ = _force(3, k0, k1, tab, pc, st[4] * q1 + st[5] * q2, 0, 0.0, 0.0)
-            _, lo2, xl2, xh2, _ = _force(3, k0, k1, tab, pc, st[6] * q1 + st[7] * q2, 0, 0.0, 0.0)
+        if code == PPOLY:  # start intervals by bisection
+            _, lo1, xl1, xh1, _ = lane_force(PPOLY_BISECT, k0, k1, tab, pc, st[4] * q1 + st[5] * q2, 0, 0.0, 0.0)
+            _, lo2, xl2, xh2, _ = lane_force(PPOLY_BISECT, k0, k1, tab, pc, st[6] * q1 + st[7] * q2, 0, 0.0, 0.0)
             j = (lo1, xl1, xh1, lo2, xl2, xh2, True)
         _store_j(S, l, j)
     return af_end, ap_start
@@ -500,7 +372,7 @@ def _integrate(st, code, k0, k1, tab, pc, h0, dt, n_max, off0, af_end, ap_start,
                                       S[_Q1 * L + l], S[_Q2 * L + l], S[_V1 * L + l], S[_V2 * L + l],
                                       dt, S[_GAIN * L + l], h0, S[_RD * L + l], rdb, rdc,
                                       _load_j(S, l))
-            if code == KERNEL_PPOLY:  # keep the old state until the intervals are verified
+            if code == PPOLY:  # keep the old state until the intervals are verified
                 S[_N1 * L + l] = q1
                 S[_N2 * L + l] = q2
                 S[_N3 * L + l] = v1
@@ -510,10 +382,10 @@ def _integrate(st, code, k0, k1, tab, pc, h0, dt, n_max, off0, af_end, ap_start,
                 _store_j(S, l, j)
             else:
                 _finish(S, l, q1, q2, v1, v2, rdc, fi, h0, p0, p1, early, r1)
-        if code == KERNEL_PPOLY:
+        if code == PPOLY:
             for l in range(L):  # an interval moved by more than one: redo by bisection
                 if S[_OK * L + l] == 0.0:
-                    q1, q2, v1, v2, j = _step(st, 3, k0, k1, tab, pc,
+                    q1, q2, v1, v2, j = _step(st, PPOLY_BISECT, k0, k1, tab, pc,
                                               S[_Q1 * L + l], S[_Q2 * L + l], S[_V1 * L + l],
                                               S[_V2 * L + l], dt, S[_GAIN * L + l], h0, S[_RD * L + l],
                                               S[_RDB * L + l], S[_RDC * L + l], _load_j(S, l))
@@ -583,7 +455,7 @@ def _early_lane(S, l, fi, r1):
     peak-to-peak exceeds _EARLY_GAIN * r1 * A_first; a lane is decided after
     _EARLY_REVS consecutive qualifying revolutions (QLO, QHI: the extrema over
     them)."""
-    _always_inline()
+    always_inline()
     L = _L
     v = S[_XP * L + l]
     w1 = S[_W1 * L + l]
@@ -629,14 +501,14 @@ def _early_lane(S, l, fi, r1):
 
 @njit(**_JIT)
 def _hann(n_dec, win):
-    """The Hann window of simulate._spectrum_row (same expression)."""
+    """The Hann window of cut._spectrum_row (same expression)."""
     for j in range(n_dec):
         win[j] = 0.5 - 0.5 * math.cos(2.0 * math.pi * (j + 0.5) / n_dec)
 
 
 @njit(**_JIT)
 def _spectra(lane, n_dec, m_dec, i_lo, done, S, X, Y, wins, win_of, row0, spec):
-    """simulate._spectrum_row of every real lane (peak-to-peak to the P2P row,
+    """cut._spectrum_row of every real lane (peak-to-peak to the P2P row,
     windowed rows to spec[row0 + l]). Lanes with the same window (start and
     length; all lanes of a one-speed group) are block-averaged and detrended
     together, vectorized over the lanes with each lane's sums in the scalar
@@ -706,7 +578,7 @@ def _spectra(lane, n_dec, m_dec, i_lo, done, S, X, Y, wins, win_of, row0, spec):
 def _verdicts(lane, n_dec, m_dec, i_lo, done, r1, r0, flat_tol, S, X, Y, wins, win_of, row0,
               max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
     """Outputs of the real lanes (lane[l] >= 0: cut index) from the lane state,
-    as simulate._simulate_block; spectral rows to spec[row0 + l]. A lane whose
+    as cut._simulate_block; spectral rows to spec[row0 + l]. A lane whose
     run was ended early (done < its steps) is decided unstable (early_stop)."""
     L = _L
     _spectra(lane, n_dec, m_dec, i_lo, done, S, X, Y, wins, win_of, row0, spec)
@@ -714,7 +586,7 @@ def _verdicts(lane, n_dec, m_dec, i_lo, done, r1, r0, flat_tol, S, X, Y, wins, w
         c = lane[l]
         if c < 0:
             continue
-        if done < S[_NL * L + l]:  # early stop (see simulate_cuts_lanes)
+        if done < S[_NL * L + l]:  # early stop (see run_lanes)
             n_out[c] = done
             lost[c] = S[_LOST * L + l] != 0.0
             max_defl[c] = S[_MX * L + l]
@@ -803,8 +675,8 @@ def _run_groups(st, code, early, law, cuts, prm, work, outs):
 def _groups_hertz(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0, r_init,
                   n_dec, m_dec, r1, r0, flat_tol, S, R, X, Y, OFF, wins, win_of,
                   d_l, n_l, g_l, q_l, r_l, max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
-    _simd_hints()
-    return _run_groups(st, KERNEL_HERTZ, False, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
+    vector_hints()
+    return _run_groups(st, HERTZ, False, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
                        (h0, dt, m_dec, r1, r0, flat_tol), (S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l),
                        (max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out))
 
@@ -813,8 +685,8 @@ def _groups_hertz(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0
 def _groups_hertz_early(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0, r_init,
                         n_dec, m_dec, r1, r0, flat_tol, S, R, X, Y, OFF, wins, win_of,
                         d_l, n_l, g_l, q_l, r_l, max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
-    _simd_hints()
-    return _run_groups(st, KERNEL_HERTZ, True, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
+    vector_hints()
+    return _run_groups(st, HERTZ, True, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
                        (h0, dt, m_dec, r1, r0, flat_tol), (S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l),
                        (max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out))
 
@@ -823,8 +695,8 @@ def _groups_hertz_early(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gai
 def _groups_linear(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0, r_init,
                    n_dec, m_dec, r1, r0, flat_tol, S, R, X, Y, OFF, wins, win_of,
                    d_l, n_l, g_l, q_l, r_l, max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
-    _simd_hints()
-    return _run_groups(st, KERNEL_LINEAR, False, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
+    vector_hints()
+    return _run_groups(st, LINEAR, False, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
                        (h0, dt, m_dec, r1, r0, flat_tol), (S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l),
                        (max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out))
 
@@ -833,8 +705,8 @@ def _groups_linear(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q
 def _groups_linear_early(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0, r_init,
                          n_dec, m_dec, r1, r0, flat_tol, S, R, X, Y, OFF, wins, win_of,
                          d_l, n_l, g_l, q_l, r_l, max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
-    _simd_hints()
-    return _run_groups(st, KERNEL_LINEAR, True, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
+    vector_hints()
+    return _run_groups(st, LINEAR, True, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
                        (h0, dt, m_dec, r1, r0, flat_tol), (S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l),
                        (max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out))
 
@@ -843,8 +715,8 @@ def _groups_linear_early(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, ga
 def _groups_ppoly(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0, r_init,
                   n_dec, m_dec, r1, r0, flat_tol, S, R, X, Y, OFF, wins, win_of,
                   d_l, n_l, g_l, q_l, r_l, max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
-    _simd_hints()
-    return _run_groups(st, KERNEL_PPOLY, False, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
+    vector_hints()
+    return _run_groups(st, PPOLY, False, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
                        (h0, dt, m_dec, r1, r0, flat_tol), (S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l),
                        (max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out))
 
@@ -853,143 +725,34 @@ def _groups_ppoly(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0
 def _groups_ppoly_early(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0, r_init,
                         n_dec, m_dec, r1, r0, flat_tol, S, R, X, Y, OFF, wins, win_of,
                         d_l, n_l, g_l, q_l, r_l, max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
-    _simd_hints()
-    return _run_groups(st, KERNEL_PPOLY, True, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
+    vector_hints()
+    return _run_groups(st, PPOLY, True, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
                        (h0, dt, m_dec, r1, r0, flat_tol), (S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l),
                        (max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out))
 
 
-_KERNELS = {(KERNEL_HERTZ, False): _groups_hertz, (KERNEL_HERTZ, True): _groups_hertz_early,
-            (KERNEL_LINEAR, False): _groups_linear, (KERNEL_LINEAR, True): _groups_linear_early,
-            (KERNEL_PPOLY, False): _groups_ppoly, (KERNEL_PPOLY, True): _groups_ppoly_early}
+_KERNELS = {(HERTZ, False): _groups_hertz, (HERTZ, True): _groups_hertz_early,
+            (LINEAR, False): _groups_linear, (LINEAR, True): _groups_linear_early,
+            (PPOLY, False): _groups_ppoly, (PPOLY, True): _groups_ppoly_early}
 
 
 # ---------------------------------------------------------------------------
 # public API
 # ---------------------------------------------------------------------------
-def _ppoly_table(code, lp):
-    """The rows of 8 of a piecewise-cubic kernel law (see ``_force``) and its
-    constants (n, x_first, x_last, f_left, s_left, f_right, s_right, bisection
-    steps), computed as the scalar ``_ppoly_eval`` computes them."""
-    if code != KERNEL_PPOLY:
-        return np.zeros(8), (1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0)
-    n = int(lp[0])
-    if n < 1 or lp.size < 5 * n + 2:
-        raise ValueError("law: malformed piecewise-cubic kernel parameters")
-    x = lp[1:n + 2]
-    c = lp[n + 2:n + 2 + 4 * n].reshape(n, 4)
-    t = float(x[n]) - float(x[n - 1])
-    a, b, cc, e = (float(v) for v in c[n - 1])
-    f_r = ((a * t + b) * t + cc) * t + e  # Python floats: IEEE double, no FMA
-    s_r = (3.0 * a * t + 2.0 * b) * t + cc
-    f_l, s_l = float(c[0, 3]), float(c[0, 2])
-    tab = np.zeros((n + 3, 8))
-    tab[0, :7] = [-np.inf, x[0], 0.0, 0.0, s_l, f_l, x[0]]
-    tab[1:n + 1, 0] = x[:-1]
-    tab[1:n + 1, 1] = x[1:]
-    tab[1:n + 1, 2:6] = c
-    tab[1:n + 1, 6] = x[:-1]
-    tab[n + 1, :7] = [x[n], np.inf, 0.0, 0.0, s_r, f_r, x[n]]
-    tab[n + 2, :2] = [np.inf, np.inf]
-    nit = max(1, int(n - 1).bit_length())  # steps of 2^k covering 0..n-1
-    return tab.ravel(), (n, float(x[0]), float(x[n]), f_l, s_l, f_r, s_r, nit)
-
-
-def simulate_cuts_lanes(structure, law, *, ks, direction, feed, speeds_rpm, chip_widths, dt,
-                        groove_depth, r1=1.0, r0=1e-6, start="step", kick=1e-7, q_static=None,
-                        spectrum_revs=20, spectrum_rate=5000.0, flat_tol=1e-12, block=32,
-                        early_stop=False):
-    """``simulate.simulate_cuts`` with the cuts in SIMD lanes: same arguments
-    (``block`` is accepted and unused), same returned dict, bit for bit
-    (module docstring). Cuts may come in any order and mix of speeds.
-
-    ``early_stop`` (default False): end a group of cuts once all of them are
-    decided unstable (module docstring, "Early decisions": the bound used and
-    the outputs that then differ).
-    """
-    st = _structure_tuple(structure)
-    code, k0, k1, lp = _law_args(law)
-    ks = _positive("ks", ks)
-    u = float(direction)
-    if not math.isfinite(u):
-        raise ValueError(f"direction={direction!r}: must be finite")
-    h0 = _positive("feed", feed)
-    dt = _positive("dt", dt)
-    depth = _positive("groove_depth", groove_depth)
-    r1 = float(r1)
-    r0 = float(r0)
-    if not (math.isfinite(r1) and r1 > 0 and math.isfinite(r0) and r0 >= 0):
-        raise ValueError(f"r1={r1!r}, r0={r0!r}: need r1 > 0 and r0 >= 0")
-    speeds = np.atleast_1d(np.asarray(speeds_rpm, dtype=float))
-    widths = np.atleast_1d(np.asarray(chip_widths, dtype=float))
-    if speeds.ndim != 1 or speeds.size == 0:
-        raise ValueError("speeds_rpm: need a non-empty 1-D array")
-    if widths.ndim != 1 or widths.size == 0:
-        raise ValueError("chip_widths: need a non-empty 1-D array")
-    if speeds.shape != widths.shape:
-        raise ValueError(f"speeds_rpm {speeds.shape} and chip_widths {widths.shape}: "
-                         "need the same length (one entry per cut)")
-    if not np.all(np.isfinite(speeds) & (speeds > 0)):
-        raise ValueError("speeds_rpm: must be positive and finite")
-    if not np.all(np.isfinite(widths) & (widths >= 0)):
-        raise ValueError("chip_widths: must be non-negative and finite")
-    delays = 60.0 / speeds / dt
-    if delays.min() < _MIN_STEPS_PER_REV:
-        raise ValueError(
-            f"dt={dt!r}: gives {delays.min():.1f} steps per revolution at {speeds.max():g} rpm, "
-            f"need at least {_MIN_STEPS_PER_REV}")
-    n_rev = depth / h0
-    if n_rev < _MIN_REVS:
-        raise ValueError(f"groove_depth={groove_depth!r} / feed={feed!r}: {n_rev:.3g} revolutions, "
-                         f"the stability criterion needs at least {_MIN_REVS}")
-    if start not in ("step", "static"):
-        raise ValueError(f"start={start!r}: allowed are 'step', 'static'")
-    spectrum_revs = float(spectrum_revs)
-    if not spectrum_revs > 0:
-        raise ValueError(f"spectrum_revs={spectrum_revs!r}: must be positive")
-    spectrum_rate = _positive("spectrum_rate", spectrum_rate)
-    if int(block) < 1:
-        raise ValueError(f"block={block!r}: must be >= 1")
-
-    n_cuts = speeds.size
-    nsteps = np.rint(n_rev * delays).astype(np.int64)
+def run_lanes(prob: CutProblem, *, early_stop: bool = False) -> dict:
+    """Integrate the cuts of ``prob`` in lanes (module docstring); the outputs of
+    ``cut.simulate_cuts``, bit for bit the scalar engine's. ``early_stop``: end
+    a group of cuts once all of them are decided unstable (module docstring,
+    "Early decisions": the bound used and the outputs that then differ)."""
+    n_cuts = prob.n_cuts
+    delays, nsteps, n_dec, nfft_cut = prob.delays, prob.nsteps, prob.n_dec, prob.nfft_cut
     if nsteps.max() + delays.max() >= _IDX // 64:
-        raise ValueError(f"dt={dt!r}: {int(nsteps.max())} steps per cut, too many for the lane engine's indices")
-    gains = u * ks * widths
-    q0 = np.zeros((n_cuts, 2))
-    r_init = np.zeros(n_cuts)
-    if start == "static":
-        if q_static is None:
-            qs = static_state(structure, law, gains * h0)
-        else:
-            qs = np.asarray(q_static, dtype=float)
-            if qs.shape != (n_cuts, 2) or not np.all(np.isfinite(qs)):
-                raise ValueError(f"q_static: need a finite ({n_cuts}, 2) array, got {qs.shape}")
-        p = np.asarray(structure.tool_vector, dtype=float)
-        r_init = -(qs @ p)  # rest: h = h0 - x_P0 - r = h0
-        q0 = qs + float(kick) * p / (p @ p)
-    q0 = np.ascontiguousarray(q0)
-
-    m_dec = max(1, int(math.floor(1.0 / (dt * spectrum_rate))))
-    revs = np.minimum(spectrum_revs, 0.5 * n_rev)
-    n_dec = np.maximum(np.rint(revs * delays / m_dec).astype(np.int64), 8)
-    n_dec = np.minimum(n_dec, nsteps // m_dec)
-    nfft_cut = 1 << np.ceil(np.log2(2 * n_dec)).astype(np.int64)
-    fs = 1.0 / (m_dec * dt)
-    tab, pc = _ppoly_table(code, lp)
-
-    out = {
-        "max_deflection": np.empty(n_cuts),
-        "amplitude": np.empty(n_cuts),
-        "chatter_frequency": np.full(n_cuts, np.nan),
-        "lost_contact": np.zeros(n_cuts, dtype=np.bool_),
-        "stable": np.zeros(n_cuts, dtype=np.bool_),
-        "a_first": np.empty(n_cuts),
-        "a_prev": np.empty(n_cuts),
-        "n_steps": nsteps.copy(),
-    }
+        raise ValueError(f"dt={prob.dt!r}: {int(nsteps.max())} steps per cut, too many for the lane engine's indices")
+    m_dec = prob.m_dec
+    tab, pc = lane_table(prob.code, prob.lp)
+    out = empty_outputs(prob)
     L = _L
-    kernel = _KERNELS[code, bool(early_stop)]
+    kernel = _KERNELS[prob.code, bool(early_stop)]
     S = np.zeros(_NROWS * L)
     OFF = np.zeros(L, dtype=np.int64)
     slots = 1 << int(math.ceil(math.log2(math.ceil(delays.max()) + 8)))
@@ -1015,10 +778,11 @@ def simulate_cuts_lanes(structure, law, *, ks, direction, feed, speeds_rpm, chip
     groups = groups.reshape(n_groups, L)
     per_call = 32  # groups per compiled call (spectral rows for their FFT)
     spec = np.zeros((per_call * L, int(nfft_cut.max())))
-    args = (st, k0, k1, tab, pc, h0, dt)
+    args = (prob.st, prob.k0, prob.k1, tab, pc, prob.h0, prob.dt)
+    gains, q0, r_init, r1, r0 = prob.gains, prob.q0, prob.r_init, prob.r1, prob.r0
     for g0 in range(0, n_groups, per_call):
         gs = np.ascontiguousarray(groups[g0:g0 + per_call])
-        kernel(*args, gs, delays, nsteps, gains, q0, r_init, n_dec, m_dec, r1, r0, float(flat_tol),
+        kernel(*args, gs, delays, nsteps, gains, q0, r_init, n_dec, m_dec, r1, r0, prob.flat_tol,
                S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l,
                out["max_deflection"], out["amplitude"], out["a_first"], out["a_prev"],
                out["lost_contact"], out["stable"], flat, spec, out["n_steps"])
@@ -1030,5 +794,5 @@ def simulate_cuts_lanes(structure, law, *, ks, direction, feed, speeds_rpm, chip
             if rows[-1] - rows[0] + 1 == rows.size:  # contiguous (the usual case): a view, no copy
                 rows = slice(rows[0], rows[-1] + 1)
             c = cuts[rows]
-            out["chatter_frequency"][c] = _peak_frequency(spec[rows, :nf], fs, flat[c])
+            out["chatter_frequency"][c] = peak_frequency(spec[rows, :nf], prob.fs, flat[c])
     return out

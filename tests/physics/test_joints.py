@@ -2,7 +2,8 @@
 import numpy as np
 import pytest
 
-from pipeline.physics.joints import (HertzJoint, LinearJoint, TabulatedJoint, evaluate_kernel_law)
+from pipeline.physics.joints import HertzJoint, LinearJoint, TabulatedJoint
+from pipeline.physics.kernel_laws import evaluate_kernel_law
 
 
 def test_preload_deflection_and_closed_forms(hertz):

@@ -1,13 +1,19 @@
 """The lane engine (pipeline.physics.lanes) against the scalar engine
-(pipeline.physics.simulate): every output of every cut bit-identical."""
+(simulate_cuts(..., engine="scalar")): every output of every cut bit-identical."""
 import math
 
 import numpy as np
 import pytest
 
 from pipeline.physics.joints import HertzJoint, LinearJoint, TabulatedJoint
-from pipeline.physics.lanes import LANES, simulate_cuts_lanes
-from pipeline.physics.simulate import CUT_OUTPUTS, simulate_cuts
+from functools import partial
+
+from pipeline.physics import cut
+from pipeline.physics.cut import CUT_OUTPUTS
+from pipeline.physics.lanes import LANES
+
+simulate_cuts = partial(cut.simulate_cuts, engine="scalar")
+simulate_cuts_lanes = partial(cut.simulate_cuts, engine="lanes")
 
 KS = 3500e6  # N/m^2
 U = math.sin(math.radians(30.0))

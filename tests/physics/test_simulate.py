@@ -4,9 +4,12 @@ load split, and a convergence study in dt."""
 import numpy as np
 import pytest
 
-from pipeline.physics.joints import (KERNEL_HERTZ, KERNEL_LINEAR, KERNEL_PPOLY, HertzJoint, LinearJoint,
-                                     TabulatedJoint, evaluate_kernel_law)
-from pipeline.physics.simulate import free_response, kernel_law_eval, simulate_cuts, static_state
+from pipeline.physics.joints import (HertzJoint, LinearJoint,
+                                     TabulatedJoint)
+from pipeline.physics.cut import simulate_cuts
+from pipeline.physics.integrator import free_response, static_state
+from pipeline.physics.kernel_laws import HERTZ as KERNEL_HERTZ, LINEAR as KERNEL_LINEAR, PPOLY as KERNEL_PPOLY
+from pipeline.physics.kernel_laws import evaluate_kernel_law, kernel_law_eval
 from pipeline.physics.structure import modes, receptance
 
 KS = 3500e6  # N/m^2

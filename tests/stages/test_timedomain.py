@@ -21,7 +21,7 @@ import zarr
 import pipeline.cluster
 from pipeline.config import ConfigError
 from pipeline.physics.joints import HertzJoint
-from pipeline.physics.simulate import simulate_cuts
+from pipeline.physics.cut import simulate_cuts
 from pipeline.physics.structure import Slide
 from pipeline.run import run as run_pipeline
 from pipeline.timedomain import TEST_CRASH_ENV
