@@ -21,15 +21,18 @@ class ClusterUnreachable(ConfigError):
 def connect(cfg, preload=()):
     """Context manager yielding a ``distributed.Client``.
 
-    ``cluster.address`` null: a ``LocalCluster`` of ``cluster.n_workers`` worker
-    processes with one thread each (the kernel is serial; processes give one
-    core each and the nannies restart a worker that dies), no dashboard, closed
-    when the block ends. ``cluster.address = tcp://HOST:PORT``: a Client of that
-    scheduler (its workers must have this package installed); a scheduler that
-    does not answer within ``cluster.connect_timeout`` seconds raises
-    ``ClusterUnreachable`` naming the address. ``preload``: modules the local
-    workers import as they start (while this process is busy), not on their
-    first task.
+    ``cluster.address`` null: a ``LocalCluster`` closed when the block ends,
+    of ``cluster.n_workers`` threads in this process (``cluster.processes``
+    false, the default: the kernels release the GIL, so threads run on all the
+    cores with nothing to start, no kernel to load twice and no result to
+    pickle; a task that fails is retried, and a run killed as a whole resumes
+    from its store), or of ``cluster.n_workers`` worker processes with one
+    thread each (``cluster.processes`` true: a worker that dies is replaced by
+    its nanny and its task rerun; ``preload``: modules they import as they
+    start). ``cluster.address = tcp://HOST:PORT``: a Client of that scheduler
+    (its workers must have this package installed); a scheduler that does not
+    answer within ``cluster.connect_timeout`` seconds raises
+    ``ClusterUnreachable`` naming the address.
     """
     from distributed import Client, LocalCluster
 
@@ -53,9 +56,12 @@ def connect(cfg, preload=()):
     # the dashboard on any free port (never a clash with another run's); the workers' own logs
     # silenced: a task's error comes back to the client as its exception, and what workers log while
     # the cluster is torn down after Ctrl-C is noise
-    with LocalCluster(n_workers=int(cfg.cluster.n_workers), threads_per_worker=1, processes=True,
-                      dashboard_address=":0", silence_logs=logging.CRITICAL,
-                      preload=list(preload)) as cluster:
+    n = int(cfg.cluster.n_workers)
+    if cfg.cluster.processes:
+        kwargs = dict(n_workers=n, threads_per_worker=1, processes=True, preload=list(preload))
+    else:
+        kwargs = dict(n_workers=1, threads_per_worker=n, processes=False)
+    with LocalCluster(dashboard_address=":0", silence_logs=logging.CRITICAL, **kwargs) as cluster:
         with Client(cluster, set_as_default=False) as client:
             yield client
 

@@ -112,6 +112,7 @@ class ImpactConf:
 @dataclass
 class ClusterConf:
     n_workers: int = MISSING
+    processes: bool = False  # local workers as processes (else threads of this process)
     address: Optional[str] = None
     connect_timeout: float = 5.0  # s, to reach cluster.address before giving up
 

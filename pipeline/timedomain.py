@@ -28,9 +28,10 @@ VARIABLES = {
     "a_prev": ("f8", "m", "half peak-to-peak of x_P over the 5 revolutions before the last 5 (A_prev)"),
 }
 
-#: TEST-ONLY hook: when this environment variable names a file path, the first task
-#: that can create that file (O_EXCL) kills its worker process with os._exit, to
-#: test that a dead worker's block is recomputed. Never set it outside the tests.
+#: TEST-ONLY hook: when this environment variable is ``exit:PATH`` or ``raise:PATH``,
+#: the first task that can create PATH (O_EXCL) kills its worker process with os._exit,
+#: or raises, to test that a dead worker's or a failed task's block is recomputed.
+#: Never set it outside the tests.
 TEST_CRASH_ENV = "PIPELINE_TEST_CRASH_ONCE"
 
 
@@ -38,15 +39,21 @@ TEST_CRASH_ENV = "PIPELINE_TEST_CRASH_ONCE"
 # the task (runs in the worker processes)
 # ---------------------------------------------------------------------------
 def _test_crash_hook():
-    marker = os.environ.get(TEST_CRASH_ENV)
-    if not marker:
+    """``exit:PATH`` kills the worker process (os._exit); ``raise:PATH`` makes the
+    task fail with an exception (a thread worker): once, for the first task that
+    creates PATH."""
+    value = os.environ.get(TEST_CRASH_ENV)
+    if not value:
         return
+    how, _, marker = value.partition(":")
     try:
         fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
     except FileExistsError:
         return
     os.close(fd)
-    os._exit(17)
+    if how == "exit":
+        os._exit(17)
+    raise RuntimeError("test crash (a task that fails once)")
 
 
 def simulate_block(prob: dict, chip_widths_mm, speeds_rpm) -> dict:

@@ -21,8 +21,6 @@ from pipeline.context import Context, existing
 from pipeline.model import feed
 from pipeline.physics import compare as cmp
 from pipeline.physics.slop import smallest_unstable
-from pipeline.plotting import draw_recorded
-from pipeline.plotting.validation import CompareInputs
 from pipeline.store import variable
 
 from pipeline.surface import of_run
@@ -113,6 +111,9 @@ def summary(ds) -> str:
 
 
 def run(ctx: Context) -> StageResult:
+    from pipeline.plotting import draw_recorded  # matplotlib: only where figures are drawn
+    from pipeline.plotting.validation import CompareInputs
+
     path = ctx.output("compare")
     td = read_sweep(ctx)
     with store.lock(path):

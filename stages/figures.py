@@ -16,8 +16,6 @@ from pipeline import store
 from pipeline.config import grid_values
 from pipeline.context import Context, existing
 from pipeline.model import feed as feed_m
-from pipeline.plotting import draw_recorded, figures_of
-from pipeline.plotting.paper import PaperInputs
 
 from pipeline.surface import max_load, of_run
 
@@ -33,7 +31,9 @@ def inputs(ctx: Context) -> dict:
     return {"feeds": {repr(h): ctx.with_feed(h).key("slop") for h in shown_feeds(ctx)}}
 
 
-def paper_inputs(ctx: Context) -> PaperInputs:
+def paper_inputs(ctx: Context):
+    from pipeline.plotting.paper import PaperInputs  # matplotlib: only where figures are drawn
+
     slop_path = ctx.output("slop")
     with store.lock(slop_path):
         slop_ds, note = existing(ctx, "slop", slop_path)
@@ -60,6 +60,8 @@ def paper_inputs(ctx: Context) -> PaperInputs:
 
 
 def run(ctx: Context) -> StageResult:
+    from pipeline.plotting import draw_recorded
+
     out_dir = ctx.feed_dir() / "figures"
     made = {}
 
@@ -82,4 +84,10 @@ def run(ctx: Context) -> StageResult:
 
 STAGE = Stage(
     name="figures", run=run, needs=("slop",), private=("figures",), inputs=inputs,
-    outputs=lambda ctx: [ctx.feed_dir() / "figures" / f"{f.name}.png" for f in figures_of("figures")])
+    outputs=lambda ctx: [ctx.feed_dir() / "figures" / f"{name}.png" for name in figure_names("figures")])
+
+
+def figure_names(stage: str) -> list[str]:
+    from pipeline.plotting import figures_of
+
+    return [f.name for f in figures_of(stage)]

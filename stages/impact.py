@@ -15,7 +15,6 @@ from pipeline.context import Context, existing
 from pipeline.model import pulses, to_um
 from pipeline.physics.impact import impact_compliance
 from pipeline.physics.structure import modes, receptance
-from pipeline.plotting import draw_recorded
 from pipeline.store import variable
 
 from . import Stage, StageResult
@@ -64,6 +63,8 @@ def compute(ctx: Context) -> xr.Dataset:
 
 
 def run(ctx: Context) -> StageResult:
+    from pipeline.plotting import draw_recorded  # matplotlib: only where figures are drawn
+
     path = ctx.output("impact")
     with store.lock(path):
         ds, note = existing(ctx, "impact", path)

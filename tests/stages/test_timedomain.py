@@ -250,13 +250,25 @@ def test_bad_input_is_refused_before_any_worker_starts(tmp_path, monkeypatch, ov
     assert not root.exists()
 
 
-def test_dead_worker_is_replaced_and_its_block_recomputed(reference, tmp_path, monkeypatch):
+def test_dead_worker_process_is_replaced_and_its_block_recomputed(reference, tmp_path, monkeypatch):
     _, _, ds = reference
     marker = tmp_path / "crashed"
-    monkeypatch.setenv(TEST_CRASH_ENV, str(marker))  # test-only hook: one task os._exit()s
-    cfg = cfg_at(tmp_path / "data")
+    monkeypatch.setenv(TEST_CRASH_ENV, f"exit:{marker}")  # test-only hook: one task os._exit()s
+    cfg = cfg_at(tmp_path / "data", "cluster.processes=true")
     res = run_sweep(cfg)
     assert marker.exists()  # a worker process did die mid-task
+    assert res.numbers["computed"] == 110
+    assert_same_results(load(cfg), ds)
+
+
+def test_a_failing_task_on_the_thread_workers_is_retried(reference, tmp_path, monkeypatch):
+    _, _, ds = reference
+    marker = tmp_path / "failed"
+    monkeypatch.setenv(TEST_CRASH_ENV, f"raise:{marker}")  # test-only hook: one task raises
+    cfg = cfg_at(tmp_path / "data")  # the default: threads of this process
+    assert not cfg.cluster.processes
+    res = run_sweep(cfg)
+    assert marker.exists()
     assert res.numbers["computed"] == 110
     assert_same_results(load(cfg), ds)
 
