@@ -91,8 +91,9 @@ _ROUNDOFF = 1e-13
 def _run_cut(st, code, k0, k1, lp, gain, h0, delay, n_steps, dt,
              q1, q2, v1, v2, r_init, xbuf, rbuf):
     """Integrate one cut; x_P samples into xbuf[0 : n_steps + 1]. ``delay`` = T/dt
-    (> 3). rbuf holds r at index n + nh for step n (history r_init below nh).
-    Returns lost_contact."""
+    (> 3). rbuf holds r at index n + nh for step n; below nh the history
+    ``r_init`` (column 0: r(-T); the others, if any, r at the steps -n_hist..-1
+    before t = 0, else r(-T) throughout). Returns lost_contact."""
     nh = int(math.ceil(delay)) + 3
     # stencil of the delayed time at stage c: node offsets j-1..j+2 from step n
     jb = int(math.floor(0.5 - delay))
@@ -101,13 +102,14 @@ def _run_cut(st, code, k0, k1, lp, gain, h0, delay, n_steps, dt,
     fc = (1.0 - delay) - jc
     wb0, wb1, wb2, wb3 = lagrange4(fb)
     wc0, wc1, wc2, wc3 = lagrange4(fc)
+    n_hist = r_init.shape[0] - 1
     for i in range(nh):
-        rbuf[i] = r_init
+        rbuf[i] = r_init[0] if n_hist == 0 else r_init[1 + n_hist - nh + i]
     p0 = st[8]
     p1 = st[9]
     xp = p0 * q1 + p1 * q2
     xbuf[0] = xp
-    rd = r_init  # r(0 - T)
+    rd = r_init[0]  # r(0 - T)
     lost = (h0 - xp - rd) <= 0.0
     r = -xp
     if rd - h0 > r:
@@ -253,7 +255,7 @@ class CutProblem:
     nsteps: np.ndarray  # integration steps per cut
     gains: np.ndarray  # u Ks b per cut, N/m
     q0: np.ndarray  # (n_cuts, 2) start
-    r_init: np.ndarray  # the surface history (constant) per cut
+    r_init: np.ndarray  # (n_cuts, 1 + n_hist): r(-T), then the surface before t = 0 (n_hist >= 0)
     m_dec: int  # spectral block-averaging
     n_dec: np.ndarray  # spectral window length per cut
     nfft_cut: np.ndarray  # FFT length per cut
@@ -266,7 +268,7 @@ class CutProblem:
 
 def prepare(structure, law, *, ks, direction, feed, speeds_rpm, chip_widths, dt, groove_depth, r1=1.0,
             r0=1e-6, start="step", kick=1e-7, q_static=None, spectrum_revs=20, spectrum_rate=5000.0,
-            flat_tol=1e-12) -> CutProblem:
+            flat_tol=1e-12, surface=None) -> CutProblem:
     """Check the arguments of ``simulate_cuts`` and derive the per-cut arrays."""
     st = structure_tuple(structure)
     code, k0, k1, lp = law_args(law)
@@ -326,6 +328,16 @@ def prepare(structure, law, *, ks, direction, feed, speeds_rpm, chip_widths, dt,
         r_init = -(qs @ p)  # rest: h = h0 - x_P0 - r = h0
         q0 = qs + float(kick) * p / (p @ p)
     q0 = np.ascontiguousarray(q0)
+    r_init = r_init[:, None]
+    if surface is not None:  # the surface the previous revolution left, r(t) for t < 0
+        if start != "static":
+            raise ValueError("surface: a surface history goes with start='static' (the tool at rest on it)")
+        hist = np.asarray(surface, dtype=float)
+        n_need = int(math.ceil(delays.max())) + 3
+        if hist.ndim != 2 or hist.shape[0] != n_cuts or hist.shape[1] < n_need or not np.all(np.isfinite(hist)):
+            raise ValueError(f"surface: need a finite ({n_cuts}, >= {n_need}) array of r at the steps before "
+                             f"t = 0, got {hist.shape}")
+        r_init = np.ascontiguousarray(np.concatenate([delayed(hist, delays), hist], axis=1))
 
     # spectral windows: whole revolutions, block-averaged by m_dec samples
     m_dec = max(1, int(math.floor(1.0 / (dt * spectrum_rate))))
@@ -340,6 +352,19 @@ def prepare(structure, law, *, ks, direction, feed, speeds_rpm, chip_widths, dt,
                       r_init=r_init, m_dec=m_dec, n_dec=n_dec, nfft_cut=nfft_cut, fs=1.0 / (m_dec * dt))
 
 
+def delayed(hist: np.ndarray, delays: np.ndarray) -> np.ndarray:
+    """r(-T) per cut from the samples of r before t = 0 (the last column at
+    t = -dt), by the cubic Lagrange stencil the integrators use: (n_cuts, 1)."""
+    n_hist = hist.shape[1]
+    j = np.floor(-delays).astype(np.int64)  # r(-T) lies between the steps j and j + 1
+    f = -delays - j
+    w = np.stack([-f * (f - 1.0) * (f - 2.0) / 6.0, (f + 1.0) * (f - 1.0) * (f - 2.0) / 2.0,
+                  -(f + 1.0) * f * (f - 2.0) / 2.0, (f + 1.0) * f * (f - 1.0) / 6.0], axis=1)
+    rows = np.arange(hist.shape[0])[:, None]
+    cols = n_hist + j[:, None] + np.arange(-1, 3)[None, :]  # steps j-1..j+2 (all < 0: T >= 20 dt)
+    return (w * hist[rows, cols]).sum(axis=1)[:, None]
+
+
 def empty_outputs(prob: CutProblem) -> dict:
     n = prob.n_cuts
     return {"max_deflection": np.empty(n), "amplitude": np.empty(n), "chatter_frequency": np.full(n, np.nan),
@@ -350,7 +375,7 @@ def empty_outputs(prob: CutProblem) -> dict:
 def simulate_cuts(structure, law, *, ks, direction, feed, speeds_rpm, chip_widths, dt,
                   groove_depth, r1=1.0, r0=1e-6, start="step", kick=1e-7, q_static=None,
                   spectrum_revs=20, spectrum_rate=5000.0, flat_tol=1e-12, engine="lanes",
-                  early_stop=False, block=32):
+                  early_stop=False, block=32, surface=None):
     """Simulate a flat list of grooving cuts.
 
     Parameters (SI): ``ks`` specific cutting force N/m^2; ``direction`` the
@@ -365,7 +390,11 @@ def simulate_cuts(structure, law, *, ks, direction, feed, speeds_rpm, chip_width
     to; ``flat_tol`` relative flatness threshold of the spectral window;
     ``engine`` "lanes" (SIMD lockstep) or "scalar" (the reference, one cut at a
     time, ``block`` cuts per compiled call); ``early_stop`` (lanes only): end
-    the cuts decided unstable early (``lanes``, "Early decisions").
+    the cuts decided unstable early (``lanes``, "Early decisions");
+    ``surface`` (n_cuts, n_hist) with start "static": the surface r left by the
+    previous revolution at the steps ``k - n_hist``, k = 0..n_hist-1, before
+    t = 0 (n_hist >= T/dt + 3), e.g. a waviness (``physics.robust.waviness``),
+    instead of the smooth rest surface.
 
     Returns a dict of arrays of shape (n_cuts,): ``max_deflection`` m,
     ``amplitude`` m, ``chatter_frequency`` Hz (NaN if flat), ``lost_contact``
@@ -377,7 +406,7 @@ def simulate_cuts(structure, law, *, ks, direction, feed, speeds_rpm, chip_width
     prob = prepare(structure, law, ks=ks, direction=direction, feed=feed, speeds_rpm=speeds_rpm,
                    chip_widths=chip_widths, dt=dt, groove_depth=groove_depth, r1=r1, r0=r0, start=start,
                    kick=kick, q_static=q_static, spectrum_revs=spectrum_revs, spectrum_rate=spectrum_rate,
-                   flat_tol=flat_tol)
+                   flat_tol=flat_tol, surface=surface)
     if engine == "lanes":
         from .lanes import run_lanes
 

@@ -262,7 +262,8 @@ def _finish(S, l, q1, q2, v1, v2, rdc, fi, h0, p0, p1, early, r1):
 def _setup(st, code, k0, k1, tab, pc, h0, delays, nsteps, gains, q0, r_init, S, R, OFF):
     """Per-lane parameters (Lagrange weights and stencil shift, ring offsets,
     window bounds as in cut._run_cut / _simulate_block), the start (q' =
-    0), the surface history r_init and the quantities of sample 0. Returns
+    0), the surface history r_init (column 0: r(-T); the others, if any, r at the
+    steps before t = 0, else r(-T) throughout) and the quantities of sample 0. Returns
     (last sample of the first-revolution window, first sample of the
     previous-5-revolutions window) over the lanes."""
     L = _L
@@ -303,10 +304,13 @@ def _setup(st, code, k0, k1, tab, pc, h0, delays, nsteps, gains, q0, r_init, S, 
         S[_V1 * L + l] = 0.0
         S[_V2 * L + l] = 0.0
         S[_GAIN * L + l] = gains[l]
-        rd = r_init[l]
+        rd = r_init[l, 0]  # r(-T); the columns after it: the surface before t = 0, if given
         S[_RD * L + l] = rd
         for s in range(pm + 1):
             R[s * L + l] = rd
+        n_hist = r_init.shape[1] - 1
+        for k in range(n_hist):  # r at the steps -n_hist .. -1 into their ring slots
+            R[((k - n_hist + OFF[l]) & pm) * L + l] = r_init[l, 1 + k]
         p0 = st[8]
         p1 = st[9]
         xp = p0 * q1 + p1 * q2
@@ -652,7 +656,8 @@ def _run_groups(st, code, early, law, cuts, prm, work, outs):
             g_l[l] = gains[c]
             q_l[l, 0] = q0[c, 0]
             q_l[l, 1] = q0[c, 1]
-            r_l[l] = r_init[c]
+            for k in range(r_init.shape[1]):
+                r_l[l, k] = r_init[c, k]
             n_max = max(n_max, nsteps[c])
             i_lo = min(i_lo, nsteps[c] + 1 - n_dec[c] * m_dec)
         af_end, ap_start = _setup(st, code, k0, k1, tab, pc, h0, d_l, n_l, g_l, q_l, r_l, S, R, OFF)
@@ -768,7 +773,7 @@ def run_lanes(prob: CutProblem, *, early_stop: bool = False) -> dict:
         _hann(int(nd), wins[starts[k]:starts[k + 1]])
     win_of = np.ascontiguousarray(starts[:-1][inverse.ravel()], dtype=np.int64)
     d_l, n_l, g_l, q_l, r_l = (np.empty(L), np.empty(L, dtype=np.int64), np.empty(L), np.empty((L, 2)),
-                               np.empty(L))
+                               np.empty((L, prob.r_init.shape[1])))
     flat = np.zeros(n_cuts, dtype=np.bool_)
     # groups: LANES consecutive cuts in the order of their delay (one speed, or
     # two neighbouring speeds at a boundary); the last group padded (-1)

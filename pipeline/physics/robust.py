@@ -50,14 +50,15 @@ def sustained(a_first, a_prev, a_end, *, rho: float = 0.1, delta: float = 0.05):
         return bad | ((a_end >= rho * a_first) & (a_end >= (1.0 - delta) * a_prev))
 
 
-def waviness(x_p0, amplitude, frequency, period: float, dt: float, n_hist: int) -> np.ndarray:
+def waviness(x_p0, amplitude, frequency, period, dt: float, n_hist: int) -> np.ndarray:
     """Surface history r at the samples t_k = (k - n_hist) dt, k = 0..n_hist-1
     (the samples before t = 0), per cut: ``-x_P0 + a sin(2 pi f t)`` within the
     previous revolution (-T <= t < 0), ``-x_P0`` before it. Shapes: ``x_p0``,
-    ``amplitude``, ``frequency`` (n,) -> (n, n_hist)."""
-    t = (np.arange(n_hist) - n_hist) * dt
-    x_p0, a, f = (np.asarray(v, dtype=float)[:, None] for v in (x_p0, amplitude, frequency))
-    wave = np.where(t[None, :] >= -period, a * np.sin(2 * np.pi * f * t[None, :]), 0.0)
+    ``amplitude``, ``frequency``, ``period`` (T, s) (n,) or scalars -> (n, n_hist)."""
+    t = ((np.arange(n_hist) - n_hist) * dt)[None, :]
+    x_p0, a, f, period = (np.atleast_1d(np.asarray(v, dtype=float))[:, None]
+                          for v in (x_p0, amplitude, frequency, period))
+    wave = np.where(t >= -period, a * np.sin(2 * np.pi * f * t), 0.0)
     return -x_p0 + wave
 
 

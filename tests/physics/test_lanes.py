@@ -177,3 +177,27 @@ def test_early_stop_same_verdicts_paper_grid(slide, hertz, feed_mm):
     out = simulate_cuts_lanes(slide, hertz, early_stop=True, **args)
     assert np.array_equal(out["stable"], ref["stable"])
     assert out["n_steps"].sum() < ref["n_steps"].sum()
+
+
+def test_a_waved_surface_is_the_same_in_both_engines(slide, hertz):
+    """The seeded start of the robust-stability stage: the static equilibrium on a
+    surface the previous revolution left waved (physics.robust.waviness)."""
+    from pipeline.physics.integrator import static_state
+    from pipeline.physics.robust import waviness
+
+    speeds = np.repeat([3300.0, 4410.0, 5970.0], 7)
+    widths = np.tile(np.linspace(1.0, 4.0, 7), 3) * 1e-3
+    args = dict(ks=3500e6, direction=0.5, feed=0.04e-3, speeds_rpm=speeds, chip_widths=widths, dt=1e-4,
+                groove_depth=30 * 0.04e-3, start="static", kick=0.0)
+    xp0 = static_state(slide, hertz, 0.5 * 3500e6 * widths * 0.04e-3) @ slide.tool_vector
+    n_hist = int(np.ceil(60 / speeds.min() / 1e-4)) + 3
+    surface = waviness(xp0, np.full(speeds.size, 20e-6), np.full(speeds.size, 80.0), 60 / speeds, 1e-4, n_hist)
+    _assert_identical(simulate_cuts(slide, hertz, surface=surface, **args),
+                      simulate_cuts_lanes(slide, hertz, surface=surface, **args))
+    waved = simulate_cuts_lanes(slide, hertz, surface=surface, **args)
+    flat = simulate_cuts_lanes(slide, hertz, surface=waviness(xp0, np.zeros(speeds.size), np.full(speeds.size, 80.0),
+                                                                60 / speeds, 1e-4, n_hist), **args)
+    assert np.all(waved["a_first"] > 1e-6)  # the waviness of 20 um makes the tool vibrate
+    assert np.all(flat["max_deflection"] - np.abs(xp0) < 1e-12)  # a flat surface leaves it at rest
+    with pytest.raises(ValueError, match="surface"):
+        simulate_cuts_lanes(slide, hertz, surface=surface[:, :10], **args)
