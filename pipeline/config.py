@@ -101,6 +101,18 @@ class TimeDomainConf:
 
 
 @dataclass
+class RobustConf:
+    revolutions: Optional[float] = None  # per start; null: groove_depth / feed, as the sweep
+    max_perturbation: float = MISSING  # largest waviness amplitude, in feeds per revolution
+    precision: float = MISSING  # relative precision of the critical perturbation
+    rho: float = MISSING  # sustained chatter: A_end >= rho A_0 ...
+    delta: float = MISSING  # ... and A_end >= (1 - delta) A_prev
+    width_margin: float = MISSING  # a recommended cut keeps zone 0 with this much more chip width
+    speed_margin: float = MISSING  # ... and this drift of the spindle speed (relative, +-)
+    reuse_sweep: bool = True  # the step start's verdict from the sweep store where it exists
+
+
+@dataclass
 class ImpactConf:
     peak_forces: list[float] = field(default_factory=list)  # N, one per pulse
     durations: list[float] = field(default_factory=list)  # ms, one per pulse
@@ -160,6 +172,7 @@ class Config:
     figures: FiguresConf = field(default_factory=FiguresConf)
     timedomain: TimeDomainConf = field(default_factory=TimeDomainConf)
     impact: ImpactConf = field(default_factory=ImpactConf)
+    robust: RobustConf = field(default_factory=RobustConf)
     cluster: ClusterConf = field(default_factory=ClusterConf)
     limits: LimitsConf = field(default_factory=LimitsConf)
     study: StudyConf = field(default_factory=StudyConf)
@@ -422,6 +435,19 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
                           f"{(_num(cfg, 'lobes.f_max') - _num(cfg, 'lobes.f_min')) / 100:g} Hz)")
     for key, what in (("limits.memory_gib", "GiB"), ("limits.hours", "h"), ("limits.announce_s", "s")):
         _positive(cfg, key, what)
+    # robust stability
+    _positive(cfg, "robust.max_perturbation", "the largest waviness amplitude, in feeds per revolution")
+    for key, lo, hi, what in (("robust.precision", 0.0, 1.0, "relative precision"),
+                              ("robust.rho", 0.0, 1.0, "fraction of the start's amplitude"),
+                              ("robust.delta", -1e-300, 1.0, "relative decay per window")):
+        if not lo < _num(cfg, key) < hi:
+            raise ConfigError(f"{key}={_num(cfg, key):g}: must be in ({max(lo, 0):g}, {hi:g}) ({what})")
+    for key in ("robust.width_margin", "robust.speed_margin"):
+        if not 0 <= _num(cfg, key) < 1:
+            raise ConfigError(f"{key}={_num(cfg, key):g}: must be in [0, 1) (relative)")
+    if cfg.robust.revolutions is not None and _num(cfg, "robust.revolutions") < 11:
+        raise ConfigError(f"robust.revolutions={_num(cfg, 'robust.revolutions'):g}: need at least 11 "
+                          "(the first revolution and two 5-revolution windows), or null")
     if "study" in stages:  # the study's definition, its values and its cost (pipeline/study.py; imported by
         import importlib  # name, so that only the study stage's code depends on it: dvc.yaml's deps)
 

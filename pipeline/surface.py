@@ -332,3 +332,18 @@ def of_run(ctx, lin="cache", lobes="cache") -> LobeSurface:
     lobes = cached(ctx, "lobes") if isinstance(lobes, str) else lobes
     return LobeSurface(ctx.model, load_step=float(cfg.lobes.load_step), frequencies=frequencies(cfg),
                        speeds=grid_values(cfg.grid.spindle_speed), lin=lin, lobes=lobes)
+
+
+def critical_lobe_frequency(surf: LobeSurface, feed: float, chip_width, speeds) -> np.ndarray:
+    """(chip_width, spindle_speed) Hz: the chatter frequency of the critical lobe
+    of each cut's own linearization (its load, the most critical static branch),
+    whether the cut is stable or not: the frequency chatter would have there."""
+    chip = np.asarray(chip_width, dtype=float)
+    loads = cut_loads(surf.model, chip, feed)
+    lob = surf.lobes(surf.bracketing_loads(loads), speeds)
+    lob = with_branch(lob)
+    b_at, f_at = surface_at_loads(lob.b_lim.transpose("branch", "load", "spindle_speed").values,
+                                  lob.chatter_frequency.transpose("branch", "load", "spindle_speed").values,
+                                  lob["load"].values, loads)
+    crit = np.nanargmin(np.where(np.isnan(b_at), np.inf, b_at), axis=0)
+    return np.take_along_axis(f_at, crit[None], 0)[0]

@@ -284,9 +284,10 @@ class Background:
 
 
 def run_blocks(client, task, problem, chip_width, spindle_speed, pending, writer, *, label: str,
-               n_total: int, already: int, cost=None) -> dict:
-    """Run ``task`` on the pending blocks on ``client`` and ``writer.write``
-    each as it arrives (most expensive first)."""
+               n_total: int, already: int, cost=None, args_of=None) -> dict:
+    """Run ``task(problem, chip_widths, speeds, *args_of(rows, cols))`` on the
+    pending blocks on ``client`` and ``writer.write`` each as it arrives (most
+    expensive first)."""
     from distributed import as_completed
     from tqdm import tqdm
 
@@ -298,7 +299,8 @@ def run_blocks(client, task, problem, chip_width, spindle_speed, pending, writer
     t_go = time.perf_counter()
     futures = {}
     for rank, (rows, cols) in enumerate(pending):
-        fut = client.submit(task, problem, chip_width[rows], spindle_speed[cols], retries=1, pure=False,
+        extra = args_of(rows, cols) if args_of is not None else ()
+        fut = client.submit(task, problem, chip_width[rows], spindle_speed[cols], *extra, retries=1, pure=False,
                             priority=len(pending) - rank)
         futures[fut] = (rows, cols)
     bar = tqdm(total=n_total, initial=already, unit="cut", desc=label, file=sys.stderr, mininterval=0.5,
@@ -322,3 +324,113 @@ def run_blocks(client, task, problem, chip_width, spindle_speed, pending, writer
         bar.close()
     return {"computed": computed, "steps": steps, "workers": describe(client), "n_workers": len(client.nthreads()),
             "sweep_s": time.perf_counter() - t_go}
+
+
+# ---------------------------------------------------------------------------
+# a sweep stage, resumable
+# ---------------------------------------------------------------------------
+def root_attrs(path) -> dict:
+    try:
+        return json.loads((Path(path) / "zarr.json").read_text()).get("attributes", {})
+    except (OSError, ValueError):
+        return {}
+
+
+def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, spindle_speed, chunk: int,
+              attrs: dict, flags: dict | None = None, warm=None, cost=None, args_of=None, preload=(),
+              what: str = "a sweep") -> dict:
+    """Run (or resume) the sweep of ``stage`` into its store: check the store
+    (refusing one made from other inputs, marking damaged blocks not done),
+    start the cluster first (an unreachable ``cluster.address`` fails before
+    any file is made), then under the store's lock write the template if new
+    and compute the blocks not done. ``attrs`` go on the template, ``flags``
+    ({variable: (flag_values, flag_meanings)}) on its categorical variables.
+    Returns the numbers of the run (``note``: what was found)."""
+    from . import cost as costs, store
+    from .cluster import connect
+    from .config import ConfigError, feed_label
+    from .context import differences
+
+    path = ctx.output(stage)
+    key = ctx.key(stage)
+    n_total = chip_width.size * spindle_speed.size
+    found = []  # the damage found: once repaired, the store reads clean the next time
+
+    def read_state(chunk):
+        for line in store.recover(path):
+            ctx.notes.append(f"{path.name}: {line} (left by a run that died)")
+        if not path.exists():
+            return None, chunk, ""
+        st = state(path, variables)
+        if st.attrs.get("input_key") != key:
+            try:
+                stored = json.loads(st.attrs.get("input", "{}"))
+            except ValueError:
+                stored = {}
+            diff = differences(stored, ctx.inputs(stage)) or ["the store records no readable inputs"]
+            raise ConfigError(
+                f"{path} was computed from other inputs; refusing to mix results ({'; '.join(diff)}). "
+                f"Delete {path} to recompute it, or use another store.root.")
+        note = ""
+        if st.damaged:
+            (rows, cols), names = st.damaged[0]
+            note = (f" ({len(st.damaged)} damaged block(s), e.g. {', '.join(names)} of the block at chip_width "
+                    f"{chip_width[rows.start]:g} mm, spindle_speed {spindle_speed[cols.start]:g} rpm: marked not "
+                    "done and recomputed)")
+            found.append(note)
+        elif found:
+            note = found[0]
+        if st.chunk != chunk:
+            note += f" (the store's chunk {st.chunk} kept; its chunk setting shapes new stores only)"
+        return st.done, st.chunk, note
+
+    def pending_of(done, chunk_):
+        return [(r, c) for r, c in blocks(chip_width.size, spindle_speed.size, chunk_)
+                if done is None or not done[r, c].all()]
+
+    stats = {"computed": 0, "steps": 0, "workers": "no workers needed"}
+    old = root_attrs(path)
+    pending = None
+    if old.get("complete") is True and old.get("input_key") == key:  # finished before: no cluster needed
+        with store.lock(path, wait=0, what=f" ({what})"):
+            done, chunk, note = read_state(chunk)
+            pending = pending_of(done, chunk)
+            already = int(done.sum())
+    if pending is None or pending:
+        def make_template():
+            ds = template(variables, chip_width, spindle_speed)
+            ds.attrs.update({**attrs, "chunk": int(chunk), "complete": False})
+            for name, (values, meanings) in (flags or {}).items():
+                ds[name].attrs.update({"flag_values": values, "flag_meanings": meanings})
+            return ctx.stamp(ds, stage)
+
+        background = Background(warm=warm, prepare=make_template if not path.exists() else None)
+        with connect(ctx.cfg, preload=list(preload)) as client:
+            with store.lock(path, wait=0, what=f" ({what})"):
+                done, chunk, note = read_state(chunk)
+                pending = pending_of(done, chunk)
+                already = 0 if done is None else int(done.sum())
+                prepared = background.result()
+                if pending:
+                    if done is None:
+                        write_template(prepared if prepared is not None else make_template(), path, chunk)
+                    stats = run_blocks(client, task, problem, chip_width, spindle_speed, pending,
+                                       BlockWriter(path, variables, chunk), label=f"{stage} {feed_label(ctx.feed)}",
+                                       n_total=n_total, already=already, cost=cost, args_of=args_of)
+                    costs.record_rate(ctx.root, stats["steps"], stats["sweep_s"], stats["n_workers"])
+    with store.lock(path, wait=0, what=f" ({what})"):
+        done_now = state(path, variables).done
+        n_done = int(done_now.sum())
+        complete = n_done == n_total
+    return {"path": path, "done": done_now, "already": already, "pending": len(pending), "note": note,
+            "chunk": chunk, "complete": complete, "n_done": n_done, "n_total": n_total,
+            "n_blocks": len(blocks(chip_width.size, spindle_speed.size, chunk)), **stats}
+
+
+def finish_stage(path, headline: dict) -> None:
+    """Consolidate a complete sweep store once, with its headline numbers."""
+    from . import store
+
+    with store.lock(path, wait=0):
+        if not root_attrs(path).get("complete"):
+            finish(path, complete=True, headline=json.dumps(headline))
