@@ -13,6 +13,7 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
+      - pipeline/cost.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
@@ -21,6 +22,7 @@ stages:
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lobes.py
+      - pipeline/physics/simd.py
       - pipeline/physics/slop.py
       - pipeline/physics/static.py
       - pipeline/physics/structure.py
@@ -60,6 +62,7 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
+      - pipeline/cost.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
@@ -68,6 +71,7 @@ stages:
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lobes.py
+      - pipeline/physics/simd.py
       - pipeline/physics/slop.py
       - pipeline/physics/static.py
       - pipeline/physics/structure.py
@@ -100,6 +104,7 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
+      - pipeline/cost.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
@@ -108,6 +113,7 @@ stages:
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lobes.py
+      - pipeline/physics/simd.py
       - pipeline/physics/slop.py
       - pipeline/physics/static.py
       - pipeline/physics/structure.py
@@ -136,6 +142,7 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
+      - pipeline/cost.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
@@ -144,6 +151,7 @@ stages:
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lobes.py
+      - pipeline/physics/simd.py
       - pipeline/physics/slop.py
       - pipeline/physics/static.py
       - pipeline/physics/structure.py
@@ -175,10 +183,13 @@ stages:
       - pipeline/joint_table.py
       - pipeline/model.py
       - pipeline/physics/__init__.py
+      - pipeline/physics/cut.py
       - pipeline/physics/cutting.py
+      - pipeline/physics/integrator.py
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
-      - pipeline/physics/simulate.py
+      - pipeline/physics/lanes.py
+      - pipeline/physics/simd.py
       - pipeline/physics/static.py
       - pipeline/physics/structure.py
       - pipeline/store.py
@@ -219,16 +230,20 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
+      - pipeline/cost.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
       - pipeline/physics/__init__.py
       - pipeline/physics/compare.py
+      - pipeline/physics/cut.py
       - pipeline/physics/cutting.py
+      - pipeline/physics/integrator.py
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
+      - pipeline/physics/lanes.py
       - pipeline/physics/lobes.py
-      - pipeline/physics/simulate.py
+      - pipeline/physics/simd.py
       - pipeline/physics/slop.py
       - pipeline/physics/static.py
       - pipeline/physics/structure.py
@@ -263,15 +278,17 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
+      - pipeline/cost.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
       - pipeline/physics/__init__.py
       - pipeline/physics/cutting.py
       - pipeline/physics/impact.py
+      - pipeline/physics/integrator.py
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
-      - pipeline/physics/simulate.py
+      - pipeline/physics/simd.py
       - pipeline/physics/static.py
       - pipeline/physics/structure.py
       - pipeline/plotting/__init__.py
@@ -291,4 +308,143 @@ stages:
       - conf/impact/hammer.yaml:
     outs:
       - ${root}/dvc/impact.json:
+          cache: false
+
+  robust:
+    cmd: python -m pipeline stage=robust alone=true
+    deps:
+      - pipeline/__init__.py
+      - pipeline/cluster.py
+      - pipeline/config.py
+      - pipeline/context.py
+      - pipeline/cost.py
+      - pipeline/experiment_store.py
+      - pipeline/joint_table.py
+      - pipeline/model.py
+      - pipeline/physics/__init__.py
+      - pipeline/physics/cut.py
+      - pipeline/physics/cutting.py
+      - pipeline/physics/integrator.py
+      - pipeline/physics/joints.py
+      - pipeline/physics/kernel_laws.py
+      - pipeline/physics/lanes.py
+      - pipeline/physics/lobes.py
+      - pipeline/physics/robust.py
+      - pipeline/physics/simd.py
+      - pipeline/physics/slop.py
+      - pipeline/physics/static.py
+      - pipeline/physics/structure.py
+      - pipeline/plotting/__init__.py
+      - pipeline/plotting/robust.py
+      - pipeline/robust.py
+      - pipeline/store.py
+      - pipeline/surface.py
+      - pipeline/sweep.py
+      - stages/__init__.py
+      - stages/robust.py
+      - ${root}/dvc/linearize.json
+      - conf/joint
+    params:
+      - conf/config.yaml:
+          - defaults
+          - feed
+      - conf/structure/slide.yaml:
+      - conf/joint/hertz.yaml:
+      - conf/joint/linear.yaml:
+      - conf/joint/tabulated.yaml:
+      - conf/cutting/grooving.yaml:
+          - ks
+          - angle
+          - workpiece_diameter
+      - conf/lobes/default.yaml:
+          - f_min
+          - f_max
+          - df
+      - conf/timedomain/paper.yaml:
+          - dt
+          - groove_depth
+          - spindle_speed
+          - chip_width
+          - r1
+          - r0
+          - kick
+      - conf/robust/default.yaml:
+          - revolutions
+          - max_perturbation
+          - precision
+          - rho
+          - delta
+          - refine_band
+          - refine_band_sustained
+          - refine_revolutions
+          - width_margin
+          - speed_margin
+      - conf/slop/default.yaml:
+          - baseline_load
+      - conf/figures/paper.yaml:
+          - dpi
+    outs:
+      - ${root}/dvc/robust.json:
+          cache: false
+
+  study:
+    cmd: python -m pipeline stage=study alone=true
+    deps:
+      - pipeline/__init__.py
+      - pipeline/cluster.py
+      - pipeline/config.py
+      - pipeline/context.py
+      - pipeline/cost.py
+      - pipeline/experiment_store.py
+      - pipeline/joint_table.py
+      - pipeline/model.py
+      - pipeline/physics/__init__.py
+      - pipeline/physics/cut.py
+      - pipeline/physics/cutting.py
+      - pipeline/physics/integrator.py
+      - pipeline/physics/joints.py
+      - pipeline/physics/kernel_laws.py
+      - pipeline/physics/lanes.py
+      - pipeline/physics/lobes.py
+      - pipeline/physics/simd.py
+      - pipeline/physics/slop.py
+      - pipeline/physics/static.py
+      - pipeline/physics/structure.py
+      - pipeline/plotting/__init__.py
+      - pipeline/plotting/study.py
+      - pipeline/store.py
+      - pipeline/study.py
+      - pipeline/surface.py
+      - pipeline/sweep.py
+      - stages/__init__.py
+      - stages/study.py
+      - conf/joint
+    params:
+      - conf/config.yaml:
+          - defaults
+          - feed
+      - conf/structure/slide.yaml:
+      - conf/joint/hertz.yaml:
+      - conf/joint/linear.yaml:
+      - conf/joint/tabulated.yaml:
+      - conf/cutting/grooving.yaml:
+          - ks
+          - angle
+          - workpiece_diameter
+      - conf/grid/paper.yaml:
+          - chip_width
+          - spindle_speed
+      - conf/lobes/default.yaml:
+          - f_min
+          - f_max
+          - df
+      - conf/slop/default.yaml:
+          - baseline_load
+      - conf/study/design.yaml:
+      - conf/study/none.yaml:
+      - conf/study/preload.yaml:
+      - conf/study/sobol.yaml:
+      - conf/study/uncertainty.yaml:
+    outs:
+      - ${root}/dvc/study.json:
           cache: false

@@ -11,9 +11,11 @@ defaults:
   - figures: paper         # which feeds/loads the paper figures show
   - timedomain: paper      # nonlinear time-domain sweep
   - impact: hammer         # simulated hammer pulses (Fig. 12)
+  - robust: default        # robust stability: the unsafe zone (docs/model.md, "Robust stability")
   - cluster: local         # dask cluster for the sweeps
   - store: default         # where the experiment store is
   - limits: default        # what a run may cost before it is refused
+  - study: none             # a design or uncertainty study, run by `stage=study study=NAME` (docs/studies.md)
   - override hydra/job_logging: stdout
   - override hydra/hydra_logging: disabled
   - _self_

@@ -7,18 +7,20 @@ Notebook use::
     other = pipeline.load("slop", feed=0.04, **{"cutting.ks": 2000})
     pipeline.experiments()                                        # every experiment, as a DataFrame
     pipeline.stack("slop", along="cutting.ks", feed=0.04).b_crit  # b_crit over cutting.ks
+    pipeline.load("study", name="preload").b_crit.sel(preload=140)  # a study (stage=study study=preload)
 """
 __version__ = "0.2.0"
 
 
-def load(name, feed=None, root=None, **params):
+def load(dataset, /, feed=None, root=None, **params):
     """Open one dataset (``linearization``, ``lobes``, ``impact``, or per feed
-    ``slop``, ``timedomain``, ``comparison``, ``robust``) of the experiment with
-    ``params`` ({dotted configuration key: value}; the defaults for the rest).
-    The store root: ``root``, else ``$SLOP_STORE``, else the project's ``data/``."""
+    ``slop``, ``timedomain``, ``comparison``, ``robust``; ``study`` with
+    ``name=...``) of the experiment with ``params`` ({dotted configuration key:
+    value}; the defaults for the rest). The store root: ``root``, else
+    ``$SLOP_STORE``, else the project's ``data/``."""
     from .experiment_store import load as _load
 
-    return _load(name, feed=feed, root=root, **params)
+    return _load(dataset, feed=feed, root=root, **params)
 
 
 def experiments(root=None):

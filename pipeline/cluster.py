@@ -83,8 +83,11 @@ def quiet_shutdown() -> None:
 
 
 def describe(client) -> str:
-    """One phrase for summaries: ``2 local workers`` or ``3 workers at tcp://...``."""
-    n = len(client.nthreads())
+    """One phrase for summaries: ``2 local worker threads``, ``2 local worker
+    processes`` or ``3 workers at tcp://...`` (counting the threads that run tasks)."""
+    threads = client.nthreads()
+    n = sum(threads.values())
     if client.cluster is not None:
-        return f"{n} local workers"
-    return f"{n} workers at {client.scheduler.address}"
+        kind = "threads" if len(threads) == 1 and n > 1 else "processes" if len(threads) > 1 else "thread"
+        return f"{n} local worker {kind}"
+    return f"{n} worker threads at {client.scheduler.address}"

@@ -107,6 +107,9 @@ class RobustConf:
     precision: float = MISSING  # relative precision of the critical perturbation
     rho: float = MISSING  # sustained chatter: A_end >= rho A_0 ...
     delta: float = MISSING  # ... and A_end >= (1 - delta) A_prev
+    refine_band: float = MISSING  # a growth verdict within this factor of its threshold is rerun ...
+    refine_band_sustained: float = MISSING  # ... a sustained-chatter verdict within this factor ...
+    refine_revolutions: float = MISSING  # ... with this many revolutions (when the start had fewer)
     width_margin: float = MISSING  # a recommended cut keeps zone 0 with this much more chip width
     speed_margin: float = MISSING  # ... and this drift of the spindle speed (relative, +-)
     reuse_sweep: bool = True  # the step start's verdict from the sweep store where it exists
@@ -442,6 +445,15 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
                               ("robust.delta", -1e-300, 1.0, "relative decay per window")):
         if not lo < _num(cfg, key) < hi:
             raise ConfigError(f"{key}={_num(cfg, key):g}: must be in ({max(lo, 0):g}, {hi:g}) ({what})")
+    if not 0 <= _num(cfg, "robust.refine_band") < 1:
+        raise ConfigError(f"robust.refine_band={_num(cfg, 'robust.refine_band'):g}: must be in [0, 1) (relative; "
+                          "0: no cut is rerun)")
+    if not 0 <= _num(cfg, "robust.refine_band_sustained") <= 10:
+        raise ConfigError(f"robust.refine_band_sustained={_num(cfg, 'robust.refine_band_sustained'):g}: must be in "
+                          "[0, 10] (relative; 0: no cut is rerun)")
+    if not 11 <= _num(cfg, "robust.refine_revolutions") <= 10000:
+        raise ConfigError(f"robust.refine_revolutions={_num(cfg, 'robust.refine_revolutions'):g}: must be in "
+                          "[11, 10000] (the revolutions of the undecided cuts' rerun)")
     for key in ("robust.width_margin", "robust.speed_margin"):
         if not 0 <= _num(cfg, key) < 1:
             raise ConfigError(f"{key}={_num(cfg, key):g}: must be in [0, 1) (relative)")

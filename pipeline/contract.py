@@ -38,19 +38,32 @@ CONTRACT = {
         "agreement": (G, "1"), "slop_stable": (G, "1"), "slop_chatter_frequency": (G, "Hz"),
         "frequency_error": (G, "Hz"), "slop_b_crit": (("spindle_speed",), "mm"),
         "timedomain_b_crit": (("spindle_speed",), "mm"), "boundary_distance": (("spindle_speed",), "mm")}},
+    "robust": {"dims": set(G), "vars": {
+        "local_stable": (G, "1"), "chatter_coexists": (G, "1"), "zone": (G, "1"),
+        "critical_perturbation": (G, "m"), "chatter_amplitude": (G, "m"), "chatter_frequency": (G, "Hz"),
+        "critical_waviness": (G, "m"), "step_chatters": (G, "1"), "seeded_chatters": (G, "1"), "seed_frequency": (G, "Hz"), "done": (G, "1")}},
     "impact": {"dims": {"pulse", "frequency"}, "vars": {
         "compliance": (("pulse", "frequency"), "m/N"), "peak_force": (("pulse",), "N"),
         "duration": (("pulse",), "s"), "peak_frequency": (("pulse",), "Hz"), "max_deflection": (("pulse",), "m"),
         "linear_compliance": (("frequency",), "m/N")}},
 }
+#: a study's dataset (<experiment>/studies/<name>.zarr): P = its point dims (the varied keys of a grid
+#: study, ``sample`` of a montecarlo study), checked as a subset of each variable's dims
+CONTRACT["study"] = {"dims": set(G), "vars": {
+    "stable": (G, "1"), "b_crit": (("spindle_speed",), "mm"), "linear_b_lim": (("spindle_speed",), "mm"),
+    "stable_share": ((), "1"), "best_chip_width": ((), "mm"), "best_spindle_speed": ((), "rpm"),
+    "best_removal_rate": ((), "cm3/min"), "linear_b_lim_at_best": ((), "mm"),
+    "linear_removal_rate": ((), "cm3/min"), "done": ((), "1")}}
 COORD_UNITS = {"load": "N", "spindle_speed": "rpm", "chip_width": "mm", "feed": "mm/rev"}
 ATTRS = ("config", "pipeline_version", "input", "input_key", "format", "stage")
 #: stores written block by block (a sweep): checked by their metadata and done blocks
-SWEEPS = {"timedomain"}
+SWEEPS = {"timedomain", "robust"}
 
 
 def _kind(path: Path) -> str | None:
     name = path.name[:-len(".zarr")]
+    if path.parent.name == "studies":
+        return "study"
     if path.parent.parent.name == "cache":
         return {"linearization": "linearization", "lobes": "lobes"}.get(path.parent.name)
     return name if name in CONTRACT else None

@@ -71,7 +71,7 @@ def code_deps(start: Path) -> list[str]:
 def _params(stage) -> dict[str, list[str] | None]:
     """{conf file: keys (None: the whole file)} of a stage's configuration keys."""
     out: dict[str, list | None] = {"conf/config.yaml": ["defaults"]}
-    for key in (*stage.params, *stage.covers, *stage.private):
+    for key in (*stage.params, *stage.covers, *stage.private, *stage.view_params):
         group, _, rest = key.partition(".")
         folder = CONF / group
         if not folder.is_dir():  # a top-level key of config.yaml

@@ -265,7 +265,11 @@ class Catalog:
             exps = cat["experiments"]
             if eid in exps:
                 return eid, self.root / exps[eid]["dir"], False
-            diff = differing(params, default_params())
+            defaults = default_params(cat)
+            adopted = self._adopt(exps, eid, params, defaults)
+            if adopted is not None:
+                return eid, adopted, False
+            diff = differing(params, defaults)
             taken = {e["dir"] for e in exps.values()}
             if not diff and "." not in taken and not (self.root / EXPERIMENT).exists():
                 rel = "."
@@ -281,6 +285,28 @@ class Catalog:
             exps[eid] = {"dir": rel, "params": params, "created": now, "updated": now,
                          "feeds": {}, "stages": {}, "caches": {}}
             return eid, folder, True
+
+    def _adopt(self, exps: dict, eid: str, params: dict, defaults: dict) -> Path | None:
+        """An experiment recorded before some identity keys existed (a stage added
+        since) is this one when it agrees on every key it records and ours are
+        the defaults on the keys it lacks (the defaults are what the new stages
+        would have run with there): it is re-keyed in place, its folder and
+        results kept (every store checks its own inputs anyway)."""
+        for old_id, entry in list(exps.items()):
+            old = entry["params"]
+            missing = set(params) - set(old)
+            if not missing or set(old) - set(params):
+                continue
+            if all(_same(old[k], params[k]) for k in old) and all(_same(params[k], defaults.get(k)) for k in missing):
+                entry = exps.pop(old_id)
+                entry["params"] = params
+                exps[eid] = entry
+                folder = self.root / entry["dir"]
+                store.write_text(folder / EXPERIMENT, json.dumps(
+                    {"id": eid, "params": params, "created": entry.get("created"), "was": old_id}, indent=1,
+                    sort_keys=True))
+                return folder
+        return None
 
     def record(self, eid: str, stage: str, feed: float | None, info: dict, caches: dict | None = None) -> None:
         """Note a finished stage of an experiment (``feed`` None: not per feed);
@@ -328,7 +354,10 @@ def in_use(root: Path, eid: str):
 
     locks = Path(root) / ".locks"
     locks.mkdir(parents=True, exist_ok=True)
-    with ReadWriteLock(locks / f"{eid}.db", is_singleton=False).read_lock():
+    db = locks / f"{eid}.db"
+    if db.is_symlink() or locks.is_symlink():
+        raise store.StoreBusy(f"{db} is a symbolic link; refusing to use it as a lock (remove it)")
+    with ReadWriteLock(db, is_singleton=False).read_lock():
         yield
 
 
@@ -413,13 +442,21 @@ def select(root, params: dict) -> tuple[str, dict]:
                      f"give those too (e.g. **{{{keys[0]!r}: ...}})")
 
 
-def path_in(root: Path, entry: dict, name: str, feed: float | None) -> Path:
-    """Path of the dataset ``name`` of an experiment entry."""
+def path_in(root: Path, entry: dict, name: str, feed: float | None, study: str | None = None) -> Path:
+    """Path of the dataset ``name`` of an experiment entry (``study``: the study's name)."""
     from stages import registry
 
     stages = registry()
     stage_of = {"comparison": "compare"}
     stage = stage_of.get(name, name)
+    if name == "study":  # <experiment>/studies/<study>.zarr
+        folder = root / entry["dir"] / "studies"
+        have = sorted(p.name[:-len(".zarr")] for p in folder.glob("*.zarr")) if folder.is_dir() else []
+        if study is None or not (folder / f"{study}.zarr").is_dir():
+            raise FileNotFoundError(f"load('study', name=...): {'no study ' + repr(study) if study else 'name it'}; "
+                                    f"this experiment has {', '.join(have) or 'no studies yet'} (run `python -m "
+                                    "pipeline stage=study study=NAME`)")
+        return folder / f"{study}.zarr"
     if name in ("linearization", "lobes"):
         rel = entry.get("caches", {}).get(name)
         if rel is None:
@@ -427,7 +464,7 @@ def path_in(root: Path, entry: dict, name: str, feed: float | None) -> Path:
         return root / rel
     if stage not in stages:
         raise ValueError(f"unknown dataset {name!r}: allowed are linearization, lobes, slop, timedomain, "
-                         "comparison, impact")
+                         "comparison, impact, study")
     folder = root / entry["dir"]
     if not stages[stage].per_feed:
         return folder / f"{name}.zarr"
@@ -444,13 +481,14 @@ def path_in(root: Path, entry: dict, name: str, feed: float | None) -> Path:
     return path
 
 
-def load(name: str, feed: float | None = None, root=None, **params):
-    """Open one dataset of one experiment (lazily, after checking the store is whole)."""
+def load(dataset: str, /, feed: float | None = None, root=None, name: str | None = None, **params):
+    """Open one dataset of one experiment (lazily, after checking the store is whole);
+    ``load("study", name=...)``: a study of the experiment."""
     import xarray as xr
 
     root = find_root(root)
     _, entry = select(root, params)
-    path = path_in(root, entry, name, feed)
+    path = path_in(root, entry, dataset, feed, study=name)
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist: run `python -m pipeline` first")
     store.verify(path)
@@ -545,7 +583,7 @@ def gc(root=None, *, remove=(), older_than_days: float | None = None, dry_run: b
 def _remove_experiment(root: Path, entry: dict) -> None:
     folder = root / entry["dir"]
     if entry["dir"] == ".":
-        for p in [*folder.glob("feed-*"), *folder.glob("*.zarr"), folder / EXPERIMENT]:
+        for p in [*folder.glob("feed-*"), *folder.glob("*.zarr"), folder / EXPERIMENT, folder / "studies"]:
             if p.is_dir():
                 shutil.rmtree(p)
             elif p.exists():

@@ -60,12 +60,65 @@ def sections(ctx: Context) -> list[dict]:
                 ("median |chatter-frequency error|", _num(a.get("median_abs_frequency_error_hz"), "Hz"))]
         out.append({"title": "SLOP vs time domain", "rows": rows,
                     "stale": "" if a.get("input_key") == ctx.key("compare") else "comparison.zarr"})
+    r = _attrs(ctx.output("robust"))
+    if r.get("complete"):
+        out.append(robust_section(ctx, r))
     s = _attrs(ctx.output("slop"))
     if s:
         h = json.loads(s.get("headline", "{}"))
         out.insert(0, {"title": "SLOP map", "rows": [("unstable share of the grid", _pct(h.get("unstable_share"))),
                                                      ("smallest b_crit", _num(h.get("min_b_crit_mm"), "mm"))],
                        "stale": "" if s.get("input_key") == ctx.key("slop") else "slop.zarr"})
+    return out
+
+
+def robust_section(ctx: Context, attrs: dict) -> dict:
+    """The zones' shares and the recommended cuts (robust.zarr, robust.csv)."""
+    h = json.loads(attrs.get("headline", "{}"))
+    zone = {0: "robustly stable", 1: "unsafe", 2: "unstable", -1: "none on the grid"}
+    rows = [("robustly stable", _pct(h.get("robust_share"))), ("unsafe (stable, but chatter coexists)",
+                                                               _pct(h.get("unsafe_share"))),
+            ("unsafe share of SLOP's stable cuts", _pct(h.get("unsafe_share_of_slop_stable"))),
+            ("local stability vs SLOP (same grid)", _pct(h.get("local_vs_slop_agreement")))]
+    csv = ctx.feed_dir() / "robust.csv"
+    if csv.is_file():
+        import pandas as pd
+
+        for k, rec in enumerate(pd.read_csv(csv, comment="#").itertuples()):
+            rows.append((("best cut" if k == 0 else f"best in the pocket {rec.pocket_rpm} rpm"),
+                         f"{rec.chip_width_mm:g} mm at {rec.spindle_speed_rpm:g} rpm, {rec.removal_rate_cm3_min:.0f} "
+                         f"cm3/min; SLOP alone: {rec.slop_promise_mm:g} mm ({zone[int(rec.slop_promise_zone)]}), "
+                         f"linear lobes: {rec.linear_promise_mm:g} mm ({zone[int(rec.linear_promise_zone)]})"))
+    return {"title": "Robust stability (zones, recommended cuts with margins)", "rows": rows,
+            "stale": "" if attrs.get("input_key") == ctx.key("robust") else "robust.zarr"}
+
+
+def study_sections(ctx: Context, embed: bool = True) -> list[dict]:
+    """The experiment's studies made at this feed (``studies/<name>.zarr``): their
+    definition, headline numbers and figures (``pipeline.study``)."""
+    from .plotting import registry
+    from .study import headline_text
+
+    out = []
+    folder = ctx.experiment_dir / "studies"
+    for path in sorted(folder.glob("*.zarr")) if folder.is_dir() else []:
+        a = _attrs(path)
+        if a.get("stage") != "study" or abs(float(a.get("feed", -1)) - ctx.feed) > 1e-12:
+            continue
+        h = json.loads(a.get("headline", "{}"))
+        defs = json.loads(a.get("definition", "{}"))
+        rows = [("kind", a.get("kind", "")), ("points", str(h.get("points", h.get("samples", ""))))]
+        rows += [(key, text) for key, text in defs.items()]
+        figures = []
+        specs = registry()
+        for png in sorted((folder / f"{a.get('study')}-figures").glob("*.png")):
+            caption = specs[png.stem].caption if png.stem in specs else png.stem
+            figures.append({"name": png.stem, "caption": caption,
+                            "data": base64.b64encode(png.read_bytes()).decode() if embed else ""})
+        out.append({"name": a.get("study", path.stem), "kind": a.get("kind", ""), "rows": rows,
+                    "text": headline_text(a.get("kind", ""), h) if a.get("complete") else
+                    "not complete: rerun its command to compute the rest", "figures": figures,
+                    "path": str(path)})
     return out
 
 
@@ -86,7 +139,9 @@ def write(ctx: Context, results: dict | None = None) -> Path:
         except KeyError:
             current = None
         stages.append({"name": name, "summary": entry.get("summary", ""), "seconds": entry.get("seconds") or 0.0,
-                       "when": entry.get("when", ""), "stale": entry.get("key") not in (None, current)})
+                       "when": entry.get("when", ""),
+                       # a study's line is checked by its own section (each study has its own key)
+                       "stale": entry.get("key") not in (None, current) and name != "study"})
     figures = []
     folder = feed_dir / "figures"
     for spec in registry().values():
@@ -112,17 +167,9 @@ def write(ctx: Context, results: dict | None = None) -> Path:
         root=str(ctx.root), version=__version__, written=time.strftime("%Y-%m-%d %H:%M:%S"),
         index_link=os.path.relpath(ctx.root / "index.html", feed_dir),
         differing=[(k, v, defaults.get(k, "")) for k, v in diff.items()],
-        stages=stages, sections=sections(ctx), figures=figures, config=to_yaml(_experiment_config(ctx.cfg)))
+        stages=stages, sections=sections(ctx), figures=figures, config=to_yaml(ctx.cfg, drop=("stage", "alone")),  # not how the last run started
+        studies=study_sections(ctx))
     return store.write_text(feed_dir / "report.html", page)
-
-
-def _experiment_config(cfg):
-    """The configuration of the experiment and feed, without what only says how
-    this run was started (``stage``, ``alone``: under DVC the last stage run
-    would otherwise name the whole report)."""
-    from omegaconf import OmegaConf
-
-    return OmegaConf.masked_copy(cfg, [k for k in cfg.keys() if k not in ("stage", "alone")])
 
 
 def write_index(root: Path) -> Path:
@@ -141,8 +188,34 @@ def write_index(root: Path) -> Path:
     size = df.attrs.get("total_bytes", 0)
     page = _env().get_template("index.html.j2").render(
         root=str(root), rows=rows, size=f"{size / 1e6:.1f} MB", written=time.strftime("%Y-%m-%d %H:%M:%S"),
-        studies=[])
+        studies=_studies(Path(root)))
     return store.write_text(Path(root) / "index.html", page)
+
+
+def _studies(root: Path) -> list[dict]:
+    """Every study of every experiment, for the index: name, link (its section of
+    the report of its feed), what it found."""
+    from .config import feed_label
+    from .experiment_store import Catalog, describe, default_params, differing
+    from .study import headline_text
+
+    out = []
+    cat = Catalog(root).read()
+    for e in cat["experiments"].values():
+        folder = root / e["dir"] / "studies"
+        for path in sorted(folder.glob("*.zarr")) if folder.is_dir() else []:
+            a = _attrs(path)
+            if a.get("stage") != "study":
+                continue
+            report = root / e["dir"] / feed_label(float(a.get("feed", 0.04))) / "report.html"
+            h = json.loads(a.get("headline", "{}"))
+            text = (f"{a.get('kind', '')} over {', '.join(json.loads(a.get('keys', '[]')))} (experiment: "
+                    f"{describe(differing(e['params'], default_params()))}, feed {float(a.get('feed', 0)):g} "
+                    f"mm/rev): " + (headline_text(a.get("kind", ""), h) if a.get("complete") else "not complete"))
+            out.append({"name": a.get("study", path.stem), "text": text,
+                        "link": (os.path.relpath(report, root) + f"#study-{a.get('study', path.stem)}")
+                        if report.is_file() else os.path.relpath(path, root)})
+    return out
 
 
 __all__ = ["write", "write_index", "to_yaml"]

@@ -82,6 +82,8 @@ def write_template(ds, path: Path, chunk: int) -> None:
         enc.setdefault(name, {})["chunks"] = (chunk, chunk)
         if ds[name].dtype.kind == "f":
             enc[name]["_FillValue"] = np.nan
+        elif ds[name].dtype.kind in "iu":  # the zarr fill value itself (no CF masking): not-done cells read -1
+            enc[name]["fill_value"] = -1
     # zarr 3 writes no chunk equal to the fill value: this writes metadata and coordinates only
     ds.to_zarr(tmp, mode="w", zarr_format=3, consolidated=False, encoding=enc)
     # the files of the template (metadata and coordinates) never change until ``finish``; ``sweep``

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Callable
 
 #: every stage module, in the order of ``stage=all``
-MODULES = ("linearize", "lobes", "slop", "figures", "timedomain", "compare", "impact")
+MODULES = ("linearize", "lobes", "slop", "figures", "timedomain", "compare", "impact", "robust", "study")
 
 
 @dataclass
@@ -47,6 +47,9 @@ class Stage:
     #: keys that configure only this stage's own output, not results other stages use (how figures
     #: look, a study's definition): in the stage's key, not in the experiment identity
     private: tuple[str, ...] = ()
+    #: keys of what the stage draws from its store on every run (a table, figures), which shape no
+    #: stored value: DVC params only, neither in the stage's key nor in the experiment identity
+    view_params: tuple[str, ...] = ()
     #: run by stage=all (a stage that needs its own configuration, like a study, is run by name)
     in_all: bool = True
     #: keys that decide how much of a cache a run computes (not its key): for DVC's params

@@ -145,7 +145,7 @@ def lock_of(kind: str, cfg) -> Path:
 
 @pytest.mark.parametrize("kind,refusal", [
     ("linearization", StoreBusy), ("lobes", StoreBusy), ("slop", StoreBusy), ("catalogue", StoreBusy),
-    ("experiment in use", OSError),  # filelock's ReadWriteLock opens it with O_NOFOLLOW: ELOOP
+    ("experiment in use", StoreBusy),  # refused by name before filelock's ReadWriteLock (O_NOFOLLOW: ELOOP)
 ])
 def test_symlink_at_a_lock_is_refused_and_its_target_untouched(tmp_path, kind, refusal):
     root = tmp_path / "data"

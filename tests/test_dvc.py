@@ -41,7 +41,8 @@ def test_dvc_repro(tmp_path):
     dvc = f"{Path(sys.executable).parent / 'dvc'}"
     sh("git init -q && git add -A && git -c user.email=t@t -c user.name=t commit -qm init", work, env)
     first = sh(f"{dvc} repro", work, env)
-    everything = {"linearize", "lobes", "slop", "figures", "timedomain", "compare", "impact"}
+    # study: with study=none (the default) it does nothing, but it is a DVC stage like the others
+    everything = {"linearize", "lobes", "slop", "figures", "timedomain", "compare", "impact", "robust", "study"}
     assert ran(first) == everything
     assert (work / "data" / "feed-0.04" / "slop.zarr").is_dir()
     assert any((work / "data" / "feed-0.04" / "figures").glob("*.png"))

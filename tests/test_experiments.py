@@ -65,6 +65,29 @@ def test_the_default_experiment_lives_at_the_root(tmp_path):
     assert json.loads((root / "experiment.json").read_text())["params"] == identity_params(cfg)
 
 
+def test_an_experiment_recorded_before_a_new_stage_keeps_its_folder(tmp_path):
+    """A stage added since (new identity keys) does not orphan the experiments
+    already made: one recorded without the robust stage's keys is the same
+    experiment when ours are the defaults there, and another one when not."""
+    from pipeline.experiment_store import CATALOG, experiment_id
+
+    root = tmp_path / "data"
+    quiet(make_cfg(f"store.root={root}", "stage=linearize"))
+    cat = json.loads((root / CATALOG).read_text())
+    (eid, entry), = cat["experiments"].items()
+    old = {k: v for k, v in entry["params"].items() if not k.startswith("robust.")}
+    assert len(old) < len(entry["params"])
+    old_id = experiment_id(old)
+    cat["experiments"] = {old_id: {**entry, "params": old}}
+    (root / CATALOG).write_text(json.dumps(cat))
+    ctx = context(make_cfg(f"store.root={root}", "stage=linearize"))
+    assert ctx.experiment_id == eid and ctx.experiment_dir == root
+    assert json.loads((root / "experiment.json").read_text())["was"] == old_id
+    # a non-default value of a new key is another experiment
+    other = context(make_cfg(f"store.root={root}", "stage=linearize", "robust.rho=0.2"))
+    assert other.experiment_dir != root and other.experiment_id != eid
+
+
 def test_found_by_parameters_listed_and_stacked(tmp_path):
     root = tmp_path / "data"
     for ks in (2000, 3500):

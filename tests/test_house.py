@@ -28,7 +28,8 @@ def test_every_stage_module_is_declared_and_the_order_respects_the_needs():
     on_disk = sorted(p.stem for p in (REPO / "stages").glob("*.py") if p.stem != "__init__")
     assert sorted(MODULES) == on_disk
     stages = registry()
-    order = plan("all")
+    order = list(MODULES)  # stage=all runs them in this order, the ones run by name too
+    assert plan("all") == [m for m in MODULES if stages[m].in_all]
     for name, st in stages.items():
         for dep in st.needs:
             assert order.index(dep) < order.index(name), (dep, name)

@@ -33,6 +33,11 @@ decays by less than ``delta`` per window and is still above ``rho A_0`` after
 the whole run is counted as chatter: that misjudges only cuts whose damping is
 within about ``delta / window`` per revolution of zero, i.e. cuts at a zone
 boundary (the convergence study in README measures it).
+
+Undecided verdicts: a start of few revolutions (15 at 0.16 mm/rev) cannot
+tell a slow growth from a slow decay. Both criteria name the cuts whose
+ratio A_end / A_prev lies within a band of their threshold
+(``undecided_growth``, ``undecided_sustained``); those are run again, longer.
 """
 from __future__ import annotations
 
@@ -48,6 +53,27 @@ def sustained(a_first, a_prev, a_end, *, rho: float = 0.1, delta: float = 0.05):
     bad = ~np.isfinite(a_end)  # a run that diverged did not return
     with np.errstate(invalid="ignore"):
         return bad | ((a_end >= rho * a_first) & (a_end >= (1.0 - delta) * a_prev))
+
+
+def undecided_growth(a_first, a_prev, a_end, band: float):
+    """Verdicts of the growth criterion (the sweep's) that a longer run could
+    change: the ratio A_end / A_prev within a factor ``1 + band`` of 1, and
+    the response not yet decayed to a thousandth of its start."""
+    a_first, a_prev, a_end = (np.asarray(x, dtype=float) for x in (a_first, a_prev, a_end))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q = a_end / a_prev
+        return (np.abs(np.log(q)) < np.log1p(band)) & (a_end >= 1e-3 * a_first)
+
+
+def undecided_sustained(a_first, a_prev, a_end, *, rho: float, delta: float, band: float):
+    """Verdicts of ``sustained`` that a longer run could change: still above
+    ``rho A_0``, decaying, but by less than ``1 - (1 - delta) / (1 + band)`` per
+    window and more than ``delta / 2``: a slow return to the equilibrium (which
+    keeps its rate) or a slow approach to an orbit (whose ratio tends to 1)."""
+    a_first, a_prev, a_end = (np.asarray(x, dtype=float) for x in (a_first, a_prev, a_end))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q = a_end / a_prev
+        return (q > (1.0 - delta) / (1.0 + band)) & (q < 1.0 - delta / 2) & (a_end >= rho * a_first / (1.0 + band))
 
 
 def waviness(x_p0, amplitude, frequency, period, dt: float, n_hist: int) -> np.ndarray:
@@ -70,10 +96,46 @@ def zones(local_stable, coexists) -> np.ndarray:
     return out
 
 
+def next_to_boundary(stable) -> np.ndarray:
+    """Cuts of a (chip_width, spindle_speed) map with a neighbour (of the 8) of
+    the other verdict: the cuts adjacent to its boundary."""
+    stable = np.asarray(stable, dtype=bool)
+    pad = np.pad(stable, 1, mode="edge")
+    n, m = stable.shape
+    out = np.zeros_like(stable)
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            out |= pad[1 + di:1 + di + n, 1 + dj:1 + dj + m] != stable
+    return out
+
+
 def bisect_levels(lo, hi, rel: float) -> int:
     """Bisection steps (in log space) that bring [lo, hi] to hi/lo <= 1 + rel."""
     ratio = np.log(np.asarray(hi, float) / np.asarray(lo, float))
     return int(np.max(np.ceil(np.log2(np.maximum(ratio / np.log1p(rel), 1.0)))))
+
+
+def growth_per_revolution(a_prev, a_end, window: int = 5) -> np.ndarray:
+    """Growth rate per revolution (1/rev, < 0: decay) of a response from the
+    criterion's windows: ln(A_end / A_prev) / window."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.log(np.asarray(a_end, float) / np.asarray(a_prev, float)) / window
+
+
+def crossing(x, y) -> float:
+    """The zero of the straight line fitted to y(x) (e.g. a growth rate against
+    the chip width: the stability boundary of a simulation)."""
+    k, c = np.polyfit(np.asarray(x, float), np.asarray(y, float), 1)
+    return float(-c / k)
+
+
+def power_law(distance, amplitude) -> tuple[float, float]:
+    """Exponent p of ``amplitude ~ distance**p`` (least squares in log-log) and
+    its standard error: 0.5 for the orbit of a Hopf bifurcation."""
+    lx, ly = np.log(np.asarray(distance, float)), np.log(np.asarray(amplitude, float))
+    (p, c), res, *_ = np.linalg.lstsq(np.vstack([lx, np.ones_like(lx)]).T, ly, rcond=None)
+    s2 = float(res[0]) / max(lx.size - 2, 1) if res.size else 0.0
+    return float(p), float(np.sqrt(s2 / np.sum((lx - lx.mean()) ** 2)))
 
 
 def removal_rate(chip_width_m, feed_m: float, cutting_speed_m_s) -> np.ndarray:
@@ -113,15 +175,38 @@ def pockets(ok_speeds) -> list[slice]:
     return [slice(a, b) for a, b in zip(edges[::2], edges[1::2])]
 
 
-def recommend(ok, chip_width_m, spindle_speed_rpm, rate) -> list[dict]:
-    """The most productive cut of ``ok`` (by ``rate`` (chip_width, speed)) and the
-    best of each pocket of speeds holding an ok cut: dicts with the indices,
-    sorted by rate."""
+def speed_pockets(reach, prominence: float) -> list[slice]:
+    """The stable pockets of speed of a stable reach (the width up to which the
+    cuts are ok, per speed): the ranges between the valleys that separate its
+    peaks of at least ``prominence`` (the lobes' tips between the pockets)."""
+    from scipy.signal import find_peaks
+
+    reach = np.asarray(reach, dtype=float)
+    peaks, _ = find_peaks(np.r_[-np.inf, reach, -np.inf], prominence=prominence)
+    peaks = peaks - 1
+    if peaks.size < 2:
+        return [slice(0, reach.size)]
+    cuts = [int(a + np.argmin(reach[a:b + 1])) for a, b in zip(peaks[:-1], peaks[1:])]
+    edges = [0, *cuts, reach.size]
+    return [slice(a, b) for a, b in zip(edges[:-1], edges[1:])]
+
+
+def recommend(ok, chip_width_m, spindle_speed_rpm, rate, prominence: int = 2) -> list[dict]:
+    """The most productive cut of ``ok`` (by ``rate`` (chip_width, speed)), then
+    the best of each other stable pocket of speed (``speed_pockets`` of the
+    reach of ``ok`` from the narrowest width, peaks at least ``prominence``
+    grid widths high). Dicts with the indices and the pocket (first, last
+    speed index); the best first, the pockets' by rate."""
     ok = np.asarray(ok, dtype=bool)
     rate = np.where(ok, np.asarray(rate, float), -np.inf)
+    if not ok.any():
+        return []
+    reach = np.where(ok.all(axis=0), ok.shape[0], np.argmin(ok, axis=0))  # the lobes' reading, per speed
     out = []
-    for pocket in pockets(ok.any(axis=0)):
+    for pocket in speed_pockets(reach, prominence):
         sub = rate[:, pocket]
+        if not np.isfinite(sub).any():
+            continue
         i, j = np.unravel_index(np.argmax(sub), sub.shape)
         out.append({"chip_width_index": int(i), "spindle_speed_index": int(pocket.start + j),
                     "rate": float(sub[i, j]), "pocket": (int(pocket.start), int(pocket.stop - 1))})

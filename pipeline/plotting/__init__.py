@@ -61,18 +61,29 @@ def save_figure(fig, path: Path, dpi: int) -> Path:
     return path
 
 
-def draw(stage: str, inputs, folder: Path, dpi: int) -> list[Path]:
-    """Draw every figure of ``stage`` into ``folder``."""
-    return [save_figure(spec.draw(inputs), Path(folder) / f"{spec.name}.png", dpi) for spec in figures_of(stage)]
+def _specs(stage: str, names=None) -> list[FigureSpec]:
+    """The figures of ``stage``, or only those ``names`` (the ones its inputs call for)."""
+    specs = figures_of(stage)
+    if names is None:
+        return specs
+    unknown = set(names) - {s.name for s in specs}
+    if unknown:
+        raise KeyError(f"no figure(s) {sorted(unknown)} of stage {stage!r}")
+    return [s for s in specs if s.name in names]
+
+
+def draw(stage: str, inputs, folder: Path, dpi: int, names=None) -> list[Path]:
+    """Draw every figure of ``stage`` (or those ``names``) into ``folder``."""
+    return [save_figure(spec.draw(inputs), Path(folder) / f"{spec.name}.png", dpi) for spec in _specs(stage, names)]
 
 
 def _record(stage: str, folder: Path) -> Path:
     return Path(folder) / f".{stage}-figures.json"
 
 
-def drawn(stage: str, key: str, folder: Path) -> bool:
-    """The figures of ``stage`` in ``folder`` were drawn from inputs with this
-    ``key`` and are intact (each file's checksum as recorded)."""
+def drawn(stage: str, key: str, folder: Path, names=None) -> bool:
+    """The figures of ``stage`` (or those ``names``) in ``folder`` were drawn from
+    inputs with this ``key`` and are intact (each file's checksum as recorded)."""
     from ..store import DamagedStore, file_hash, read_json
 
     try:
@@ -81,8 +92,8 @@ def drawn(stage: str, key: str, folder: Path) -> bool:
         return False
     if not rec or rec.get("key") != key:
         return False
-    names = {f"{spec.name}.png" for spec in figures_of(stage)}
-    if set(rec.get("files", {})) != names:
+    files = {f"{spec.name}.png" for spec in _specs(stage, names)}
+    if set(rec.get("files", {})) != files:
         return False
     for name, crc in rec["files"].items():
         p = Path(folder) / name
@@ -91,18 +102,19 @@ def drawn(stage: str, key: str, folder: Path) -> bool:
     return True
 
 
-def draw_recorded(stage: str, key: str, make_inputs, folder: Path, dpi: int) -> tuple[list[Path], bool]:
-    """Draw the figures of ``stage`` unless ``drawn`` (then nothing is computed:
-    ``make_inputs`` is not called); returns (paths, drawn now)."""
+def draw_recorded(stage: str, key: str, make_inputs, folder: Path, dpi: int, names=None) -> tuple[list[Path], bool]:
+    """Draw the figures of ``stage`` (or only those ``names``) unless ``drawn``
+    (then nothing is computed: ``make_inputs`` is not called); returns (paths,
+    drawn now)."""
     import json
 
     from ..store import file_hash, write_text
 
     folder = Path(folder)
-    paths = [folder / f"{spec.name}.png" for spec in figures_of(stage)]
-    if drawn(stage, key, folder):
+    paths = [folder / f"{spec.name}.png" for spec in _specs(stage, names)]
+    if drawn(stage, key, folder, names):
         return paths, False
-    paths = draw(stage, make_inputs(), folder, dpi)
+    paths = draw(stage, make_inputs(), folder, dpi, names)
     write_text(_record(stage, folder), json.dumps(
         {"key": key, "files": {p.name: file_hash(p.read_bytes()) for p in paths}}, indent=1, sort_keys=True))
     return paths, True

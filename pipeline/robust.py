@@ -1,0 +1,206 @@
+"""Robust stability on the time-domain grid: the task the workers run and the
+store's variables (the physics: ``pipeline.physics.robust``).
+
+Per cut (chip width b, spindle speed n), in this order, each step only where
+it can still matter:
+
+1. **local**: the static equilibrium plus the small kick, judged by the
+   sweep's criterion: ``local_stable`` (linear stability of the operating
+   point, what SLOP predicts); the cuts whose verdict a longer run could
+   change (``physics.robust.undecided_growth``) are run again with
+   ``refine_revolutions`` when the start had fewer;
+2. **step**: the paper's step entry (its verdict taken from the sweep store
+   when it exists with the same inputs, else simulated): chatter when its
+   criterion says unstable;
+3. **seeded**, locally stable cuts only: the equilibrium on a surface waved at
+   the cut's critical-lobe frequency with the largest amplitude ``a_max``:
+   chatter when the response does not return to the equilibrium
+   (``physics.robust.sustained``; undecided verdicts run again longer, as
+   in 1);
+4. **bisection**, where the seeded start at ``a_max`` chatters: the smallest
+   amplitude that still does, in log space from ``a_max / 1000`` to the
+   precision asked.
+
+``critical_perturbation`` is the smallest disturbance of the family that
+ends in chatter: the bisection's amplitude, or the step's own size (the
+tool's distance from the static equilibrium, |x_P0|) where that is smaller
+or the only one; 0 in the unstable zone, NaN where none does.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .model import mm
+from .physics import robust as rb
+from .physics.cut import simulate_cuts
+from .physics.integrator import static_state
+
+#: data variables of the store: name -> (dtype, units, long_name); ``done`` is written last
+VARIABLES = {
+    "local_stable": ("bool", "1", "the static equilibrium plus a small kick dies out (linear stability)"),
+    "chatter_coexists": ("bool", "1", "some disturbance of the family ends on sustained chatter"),
+    "zone": ("i1", "1", "0 robustly stable, 1 unsafe (locally stable, chatter coexists), 2 unstable"),
+    "critical_perturbation": ("f8", "m", "smallest disturbance of the family that ends in chatter "
+                                         "(0: unstable; NaN: none up to the family's maximum)"),
+    "chatter_amplitude": ("f8", "m", "half peak-to-peak of x_P on the chatter orbit reached (last 5 revolutions)"),
+    "chatter_frequency": ("f8", "Hz", "dominant frequency of the chatter orbit reached"),
+    "critical_waviness": ("f8", "m", "smallest amplitude of the seeded waviness that ends in chatter "
+                                     "(NaN: none up to the family's maximum, or not locally stable)"),
+    "step_chatters": ("bool", "1", "the paper's step entry ends in chatter"),
+    "seeded_chatters": ("bool", "1", "the largest seeded waviness ends in chatter"),
+    "seed_frequency": ("f8", "Hz", "frequency of the seeded waviness: the critical lobe's at the cut's load"),
+}
+FLAGS = {"zone": (list(range(3)), " ".join(rb.MEANINGS))}
+
+
+def problem(ctx) -> dict:
+    """What every block shares (SI): the simulation's keyword arguments, the
+    revolutions per start, the family's largest amplitude, the criterion."""
+    from .model import sweep
+
+    cfg = ctx.cfg
+    kw = sweep(cfg)
+    kw.pop("early_stop", None)
+    revs = float(cfg.robust.revolutions) if cfg.robust.revolutions is not None else \
+        float(cfg.timedomain.groove_depth) / float(cfg.feed)
+    kw["groove_depth"] = revs * kw["feed"]
+    return {"structure": ctx.model.structure, "law": ctx.model.law, "kw": kw, "revolutions": revs,
+            "a_max": float(cfg.robust.max_perturbation) * kw["feed"], "precision": float(cfg.robust.precision),
+            "rho": float(cfg.robust.rho), "delta": float(cfg.robust.delta),
+            "refine_band": float(cfg.robust.refine_band),
+            "refine_band_sustained": float(cfg.robust.refine_band_sustained), "refine_revolutions": float(cfg.robust.refine_revolutions)}
+
+
+def _run(prob, speeds, widths, *, start, q_static=None, surface=None, revolutions=None):
+    kw = dict(prob["kw"])
+    kw["start"] = start
+    if start == "static":
+        kw["q_static"] = q_static
+    if surface is not None:
+        kw["kick"] = 0.0
+    if revolutions is not None:
+        kw["groove_depth"] = revolutions * kw["feed"]
+    return simulate_cuts(prob["structure"], prob["law"], speeds_rpm=speeds, chip_widths=widths, surface=surface,
+                         **kw)
+
+
+def _refined(prob, speeds, widths, undecided, *, start, q_static=None, surface=None):
+    """Run the cuts, then run again with ``prob["refine_revolutions"]`` the
+    ones whose verdict ``undecided(result)`` names (when the first run was
+    shorter): the results of the longer run replace theirs. ``n_steps``
+    counts both runs."""
+    res = _run(prob, speeds, widths, start=start, q_static=q_static, surface=surface)
+    if prob["refine_revolutions"] <= prob["revolutions"]:
+        return res
+    again = np.flatnonzero(undecided(res))
+    if again.size:
+        sub = _run(prob, speeds[again], widths[again], start=start,
+                   q_static=None if q_static is None else q_static[again],
+                   surface=None if surface is None else surface[again], revolutions=prob["refine_revolutions"])
+        n_steps = res["n_steps"].copy()
+        for name, value in res.items():
+            if isinstance(value, np.ndarray) and value.shape[:1] == (speeds.size,):
+                value[again] = sub[name]
+        res["n_steps"] = n_steps
+        res["n_steps"][again] += sub["n_steps"]
+    return res
+
+
+def _seeded(prob, speeds, widths, q_static, freq, amplitude):
+    """Sustained chatter (bool) of the seeded starts from the static states
+    ``q_static``, and their runs."""
+    x_p0 = q_static @ prob["structure"].tool_vector
+    dt = prob["kw"]["dt"]
+    period = 60.0 / speeds
+    n_hist = int(np.ceil(period.max() / dt)) + 3
+    surface = rb.waviness(x_p0, amplitude, freq, period, dt, n_hist)
+    crit = {"rho": prob["rho"], "delta": prob["delta"]}
+    res = _refined(prob, speeds, widths, lambda r: rb.undecided_sustained(
+        r["a_first"], r["a_prev"], r["amplitude"], band=prob["refine_band_sustained"], **crit), start="static",
+        q_static=q_static, surface=surface)
+    return rb.sustained(res["a_first"], res["a_prev"], res["amplitude"], **crit), res
+
+
+def static_states(prob: dict, chip_widths_mm) -> np.ndarray:
+    """(W, n_dof) static equilibria of the chip widths (they depend on the width
+    only): solved once for a whole grid, so that a cut's result does not depend
+    on the block it is computed in (the solver's last bits depend on its batch)."""
+    kw = prob["kw"]
+    loads = kw["direction"] * kw["ks"] * mm(np.asarray(chip_widths_mm, dtype=float)) * kw["feed"]
+    return static_state(prob["structure"], prob["law"], loads)
+
+
+def simulate_block(prob: dict, chip_widths_mm, speeds_rpm, seed_frequency, step=None, q_static=None) -> dict:
+    """The robust map of a block (chip widths x speeds): 2-D arrays of the store's
+    variables, plus ``steps``. ``seed_frequency`` (W, S) Hz; ``step``: the
+    sweep's results of the step entry on the block, {"stable", "amplitude",
+    "chatter_frequency"} (W, S) each, or None (then simulated); ``q_static``
+    (W, n_dof) the widths' static states (``static_states``; None: solved here)."""
+    widths_mm = np.asarray(chip_widths_mm, dtype=float)
+    ss, bb = np.meshgrid(np.asarray(speeds_rpm, dtype=float), widths_mm)
+    shape = ss.shape
+    speeds, widths = ss.ravel(), mm(bb.ravel())
+    freq = np.asarray(seed_frequency, dtype=float).ravel()
+    q_w = static_states(prob, widths_mm) if q_static is None else np.asarray(q_static, dtype=float)
+    qs = np.repeat(q_w, shape[1], axis=0)  # per cut, in the meshgrid's row-major order
+    steps = 0
+    local = _refined(prob, speeds, widths, lambda r: rb.undecided_growth(
+        r["a_first"], r["a_prev"], r["amplitude"], prob["refine_band"]), start="static", q_static=qs)
+    steps += int(local["n_steps"].sum())
+    ok = local["stable"].copy()
+    amp = np.where(ok, np.nan, local["amplitude"])
+    f_ch = np.where(ok, np.nan, local["chatter_frequency"])
+    x_p0 = qs @ prob["structure"].tool_vector
+    if step is None:
+        step = _run(prob, speeds, widths, start="step")
+        steps += int(step["n_steps"].sum())
+    step_chat = ~np.asarray(step["stable"], dtype=bool).ravel()
+    step_amp = np.asarray(step["amplitude"], dtype=float).ravel()
+    step_f = np.asarray(step["chatter_frequency"], dtype=float).ravel()
+    seeded = np.zeros(speeds.size, dtype=bool)
+    a_star = np.full(speeds.size, np.nan)
+    live = np.flatnonzero(ok & np.isfinite(freq))
+    a_max = prob["a_max"]
+    if live.size:
+        chat, res = _seeded(prob, speeds[live], widths[live], qs[live], freq[live], np.full(live.size, a_max))
+        steps += int(res["n_steps"].sum())
+        seeded[live] = chat
+        hit = live[chat]
+        amp[hit], f_ch[hit] = res["amplitude"][chat], res["chatter_frequency"][chat]
+        # bisection in log space on the cuts whose largest seed chatters
+        lo = np.full(hit.size, a_max * 1e-3)
+        hi = np.full(hit.size, a_max)
+        first, _ = _seeded(prob, speeds[hit], widths[hit], qs[hit], freq[hit], lo) if hit.size else (None, None)
+        if hit.size:
+            hi = np.where(first, lo, hi)  # chatter already at the bottom: lo is an upper bound
+            for _ in range(rb.bisect_levels(lo, hi, prob["precision"]) if hit.size else 0):
+                todo = hi / lo > 1 + prob["precision"]
+                if not todo.any():
+                    break
+                mid = np.sqrt(lo[todo] * hi[todo])
+                sel = hit[todo]
+                chat_mid, res_mid = _seeded(prob, speeds[sel], widths[sel], qs[sel], freq[sel], mid)
+                steps += int(res_mid["n_steps"].sum())
+                hi_t, lo_t = hi[todo], lo[todo]
+                hi[todo] = np.where(chat_mid, mid, hi_t)
+                lo[todo] = np.where(chat_mid, lo_t, mid)
+            a_star[hit] = hi
+    step_size = np.abs(x_p0)
+    coexists = ok & (seeded | step_chat)
+    crit = np.where(~ok, 0.0, np.where(seeded & step_chat, np.minimum(a_star, step_size),
+                                       np.where(seeded, a_star, np.where(step_chat, step_size, np.nan))))
+    only_step = ok & step_chat & ~seeded
+    amp[only_step], f_ch[only_step] = step_amp[only_step], step_f[only_step]
+    zone = rb.zones(ok, coexists)
+    out = {"local_stable": ok, "chatter_coexists": coexists, "zone": zone, "critical_perturbation": crit,
+           "chatter_amplitude": amp, "chatter_frequency": f_ch, "critical_waviness": a_star,
+           "step_chatters": step_chat,
+           "seeded_chatters": seeded, "seed_frequency": freq}
+    out = {k: np.asarray(v).reshape(shape).astype(VARIABLES[k][0]) for k, v in out.items()}
+    out["steps"] = steps
+    return out
+
+
+def warm_kernel(prob: dict, speed_rpm: float, chip_width_mm: float) -> None:
+    """Load (or compile and cache) the kernels the task uses, with one cut."""
+    simulate_block(prob, [chip_width_mm], [speed_rpm], [[80.0]], None)

@@ -1,0 +1,1482 @@
+"""Design and uncertainty studies: the SLOP map of many configurations, on dask,
+as one labelled dataset per study (docs/studies.md).
+
+A study varies configuration keys of the experiment's configuration (its
+*base*) and evaluates SLOP at every point:
+
+- **grid** (design): one or two keys over lists or ranges; the dataset's
+  dims are the keys (named by their last part, with units) and the map's;
+- **montecarlo** (uncertainty): keys drawn from distributions (normal,
+  lognormal, uniform, each truncated where asked); the dataset keeps every
+  sample's map and adds the statistics: ``probability_stable`` with its
+  interval, quantiles of ``b_crit``, the recommended cut, and with
+  ``sensitivity`` the Sobol indices (SALib, Saltelli's design).
+
+A point needs no lobe cache: it linearizes its configuration at exactly the
+cut loads of its chip-width grid (and the baseline load), takes the lobe
+diagram of each and evaluates every chip width at its own load, on every
+static branch (no interpolation in load).
+
+This module is what the dask workers import (``evaluate_batch``): numpy and
+the model at module level, the rest where it is needed. Layout of the
+store and how it resumes: ``template``, ``state``, ``RegionWriter``,
+``finish`` below.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+# ---------------------------------------------------------------------------
+# what a study may vary
+# ---------------------------------------------------------------------------
+KINDS = ("grid", "montecarlo")
+DISTRIBUTIONS = {"normal": ("mean", "sd", "low", "high", "relative"),
+                 "lognormal": ("median", "sigma", "low", "high", "relative"),
+                 "uniform": ("low", "high", "relative")}
+GRID_FIELDS = ("values", "start", "stop", "step", "num")
+SAMPLINGS = ("random", "lhs", "sobol")
+INTERVALS = ("wilson", "clopper-pearson")
+#: groups whose numbers a study may vary (grid.*: the map's own axes; the rest: how runs run)
+GROUPS = ("feed", "structure", "joint", "cutting", "lobes", "slop", "timedomain", "impact")
+#: physical domain of the keys: (lower, lower excluded, upper, upper excluded)
+POSITIVE, NONNEGATIVE = (0.0, True, math.inf, False), (0.0, False, math.inf, False)
+DOMAIN = {
+    "feed": POSITIVE, "structure.mass": POSITIVE, "structure.inertia": POSITIVE, "structure.l1": POSITIVE,
+    "structure.l2": POSITIVE, "structure.l3": POSITIVE, "structure.b1": NONNEGATIVE,
+    "structure.b2": NONNEGATIVE, "joint.k": POSITIVE, "joint.preload": POSITIVE, "joint.stiffness": POSITIVE,
+    "cutting.ks": POSITIVE, "cutting.angle": (0.0, True, 90.0, True), "cutting.workpiece_diameter": POSITIVE,
+    "lobes.f_min": POSITIVE, "lobes.f_max": POSITIVE, "lobes.df": POSITIVE, "lobes.load_step": POSITIVE,
+    "slop.baseline_load": NONNEGATIVE, "timedomain.dt": POSITIVE, "timedomain.groove_depth": POSITIVE,
+    "timedomain.r1": POSITIVE, "timedomain.r0": NONNEGATIVE, "timedomain.kick": NONNEGATIVE,
+    "impact.dt": POSITIVE, "impact.length": POSITIVE, "impact.f_max": POSITIVE,
+}
+#: names a parameter's coordinate may not take
+RESERVED = {"chip_width", "spindle_speed", "sample", "quantile", "parameter", "feed"}
+#: the margins of a recommended cut: it stays stable if the chip width grows by GROW and the speed
+#: drifts by +-DRIFT (``robust``; a robust-stability stage may later provide better margins)
+GROW, DRIFT = 0.10, 0.01
+QUANTILES = (0.05, 0.5, 0.95)
+#: seconds of work a task should hold (points are batched up to it)
+TASK_S = 4.0
+#: TEST-ONLY hook: seconds each task sleeps (to test a study killed while it runs). Never set it outside tests.
+TEST_SLEEP_ENV = "PIPELINE_TEST_STUDY_SLEEP"
+
+
+def _err(msg: str):
+    from .config import ConfigError
+
+    return ConfigError(msg)
+
+
+@dataclass(frozen=True)
+class Param:
+    """One varied key: its grid values, or its distribution (in the key's units)."""
+
+    key: str
+    name: str  # the coordinate's name
+    units: str
+    base: float  # the value in the base configuration
+    values: tuple = ()  # grid
+    dist: str = ""  # montecarlo: normal | lognormal | uniform
+    loc: float = math.nan  # normal: mean; lognormal: median; uniform: low
+    scale: float = math.nan  # normal: sd; lognormal: sigma of ln; uniform: high - low
+    low: float = -math.inf  # truncation (normal, lognormal)
+    high: float = math.inf
+
+    @property
+    def where(self) -> str:
+        return f"study.parameters.{self.key}"
+
+    def support(self) -> tuple[float, float, bool]:
+        """(lowest, highest value, the lowest is excluded) the distribution can give."""
+        if self.dist == "uniform":
+            return self.loc, self.loc + self.scale, False
+        if self.scale == 0:
+            return self.loc, self.loc, False
+        if self.dist == "lognormal":
+            return max(self.low, 0.0), self.high, self.low <= 0
+        return self.low, self.high, False
+
+    def ppf(self, u) -> np.ndarray:
+        """Values at the probabilities ``u`` (the inverse of the distribution function)."""
+        from scipy import stats
+
+        u = np.clip(np.asarray(u, dtype=float), 1e-12, 1 - 1e-12)
+        if self.dist == "uniform":
+            return self.loc + self.scale * u
+        if self.scale == 0:
+            return np.full(u.shape, self.loc)
+        if self.dist == "normal":
+            if math.isinf(self.low) and math.isinf(self.high):
+                return stats.norm.ppf(u, self.loc, self.scale)
+            a, b = (self.low - self.loc) / self.scale, (self.high - self.loc) / self.scale
+            return np.clip(stats.truncnorm.ppf(u, a, b, self.loc, self.scale), self.low, self.high)
+        # lognormal: ln X = ln(median) + sigma Z, truncated in Z
+        mu = math.log(self.loc)
+        a = (math.log(self.low) - mu) / self.scale if self.low > 0 else -math.inf
+        b = (math.log(self.high) - mu) / self.scale if math.isfinite(self.high) else math.inf
+        z = stats.norm.ppf(u) if math.isinf(a) and math.isinf(b) else stats.truncnorm.ppf(u, a, b)
+        return np.clip(np.exp(mu + self.scale * z), self.low, self.high)
+
+    def record(self) -> dict:
+        """The resolved definition (absolute numbers) as it enters the study's key."""
+        if self.values:
+            return {"values": [float(v) for v in self.values]}
+        out = {"dist": self.dist}
+        if self.dist == "uniform":
+            out.update(low=self.loc, high=self.loc + self.scale)
+        else:
+            out.update({("mean" if self.dist == "normal" else "median"): self.loc,
+                        ("sd" if self.dist == "normal" else "sigma"): self.scale})
+            out.update({k: v for k, v in (("low", self.low), ("high", self.high)) if math.isfinite(v)})
+        return out
+
+    def text(self) -> str:
+        u = f" {self.units}" if self.units not in ("1", "") else ""
+        if self.values:
+            return f"{self.key} in [{', '.join(f'{v:g}' for v in self.values)}]{u}"
+        r = self.record()
+        if self.dist == "uniform":
+            return f"{self.key} ~ uniform({r['low']:.4g}, {r['high']:.4g}){u}"
+        trunc = "".join(f", {k} {r[k]:.4g}" for k in ("low", "high") if k in r)
+        if self.dist == "normal":
+            return f"{self.key} ~ normal(mean {self.loc:.4g}, sd {self.scale:.4g}{trunc}){u}"
+        return f"{self.key} ~ lognormal(median {self.loc:.4g}, sigma {self.scale:.4g}{trunc}){u}"
+
+
+# ---------------------------------------------------------------------------
+# reading and checking a study's definition
+# ---------------------------------------------------------------------------
+def kind(cfg) -> str:
+    return str(cfg.study.kind)
+
+
+def _definitions(cfg) -> list[tuple[str, object]]:
+    """(dotted key, definition) of ``study.parameters`` (nested by group)."""
+    from omegaconf import OmegaConf
+
+    tree = OmegaConf.to_container(cfg.study.parameters, resolve=True) if cfg.study.parameters is not None else {}
+    if not isinstance(tree, dict):
+        raise _err(f"study.parameters={tree!r}: must map configuration keys (nested by group, as in conf/) "
+                   "to their values or distributions")
+    out = []
+
+    def walk(node, prefix):
+        for k, v in node.items():
+            key = f"{prefix}{k}"
+            if isinstance(v, dict) and not (set(v) & (set(GRID_FIELDS) | {"dist"})):
+                if not v:
+                    raise _err(f"study.parameters.{key}: empty; give values or a distribution")
+                walk(v, key + ".")
+            else:
+                out.append((key, v))
+
+    walk(tree, "")
+    return out
+
+
+def _key_value(cfg, key: str) -> float:
+    """The base value of a key a study may vary; refuses any other key, naming it."""
+    import difflib
+
+    from omegaconf import OmegaConf
+
+    where = f"study.parameters.{key}"
+    group = key.split(".")[0]
+    if group == "grid":
+        raise _err(f"{where}: grid.* are the axes of every map of the study (chip width and speed), not a "
+                   "parameter; vary a key of " + ", ".join(GROUPS))
+    if group == "study":
+        raise _err(f"{where}: a study cannot vary its own definition")
+    value = OmegaConf.select(cfg, key, default="__missing__", throw_on_missing=False)
+    if isinstance(value, str) and value == "__missing__":
+        from .context import flat
+
+        known = [k for k in flat(OmegaConf.to_container(cfg, resolve=True)) if k.split(".")[0] in GROUPS]
+        near = difflib.get_close_matches(key, known, n=1)
+        raise _err(f"{where}: {key} is not a configuration key" + (f" (did you mean {near[0]}?)" if near else ""))
+    if group not in GROUPS:
+        raise _err(f"{where}: {key} says how the pipeline runs, not what it computes; a study varies the "
+                   f"numbers of {', '.join(GROUPS)}")
+    if isinstance(value, bool) or not isinstance(value, float):
+        raise _err(f"{where}: {key}={value!r} is not a numeric configuration key (a study varies "
+                   "real-valued keys such as joint.preload, cutting.ks, structure.b1)")
+    return float(value)
+
+
+def _number(where: str, value, *, positive=False, nonnegative=False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise _err(f"{where}={value!r}: must be a finite number")
+    if positive and value <= 0:
+        raise _err(f"{where}={value!r}: must be > 0")
+    if nonnegative and value < 0:
+        raise _err(f"{where}={value!r}: must be >= 0")
+    return float(value)
+
+
+def _coordinate_names(keys: list[str]) -> dict[str, str]:
+    last = [k.split(".")[-1] for k in keys]
+    out = {}
+    for k, name in zip(keys, last):
+        clash = last.count(name) > 1 or (name in RESERVED and k != "feed")
+        out[k] = k.replace(".", "_") if clash else name
+    return out
+
+
+def _grid_param(cfg, key, spec, name, units, base) -> Param:
+    where = f"study.parameters.{key}"
+    if isinstance(spec, (list, tuple)):
+        spec = {"values": list(spec)}
+    if not isinstance(spec, dict):
+        raise _err(f"{where}={spec!r}: give values: [...], or start, stop and step or num")
+    unknown = sorted(set(spec) - set(GRID_FIELDS))
+    if unknown or "dist" in spec:
+        raise _err(f"{where}: {', '.join(unknown or ['dist'])}: not a field of a grid study's parameter "
+                   f"(allowed: {', '.join(GRID_FIELDS)}); distributions belong to study.kind=montecarlo")
+    if "values" in spec:
+        if set(spec) != {"values"}:
+            raise _err(f"{where}: give either values or start/stop/step|num, not both")
+        vals = spec["values"]
+        if not isinstance(vals, (list, tuple)) or len(vals) == 0:
+            raise _err(f"{where}.values: empty; give at least one value ({units})")
+        vals = [_number(f"{where}.values[{i}]", v) for i, v in enumerate(vals)]
+    else:
+        missing = [f for f in ("start", "stop") if f not in spec]
+        if missing or ("step" in spec) == ("num" in spec):
+            raise _err(f"{where}: a range needs start, stop and one of step or num")
+        start, stop = _number(f"{where}.start", spec["start"]), _number(f"{where}.stop", spec["stop"])
+        if stop < start:
+            raise _err(f"{where}: start={start:g} > stop={stop:g}: the range is empty ({units})")
+        if "num" in spec:
+            num = spec["num"]
+            if isinstance(num, bool) or not isinstance(num, int) or num < 1:
+                raise _err(f"{where}.num={num!r}: the range is empty; need an integer >= 1")
+            if num > 1 and stop == start:
+                raise _err(f"{where}: start = stop = {start:g} with num={num}: the values would repeat")
+            vals = list(np.linspace(start, stop, num)) if num > 1 else [start]
+        else:
+            step = _number(f"{where}.step", spec["step"], positive=True)
+            n = int(math.floor((stop - start) / step + 1e-9)) + 1
+            if n > 100000:
+                raise _err(f"{where}: {n} values from {start:g} to {stop:g} in steps of {step:g}; at most 100000")
+            vals = list(np.round(start + step * np.arange(n), 10))
+    if len(set(vals)) != len(vals):
+        raise _err(f"{where}: the values repeat ({vals}); each must appear once")
+    return Param(key=key, name=name, units=units, base=base, values=tuple(float(v) for v in vals))
+
+
+def _distribution_param(cfg, key, spec, name, units, base) -> Param:
+    where = f"study.parameters.{key}"
+    if not isinstance(spec, dict) or "dist" not in spec:
+        raise _err(f"{where}: a montecarlo study needs a distribution: {{dist: normal|lognormal|uniform, ...}} "
+                   "(docs/studies.md)")
+    dist = spec["dist"]
+    if dist not in DISTRIBUTIONS:
+        raise _err(f"{where}.dist={dist!r}: allowed are {', '.join(DISTRIBUTIONS)}")
+    unknown = sorted(set(spec) - set(DISTRIBUTIONS[dist]) - {"dist"})
+    if unknown:
+        raise _err(f"{where}: {', '.join(unknown)}: not a field of a {dist} distribution "
+                   f"(allowed: {', '.join(DISTRIBUTIONS[dist])})")
+    relative = spec.get("relative", False)
+    if not isinstance(relative, bool):
+        raise _err(f"{where}.relative={relative!r}: must be true or false")
+    if relative and not base > 0:
+        raise _err(f"{where}: relative: true needs a base value > 0 ({key}={base:g})")
+    f = base if relative else 1.0
+
+    def num(field_, *, scaled=True, **kw):
+        if field_ not in spec:
+            raise _err(f"{where}: a {dist} distribution needs {field_}")
+        return _number(f"{where}.{field_}", spec[field_], **kw) * (f if scaled else 1.0)
+
+    low = num("low") if "low" in spec else -math.inf
+    high = num("high") if "high" in spec else math.inf
+    if dist == "uniform":
+        low, high = num("low"), num("high")
+        if high < low:
+            raise _err(f"{where}: low={low:g} > high={high:g}: an empty distribution ({units})")
+        return Param(key=key, name=name, units=units, base=base, dist=dist, loc=low, scale=high - low)
+    if low >= high:
+        raise _err(f"{where}: low={low:g} >= high={high:g}: the truncation leaves nothing ({units})")
+    if dist == "normal":
+        mean = num("mean") if "mean" in spec else base
+        sd = num("sd", nonnegative=True)
+        if sd == 0 and not low <= mean <= high:
+            raise _err(f"{where}: sd=0 puts every sample at the mean {mean:g}, outside low/high")
+        if sd > 0 and (low - mean > 30 * sd or mean - high > 30 * sd):
+            raise _err(f"{where}: low..high lies more than 30 sd from the mean: (almost) no probability is left")
+        return Param(key=key, name=name, units=units, base=base, dist=dist, loc=mean, scale=sd, low=low, high=high)
+    median = num("median", positive=True) if "median" in spec else base
+    if median <= 0:
+        raise _err(f"{where}: a lognormal distribution needs a median > 0 (the base value is {base:g})")
+    sigma = num("sigma", scaled=False, nonnegative=True)
+    if high <= 0:
+        raise _err(f"{where}: high={high:g}: a lognormal distribution has only values > 0")
+    if sigma == 0 and not low <= median <= high:
+        raise _err(f"{where}: sigma=0 puts every sample at the median {median:g}, outside low/high")
+    return Param(key=key, name=name, units=units, base=base, dist=dist, loc=median, scale=sigma, low=low,
+                 high=high)
+
+
+def parameters(cfg) -> list[Param]:
+    """The varied keys of ``cfg.study`` with their values or distributions (checked,
+    in the units of conf/); refuses naming the key."""
+    from .config import UNITS
+
+    defs = _definitions(cfg)
+    k = kind(cfg)
+    if not defs:
+        raise _err("study.parameters: no keys to vary; name one or two (grid) or any number (montecarlo) "
+                   "of configuration keys, e.g. joint: {preload: {values: [100.0, 140.0, 200.0]}}")
+    keys = [key for key, _ in defs]
+    names = _coordinate_names(keys)
+    out = []
+    for key, spec in defs:
+        base = _key_value(cfg, key)
+        units = UNITS.get(key, "1")
+        make = _grid_param if k == "grid" else _distribution_param
+        out.append(make(cfg, key, spec, names[key], units, base))
+    if k == "grid" and len(out) > 2:
+        raise _err(f"study.parameters: a grid study crosses one or two keys, not {len(out)} "
+                   f"({', '.join(keys)}); use kind=montecarlo for more")
+    return out
+
+
+def _domain_check(p: Param) -> None:
+    """A distribution (or grid value) that can leave the key's physical domain is refused."""
+    dom = DOMAIN.get(p.key)
+    if dom is None:
+        return
+    lo, lo_open, hi, hi_open = dom
+    u = f" {p.units}" if p.units != "1" else ""
+    if p.values:
+        for v in p.values:
+            if v < lo or (lo_open and v == lo) or v > hi or (hi_open and v == hi):
+                raise _err(f"{p.where}: {v:g}{u} is unphysical ({p.key} must be "
+                           f"{'>' if lo_open else '>='} {lo:g}{u}" + (f" and {'<' if hi_open else '<='} {hi:g}{u}"
+                                                                       if math.isfinite(hi) else "") + ")")
+        return
+    s_lo, s_hi, s_lo_open = p.support()
+    below = s_lo < lo or (s_lo == lo and lo_open and not s_lo_open)
+    above = s_hi > hi or (s_hi == hi and hi_open)
+    if below or above:
+        side, bound = ("low", lo) if below else ("high", hi)
+        can = (f"values {'<=' if lo_open else '<'} {lo:g}{u}" if below else
+               f"values {'>=' if hi_open else '>'} {hi:g}{u}")
+        how = "without truncation" if (below and math.isinf(p.low) and p.dist == "normal") or \
+                                       (above and math.isinf(p.high)) else ("as given" if p.dist == "uniform" else "as truncated")
+        must = ('>' if lo_open else '>=') if below else ('<' if hi_open else '<=')
+        raise _err(f"{p.where}: this {p.dist} distribution {how} can produce {can}, which is unphysical "
+                   f"({p.key} must be {must} {bound:g}{u}); truncate it ({side}: ...)"
+                   + (" or use a lognormal distribution" if below and lo == 0 else ""))
+
+
+def _with(cfg, values: dict):
+    """A copy of ``cfg`` with ``values`` ({dotted key: value})."""
+    import copy
+
+    from omegaconf import OmegaConf
+
+    c = copy.deepcopy(cfg)
+    for key, value in values.items():
+        OmegaConf.update(c, key, float(value), merge=False)
+    return c
+
+
+def _value_check(cfg, p: Param, value: float, what: str) -> None:
+    """Run the configuration's own checks and the model's plausibility on ``value``."""
+    from .config import ConfigError, check_values
+    from .model import build
+
+    try:
+        c = _with(cfg, {p.key: value})
+        check_values(c, [])
+        build(c)
+    except ConfigError as exc:
+        u = f" {p.units}" if p.units != "1" else ""
+        raise _err(f"{p.where}: {p.key}={value:g}{u} ({what}) is refused: {exc}") from None
+
+
+def check(cfg) -> None:
+    """Every check of a study before any work (``config.check_values`` calls it
+    for ``stage=study``): the definition, the physics of its values, its cost."""
+    k = kind(cfg)
+    s = cfg.study
+    if k == "none":
+        if bool(cfg.alone):  # under DVC: the study stage has nothing to do
+            return
+        from .config import CONF_DIR
+
+        names = sorted(p.stem for p in (CONF_DIR / "study").glob("*.yaml") if p.stem != "none")
+        raise _err(f"stage=study: choose a study with study=NAME ({', '.join(names)}: conf/study/), "
+                   "or define one (docs/studies.md)")
+    if k not in KINDS:
+        raise _err(f"study.kind={k!r}: allowed are none, {', '.join(KINDS)}")
+    name = str(s.name)
+    if not name or name == "none" or not all(c.isalnum() or c in "_-." for c in name) or name.startswith("."):
+        raise _err(f"study.name={name!r}: the dataset's name (letters, digits, _ - .); not 'none'")
+    params = parameters(cfg)
+    if k == "grid":
+        if bool(s.sensitivity):
+            raise _err("study.sensitivity: Sobol indices need kind=montecarlo")
+    else:
+        n = s.samples
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise _err(f"study.samples={n!r}: must be an integer >= 1")
+        if isinstance(s.seed, bool) or not isinstance(s.seed, int) or s.seed < 0:
+            raise _err(f"study.seed={s.seed!r}: must be an integer >= 0")
+        if s.sampling not in SAMPLINGS:
+            raise _err(f"study.sampling={s.sampling!r}: allowed are {', '.join(SAMPLINGS)}")
+        if (s.sampling == "sobol" or s.sensitivity) and (n < 2 or n & (n - 1)):
+            raise _err(f"study.samples={n}: the Sobol' sequence" + (" of Saltelli's design" if s.sensitivity else "")
+                       + f" needs a power of 2 (e.g. {2 ** max(1, round(math.log2(max(n, 2))))})")
+        if not 0 < float(s.confidence) < 1:
+            raise _err(f"study.confidence={s.confidence!r}: must be between 0 and 1 (exclusive)")
+        if s.interval not in INTERVALS:
+            raise _err(f"study.interval={s.interval!r}: allowed are {', '.join(INTERVALS)}")
+        _cut(cfg)
+    for p in params:
+        _domain_check(p)
+    if k == "grid":
+        n_points = int(np.prod([len(p.values) for p in params]))
+    else:
+        n_points = int(s.samples) * (len(params) + 2 if s.sensitivity else 1)
+    _cost_check(cfg, k, n_points)  # before drawing the samples
+    # the configuration's own checks and the model's plausibility, at the values the points will have
+    des = design(cfg, params)
+    for j, p in enumerate(params):
+        column = des.values[:, j]
+        for value, what in ((float(column.min()), "the smallest value of the study"),
+                            (float(column.max()), "the largest value of the study")):
+            _value_check(cfg, p, value, what)
+    if k == "grid":
+        for p in params:
+            for v in (p.values if len(p.values) <= 100 else ()):
+                _value_check(cfg, p, v, "a value of the study")
+
+
+def _cut(cfg) -> tuple[float, float] | None:
+    """The cut whose probability a montecarlo study reports (mm, rpm), or None."""
+    from .config import grid_values
+
+    b, n = cfg.study.cut_chip_width, cfg.study.cut_spindle_speed
+    if (b is None) != (n is None):
+        raise _err("study.cut_chip_width, study.cut_spindle_speed: give both (a cut) or neither (the base "
+                   "configuration's most productive stable cut)")
+    if b is None:
+        return None
+    chip, speeds = grid_values(cfg.grid.chip_width), grid_values(cfg.grid.spindle_speed)
+    for key, v, grid, unit in (("study.cut_chip_width", b, chip, "mm"), ("study.cut_spindle_speed", n, speeds, "rpm")):
+        v = _number(key, v)
+        if not grid[0] <= v <= grid[-1]:
+            raise _err(f"{key}={v:g} {unit}: outside the map ({grid[0]:g} to {grid[-1]:g} {unit}, grid.*)")
+    return float(b), float(n)
+
+
+# ---------------------------------------------------------------------------
+# the points
+# ---------------------------------------------------------------------------
+@dataclass
+class Design:
+    """The points of a study: ``values`` (n_points, D) in the keys' units, on a
+    point grid of ``shape`` with dims ``dims`` (row-major)."""
+
+    kind: str
+    params: list
+    dims: tuple
+    shape: tuple
+    values: np.ndarray
+    base_n: int = 0  # Saltelli's N (sensitivity)
+    sampling: str = ""
+
+    @property
+    def n_points(self) -> int:
+        return int(np.prod(self.shape))
+
+    @property
+    def keys(self) -> list[str]:
+        return [p.key for p in self.params]
+
+    def region_values(self, rows: slice) -> np.ndarray:
+        """The points of a region (rows of the first point dim, all of the others)."""
+        inner = int(np.prod(self.shape[1:])) if len(self.shape) > 1 else 1
+        return self.values[rows.start * inner:rows.stop * inner]
+
+    def saltelli(self) -> dict:
+        """Rows of Saltelli's matrices A, B and AB_i (sensitivity designs)."""
+        d = len(self.params)
+        idx = np.arange(self.n_points)
+        step = d + 2
+        return {"A": idx[idx % step == 0], "B": idx[idx % step == d + 1]}
+
+    def independent_rows(self) -> np.ndarray:
+        """The samples that are draws of the joint distribution (all; Saltelli: A and B)."""
+        if self.base_n:
+            s = self.saltelli()
+            return np.sort(np.r_[s["A"], s["B"]])
+        return np.arange(self.n_points)
+
+
+def unit_samples(n: int, d: int, seed: int, sampling: str, sensitivity: bool) -> np.ndarray:
+    """Points of the unit hypercube [0, 1)^d: Saltelli's design (SALib, n (d + 2)
+    rows, no second order) or n random, Latin-hypercube or scrambled Sobol' rows."""
+    from scipy.stats import qmc
+
+    if sensitivity:
+        from SALib.sample import sobol as saltelli
+
+        problem = {"num_vars": d, "names": [f"x{i}" for i in range(d)], "bounds": [[0.0, 1.0]] * d}
+        return saltelli.sample(problem, n, calc_second_order=False, scramble=True, seed=seed)
+    if sampling == "random":
+        return np.random.default_rng(seed).random((n, d))
+    if sampling == "lhs":
+        return qmc.LatinHypercube(d=d, rng=seed).random(n)
+    return qmc.Sobol(d=d, scramble=True, rng=seed).random(n)
+
+
+def sample_values(params: list, n: int, seed: int, sampling: str, sensitivity: bool) -> np.ndarray:
+    """(rows, D) values of the distributions of ``params`` (one code path for every
+    study and for the checks of the statistics, e.g. the Ishigami function)."""
+    u = unit_samples(n, len(params), seed, sampling, sensitivity)
+    return np.column_stack([p.ppf(u[:, j]) for j, p in enumerate(params)])
+
+
+def design(cfg, params=None) -> Design:
+    params = parameters(cfg) if params is None else params
+    s = cfg.study
+    if kind(cfg) == "grid":
+        shape = tuple(len(p.values) for p in params)
+        mesh = np.meshgrid(*[np.asarray(p.values) for p in params], indexing="ij")
+        values = np.column_stack([m.ravel() for m in mesh])
+        return Design("grid", params, tuple(p.name for p in params), shape, values)
+    n, seed, sens = int(s.samples), int(s.seed), bool(s.sensitivity)
+    values = sample_values(params, n, seed, str(s.sampling), sens)
+    return Design("montecarlo", params, ("sample",), (values.shape[0],), values, base_n=n if sens else 0,
+                  sampling="saltelli" if sens else str(s.sampling))
+
+
+def resolved(cfg) -> dict:
+    """What the study's key is made of beyond its own keys: the resolved
+    definitions (absolute numbers, whatever their base values)."""
+    if kind(cfg) not in KINDS:
+        return {}
+    try:
+        return {"resolved": {p.key: p.record() for p in parameters(cfg)}}
+    except ValueError:
+        return {"resolved": "invalid"}
+
+
+# ---------------------------------------------------------------------------
+# one point (runs in the dask workers)
+# ---------------------------------------------------------------------------
+def removal_rate(chip_width_mm, feed_mm: float, cutting_speed_m_s) -> np.ndarray:
+    """Material removal rate b h v_c in cm^3/min (b, h in mm, v_c in m/s)."""
+    return np.asarray(chip_width_mm, dtype=float) * feed_mm * np.asarray(cutting_speed_m_s, dtype=float) * 60.0
+
+
+def robust(ok, chip_width, spindle_speed, grow: float = GROW, drift: float = DRIFT) -> np.ndarray:
+    """The margin rule: cells (chip_width, spindle_speed) of ``ok`` that stay in
+    ``ok`` when the chip width grows by up to ``grow`` and the speed drifts by up
+    to +-``drift``: every grid cell with b' in [b, (1 + grow) b] and n' in
+    [(1 - drift) n, (1 + drift) n] is ok, and that window lies inside the grid
+    (beyond the grid nothing is known)."""
+    ok = np.asarray(ok, dtype=bool)
+    b = np.asarray(chip_width, dtype=float)
+    n = np.asarray(spindle_speed, dtype=float)
+    tb, tn = 1e-9 * max(abs(b).max(), 1.0), 1e-9 * max(abs(n).max(), 1.0)
+    r_hi = np.searchsorted(b, b * (1 + grow) + tb, side="right")  # exclusive
+    inside_b = b[-1] >= b * (1 + grow) - tb
+    c_lo = np.searchsorted(n, n * (1 - drift) - tn, side="left")
+    c_hi = np.searchsorted(n, n * (1 + drift) + tn, side="right")  # exclusive
+    inside_n = (n[0] <= n * (1 - drift) + tn) & (n[-1] >= n * (1 + drift) - tn)
+    bad = np.zeros((ok.shape[0] + 1, ok.shape[1] + 1))
+    bad[1:, 1:] = np.cumsum(np.cumsum(~ok, axis=0), axis=1)
+    r0, r1 = np.arange(b.size)[:, None], r_hi[:, None]
+    c0, c1 = c_lo[None, :], c_hi[None, :]
+    count = bad[r1, c1] - bad[r0, c1] - bad[r1, c0] + bad[r0, c0]
+    return (count == 0) & inside_b[:, None] & inside_n[None, :]
+
+
+def best_cut(ok, chip_width, spindle_speed, feed_mm: float, cutting_speed_m_s):
+    """(chip width mm, speed rpm, removal rate cm^3/min) of the most productive cut
+    that keeps the margins in ``ok``; NaNs when there is none."""
+    keep = robust(ok, chip_width, spindle_speed)
+    if not keep.any():
+        return math.nan, math.nan, math.nan
+    q = np.where(keep, removal_rate(np.asarray(chip_width)[:, None], feed_mm, np.asarray(cutting_speed_m_s)[None, :]),
+                 -np.inf)
+    i, j = np.unravel_index(int(np.argmax(q)), q.shape)
+    return float(chip_width[i]), float(spindle_speed[j]), float(q[i, j])
+
+
+def linear_promise(linear_b_lim, spindle_speed, n: float, grow: float = GROW, drift: float = DRIFT) -> float:
+    """The chip width (mm) the linear lobes promise at speed ``n`` with the same
+    margins: their smallest b_lim over n +- ``drift``, divided by 1 + ``grow``
+    (a formula, so not limited to the map's grid; inf where no lobe reaches)."""
+    speeds = np.asarray(spindle_speed, dtype=float)
+    window = np.abs(speeds - n) <= drift * n + 1e-9 * n
+    return float(np.min(np.asarray(linear_b_lim)[window])) / (1 + grow)
+
+
+def evaluate(cfg, chip_width, spindle_speed) -> dict:
+    """The SLOP map of one configuration and what a study keeps of it.
+
+    Linearizes at exactly the cut loads of ``chip_width`` (mm) at the feed and at
+    the baseline load, and evaluates each chip width at its own load on every
+    static branch (``stability_map``)."""
+    from .model import build, cut_loads, cutting_speed, feed, frequencies
+    from .physics.slop import stability_map
+    from .surface import linearize, lobe_diagrams
+
+    model = build(cfg)
+    h = feed(cfg)
+    chip = np.asarray(chip_width, dtype=float)
+    speeds = np.asarray(spindle_speed, dtype=float)
+    loads = cut_loads(model, chip, h)
+    at, where = np.unique(np.append(loads, float(cfg.slop.baseline_load)), return_inverse=True)
+    lob = lobe_diagrams(model, linearize(model, at), frequencies(cfg), speeds)
+    b_lim = lob.b_lim.transpose("branch", "load", "spindle_speed").values
+    f_ch = lob.chatter_frequency.transpose("branch", "load", "spindle_speed").values
+    cut = where[:-1]
+    stable, _, b_crit = stability_map(chip, b_lim[:, cut], f_ch[:, cut])
+    linear = b_lim[0, where[-1]]
+    vc = cutting_speed(cfg, speeds)
+    h_mm = float(cfg.feed)
+    b_best, n_best, q_best = best_cut(stable, chip, speeds, h_mm, vc)
+    lin_b = lin_q = math.nan
+    if math.isfinite(n_best):
+        j = int(np.argmin(np.abs(speeds - n_best)))
+        lin_b = float(linear[j])
+        lin_q = float(removal_rate(linear_promise(linear, speeds, n_best), h_mm, vc[j]))
+    return {"stable": stable, "b_crit": b_crit, "linear_b_lim": linear, "stable_share": float(stable.mean()),
+            "best_chip_width": b_best, "best_spindle_speed": n_best, "best_removal_rate": q_best,
+            "linear_b_lim_at_best": lin_b, "linear_removal_rate": lin_q}
+
+
+#: per-point variables: name -> (dtype, units, long_name, trailing dims)
+POINT_VARIABLES = {
+    "stable": ("bool", "1", "SLOP verdict of the point's configuration: stable on every static branch",
+               ("chip_width", "spindle_speed")),
+    "b_crit": ("f8", "mm", "smallest SLOP-unstable chip width (NaN: none in range)", ("spindle_speed",)),
+    "linear_b_lim": ("f8", "mm", "linear lobes at the baseline load slop.baseline_load", ("spindle_speed",)),
+    "stable_share": ("f8", "1", "share of the (chip_width, spindle_speed) grid that is SLOP-stable", ()),
+    "best_chip_width": ("f8", "mm", "chip width of the most productive stable cut with margins (b + 10 %, "
+                                    "speed +-1 %)", ()),
+    "best_spindle_speed": ("f8", "rpm", "spindle speed of the most productive stable cut with margins", ()),
+    "best_removal_rate": ("f8", "cm3/min", "removal rate b h v_c of the most productive stable cut with "
+                                           "margins (v_c = pi D n, D = cutting.workpiece_diameter)", ()),
+    "linear_b_lim_at_best": ("f8", "mm", "linear baseline's b_lim at the best cut's speed", ()),
+    "linear_removal_rate": ("f8", "cm3/min", "removal rate the linear baseline promises at the best cut's "
+                                             "speed: its smallest b_lim over speed +-1 %, / 1.1 (inf: unbounded)",
+                            ()),
+}
+
+
+def _test_sleep():
+    delay = os.environ.get(TEST_SLEEP_ENV)
+    if delay:
+        time.sleep(float(delay))
+
+
+def evaluate_batch(problem: dict, values) -> dict:
+    """The task of a worker: ``evaluate`` every point of ``values`` (k, D); the
+    variables stacked along a leading axis of k."""
+    from omegaconf import OmegaConf
+
+    _test_sleep()
+    cfg = OmegaConf.create(problem["base"])
+    out = {name: [] for name in POINT_VARIABLES}
+    for row in np.atleast_2d(values):
+        for key, v in zip(problem["keys"], row):
+            OmegaConf.update(cfg, key, float(v), merge=False)
+        res = evaluate(cfg, problem["chip_width"], problem["spindle_speed"])
+        for name in POINT_VARIABLES:
+            out[name].append(res[name])
+    return {name: np.asarray(v, dtype=POINT_VARIABLES[name][0]) for name, v in out.items()}
+
+
+def dask_setup(worker):  # noqa: ARG001 - called by distributed in each worker that preloads this module
+    """Workers ignore Ctrl-C: the client stops the study and closes them."""
+    import signal
+
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    except ValueError:
+        pass
+
+
+def problem(cfg, des: Design) -> dict:
+    """What every task of a study shares: the base configuration (plain), the keys, the grids."""
+    from omegaconf import OmegaConf
+
+    from .config import grid_values
+
+    return {"base": OmegaConf.to_container(cfg, resolve=True, enum_to_str=True), "keys": des.keys,
+            "chip_width": grid_values(cfg.grid.chip_width), "spindle_speed": grid_values(cfg.grid.spindle_speed)}
+
+
+# ---------------------------------------------------------------------------
+# statistics
+# ---------------------------------------------------------------------------
+def interval(k, n, method: str = "wilson", level: float = 0.95):
+    """(low, high) of a binomial proportion k / n: Wilson's score interval or
+    Clopper-Pearson's exact one."""
+    from scipy import stats
+
+    k = np.asarray(k, dtype=float)
+    n = float(n)
+    alpha = 1.0 - level
+    if method == "clopper-pearson":
+        lo = np.where(k > 0, stats.beta.ppf(alpha / 2, k, n - k + 1), 0.0)
+        hi = np.where(k < n, stats.beta.ppf(1 - alpha / 2, k + 1, n - k), 1.0)
+        return lo, hi
+    z = stats.norm.ppf(1 - alpha / 2)
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return np.clip(centre - half, 0.0, 1.0), np.clip(centre + half, 0.0, 1.0)
+
+
+def b_crit_quantiles(b_crit, qs=QUANTILES) -> np.ndarray:
+    """Quantiles (len(qs), speeds) of b_crit over the samples (sample values:
+    ``inverted_cdf``); NaN b_crit (no unstable chip width in range) counts as
+    above the grid, and a quantile there is NaN."""
+    b = np.where(np.isnan(b_crit), np.inf, np.asarray(b_crit, dtype=float))
+    q = np.quantile(b, list(qs), axis=0, method="inverted_cdf")
+    return np.where(np.isinf(q), np.nan, q)
+
+
+def censored(b_crit, chip_width) -> np.ndarray:
+    """b_crit with NaN (none unstable in range) as one grid step above the top (mm):
+    the output of the sensitivity analysis."""
+    chip = np.asarray(chip_width, dtype=float)
+    top = chip[-1] + (chip[-1] - chip[-2] if chip.size > 1 else 0.0)
+    return np.where(np.isnan(b_crit), top, b_crit)
+
+
+def sobol_indices(Y, d: int, seed: int = 1):
+    """First-order and total Sobol indices (SALib, Saltelli's design without second
+    order) of every column of ``Y`` (rows, m) or of ``Y`` (rows,): (S1, S1_conf, ST,
+    ST_conf), each (d, m) or (d,); NaN for a column that does not vary (no variance
+    to share). The bootstrap of the confidence intervals is seeded (``seed`` >= 1)."""
+    import warnings
+
+    from SALib.analyze import sobol as analyze
+
+    Y = np.asarray(Y, dtype=float)
+    one = Y.ndim == 1
+    Y2 = Y[:, None] if one else Y
+    out = np.full((4, d, Y2.shape[1]), np.nan)
+    problem = {"num_vars": d, "names": [f"x{i}" for i in range(d)], "bounds": [[0.0, 1.0]] * d}
+    for c in range(Y2.shape[1]):
+        y = Y2[:, c]
+        if not np.all(np.isfinite(y)) or np.ptp(y) <= 1e-12 * max(1.0, float(np.abs(y).max())):
+            continue
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            s = analyze.analyze(problem, y, calc_second_order=False, num_resamples=100, conf_level=0.95,
+                                seed=max(int(seed), 1))
+        out[:, :, c] = [s["S1"], s["S1_conf"], s["ST"], s["ST_conf"]]
+    return tuple(o[:, 0] if one else o for o in out)
+
+
+def recommend(probability, chip_width, spindle_speed, feed_mm: float, cutting_speed_m_s, confidence: float):
+    """The most productive cut SLOP-stable with probability >= ``confidence``, with
+    the margins of ``robust``: (chip width mm, speed rpm, removal rate cm^3/min)."""
+    return best_cut(np.asarray(probability) >= confidence - 1e-12, np.asarray(chip_width), np.asarray(spindle_speed),
+                    feed_mm, cutting_speed_m_s)
+
+
+def statistics(ds, des: Design, cfg, base: dict) -> tuple:
+    """The statistics of a finished montecarlo study: (dataset of the new
+    variables, headline numbers). ``ds``: the study's dataset (points loaded)."""
+    import xarray as xr
+
+    from .model import cutting_speed
+    from .store import variable
+
+    s = cfg.study
+    chip, speeds = ds.chip_width.values, ds.spindle_speed.values
+    rows = des.independent_rows()
+    stable = np.asarray(ds.stable.values, dtype=bool)[rows]
+    n = rows.size
+    k = stable.sum(axis=0)
+    p = k / n
+    lo, hi = interval(k, n, str(s.interval))
+    q = b_crit_quantiles(ds.b_crit.values[rows])
+    vc = cutting_speed(cfg, speeds)
+    h = float(cfg.feed)
+    rb, rn, rq = recommend(p, chip, speeds, h, vc, float(s.confidence))
+    cut = _cut(cfg) or (base["best_chip_width"], base["best_spindle_speed"])
+    G, S = ("chip_width", "spindle_speed"), ("spindle_speed",)
+    method = "Wilson score" if s.interval == "wilson" else "Clopper-Pearson"
+    data = {
+        "probability_stable": variable(G, p, "1", f"probability that the cut is SLOP-stable ({n} samples)",
+                                       samples=int(n)),
+        "probability_stable_low": variable(G, lo, "1", f"lower end of the 95 % {method} interval of "
+                                                       "probability_stable"),
+        "probability_stable_high": variable(G, hi, "1", f"upper end of the 95 % {method} interval of "
+                                                        "probability_stable"),
+        "b_crit_quantile": variable(("quantile",) + S, q, "mm", "quantiles of b_crit over the samples (NaN: the "
+                                                                 "quantile lies above the grid)"),
+        "recommended_chip_width": variable((), rb, "mm", f"chip width of the most productive cut stable with "
+                                                         f"probability >= {float(s.confidence):g}, with margins"),
+        "recommended_spindle_speed": variable((), rn, "rpm", "spindle speed of the recommended cut"),
+        "recommended_removal_rate": variable((), rq, "cm3/min", "removal rate b h v_c of the recommended cut"),
+    }
+    coords = {"quantile": variable(("quantile",), np.asarray(QUANTILES), "1", "quantile of the samples")}
+    heads = {"samples": int(n), "recommended_chip_width_mm": rb, "recommended_spindle_speed_rpm": rn,
+             "recommended_removal_rate_cm3_min": rq}
+    if all(math.isfinite(v) for v in cut):
+        i = int(np.argmin(np.abs(chip - cut[0])))
+        j = int(np.argmin(np.abs(speeds - cut[1])))
+        pc, (lc, hc) = float(p[i, j]), (float(lo[i, j]), float(hi[i, j]))
+        data.update({
+            "cut_chip_width": variable((), chip[i], "mm", "the cut whose probability is reported (study.cut_chip_width "
+                                                          "or the base configuration's best cut)"),
+            "cut_spindle_speed": variable((), speeds[j], "rpm", "speed of the cut whose probability is reported"),
+            "probability_at_cut": variable((), pc, "1", "probability that that cut is SLOP-stable"),
+        })
+        heads.update({"cut_chip_width_mm": float(chip[i]), "cut_spindle_speed_rpm": float(speeds[j]),
+                      "probability_at_cut": pc, "probability_at_cut_low": lc, "probability_at_cut_high": hc})
+    if des.base_n:
+        d = len(des.params)
+        yb = censored(ds.b_crit.values, chip)
+        ys = np.asarray(ds.stable_share.values, dtype=float)
+        seed = int(s.seed) + 1
+        s1, s1c, st, stc = sobol_indices(yb, d, seed)
+        a1, a1c, at, atc = sobol_indices(ys, d, seed)
+        var = np.var(yb[rows], axis=0)
+        w = np.where(np.isfinite(st).all(axis=0), var, 0.0)
+        wsum = w.sum()
+
+        def wmean(x):
+            return np.nansum(np.where(w > 0, x, 0.0) * w, axis=1) / wsum if wsum > 0 else np.full(d, np.nan)
+
+        P = ("parameter",)
+        what = "of b_crit at each speed (NaN b_crit: one step above the grid; NaN index: b_crit does not vary)"
+        data.update({
+            "S1_b_crit": variable(P + S, s1, "1", f"first-order Sobol index {what}"),
+            "S1_b_crit_conf": variable(P + S, s1c, "1", "half width of the 95 % bootstrap interval of S1_b_crit"),
+            "ST_b_crit": variable(P + S, st, "1", f"total Sobol index {what}"),
+            "ST_b_crit_conf": variable(P + S, stc, "1", "half width of the 95 % bootstrap interval of ST_b_crit"),
+            "S1_b_crit_mean": variable(P, wmean(s1), "1", "S1_b_crit averaged over the speeds, weighted by the "
+                                                          "variance of b_crit there"),
+            "ST_b_crit_mean": variable(P, wmean(st), "1", "ST_b_crit averaged over the speeds, weighted by the "
+                                                          "variance of b_crit there"),
+            "S1_stable_share": variable(P, a1, "1", "first-order Sobol index of the stable share"),
+            "S1_stable_share_conf": variable(P, a1c, "1", "half width of the 95 % bootstrap interval of "
+                                                          "S1_stable_share"),
+            "ST_stable_share": variable(P, at, "1", "total Sobol index of the stable share"),
+            "ST_stable_share_conf": variable(P, atc, "1", "half width of the 95 % bootstrap interval of "
+                                                          "ST_stable_share"),
+        })
+        keys = des.keys
+        coords["parameter"] = variable(P, np.arange(d), "1", "uncertain parameter: " + "; ".join(
+            f"{i} {key}" for i, key in enumerate(keys)), flag_values=np.arange(d), flag_meanings=" ".join(keys))
+        order = np.argsort(-np.nan_to_num(at, nan=-1))
+        heads["sobol_ranking_stable_share"] = [keys[i] for i in order]
+        heads["ST_stable_share"] = {keys[i]: float(at[i]) for i in range(d)}
+        heads["ST_b_crit_mean"] = {keys[i]: float(v) for i, v in enumerate(wmean(st))}
+    return xr.Dataset(data, coords=coords), heads
+
+
+def grid_headline(ds, des: Design) -> dict:
+    share = np.asarray(ds.stable_share.values, dtype=float)
+    i = np.unravel_index(int(np.nanargmax(share)), share.shape)
+    best = {p.name: float(p.values[i[j]]) for j, p in enumerate(des.params)}
+    q = np.asarray(ds.best_removal_rate.values, dtype=float)
+    iq = np.unravel_index(int(np.nanargmax(np.nan_to_num(q, nan=-1))), q.shape) if np.isfinite(q).any() else None
+    out = {"points": des.n_points, "best_design": best, "best_stable_share": float(share[i])}
+    if iq is not None:
+        out["most_productive_design"] = {p.name: float(p.values[iq[j]]) for j, p in enumerate(des.params)}
+        out["best_removal_rate_cm3_min"] = float(q[iq])
+    return out
+
+
+# ---------------------------------------------------------------------------
+# the store: a template, then regions of points with done flags
+# ---------------------------------------------------------------------------
+#
+# A study's store is written like the time-domain sweep (pipeline/sweep.py), by regions: a
+# region is ``batch`` rows of the first point dim (all of the other point dims) and exactly one
+# zarr chunk of every per-point variable and of ``done``; it is one dask task. The template
+# (coordinates, the samples, fill values, ``done`` all false) is written whole, with a manifest of
+# its files; each ``done`` chunk is recorded with its two legal contents (all false, all true), so
+# the manifest checks it whichever it is. A finished region's data is written first, then its
+# ``done`` chunk. Resuming, ``state`` checks the manifest and every region marked done (each
+# chunk file present, its checksum good); a damaged region is marked not done and computed again.
+# When every region is done the statistics are added, the metadata consolidated, and a manifest
+# of every file written (``whole``): from then on the store is checked like any whole store.
+def store_path(ctx) -> Path:
+    return ctx.experiment_dir / "studies" / f"{ctx.cfg.study.name}.zarr"
+
+
+def figures_dir(ctx) -> Path:
+    return ctx.experiment_dir / "studies" / f"{ctx.cfg.study.name}-figures"
+
+
+def _chunk_file(name: str, ndim: int, i: int) -> str:
+    return f"{name}/c/" + "/".join([str(i)] + ["0"] * (ndim - 1)) if ndim else f"{name}/c/0"
+
+
+def template(des: Design, chip_width, spindle_speed, feed: float | None, base: dict | None = None):
+    """The store's dataset before any point: coordinates (the keys' values, with
+    units), every per-point variable at its fill value, ``done`` false; a
+    montecarlo study also has the base configuration's map (``deterministic_*``)."""
+    import xarray as xr
+
+    from .store import variable
+
+    pdims, pshape = des.dims, des.shape
+    coords = {"chip_width": variable(("chip_width",), chip_width, "mm", "chip width"),
+              "spindle_speed": variable(("spindle_speed",), spindle_speed, "rpm", "spindle speed")}
+    if des.kind == "grid":
+        for p in des.params:
+            coords[p.name] = variable((p.name,), np.asarray(p.values), p.units, f"configuration key {p.key}")
+    else:
+        coords["sample"] = variable(("sample",), np.arange(des.n_points), "1", "sample number"
+                                    + (" (Saltelli's design: rows A, AB_1..AB_D, B of each base sample)"
+                                       if des.base_n else ""))
+        for j, p in enumerate(des.params):
+            coords[p.name] = variable(("sample",), des.values[:, j], p.units, f"configuration key {p.key} ({p.text()})")
+    if feed is not None:
+        coords["feed"] = variable((), feed, "mm/rev", "feed per revolution")
+    sizes = {"chip_width": len(chip_width), "spindle_speed": len(spindle_speed)}
+    data = {}
+    for name, (dtype, units, long_name, trail) in POINT_VARIABLES.items():
+        shape = pshape + tuple(sizes[d] for d in trail)
+        fill = np.nan if dtype == "f8" else False
+        data[name] = variable(pdims + trail, np.full(shape, fill, dtype=dtype), units, long_name)
+    data["done"] = variable(pdims, np.zeros(pshape, dtype=bool), "1", "the point is computed and its values are "
+                                                                       "written (elsewhere: fill values NaN, False)")
+    if base is not None and des.kind == "montecarlo":
+        G, S = ("chip_width", "spindle_speed"), ("spindle_speed",)
+        data["deterministic_stable"] = variable(G, base["stable"], "1", "SLOP map of the base configuration")
+        data["deterministic_b_crit"] = variable(S, base["b_crit"], "mm", "b_crit of the base configuration")
+        for name in ("best_chip_width", "best_spindle_speed", "best_removal_rate"):
+            _, units, long_name, _ = POINT_VARIABLES[name]
+            data[f"deterministic_{name}"] = variable((), base[name], units, f"{long_name}, base configuration")
+    return xr.Dataset(data, coords=coords)
+
+
+def write_template(ds, path: Path, batch: int) -> None:
+    """Write the template atomically, with a manifest of its files (``done``
+    chunks with both legal contents)."""
+    import zarr
+
+    from .store import checksummed_encoding, manifest_entries, write_manifest
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_dir(path)
+    enc = checksummed_encoding(ds)
+    pdims = ds.done.dims
+    for name in (*POINT_VARIABLES, "done"):
+        var = ds[name]
+        enc.setdefault(name, {})["chunks"] = tuple(batch if i == 0 else n for i, n in enumerate(var.shape))
+        if var.dtype.kind == "f":
+            enc[name]["_FillValue"] = np.nan
+    ds.to_zarr(tmp, mode="w", zarr_format=3, consolidated=False, encoding=enc)
+    done = zarr.open_group(str(tmp), mode="r+", zarr_format=3)["done"].with_config({"write_empty_chunks": True})
+    shape = tuple(done.shape)
+    files = [p for p in tmp.rglob("*") if p.is_file() and not p.relative_to(tmp).as_posix().startswith("done/c/")]
+    entries = manifest_entries(tmp, files)
+    legal = {}
+    for value in (True, False):  # the done chunks: all true, then all false (as they stay)
+        done[...] = np.full(shape, value)
+        for p in (tmp / "done" / "c").rglob("*"):
+            if p.is_file():
+                legal.setdefault(p.relative_to(tmp).as_posix(), []).append(manifest_entries(tmp, [p])[
+                    p.relative_to(tmp).as_posix()])
+    entries.update(legal)
+    write_manifest(tmp, entries, study_regions=True, point_dims=list(pdims))
+    tmp.rename(path)
+
+
+@dataclass
+class StudyState:
+    attrs: dict
+    done: np.ndarray  # per point
+    batch: int
+    damaged: list = field(default_factory=list)  # (rows, [variables])
+    whole: bool = False  # finished: a manifest of every file
+
+
+def regions(n_first: int, batch: int) -> list[slice]:
+    return [slice(r, min(r + batch, n_first)) for r in range(0, n_first, batch)]
+
+
+def state(path: Path, *, repair: bool = True, data: bool = True) -> StudyState:
+    """Check an existing study store and read its state: every file of its
+    manifest (``DamagedStore`` naming the file), and every region marked done
+    (each chunk file present and, with ``data``, its checksum good); damaged
+    regions come back not done (``repair``: and are marked so in the store)."""
+    import zarr
+
+    from .store import DamagedStore, check_file, read_manifest
+
+    path = Path(path)
+    man = read_manifest(path)
+    for rel, entry in sorted(man["files"].items()):
+        check_file(path, rel, entry)
+    data = data and not man.get("whole")  # a finished store's manifest covers every chunk file
+    try:
+        group = zarr.open_group(str(path), mode="r", zarr_format=3)
+        done_arr = group["done"]
+        batch = int(done_arr.chunks[0])
+        done = np.asarray(done_arr[...], dtype=bool)
+        names = [n for n in POINT_VARIABLES if n in group]
+        arrays = {n: group[n] for n in names}
+    except (ValueError, KeyError, OSError) as exc:
+        raise DamagedStore(path, "zarr.json", f"cannot be opened ({type(exc).__name__}: {exc})") from None
+    damaged = []
+    for i, rows in enumerate(regions(done.shape[0], batch)):
+        if not done[rows].any():
+            continue
+        bad = [n for n in names if not (path / _chunk_file(n, arrays[n].ndim, i)).is_file()]
+        if not bad and data:
+            for n in names:
+                try:
+                    arrays[n][rows]
+                except Exception:  # noqa: BLE001 - checksum mismatch or undecodable chunk
+                    bad.append(n)
+        if bad or not done[rows].all():
+            damaged.append((rows, bad or ["done"]))
+            done[rows] = False
+    if damaged and repair:
+        arr = zarr.open_group(str(path), mode="r+", zarr_format=3)["done"].with_config({"write_empty_chunks": True})
+        for rows, _ in damaged:
+            arr[rows] = np.zeros((rows.stop - rows.start,) + tuple(arr.shape[1:]), dtype=bool)
+    return StudyState(dict(group.attrs), done, batch, damaged, whole=bool(man.get("whole")))
+
+
+class RegionWriter:
+    """Writes finished regions (each one chunk of every variable): the data, then ``done``."""
+
+    def __init__(self, path: Path, batch: int, shape: tuple):
+        import zarr
+
+        group = zarr.open_group(str(path), mode="r+", zarr_format=3)
+        self.arrays = {n: group[n].with_config({"write_empty_chunks": True}) for n in (*POINT_VARIABLES, "done")}
+        self.batch, self.shape = batch, shape
+
+    def write(self, res: dict, rows: slice) -> None:
+        if rows.start % self.batch:
+            raise ValueError(f"region {rows} is not aligned to the chunk {self.batch}")
+        lead = (rows.stop - rows.start,) + tuple(self.shape[1:])
+        for name in POINT_VARIABLES:
+            v = np.asarray(res[name])
+            self.arrays[name][rows] = v.reshape(lead + v.shape[1:])
+        self.arrays["done"][rows] = np.ones(lead, dtype=bool)  # after the data
+
+
+def _tmp_dir(path: Path) -> Path:
+    """A new empty folder ``<name>.tmp-<random>`` beside the store (``store.recover`` removes leftovers)."""
+    import tempfile
+
+    return Path(tempfile.mkdtemp(dir=Path(path).parent, prefix=f"{Path(path).name}.tmp-"))
+
+
+def _consolidate(path: Path, **attrs) -> None:
+    """Set root attributes and consolidate the metadata, without a moment where the
+    root ``zarr.json`` disagrees with the manifest: the new root file is made on a
+    copy of the metadata, the manifest first allows the old and the new one, then
+    the new one replaces the old with a rename."""
+    import zarr
+
+    from .store import manifest_entries, read_manifest, write_manifest, write_text
+
+    path = Path(path)
+    tmp = _tmp_dir(path)
+    try:
+        for meta in path.rglob("zarr.json"):
+            target = tmp / meta.relative_to(path)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(meta, target)
+        group = zarr.open_group(str(tmp), mode="r+", zarr_format=3)
+        group.attrs.update(attrs)
+        zarr.consolidate_metadata(str(tmp))
+        new_root = (tmp / "zarr.json").read_bytes()
+        new_entry = manifest_entries(tmp, [tmp / "zarr.json"])["zarr.json"]
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    man = read_manifest(path)
+    extra = {k: v for k, v in man.items() if k not in ("files", "format")}
+    entries = man["files"]
+    old = entries.get("zarr.json")
+    entries["zarr.json"] = [old, new_entry] if old else new_entry
+    write_manifest(path, entries, **extra)
+    write_text(path / "zarr.json", new_root)
+
+
+def finish(path: Path, stats, **attrs) -> None:
+    """Add the statistics (``stats``: a dataset of new variables, or None), set
+    attributes, consolidate the metadata and write a manifest of every file."""
+    from .store import checksummed_encoding, write_manifest
+
+    path = Path(path)
+    if stats is not None and (stats.data_vars or stats.coords):
+        tmp = _tmp_dir(path)
+        try:
+            stats.to_zarr(tmp, mode="w", zarr_format=3, consolidated=False, encoding=checksummed_encoding(stats))
+            for name in (*stats.data_vars, *stats.coords):
+                if (tmp / name).is_dir() and name not in ("chip_width", "spindle_speed"):
+                    shutil.rmtree(path / name, ignore_errors=True)
+                    shutil.copytree(tmp / name, path / name)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    _consolidate(path, **attrs)
+    write_manifest(path, None, study_regions=True, whole=True)
+
+
+def _attrs(path: Path) -> dict:
+    try:
+        return json.loads((Path(path) / "zarr.json").read_text()).get("attributes", {})
+    except (OSError, ValueError):
+        return {}
+
+
+# ---------------------------------------------------------------------------
+# the run (the stage's body)
+# ---------------------------------------------------------------------------
+def per_point_seconds(cfg) -> float:
+    """Estimated seconds of one core per point (the cost model of pipeline/cost.py)."""
+    from .config import grid_values
+    from .cost import LOBES_S_PER_SAMPLE, STATIC_S_PER_LOAD
+
+    lob = cfg.lobes
+    n_freq = math.floor((float(lob.f_max) - float(lob.f_min)) / float(lob.df) + 1e-9) + 1
+    w = grid_values(cfg.grid.chip_width).size + 1
+    s = grid_values(cfg.grid.spindle_speed).size
+    return w * STATIC_S_PER_LOAD + w * n_freq * LOBES_S_PER_SAMPLE + w * s * 2e-7 + 3e-3
+
+
+def _cost_check(cfg, kind_: str, n_points: int) -> None:
+    """Refuse a study beyond limits.hours or limits.memory_gib (the limits of pipeline/cost.py)."""
+    from .config import grid_values
+    from .cost import GIB, _duration
+
+    workers = max(int(cfg.cluster.n_workers), 1)
+    seconds = n_points * per_point_seconds(cfg) / workers
+    w, s = grid_values(cfg.grid.chip_width).size, grid_values(cfg.grid.spindle_speed).size
+    n_freq = math.floor((float(cfg.lobes.f_max) - float(cfg.lobes.f_min)) / float(cfg.lobes.df) + 1e-9) + 1
+    memory = max(min(w + 1, 256) * n_freq * 16 * 3, n_points * w * s * 10 + n_points * s * 8 * 4)
+    what = (f"study.samples={int(cfg.study.samples)} ({n_points} configurations)" if kind_ == "montecarlo"
+            else f"study.parameters ({n_points} grid points)")
+    if memory > float(cfg.limits.memory_gib) * GIB:
+        raise _err(f"{what}, grid.chip_width, grid.spindle_speed: the study would need about {memory / GIB:.3g} GiB "
+                   f"({n_points} SLOP maps of {w} x {s} cuts); the limit is limits.memory_gib="
+                   f"{float(cfg.limits.memory_gib):g} GiB (raise it if this machine has the memory)")
+    if seconds > float(cfg.limits.hours) * 3600:
+        raise _err(f"{what}, lobes.df, grid.*: the study would take about {_duration(seconds)} ({n_points} SLOP "
+                   f"maps at about {per_point_seconds(cfg) * 1e3:.0f} ms each on {workers} workers); the limit is "
+                   f"limits.hours={float(cfg.limits.hours):g} h (fewer samples, or raise the limit)")
+
+
+def batch_size(cfg, des: Design) -> int:
+    """Rows of the first point dim per region (task): up to TASK_S of work, and
+    at least 4 tasks per worker where there are enough points."""
+    inner = int(np.prod(des.shape[1:])) if len(des.shape) > 1 else 1
+    per_row = per_point_seconds(cfg) * inner
+    workers = max(int(cfg.cluster.n_workers), 1)
+    by_time = max(1, int(TASK_S / per_row))
+    by_spread = max(1, math.ceil(des.shape[0] / (4 * workers)))
+    return int(min(by_time, by_spread, des.shape[0]))
+
+
+def inputs(ctx) -> dict:
+    """The stage's extra inputs: the resolved definitions (``resolved``)."""
+    return resolved(ctx.cfg)
+
+
+def run(ctx):
+    """Compute (or resume, or only finish) the study of ``ctx.cfg`` and draw its
+    figures; returns (summary, outputs, numbers)."""
+    from . import store
+    from .cluster import connect
+    from .config import grid_values
+    from .context import differences
+
+    cfg = ctx.cfg
+    path = store_path(ctx)
+    key = ctx.key("study")
+    des = design(cfg)
+    chip, speeds = grid_values(cfg.grid.chip_width), grid_values(cfg.grid.spindle_speed)
+    varies_feed = "feed" in des.keys
+    label = f"study {cfg.study.name}: {des.n_points} points ({' x '.join(map(str, des.shape))})"
+    found = []
+
+    def read_state(batch_new):
+        for line in store.recover(path):
+            ctx.notes.append(f"{path.name}: {line} (left by a run that died)")
+        if not path.exists():
+            return None, batch_new, False
+        st = state(path)
+        if st.attrs.get("input_key") != key:
+            try:
+                stored = json.loads(st.attrs.get("input", "{}"))
+            except ValueError:
+                stored = {}
+            diff = differences(stored, ctx.inputs("study")) or ["the store records no readable inputs"]
+            raise _err(f"{path} was computed from another study definition or base configuration; refusing to mix "
+                       f"results ({'; '.join(diff)}). Delete {path} to recompute it, or give the study another "
+                       f"name (study.name=...)")
+        if st.damaged:
+            rows, names = st.damaged[0]
+            found.append(f" ({len(st.damaged)} damaged region(s), e.g. {', '.join(names)} of points "
+                         f"{rows.start}..{rows.stop - 1}: marked not done and recomputed)")
+        return st.done, st.batch, st.whole
+
+    def pending_of(done, batch_):
+        if done is None:
+            return regions(des.shape[0], batch_)
+        flat = done.reshape(done.shape[0], -1).all(axis=1)
+        return [r for r in regions(des.shape[0], batch_) if not flat[r].all()]
+
+    stats = {"computed": 0, "workers": "no workers needed", "sweep_s": 0.0}
+    batch = batch_size(cfg, des)
+    pending, already, whole = None, 0, False
+    if path.exists():  # finished, resumable or made from another definition: look before starting a cluster
+        with store.lock(path, wait=0, what=" (a study)"):
+            done, batch, whole = read_state(batch)
+            pending = pending_of(done, batch)
+            already = 0 if done is None else int(done.sum())
+    base_box = {}
+    if pending is None or pending:
+        def warm():  # the base configuration's map: loads the kernels here, and the montecarlo template needs it
+            base_box["base"] = evaluate(cfg, chip, speeds)
+
+        def make_template():
+            ds = template(des, chip, speeds, None if varies_feed else ctx.feed, base_box.get("base"))
+            ds.attrs.update(_describe(cfg, des, batch))
+            return ctx.stamp(ds, "study", per_feed=False)
+
+        background = store_bg(warm)
+        with connect(cluster_cfg(cfg), preload=["pipeline.study"]) as client:
+            with store.lock(path, wait=0, what=" (a study)"):
+                done, batch, whole = read_state(batch)
+                pending = pending_of(done, batch)
+                background.result()
+                if done is None:
+                    write_template(make_template(), path, batch)
+                already = 0 if done is None else int(done.sum())
+                if pending:
+                    stats = run_regions(client, problem(cfg, des), des, pending, RegionWriter(path, batch, des.shape),
+                                        label=label)
+    with store.lock(path, wait=0, what=" (a study)"):
+        # the regions were checked when this run read the store, or written by it since: the done flags suffice
+        st = state(path, data=False)
+        n_done = int(st.done.sum())
+        complete = n_done == des.n_points
+        ds = _open(path)
+        if complete and not st.whole:
+            if des.kind == "montecarlo":
+                base = base_box.get("base") or {n: ds[f"deterministic_{n}"].values.item() for n in
+                                                ("best_chip_width", "best_spindle_speed")}
+                extra, headline = statistics(ds, des, cfg, base)
+            else:
+                extra, headline = None, grid_headline(ds, des)
+            finish(path, extra, complete=True, headline=json.dumps(headline))
+            ds = ds.merge(extra) if extra is not None else ds
+            ds.attrs.update(_attrs(path))
+    headline = json.loads(ds.attrs.get("headline", "{}"))
+    figures = []
+    if complete:
+        from .plotting.study import draw
+
+        figures = draw(ds, ctx.key("study"), figures_dir(ctx), int(cfg.figures.dpi))
+    n_regions = len(regions(des.shape[0], batch))
+    summary = (f"{label}: {stats['computed']} computed, {already} already done, {len(pending or [])} of {n_regions} "
+               f"regions run ({stats['workers']})" + (f"; {headline_text(des.kind, headline)}" if complete else
+                                                      f"; {n_done} of {des.n_points} done") + "".join(found[:1]))
+    numbers = {"points": des.n_points, "computed": stats["computed"], "already_done": already, "done": n_done,
+               "regions": n_regions, "regions_run": len(pending or []), "complete": complete,
+               "done_share": n_done / des.n_points, "batch": batch, "headline": headline,
+               "sweep_s": stats.get("sweep_s", 0.0), "workers": stats["workers"]}
+    return summary, [path, *figures], numbers
+
+
+def cluster_cfg(cfg):
+    """The configuration the study's cluster is started from: a local cluster of
+    worker processes. A point is mostly Python (the static solver, the datasets)
+    and holds the GIL, so threads of one process would share one core (the
+    5-key Sobol study: 137 s on threads, 73 s on 2 processes)."""
+    from omegaconf import OmegaConf
+
+    if cfg.cluster.address or OmegaConf.select(cfg, "cluster.processes", default=None) in (None, True):
+        return cfg
+    return _with_value(cfg, "cluster.processes", True)
+
+
+def _with_value(cfg, key, value):
+    import copy
+
+    from omegaconf import OmegaConf
+
+    c = copy.deepcopy(cfg)
+    OmegaConf.update(c, key, value, merge=False)
+    return c
+
+
+def store_bg(warm):
+    from .sweep import Background
+
+    return Background(warm=warm)
+
+
+def _open(path: Path):
+    import xarray as xr
+
+    return xr.open_zarr(path, consolidated=False, chunks=None).load()
+
+
+def _describe(cfg, des: Design, batch: int) -> dict:
+    out = {"study": str(cfg.study.name), "kind": des.kind, "keys": json.dumps(des.keys), "feed": float(cfg.feed),
+           "feed_units": "mm/rev",
+           "definition": json.dumps({p.key: p.text() for p in des.params}), "batch": int(batch), "complete": False,
+           "margins": f"chip width +{GROW:.0%}, spindle speed +-{DRIFT:.0%}"}
+    if des.kind == "montecarlo":
+        out.update({"samples": int(cfg.study.samples), "seed": int(cfg.study.seed), "sampling": des.sampling,
+                    "confidence": float(cfg.study.confidence), "interval": str(cfg.study.interval)})
+    return out
+
+
+def headline_text(kind_: str, h: dict) -> str:
+    if kind_ == "grid":
+        best = ", ".join(f"{k}={v:g}" for k, v in h.get("best_design", {}).items())
+        text = f"largest stable share {h.get('best_stable_share', float('nan')):.1%} at {best}"
+        if "most_productive_design" in h:
+            prod = ", ".join(f"{k}={v:g}" for k, v in h["most_productive_design"].items())
+            text += f", most productive cut {h['best_removal_rate_cm3_min']:.4g} cm3/min at {prod}"
+        return text
+    text = (f"recommended cut {h.get('recommended_chip_width_mm', float('nan')):g} mm at "
+            f"{h.get('recommended_spindle_speed_rpm', float('nan')):g} rpm "
+            f"({h.get('recommended_removal_rate_cm3_min', float('nan')):.4g} cm3/min)")
+    if "probability_at_cut" in h:
+        text += (f"; P(stable) of {h['cut_chip_width_mm']:g} mm at {h['cut_spindle_speed_rpm']:g} rpm = "
+                 f"{h['probability_at_cut']:.3f} [{h['probability_at_cut_low']:.3f}, "
+                 f"{h['probability_at_cut_high']:.3f}]")
+    if "sobol_ranking_stable_share" in h:
+        text += "; total Sobol index of the stable share: " + ", ".join(
+            f"{k} {h['ST_stable_share'][k]:.2f}" for k in h["sobol_ranking_stable_share"])
+    return text
+
+
+def run_regions(client, prob: dict, des: Design, pending: list, writer: RegionWriter, *, label: str) -> dict:
+    """Run the pending regions as dask tasks and write each as it arrives."""
+    from distributed import as_completed
+    from tqdm import tqdm
+
+    from .cluster import describe, quiet_shutdown
+
+    inner = int(np.prod(des.shape[1:])) if len(des.shape) > 1 else 1
+    t0 = time.perf_counter()
+    scattered = client.scatter(prob, broadcast=True)
+    futures = {}
+    for rank, rows in enumerate(pending):
+        fut = client.submit(evaluate_batch, scattered, des.region_values(rows), retries=1, pure=False,
+                            priority=len(pending) - rank)
+        futures[fut] = rows
+    total = sum((r.stop - r.start) * inner for r in pending)
+    computed = 0
+    bar = tqdm(total=total, unit="point", desc=label, file=sys.stderr, mininterval=0.5, dynamic_ncols=True)
+    try:
+        for fut, res in as_completed(futures, loop=client.loop, with_results=True):
+            rows = futures.pop(fut)
+            writer.write(res, rows)
+            n = (rows.stop - rows.start) * inner
+            computed += n
+            bar.update(n)
+    except KeyboardInterrupt:
+        bar.close()
+        quiet_shutdown()
+        print(f"interrupted: {computed} more points are done; rerun the same command to compute the rest",
+              file=sys.stderr)
+        raise
+    finally:
+        bar.close()
+    return {"computed": computed, "workers": describe(client), "n_workers": len(client.nthreads()),
+            "sweep_s": time.perf_counter() - t0}
+
+
+# ---------------------------------------------------------------------------
+# notebook helpers and the time-domain spot check
+# ---------------------------------------------------------------------------
+def parameter_keys(ds) -> list[str]:
+    """The configuration keys of a study's dataset, in the order of its ``parameter`` coordinate."""
+    return json.loads(ds.attrs["keys"])
+
+
+def spot_check(cfg, ds, *, cuts: int = 10, configs: int = 40, seed: int = 12345, low: float = 0.2,
+               high: float = 0.8, client=None) -> list[dict]:
+    """The time-domain check of a montecarlo study's probabilities: at ``cuts``
+    cuts where ``probability_stable`` lies in (low, high), simulate ``configs``
+    configurations drawn afresh from the study's distributions, from the static
+    start (``simulate_cuts``, SI arguments from ``pipeline.model``), and compare
+    the stable fraction with the 95 % binomial interval around the prediction.
+    Runs on ``client`` (dask) when given. Returns one row per cut."""
+    from scipy import stats as sst
+
+    p = ds.probability_stable.values
+    chip, speeds = ds.chip_width.values, ds.spindle_speed.values
+    cand = np.argwhere((p > low) & (p < high))
+    if cand.size == 0:
+        return []
+    order = np.lexsort((cand[:, 0], cand[:, 1]))
+    cand = cand[order]
+    pick = cand[np.unique(np.linspace(0, len(cand) - 1, min(cuts, len(cand))).round().astype(int))]
+    params = parameters(cfg)
+    values = sample_values(params, configs, seed, "random", False)
+    widths = chip[pick[:, 0]]
+    rpm = speeds[pick[:, 1]]
+    jobs = [(cfg_values(cfg, params, row), widths, rpm) for row in values]
+    if client is not None:
+        futs = client.map(_simulate_config, jobs, pure=False)
+        verdicts = np.array(client.gather(futs))
+    else:
+        verdicts = np.array([_simulate_config(job) for job in jobs])  # (configs, cuts)
+    rows = []
+    for c, (i, j) in enumerate(pick):
+        pred = float(p[i, j])
+        k = int(verdicts[:, c].sum())
+        lo, hi = sst.binom.ppf(0.025, configs, pred), sst.binom.ppf(0.975, configs, pred)
+        rows.append({"chip_width": float(chip[i]), "spindle_speed": float(speeds[j]), "predicted": pred,
+                     "observed": k / configs, "low": lo / configs, "high": hi / configs,
+                     "inside": bool(lo <= k <= hi)})
+    return rows
+
+
+def cfg_values(cfg, params, row) -> dict:
+    """(plain configuration with the values of ``row``) for a worker."""
+    from omegaconf import OmegaConf
+
+    c = _with(cfg, {p.key: v for p, v in zip(params, row)})
+    OmegaConf.update(c, "timedomain.start", "static", merge=False)
+    return OmegaConf.to_container(c, resolve=True, enum_to_str=True)
+
+
+def _simulate_config(job) -> list[bool]:
+    """Time-domain verdicts of the cuts (widths mm, speeds rpm) of one configuration."""
+    from omegaconf import OmegaConf
+
+    from .model import build, mm, sweep as sweep_args
+    from .physics.cut import simulate_cuts
+
+    plain, widths, rpm = job
+    cfg = OmegaConf.create(plain)
+    model = build(cfg, integrator=True)
+    kw = sweep_args(cfg)
+    kw.pop("early_stop", None)
+    res = simulate_cuts(model.structure, model.law, speeds_rpm=np.asarray(rpm, dtype=float),
+                        chip_widths=mm(widths), **kw)
+    return [bool(v) for v in res["stable"]]

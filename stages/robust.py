@@ -1,0 +1,184 @@
+"""Stage `robust`: robust stability of one feed on the time-domain grid
+-> feed-<h>/robust.zarr (zones, critical perturbation, the chatter orbit
+reached), feed-<h>/robust.csv (the recommended cuts), Fig. R1 and R2.
+
+The physics and the disturbance family: ``pipeline.physics.robust``; the
+work per block: ``pipeline.robust``; the resumable sweep on the cluster:
+``pipeline.sweep.run_stage``. The step entry's verdicts are taken from the
+feed's time-domain sweep when it exists complete with the same inputs
+(``robust.reuse_sweep``) and the same number of revolutions.
+
+The recommended cuts (``robust.width_margin``, ``robust.speed_margin``,
+``cutting.workpiece_diameter``) are drawn from the stored map on every run:
+they shape no stored value, so changing them recomputes nothing.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.robust import FLAGS, VARIABLES, problem, simulate_block, static_states, warm_kernel
+
+from . import Stage, StageResult
+
+
+def _step_verdicts(ctx, chip_width, spindle_speed, prob):
+    """The sweep's step-start results {"stable", "amplitude", "chatter_frequency"}
+    (W, S) when they can stand in for ours (complete, same inputs, the sweep's
+    number of revolutions, run to the end), else None."""
+    from pipeline import sweep
+
+    cfg = ctx.cfg
+    if (not cfg.robust.reuse_sweep or str(cfg.timedomain.start) != "step" or cfg.robust.revolutions is not None
+            or cfg.timedomain.early_stop):
+        return None
+    path = ctx.output("timedomain")
+    attrs = sweep.root_attrs(path)
+    if attrs.get("complete") is not True or attrs.get("input_key") != ctx.key("timedomain"):
+        return None
+    try:
+        st = sweep.state(path, [], repair=False)
+    except Exception:  # noqa: BLE001 - a damaged sweep is simply not reused
+        return None
+    if st.damaged or not st.done.all():
+        return None
+    return {name: sweep.read(path, name) for name in ("stable", "amplitude", "chatter_frequency")}
+
+
+def recommendations(ctx, ds, slop_grid) -> list[dict]:
+    """The best robustly stable cut with margins, and the best of each pocket of
+    speed, with what the linear lobes and SLOP alone would have promised there:
+    the widest cut each calls stable at that speed, and its zone."""
+    from pipeline.model import cutting_speed, feed, mm
+    from pipeline.physics import robust as rb
+
+    cfg = ctx.cfg
+    chip = ds.chip_width.values
+    speeds = ds.spindle_speed.values
+    zone = ds.zone.values
+    safe = rb.safe_with_margins(zone == rb.ROBUST, chip, speeds, float(cfg.robust.width_margin),
+                                float(cfg.robust.speed_margin))
+    rate = rb.removal_rate(mm(chip)[:, None], feed(cfg), cutting_speed(cfg, speeds)[None, :])
+    out = []
+    for rec in rb.recommend(safe, mm(chip), speeds, rate):
+        i, j = rec["chip_width_index"], rec["spindle_speed_index"]
+        row = {"spindle_speed_rpm": float(speeds[j]), "chip_width_mm": float(chip[i]),
+               "removal_rate_cm3_min": rec["rate"] * 6e7, "pocket_rpm": f"{speeds[rec['pocket'][0]]:g}-"
+                                                                          f"{speeds[rec['pocket'][1]]:g}"}
+        lin = slop_grid.linear_b_lim.values[j]
+        for name, called_stable in (("slop", slop_grid.stable.values[:, j]),
+                                    ("linear", chip < lin if np.isfinite(lin) else np.ones(chip.size, bool))):
+            below = np.flatnonzero(called_stable)
+            k = int(below[-1]) if below.size else -1
+            row[f"{name}_promise_mm"] = float(chip[k]) if k >= 0 else float("nan")
+            row[f"{name}_promise_zone"] = int(zone[k, j]) if k >= 0 else -1
+        out.append(row)
+    return out
+
+
+def write_csv(path, rows: list[dict], feed_mm: float) -> None:
+    from pipeline import store
+
+    cols = ["spindle_speed_rpm", "chip_width_mm", "removal_rate_cm3_min", "pocket_rpm", "slop_promise_mm",
+            "slop_promise_zone", "linear_promise_mm", "linear_promise_zone"]
+    lines = [f"# recommended cuts at feed {feed_mm:g} mm/rev: robustly stable (zone 0) with the margins; first the "
+             "best, then the best of each stable pocket of speed; *_promise: the widest cut SLOP alone or the linear "
+             "lobes call stable at that speed, and its zone (0 robust, 1 unsafe, 2 unstable; -1 none)",
+             ",".join(cols)]
+    for r in rows:
+        lines.append(",".join(f"{r[c]:g}" if isinstance(r[c], float) else str(r[c]) for c in cols))
+    store.write_text(path, "\n".join(lines) + "\n")
+
+
+def run(ctx) -> StageResult:
+    from pipeline import sweep
+    from pipeline.config import feed_label, grid_values
+    from pipeline.model import feed
+    from pipeline.physics import robust as rb
+    from pipeline.surface import critical_lobe_frequency, of_run
+
+    cfg = ctx.cfg
+    td = cfg.timedomain
+    chip_width = grid_values(td.chip_width)
+    spindle_speed = grid_values(td.spindle_speed)
+    prob = problem(ctx)
+    surf = of_run(ctx, lobes=None)
+    slop_grid = surf.slop(feed(cfg), chip_width, float(cfg.slop.baseline_load), speeds=spindle_speed)
+    seed_f = critical_lobe_frequency(surf, feed(cfg), chip_width, spindle_speed)
+    step = _step_verdicts(ctx, chip_width, spindle_speed, prob)
+    q_static = static_states(prob, chip_width)
+    attrs = {"revolutions": prob["revolutions"], "max_perturbation_m": prob["a_max"],
+             "precision": prob["precision"], "rho": prob["rho"], "delta": prob["delta"],
+             "refine_band": prob["refine_band"], "refine_band_sustained": prob["refine_band_sustained"],
+             "refine_revolutions": prob["refine_revolutions"],
+             "family": "the step entry (size |x_P0|) and the static equilibrium on a surface waved at the cut's "
+                       "critical-lobe frequency, amplitude up to max_perturbation_m",
+             "sustained_chatter": "A_end >= rho A_first and A_end >= (1 - delta) A_prev"}
+
+    def args_of(rows, cols):
+        return (seed_f[rows, cols], {k: v[rows, cols] for k, v in step.items()} if step is not None else None,
+                q_static[rows])
+
+    r = sweep.run_stage(ctx, "robust", variables=VARIABLES, task=simulate_block, problem=prob,
+                        chip_width=chip_width, spindle_speed=spindle_speed, chunk=int(td.chunk), attrs=attrs,
+                        flags=FLAGS, warm=lambda: warm_kernel(prob, float(spindle_speed.max()), float(chip_width.min())),
+                        args_of=args_of, preload=["pipeline.robust"], what="a robust-stability sweep")
+    path = r["path"]
+    numbers = {"cuts": r["n_total"], "done": r["n_done"], "complete": r["complete"],
+               "reused_step_verdicts": step is not None, **{k: r[k] for k in ("computed", "steps", "workers")}}
+    if not r["complete"]:
+        return StageResult(f"{feed_label(ctx.feed)}: {r['n_done']} of {r['n_total']} cuts done{r['note']}", [path],
+                           numbers)
+    import xarray as xr
+
+    zone = sweep.read(path, "zone")
+    local = sweep.read(path, "local_stable")
+    shares = [float(np.mean(zone == z)) for z in range(3)]
+    slop_stable = slop_grid.stable.values
+    agree = float(np.mean(local == slop_stable))
+    differ = local != slop_stable
+    near = rb.next_to_boundary(slop_stable)
+    unsafe_of_slop = float(np.mean(zone[slop_stable] == 1)) if slop_stable.any() else float("nan")
+    headline = {"unsafe_share": shares[1], "robust_share": shares[0], "local_vs_slop_agreement": agree,
+                "local_vs_slop_differences": int(differ.sum()),
+                "differences_off_the_boundary": int((differ & ~near).sum()),
+                "unsafe_share_of_slop_stable": unsafe_of_slop}
+    sweep.finish_stage(path, headline)
+    ds = xr.open_zarr(path, consolidated=True, chunks=None).load()
+    recs = recommendations(ctx, ds, slop_grid)
+    csv = ctx.feed_dir() / "robust.csv"
+    write_csv(csv, recs, ctx.feed)
+    from pipeline.plotting import draw_recorded
+    from pipeline.plotting.robust import RobustInputs
+
+    dpi = int(cfg.figures.dpi)
+    key = (f"{ctx.key('robust')}-{cfg.robust.width_margin}-{cfg.robust.speed_margin}-"
+           f"{cfg.cutting.workpiece_diameter}-dpi{dpi}")
+    figs, _ = draw_recorded("robust", key, lambda: RobustInputs(ds, slop_grid, recs, ctx.feed),
+                            ctx.feed_dir() / "figures", dpi)
+    best = recs[0] if recs else None
+    text = (f"{feed_label(ctx.feed)}: {r['n_total']} cuts: robustly stable {shares[0]:.1%}, unsafe {shares[1]:.1%}, "
+            f"unstable {shares[2]:.1%} ({unsafe_of_slop:.1%} of SLOP's stable cuts are unsafe); local vs SLOP "
+            f"agree {agree:.2%} ({int(differ.sum())} differ, {int((differ & ~near).sum())} of them off SLOP's boundary); "
+            f"{r['computed']} cuts computed ({r['steps']:.3g} steps)")
+    if best:
+        text += (f"; best cut {best['chip_width_mm']:g} mm at {best['spindle_speed_rpm']:g} rpm, "
+                 f"{best['removal_rate_cm3_min']:.3g} cm3/min (SLOP alone: {best['slop_promise_mm']:g} mm, zone "
+                 f"{best['slop_promise_zone']}; linear lobes: {best['linear_promise_mm']:g} mm, zone "
+                 f"{best['linear_promise_zone']})")
+    numbers.update(headline)
+    numbers["recommended"] = recs
+    return StageResult(text + r["note"], [path, csv, *figs], numbers)
+
+
+STAGE = Stage(
+    # not in stage=all: it costs about two sweeps (README "Robust stability"); the default run stays fast
+    name="robust", run=run, store="robust", needs=("linearize",), integrates=True, in_all=False,
+    outputs=lambda ctx: [ctx.feed_dir() / "robust.zarr", ctx.feed_dir() / "robust.csv"],
+    params=("structure", "joint", "cutting.ks", "cutting.angle", "feed", "lobes.f_min", "lobes.f_max", "lobes.df",
+            "timedomain.dt", "timedomain.groove_depth", "timedomain.spindle_speed", "timedomain.chip_width",
+            "timedomain.r1", "timedomain.r0", "timedomain.kick", "robust.revolutions", "robust.max_perturbation",
+            "robust.precision", "robust.rho", "robust.delta", "robust.refine_band", "robust.refine_band_sustained",
+            "robust.refine_revolutions"),
+    view_params=("robust.width_margin", "robust.speed_margin", "cutting.workpiece_diameter", "slop.baseline_load",
+                 "figures.dpi"),
+    format=1)

@@ -1,0 +1,362 @@
+"""Robust stability (stage `robust`): the pure functions against brute force
+and definitions, the stage on a small grid of the paper's unsafe wedge
+(0.04 mm/rev, 4500-5000 rpm) against SLOP and the step start, the reuse of
+the sweep, resume after SIGKILL, refusals before any work, the recommended
+cuts, and the subcritical Hopf scaling a* ~ sqrt(b_crit - b).
+
+The paper-grid numbers (checks (a)-(e) of the issue, the cost against the
+sweep) are measured by benchmarks/bench_robust.py."""
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+import xarray as xr
+import zarr
+
+from pipeline import contract
+from pipeline.config import ConfigError
+from pipeline.physics import robust as rb
+from pipeline.run import run as run_pipeline
+
+from .conftest import REPO, context, make_cfg, store_path
+
+#: 11 chip widths x 6 speeds over the unsafe wedge at 0.04 mm/rev, the paper's dt (2 x 2 blocks of 6)
+WEDGE = ["timedomain.spindle_speed.start=4500", "timedomain.spindle_speed.stop=5000",
+         "timedomain.spindle_speed.step=100", "timedomain.chip_width.start=1.0", "timedomain.chip_width.stop=3.5",
+         "timedomain.chip_width.step=0.25", "timedomain.chunk=6", "figures.dpi=40"]
+
+
+def quiet(cfg):
+    return run_pipeline(cfg, echo=lambda *_: None)
+
+
+def cfg_at(root, *overrides, stage="robust"):
+    return make_cfg(f"store.root={root}", f"stage={stage}", *WEDGE, *overrides)
+
+
+def load(cfg) -> xr.Dataset:
+    return xr.open_zarr(store_path(cfg, "robust"), consolidated=True).load()
+
+
+# ---------------------------------------------------------------------------
+# pure functions
+# ---------------------------------------------------------------------------
+def test_sustained_chatter_is_not_returning_to_the_equilibrium():
+    a0 = np.ones(6)
+    a_prev = np.array([1.0, 1.0, 1.0, 0.5, 0.05, 1.0])
+    a_end = np.array([1.2, 0.995, 0.9, 0.5, 0.04, np.nan])
+    got = rb.sustained(a0, a_prev, a_end, rho=0.1, delta=0.01)
+    # grows; on an orbit (within delta); decays 10 % per window; on an orbit at half the start;
+    # died down below rho A_0; diverged
+    assert got.tolist() == [True, True, False, True, False, True]
+
+
+def test_undecided_verdicts_are_the_ones_near_their_threshold():
+    a0 = np.ones(5)
+    q = np.array([1.05, 0.92, 0.8, 1.3, 1.0])
+    assert rb.undecided_growth(a0, np.ones(5), q, 0.1).tolist() == [True, True, False, False, True]
+    assert not rb.undecided_growth([1.0], [1e-4], [1e-4], 0.1)[0]  # decayed to the floor: decided
+    q = np.array([0.999, 0.994, 0.9, 0.7, 0.5])
+    got = rb.undecided_sustained(a0, np.ones(5), q, rho=0.1, delta=0.01, band=0.25)
+    assert got.tolist() == [False, True, True, False, False]  # (0.99 / 1.25 = 0.792, 0.995)
+
+
+def test_waviness_is_the_static_surface_plus_one_revolution_of_sine():
+    dt, period, f, a, x0 = 1e-4, 0.0125, 80.0, 3e-6, 2e-5
+    n_hist = 200
+    r = rb.waviness(x0, a, f, period, dt, n_hist)
+    t = (np.arange(n_hist) - n_hist) * dt
+    assert r.shape == (1, n_hist)
+    inside = t >= -period
+    np.testing.assert_allclose(r[0, inside], -x0 + a * np.sin(2 * np.pi * f * t[inside]), rtol=0, atol=1e-18)
+    np.testing.assert_array_equal(r[0, ~inside], -x0)
+    assert np.max(np.abs(r[0] + x0)) <= a
+
+
+def test_zones_and_their_flags():
+    z = rb.zones([True, True, False, False], [False, True, False, True])
+    assert z.tolist() == [rb.ROBUST, rb.UNSAFE, rb.UNSTABLE, rb.UNSTABLE] == [0, 1, 2, 2]
+    assert rb.MEANINGS == ("robustly_stable", "unsafe", "unstable")
+
+
+@pytest.mark.parametrize("ratio,rel", [(1000.0, 0.05), (10.0, 0.01), (1.04, 0.05)])
+def test_bisection_levels_reach_the_precision(ratio, rel):
+    k = rb.bisect_levels(1.0, ratio, rel)
+    assert ratio ** (0.5 ** k) <= 1 + rel + 1e-12
+    assert k == 0 or ratio ** (0.5 ** (k - 1)) > 1 + rel
+
+
+def test_next_to_boundary_against_brute_force():
+    rng = np.random.default_rng(3)
+    s = rng.random((9, 7)) < 0.5
+    got = rb.next_to_boundary(s)
+    for i in range(9):
+        for j in range(7):
+            nb = s[max(i - 1, 0):i + 2, max(j - 1, 0):j + 2]
+            assert got[i, j] == bool((nb != s[i, j]).any())
+
+
+def test_margins_recommendations_and_pockets_against_brute_force():
+    rng = np.random.default_rng(7)
+    b = np.round(np.arange(0.5, 3.01, 0.1), 6)
+    n = np.arange(3000.0, 3400.0, 10.0)
+    ok = rng.random((b.size, n.size)) < 0.9
+    got = rb.safe_with_margins(ok, b, n, 0.1, 0.01)
+    for i in range(b.size):
+        for j in range(n.size):
+            box_b = (b >= b[i] - 1e-12) & (b <= b[i] * 1.1 + 1e-12)
+            box_n = (n >= n[j] * 0.99 - 1e-9) & (n <= n[j] * 1.01 + 1e-9)
+            inside = b[i] * 1.1 <= b[-1] + 1e-12 and n[j] * 0.99 >= n[0] - 1e-9 and n[j] * 1.01 <= n[-1] + 1e-9
+            assert got[i, j] == (inside and bool(ok[np.ix_(box_b, box_n)].all())), (i, j)
+    rate = rb.removal_rate(b[:, None] * 1e-3, 0.04e-3, n[None, :] * np.pi * 0.1 / 60)
+    recs = rb.recommend(got, b, n, rate)
+    # the best of every pocket is the best of its speeds, and the first is the best of all
+    assert recs[0]["rate"] == pytest.approx(np.max(np.where(got, rate, -np.inf)))
+    covered = sorted(r["pocket"] for r in recs)
+    assert covered[0][0] == 0 and covered[-1][1] == n.size - 1
+    assert all(a[1] + 1 == b_[0] for a, b_ in zip(covered[:-1], covered[1:]))  # the pockets tile the speeds
+    for rec in recs:
+        lo, hi = rec["pocket"]
+        assert rec["rate"] == np.max(np.where(got, rate, -1)[:, lo:hi + 1])
+    assert [r["rate"] for r in recs] == sorted((r["rate"] for r in recs), reverse=True)
+
+
+def test_speed_pockets_are_split_at_the_lobes_tips():
+    # two lobes' tips (valleys at 3 and 9) between three pockets; a 1-step ripple is no tip
+    reach = np.array([2, 4, 3, 1, 5, 8, 8, 7, 3, 0, 2, 6, 5, 7, 4])
+    got = rb.speed_pockets(reach, prominence=2)
+    assert [(p.start, p.stop) for p in got] == [(0, 3), (3, 9), (9, 15)]
+    assert [(p.start, p.stop) for p in rb.speed_pockets(np.full(6, 3), 2)] == [(0, 6)]
+
+
+def test_removal_rate_is_b_h_vc():
+    # 2 mm x 0.1 mm at 1 m/s = 2e-7 m^3/s = 12 cm^3/min
+    assert rb.removal_rate(2e-3, 0.1e-3, 1.0) * 6e7 == pytest.approx(12.0)
+
+
+# ---------------------------------------------------------------------------
+# the stage on the unsafe wedge
+# ---------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def wedge(tmp_path_factory):
+    root = tmp_path_factory.mktemp("wedge") / "data"
+    cfg = cfg_at(root)
+    res = quiet(cfg)["robust"]
+    return cfg, res, load(cfg)
+
+
+def test_the_store_follows_the_contract(wedge):
+    cfg, res, ds = wedge
+    assert contract.check(cfg.store.root)[1] == []
+    assert ds.zone.attrs["flag_values"] == [0, 1, 2]
+    assert ds.zone.attrs["flag_meanings"] == "robustly_stable unsafe unstable"
+    for name in ("critical_perturbation", "chatter_amplitude"):
+        assert ds[name].attrs["units"] == "m"
+    assert ds.chatter_frequency.attrs["units"] == "Hz"
+    assert bool(ds.done.all()) and res.numbers["complete"]
+
+
+def test_zones_are_consistent_with_their_verdicts(wedge):
+    _, _, ds = wedge
+    z, local, a = ds.zone.values, ds.local_stable.values, ds.critical_perturbation.values
+    a_max = ds.attrs["max_perturbation_m"]
+    assert set(np.unique(z)) == {0, 1, 2}  # the wedge has all three
+    np.testing.assert_array_equal(z == 2, ~local)
+    np.testing.assert_array_equal(z == 1, local & ds.chatter_coexists.values)
+    assert (a[z == 2] == 0).all() and np.isnan(a[z == 0]).all()
+    assert (np.isfinite(a[z == 1]) & (a[z == 1] > 0) & (a[z == 1] <= a_max)).all()
+    # (b) a locally stable cut that chatters from the step entry is in the unsafe zone
+    assert (z[ds.step_chatters.values & local] == 1).all()
+    # the chatter orbit reached has a size and a frequency near the seeded one
+    hit = ds.seeded_chatters.values
+    assert (ds.chatter_amplitude.values[hit] > 0).all()
+    np.testing.assert_allclose(ds.chatter_frequency.values[hit], ds.seed_frequency.values[hit], rtol=0.1)
+
+
+def test_local_stability_is_slop_on_the_same_grid(wedge):
+    """(a) on the wedge: the static start's verdict equals SLOP's but next to its boundary."""
+    _, res, _ = wedge
+    n = res.numbers
+    assert n["local_vs_slop_agreement"] >= 0.95
+    assert n["differences_off_the_boundary"] == 0
+
+
+def test_the_critical_perturbation_falls_towards_the_boundary(wedge):
+    """Inside the wedge a* grows with the distance below the boundary: a column
+    of the unsafe zone is (nearly) monotonic."""
+    _, _, ds = wedge
+    z, a = ds.zone.values, ds.critical_perturbation.values
+    checked = 0
+    for j in range(z.shape[1]):
+        col = np.flatnonzero(z[:, j] == 1)
+        run = col[col >= col.max() - 3] if col.size else col
+        if run.size >= 3 and np.all(np.diff(run) == 1) and z[run[-1] + 1, j] == 2:
+            assert np.all(np.diff(a[run, j]) < 0.1 * a[run, j].max()), a[run, j]
+            assert a[run[-1], j] < a[run[0], j]
+            checked += 1
+    assert checked >= 1
+
+
+def test_recommended_cuts_csv_and_figures(wedge):
+    cfg, res, ds = wedge
+    ctx = context(cfg)
+    table = pd.read_csv(ctx.feed_dir() / "robust.csv", comment="#")
+    assert list(table.columns[:4]) == ["spindle_speed_rpm", "chip_width_mm", "removal_rate_cm3_min", "pocket_rpm"]
+    assert len(table) == len(res.numbers["recommended"]) >= 1
+    best = table.iloc[0]
+    i = int(np.argmin(np.abs(ds.chip_width.values - best.chip_width_mm)))
+    j = int(np.argmin(np.abs(ds.spindle_speed.values - best.spindle_speed_rpm)))
+    assert ds.zone.values[i, j] == 0
+    # removal rate b h v_c with the workpiece diameter of the configuration
+    v_c = np.pi * float(cfg.cutting.workpiece_diameter) * 1e-3 * best.spindle_speed_rpm / 60
+    assert best.removal_rate_cm3_min == pytest.approx(best.chip_width_mm * 1e-3 * 0.04e-3 * v_c * 6e7, rel=1e-5)
+    assert table.removal_rate_cm3_min.is_monotonic_decreasing
+    for name in ("figR1_zones.png", "figR2_critical_perturbation.png"):
+        assert (ctx.feed_dir() / "figures" / name).stat().st_size > 1000
+    assert "robustly stable" in res.summary and "best cut" in res.summary
+
+
+def test_margins_shape_only_the_recommendations(wedge, tmp_path):
+    """The margins and the diameter are read on every run: they recompute no cut."""
+    cfg, res, ds = wedge
+    again = quiet(cfg_at(cfg.store.root, "robust.width_margin=0.3"))["robust"]
+    assert again.numbers.get("computed", 0) == 0
+    xr.testing.assert_identical(load(cfg).zone, ds.zone)
+    wide = again.numbers["recommended"]
+    assert all(r["chip_width_mm"] <= res.numbers["recommended"][0]["chip_width_mm"] for r in wide)
+
+
+def test_the_sweeps_step_start_is_reused_with_the_same_result(wedge, tmp_path):
+    cfg, res, ds = wedge
+    root = tmp_path / "data"
+    quiet(cfg_at(root, stage="timedomain"))
+    reused = quiet(cfg_at(root))["robust"]
+    assert reused.numbers["reused_step_verdicts"] and not res.numbers["reused_step_verdicts"]
+    assert reused.numbers["steps"] < res.numbers["steps"]
+    got = load(cfg_at(root))
+    for name in ds.data_vars:
+        xr.testing.assert_identical(got[name], ds[name])
+
+
+@pytest.mark.parametrize("override,key", [
+    ("robust.precision=0", "robust.precision"),
+    ("robust.max_perturbation=-1", "robust.max_perturbation"),
+    ("robust.revolutions=5", "robust.revolutions"),
+    ("robust.rho=1.5", "robust.rho"),
+    ("robust.refine_revolutions=3", "robust.refine_revolutions"),
+    ("robust.width_margin=1.2", "robust.width_margin"),
+])
+def test_bad_input_is_refused_before_any_work(tmp_path, override, key):
+    root = tmp_path / "data"
+    with pytest.raises(ConfigError, match=re.escape(key)):
+        quiet(cfg_at(root, override))
+    assert not root.exists()
+
+
+def test_a_misspelt_key_is_refused_with_the_right_one_named(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "pipeline", "stage=robust", f"store.root={tmp_path / 'data'}",
+                           "robust.max_perturbaton=2"], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert "robust.max_perturbation" in proc.stderr, proc.stderr
+    assert not (tmp_path / "data").exists()
+
+
+def test_sigkill_then_rerun_gives_the_identical_store(wedge, tmp_path):
+    cfg, _, ds = wedge
+    root = tmp_path / "data"
+    over = [*WEDGE, "timedomain.chunk=2"]  # 6 x 3 = 18 blocks
+    path = store_path(make_cfg(f"store.root={root}", "stage=robust", *over), "robust")
+    cmd = [sys.executable, "-m", "pipeline", "stage=robust", f"store.root={root}", *over]
+    proc = subprocess.Popen(cmd, cwd=REPO, start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                done = int(np.count_nonzero(zarr.open_array(str(path / "done"), mode="r")[...]))
+            except (FileNotFoundError, KeyError, ValueError, OSError):
+                done = 0
+            if done >= 8:
+                break
+            assert proc.poll() is None, "the stage ended before it could be interrupted"
+            assert time.monotonic() < deadline, "no progress"
+            time.sleep(0.02)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    rerun = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr
+    got = xr.open_zarr(path, consolidated=True).load()
+    assert bool(got.done.all())
+    for name in ds.data_vars:  # the chunking does not change a cut's result either
+        xr.testing.assert_identical(got[name], ds[name])
+
+
+# ---------------------------------------------------------------------------
+# physics: the subcritical Hopf scaling and the linear law
+# ---------------------------------------------------------------------------
+def test_the_critical_perturbation_grows_like_the_root_of_the_distance_to_the_boundary(tmp_path):
+    """(d) at 4800 rpm, 0.04 mm/rev the unsafe zone meets the boundary: the
+    smallest seeded waviness that chatters shrinks to zero as b -> b_crit like
+    sqrt(b_crit - b), the unstable orbit of a subcritical Hopf bifurcation
+    (exponent 0.5 +- 0.15). b_crit is the simulation's own, the zero of its
+    growth rate, within 1 % of SLOP's; the criterion resolves slow rates
+    (400 revolutions, delta 0.001), since the decay rate tends to zero there."""
+    from pipeline.model import build, feed
+    from pipeline.physics.cut import simulate_cuts
+    from pipeline.robust import problem, simulate_block
+    from pipeline.run import context as make_context
+    from pipeline.surface import critical_lobe_frequency, of_run
+
+    n = 4800.0
+    cfg = make_cfg(f"store.root={tmp_path / 'data'}", "robust.revolutions=400", "robust.delta=0.001",
+                   "robust.precision=0.02")
+    ctx = make_context(cfg, build(cfg, integrator=True), echo=lambda *_: None)
+    prob = problem(ctx)
+    surf = of_run(ctx, lobes=None)
+    h = feed(cfg)
+    b_slop = float(surf.slop(h, np.round(np.arange(1.6, 2.4, 0.0005), 6), 0.0, speeds=[n]).b_crit.values[0])
+    near = b_slop + np.linspace(-0.03, 0.03, 7)
+    kw = dict(prob["kw"], start="static", groove_depth=200 * prob["kw"]["feed"])
+    r = simulate_cuts(prob["structure"], prob["law"], speeds_rpm=np.full(near.size, n), chip_widths=near * 1e-3, **kw)
+    b_sim = rb.crossing(near, rb.growth_per_revolution(r["a_prev"], r["amplitude"]))
+    assert abs(b_sim - b_slop) < 0.01 * b_slop, (b_sim, b_slop)
+    deltas = np.array([0.2, 0.1, 0.05, 0.025, 0.012])
+    below = b_sim - deltas
+    out = simulate_block(prob, below, [n], critical_lobe_frequency(surf, h, below, [n]), None)
+    assert (out["zone"][:, 0] == 1).all()
+    a = out["critical_waviness"][:, 0]
+    assert np.all(np.diff(a) < 0), a  # shrinks towards the boundary
+    p, _ = rb.power_law(deltas, a)
+    assert 0.35 <= p <= 0.65, (p, a)
+
+
+def test_power_law_and_crossing_recover_known_values():
+    d = np.array([0.3, 0.1, 0.03, 0.01])
+    assert rb.power_law(d, 7.0 * d ** 0.5)[0] == pytest.approx(0.5, abs=1e-12)
+    assert rb.crossing([1.0, 2.0, 3.0], [-0.2, 0.0, 0.2]) == pytest.approx(2.0)
+    assert rb.growth_per_revolution(1.0, np.exp(0.05))[()] == pytest.approx(0.01)
+
+
+def test_a_linear_joint_has_no_unsafe_zone_of_its_own(wedge, tmp_path):
+    """(e) with a linear joint law, only the tool leaving the cut is nonlinear:
+    on the wedge the unsafe zone of the Hertz law disappears; what is left is
+    next to the boundary, at the bisection's floor (a slow decay, not an orbit)."""
+    res = quiet(cfg_at(tmp_path / "data", "joint=linear"))["robust"]
+    ds = load(cfg_at(tmp_path / "data", "joint=linear"))
+    z = ds.zone.values
+    unsafe = z == 1
+    hertz_unsafe = wedge[2].zone.values == 1
+    assert unsafe.sum() < 0.25 * hertz_unsafe.sum(), (unsafe.sum(), hertz_unsafe.sum())
+    assert (rb.next_to_boundary(z == 2)[unsafe]).all()
+    floor = ds.attrs["max_perturbation_m"] * 1e-3
+    np.testing.assert_allclose(ds.critical_perturbation.values[unsafe], floor, rtol=1e-9)
+    assert res.numbers["local_vs_slop_agreement"] >= 0.95

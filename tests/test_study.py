@@ -1,0 +1,257 @@
+"""Design and uncertainty studies (pipeline/study.py, stage study): one command,
+one dataset; a grid point equals the main pipeline's SLOP map; zero spread is
+the deterministic map; Sobol indices (a dummy key, the Ishigami function); the
+interval narrows like 1/sqrt(N); a time-domain spot check; a killed study
+resumes to an identical dataset; bad input refused before any work."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import xarray as xr
+from omegaconf import OmegaConf
+
+import pipeline
+from pipeline import study
+from pipeline.config import ConfigError
+from pipeline.run import run
+
+from .conftest import REPO, SMALL, context, make_cfg, open_store
+
+#: the experiment of the small grid, as load() finds it (SMALL's keys that enter the identity)
+SMALL_PARAMS = {"grid.spindle_speed.step": 30.0, "grid.chip_width.step": 0.1, "lobes.df": 0.5,
+                "lobes.load_step": 1.0}
+
+
+def quiet(cfg):
+    return run(cfg, echo=lambda *_: None)
+
+
+def with_study(cfg, **fields):
+    """``cfg`` with study fields replaced (parameters: a whole new definition)."""
+    OmegaConf.set_struct(cfg, False)
+    for key, value in fields.items():
+        cfg.study[key] = value
+    OmegaConf.set_struct(cfg, True)
+    return cfg
+
+
+def load_study(root, name):
+    return pipeline.load("study", name=name, root=root, **SMALL_PARAMS).load()
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    """A store root with the small grid's SLOP map of the defaults."""
+    root = tmp_path_factory.mktemp("study") / "data"
+    quiet(make_cfg(f"store.root={root}", *SMALL, "stage=slop"))
+    return root, open_store(make_cfg(f"store.root={root}", *SMALL), "slop")
+
+
+# --------------------------------------------------------------------------- a grid study
+def test_a_grid_point_equals_the_slop_map_and_the_study_is_one_dataset(base):
+    root, slop = base
+    args = [f"store.root={root}", *SMALL, "stage=study", "study=preload",
+            "study.parameters.joint.preload.values=[80.0,140.0]"]
+    res = quiet(make_cfg(*args))["study"]
+    assert res.numbers["complete"] and res.numbers["computed"] == 2
+    ds = load_study(root, "preload")
+    assert ds.preload.attrs["units"] == "N" and list(ds.preload.values) == [80.0, 140.0]
+    assert ds.stable.dims == ("preload", "chip_width", "spindle_speed")
+    # (a) the point of the default configuration is the main pipeline's SLOP map, cell for cell
+    np.testing.assert_array_equal(ds.stable.sel(preload=140).values, slop.stable.values)
+    np.testing.assert_array_equal(ds.b_crit.sel(preload=140).values, slop.b_crit.values)
+    np.testing.assert_allclose(ds.linear_b_lim.sel(preload=140).values, slop.linear_b_lim.values, rtol=1e-12)
+    assert ds.stable_share.sel(preload=140) == pytest.approx(float(slop.stable.mean()))
+    # the most productive cut keeps its margins: stable up to b + 10 % and at speed +-1 %
+    b, n = float(ds.best_chip_width.sel(preload=140)), float(ds.best_spindle_speed.sel(preload=140))
+    box = slop.stable.sel(chip_width=slice(b, b * 1.1 + 1e-9), spindle_speed=slice(n * 0.99 - 1e-9, n * 1.01 + 1e-9))
+    assert box.size and bool(box.all())
+    assert float(ds.best_removal_rate.sel(preload=140)) == pytest.approx(b * 0.04 * math.pi * 0.1 * n / 60 * 60)
+    # its figures, its section in the report and the index, the contract check
+    ctx = context(make_cfg(*args))
+    figs = sorted(p.name for p in study.figures_dir(ctx).glob("*.png"))
+    assert figs == ["figD1_design_chart.png", "figD2_design_numbers.png"]
+    report = (ctx.feed_dir() / "report.html").read_text()
+    assert 'id="study-preload"' in report and "Fig. D1" in report
+    index = (root / "index.html").read_text()
+    assert "<h2>Studies</h2>" in index and "#study-preload" in index
+    from pipeline.contract import check
+
+    n_checked, problems = check(root)
+    assert problems == [] and n_checked >= 2
+    # a rerun computes nothing and starts no cluster; another definition is refused, naming what differs
+    again = quiet(make_cfg(*args))["study"]
+    assert again.numbers["computed"] == 0 and again.numbers["workers"] == "no workers needed"
+    with pytest.raises(ConfigError, match=r"refusing to mix.*joint\.preload"):
+        quiet(make_cfg(*args[:-1], "study.parameters.joint.preload.values=[80.0,200.0]"))
+
+
+def test_zero_spread_gives_probabilities_of_0_or_1_equal_to_the_deterministic_map(base):
+    root, slop = base
+    cfg = with_study(make_cfg(f"store.root={root}", *SMALL, "stage=study", "study=uncertainty"),
+                     name="zero", samples=6, parameters={
+                         "cutting": {"ks": {"dist": "normal", "relative": True, "mean": 1.0, "sd": 0.0}},
+                         "structure": {"b1": {"dist": "lognormal", "relative": True, "median": 1.0, "sigma": 0.0}},
+                         "joint": {"preload": {"dist": "uniform", "relative": True, "low": 1.0, "high": 1.0}}})
+    quiet(cfg)
+    ds = load_study(root, "zero")
+    p = ds.probability_stable.values
+    assert set(np.unique(p)) <= {0.0, 1.0}
+    np.testing.assert_array_equal(p, slop.stable.values.astype(float))  # (b)
+    for q in range(3):
+        np.testing.assert_array_equal(ds.b_crit_quantile.isel(quantile=q).values, slop.b_crit.values)
+    np.testing.assert_array_equal(ds.deterministic_stable.values, slop.stable.values)
+    assert float(ds.recommended_chip_width) == float(ds.deterministic_best_chip_width)
+    assert float(ds.probability_at_cut) == 1.0
+
+
+# --------------------------------------------------------------------------- Sobol indices
+def test_the_sobol_code_path_gives_the_ishigami_indices():
+    """SALib's published values for Ishigami (a = 7, b = 0.1): S1 = 0.3139, 0.4424, 0;
+    ST = 0.5576, 0.4424, 0.2437, through the study's sampling and analysis functions."""
+    params = [study.Param(key=f"x{i}", name=f"x{i}", units="1", base=0.0, dist="uniform", loc=-math.pi,
+                          scale=2 * math.pi) for i in range(3)]
+    x = study.sample_values(params, 4096, seed=3, sampling="sobol", sensitivity=True)
+    y = np.sin(x[:, 0]) + 7 * np.sin(x[:, 1]) ** 2 + 0.1 * x[:, 2] ** 4 * np.sin(x[:, 0])
+    s1, _, st, _ = study.sobol_indices(y, 3, seed=1)
+    np.testing.assert_allclose(s1, [0.3139, 0.4424, 0.0], atol=0.03)
+    np.testing.assert_allclose(st, [0.5576, 0.4424, 0.2437], atol=0.03)
+
+
+def test_a_key_slop_does_not_depend_on_gets_sobol_indices_of_zero(base):
+    root, _ = base
+    cfg = with_study(make_cfg(f"store.root={root}", *SMALL, "stage=study", "study=sobol"), name="dummy", samples=16,
+                     parameters={"cutting": {"ks": {"dist": "uniform", "relative": True, "low": 0.8, "high": 1.2}},
+                                 "timedomain": {"dt": {"dist": "uniform", "low": 2.0e-5, "high": 5.0e-5}}})
+    quiet(cfg)
+    ds = load_study(root, "dummy")
+    assert study.parameter_keys(ds) == ["cutting.ks", "timedomain.dt"]
+    assert ds.parameter.attrs["flag_meanings"] == "cutting.ks timedomain.dt"
+    dt = ds.sel(parameter=1)
+    for name in ("S1_b_crit", "ST_b_crit"):
+        v = dt[name].values
+        assert np.all(np.abs(v[np.isfinite(v)]) <= 0.03), name  # (c)
+        assert np.isfinite(v).any()
+    assert abs(float(dt.S1_stable_share)) <= 0.03 and abs(float(dt.ST_stable_share)) <= 0.03
+    assert float(ds.ST_stable_share.sel(parameter=0)) > 0.5  # Ks explains the variance
+    assert (study.figures_dir(context(cfg)) / "figU2_sobol_indices.png").is_file()
+
+
+# --------------------------------------------------------------------------- probabilities
+@pytest.fixture(scope="module")
+def montecarlo(base):
+    root, _ = base
+    cfg = with_study(make_cfg(f"store.root={root}", *SMALL, "stage=study", "study=uncertainty",
+                              "timedomain.dt=1e-4"), name="mc", samples=160, sampling="random", parameters={
+        "cutting": {"ks": {"dist": "normal", "relative": True, "mean": 1.0, "sd": 0.05, "low": 0.8, "high": 1.2}},
+        "joint": {"preload": {"dist": "uniform", "relative": True, "low": 0.8, "high": 1.2}}})
+    quiet(cfg)
+    return cfg, pipeline.load("study", name="mc", root=root, **SMALL_PARAMS, **{"timedomain.dt": 1e-4}).load()
+
+
+def test_the_interval_narrows_like_one_over_sqrt_n(montecarlo):
+    _, ds = montecarlo
+    stable = ds.stable.values
+    n = stable.shape[0] // 4
+    widths = []
+    for count in (n, 4 * n):
+        k = stable[:count].sum(axis=0)
+        lo, hi = study.interval(k, count)
+        widths.append(hi - lo)
+    p = stable.mean(axis=0)
+    inner = (p > 0.2) & (p < 0.8) & (stable[:n].mean(axis=0) > 0.1) & (stable[:n].mean(axis=0) < 0.9)
+    assert inner.sum() > 20
+    ratio = widths[1][inner].mean() / widths[0][inner].mean()
+    assert 0.5 * 0.85 <= ratio <= 0.5 * 1.15, ratio  # (d)
+    np.testing.assert_allclose(widths[1], ds.probability_stable_high - ds.probability_stable_low)
+    lo, hi = study.interval(np.array([0, 3, 40]), 40, "clopper-pearson")
+    assert lo[0] == 0 and hi[2] == 1 and lo[1] < 3 / 40 < hi[1]
+
+
+def test_a_time_domain_spot_check_agrees_with_the_probabilities(montecarlo):
+    cfg, ds = montecarlo
+    rows = study.spot_check(cfg, ds, cuts=4, configs=20, seed=7)
+    assert len(rows) == 4 and all(0.2 < r["predicted"] < 0.8 for r in rows)
+    assert sum(r["inside"] for r in rows) >= 3, rows  # (e), small
+
+
+# --------------------------------------------------------------------------- resuming
+def test_a_killed_study_resumes_to_an_identical_dataset(tmp_path):
+    args = [*SMALL, "stage=study", "study=uncertainty", "study.samples=24", "study.seed=5"]
+    killed, fresh = tmp_path / "killed", tmp_path / "fresh"
+    cmd = [sys.executable, "-m", "pipeline", f"store.root={killed}", *args]
+    env = {**os.environ, study.TEST_SLEEP_ENV: "0.4"}
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    path = None
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            found = list(killed.glob("experiments/*/studies/uncertainty.zarr"))
+            if found and (found[0] / "manifest.json").exists():
+                path = found[0]
+                done = study.state(path, repair=False).done
+                if 0 < done.sum() < done.size:
+                    break
+            time.sleep(0.1)
+        else:
+            pytest.fail("the study never had some but not all of its points done")
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert not study.state(path, repair=False).done.all()
+    res = quiet(make_cfg(f"store.root={killed}", *args))["study"]
+    assert 0 < res.numbers["already_done"] < 24 and res.numbers["complete"]
+    quiet(make_cfg(f"store.root={fresh}", *args))
+    a = xr.open_zarr(path, consolidated=None).load()
+    b = xr.open_zarr(next(fresh.glob("experiments/*/studies/uncertainty.zarr")), consolidated=None).load()
+    xr.testing.assert_identical(a.drop_attrs(), b.drop_attrs())
+    same = {k for k in a.attrs if k != "config"}  # the recorded configuration names its store root
+    assert {k: a.attrs[k] for k in same} == {k: b.attrs[k] for k in same}
+    pipeline.store.verify(path)  # whole: every file in its manifest
+
+
+# --------------------------------------------------------------------------- bad input
+@pytest.mark.parametrize("fields,needle", [
+    ({"parameters": {"joint": {"prelaod": {"values": [1.0]}}}}, r"joint\.prelaod.*did you mean joint\.preload"),
+    ({"parameters": {"timedomain": {"chunk": {"values": [1.0, 2.0]}}}}, r"timedomain\.chunk.*not a numeric"),
+    ({"parameters": {"cluster": {"connect_timeout": {"values": [1.0]}}}}, r"cluster\.connect_timeout"),
+    ({"parameters": {"joint": {"preload": {"start": 400.0, "stop": 50.0, "num": 8}}}},
+     r"study\.parameters\.joint\.preload: start=400 > stop=50: the range is empty"),
+    ({"parameters": {"joint": {"preload": {"values": []}}}}, r"joint\.preload\.values: empty"),
+    ({"parameters": {"joint": {"preload": {"values": [-5.0, 140.0]}}}}, r"joint\.preload: -5 N is unphysical"),
+    ({"kind": "montecarlo", "samples": 10, "parameters": {"joint": {"preload": {"dist": "normal", "sd": 20.0}}}},
+     r"study\.parameters\.joint\.preload: this normal distribution without truncation can produce values <= 0 N"),
+    ({"kind": "montecarlo", "samples": 10, "parameters": {"structure": {"b1": {"dist": "normal", "sd": 100.0}}}},
+     r"structure\.b1.*values < 0 N s/m"),
+    ({"kind": "montecarlo", "samples": 10_000_000,
+      "parameters": {"joint": {"preload": {"dist": "lognormal", "sigma": 0.2}}}}, r"study\.samples=10000000.*limits\."),
+    ({"kind": "montecarlo", "samples": 10, "parameters": {"joint": {"preload": {"dist": "lognormal", "sigma": 9.0}}}},
+     r"joint\.preload=.*is refused"),
+])
+def test_bad_study_input_is_refused_before_any_work_naming_the_key(tmp_path, fields, needle):
+    root = tmp_path / "data"
+    cfg = with_study(make_cfg(f"store.root={root}", "stage=study", "study=preload"), **fields)
+    with pytest.raises(ConfigError, match=needle):
+        quiet(cfg)
+    assert not root.exists()
+
+
+def test_a_study_needs_a_definition_and_other_runs_are_unaffected(tmp_path):
+    root = tmp_path / "data"
+    with pytest.raises(ConfigError, match="stage=study: choose a study with study=NAME"):
+        quiet(make_cfg(f"store.root={root}", "stage=study"))
+    assert not root.exists()
+    from pipeline.experiment_store import identity_params
+
+    assert identity_params(make_cfg("study=sobol")) == identity_params(make_cfg())
+    assert json.loads(json.dumps(study.resolved(make_cfg("study=uncertainty"))))["resolved"]["cutting.ks"] == {
+        "dist": "normal", "mean": 3500.0, "sd": 175.0, "low": 2800.0, "high": 4200.0}
