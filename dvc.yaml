@@ -406,6 +406,7 @@ stages:
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lanes.py
       - pipeline/physics/lobes.py
+      - pipeline/physics/robust.py
       - pipeline/physics/simd.py
       - pipeline/physics/slop.py
       - pipeline/physics/static.py
@@ -445,6 +446,9 @@ stages:
       - conf/study/preload.yaml:
       - conf/study/sobol.yaml:
       - conf/study/uncertainty.yaml:
+      - conf/robust/default.yaml:
+          - width_margin
+          - speed_margin
     outs:
       - ${root}/dvc/study.json:
           cache: false

@@ -17,6 +17,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import re
@@ -48,9 +49,9 @@ def grid_steps() -> int:
     return int(per_speed.sum()) * WIDTHS.size
 
 
-def whole_process(root: Path) -> tuple[float, str]:
+def whole_process(root: Path, *overrides: str) -> tuple[float, str]:
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "pipeline", "stage=timedomain", f"store.root={root}"],
+    proc = subprocess.run([sys.executable, "-m", "pipeline", "stage=timedomain", f"store.root={root}", *overrides],
                           cwd=REPO, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
@@ -59,34 +60,107 @@ def whole_process(root: Path) -> tuple[float, str]:
     return wall, line
 
 
+#: the second, independent sweep: the same grid in a bare process (numpy, the compiled engine, a thread
+#: pool; no Hydra, dask, zarr or store), results saved with numpy; ``engine`` lanes or scalar
+BARE = """
+import sys, time, numpy as np
+from concurrent.futures import ThreadPoolExecutor
+sys.path.insert(0, {repo!r})
+from pipeline.physics.joints import HertzJoint
+from pipeline.physics.cut import simulate_cuts
+from pipeline.physics.structure import Slide
+slide = Slide(mass=85.0, inertia=6.0, l1=0.21, l2=0.02, l3=0.14, b1=6e3, b2=6e3)
+law = HertzJoint(k=7.55e9, preload=140.0)
+speeds = np.round(3000.0 + 30.0 * np.arange(101), 10)
+widths = np.round(0.5 + 0.05 * np.arange(91), 10) * 1e-3
+def block(n):
+    return simulate_cuts(slide, law, ks={ks!r}, direction={u!r}, feed={feed!r}, speeds_rpm=np.full(widths.size, n),
+                         chip_widths=widths, dt={dt!r}, groove_depth={depth!r}, engine={engine!r})
+with ThreadPoolExecutor({workers}) as pool:
+    out = list(pool.map(block, speeds))
+np.save({path!r}, np.array([o["stable"] for o in out]))
+"""
+
+
+def bare_process(path: Path, engine: str, workers: int = 2) -> float:
+    code = BARE.format(repo=str(REPO), ks=KS, u=U, feed=FEED, dt=DT, depth=DEPTH, engine=engine, workers=workers,
+                       path=str(path))
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"the bare sweep failed:\n{proc.stderr}")
+    return time.perf_counter() - t0
+
+
 def sweep_table(repeat: int) -> None:
+    import xarray as xr
+
     cores = os.cpu_count() or 1
     steps = grid_steps()
     cuts = SPEEDS.size * WIDTHS.size
-    # warm the numba cache (compiles and caches once if cold; the stage would do it too)
-    simulate_cuts(SLIDE, HERTZ, ks=KS, direction=U, feed=FEED, speeds_rpm=[6000.0], chip_widths=[1e-3],
-                  dt=DT, groove_depth=DEPTH)
-    print(f"time-domain sweep, whole `python -m pipeline stage=timedomain` process, paper grid "
-          f"({SPEEDS.size} speeds x {WIDTHS.size} chip widths), feed 0.04 mm/rev, 60 revolutions, "
-          f"dt {DT:g} s, numba cache warm, os.cpu_count() = {cores}")
-    head = f"{'run':<28} {'cuts':>6} {'steps':>13} {'wall s':>7} {'Msteps/s/core':>14} {'cores':>5}"
+    # warm the numba caches (compiles and caches once if cold; the stage would do it too)
+    for engine in ("lanes", "scalar"):
+        simulate_cuts(SLIDE, HERTZ, ks=KS, direction=U, feed=FEED, speeds_rpm=[6000.0], chip_widths=[1e-3],
+                      dt=DT, groove_depth=DEPTH, engine=engine)
+    print(f"time-domain sweep, whole processes, paper grid ({SPEEDS.size} speeds x {WIDTHS.size} chip widths), "
+          f"feed 0.04 mm/rev, 60 revolutions, dt {DT:g} s, numba cache warm, os.cpu_count() = {cores}")
+    head = (f"{'run':<52} {'cuts':>6} {'steps':>13} {'wall s':>7} {'Msteps/s/core':>14} {'x bare':>7} "
+            f"{'cores':>5}")
     print(head)
     print("-" * len(head))
     with tempfile.TemporaryDirectory() as tmp:
-        walls = []
+        walls, bares = [], []
         for i in range(repeat):
+            bare = bare_process(Path(tmp) / f"bare{i}.npy", "lanes")
+            bares.append(bare)
             root = Path(tmp) / f"run{i}"
             wall, line = whole_process(root)
             computed = int(re.search(r"(\d+) cuts computed", line).group(1))
             assert computed == cuts, line
             walls.append(wall)
-            print(f"{'fresh store #' + str(i + 1):<28} {cuts:>6} {steps:>13,} {wall:>7.2f} "
-                  f"{steps / wall / cores / 1e6:>14.2f} {cores:>5}")
+            for name, w in ((f"python -m pipeline stage=timedomain #{i + 1}", wall),
+                            (f"bare sweep (numpy + lanes + threads) #{i + 1}", bare)):
+                print(f"{name:<52} {cuts:>6} {steps:>13,} {w:>7.2f} {steps / w / cores / 1e6:>14.2f} "
+                      f"{w / bare:>7.2f} {cores:>5}")
+        stored = xr.open_zarr(Path(tmp) / "run0" / "feed-0.04" / "timedomain.zarr").stable.values
+        same = np.array_equal(stored, np.load(Path(tmp) / "bare0.npy").T)
+        scalar = bare_process(Path(tmp) / "scalar.npy", "scalar")
+        print(f"{'bare sweep, the scalar engine (before issue 10)':<52} {cuts:>6} {steps:>13,} {scalar:>7.2f} "
+              f"{steps / scalar / cores / 1e6:>14.2f} {scalar / min(bares):>7.2f} {cores:>5}")
         wall, line = whole_process(Path(tmp) / "run0")
         assert "0 cuts computed" in line, line
-        print(f"{'rerun, all cuts done':<28} {0:>6} {0:>13} {wall:>7.2f} {'-':>14} {cores:>5}")
-    print(f"best fresh run {min(walls):.2f} s = {min(walls) * cores / cuts * 1e3:.2f} core-ms per cut "
-          f"(the paper: 4.9e5 - 2.4e6 s in MATLAB/Simulink)\n")
+        print(f"{'rerun, all cuts done':<52} {0:>6} {0:>13} {wall:>7.2f} {'-':>14} {'-':>7} {cores:>5}")
+    print(f"best pipeline run {min(walls):.2f} s = {min(walls) / min(bares):.2f}x the bare sweep measured in the "
+          f"same run ({min(bares):.2f} s); the pipeline's and the bare sweep's verdicts identical: {same}; "
+          f"{min(walls) * cores / cuts * 1e3:.2f} core-ms per cut (the paper: 4.9e5 - 2.4e6 s in MATLAB/Simulink)\n")
+
+
+def scaling_table() -> None:
+    """Whole processes on 1 and 2 workers, and at 2x and 4x the cuts (finer grids)."""
+    cores = os.cpu_count() or 1
+    runs = [("paper grid, 1 worker", ["cluster.n_workers=1"], 1),
+            ("paper grid, 2 workers", [], 1),
+            ("2x cuts (chip width step 0.025 mm), 2 workers", ["timedomain.chip_width.step=0.025"], 2),
+            ("4x cuts (and speed step 15 rpm), 2 workers",
+             ["timedomain.chip_width.step=0.025", "timedomain.spindle_speed.step=15"], 4)]
+    print(f"scaling, whole `python -m pipeline stage=timedomain` processes, os.cpu_count() = {cores}")
+    head = f"{'run':<48} {'cuts':>7} {'steps':>13} {'wall s':>7} {'sweep s':>8} {'per cut ms':>10}"
+    print(head)
+    print("-" * len(head))
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for k, (name, over, _) in enumerate(runs):
+            wall, line = whole_process(Path(tmp) / f"s{k}", *over)
+            cuts = int(re.search(r"(\d+) cuts computed", line).group(1))
+            st = float(re.search(r"\(([0-9.e+]+) steps\)", line).group(1))
+            log = json.loads((Path(tmp) / f"s{k}" / "feed-0.04" / "stages.json").read_text())
+            sweep_s = float(log["timedomain"]["numbers"]["sweep_s"])
+            out[name] = (wall, sweep_s, cuts)
+            print(f"{name:<48} {cuts:>7} {st:>13.3g} {wall:>7.2f} {sweep_s:>8.2f} {wall / cuts * 1e3:>10.3f}")
+    one, two = out[runs[0][0]], out[runs[1][0]]
+    print(f"2 workers vs 1: {one[1] / two[1]:.2f}x on the sweep, {one[0] / two[0]:.2f}x whole process; "
+          f"sweep seconds per cut at 1x / 2x / 4x: "
+          + " / ".join(f"{out[r[0]][1] / out[r[0]][2] * 1e3:.3f} ms" for r in runs[1:]) + "\n")
 
 
 # ---------------------------------------------------------------------------
@@ -211,8 +285,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=2, help="fresh-store whole-process runs")
     ap.add_argument("--no-jitcdde", action="store_true", help="skip the jitcdde comparison")
+    ap.add_argument("--no-scaling", action="store_true", help="skip the 1-vs-2-worker and 2x/4x-cuts table")
     args = ap.parse_args(argv)
     sweep_table(args.repeat)
+    if not args.no_scaling:
+        scaling_table()
     if not args.no_jitcdde:
         with tempfile.TemporaryDirectory() as tmp:  # jitcdde writes its compiled module here
             cwd = os.getcwd()

@@ -61,9 +61,6 @@ DOMAIN = {
 }
 #: names a parameter's coordinate may not take
 RESERVED = {"chip_width", "spindle_speed", "sample", "quantile", "parameter", "feed"}
-#: the margins of a recommended cut: it stays stable if the chip width grows by GROW and the speed
-#: drifts by +-DRIFT (``robust``; a robust-stability stage may later provide better margins)
-GROW, DRIFT = 0.10, 0.01
 QUANTILES = (0.05, 0.5, 0.95)
 #: seconds of work a task should hold (points are batched up to it)
 TASK_S = 4.0
@@ -578,38 +575,26 @@ def resolved(cfg) -> dict:
 # ---------------------------------------------------------------------------
 # one point (runs in the dask workers)
 # ---------------------------------------------------------------------------
+def margins(cfg) -> tuple[float, float]:
+    """The margins of a recommended cut, the robust stage's: (relative chip-width
+    growth, relative speed drift) (``robust.width_margin``, ``robust.speed_margin``)."""
+    return float(cfg.robust.width_margin), float(cfg.robust.speed_margin)
+
+
 def removal_rate(chip_width_mm, feed_mm: float, cutting_speed_m_s) -> np.ndarray:
     """Material removal rate b h v_c in cm^3/min (b, h in mm, v_c in m/s)."""
-    return np.asarray(chip_width_mm, dtype=float) * feed_mm * np.asarray(cutting_speed_m_s, dtype=float) * 60.0
+    from .physics.robust import removal_rate as rate
+
+    return rate(np.asarray(chip_width_mm, dtype=float) * 1e-3, feed_mm * 1e-3, cutting_speed_m_s) * 6e7
 
 
-def robust(ok, chip_width, spindle_speed, grow: float = GROW, drift: float = DRIFT) -> np.ndarray:
-    """The margin rule: cells (chip_width, spindle_speed) of ``ok`` that stay in
-    ``ok`` when the chip width grows by up to ``grow`` and the speed drifts by up
-    to +-``drift``: every grid cell with b' in [b, (1 + grow) b] and n' in
-    [(1 - drift) n, (1 + drift) n] is ok, and that window lies inside the grid
-    (beyond the grid nothing is known)."""
-    ok = np.asarray(ok, dtype=bool)
-    b = np.asarray(chip_width, dtype=float)
-    n = np.asarray(spindle_speed, dtype=float)
-    tb, tn = 1e-9 * max(abs(b).max(), 1.0), 1e-9 * max(abs(n).max(), 1.0)
-    r_hi = np.searchsorted(b, b * (1 + grow) + tb, side="right")  # exclusive
-    inside_b = b[-1] >= b * (1 + grow) - tb
-    c_lo = np.searchsorted(n, n * (1 - drift) - tn, side="left")
-    c_hi = np.searchsorted(n, n * (1 + drift) + tn, side="right")  # exclusive
-    inside_n = (n[0] <= n * (1 - drift) + tn) & (n[-1] >= n * (1 + drift) - tn)
-    bad = np.zeros((ok.shape[0] + 1, ok.shape[1] + 1))
-    bad[1:, 1:] = np.cumsum(np.cumsum(~ok, axis=0), axis=1)
-    r0, r1 = np.arange(b.size)[:, None], r_hi[:, None]
-    c0, c1 = c_lo[None, :], c_hi[None, :]
-    count = bad[r1, c1] - bad[r0, c1] - bad[r1, c0] + bad[r0, c0]
-    return (count == 0) & inside_b[:, None] & inside_n[None, :]
-
-
-def best_cut(ok, chip_width, spindle_speed, feed_mm: float, cutting_speed_m_s):
+def best_cut(ok, chip_width, spindle_speed, feed_mm: float, cutting_speed_m_s, margin: tuple[float, float]):
     """(chip width mm, speed rpm, removal rate cm^3/min) of the most productive cut
-    that keeps the margins in ``ok``; NaNs when there is none."""
-    keep = robust(ok, chip_width, spindle_speed)
+    that keeps the ``margin`` (``margins``) in ``ok``
+    (``physics.robust.safe_with_margins``); NaNs when there is none."""
+    from .physics.robust import safe_with_margins
+
+    keep = safe_with_margins(ok, chip_width, spindle_speed, *margin)
     if not keep.any():
         return math.nan, math.nan, math.nan
     q = np.where(keep, removal_rate(np.asarray(chip_width)[:, None], feed_mm, np.asarray(cutting_speed_m_s)[None, :]),
@@ -618,10 +603,12 @@ def best_cut(ok, chip_width, spindle_speed, feed_mm: float, cutting_speed_m_s):
     return float(chip_width[i]), float(spindle_speed[j]), float(q[i, j])
 
 
-def linear_promise(linear_b_lim, spindle_speed, n: float, grow: float = GROW, drift: float = DRIFT) -> float:
+def linear_promise(linear_b_lim, spindle_speed, n: float, margin: tuple[float, float]) -> float:
     """The chip width (mm) the linear lobes promise at speed ``n`` with the same
-    margins: their smallest b_lim over n +- ``drift``, divided by 1 + ``grow``
-    (a formula, so not limited to the map's grid; inf where no lobe reaches)."""
+    margins: their smallest b_lim over n +- the speed margin, divided by 1 + the
+    width margin (a formula, so not limited to the map's grid; inf where no lobe
+    reaches)."""
+    grow, drift = margin
     speeds = np.asarray(spindle_speed, dtype=float)
     window = np.abs(speeds - n) <= drift * n + 1e-9 * n
     return float(np.min(np.asarray(linear_b_lim)[window])) / (1 + grow)
@@ -651,12 +638,12 @@ def evaluate(cfg, chip_width, spindle_speed) -> dict:
     linear = b_lim[0, where[-1]]
     vc = cutting_speed(cfg, speeds)
     h_mm = float(cfg.feed)
-    b_best, n_best, q_best = best_cut(stable, chip, speeds, h_mm, vc)
+    b_best, n_best, q_best = best_cut(stable, chip, speeds, h_mm, vc, margins(cfg))
     lin_b = lin_q = math.nan
     if math.isfinite(n_best):
         j = int(np.argmin(np.abs(speeds - n_best)))
         lin_b = float(linear[j])
-        lin_q = float(removal_rate(linear_promise(linear, speeds, n_best), h_mm, vc[j]))
+        lin_q = float(removal_rate(linear_promise(linear, speeds, n_best, margins(cfg)), h_mm, vc[j]))
     return {"stable": stable, "b_crit": b_crit, "linear_b_lim": linear, "stable_share": float(stable.mean()),
             "best_chip_width": b_best, "best_spindle_speed": n_best, "best_removal_rate": q_best,
             "linear_b_lim_at_best": lin_b, "linear_removal_rate": lin_q}
@@ -669,14 +656,15 @@ POINT_VARIABLES = {
     "b_crit": ("f8", "mm", "smallest SLOP-unstable chip width (NaN: none in range)", ("spindle_speed",)),
     "linear_b_lim": ("f8", "mm", "linear lobes at the baseline load slop.baseline_load", ("spindle_speed",)),
     "stable_share": ("f8", "1", "share of the (chip_width, spindle_speed) grid that is SLOP-stable", ()),
-    "best_chip_width": ("f8", "mm", "chip width of the most productive stable cut with margins (b + 10 %, "
-                                    "speed +-1 %)", ()),
+    "best_chip_width": ("f8", "mm", "chip width of the most productive stable cut with margins (chip width "
+                                    "+ robust.width_margin, speed +- robust.speed_margin)", ()),
     "best_spindle_speed": ("f8", "rpm", "spindle speed of the most productive stable cut with margins", ()),
     "best_removal_rate": ("f8", "cm3/min", "removal rate b h v_c of the most productive stable cut with "
                                            "margins (v_c = pi D n, D = cutting.workpiece_diameter)", ()),
     "linear_b_lim_at_best": ("f8", "mm", "linear baseline's b_lim at the best cut's speed", ()),
     "linear_removal_rate": ("f8", "cm3/min", "removal rate the linear baseline promises at the best cut's "
-                                             "speed: its smallest b_lim over speed +-1 %, / 1.1 (inf: unbounded)",
+                                             "speed: its smallest b_lim over speed +- robust.speed_margin, / (1 + "
+                                             "robust.width_margin) (inf: unbounded)",
                             ()),
 }
 
@@ -789,11 +777,12 @@ def sobol_indices(Y, d: int, seed: int = 1):
     return tuple(o[:, 0] if one else o for o in out)
 
 
-def recommend(probability, chip_width, spindle_speed, feed_mm: float, cutting_speed_m_s, confidence: float):
+def recommend(probability, chip_width, spindle_speed, feed_mm: float, cutting_speed_m_s, confidence: float,
+              margin: tuple[float, float]):
     """The most productive cut SLOP-stable with probability >= ``confidence``, with
-    the margins of ``robust``: (chip width mm, speed rpm, removal rate cm^3/min)."""
+    the ``margin``: (chip width mm, speed rpm, removal rate cm^3/min)."""
     return best_cut(np.asarray(probability) >= confidence - 1e-12, np.asarray(chip_width), np.asarray(spindle_speed),
-                    feed_mm, cutting_speed_m_s)
+                    feed_mm, cutting_speed_m_s, margin)
 
 
 def statistics(ds, des: Design, cfg, base: dict) -> tuple:
@@ -815,7 +804,7 @@ def statistics(ds, des: Design, cfg, base: dict) -> tuple:
     q = b_crit_quantiles(ds.b_crit.values[rows])
     vc = cutting_speed(cfg, speeds)
     h = float(cfg.feed)
-    rb, rn, rq = recommend(p, chip, speeds, h, vc, float(s.confidence))
+    rb, rn, rq = recommend(p, chip, speeds, h, vc, float(s.confidence), margins(cfg))
     cut = _cut(cfg) or (base["best_chip_width"], base["best_spindle_speed"])
     G, S = ("chip_width", "spindle_speed"), ("spindle_speed",)
     method = "Wilson score" if s.interval == "wilson" else "Clopper-Pearson"
@@ -1344,7 +1333,7 @@ def _describe(cfg, des: Design, batch: int) -> dict:
     out = {"study": str(cfg.study.name), "kind": des.kind, "keys": json.dumps(des.keys), "feed": float(cfg.feed),
            "feed_units": "mm/rev",
            "definition": json.dumps({p.key: p.text() for p in des.params}), "batch": int(batch), "complete": False,
-           "margins": f"chip width +{GROW:.0%}, spindle speed +-{DRIFT:.0%}"}
+           "margins": "chip width +{:.0%}, spindle speed +-{:.0%}".format(*margins(cfg))}
     if des.kind == "montecarlo":
         out.update({"samples": int(cfg.study.samples), "seed": int(cfg.study.seed), "sampling": des.sampling,
                     "confidence": float(cfg.study.confidence), "interval": str(cfg.study.interval)})

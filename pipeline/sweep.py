@@ -324,7 +324,8 @@ def run_blocks(client, task, problem, chip_width, spindle_speed, pending, writer
                           "same command to compute the rest") from None
     finally:
         bar.close()
-    return {"computed": computed, "steps": steps, "workers": describe(client), "n_workers": len(client.nthreads()),
+    return {"computed": computed, "steps": steps, "workers": describe(client),
+            "n_workers": sum(client.nthreads().values()),  # the threads that run tasks, over all workers
             "sweep_s": time.perf_counter() - t_go}
 
 

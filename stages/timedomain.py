@@ -65,7 +65,7 @@ def run(ctx) -> StageResult:
     numbers = {"cuts": r["n_total"], "already_done": r["already"], "done": r["n_done"], "chunks": r["n_blocks"],
                "chunks_run": r["pending"], "unstable_fraction": unstable, "complete": r["complete"],
                "done_share": r["n_done"] / r["n_total"],
-               **{k: r[k] for k in ("computed", "steps", "workers") if k in r}}
+               **{k: r[k] for k in ("computed", "steps", "workers", "sweep_s") if k in r}}
     return StageResult(summary, [r["path"]], numbers)
 
 

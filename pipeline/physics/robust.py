@@ -145,27 +145,26 @@ def removal_rate(chip_width_m, feed_m: float, cutting_speed_m_s) -> np.ndarray:
 
 def safe_with_margins(ok, chip_width, spindle_speed, width_margin: float, speed_margin: float) -> np.ndarray:
     """Cuts (chip_width, spindle_speed) that stay ``ok`` if the chip width grows
-    by ``width_margin`` (relative) and the speed drifts by +-``speed_margin``
-    (relative): every grid cut in that box must be ok (cuts beyond the grid are
-    not known to be ok)."""
+    by up to ``width_margin`` (relative) and the speed drifts by up to
+    +-``speed_margin`` (relative): every grid cut with b' in [b, (1 + w) b] and
+    n' in [(1 - s) n, (1 + s) n] is ok, and that box lies inside the grid
+    (beyond the grid nothing is known). One 2-D prefix sum of the cuts not ok
+    answers every box at once."""
     ok = np.asarray(ok, dtype=bool)
-    b = np.asarray(chip_width, float)
-    n = np.asarray(spindle_speed, float)
-    out = np.zeros_like(ok)
-    # per row: the widths up to b (1 + margin); per column: the speeds within +-margin
-    w_hi = np.searchsorted(b, b * (1 + width_margin) * (1 + 1e-12), side="right")
-    n_lo = np.searchsorted(n, n * (1 - speed_margin) * (1 - 1e-12), side="left")
-    n_hi = np.searchsorted(n, n * (1 + speed_margin) * (1 + 1e-12), side="right")
-    inside = (b * (1 + width_margin) <= b[-1] * (1 + 1e-12))[:, None] & \
-             ((n * (1 - speed_margin) >= n[0] * (1 - 1e-12)) & (n * (1 + speed_margin) <= n[-1] * (1 + 1e-12)))[None, :]
-    # a 2-D prefix sum of the not-ok cells answers "all ok in the box" in O(1) per cut
-    bad = np.pad(np.cumsum(np.cumsum(~ok, axis=0), axis=1), ((1, 0), (1, 0)))
-    for i in range(b.size):
-        r0, r1 = i, w_hi[i]
-        c0, c1 = n_lo, n_hi
-        count = bad[r1, c1] - bad[r0, c1] - bad[r1, c0] + bad[r0, c0]
-        out[i] = (count == 0) & ok[i]
-    return out & inside
+    b = np.asarray(chip_width, dtype=float)
+    n = np.asarray(spindle_speed, dtype=float)
+    tb, tn = 1e-9 * max(abs(b).max(), 1.0), 1e-9 * max(abs(n).max(), 1.0)
+    r_hi = np.searchsorted(b, b * (1 + width_margin) + tb, side="right")  # exclusive
+    inside_b = b[-1] >= b * (1 + width_margin) - tb
+    c_lo = np.searchsorted(n, n * (1 - speed_margin) - tn, side="left")
+    c_hi = np.searchsorted(n, n * (1 + speed_margin) + tn, side="right")  # exclusive
+    inside_n = (n[0] <= n * (1 - speed_margin) + tn) & (n[-1] >= n * (1 + speed_margin) - tn)
+    bad = np.zeros((ok.shape[0] + 1, ok.shape[1] + 1))
+    bad[1:, 1:] = np.cumsum(np.cumsum(~ok, axis=0), axis=1)
+    r0, r1 = np.arange(b.size)[:, None], r_hi[:, None]
+    c0, c1 = c_lo[None, :], c_hi[None, :]
+    count = bad[r1, c1] - bad[r0, c1] - bad[r1, c0] + bad[r0, c0]
+    return (count == 0) & inside_b[:, None] & inside_n[None, :]
 
 
 def pockets(ok_speeds) -> list[slice]:
