@@ -153,7 +153,7 @@ def scaling_table() -> None:
             wall, line = whole_process(Path(tmp) / f"s{k}", *over)
             cuts = int(re.search(r"(\d+) cuts computed", line).group(1))
             st = float(re.search(r"\(([0-9.e+]+) steps\)", line).group(1))
-            log = json.loads((Path(tmp) / f"s{k}" / "feed-0.04" / "stages.json").read_text())
+            log = json.loads(next((Path(tmp) / f"s{k}").rglob("feed-0.04/stages.json")).read_text())
             sweep_s = float(log["timedomain"]["numbers"]["sweep_s"])
             out[name] = (wall, sweep_s, cuts)
             print(f"{name:<48} {cuts:>7} {st:>13.3g} {wall:>7.2f} {sweep_s:>8.2f} {wall / cuts * 1e3:>10.3f}")

@@ -11,6 +11,7 @@ Templates: ``pipeline/templates/*.html.j2`` (Jinja2, autoescaped).
 from __future__ import annotations
 
 import base64
+import functools
 import json
 import math
 import os
@@ -22,7 +23,10 @@ from .config import to_yaml
 from .context import Context
 
 
+@functools.lru_cache(maxsize=1)
 def _env():
+    """One Jinja2 environment per process: it compiles each template once (and
+    recompiles one whose file changed: ``auto_reload``)."""
     from jinja2 import Environment, FileSystemLoader, select_autoescape
 
     return Environment(loader=FileSystemLoader(Path(__file__).parent / "templates"),

@@ -1,4 +1,4 @@
-# Rigid slide on two guideways (SPEC 2, paper Table 1)
+# Rigid slide on two guideways (docs/model.md section 3, paper Table 1)
 mass: 85.0       # kg
 inertia: 6.0     # kg m^2, about Z through the centre of gravity
 l1: 210.0        # mm, guideway 1 at -l1 from the centre of gravity

@@ -1,6 +1,6 @@
 """One grooving cut in the time domain: the problem, the outputs and their
-criterion, and the two engines that integrate it (SPEC 6 of the team's notes;
-docs/model.md, "Nonlinear time-domain model"). Pure functions, SI units.
+criterion, and the two engines that integrate it (docs/model.md, section 7
+"Nonlinear time-domain model"). Pure functions, SI units.
 
 Model
 -----
@@ -71,7 +71,7 @@ CUT_OUTPUTS = {
     "amplitude": ("m", "half peak-to-peak of x_P over the last 5 revolutions"),
     "chatter_frequency": ("Hz", "dominant spectral peak of x_P at the end of the run"),
     "lost_contact": ("1", "chip thickness <= 0 at some step"),
-    "stable": ("1", "stable verdict of the SPEC 6 criterion"),
+    "stable": ("1", "stable verdict of the criterion (docs/model.md section 7)"),
     "a_first": ("m", "half peak-to-peak of x_P over the first revolution"),
     "a_prev": ("m", "half peak-to-peak of x_P over revolutions -10..-5"),
     "n_steps": ("1", "integration steps of the run"),

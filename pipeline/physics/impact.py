@@ -1,4 +1,4 @@
-"""Impact (modal hammer) response of the nonlinear structure (SPEC 7, paper Fig. 2, 3, 12).
+"""Impact (modal hammer) response of the nonlinear structure (docs/model.md section 8, paper Fig. 2, 3, 12).
 
 A half-sine force pulse at the tool, the nonlinear response simulated with the
 time-domain integrator, and the compliance |X/F| as the ratio of the Fourier

@@ -1,4 +1,4 @@
-"""Tlusty stability lobes of one linearization (SPEC 4, paper eq. 1-3).
+"""Tlusty stability lobes of one linearization (docs/model.md section 5, paper eq. 1-3).
 
 For every chatter frequency w where Re G(w) < 0 (G the oriented tool-point
 receptance in m/N):
@@ -75,7 +75,7 @@ def _envelope_kernel(G, freq, ks, n0, dn, best, best_f, best_n):
     the grid speeds the segment spans and keep the maximum (= smallest b_lim).
 
     1/b_lim = -2 Ks Re G; the phase is eps = 2 arg(G) - pi (mod 2 pi): the same
-    as SPEC 4's 2 pi - 2 arctan(Re G / Im G) for Im G < 0, written with arctan2
+    as docs/model.md section 5 writes 2 pi - 2 arctan(Re G / Im G) for Im G < 0, written with arctan2
     so that every quadrant and Im G = 0 are handled."""
     n_rows, n_freq = G.shape
     n_speed = best.shape[1]

@@ -1,4 +1,4 @@
-"""SLOP synthesis (SPEC 5, paper section 6): the stability map of a feed from
+"""SLOP synthesis (docs/model.md section 6, paper section 6): the stability map of a feed from
 the surface b_lim(load, spindle_speed) of per-load linearizations.
 
 A cut (n, b) at feed h loads the structure with F_x(b, h); it is SLOP-stable

@@ -1,4 +1,4 @@
-"""Joint laws against the closed forms of SPEC 1."""
+"""Joint laws against the closed forms of docs/model.md section 2."""
 import numpy as np
 import pytest
 
@@ -10,7 +10,7 @@ def test_preload_deflection_and_closed_forms(hertz):
     k, fp = 7.55e9, 140.0
     x0 = (fp / k) ** (2 / 3)
     assert hertz.x0 == pytest.approx(x0, rel=1e-14)
-    assert x0 == pytest.approx(7.006e-6, rel=1e-3)  # SPEC: about 7.006 um
+    assert x0 == pytest.approx(7.006e-6, rel=1e-3)  # docs/model.md: about 7.006 um
     # F(x0) is the preload-loss force 2^1.5 Fp: one row carries (2 x0)^1.5, the other nothing
     assert hertz.force(x0) == pytest.approx(2**1.5 * fp, rel=1e-12)
     assert hertz.preload_loss_force == pytest.approx(395.98, rel=1e-4)

@@ -1,4 +1,4 @@
-"""Tlusty lobes against closed forms (SPEC 4)."""
+"""Tlusty lobes against closed forms (docs/model.md section 5)."""
 import numpy as np
 import pytest
 from scipy.optimize import brentq

@@ -1,4 +1,4 @@
-"""Time-domain simulation (SPEC 6) against independent truth: Tlusty lobes of the
+"""Time-domain simulation (docs/model.md section 7) against independent truth: Tlusty lobes of the
 linear model, modal analysis of the linearization, the closed-form static
 load split, and a convergence study in dt."""
 import numpy as np

@@ -1,4 +1,4 @@
-"""General static solver vs the closed-form load split (SPEC 2, 5.2)."""
+"""General static solver vs the closed-form load split (docs/model.md sections 3 and 6)."""
 import numpy as np
 import pytest
 
@@ -10,8 +10,8 @@ from .test_joints import nonmonotonic_table
 
 def test_load_split_closed_form(slide):
     f1, f2 = slide.load_split(100.0)
-    assert f1 == pytest.approx(-52.17, rel=1e-3)  # SPEC: F1 = -0.522 F
-    assert f2 == pytest.approx(152.17, rel=1e-3)  # SPEC: F2 = 1.522 F
+    assert f1 == pytest.approx(-52.17, rel=1e-3)  # docs/model.md: F1 = -0.522 F
+    assert f2 == pytest.approx(152.17, rel=1e-3)  # docs/model.md: F2 = 1.522 F
     # guideway 2 reaches the preload-loss force 2^1.5 * 140 N at a tool force of about 260 N
     assert 2**1.5 * 140 / (f2 / 100.0) == pytest.approx(260.2, rel=1e-3)
 

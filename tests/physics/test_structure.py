@@ -1,4 +1,4 @@
-"""Slide model: modes from the eigenproblem vs receptance peaks, SPEC numbers."""
+"""Slide model: modes from the eigenproblem vs receptance peaks, the numbers of docs/model.md section 3."""
 import numpy as np
 import pytest
 from scipy.linalg import eigh
@@ -10,7 +10,7 @@ from pipeline.physics.structure import Slide, modes, receptance
 def test_unloaded_modes_match_spec(slide, hertz):
     k0 = np.full(2, hertz.stiffness(0.0))
     fn, zeta = modes(slide, k0)
-    # SPEC 2: about 76 Hz and 203 Hz, 2.4 % and 6.4 % of critical damping
+    # docs/model.md section 3: about 76 Hz and 203 Hz, 2.4 % and 6.4 % of critical damping
     np.testing.assert_allclose(fn, [76.2, 202.9], rtol=2e-3)
     np.testing.assert_allclose(zeta, [0.024, 0.064], rtol=2e-2)
 

@@ -1,4 +1,4 @@
-"""Simulated hammer test (SPEC 7): the resonance falls once a blow unloads a guideway."""
+"""Simulated hammer test (docs/model.md section 8): the resonance falls as harder blows drive the guideways past their preload."""
 import numpy as np
 
 from ..conftest import context, open_store, run_stages

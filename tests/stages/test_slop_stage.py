@@ -1,4 +1,4 @@
-"""SLOP end to end through the stages: limiting cases and the load-grid error (SPEC 5)."""
+"""SLOP end to end through the stages: limiting cases and the load-grid error (docs/model.md section 6)."""
 import numpy as np
 import pytest
 import xarray as xr
@@ -51,7 +51,7 @@ def exact_map(cfg, feed):
 # is a multiple of 3.5 N, which the 0.5 N grid holds exactly, and the test could not fail)
 @pytest.mark.parametrize("feed", [0.037, 0.153])
 def test_cache_load_grid_error_is_negligible(cfg_factory, feed):
-    """SPEC 5.6: the SLOP map from the cached load grid (default 0.5 N step, interpolated)
+    """the SLOP map from the cached load grid (default 0.5 N step, interpolated)
     differs from evaluating every chip width at its exact load in < 0.2 % of the cells, on the
     paper's grid (the front edges of the lobes are nearly discontinuous in load)."""
     cfg = cfg_factory(f"feed={feed}", "lobes.df=0.25", small=False)

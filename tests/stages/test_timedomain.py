@@ -1,5 +1,5 @@
 """Stage `timedomain`: the store contract, resume after SIGKILL, refusal to mix
-configurations, cluster errors, bad input, a worker dying mid-task (SPEC 6).
+configurations, cluster errors, bad input, a worker dying mid-task (docs/model.md section 7).
 
 The sweeps here are small plumbing grids (a coarse dt where only the plumbing
 matters); the physics of one cut is tested in tests/physics/test_simulate.py.
