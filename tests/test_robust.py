@@ -189,6 +189,27 @@ def test_local_stability_is_slop_on_the_same_grid(wedge):
     assert n["differences_off_the_boundary"] == 0
 
 
+def test_zones_are_converged_in_the_time_step_and_the_revolutions(wedge, tmp_path):
+    """(c) on the wedge: dt / 2 and twice the revolutions (and of the reruns)
+    change the zone of at most 2 % of the cuts (the paper grid: 0.18 % and
+    0.02 %, benchmarks/bench_robust.py), every one next to a zone boundary."""
+    _, _, ds = wedge
+    finer = cfg_at(tmp_path / "data", "timedomain.dt=2.5e-5", "robust.revolutions=120",
+                   "robust.refine_revolutions=120")
+    quiet(finer)
+    fine = load(finer)
+    z, zf = ds.zone.values, fine.zone.values
+    changed = z != zf
+    assert changed.mean() <= 0.02, changed.sum()
+    n, m = z.shape
+    pad = np.pad(z, 1, mode="edge")
+    near = np.zeros_like(changed)
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            near |= pad[1 + di:1 + di + n, 1 + dj:1 + dj + m] != z
+    assert not (changed & ~near).any()
+
+
 def test_the_critical_perturbation_falls_towards_the_boundary(wedge):
     """Inside the wedge a* grows with the distance below the boundary: a column
     of the unsafe zone is (nearly) monotonic."""
