@@ -33,9 +33,11 @@ import numpy as np
 from numba import njit
 
 from .kernel_laws import law_args, law_force
+from .simd import always_inline
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def accel(st, code, k0, k1, lp, q1, q2, v1, v2, force):
+    always_inline()
     d1 = st[4] * q1 + st[5] * q2
     d2 = st[6] * q1 + st[7] * q2
     f1 = law_force(code, k0, k1, lp, d1) + st[10] * (st[4] * v1 + st[5] * v2)
@@ -45,19 +47,21 @@ def accel(st, code, k0, k1, lp, q1, q2, v1, v2, force):
     return st[0] * g1 + st[1] * g2, st[2] * g1 + st[3] * g2
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def cut_force(st, gain, h0, q1, q2, rdel):
+    always_inline()
     h = h0 - (st[8] * q1 + st[9] * q2) - rdel
     if h > 0.0:
         return gain * h
     return 0.0
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def rk4_step(st, code, k0, k1, lp, q1, q2, v1, v2, dt, fa, fb, fc, gain, h0, ra, rb, rc):
     """One RK4 step. Tool force at the stage times: external fa, fb, fc (t, t+dt/2,
     t+dt) plus the cutting force gain*max(h0 - x_P - r_del, 0) with the delayed
     surface ra, rb, rc at the same stage times (gain = 0: no cutting)."""
+    always_inline()
     hdt = 0.5 * dt
     a1, a2 = accel(st, code, k0, k1, lp, q1, q2, v1, v2,
                     fa + cut_force(st, gain, h0, q1, q2, ra))
@@ -86,9 +90,10 @@ def rk4_step(st, code, k0, k1, lp, q1, q2, v1, v2, dt, fa, fb, fc, gain, h0, ra,
             v2 + s * (a2 + 2.0 * (b2 + c2) + e2))
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def lagrange4(f):
     """Weights of the nodes -1, 0, 1, 2 for cubic interpolation at 0 <= f < 1."""
+    always_inline()
     return (-f * (f - 1.0) * (f - 2.0) / 6.0,
             (f + 1.0) * (f - 1.0) * (f - 2.0) / 2.0,
             -(f + 1.0) * f * (f - 2.0) / 2.0,

@@ -18,8 +18,10 @@ PPOLY piece over a wide range) or adds its code here, in this one file:
 the njit functions, the Python reference ``evaluate_kernel_law`` and the
 integrators' dispatch all read the named codes below.
 
-Everything here is compiled with ``cache=True`` and ``inline="always"`` so
-that the integrators specialise the law into their loops.
+Everything here is compiled with ``cache=True``; the scalar helpers are
+marked ``alwaysinline`` for LLVM (``simd.always_inline``), so the
+integrators get the law inlined into their loops without numba's IR-level
+inlining, which made the first compile of the impact integrator 4x slower.
 """
 from __future__ import annotations
 
@@ -37,15 +39,17 @@ CODES = {"linear": LINEAR, "hertz": HERTZ, "ppoly": PPOLY}
 # ---------------------------------------------------------------------------
 # compiled
 # ---------------------------------------------------------------------------
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def _cubic(lp, o, t):
     """Value and slope of the cubic whose coefficients start at lp[o], at t."""
+    always_inline()
     a, b, c, e = lp[o], lp[o + 1], lp[o + 2], lp[o + 3]
     return ((a * t + b) * t + c) * t + e, (3.0 * a * t + 2.0 * b) * t + c
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def ppoly_eval(lp, d):
+    always_inline()
     n = int(lp[0])
     cb = n + 2  # offset of the coefficients
     x_first = lp[1]
@@ -67,10 +71,11 @@ def ppoly_eval(lp, d):
     return _cubic(lp, cb + 4 * lo, d - lp[1 + lo])
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def law_eval(code, k0, k1, lp, d):
     """(force, stiffness) of the law ``code``; k0, k1 = params[0], params[1]
     pre-extracted (the integrators keep them in registers)."""
+    always_inline()
     if code == HERTZ:
         up = k1 + d
         if up < 0.0:
@@ -86,9 +91,10 @@ def law_eval(code, k0, k1, lp, d):
     return ppoly_eval(lp, d)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy")
 def law_force(code, k0, k1, lp, d):
     """Force only (what the equations of motion need)."""
+    always_inline()
     if code == HERTZ:
         up = k1 + d
         if up < 0.0:

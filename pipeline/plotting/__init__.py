@@ -136,10 +136,30 @@ def cell_edges(x) -> np.ndarray:
     return np.r_[x[0] - (mid[0] - x[0]), mid, x[-1] + (x[-1] - mid[-1])]
 
 
-def stability_cmap():
-    from matplotlib.colors import ListedColormap
+def mpl():
+    """The matplotlib pieces the figures use, imported on the first figure drawn:
+    the registry (names, captions, stages) is read by every run, matplotlib's
+    0.6 s import only by the runs that draw."""
+    global _MPL
+    if _MPL is None:
+        from types import SimpleNamespace
 
-    return ListedColormap([UNSTABLE_C, STABLE_C])
+        from matplotlib import colormaps
+        from matplotlib.colors import ListedColormap, LogNorm
+        from matplotlib.figure import Figure
+        from matplotlib.lines import Line2D
+        from matplotlib.patches import Patch, Rectangle
+
+        _MPL = SimpleNamespace(Figure=Figure, colormaps=colormaps, ListedColormap=ListedColormap, LogNorm=LogNorm,
+                               Line2D=Line2D, Patch=Patch, Rectangle=Rectangle)
+    return _MPL
+
+
+_MPL = None
+
+
+def stability_cmap():
+    return mpl().ListedColormap([UNSTABLE_C, STABLE_C])
 
 
 def shade_map(ax, slop_ds, alpha=1.0, zorder=0):
@@ -156,8 +176,7 @@ def chip_ylim(chip, top=None):
 
 
 def map_legend_handles():
-    from matplotlib.patches import Patch
-
+    Patch = mpl().Patch
     return [Patch(facecolor=STABLE_C, edgecolor="none", label="SLOP stable"),
             Patch(facecolor=UNSTABLE_C, edgecolor="none", label="SLOP unstable")]
 

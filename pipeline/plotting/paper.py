@@ -6,17 +6,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-from matplotlib import colormaps
-from matplotlib.colors import ListedColormap
-from matplotlib.figure import Figure
-from matplotlib.lines import Line2D
-from matplotlib.patches import Patch
 
 from ..physics.lobes import individual_lobes
 from ..physics.structure import receptance
 from . import (STABLE_C, STRIPE_STABLE, STRIPE_UNSTABLE, UNSTABLE_C, cell_edges, chip_ylim, feed_text, figure,
-               map_legend_handles, shade_map)
+               map_legend_handles, mpl, shade_map)
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 
 @dataclass
@@ -68,7 +68,7 @@ def fig05(inp: PaperInputs) -> Figure:
     fine = np.linspace(f[0], f[-1], (f.size - 1) * 4 + 1)
     G = cut.direction * receptance(inp.model.structure, k[None], 2 * np.pi * fine)[0]
 
-    fig = Figure(figsize=(9, 5.2), layout="constrained")
+    fig = mpl().Figure(figsize=(9, 5.2), layout="constrained")
     ax = fig.add_subplot()
     ax.fill_between(speeds, 0, np.minimum(b, b_top), color=STABLE_C, zorder=0, label="stable (below the envelope)")
     ax.fill_between(speeds, np.minimum(b, b_top), b_top, color=UNSTABLE_C, zorder=0, label="unstable")
@@ -113,7 +113,7 @@ def fig06(inp: PaperInputs) -> Figure:
     k_d, f_d = law.stiffness(d) / 1e6, law.force(d)  # N/µm, N
     k0 = float(law.stiffness(0.0)) / 1e6
 
-    fig = Figure(figsize=(10, 7.8), layout="constrained")
+    fig = mpl().Figure(figsize=(10, 7.8), layout="constrained")
     ax_k, ax_f = fig.subplots(2, 1, sharex=True)
     ax_k.plot(d * 1e6, k_d, color="#1f4e9c", lw=2, label="tangent stiffness dF/dd")
     ax_f.plot(d * 1e6, f_d, color="#1f4e9c", lw=2, label="restoring force F(d)")
@@ -179,7 +179,7 @@ def fig10(inp: PaperInputs) -> Figure:
     y_lo, y_hi = chip_ylim(chip)
     palette = ["#c0392b", "#27ae60", "#8e44ad", "#d35400", "#16a085", "#2c3e50"]
 
-    fig = Figure(figsize=(10, 6), layout="constrained")
+    fig = mpl().Figure(figsize=(10, 6), layout="constrained")
     ax = fig.add_subplot()
     shade_map(ax, slop_ds, alpha=0.55)
     handles = map_legend_handles()
@@ -196,7 +196,7 @@ def fig10(inp: PaperInputs) -> Figure:
         band = np.linspace(lo, hi, 25)  # this diagram's verdict inside its band of chip widths
         verdict = (band[:, None] < b_lim[None, :]).astype(float)
         ax.pcolormesh(cell_edges(speeds), np.linspace(lo, hi, 26), verdict,
-                      cmap=ListedColormap([STRIPE_UNSTABLE, STRIPE_STABLE]), vmin=0, vmax=1, shading="flat",
+                      cmap=mpl().ListedColormap([STRIPE_UNSTABLE, STRIPE_STABLE]), vmin=0, vmax=1, shading="flat",
                       zorder=1, rasterized=True)
         ax.axhline(lo, color=col, lw=0.6, zorder=2)
         ax.axhline(hi, color=col, lw=0.6, zorder=2)
@@ -206,8 +206,8 @@ def fig10(inp: PaperInputs) -> Figure:
         handles.append(h)
         ax.annotate(f"{load:g} N", (speeds[-1], b), xytext=(4, 0), textcoords="offset points",
                     va="center", fontsize=9, color=col, fontweight="bold", annotation_clip=False)
-    handles += [Patch(facecolor=STRIPE_STABLE, label="per-load diagram stable in its band"),
-                Patch(facecolor=STRIPE_UNSTABLE, label="per-load diagram unstable in its band")]
+    handles += [mpl().Patch(facecolor=STRIPE_STABLE, label="per-load diagram stable in its band"),
+                mpl().Patch(facecolor=STRIPE_UNSTABLE, label="per-load diagram unstable in its band")]
     h, = ax.plot(speeds, slop_ds.b_crit.values, color="k", lw=2.2, zorder=4,
                  label="SLOP boundary b_crit (smallest unstable b)")
     handles.append(h)
@@ -233,9 +233,9 @@ def fig16(inp: PaperInputs) -> Figure:
     finite = b[np.isfinite(b)]
     chip_stop = float(inp.slop.chip_width.values[-1])
     vmax = float(np.ceil(min(np.percentile(finite, 98), 3 * chip_stop))) if finite.size else chip_stop
-    cmap = colormaps["viridis"].with_extremes(over="#f4a6a6", bad="white")
+    cmap = mpl().colormaps["viridis"].with_extremes(over="#f4a6a6", bad="white")
     branch_note = f" - branch 0 of {n_branch} static branches" if n_branch > 1 else ""
-    fig = Figure(figsize=(15, 6.2), layout="constrained")
+    fig = mpl().Figure(figsize=(15, 6.2), layout="constrained")
     ax = fig.add_subplot(1, 2, 1)
     mesh = ax.pcolormesh(cell_edges(speeds), cell_edges(loads),
                          np.ma.masked_invalid(np.where(np.isinf(b), vmax * 10, b)),
@@ -287,11 +287,11 @@ def fig17(inp: PaperInputs) -> Figure:
     maps = inp.maps
     feed = inp.feed
     hs = sorted(maps)
-    cmap = colormaps["plasma"]
+    cmap = mpl().colormaps["plasma"]
     colors = {h: cmap(0.85 * i / max(len(hs) - 1, 1)) for i, h in enumerate(hs)}
     n_cols = min(len(hs), 4)
     n_rows = int(np.ceil(len(hs) / n_cols))
-    fig = Figure(figsize=(12, 6.2 + 2.6 * n_rows), layout="constrained")
+    fig = mpl().Figure(figsize=(12, 6.2 + 2.6 * n_rows), layout="constrained")
     grid = fig.add_gridspec(1 + n_rows, n_cols, height_ratios=[2.4] + [1.0] * n_rows)
     ax = fig.add_subplot(grid[0, :])
     chip = maps[hs[0]][0].chip_width.values
@@ -316,7 +316,7 @@ def fig17(inp: PaperInputs) -> Figure:
         sub.tick_params(labelsize=8)
         if i % n_cols == 0:
             sub.set_ylabel("chip width b [mm]")
-    fig.legend(handles=map_legend_handles() + [Line2D([], [], color="0.3", label="b_crit (lowest unstable b); "
+    fig.legend(handles=map_legend_handles() + [mpl().Line2D([], [], color="0.3", label="b_crit (lowest unstable b); "
                                                       "stable cells above it are islands")],
                loc="outside lower center", ncol=3, fontsize=8)
     fig.suptitle("Fig. 17  SLOP lobe diagrams for different feeds (same structure, joint law and lobe cache)")
@@ -327,7 +327,7 @@ def fig17(inp: PaperInputs) -> Figure:
 def fig18(inp: PaperInputs) -> Figure:
     ds = inp.wide_slop
     wide = ds.spindle_speed.values
-    fig = Figure(figsize=(12, 5.5), layout="constrained")
+    fig = mpl().Figure(figsize=(12, 5.5), layout="constrained")
     ax = fig.add_subplot()
     shade_map(ax, ds)
     chip = ds.chip_width.values

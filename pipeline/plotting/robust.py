@@ -6,10 +6,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-from matplotlib.figure import Figure
+from typing import TYPE_CHECKING
 
-from . import cell_edges, chip_ylim, feed_text, figure
+import numpy as np
+
+from . import cell_edges, chip_ylim, feed_text, figure, mpl
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 
 @dataclass
@@ -33,7 +37,7 @@ def fig_r1(inp: RobustInputs) -> Figure:
     n, b = ds.spindle_speed.values, ds.chip_width.values
     zone = ds.zone.values.astype(float)
     crit_um = ds.critical_perturbation.values * 1e6
-    fig = Figure(figsize=(11, 6.5), layout="constrained")
+    fig = mpl().Figure(figsize=(11, 6.5), layout="constrained")
     ax = fig.add_subplot()
     ax.pcolormesh(cell_edges(n), cell_edges(b), zone, cmap=ListedColormap(ZONE_COLOURS), vmin=-0.5, vmax=2.5,
                   shading="flat", rasterized=True)
@@ -78,7 +82,7 @@ def fig_r2(inp: RobustInputs) -> Figure:
     crit = ds.critical_perturbation.values * 1e6
     counts = (zone == 1).sum(axis=0)
     picks = [j for j in np.argsort(-counts, kind="stable")[:4] if counts[j] > 0]
-    fig = Figure(figsize=(9, 5.5), layout="constrained")
+    fig = mpl().Figure(figsize=(9, 5.5), layout="constrained")
     ax = fig.add_subplot()
     for j in sorted(picks):
         m = zone[:, j] == 1

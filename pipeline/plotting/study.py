@@ -12,14 +12,14 @@ from __future__ import annotations
 
 import json
 import textwrap
+from typing import TYPE_CHECKING
 
 import numpy as np
-from matplotlib import colormaps
-from matplotlib.figure import Figure
-from matplotlib.lines import Line2D
-from matplotlib.patches import Rectangle
 
-from . import cell_edges, figure
+from . import cell_edges, figure, mpl
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 
 def _meta(ds):
@@ -50,13 +50,13 @@ def _best_index(ds):
                               "the stable share over two keys, the best design marked", "study")
 def fig_d1(ds) -> Figure:
     _, keys, names, units = _meta(ds)
-    fig = Figure(figsize=(10.5, 5.4), layout="constrained")
+    fig = mpl().Figure(figsize=(10.5, 5.4), layout="constrained")
     ax = fig.add_subplot()
     best = _best_index(ds)
     if len(names) == 1:
         name = names[0]
         values = ds[name].values
-        cmap = colormaps["viridis"]
+        cmap = mpl().colormaps["viridis"]
         speeds = ds.spindle_speed.values
         top = float(ds.chip_width.values[-1])
         for i, v in enumerate(values):
@@ -87,7 +87,7 @@ def fig_d1(ds) -> Figure:
                 ax.text(i, j, f"{share[i, j]:.0%}", ha="center", va="center", fontsize=8,
                         color="w" if share[i, j] < np.nanmax(share) * 0.7 else "k")
         bi, bj = best if ds.stable_share.dims == (x, y) else best[::-1]
-        ax.add_patch(Rectangle((bi - 0.5, bj - 0.5), 1, 1, fill=False, ec="crimson", lw=3, zorder=3))
+        ax.add_patch(mpl().Rectangle((bi - 0.5, bj - 0.5), 1, 1, fill=False, ec="crimson", lw=3, zorder=3))
         ax.set_xticks(np.arange(ds[x].size), [f"{v:g}" for v in ds[x].values])
         ax.set_yticks(np.arange(ds[y].size), [f"{v:g}" for v in ds[y].values])
         ax.set_xlabel(f"{keys[0]} ({units[x]})")
@@ -102,14 +102,14 @@ def fig_d1(ds) -> Figure:
                                 "baseline's promise at that speed, per design", "study")
 def fig_d2(ds) -> Figure:
     _, keys, names, units = _meta(ds)
-    fig = Figure(figsize=(11, 5.0), layout="constrained")
+    fig = mpl().Figure(figsize=(11, 5.0), layout="constrained")
     ax = fig.add_subplot()
     ax2 = ax.twinx()
     x = names[0]
     xv = ds[x].values
     groups = [(None, ds)] if len(names) == 1 else [(v, ds.isel({names[1]: j})) for j, v in
                                                    enumerate(ds[names[1]].values)]
-    cmap = colormaps["tab10"]
+    cmap = mpl().colormaps["tab10"]
     for g, (v, sub) in enumerate(groups):
         c = cmap(g % 10)
         tag = "" if v is None else f", {names[1]} = {v:g}"
@@ -134,7 +134,7 @@ def fig_d2(ds) -> Figure:
 @figure("figU1_probability_map", "Fig. U1: probability that a cut is SLOP-stable under the study's uncertainties, "
                                  "with its 5/50/95 % contours and the deterministic SLOP boundary", "study")
 def fig_u1(ds) -> Figure:
-    fig = Figure(figsize=(9.5, 6.4), layout="constrained")
+    fig = mpl().Figure(figsize=(9.5, 6.4), layout="constrained")
     ax = fig.add_subplot()
     chip, speeds = ds.chip_width.values, ds.spindle_speed.values
     p = ds.probability_stable.values
@@ -145,20 +145,20 @@ def fig_u1(ds) -> Figure:
     ax.clabel(cs, fmt={0.05: "5 %", 0.5: "50 %", 0.95: "95 %"}, fontsize=7)
     if "deterministic_b_crit" in ds:
         ax.step(speeds, ds.deterministic_b_crit.values, where="mid", color="magenta", lw=1.6)
-    handles = [Line2D([], [], color="k", ls="-", label="P(stable) = 95 %"),
-               Line2D([], [], color="k", ls="--", label="P(stable) = 50 %"),
-               Line2D([], [], color="k", ls=":", label="P(stable) = 5 %"),
-               Line2D([], [], color="magenta", lw=1.6, label="deterministic SLOP boundary b_crit")]
+    handles = [mpl().Line2D([], [], color="k", ls="-", label="P(stable) = 95 %"),
+               mpl().Line2D([], [], color="k", ls="--", label="P(stable) = 50 %"),
+               mpl().Line2D([], [], color="k", ls=":", label="P(stable) = 5 %"),
+               mpl().Line2D([], [], color="magenta", lw=1.6, label="deterministic SLOP boundary b_crit")]
     if "recommended_chip_width" in ds and np.isfinite(float(ds.recommended_chip_width)):
         conf = ds.attrs.get("confidence", 0.95)
         ax.plot(float(ds.recommended_spindle_speed), float(ds.recommended_chip_width), "*", ms=16, color="lime",
                 mec="k")
-        handles.append(Line2D([], [], marker="*", ls="", ms=12, color="lime", mec="k",
+        handles.append(mpl().Line2D([], [], marker="*", ls="", ms=12, color="lime", mec="k",
                               label=f"recommended cut (P >= {float(conf):g}, margins): "
                                     f"{float(ds.recommended_removal_rate):.4g} cm^3/min"))
     if "probability_at_cut" in ds:
         ax.plot(float(ds.cut_spindle_speed), float(ds.cut_chip_width), "D", ms=8, color="w", mec="k")
-        handles.append(Line2D([], [], marker="D", ls="", color="w", mec="k",
+        handles.append(mpl().Line2D([], [], marker="D", ls="", color="w", mec="k",
                               label=f"evaluated cut: P(stable) = {float(ds.probability_at_cut):.2f}"))
     fig.colorbar(mesh, ax=ax, label="probability of SLOP-stable")
     ax.set_xlabel("spindle speed n (rpm)")
@@ -175,7 +175,7 @@ def fig_u1(ds) -> Figure:
                                "stable share and for b_crit (averaged over the speeds)", "study")
 def fig_u2(ds) -> Figure:
     keys = json.loads(ds.attrs.get("keys", "[]"))
-    fig = Figure(figsize=(10, 4.8), layout="constrained")
+    fig = mpl().Figure(figsize=(10, 4.8), layout="constrained")
     axes = fig.subplots(1, 2, sharey=True)
     x = np.arange(len(keys))
     for ax, stem, title in ((axes[0], "stable_share", "stable share of the map"),

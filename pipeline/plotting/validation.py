@@ -6,10 +6,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-from matplotlib.figure import Figure
+from typing import TYPE_CHECKING
 
-from . import cell_edges, figure
+import numpy as np
+
+from . import cell_edges, figure, mpl
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 
 @dataclass
@@ -20,7 +24,7 @@ class CompareInputs:
 
 @figure("fig12_impact_compliance", "Fig. 12: simulated impact compliances", "impact")
 def fig12(ds) -> Figure:
-    fig = Figure(figsize=(8, 5))
+    fig = mpl().Figure(figsize=(8, 5))
     ax = fig.subplots()
     f = ds.frequency.values
     for i in ds.pulse.values:
@@ -49,7 +53,7 @@ def fig13(inp: CompareInputs) -> Figure:
     td = inp.timedomain
     n, b = td.spindle_speed.values, td.chip_width.values
     z = td.max_deflection.values * 1e6
-    fig = Figure(figsize=(13, 5))
+    fig = mpl().Figure(figsize=(13, 5))
     ax = fig.add_subplot(1, 2, 1)
     m = ax.pcolormesh(cell_edges(n), cell_edges(b), z, shading="flat", cmap="magma",
                       norm=LogNorm(vmin=max(np.nanmin(z[z > 0]), 1e-3), vmax=np.nanmax(z)))
@@ -77,7 +81,7 @@ def fig14(inp: CompareInputs) -> Figure:
     ds = inp.comparison
     n, b = ds.spindle_speed.values, ds.chip_width.values
     colours = ["#cfe8cf", "#f2b8b5", "#ffe08a", "#9ecae1"]
-    fig = Figure(figsize=(10, 6))
+    fig = mpl().Figure(figsize=(10, 6))
     ax = fig.subplots()
     ax.pcolormesh(cell_edges(n), cell_edges(b), ds.agreement.values, cmap=ListedColormap(colours),
                   vmin=-0.5, vmax=3.5, shading="flat")
@@ -111,7 +115,7 @@ def fig15(inp: CompareInputs) -> Figure:
     f_td = np.where(td.stable.values.astype(bool), np.nan, td.chatter_frequency.values)
     both = np.concatenate([f_slop[np.isfinite(f_slop)], f_td[np.isfinite(f_td)]])
     lo, hi = (np.percentile(both, [1, 99]) if both.size else (0, 1))
-    fig = Figure(figsize=(13, 5.5), layout="constrained")
+    fig = mpl().Figure(figsize=(13, 5.5), layout="constrained")
     axes = fig.subplots(1, 2, sharey=True)
     for ax, z, title in ((axes[0], f_slop, "(a) SLOP"), (axes[1], f_td, "(b) time domain")):
         m = ax.pcolormesh(cell_edges(n), cell_edges(b), z, vmin=lo, vmax=hi, cmap="viridis", shading="flat")
