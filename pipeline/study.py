@@ -879,11 +879,71 @@ def statistics(ds, des: Design, cfg, base: dict) -> tuple:
     return xr.Dataset(data, coords=coords), heads
 
 
+def robust_zone_map(root: Path, cfg):
+    """The robust stage's map of configuration ``cfg`` at its feed, if the store
+    holds it complete and made from exactly ``cfg``'s robust inputs: (zone (W, S),
+    chip width mm (W,), spindle speed rpm (S,)); else None. Nothing is created."""
+    import xarray as xr
+
+    from . import store
+    from .context import Context
+    from .experiment_store import Catalog, experiment_id, identity_params
+    from .model import build
+
+    entry = Catalog(root).read()["experiments"].get(experiment_id(identity_params(cfg)))
+    if entry is None:
+        return None
+    ctx = Context(cfg=cfg, model=build(cfg), root=Path(root), experiment_dir=Path(root) / entry["dir"],
+                  experiment_id=experiment_id(identity_params(cfg)))
+    path = ctx.output("robust")
+    attrs = _attrs(path) if path.is_dir() else {}
+    if attrs.get("complete") is not True or attrs.get("input_key") != ctx.key("robust"):
+        return None
+    store.verify(path)
+    with xr.open_zarr(path, consolidated=None) as ds:
+        return ds.zone.values, ds.chip_width.values, ds.spindle_speed.values
+
+
+def robust_cuts(root: Path, cfg, des: Design) -> "xr.Dataset":
+    """Per point of a grid study, the most productive cut of the robust stage's
+    map with its margins, where the store holds that map for the point's
+    configuration (``robust_zone_map``; ``robust_map`` false and NaNs elsewhere,
+    where the point's cut stays the SLOP map's, ``best_*``)."""
+    import xarray as xr
+
+    from .model import cutting_speed
+
+    found = np.zeros(des.n_points, dtype=bool)
+    best = np.full((3, des.n_points), np.nan)
+    for k, row in enumerate(des.values):
+        pcfg = _with(cfg, dict(zip(des.keys, row)))
+        zmap = robust_zone_map(root, pcfg)
+        if zmap is None:
+            continue
+        zone, chip, speeds = zmap
+        found[k] = True
+        best[:, k] = best_cut(zone == 0, chip, speeds, float(pcfg.feed), cutting_speed(pcfg, speeds), margins(pcfg))
+    shape, dims = des.shape, des.dims
+    text = "of the robust stage's map (zone 0, robustly stable) with margins, where robust_map"
+    return xr.Dataset({
+        "robust_map": (dims, found.reshape(shape), {"units": "1", "long_name": "the store holds the robust stage's "
+                                                    "map of this point's configuration (complete, same inputs)"}),
+        "robust_best_chip_width": (dims, best[0].reshape(shape), {"units": "mm", "long_name": f"chip width of the "
+                                                                   f"most productive cut {text}"}),
+        "robust_best_spindle_speed": (dims, best[1].reshape(shape), {"units": "rpm", "long_name": f"spindle speed "
+                                                                      f"of the most productive cut {text}"}),
+        "robust_best_removal_rate": (dims, best[2].reshape(shape), {"units": "cm3/min", "long_name": f"removal "
+                                                                     f"rate b h v_c of the most productive cut {text}"}),
+    })
+
+
 def grid_headline(ds, des: Design) -> dict:
     share = np.asarray(ds.stable_share.values, dtype=float)
     i = np.unravel_index(int(np.nanargmax(share)), share.shape)
     best = {p.name: float(p.values[i[j]]) for j, p in enumerate(des.params)}
     q = np.asarray(ds.best_removal_rate.values, dtype=float)
+    if "robust_map" in ds:  # the robust map's cut where the store has it for the point, else SLOP's
+        q = np.where(ds.robust_map.values, ds.robust_best_removal_rate.values, q)
     iq = np.unravel_index(int(np.nanargmax(np.nan_to_num(q, nan=-1))), q.shape) if np.isfinite(q).any() else None
     out = {"points": des.n_points, "best_design": best, "best_stable_share": float(share[i])}
     if iq is not None:
@@ -1274,7 +1334,10 @@ def run(ctx):
                                                 ("best_chip_width", "best_spindle_speed")}
                 extra, headline = statistics(ds, des, cfg, base)
             else:
-                extra, headline = None, grid_headline(ds, des)
+                extra = robust_cuts(ctx.root, cfg, des)
+                ds = ds.merge(extra)
+                headline = grid_headline(ds, des)
+                extra = extra.drop_vars([c for c in extra.coords])
             finish(path, extra, complete=True, headline=json.dumps(headline))
             ds = ds.merge(extra) if extra is not None else ds
             ds.attrs.update(_attrs(path))

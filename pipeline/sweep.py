@@ -201,12 +201,25 @@ class BlockWriter:
                 raise RuntimeError(f"{path}/{name}: zarr chunks {arr.chunks}, expected ({chunk}, {chunk})")
 
     def write(self, res: dict, rows: slice, cols: slice) -> None:
+        """The block's chunks of every data variable at once (one trip to zarr's
+        event loop: half the time of one region write after another, and the
+        main thread's writes compete with the sweep's threads for the cores),
+        then its ``done`` chunk."""
+        import asyncio
+
+        from zarr.core.sync import sync
+
         if rows.start % self.chunk or cols.start % self.chunk:
             raise ValueError(f"block {rows}, {cols} is not aligned to the chunk {self.chunk}")
-        for name in self.names:
-            self.arrays[name][rows, cols] = res[name]
+        sel = (rows, cols)
+
+        async def data():
+            await asyncio.gather(*(self.arrays[name].async_array.setitem(sel, np.asarray(res[name]))
+                                   for name in self.names))
+
+        sync(data())
         shape = (rows.stop - rows.start, cols.stop - cols.start)
-        self.arrays["done"][rows, cols] = np.ones(shape, dtype=bool)  # after the data
+        self.arrays["done"][sel] = np.ones(shape, dtype=bool)  # after the data
 
 
 def finish(path: Path, **attrs) -> None:

@@ -8,6 +8,7 @@ The paper-grid numbers (checks (a)-(e) of the issue, the cost against the
 sweep) are measured by benchmarks/bench_robust.py."""
 from __future__ import annotations
 
+import math
 import os
 import re
 import signal
@@ -381,3 +382,38 @@ def test_a_linear_joint_has_no_unsafe_zone_of_its_own(wedge, tmp_path):
     floor = ds.attrs["max_perturbation_m"] * 1e-3
     np.testing.assert_allclose(ds.critical_perturbation.values[unsafe], floor, rtol=1e-9)
     assert res.numbers["local_vs_slop_agreement"] >= 0.95
+
+
+def test_a_grid_study_uses_the_robust_map_where_the_store_has_it(wedge):
+    """A grid study point whose configuration has a complete robust map (the
+    wedge's, at the default preload) records that map's most productive cut
+    with margins beside SLOP's; a point without one records none."""
+    cfg, _, ds = wedge
+    study_cfg = cfg_at(cfg.store.root, "study=preload", "study.parameters.joint.preload.values=[105.0,140.0]",
+                       stage="study")
+    quiet(study_cfg)
+    from pipeline import study
+
+    ctx = context(study_cfg)
+    st = xr.open_zarr(study.store_path(ctx), consolidated=True).load()
+    assert st.robust_map.sel(preload=140.0).item() and not st.robust_map.sel(preload=105.0).item()
+    assert np.isnan(st.robust_best_chip_width.sel(preload=105.0).item())
+    # brute force on the robust map: the widest-rate cell whose margin window (b..1.1 b, n +- 1 %) is
+    # inside the grid and robustly stable (removal rate ~ b n at one feed and diameter)
+    zone, chip, speeds = ds.zone.values, ds.chip_width.values, ds.spindle_speed.values
+    best, where = -1.0, None
+    for i, b in enumerate(chip):
+        for j, n in enumerate(speeds):
+            rows = (chip >= b - 1e-9) & (chip <= 1.1 * b + 1e-9)
+            cols = np.abs(speeds - n) <= 0.01 * n + 1e-9
+            inside = 1.1 * b <= chip[-1] + 1e-9 and 0.99 * n >= speeds[0] - 1e-9 and 1.01 * n <= speeds[-1] + 1e-9
+            if inside and (zone[np.ix_(rows, cols)] == 0).all() and b * n > best:
+                best, where = b * n, (b, n)
+    got = (st.robust_best_chip_width.sel(preload=140.0).item(), st.robust_best_spindle_speed.sel(preload=140.0).item())
+    if where is None:
+        assert np.isnan(got[0])
+    else:
+        assert got == pytest.approx(where)
+        q = st.robust_best_removal_rate.sel(preload=140.0).item()
+        assert q == pytest.approx(where[0] * float(cfg.feed) * math.pi * float(cfg.cutting.workpiece_diameter)
+                                  * 1e-3 * where[1] / 60 * 60)
