@@ -114,6 +114,11 @@ def main() -> None:
             sys.exit(SUBCOMMANDS[argv[0]](argv[1:]))
         except (ConfigError, FileNotFoundError, ValueError) as exc:
             _exit_error(exc)
+        except BrokenPipeError:  # `python -m pipeline list | head`: the reader has what it wanted
+            import os
+
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            sys.exit(0)
     from pipeline.config import unknown_override_keys
 
     bad = unknown_override_keys([a for a in argv if not a.startswith("-")])

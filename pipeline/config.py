@@ -419,9 +419,12 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
                           "need one duration per peak force")
     for key, what in (("impact.dt", "s"), ("impact.length", "s"), ("impact.f_max", "Hz")):
         _positive(cfg, key, what)
-    if _num(cfg, "impact.length") <= max(durations) * 1e-3:
+    from .model import durations as durations_s  # ms -> s at the one door
+
+    seconds = durations_s(cfg)
+    if _num(cfg, "impact.length") <= seconds.max():
         raise ConfigError("impact.length: the record must be longer than the longest pulse (s)")
-    dt_max = min(min(durations) * 1e-3 / 20, 1.0 / (20 * _num(cfg, "impact.f_max")))
+    dt_max = min(float(seconds.min()) / 20, 1.0 / (20 * _num(cfg, "impact.f_max")))
     if _num(cfg, "impact.dt") > dt_max:
         raise ConfigError(f"impact.dt={_num(cfg, 'impact.dt'):g}: must be <= {dt_max:.3g} s (20 steps per "
                           "shortest pulse and per period of impact.f_max)")

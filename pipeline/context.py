@@ -20,7 +20,7 @@ from typing import Callable
 
 from omegaconf import DictConfig, OmegaConf
 
-from .config import feed_label, plain
+from .config import ConfigError, feed_label, plain
 from .model import Model, law_identity
 
 
@@ -53,6 +53,11 @@ def differences(old: dict, new: dict) -> list[str]:
     a, b = flat(old or {}), flat(new or {})
     return [f"{k}: {a.get(k, '(absent)')!r} in the store, {b.get(k, '(absent)')!r} now"
             for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+
+
+class MissingInput(ConfigError):
+    """A stage's input store is missing, stale or incomplete (a stage run with
+    ``alone=true`` refuses instead of computing its inputs; README: `alone`)."""
 
 
 @dataclass

@@ -126,9 +126,24 @@ def to_mm(values_m) -> np.ndarray:
     return np.asarray(values_m, dtype=float) * 1e3
 
 
-def to_um(value_m: float) -> float:
-    """A deflection in m, in um (for texts)."""
-    return float(value_m) * 1e6
+def to_um(value_m):
+    """Lengths in m, in um (deflections and perturbations as figures and texts show them)."""
+    return np.asarray(value_m, dtype=float) * 1e6
+
+
+def to_cm3_per_min(rate_m3_s):
+    """Material removal rates in m^3/s, in cm^3/min (as the stores and tables keep them)."""
+    return np.asarray(rate_m3_s, dtype=float) * 6e7
+
+
+def load_per_chip_width(model: Model, feed_m: float) -> float:
+    """Static tool X-force (N) per mm of chip width at feed ``feed_m`` (the cut load is linear in b)."""
+    return float(cut_loads(model, 1.0, feed_m))
+
+
+def durations(cfg) -> np.ndarray:
+    """Hammer pulse durations (s), typed in ms."""
+    return np.asarray(cfg.impact.durations, dtype=float) * 1e-3
 
 
 def feed(cfg, h_mm: float | None = None) -> float:
@@ -159,8 +174,7 @@ def sweep(cfg, h_mm: float | None = None) -> dict:
 
 def pulses(cfg) -> tuple[np.ndarray, np.ndarray]:
     """Hammer pulses: peak forces (N) and durations (s)."""
-    return (np.asarray(cfg.impact.peak_forces, dtype=float),
-            np.asarray(cfg.impact.durations, dtype=float) * 1e-3)
+    return np.asarray(cfg.impact.peak_forces, dtype=float), durations(cfg)
 
 
 def cutting_speed(cfg, spindle_speed_rpm) -> np.ndarray:

@@ -583,9 +583,10 @@ def margins(cfg) -> tuple[float, float]:
 
 def removal_rate(chip_width_mm, feed_mm: float, cutting_speed_m_s) -> np.ndarray:
     """Material removal rate b h v_c in cm^3/min (b, h in mm, v_c in m/s)."""
+    from .model import mm, to_cm3_per_min
     from .physics.robust import removal_rate as rate
 
-    return rate(np.asarray(chip_width_mm, dtype=float) * 1e-3, feed_mm * 1e-3, cutting_speed_m_s) * 6e7
+    return to_cm3_per_min(rate(mm(chip_width_mm), float(mm(feed_mm)), cutting_speed_m_s))
 
 
 def best_cut(ok, chip_width, spindle_speed, feed_mm: float, cutting_speed_m_s, margin: tuple[float, float]):
@@ -617,25 +618,16 @@ def linear_promise(linear_b_lim, spindle_speed, n: float, margin: tuple[float, f
 def evaluate(cfg, chip_width, spindle_speed) -> dict:
     """The SLOP map of one configuration and what a study keeps of it.
 
-    Linearizes at exactly the cut loads of ``chip_width`` (mm) at the feed and at
-    the baseline load, and evaluates each chip width at its own load on every
-    static branch (``stability_map``)."""
-    from .model import build, cut_loads, cutting_speed, feed, frequencies
-    from .physics.slop import stability_map
-    from .surface import linearize, lobe_diagrams
+    The map at exactly the cut loads of ``chip_width`` (mm), without a cache
+    (``surface.exact_slop``), then the most productive cut with margins and
+    the linear baseline's promise there."""
+    from .model import build, cutting_speed, feed, frequencies
+    from .surface import exact_slop
 
-    model = build(cfg)
-    h = feed(cfg)
     chip = np.asarray(chip_width, dtype=float)
     speeds = np.asarray(spindle_speed, dtype=float)
-    loads = cut_loads(model, chip, h)
-    at, where = np.unique(np.append(loads, float(cfg.slop.baseline_load)), return_inverse=True)
-    lob = lobe_diagrams(model, linearize(model, at), frequencies(cfg), speeds)
-    b_lim = lob.b_lim.transpose("branch", "load", "spindle_speed").values
-    f_ch = lob.chatter_frequency.transpose("branch", "load", "spindle_speed").values
-    cut = where[:-1]
-    stable, _, b_crit = stability_map(chip, b_lim[:, cut], f_ch[:, cut])
-    linear = b_lim[0, where[-1]]
+    m = exact_slop(build(cfg), chip, feed(cfg), frequencies(cfg), speeds, float(cfg.slop.baseline_load))
+    stable, b_crit, linear = m["stable"], m["b_crit"], m["linear_b_lim"]
     vc = cutting_speed(cfg, speeds)
     h_mm = float(cfg.feed)
     b_best, n_best, q_best = best_cut(stable, chip, speeds, h_mm, vc, margins(cfg))

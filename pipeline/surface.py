@@ -7,6 +7,8 @@ Every stage, figure, comparison and study gets its maps from here:
 - ``lobe_diagrams(model, lin, frequencies, speeds)``: b_lim(load, n) with its
   chatter frequency and lobe number;
 - ``slop_map(model, lobes, feed, chip_width, baseline_load)``: the SLOP map;
+- ``exact_slop(model, chip_width, feed, frequencies, speeds, baseline_load)``:
+  the SLOP map at exactly the cut loads, without a cache (a study's point);
 - ``LobeSurface``: the cached surface of one model, read once, grown in
   memory where a computation needs more (more loads, other speeds), with
   ``computed`` telling what had to be computed; ``grow`` is the one routine
@@ -165,6 +167,23 @@ def slop_map(model: Model, lob: xr.Dataset, feed: float, chip_width: np.ndarray,
     )
 
 
+def exact_slop(model: Model, chip_width, feed: float, frequencies, speeds, baseline_load: float) -> dict:
+    """The SLOP map of one model without a cache: linearized at exactly the cut
+    loads of ``chip_width`` (mm) at ``feed`` (m/rev) and at ``baseline_load`` (N),
+    each chip width evaluated at its own load on every static branch (no
+    interpolation in load). {"stable" (W, S), "b_crit" (S) mm, "linear_b_lim"
+    (S) mm} on ``speeds`` (rpm). What a study point needs (``pipeline.study``)."""
+    chip = np.asarray(chip_width, dtype=float)
+    loads = cut_loads(model, chip, feed)
+    at, where = np.unique(np.append(loads, float(baseline_load)), return_inverse=True)
+    lob = with_branch(lobe_diagrams(model, linearize(model, at), frequencies, np.asarray(speeds, dtype=float)))
+    b_lim = lob.b_lim.transpose("branch", "load", "spindle_speed").values
+    f_ch = lob.chatter_frequency.transpose("branch", "load", "spindle_speed").values
+    cut = where[:-1]
+    stable, _, b_crit = stability_map(chip, b_lim[:, cut], f_ch[:, cut])
+    return {"stable": stable, "b_crit": b_crit, "linear_b_lim": b_lim[0, where[-1]]}
+
+
 def grow(old: xr.Dataset | None, fresh: xr.Dataset) -> xr.Dataset:
     """A cache (``branch``, ``load``, ...) extended by ``fresh`` loads: concatenated
     along ``load`` (branch ids are path-order numbers from the unloaded state,
@@ -183,6 +202,14 @@ def grow(old: xr.Dataset | None, fresh: xr.Dataset) -> xr.Dataset:
     return full.transpose(*order, ...)
 
 
+def _missing(stage: str, have: str, need: str):
+    from .context import MissingInput
+
+    return MissingInput(f"the {stage} cache holds {have}; this stage needs {need}. With alone=true a stage only "
+                        f"reads what its input stages made: run stage={stage} first (dvc repro does), or run "
+                        "without alone=true")
+
+
 def _same(a, b) -> bool:
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     return a.shape == b.shape and np.allclose(a, b, rtol=0, atol=1e-9)
@@ -198,7 +225,7 @@ class LobeSurface:
     """
 
     def __init__(self, model: Model, *, load_step: float, frequencies: np.ndarray, speeds: np.ndarray,
-                 lin: xr.Dataset | None = None, lobes: xr.Dataset | None = None):
+                 lin: xr.Dataset | None = None, lobes: xr.Dataset | None = None, fixed: tuple = ()):
         self.model = model
         self.load_step = float(load_step)
         self.frequencies = np.asarray(frequencies, dtype=float)
@@ -208,6 +235,9 @@ class LobeSurface:
         if self.lob is not None and not _same(self.lob.spindle_speed.values, self.speeds):
             raise ValueError("the lobe cache's speeds are not this surface's speed grid")
         self._memo: list[tuple[np.ndarray, xr.Dataset]] = []  # (speeds, lobes computed in memory)
+        #: caches that must hold what is asked of them ("linearize", "lobes"): a stage run alone
+        #: (alone=true, as DVC runs it) refuses rather than compute what its input stage makes
+        self.fixed = tuple(fixed)
         self.computed = {"linearizations": 0, "lobe_loads": 0}
 
     # -- linearizations ---------------------------------------------------------
@@ -218,6 +248,9 @@ class LobeSurface:
         need = load_grid(self.load_step, f_max)
         top = float(self.lin["load"].max()) if self.lin is not None else -np.inf
         new = need[need > top + 1e-9]
+        if new.size and "linearize" in self.fixed:
+            raise _missing("linearize", f"loads up to {top:g} N" if self.lin is not None else "no loads",
+                           f"loads up to {float(need[-1]):g} N")
         if new.size:
             fresh = linearize(self.model, new)
             self.computed["linearizations"] += int(new.size)
@@ -240,6 +273,10 @@ class LobeSurface:
             if hit.any():
                 pieces.append(src.isel(load=np.flatnonzero(hit)))
                 todo = todo[~np.isin(todo, have)]
+        if todo.size and "lobes" in self.fixed and _same(speeds, self.speeds):
+            have = f"loads {float(self.lob['load'].min()):g}..{float(self.lob['load'].max()):g} N" \
+                if self.lob is not None else "no loads"
+            raise _missing("lobes", have, f"loads {float(todo.min()):g}..{float(todo.max()):g} N")
         if todo.size:
             lin = self.linearization(float(todo.max()))
             idx = np.flatnonzero(np.isin(np.round(lin["load"].values, 9), todo))
@@ -249,16 +286,15 @@ class LobeSurface:
             self.computed["lobe_loads"] += int(idx.size)
             self._remember(speeds, fresh)
             pieces.append(fresh)
-        if len(pieces) == 1:
-            return pieces[0]
-        out = xr.concat(pieces, dim="load", join="outer", data_vars="all", coords="minimal").sortby("load")
-        return out.transpose("branch", "load", "spindle_speed", ...)
+        out = pieces[0]
+        for piece in pieces[1:]:
+            out = grow(out, piece)
+        return out
 
     def _remember(self, speeds, ds):
         for i, (sp, old) in enumerate(self._memo):
             if _same(sp, speeds):
-                self._memo[i] = (sp, xr.concat([old, ds], dim="load", join="outer", data_vars="all",
-                                               coords="minimal").sortby("load"))
+                self._memo[i] = (sp, grow(old, ds))
                 return
         self._memo.append((speeds, ds))
 
@@ -321,17 +357,21 @@ def cached(ctx, stage: str):
     return ds
 
 
-def of_run(ctx, lin="cache", lobes="cache") -> LobeSurface:
+def of_run(ctx, lin="cache", lobes="cache", reads=()) -> LobeSurface:
     """The lobe surface of a run: over its caches (``"cache"``), the datasets
-    given, or none (None)."""
+    given, or none (None). Under ``alone=true`` the caches named in ``reads``
+    ("linearize", "lobes": what the stage's input stages make) must hold what
+    the stage asks of them (``LobeSurface.fixed``); the figures read beyond them
+    by design (other feeds, other speeds) and name none."""
     from .config import grid_values
     from .model import frequencies
 
     cfg = ctx.cfg
     lin = cached(ctx, "linearize") if isinstance(lin, str) else lin
     lobes = cached(ctx, "lobes") if isinstance(lobes, str) else lobes
+    fixed = tuple(reads) if bool(cfg.get("alone", False)) else ()
     return LobeSurface(ctx.model, load_step=float(cfg.lobes.load_step), frequencies=frequencies(cfg),
-                       speeds=grid_values(cfg.grid.spindle_speed), lin=lin, lobes=lobes)
+                       speeds=grid_values(cfg.grid.spindle_speed), lin=lin, lobes=lobes, fixed=fixed)
 
 
 def critical_lobe_frequency(surf: LobeSurface, feed: float, chip_width, speeds) -> np.ndarray:

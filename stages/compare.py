@@ -17,7 +17,7 @@ import numpy as np
 import xarray as xr
 
 from pipeline import store, sweep
-from pipeline.context import Context, existing
+from pipeline.context import Context, MissingInput, existing
 from pipeline.model import feed
 from pipeline.physics import compare as cmp
 from pipeline.physics.slop import smallest_unstable
@@ -31,9 +31,9 @@ from . import Stage, StageResult
 
 def slop_on_grid(ctx: Context, chip_width: np.ndarray, spindle_speed: np.ndarray) -> xr.Dataset:
     """SLOP map of the current feed on the given grid (in memory)."""
-    surf = of_run(ctx, lobes=None)
+    surf = of_run(ctx, lobes=None, reads=("linearize",))
     if surf.lin is None:
-        raise RuntimeError("the linearization cache is missing: run stage=linearize")
+        raise MissingInput("the linearization cache is missing: run stage=linearize")
     return surf.slop(feed(ctx.cfg), chip_width, float(ctx.cfg.slop.baseline_load), speeds=spindle_speed)
 
 
@@ -87,13 +87,13 @@ def read_sweep(ctx: Context) -> xr.Dataset:
     """The feed's time-domain store in memory, checked and complete."""
     path = ctx.output("timedomain")
     if not path.exists():
-        raise RuntimeError("no time-domain sweep for this feed: run stage=timedomain")
+        raise MissingInput("no time-domain sweep for this feed: run stage=timedomain")
     with store.lock(path, wait=0, what=" (a time-domain sweep is running)"):
         st = sweep.state(path, VARIABLES)
         if st.attrs.get("input_key") != ctx.key("timedomain"):
-            raise RuntimeError(f"{path} was made from other inputs: run stage=timedomain")
+            raise MissingInput(f"{path} was made from other inputs: run stage=timedomain")
         if not bool(st.done.all()):
-            raise RuntimeError(f"the time-domain sweep is incomplete ({int(st.done.sum())}/{st.done.size} cuts "
+            raise MissingInput(f"the time-domain sweep is incomplete ({int(st.done.sum())}/{st.done.size} cuts "
                                "done" + (f", {len(st.damaged)} damaged blocks" if st.damaged else "")
                                + "): rerun stage=timedomain to finish it")
         return xr.open_zarr(path, consolidated=None, chunks=None).load()

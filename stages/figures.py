@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from pipeline import store
 from pipeline.config import grid_values
-from pipeline.context import Context, existing
+from pipeline.context import Context, MissingInput, existing
 from pipeline.model import feed as feed_m
 
 from pipeline.surface import max_load, of_run
@@ -38,10 +38,10 @@ def paper_inputs(ctx: Context):
     with store.lock(slop_path):
         slop_ds, note = existing(ctx, "slop", slop_path)
     if slop_ds is None:
-        raise RuntimeError(f"{slop_path} is missing or stale{': ' + note if note else ''}: run stage=slop")
+        raise MissingInput(f"{slop_path} is missing or stale{': ' + note if note else ''}: run stage=slop")
     surf = of_run(ctx)
     if surf.lin is None or surf.lob is None:
-        raise RuntimeError("the linearization/lobe cache is missing: run stage=lobes")
+        raise MissingInput("the linearization/lobe cache is missing: run stage=lobes")
     cfg = ctx.cfg
     chip = grid_values(cfg.grid.chip_width)
     base = float(cfg.slop.baseline_load)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline import store
-from pipeline.context import Context, existing, nearest
+from pipeline.context import Context, MissingInput, existing, nearest
 from pipeline.surface import cached, load_grid, max_load, of_run, without_single_branch
 
 from . import Stage, StageResult
@@ -18,14 +18,14 @@ from . import Stage, StageResult
 def run(ctx: Context) -> StageResult:
     lin = cached(ctx, "linearize")
     if lin is None:
-        raise RuntimeError("the linearization cache is missing: run stage=linearize")
+        raise MissingInput("the linearization cache is missing: run stage=linearize")
     path = ctx.output("lobes")
     with store.lock(path):
         old, note = existing(ctx, "lobes", path)
         if old is None and not note and nearest(ctx, "lobes"):
             ctx.notes.append(nearest(ctx, "lobes"))  # why nothing was reused: said, not stored
         note = f" ({note})" if note else ""
-        surf = of_run(ctx, lin=lin, lobes=old)
+        surf = of_run(ctx, lin=lin, lobes=old, reads=("linearize",))
         # the loads this run needs, and those the cache holds already (kept)
         need = load_grid(float(ctx.cfg.lobes.load_step), max_load(ctx))
         have = old["load"].values if old is not None else need[:0]

@@ -48,7 +48,7 @@ def recommendations(ctx, ds, slop_grid) -> list[dict]:
     """The best robustly stable cut with margins, and the best of each pocket of
     speed, with what the linear lobes and SLOP alone would have promised there:
     the widest cut each calls stable at that speed, and its zone."""
-    from pipeline.model import cutting_speed, feed, mm
+    from pipeline.model import cutting_speed, feed, mm, to_cm3_per_min
     from pipeline.physics import robust as rb
 
     cfg = ctx.cfg
@@ -62,7 +62,7 @@ def recommendations(ctx, ds, slop_grid) -> list[dict]:
     for rec in rb.recommend(safe, mm(chip), speeds, rate):
         i, j = rec["chip_width_index"], rec["spindle_speed_index"]
         row = {"spindle_speed_rpm": float(speeds[j]), "chip_width_mm": float(chip[i]),
-               "removal_rate_cm3_min": rec["rate"] * 6e7, "pocket_rpm": f"{speeds[rec['pocket'][0]]:g}-"
+               "removal_rate_cm3_min": float(to_cm3_per_min(rec["rate"])), "pocket_rpm": f"{speeds[rec['pocket'][0]]:g}-"
                                                                           f"{speeds[rec['pocket'][1]]:g}"}
         lin = slop_grid.linear_b_lim.values[j]
         for name, called_stable in (("slop", slop_grid.stable.values[:, j]),
@@ -101,7 +101,7 @@ def run(ctx) -> StageResult:
     chip_width = grid_values(td.chip_width)
     spindle_speed = grid_values(td.spindle_speed)
     prob = problem(ctx)
-    surf = of_run(ctx, lobes=None)
+    surf = of_run(ctx, lobes=None, reads=("linearize",))
     slop_grid = surf.slop(feed(cfg), chip_width, float(cfg.slop.baseline_load), speeds=spindle_speed)
     seed_f = critical_lobe_frequency(surf, feed(cfg), chip_width, spindle_speed)
     step = _step_verdicts(ctx, chip_width, spindle_speed, prob)

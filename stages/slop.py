@@ -49,7 +49,7 @@ def run(ctx: Context) -> StageResult:
                 export_csv(old, csv)
             return StageResult(f"feed {ctx.feed:g} mm/rev: up to date", [path, csv],
                                {"computed": 0, **headline(old)})
-        surf = of_run(ctx)
+        surf = of_run(ctx, reads=("linearize", "lobes"))
         cfg = ctx.cfg
         ds = surf.slop(feed(cfg), grid_values(cfg.grid.chip_width), float(cfg.slop.baseline_load))
         caches = {"linearization": ctx.output("linearize").relative_to(ctx.root).as_posix(),

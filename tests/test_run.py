@@ -51,6 +51,31 @@ def test_new_feed_computes_only_loads_above_the_cached_maximum(cfg_factory):
     xr.testing.assert_allclose(warm.b_crit, cold.b_crit)
 
 
+def test_a_stage_run_alone_refuses_inputs_its_input_stages_did_not_make(cfg_factory):
+    """alone=true (what DVC runs): a stage reads its inputs and computes none of
+    them; a cache short of what it needs is refused naming the stage to run, and
+    nothing is written."""
+    from pipeline.context import MissingInput
+
+    quiet(cfg_factory("feed=0.04", "stage=slop"))  # caches up to 350 N
+    lobes = store_path(cfg_factory(), "lobes")
+    before = sorted(p.name for p in lobes.rglob("*"))
+    with pytest.raises(MissingInput, match=r"linearize cache holds loads up to 350 N; this stage needs loads up to "
+                                           r"1400 N.*run stage=linearize first"):
+        quiet(cfg_factory("feed=0.16", "stage=lobes", "alone=true"))
+    assert sorted(p.name for p in lobes.rglob("*")) == before
+    with pytest.raises(MissingInput, match=r"lobes cache holds loads 0\.\.350 N.*run stage=lobes first"):
+        quiet(cfg_factory("feed=0.16", "stage=slop", "alone=true"))
+    assert not store_path(cfg_factory("feed=0.16"), "slop").exists()
+    # in DVC's order each stage finds what it needs
+    for stage in ("linearize", "lobes", "slop"):
+        quiet(cfg_factory("feed=0.16", f"stage={stage}", "alone=true"))
+    assert store_path(cfg_factory("feed=0.16"), "slop").exists()
+    # on the command line (not alone) a stage brings its inputs up to date first
+    r, _ = quiet(cfg_factory("feed=0.2", "stage=slop"))
+    assert r["linearize"].numbers["computed"] > 0
+
+
 def test_changed_structure_never_reuses_a_stale_cache(cfg_factory):
     quiet(cfg_factory("stage=slop"))
     first = store_path(cfg_factory(), "linearization")

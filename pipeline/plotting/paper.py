@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..model import load_per_chip_width, mm
 from ..physics.lobes import individual_lobes
 from ..physics.structure import receptance
 from . import (STABLE_C, STRIPE_STABLE, STRIPE_UNSTABLE, UNSTABLE_C, cell_edges, chip_ylim, feed_text, figure,
@@ -62,7 +63,7 @@ def fig05(inp: PaperInputs) -> Figure:
     if finite.size and finite.max() < 4 * b_top:  # show the cusps where neighbouring lobes meet
         b_top = max(b_top, float(finite.max()) * 1.1)
     cut = inp.model.cutting
-    chip_eq = load / (cut.direction * cut.ks * inp.feed * 1e-3) * 1e3  # mm of chip width at this load
+    chip_eq = load / load_per_chip_width(inp.model, float(mm(inp.feed)))  # mm of chip width at this load
     k = _stiffness_at(inp, load)
     f = inp.surf.frequencies
     fine = np.linspace(f[0], f[-1], (f.size - 1) * 4 + 1)
@@ -170,8 +171,7 @@ def fig06(inp: PaperInputs) -> Figure:
 def fig10(inp: PaperInputs) -> Figure:
     slop_ds = inp.slop
     widths = np.sort(np.asarray(list(inp.fig10_chip_widths), dtype=float))
-    cut = inp.model.cutting
-    c = cut.direction * cut.ks * inp.feed * 1e-6  # N per mm of chip width
+    c = load_per_chip_width(inp.model, float(mm(inp.feed)))  # N per mm of chip width
     step = inp.surf.load_step
     chip = slop_ds.chip_width.values
     speeds = slop_ds.spindle_speed.values
@@ -242,8 +242,7 @@ def fig16(inp: PaperInputs) -> Figure:
                          cmap=cmap, vmin=0, vmax=vmax, shading="flat", rasterized=True)
     cb = fig.colorbar(mesh, ax=ax, extend="max", pad=0.01)
     cb.set_label(f"b_lim [mm] (above {vmax:g} mm: pink; none: white)")
-    cut = inp.model.cutting
-    c = cut.direction * cut.ks * inp.feed * 1e-6  # N per mm: SLOP reads b_lim(F, n) at b = F / c
+    c = load_per_chip_width(inp.model, float(mm(inp.feed)))  # N per mm: SLOP reads b_lim(F, n) at b = F / c
     with np.errstate(invalid="ignore"):
         margin = np.where(np.isfinite(b), b - loads[:, None] / c, 1.0)
     if np.nanmin(margin) < 0 < np.nanmax(margin):

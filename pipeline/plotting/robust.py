@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..model import mm, to_um
 from . import cell_edges, chip_ylim, feed_text, figure, mpl
 
 if TYPE_CHECKING:
@@ -36,7 +37,7 @@ def fig_r1(inp: RobustInputs) -> Figure:
     ds, slop = inp.robust, inp.slop
     n, b = ds.spindle_speed.values, ds.chip_width.values
     zone = ds.zone.values.astype(float)
-    crit_um = ds.critical_perturbation.values * 1e6
+    crit_um = to_um(ds.critical_perturbation.values)
     fig = mpl().Figure(figsize=(11, 6.5), layout="constrained")
     ax = fig.add_subplot()
     ax.pcolormesh(cell_edges(n), cell_edges(b), zone, cmap=ListedColormap(ZONE_COLOURS), vmin=-0.5, vmax=2.5,
@@ -53,7 +54,7 @@ def fig_r1(inp: RobustInputs) -> Figure:
         if levels.size:
             field = np.where(unsafe, crit_um, np.nan)
             cs = ax.contour(n, b, field, levels=levels, colors="#7a4b00", linewidths=0.9)
-            feed_um = inp.feed * 1e3
+            feed_um = float(to_um(mm(inp.feed)))
             ax.clabel(cs, fmt=lambda v: f"{v:.2g} um ({v / feed_um:.2f} h)", fontsize=7)
     for k, rec in enumerate(inp.recommended):
         ax.plot(rec["spindle_speed_rpm"], rec["chip_width_mm"], "*" if k == 0 else "o",
@@ -79,7 +80,7 @@ def fig_r2(inp: RobustInputs) -> Figure:
     ds, slop = inp.robust, inp.slop
     n, b = ds.spindle_speed.values, ds.chip_width.values
     zone = ds.zone.values
-    crit = ds.critical_perturbation.values * 1e6
+    crit = to_um(ds.critical_perturbation.values)
     counts = (zone == 1).sum(axis=0)
     picks = [j for j in np.argsort(-counts, kind="stable")[:4] if counts[j] > 0]
     fig = mpl().Figure(figsize=(9, 5.5), layout="constrained")
@@ -91,7 +92,8 @@ def fig_r2(inp: RobustInputs) -> Figure:
             ax.axvline(slop.b_crit.values[j], color=ax.lines[-1].get_color(), lw=0.8, ls=":")
     if not picks:
         ax.text(0.5, 0.5, "no unsafe zone on this grid", transform=ax.transAxes, ha="center")
-    ax.axhline(inp.feed * 1e3, color="0.4", lw=0.8, ls="--", label=f"the feed h = {inp.feed * 1e3:g} um")
+    feed_um = float(to_um(mm(inp.feed)))
+    ax.axhline(feed_um, color="0.4", lw=0.8, ls="--", label=f"the feed h = {feed_um:g} um")
     ax.set(xlabel="chip width b [mm]", ylabel="critical perturbation a* [um]", yscale="log",
            title=f"Fig. R2  Critical perturbation in the unsafe zone, feed {feed_text(inp.feed)}: it shrinks to "
                  "zero at the boundary of a subcritical Hopf bifurcation")
