@@ -431,8 +431,16 @@ def select(root, params: dict) -> tuple[str, dict]:
     if eid in exps:
         return eid, exps[eid]
     matches = {i: e for i, e in exps.items() if all(_same(e["params"].get(k), v) for k, v in params.items())}
-    if len(matches) == 1:
-        return next(iter(matches.items()))
+    if len(matches) == 1:  # no experiment has the defaults for the keys not given: the only one that matches
+        import warnings
+
+        eid, entry = next(iter(matches.items()))
+        other = {k: v for k, v in differing(entry["params"], defaults).items() if k not in params}
+        warnings.warn(f"no experiment of {root} has {describe(params) if params else 'the defaults'} with the "
+                      f"defaults for the keys not given; opening the only one that matches, {eid}, which differs "
+                      f"from the defaults in {describe(other)} (give those keys to make this explicit)",
+                      UserWarning, stacklevel=4)
+        return eid, entry
     if not matches:
         listing = "; ".join(f"{i}: {describe(differing(e['params'], defaults))}" for i, e in exps.items())
         raise FileNotFoundError(f"no experiment with {describe(params)} in {root}; the store has: {listing}")

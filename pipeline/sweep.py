@@ -149,6 +149,14 @@ def state(path: Path, variables, *, repair: bool = True) -> SweepState:
         except Exception:  # noqa: BLE001 - a damaged done chunk: its block is not done
             unreadable.append(((rows, cols), ["done"]))
     damaged = list(unreadable)
+    if group.attrs.get("complete") is True:  # finished: a block not done whose chunk files are gone lost them
+        seen = {(r.start, c.start) for (r, c), _ in damaged}  # (a block repaired before keeps its files)
+        for rows, cols in blocks(n_rows, n_cols, chunk):
+            if (rows.start, cols.start) not in seen and not done[rows, cols].all():
+                i, j = rows.start // chunk, cols.start // chunk
+                lost = [name for name in ("done", *variables) if not _chunk_file(path, name, i, j).is_file()]
+                if lost:
+                    damaged.append(((rows, cols), lost))
     whole = set()  # variables whose every chunk decodes with a matching checksum (one read each)
     for name in variables:
         try:

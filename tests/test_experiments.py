@@ -97,7 +97,10 @@ def test_found_by_parameters_listed_and_stacked(tmp_path):
     assert (df["complete"].str.contains("slop")).all()
     assert df.attrs["total_bytes"] > 0
     assert all(np.isfinite(df.unstable_share)) and all(np.isfinite(df.min_b_crit_mm))
-    slow = pipeline.load("slop", feed=0.04, root=root, **{"cutting.ks": 2000})
+    # no experiment has the default grids: the only one with ks = 2000 is opened, with a warning naming
+    # the keys in which it differs from the defaults (never another configuration without a word)
+    with pytest.warns(UserWarning, match=r"differs from the defaults in grid\.chip_width\.step=0\.25"):
+        slow = pipeline.load("slop", feed=0.04, root=root, **{"cutting.ks": 2000})
     assert "cutting:\n  ks: 2000.0" in slow.attrs["config"] or "ks: 2000" in slow.attrs["config"]
     # the defaults of the rest are taken: these two differ from conf/ only in the grids and ks
     with pytest.raises(ValueError, match="differ in cutting.ks"):
