@@ -157,7 +157,13 @@ def scaling_table() -> None:
             sweep_s = float(log["timedomain"]["numbers"]["sweep_s"])
             out[name] = (wall, sweep_s, cuts)
             print(f"{name:<48} {cuts:>7} {st:>13.3g} {wall:>7.2f} {sweep_s:>8.2f} {wall / cuts * 1e3:>10.3f}")
+        # the machine's own ceiling, in the same run: the bare sweep (no pipeline) on 1 and 2 threads
+        bare1 = bare_process(Path(tmp) / "b1.npy", "lanes", workers=1)
+        bare2 = bare_process(Path(tmp) / "b2.npy", "lanes", workers=2)
+        print(f"{'bare sweep (numpy + lanes), 1 thread':<48} {9191:>7} {'':>13} {bare1:>7.2f}")
+        print(f"{'bare sweep (numpy + lanes), 2 threads':<48} {9191:>7} {'':>13} {bare2:>7.2f}")
     one, two = out[runs[0][0]], out[runs[1][0]]
+    print(f"2 threads vs 1 on the bare sweep (what this machine's two cores give): {bare1 / bare2:.2f}x")
     print(f"2 workers vs 1: {one[1] / two[1]:.2f}x on the sweep, {one[0] / two[0]:.2f}x whole process; "
           f"sweep seconds per cut at 1x / 2x / 4x: "
           + " / ".join(f"{out[r[0]][1] / out[r[0]][2] * 1e3:.3f} ms" for r in runs[1:]) + "\n")

@@ -32,6 +32,7 @@ is identical to an uninterrupted one.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -118,12 +119,14 @@ def damaged_file(st: SweepState) -> str:
     return f"{names[0]}/c/{rows.start // st.chunk}/{cols.start // st.chunk}"
 
 
-def state(path: Path, variables, *, repair: bool = True) -> SweepState:
+def state(path: Path, variables, *, repair: bool = True, data: bool = True) -> SweepState:
     """Check an existing sweep store and read its state (see the module
     docstring, step 3); ``repair``: mark the damaged blocks not done in the
     store (else only report them). Raises ``DamagedStore`` for damaged
     metadata or coordinates. ``variables``: the data variables (None: every
-    array shaped like ``done``)."""
+    array shaped like ``done``). ``data=False``: the metadata and the done
+    flags only, no data chunk read (for a store this process has just written
+    under its lock)."""
     import zarr
 
     from .store import DamagedStore, check_file, read_manifest
@@ -149,6 +152,8 @@ def state(path: Path, variables, *, repair: bool = True) -> SweepState:
         except Exception:  # noqa: BLE001 - a damaged done chunk: its block is not done
             unreadable.append(((rows, cols), ["done"]))
     damaged = list(unreadable)
+    if not data:
+        return SweepState(dict(group.attrs), done, chunk, damaged)
     if group.attrs.get("complete") is True:  # finished: a block not done whose chunk files are gone lost them
         seen = {(r.start, c.start) for (r, c), _ in damaged}  # (a block repaired before keeps its files)
         for rows, cols in blocks(n_rows, n_cols, chunk):
@@ -288,19 +293,21 @@ class Background:
     def __init__(self, warm=None, prepare=None):
         self.box: dict = {}
 
-        def work():
+        def work(name, fn):
             try:
-                if warm is not None:
-                    warm()
-                self.box["prepared"] = prepare() if prepare is not None else None
+                self.box[name] = fn()
             except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
-                self.box["error"] = exc
+                self.box.setdefault("error", exc)
 
-        self.thread = threading.Thread(target=work, daemon=True)
-        self.thread.start()
+        # two threads: loading the kernel holds the GIL for most of its time, a write mostly waits on files
+        self.threads = [threading.Thread(target=work, args=(name, fn), daemon=True)
+                        for name, fn in (("warmed", warm), ("prepared", prepare)) if fn is not None]
+        for t in self.threads:
+            t.start()
 
     def result(self):
-        self.thread.join()
+        for t in self.threads:
+            t.join()
         if "error" in self.box:
             raise self.box["error"]
         return self.box.get("prepared")
@@ -428,22 +435,30 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
                 ds[name].attrs.update({"flag_values": values, "flag_meanings": meanings})
             return ctx.stamp(ds, stage)
 
-        background = Background(warm=warm, prepare=make_template if not path.exists() else None)
-        with connect(ctx.cfg, preload=list(preload)) as client:
-            with store.lock(path, wait=0, what=f" ({what})"):
-                done, chunk, note = read_state(chunk)
-                pending = pending_of(done, chunk)
-                already = 0 if done is None else int(done.sum())
-                prepared = background.result()
-                if pending:
-                    if done is None:
-                        write_template(prepared if prepared is not None else make_template(), path, chunk)
-                    stats = run_blocks(client, task, problem, chip_width, spindle_speed, pending,
-                                       BlockWriter(path, variables, chunk), label=f"{stage} {feed_label(ctx.feed)}",
-                                       n_total=n_total, already=already, cost=cost, args_of=args_of)
-                    costs.record_rate(ctx.root, stats["steps"], stats["sweep_s"], stats["n_workers"])
+        # A scheduler at cluster.address is reached first (one that does not answer fails before any file,
+        # the lock's included, is made); a local cluster cannot fail so, and starts while the kernel loads
+        # and the template is written (under the lock, in the background)
+        local = not ctx.cfg.cluster.address
+        with contextlib.ExitStack() as running:
+            client = None if local else running.enter_context(connect(ctx.cfg, preload=list(preload)))
+            running.enter_context(store.lock(path, wait=0, what=f" ({what})"))
+            done, chunk, note = read_state(chunk)
+            pending = pending_of(done, chunk)
+            already = 0 if done is None else int(done.sum())
+            if pending:
+                fresh = done is None
+                background = Background(warm=warm, prepare=(lambda: write_template(make_template(), path, chunk))
+                                        if fresh else None)
+                if local:
+                    client = running.enter_context(connect(ctx.cfg, preload=list(preload)))
+                background.result()
+                stats = run_blocks(client, task, problem, chip_width, spindle_speed, pending,
+                                   BlockWriter(path, variables, chunk), label=f"{stage} {feed_label(ctx.feed)}",
+                                   n_total=n_total, already=already, cost=cost, args_of=args_of)
+                costs.record_rate(ctx.root, stats["steps"], stats["sweep_s"], stats["n_workers"])
     with store.lock(path, wait=0, what=f" ({what})"):
-        done_now = state(path, variables).done
+        # the blocks were checked when this run read the store, or written by it since: the done flags suffice
+        done_now = state(path, variables, data=False).done
         n_done = int(done_now.sum())
         complete = n_done == n_total
     return {"path": path, "done": done_now, "already": already, "pending": len(pending), "note": note,
