@@ -1,5 +1,6 @@
 """`dvc repro` in a copy of the repository (small grid): reproduces everything, a second
-repro does nothing, a changed feed reruns only what depends on it."""
+repro does nothing, a DVC experiment with another feed reruns only what depends on it and
+shows its metrics and plots."""
 import os
 import re
 import shutil
@@ -48,24 +49,20 @@ def test_dvc_repro(tmp_path):
     assert any((work / "data" / "feed-0.04" / "figures").glob("*.png"))
     second = sh(f"{dvc} repro", work, env)
     assert ran(second) == set(), second
-    cfg = work / "conf" / "config.yaml"
-    cfg.write_text(cfg.read_text().replace("feed: 0.04 ", "feed: 0.02 "))
-    third = sh(f"{dvc} repro", work, env)
-    # a smaller feed: linearize reruns (its param changed) but computes no load, so the lobe
-    # surface is untouched and `lobes` does not rerun; the feed's own stores are new
-    assert ran(third) == everything - {"lobes"}, third
-    assert "0 loads computed" in third
+    # a DVC experiment with a smaller feed: linearize reruns (its param changed) but computes no load,
+    # so the lobe surface is untouched and `lobes` does not rerun; the feed's own stores are new
+    exp = sh(f"{dvc} exp run -S conf/config.yaml:feed=0.02", work, env)
+    assert ran(exp) == everything - {"lobes"}, exp
+    assert "0 loads computed" in exp
     for name in ("slop.zarr", "timedomain.zarr", "comparison.zarr", "report.html"):
         assert (work / "data" / "feed-0.02" / name).exists(), name
-    # a DVC experiment with another feed, its metrics and plots
-    exp = sh(f"{dvc} exp run -S conf/config.yaml:feed=0.08", work, env)
-    assert "Running stage 'compare'" in exp
+    # its metrics and plots
     import json
 
     metrics = json.loads(sh(f"{dvc} metrics show --json", work, env))
     found = json.dumps(metrics)
-    assert '"agreement_fraction"' in found and '"feed": 0.08' in found
+    assert '"agreement_fraction"' in found and '"feed": 0.02' in found
     shown = sh(f"{dvc} exp show --no-pager --csv", work, env)
-    assert "agreement_fraction" in shown and "0.08" in shown
+    assert "agreement_fraction" in shown and "0.02" in shown
     plots = sh(f"{dvc} plots show --json", work, env)
     assert "boundaries.csv" in plots
