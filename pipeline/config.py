@@ -330,15 +330,73 @@ def _range(cfg, key, unit, minimum=0.0):
                           f"{step:g} {unit}; at most 1e7 (a coarser step or a smaller range)")
 
 
-def _positive_list(cfg, key, unit, *, allow_empty=True):
+def _within(key, value, lo, hi, unit, why) -> float:
+    """One number, a scalar key's or a list element's (``key`` is then ``name[i]``),
+    in [lo, hi]: the same check for both, so that a list holds only values its
+    scalar of the same kind could take. ``lo > 0``: zero and negatives are
+    refused as "must be > 0" first."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"{key}={value!r}: must be a finite number from {lo:g} to {hi:g} {unit}")
+    if lo > 0 and value <= 0:
+        raise ConfigError(f"{key}={value!r}: must be > 0; allowed from {lo:g} to {hi:g} {unit} ({why})")
+    if not lo <= value <= hi:
+        raise ConfigError(f"{key}={value!r}: must be from {lo:g} to {hi:g} {unit} ({why})")
+    return float(value)
+
+
+def _list(cfg, key, unit, *, allow_empty=True) -> list:
     values = OmegaConf.select(cfg, key)
     if not isinstance(values, (list, ListConfig)):
         raise ConfigError(f"{key}={values!r}: must be a list of numbers in {unit}")
     if not allow_empty and len(values) == 0:
         raise ConfigError(f"{key}: must have at least one value ({unit})")
-    for i, x in enumerate(values):
-        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) or x <= 0:
-            raise ConfigError(f"{key}[{i}]={x!r}: must be a finite number > 0 {unit}")
+    return list(values)
+
+
+def _list_within(cfg, key, lo, hi, unit, why, *, allow_empty=True) -> list[float]:
+    """Every element of a list key checked like the scalar of its kind (``_within``)."""
+    return [_within(f"{key}[{i}]", x, lo, hi, unit, why)
+            for i, x in enumerate(_list(cfg, key, unit, allow_empty=allow_empty))]
+
+
+#: feed per revolution, mm/rev: ``feed`` and every element of ``figures.feeds``. Below 1 um/rev the
+#: chip is far thinner than any cutting edge's radius (5-50 um): the edge ploughs, no chip forms
+#: and the cutting force is no longer Ks b h; above 2 mm/rev no grooving or turning insert cuts
+#: (grooving 0.02-0.5, heavy roughing up to about 1.5 mm/rev)
+FEED_RANGE = (1e-3, 2.0, "the orthogonal-cutting force Ks b h holds for chips from 1 um to 2 mm a revolution")
+#: hammer pulses. Peak force, N: the largest instrumented impact hammers (sledges for foundations and
+#: bridges) measure some tens of kN; 1e5 N is above all of them. 0.1 N is below the resolution of a
+#: hammer's force sensor (a light tap is about 10 N); the simulated response of a smaller one sinks
+#: into round-off (1e-300 N gives a "resonance" at 0.1 Hz).
+PEAK_FORCE_RANGE = (0.1, 1e5, "a modal-hammer blow: from below a force sensor's resolution to above the "
+                              "largest impact hammer's range")
+#: pulse duration, ms: from 10 us (10x shorter than a steel tip on steel, about 0.1 ms) up to what
+#: excites every frequency stored: a half-sine of duration T has its force spectrum at 10 % (-20 dB)
+#: of its static value at f T = 1.30 and a zero at f T = 1.5, where the compliance |X/F| divides by
+#: nothing and its "peak" is that zero (a 10 ms pulse puts the resonance at 250 Hz), so
+#: T <= 1.30 / impact.f_max (3.25 ms at 400 Hz)
+PULSE_MIN_MS, PULSE_FT_MAX = 1e-2, 1.30
+#: robust.precision, the bisection's relative precision of a*: coarser than 0.5 (a* known to within
+#: a factor 1.5) measures nothing; finer than 1e-4 is far below what the verdicts resolve (halving
+#: dt changes 0.2 % of the zones; the criterion's delta is 1 %) and only costs levels (17 at 1e-4,
+#: 8 at the default 0.05, from a_max / 1000)
+PRECISION_RANGE = (1e-4, 0.5)
+#: robust.max_perturbation, in feeds: the largest seeded waviness. Above 10 feeds (0.4 mm at
+#: 0.04 mm/rev, 1.6 mm at 0.16) it is no mark an earlier pass could leave (the chatter orbits
+#: here are below one feed) and the tool is out of the cut for most of each wave; below 0.01 feed
+#: the family is no larger than the local-stability kick and "robust" would mean nothing
+PERTURBATION_RANGE = (1e-2, 10.0)
+#: revolutions of a start (robust.revolutions, robust.refine_revolutions): the criterion's 11
+#: (first revolution and two 5-revolution windows) up to 10000 (166x the paper's 60)
+REVOLUTIONS_RANGE = (11.0, 10000.0)
+#: timedomain.kick, um: a *small* disturbance of the static equilibrium (the local, linear
+#: stability of the operating point, what SLOP predicts). At most a tenth of the feed h: the
+#: chip thickness, hence the cutting force, varies by at most 10 % and the tool stays in the
+#: cut (it leaves it at a kick of h); larger disturbances are the robust stage's
+#: (robust.max_perturbation). At least 1e-6 um (1 pm): the criterion counts window amplitudes
+#: below 1e-13 of max_deflection (round-off) as zero, and a kick of 0 leaves every cut at rest,
+#: i.e. "stable"
+KICK_MIN_UM, KICK_MAX_FEEDS = 1e-6, 0.1
 
 
 def _finite_leaves(node, prefix=""):
@@ -356,7 +414,7 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
     """Check every value before any computation; raise ConfigError naming the key.
     ``stages``: the stages this run will execute (some checks apply to them only)."""
     _finite_leaves(cfg)
-    _positive(cfg, "feed", "feed per revolution in mm/rev")
+    _within("feed", OmegaConf.select(cfg, "feed"), *FEED_RANGE[:2], "mm/rev", FEED_RANGE[2])
     for key, what in [("structure.mass", "kg"), ("structure.inertia", "kg m^2"),
                       ("structure.l1", "mm"), ("structure.l2", "mm"), ("structure.l3", "mm"),
                       ("cutting.ks", "specific cutting force in MPa"),
@@ -374,8 +432,11 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
     _range(cfg, "grid.spindle_speed", "rpm")
     _range(cfg, "grid.chip_width", "mm")
     _range(cfg, "figures.wide_speed", "rpm")
-    _positive_list(cfg, "figures.feeds", "mm/rev")
-    _positive_list(cfg, "figures.fig10_chip_widths", "mm")
+    _list_within(cfg, "figures.feeds", *FEED_RANGE[:2], "mm/rev", FEED_RANGE[2])  # each one like `feed`
+    b0, b1 = _num(cfg, "grid.chip_width.start"), _num(cfg, "grid.chip_width.stop")
+    _list_within(cfg, "figures.fig10_chip_widths", b0, b1, "mm",
+                 "Fig. 10 draws each width's lobe diagram on the SLOP map: within its chip widths, "
+                 "grid.chip_width.start..stop")
     if _num(cfg, "slop.baseline_load") < 0:
         raise ConfigError("slop.baseline_load: must be >= 0 N")
     if not isinstance(cfg.cluster.n_workers, int) or cfg.cluster.n_workers < 1:
@@ -406,19 +467,26 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
         raise ConfigError(f"timedomain.r0={_num(cfg, 'timedomain.r0'):g}: must be >= 0")
     if cfg.timedomain.start not in ("step", "static"):
         raise ConfigError(f"timedomain.start={cfg.timedomain.start!r}: allowed are 'step', 'static'")
-    if _num(cfg, "timedomain.kick") < 0:
-        raise ConfigError(f"timedomain.kick={_num(cfg, 'timedomain.kick'):g}: must be >= 0 um")
+    h_um = _num(cfg, "feed") * 1e3
+    _within("timedomain.kick", _num(cfg, "timedomain.kick"), KICK_MIN_UM, KICK_MAX_FEEDS * h_um, "um",
+            f"a small disturbance of the static equilibrium: at most {KICK_MAX_FEEDS:g} of the feed h = "
+            f"{h_um:g} um, so that the tool stays in the cut; larger disturbances are the robust stage's, "
+            "robust.max_perturbation")
     if not str(cfg.store.root):
         raise ConfigError("store.root: must be a directory path")
     # impact (hammer) pulses
-    peaks, durations = list(cfg.impact.peak_forces), list(cfg.impact.durations)
-    _positive_list(cfg, "impact.peak_forces", "N", allow_empty=False)
-    _positive_list(cfg, "impact.durations", "ms", allow_empty=False)
+    for key, what in (("impact.dt", "s"), ("impact.length", "s"), ("impact.f_max", "Hz")):
+        _positive(cfg, key, what)
+    peaks = _list_within(cfg, "impact.peak_forces", *PEAK_FORCE_RANGE[:2], "N", PEAK_FORCE_RANGE[2],
+                         allow_empty=False)
+    f_max = _num(cfg, "impact.f_max")
+    durations = _list_within(cfg, "impact.durations", PULSE_MIN_MS, PULSE_FT_MAX / f_max * 1e3, "ms",
+                             f"a half-sine pulse excites up to about {PULSE_FT_MAX:g} / duration: its force "
+                             f"spectrum is -20 dB there and zero at 1.5 / duration, so a longer pulse does not "
+                             f"measure the compliance up to impact.f_max={f_max:g} Hz")
     if len(peaks) != len(durations):
         raise ConfigError(f"impact.peak_forces ({len(peaks)}) and impact.durations ({len(durations)}): "
                           "need one duration per peak force")
-    for key, what in (("impact.dt", "s"), ("impact.length", "s"), ("impact.f_max", "Hz")):
-        _positive(cfg, key, what)
     from .model import durations as durations_s  # ms -> s at the one door
 
     seconds = durations_s(cfg)
@@ -442,9 +510,13 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
     for key, what in (("limits.memory_gib", "GiB"), ("limits.hours", "h"), ("limits.announce_s", "s")):
         _positive(cfg, key, what)
     # robust stability
-    _positive(cfg, "robust.max_perturbation", "the largest waviness amplitude, in feeds per revolution")
-    for key, lo, hi, what in (("robust.precision", 0.0, 1.0, "relative precision"),
-                              ("robust.rho", 0.0, 1.0, "fraction of the start's amplitude"),
+    _within("robust.max_perturbation", _num(cfg, "robust.max_perturbation"), *PERTURBATION_RANGE, "feeds",
+            "the largest seeded waviness, in feeds per revolution: a mark an earlier pass could leave, "
+            "larger than the local-stability kick")
+    _within("robust.precision", _num(cfg, "robust.precision"), *PRECISION_RANGE, "relative",
+            "relative precision of the bisection for the critical perturbation: a factor 1.5 at the "
+            "coarsest; finer than 1e-4 is below what the verdicts resolve")
+    for key, lo, hi, what in (("robust.rho", 0.0, 1.0, "fraction of the start's amplitude"),
                               ("robust.delta", -1e-300, 1.0, "relative decay per window")):
         if not lo < _num(cfg, key) < hi:
             raise ConfigError(f"{key}={_num(cfg, key):g}: must be in ({max(lo, 0):g}, {hi:g}) ({what})")
@@ -454,15 +526,20 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
     if not 0 <= _num(cfg, "robust.refine_band_sustained") <= 10:
         raise ConfigError(f"robust.refine_band_sustained={_num(cfg, 'robust.refine_band_sustained'):g}: must be in "
                           "[0, 10] (relative; 0: no cut is rerun)")
-    if not 11 <= _num(cfg, "robust.refine_revolutions") <= 10000:
+    if not REVOLUTIONS_RANGE[0] <= _num(cfg, "robust.refine_revolutions") <= REVOLUTIONS_RANGE[1]:
         raise ConfigError(f"robust.refine_revolutions={_num(cfg, 'robust.refine_revolutions'):g}: must be in "
                           "[11, 10000] (the revolutions of the undecided cuts' rerun)")
     for key in ("robust.width_margin", "robust.speed_margin"):
         if not 0 <= _num(cfg, key) < 1:
             raise ConfigError(f"{key}={_num(cfg, key):g}: must be in [0, 1) (relative)")
-    if cfg.robust.revolutions is not None and _num(cfg, "robust.revolutions") < 11:
-        raise ConfigError(f"robust.revolutions={_num(cfg, 'robust.revolutions'):g}: need at least 11 "
-                          "(the first revolution and two 5-revolution windows), or null")
+    if cfg.robust.revolutions is not None:
+        _within("robust.revolutions", _num(cfg, "robust.revolutions"), *REVOLUTIONS_RANGE, "revolutions",
+                "at least the first revolution and two 5-revolution windows of the criterion; or null: "
+                "timedomain.groove_depth / feed, as the sweep")
+    elif "robust" in stages and _num(cfg, "timedomain.groove_depth") / _num(cfg, "feed") < 11:
+        raise ConfigError(f"robust.revolutions=null: timedomain.groove_depth={_num(cfg, 'timedomain.groove_depth'):g} "
+                          f"mm at feed={_num(cfg, 'feed'):g} mm/rev gives fewer than the 11 revolutions the "
+                          "stability criterion needs (set robust.revolutions)")
     if "study" in stages:  # the study's definition, its values and its cost (pipeline/study.py; imported by
         import importlib  # name, so that only the study stage's code depends on it: dvc.yaml's deps)
 

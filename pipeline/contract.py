@@ -8,8 +8,12 @@ nothing to check. Checked: every store can prove it is whole (its manifest;
 for a sweep, its metadata and every block marked done), the dimensions,
 variables and units of its kind, ``units`` and ``long_name`` on every
 variable and coordinate, the recorded configuration, version, inputs, key and
-format; the catalogue is readable and names every experiment folder.
-Nothing is changed (a damaged sweep block is only reported).
+format; the catalogue is readable and names every experiment folder; every
+JSON file of the root the contract names (``JSON_FILES``: the catalogue,
+each experiment's ``experiment.json``, each feed's ``stages.json``, the
+figures' records, ``rates.json``, ``dvc/*.json``) is readable JSON of its
+shape, each problem naming the file. Nothing is changed (a damaged sweep
+block is only reported).
 """
 from __future__ import annotations
 
@@ -58,6 +62,124 @@ COORD_UNITS = {"load": "N", "spindle_speed": "rpm", "chip_width": "mm", "feed": 
 ATTRS = ("config", "pipeline_version", "input", "input_key", "format", "stage")
 #: stores written block by block (a sweep): checked by their metadata and done blocks
 SWEEPS = {"timedomain", "robust"}
+
+
+def _number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _shape_catalog(d) -> str | None:
+    from .experiment_store import FORMAT
+
+    if not isinstance(d, dict):
+        return "not a JSON object"
+    if d.get("format") != FORMAT:
+        return f"format {d.get('format')!r}, expected {FORMAT}"
+    exps = d.get("experiments")
+    if not isinstance(exps, dict):
+        return "no 'experiments' object"
+    for eid, e in exps.items():
+        if not isinstance(e, dict) or not isinstance(e.get("dir"), str) or not isinstance(e.get("params"), dict):
+            return f"experiment {eid!r} has no 'dir' and 'params'"
+        for part in ("feeds", "stages", "caches"):
+            if not isinstance(e.get(part, {}), dict):
+                return f"experiment {eid!r}: {part!r} is not an object"
+    if not isinstance(d.get("caches", {}), dict):
+        return "'caches' is not an object"
+    return None
+
+
+def _shape_experiment(d) -> str | None:
+    if not isinstance(d, dict) or not isinstance(d.get("id"), str) or not isinstance(d.get("params"), dict):
+        return "not an experiment's identity ({\"id\", \"params\", \"created\"})"
+    return None
+
+
+def _shape_stages(d) -> str | None:
+    if not isinstance(d, dict):
+        return "not a JSON object of stages"
+    for name, entry in d.items():
+        if not isinstance(entry, dict) or "summary" not in entry or "key" not in entry:
+            return f"stage {name!r}: not a record with 'summary' and 'key'"
+    return None
+
+
+def _shape_figures(d) -> str | None:
+    if not isinstance(d, dict) or not isinstance(d.get("key"), str) or not isinstance(d.get("files"), dict):
+        return "not a figures record ({\"key\", \"files\": {png: hash}})"
+    return None
+
+
+def _shape_rates(d) -> str | None:
+    if not isinstance(d, dict) or not _number(d.get("steps_per_second_per_worker")):
+        return "no number 'steps_per_second_per_worker'"
+    return None
+
+
+def _shape_dvc(d) -> str | None:
+    if not isinstance(d, dict) or not isinstance(d.get("stage"), str) or not isinstance(d.get("written"), dict):
+        return "not a stage's DVC record ({\"stage\", \"experiment\", \"key\", \"written\"})"
+    return None
+
+
+def _shape_metrics(d) -> str | None:
+    if not isinstance(d, dict) or not all(_number(v) for v in d.values()):
+        return "not a JSON object of numbers"
+    return None
+
+
+#: the JSON files of a store root (docs/contract.md): where they are (globs relative to the root; an
+#: experiment's folder is the root or ``experiments/<name>``), the shape each must have, and what a
+#: damaged one costs (said with the problem)
+JSON_FILES = {
+    "catalog.json": (("catalog.json",), _shape_catalog, "the next run rebuilds it from the stores"),
+    "experiment.json": (("experiment.json", "experiments/*/experiment.json"), _shape_experiment,
+                        "a catalogue rebuilt from the stores would leave this experiment out"),
+    "stages.json": (("feed-*/stages.json", "experiments/*/feed-*/stages.json"), _shape_stages,
+                    "the next run of this feed starts it afresh"),
+    "figures record": (("feed-*/figures/.*-figures.json", "experiments/*/feed-*/figures/.*-figures.json",
+                        "studies/*-figures/.*-figures.json", "experiments/*/studies/*-figures/.*-figures.json"),
+                       _shape_figures, "the next run of its stage draws the figures again"),
+    "rates.json": (("rates.json",), _shape_rates, "cost estimates use the default throughput until a sweep "
+                                                  "measures it again"),
+    "dvc/metrics.json": (("dvc/metrics.json",), _shape_metrics, "the next `dvc repro` of compare rewrites it"),
+    "dvc record": (("dvc/*.json",), _shape_dvc, "the next `dvc repro` of its stage rewrites it"),
+}
+
+
+def check_json(root: Path) -> list[str]:
+    """The JSON files of ``JSON_FILES`` under ``root``: readable JSON of their
+    shape (one problem per file, naming it), and every experiment folder with
+    an ``experiment.json`` listed in a readable catalogue."""
+    from .experiment_store import CATALOG, EXPERIMENT
+
+    root = Path(root)
+    problems, seen, parsed = [], set(), {}
+    for kind, (patterns, shape, cost) in JSON_FILES.items():
+        for pattern in patterns:
+            for path in sorted(root.glob(pattern)):
+                if path in seen or not path.is_file():
+                    continue
+                seen.add(path)
+                try:
+                    data = json.loads(path.read_text(encoding="utf-8"))
+                except (OSError, ValueError, UnicodeDecodeError) as exc:
+                    problems.append(f"{path}: not readable JSON ({exc}); {cost}")
+                    continue
+                reason = shape(data)
+                if reason is not None:
+                    problems.append(f"{path}: {reason}; {cost}")
+                    continue
+                parsed[path] = data
+    cat = parsed.get(root / CATALOG)
+    if cat is not None:
+        dirs = {e["dir"] for e in cat["experiments"].values()}
+        for exp in [root / EXPERIMENT, *sorted((root / "experiments").glob(f"*/{EXPERIMENT}"))]:
+            if exp.is_file():
+                rel = exp.parent.relative_to(root).as_posix() or "."
+                if rel not in dirs:
+                    problems.append(f"{exp}: experiment not in the catalogue (the next run adds it)")
+    return problems
 
 
 def _kind(path: Path) -> str | None:
@@ -123,8 +245,7 @@ def check_store(path: Path, kind: str) -> list[str]:
 
 def check(root: Path) -> tuple[int, list[str]]:
     """(stores checked, problems) of a store root."""
-    from .experiment_store import CATALOG, EXPERIMENT
-    from .store import DamagedStore, read_json
+    from .experiment_store import CATALOG
 
     root = Path(root)
     found = sorted((p, _kind(p)) for p in root.rglob("*.zarr")
@@ -133,22 +254,9 @@ def check(root: Path) -> tuple[int, list[str]]:
     problems = []
     for path, kind in found:
         problems += check_store(path, kind)
-    if (root / CATALOG).exists() or found:
-        try:
-            cat = read_json(root / CATALOG)
-            if cat is None:
-                problems.append(f"{root / CATALOG}: missing (the next run rebuilds it from the stores)")
-            else:
-                dirs = {e["dir"] for e in cat.get("experiments", {}).values()}
-                for exp in [root / EXPERIMENT, *(root / "experiments").glob(f"*/{EXPERIMENT}")]:
-                    if exp.exists():
-                        rel = exp.parent.relative_to(root).as_posix() or "."
-                        if rel not in dirs:
-                            problems.append(f"{exp}: experiment not in the catalogue (the next run adds it)")
-        except DamagedStore as exc:
-            problems.append(f"{exc} (the next run rebuilds it from the stores)")
-        except (KeyError, AttributeError, TypeError):
-            problems.append(f"{root / CATALOG}: not a catalogue")
+    if found and not (root / CATALOG).exists():
+        problems.append(f"{root / CATALOG}: missing (the next run rebuilds it from the stores)")
+    problems += check_json(root)
     return len(found), problems
 
 

@@ -5,6 +5,9 @@ its wall time at the measured rate. A run beyond ``limits.memory_gib`` or
 ``limits.hours`` is refused, naming the keys that drive the estimate, the
 estimate and the limit; raise the limit key for a run that really is that
 big. A run expected to take longer than ``limits.announce_s`` says so first.
+The robust stage's work depends on its own results (only the cuts whose
+largest seed chatters are bisected): its time is the bound of every cut
+bisected, and the messages say "up to".
 
 Rates: the time-domain integrators' throughput is the one the last sweep of
 this store measured (``<root>/rates.json``), else a conservative default;
@@ -39,6 +42,7 @@ class Cost:
     keys: str  # the configuration keys that drive it
     bytes: float
     seconds: float
+    bound: bool = False  # seconds is an upper bound (the work depends on results), not an estimate
 
 
 def steps_per_second(root) -> float:
@@ -110,12 +114,53 @@ def estimate(cfg, stages: list[str], model) -> list[Cost]:
                                       f"({per_cut:.3g} per cut at {td_speeds.min():g} rpm)",
                         "timedomain.dt, timedomain.groove_depth / feed, timedomain.spindle_speed, "
                         "timedomain.chip_width", per_cut * 8 * (chunk + 4), steps / (rate * workers)))
+    if "robust" in stages:
+        out.append(robust_cost(cfg, rate * workers))
     if "impact" in stages:
         n = float(cfg.impact.length) / float(cfg.impact.dt)
         pulses = len(cfg.impact.peak_forces)
         out.append(Cost("impact", f"{pulses} pulses of {n:.3g} steps", "impact.length, impact.dt",
                         n * 8 * 8 * 2, pulses * n / rate * 2))
     return out
+
+
+#: what drives the robust stage's cost
+ROBUST_KEYS = ("robust.revolutions (null: timedomain.groove_depth / feed), robust.refine_revolutions, "
+               "robust.precision, timedomain.dt, timedomain.spindle_speed, timedomain.chip_width")
+
+
+def robust_cost(cfg, rate: float) -> Cost:
+    """The robust stage (``pipeline.robust.simulate_block``) on the time-domain
+    grid, at most. Per cut: the step start of ``R`` revolutions
+    (``robust.revolutions``, or the sweep's groove_depth / feed), then the
+    local start, the seeded start at ``a_max``, the bisection's bottom at
+    ``a_max / 1000`` and one start per bisection level (``robust.precision``),
+    each of ``R`` revolutions plus its rerun of ``robust.refine_revolutions``
+    when that is longer. That is every cut bisected and rerun; a real map
+    bisects only its unsafe cuts and may reuse the sweep's step starts
+    (README: 1.7-3.6x the sweep's steps), hence ``bound``. Memory: the longest
+    start's signal, as the sweep's."""
+    from .physics.robust import bisect_levels
+
+    td_speeds = grid_values(cfg.timedomain.spindle_speed)
+    td_chip = grid_values(cfg.timedomain.chip_width)
+    dt = float(cfg.timedomain.dt)
+    revs = (float(cfg.robust.revolutions) if cfg.robust.revolutions is not None
+            else float(cfg.timedomain.groove_depth) / float(cfg.feed))
+    refine = float(cfg.robust.refine_revolutions)
+    rerun = refine if refine > revs else 0.0
+    # the bisection runs in log space from a_max / 1000 to a_max, whatever robust.max_perturbation is
+    levels = bisect_levels(1e-3, 1.0, float(cfg.robust.precision))
+    starts = 3 + levels  # local, seeded at a_max, the bottom a_max / 1000, one per level
+    per_cut_revs = revs + starts * (revs + rerun)
+    steps = sweep_steps(td_speeds, td_chip.size, per_cut_revs, dt)
+    longest = max(revs, rerun) * 60.0 / (float(td_speeds.min()) * dt)
+    chunk = int(cfg.timedomain.chunk)
+    return Cost("robust", f"{td_chip.size * td_speeds.size} cuts, at most {steps:.3g} integration steps (per cut "
+                          f"the step start and {starts} more: local, seeded, the bisection's bottom and its "
+                          f"{levels} levels, of {revs:g}" + (f" + {rerun:g}" if rerun else "") +
+                          f" revolutions; {longest:.3g} steps for the longest at {td_speeds.min():g} rpm)",
+                ROBUST_KEYS, longest * 8 * (chunk + 4), steps / rate, bound=True)
 
 
 def check(cfg, stages: list[str], model, echo=print) -> list[Cost]:
@@ -132,12 +177,15 @@ def check(cfg, stages: list[str], model, echo=print) -> list[Cost]:
     if not math.isfinite(total) or total > float(cfg.limits.hours) * 3600:
         worst = max(costs, key=lambda c: c.seconds)
         raise ConfigError(
-            f"{worst.keys}: stage {worst.stage} would take about {_duration(worst.seconds)} ({worst.what}, "
+            f"{worst.keys}: stage {worst.stage} would take {'up to' if worst.bound else 'about'} "
+            f"{_duration(worst.seconds)} ({worst.what}, "
             f"at the measured rates); the limit is limits.hours={float(cfg.limits.hours):g} h (raise it for a run "
             "that really is that long)")
     if total > float(cfg.limits.announce_s):
-        parts = "; ".join(f"{c.stage}: {c.what}, about {_duration(c.seconds)}" for c in costs if c.seconds > 1)
-        echo(f"[  estimate] this run will take about {_duration(total)} ({parts})")
+        parts = "; ".join(f"{c.stage}: {c.what}, {'up to' if c.bound else 'about'} {_duration(c.seconds)}"
+                          for c in costs if c.seconds > 1)
+        echo(f"[  estimate] this run will take {'up to' if any(c.bound for c in costs) else 'about'} "
+             f"{_duration(total)} ({parts})")
     return costs
 
 

@@ -436,8 +436,8 @@ def select(root, params: dict) -> tuple[str, dict]:
 
         eid, entry = next(iter(matches.items()))
         other = {k: v for k, v in differing(entry["params"], defaults).items() if k not in params}
-        warnings.warn(f"no experiment of {root} has {describe(params) if params else 'the defaults'} with the "
-                      f"defaults for the keys not given; opening the only one that matches, {eid}, which differs "
+        wanted = f"{describe(params)} with the defaults for the keys not given" if params else "the defaults"
+        warnings.warn(f"no experiment of {root} has {wanted}; opening the only one that matches, {eid}, which differs "
                       f"from the defaults in {describe(other)} (give those keys to make this explicit)",
                       UserWarning, stacklevel=4)
         return eid, entry

@@ -6,8 +6,8 @@ Integrity
 Every array chunk carries a CRC-32C checksum (zarr's ``crc32c`` codec after
 ``zstd``): a flipped bit makes the read fail instead of returning another
 number. Every store written whole (``write_atomic``) carries
-``manifest.json``: the size and CRC-32C of every file it consists of, written
-last. ``verify`` checks the manifest: a deleted chunk (which zarr would
+``manifest.json``: the size and BLAKE2b hash of every file it consists of,
+written last. ``verify`` checks the manifest: a deleted chunk (which zarr would
 silently read as the fill value), a truncated or garbage ``zarr.json`` and a
 flipped bit anywhere are each reported as ``DamagedStore`` naming the store
 and the file. The time-domain sweep, written region by region, keeps a
@@ -96,12 +96,6 @@ def file_hash(data: bytes) -> str:
     return hashlib.blake2b(data, digest_size=8).hexdigest()
 
 
-def crc32c(data: bytes) -> int:
-    import google_crc32c
-
-    return int(google_crc32c.value(data))
-
-
 def _files(path: Path) -> list[Path]:
     return sorted(p for p in path.rglob("*") if p.is_file() and p.name != MANIFEST)
 
@@ -166,7 +160,7 @@ def _is_sweep(man: dict) -> bool:
 
 
 def check_file(path: Path, rel: str, entry) -> None:
-    """One manifest entry: ``[size, crc32c]``, or a list of such pairs any of
+    """One manifest entry: ``[size, hash]`` (``file_hash``), or a list of such pairs any of
     which may match (a file being replaced by a rename)."""
     options = entry if entry and isinstance(entry[0], list) else [entry]
     try:
@@ -246,10 +240,37 @@ def write_atomic(ds, path: Path) -> Path:
 
 
 def fresh_dir(path: Path, kind: str) -> Path:
-    """A new empty folder ``<name>.<kind>-<random>`` beside ``path``."""
-    import tempfile
+    """A new empty folder ``<name>.<kind>-<random>`` beside ``path``, with the
+    mode a plain ``mkdir`` gives (``0o777`` less the umask): it becomes the
+    store, which others sharing the store root must be able to read."""
+    return _create_new(Path(path).parent, f"{Path(path).name}.{kind}-", directory=True)[0]
 
-    return Path(tempfile.mkdtemp(dir=Path(path).parent, prefix=f"{Path(path).name}.{kind}-"))
+
+def _create_new(parent: Path, prefix: str, *, directory: bool) -> tuple[Path, int | None]:
+    """Create ``<parent>/<prefix><random>``, a new folder or a new file opened
+    for writing (its descriptor returned), as ``tempfile.mkdtemp`` and
+    ``mkstemp`` do (an unpredictable name, created exclusively: nothing
+    already there, a planted symbolic link included, is followed or reused),
+    but with the mode a plain ``open()`` / ``mkdir()`` gives: ``0o666`` /
+    ``0o777`` less the process's umask, applied by the operating system itself
+    (so the umask is never read or changed here, which would race with other
+    threads, and a default ACL of the folder applies as usual). ``mkstemp``
+    and ``mkdtemp`` create 0600 / 0700, which a rename keeps: a store root
+    shared with a group would hold files only their writer can read."""
+    import secrets
+
+    flags = (os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0) | getattr(os, "O_NOINHERIT", 0)
+             | getattr(os, "O_CLOEXEC", 0))
+    for _ in range(100):
+        candidate = Path(parent) / f"{prefix}{secrets.token_hex(6)}"
+        try:
+            if directory:
+                os.mkdir(candidate, 0o777)
+                return candidate, None
+            return candidate, os.open(candidate, flags, 0o666)
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"no unused temporary name {prefix}* in {parent}")
 
 
 def recover(path: Path) -> list[str]:
@@ -330,12 +351,12 @@ def open_dataset(path: Path, *, eager: bool = True, check: bool = True):
 # small files
 # ---------------------------------------------------------------------------
 def write_text(path: Path, text: str | bytes) -> Path:
-    """Write a file atomically (temporary file beside it, then rename)."""
-    import tempfile
-
+    """Write a file atomically (temporary file ``.<name>.tmp-<random>`` beside
+    it, then rename), with the mode a plain ``open()`` gives a new file
+    (``0o666`` less the umask: 0644 under umask 022)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.tmp-")
+    tmp, fd = _create_new(path.parent, f".{path.name}.tmp-", directory=False)
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(text if isinstance(text, bytes) else text.encode("utf-8"))

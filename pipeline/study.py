@@ -1122,10 +1122,11 @@ class RegionWriter:
 
 
 def _tmp_dir(path: Path) -> Path:
-    """A new empty folder ``<name>.tmp-<random>`` beside the store (``store.recover`` removes leftovers)."""
-    import tempfile
+    """A new empty folder ``<name>.tmp-<random>`` beside the store, with a plain mkdir's mode
+    (``store.fresh_dir``; ``store.recover`` removes leftovers)."""
+    from .store import fresh_dir
 
-    return Path(tempfile.mkdtemp(dir=Path(path).parent, prefix=f"{Path(path).name}.tmp-"))
+    return fresh_dir(path, "tmp")
 
 
 def _consolidate(path: Path, **attrs) -> None:

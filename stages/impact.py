@@ -13,6 +13,7 @@ import xarray as xr
 from pipeline import store
 from pipeline.context import Context, existing
 from pipeline.model import pulses, to_um
+from pipeline.physics import SolverError
 from pipeline.physics.impact import impact_compliance
 from pipeline.physics.structure import modes, receptance
 from pipeline.store import variable
@@ -26,11 +27,15 @@ def compute(ctx: Context) -> xr.Dataset:
     imp = ctx.cfg.impact
     dt, length, f_max = float(imp.dt), float(imp.length), float(imp.f_max)
     rows, joint_max, freq = [], [], None
-    for peak, dur in zip(peaks, durations):
-        r = impact_compliance(structure, law, peak=peak, duration=dur, dt=dt, length=length, f_max=f_max)
-        if r["residual"] > 1e-2:
-            raise RuntimeError(f"impact.length={length} s: the response to the {peak:g} N pulse has not "
-                               f"decayed ({r['residual']:.1%} of its maximum at the end); use a longer record")
+    for i, (peak, dur) in enumerate(zip(peaks, durations)):
+        pulse = f"pulse {i} (impact.peak_forces[{i}]={peak:g} N, impact.durations[{i}]={dur * 1e3:g} ms)"
+        try:  # a response that is not finite is refused, never stored as NaNs
+            r = impact_compliance(structure, law, peak=peak, duration=dur, dt=dt, length=length, f_max=f_max)
+        except SolverError as exc:
+            raise SolverError(f"impact.peak_forces[{i}], impact.durations[{i}]: {exc}") from None
+        if not r["residual"] <= 1e-2:
+            raise SolverError(f"impact.length={length:g} s: the response to {pulse} has not decayed "
+                              f"({r['residual']:.1%} of its maximum at the end); use a longer record")
         joint_max.append(r["max_joint_deflection"])
         rows.append(r)
         freq = r["frequency"]

@@ -170,3 +170,112 @@ def test_a_solver_failure_names_the_model_not_a_traceback(tmp_path):
     assert proc.returncode == 2, proc.stderr
     assert "static" in proc.stderr and "joint.table" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+# ---------------------------------------------------------------------------
+# plausible ranges: list elements like the scalar of their kind, the robust stage, the kick
+# ---------------------------------------------------------------------------
+@pytest.mark.parametrize("overrides,message", [
+    # hammer pulses: a blow of 0.1 N .. 1e5 N; 1e300 N used to store NaN compliance with exit 0
+    (["stage=impact", "impact.peak_forces=[1e300,1e12,1,1]"], r"impact\.peak_forces\[0\]=1e\+300: .*0\.1 to 100000 N"),
+    (["impact.peak_forces=[50,500,1000,2e5]"], r"impact\.peak_forces\[3\]=200000\.0: .*100000 N"),
+    (["impact.peak_forces=[1e-300,500,1000,2000]"], r"impact\.peak_forces\[0\]"),   # 0.1 Hz "resonance"
+    (["impact.durations=[2,2,2,10]"], r"impact\.durations\[3\]=10\.0: .*3\.25 ms.*impact\.f_max=400"),
+    (["impact.durations=[1e-300,2,2,2]"], r"impact\.durations\[0\]"),  # was named impact.dt only
+    # figures.feeds: each element like `feed`
+    (["figures.feeds=[0.04,10]"], r"figures\.feeds\[1\]=10\.0: .*0\.001 to 2 mm/rev"),
+    (["feed=3"], r"feed=3\.0: .*0\.001 to 2 mm/rev"),
+    (["feed=1e-300"], r"feed=1e-300: .*0\.001 to 2 mm/rev"),
+    # Fig. 10's chip widths lie on the SLOP grid (1e9 mm allocated 261 GiB after files were written)
+    (["figures.fig10_chip_widths=[1e9]"], r"figures\.fig10_chip_widths\[0\]=1000000000\.0: .*0\.5 to 5 mm.*grid\.chip_width"),
+    (["figures.fig10_chip_widths=[2,0.1]"], r"figures\.fig10_chip_widths\[1\]=0\.1: .*0\.5 to 5 mm"),
+    (["grid.chip_width.stop=3"], r"figures\.fig10_chip_widths\[1\]=3\.5: .*0\.5 to 3 mm"),  # the range follows the grid
+    # robust stage
+    (["stage=robust", "robust.revolutions=1e9"], r"robust\.revolutions=1000000000\.0: .*11 to 10000"),
+    (["stage=robust", "robust.precision=1e-300"], r"robust\.precision=1e-300: .*0\.0001 to 0\.5"),
+    (["stage=robust", "robust.precision=0.9"], r"robust\.precision=0\.9: .*0\.0001 to 0\.5"),
+    (["stage=robust", "robust.max_perturbation=1e300"], r"robust\.max_perturbation=1e\+300: .*0\.01 to 10 feeds"),
+    (["stage=robust", "feed=0.5"], r"robust\.revolutions=null: .*11 revolutions"),  # 4.8 revolutions per start
+    # the static start's kick: a small disturbance, at most a tenth of the feed
+    (["timedomain.start=static", "timedomain.kick=1e300"], r"timedomain\.kick=1e\+300: .*to 4 um.*robust\.max_perturbation"),
+    (["timedomain.start=static", "timedomain.kick=1e6"], r"timedomain\.kick=1000000\.0: .*to 4 um"),   # 1 m
+    (["timedomain.start=static", "feed=0.02", "timedomain.kick=3"], r"timedomain\.kick=3\.0: .*to 2 um"),
+    (["timedomain.start=static", "timedomain.kick=0"], r"timedomain\.kick=0\.0: must be > 0"),  # every cut at rest
+])
+def test_implausible_values_and_list_elements_are_refused_before_any_work(cfg_factory, tmp_path, overrides, message):
+    cfg = cfg_factory(*overrides)
+    with pytest.raises(ConfigError, match=message):
+        run(cfg, echo=lambda *_: None)
+    assert not (tmp_path / "data").exists()
+
+
+def test_the_bounds_admit_the_shipped_defaults_and_their_edges(cfg_factory):
+    from pipeline.config import check_values
+
+    for overrides in ([], ["figures.fig10_chip_widths=[0.5,5]", "impact.peak_forces=[0.1,1e5]",
+                           "impact.durations=[0.01,3.25]", "impact.dt=5e-7", "figures.feeds=[0.001,2]"],
+                      ["feed=0.001", "timedomain.kick=0.1"], ["timedomain.kick=4", "robust.precision=1e-4",
+                                                              "robust.max_perturbation=10", "robust.revolutions=10000"]):
+        check_values(cfg_factory(*overrides), ["linearize", "robust", "impact", "figures"])
+
+
+@pytest.mark.parametrize("feed,ratio,finer_ratio", [
+    (0.04, 12, 21),  # 60 revolutions a start, no rerun (30 < 60), 8 levels: 60 + (3 + 8) 60 = 12 x 60; 17: 21 x 60
+    (0.16, 34, 61),  # 15 revolutions, rerun with 30: 15 + (3 + 8) (15 + 30) = 34 x 15; 17 levels: 61 x 15
+])
+def test_the_robust_stage_is_in_the_cost_estimate(cfg_factory, feed, ratio, finer_ratio):
+    """Its bound: per cut the step start and (3 + bisection levels) starts of its revolutions (plus the
+    rerun when refine_revolutions is longer), on the time-domain grid: a multiple of the sweep's steps."""
+    from pipeline import cost
+    from pipeline.model import build
+
+    cfg = cfg_factory(f"feed={feed}", "stage=robust")
+    costs = {c.stage: c for c in cost.estimate(cfg, ["timedomain", "robust"], build(cfg))}
+    assert costs["robust"].bound and not costs["timedomain"].bound
+    assert costs["robust"].seconds / costs["timedomain"].seconds == pytest.approx(ratio)
+    finer = cfg_factory(f"feed={feed}", "stage=robust", "robust.precision=1e-4")  # 17 levels instead of 8
+    assert cost.estimate(finer, ["robust"], build(finer))[0].seconds == pytest.approx(
+        costs["timedomain"].seconds * finer_ratio)
+
+
+def test_a_robust_run_beyond_the_limits_is_refused_naming_its_keys_and_the_limit(cfg_factory, tmp_path):
+    from pipeline import cost
+    from pipeline.model import build
+
+    huge = cfg_factory("stage=robust", "robust.revolutions=10000", "robust.precision=1e-4", small=False)
+    with pytest.raises(ConfigError, match=r"robust\.revolutions.*robust\.precision.*stage robust would take up to "
+                                          r"5\.0 h.*limits\.hours=4 h"):
+        run(huge, echo=lambda *_: None)
+    assert not (tmp_path / "data").exists()
+    said = []
+    raised = cfg_factory("stage=robust", "robust.revolutions=10000", "robust.precision=1e-4", "limits.hours=6",
+                         small=False)
+    cost.check(raised, ["linearize", "robust"], build(raised), echo=said.append)  # accepted with the limit raised
+    assert said and "this run will take up to" in said[0] and "robust" in said[0]
+
+
+def test_a_pulse_with_a_non_finite_response_is_refused_not_stored(cfg_factory):
+    """The second line behind the range of impact.peak_forces: the stage refuses NaNs, naming the pulse."""
+    from pipeline.physics import SolverError
+
+    from .conftest import run_stages, store_path
+
+    cfg = cfg_factory("impact.peak_forces=[1e300]", "impact.durations=[2]")  # run_stages skips check_values
+    with pytest.raises(SolverError, match=r"impact\.peak_forces\[0\].*1e\+300 N, 2 ms pulse.*not finite"):
+        run_stages(cfg, "impact")
+    assert not store_path(cfg, "impact").exists()
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["stage=impact", "impact.peak_forces=[1e300,1e12,1,1]"], "impact.peak_forces[0]=1e+300"),
+    (["figures.fig10_chip_widths=[1e9]"], "grid.chip_width"),
+    (["stage=robust", "robust.revolutions=1e9"], "robust.revolutions=1000000000.0"),
+    (["stage=robust", "robust.precision=1e-300"], "robust.precision=1e-300"),
+    (["timedomain.start=static", "timedomain.kick=1e300"], "timedomain.kick=1e+300"),
+])
+def test_the_audits_commands_are_refused_with_exit_2(tmp_path, args, needle):
+    proc, root = cli(tmp_path, *args)
+    assert proc.returncode == 2, proc.stderr
+    assert needle in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not root.exists()

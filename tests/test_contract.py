@@ -3,6 +3,7 @@ and it can fail."""
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 from pipeline.contract import CONTRACT, check
 
@@ -39,3 +40,57 @@ def test_the_check_passes_a_fresh_store_and_fails_a_broken_one(cfg_factory):
     assert any("b_crit has no units" in p for p in problems)
     proc = subprocess.run([sys.executable, "-m", "pipeline", "check", root], capture_output=True, text=True, cwd=REPO)
     assert proc.returncode == 1
+
+
+def _truncate(path):
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+
+
+def test_the_check_names_a_truncated_or_misshapen_json_file_of_the_root(cfg_factory, tmp_path):
+    """The root's JSON files (catalog.json, experiment.json, feed-<h>/stages.json,
+    rates.json, ...) are checked too: a truncated stages.json used to pass as
+    0 problems."""
+    import json
+    import shutil
+
+    from pipeline.run import run
+
+    cfg = cfg_factory("stage=slop")
+    run(cfg, echo=lambda *_: None)  # through the runner: stages.json, catalog.json, experiment.json
+    base = Path(cfg.store.root)
+    (base / "rates.json").write_text(json.dumps({"steps_per_second_per_worker": 1.5e6}))
+    exp = next(base.glob("experiments/*/experiment.json")).parent.relative_to(base).as_posix()  # small grids
+    stages_log = base / exp / "feed-0.04" / "stages.json"
+    assert {"linearize", "lobes", "slop"} <= set(json.loads(stages_log.read_text()))
+    assert check(base) == (3, [])
+    cases = {f"{exp}/feed-0.04/stages.json": _truncate, f"{exp}/experiment.json": _truncate,
+             "catalog.json": _truncate, "rates.json": _truncate}
+    for k, (rel, damage) in enumerate(cases.items()):
+        root = shutil.copytree(base, tmp_path / f"copy{k}")
+        damage(root / rel)
+        n, problems = check(root)
+        assert n == 3
+        named = [p for p in problems if p.startswith(f"{root / rel}: not readable JSON")]
+        assert len(named) == 1, (rel, problems)
+        if rel.endswith("stages.json"):  # on the command line: exit 1, the file named
+            proc = subprocess.run([sys.executable, "-m", "pipeline", "check", str(root)], capture_output=True,
+                                  text=True, cwd=REPO)
+            assert proc.returncode == 1 and str(root / rel) in proc.stdout, proc.stdout
+            assert "3 stores checked, 1 problems" in proc.stdout, proc.stdout
+    # readable JSON of the wrong shape is named too
+    shapes = {f"{exp}/feed-0.04/stages.json": ["slop"], f"{exp}/feed-0.04/stages.json#entry": {"slop": "done"},
+              f"{exp}/experiment.json": {"params": {}}, "catalog.json": {"format": 1, "experiments": []},
+              "rates.json": {"steps_per_second_per_worker": "fast"}}
+    for k, (rel, value) in enumerate(shapes.items()):
+        rel = rel.split("#")[0]
+        root = shutil.copytree(base, tmp_path / f"shape{k}")
+        (root / rel).write_text(json.dumps(value))
+        problems = check(root)[1]
+        assert len([p for p in problems if p.startswith(f"{root / rel}: ")]) == 1, (rel, problems)
+    # an experiment folder the catalogue does not list is still reported
+    root = shutil.copytree(base, tmp_path / "unlisted")
+    cat = json.loads((root / "catalog.json").read_text())
+    cat["experiments"] = {}
+    (root / "catalog.json").write_text(json.dumps(cat))
+    assert any("experiment not in the catalogue" in p for p in check(root)[1])

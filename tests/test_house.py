@@ -8,6 +8,7 @@ import ast
 import json
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
@@ -84,6 +85,89 @@ def test_no_stage_imports_another_stage():
                 assert not mod.startswith("stages."), (path, mod)
             if isinstance(node, ast.Import):
                 assert not any(a.name.startswith("stages") for a in node.names), path
+
+
+
+# --------------------------------------------------------------------------- packaging
+def _pyproject() -> dict:
+    import tomllib
+
+    return tomllib.loads((REPO / "pyproject.toml").read_text())
+
+
+def _code_files():
+    for top in ("pipeline", "stages"):
+        for path in sorted((REPO / top).rglob("*.py")):
+            if "__pycache__" not in path.parts:
+                yield path
+
+
+def test_every_package_and_template_is_in_the_wheel():
+    """A non-editable install (``pip install .``, a wheel) gets every package
+    under pipeline/ and stages/ (every folder with .py files) and the Jinja2
+    templates of the reports: pyproject's package list once omitted
+    pipeline.plotting and the templates."""
+    from fnmatch import fnmatch
+
+    from setuptools import find_packages
+
+    tool = _pyproject()["tool"]["setuptools"]
+    on_disk = {path.parent.relative_to(REPO).as_posix().replace("/", ".") for path in _code_files()}
+    assert {"pipeline", "pipeline.physics", "pipeline.plotting", "stages"} <= on_disk
+    for pkg in on_disk:  # a folder without __init__.py would be left out by find (and is no regular package)
+        assert (REPO / pkg.replace(".", "/") / "__init__.py").is_file(), pkg
+    if "packages" in tool and isinstance(tool["packages"], list):
+        declared = set(tool["packages"])
+    else:
+        find = tool["packages"]["find"]
+        declared = set()
+        for where in find.get("where", ["."]):
+            declared |= set(find_packages(str(REPO / where), include=find.get("include", ("*",)),
+                                          exclude=find.get("exclude", ())))
+    assert on_disk <= declared, f"packages not in pyproject.toml: {sorted(on_disk - declared)}"
+    assert not {p for p in declared if p.split(".")[0] not in ("pipeline", "stages")}, declared  # no tests/, ...
+    # the templates, where pipeline/report.py loads them from, are package data of pipeline
+    import pipeline.report
+
+    folder = Path(pipeline.report.__file__).parent / "templates"
+    templates = sorted(p.relative_to(folder.parent).as_posix() for p in folder.iterdir() if p.is_file())
+    assert {"templates/report.html.j2", "templates/index.html.j2"} <= set(templates)
+    assert tool.get("include-package-data", True) or tool.get("package-data")
+    data = tool.get("package-data", {})
+    for rel in templates:
+        assert any(fnmatch(rel, pattern) for pattern in data.get("pipeline", []) + data.get("*", [])), \
+            f"pipeline/{rel} is not declared as package data"
+    assert pipeline.report._env().get_template("report.html.j2").filename.startswith(str(folder))
+
+
+def test_every_imported_distribution_is_a_declared_dependency():
+    """What pipeline/ and stages/ import (at the top or inside a function) is
+    declared in pyproject's dependencies, so a non-editable install into a
+    fresh environment has it (filelock, jinja2, pandas, google-crc32c, ...)."""
+    import re
+    from importlib.metadata import packages_distributions
+
+    def norm(name):
+        return re.sub(r"[-_.]+", "-", name).lower()
+
+    declared = {norm(re.match(r"[A-Za-z0-9_.-]+", req).group()) for req in _pyproject()["project"]["dependencies"]}
+    imported = set()
+    for path in _code_files():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                imported |= {a.name.split(".")[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                imported.add(node.module.split(".")[0])
+    third_party = imported - set(sys.stdlib_module_names) - {"pipeline", "stages", "__future__"}
+    assert {"filelock", "jinja2", "pandas", "tqdm", "SALib", "zarr"} <= third_party
+    dists = packages_distributions()
+    missing = {}
+    for mod in sorted(third_party):
+        names = {norm(d) for d in dists.get(mod, [])}
+        assert names, f"{mod} is imported but no installed distribution provides it"
+        if not names & declared:
+            missing[mod] = sorted(names)
+    assert not missing, f"imported but not in pyproject.toml's dependencies: {missing}"
 
 
 # --------------------------------------------------------------------------- a new joint law

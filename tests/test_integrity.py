@@ -275,6 +275,7 @@ BLOCK_CASES = [
     ("deleted chunk", "max_deflection/c/2/2", 6),
     ("flipped bit", "amplitude/c/2/2", 6),
     ("flipped bit", "done/c/0/2", 12),
+    ("deleted chunk", "done/c/1/1", 16),  # a finished sweep: a block not done lost its chunk
 ]
 
 
@@ -372,3 +373,66 @@ def test_undamaged_sweep_loads_and_checks_clean(sweeps):
     assert contract.check(root)[1] == []
     man = store.read_manifest(sweep_of(root))
     assert man.get("sweep") is True and "spindle_speed/c/0" in man["files"]  # kept by finish
+
+
+# ---------------------------------------------------------------------------
+# permissions: what is written atomically is readable as a plain open() makes it
+# ---------------------------------------------------------------------------
+@pytest.fixture
+def umask_022():
+    old = os.umask(0o022)
+    try:
+        yield
+    finally:
+        os.umask(old)
+
+
+@pytest.mark.skipif(os.name != "posix", reason="POSIX file modes")
+def test_atomically_written_files_get_the_mode_of_a_plain_open(tmp_path, umask_022):
+    """``write_text`` and ``write_atomic`` used to create through ``mkstemp`` /
+    ``mkdtemp`` (0600 / 0700, kept by the rename): report.html, slop.csv,
+    stages.json, catalog.json, every store's manifest.json and the store itself
+    were unreadable to the others sharing a store root."""
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+    assert plain.stat().st_mode & 0o777 == 0o644
+    for name, text in (("report.html", "<html></html>"), ("stages.json", "{}"), ("slop.csv", b"a,b\n")):
+        path = store.write_text(tmp_path / "feed-0.04" / name, text)
+        assert path.stat().st_mode & 0o777 == 0o644, name
+    # replacing an existing file: the new one has the same mode
+    path = store.write_text(tmp_path / "feed-0.04" / "stages.json", '{"slop": {}}')
+    assert path.stat().st_mode & 0o777 == 0o644 and json.loads(path.read_text()) == {"slop": {}}
+    # a whole store: its folder as mkdir makes it, its files (manifest.json, zarr.json, chunks) as open()
+    ds = xr.Dataset({"b": store.variable(("n",), np.arange(3.0), "mm", "b")},
+                    coords={"n": store.variable(("n",), np.arange(3), "rpm", "n")})
+    target = tmp_path / "feed-0.04" / "slop.zarr"
+    with store.lock(target):
+        store.write_atomic(ds, target)
+        store.write_atomic(ds, target)  # replacing an old one too
+    assert target.stat().st_mode & 0o777 == 0o755
+    for p in [target, *target.rglob("*")]:
+        assert p.stat().st_mode & 0o777 == (0o755 if p.is_dir() else 0o644), p
+    assert {"manifest.json", "zarr.json"} <= {p.name for p in target.iterdir()}
+    # no temporary is left, and the umask is followed, not a fixed mode
+    assert not list(tmp_path.rglob("*.tmp-*"))
+    os.umask(0o077)
+    assert store.write_text(tmp_path / "private.json", "{}").stat().st_mode & 0o777 == 0o600
+    assert store.fresh_dir(tmp_path / "private.zarr", "tmp").stat().st_mode & 0o777 == 0o700
+
+
+@pytest.mark.skipif(os.name != "posix", reason="POSIX file modes")
+def test_a_store_root_written_under_umask_022_is_readable_by_others(tmp_path, umask_022):
+    """A whole run (stage=slop): every file and folder it leaves is readable by
+    others (but the experiments' in-use locks, ``.locks/<id>.db``: filelock's
+    ReadWriteLock creates its SQLite file 0600, outside the store's writers)."""
+    root = tmp_path / "data"
+    quiet(cfg_at(root, "stage=slop", "feed=0.04"))
+    names = set()
+    for p in [root, *root.rglob("*")]:
+        if p.parent.name == ".locks" and p.suffix == ".db":
+            continue
+        names.add(p.name)
+        want = 0o055 if p.is_dir() else 0o044
+        assert p.stat().st_mode & want == want, f"{p}: mode {p.stat().st_mode & 0o777:o}"
+    assert {"report.html", "slop.csv", "stages.json", "catalog.json", "experiment.json", "manifest.json",
+            "zarr.json", "slop.zarr"} <= names

@@ -204,3 +204,50 @@ def test_a_second_writer_of_the_same_sweep_store_is_refused(tmp_path):
         holder.wait()
     with lock(target, wait=0):  # released when its holder died
         pass
+
+
+def test_the_report_marks_what_another_configuration_made(cfg_factory):
+    """pipeline/report.py compares each store's, stage line's and figure record's
+    key with the one this run's configuration gives: figures drawn at another
+    ``figures.dpi`` (not part of the experiment's identity, so the same
+    experiment and report) and a store whose recorded key is not the run's are
+    marked; what matches is not."""
+    import re
+
+    import xarray as xr
+
+    from pipeline import report
+    from pipeline.store import lock, write_atomic
+
+    from .conftest import context
+
+    feeds = "figures.feeds=[0.04]"
+    quiet(cfg_factory("stage=figures", "figures.dpi=30", feeds))
+    page = store_path(cfg_factory(), "slop").parent / "report.html"
+    html = page.read_text()
+    assert 'class="stale"' not in html and "another configuration" not in html
+    assert html.count("<figure") >= 6
+
+    cfg = cfg_factory("stage=slop", "figures.dpi=31", feeds)  # the same experiment, another figures key
+    quiet(cfg)
+    assert page.read_text().count('<figure class="stale">') == html.count("<figure")
+    html = page.read_text()
+    assert html.count("drawn from another configuration than this run's") == html.count("<figure")
+    rows = {m.group(1): m.group(0) for m in re.finditer(r"<tr[^>]*><td>(\w+)</td>.*?</tr>", html)}
+    assert 'class="stale"' in rows["figures"] and "(made from another configuration" in rows["figures"]
+    assert all('class="stale"' not in rows[s] for s in ("linearize", "lobes", "slop"))
+    assert "These numbers were made from another configuration" not in html
+
+    # one stale store: slop.zarr recorded with another key (as another configuration or format left it)
+    path = store_path(cfg, "slop")
+    ds = xr.open_zarr(path, consolidated=None, chunks=None).load()
+    assert ds.attrs["input_key"] == context(cfg).key("slop")
+    ds.attrs["input_key"] = "0" * len(ds.attrs["input_key"])
+    with lock(path):
+        write_atomic(ds, path)
+    report.write(context(cfg))
+    html = page.read_text()
+    section = re.search(r"<h2>SLOP map</h2>\s*(.*?)<table>", html, re.S)
+    assert section and "These numbers were made from another configuration than this run's: slop.zarr" in \
+        section.group(1), html
+    assert html.count("These numbers were made from another configuration") == 1

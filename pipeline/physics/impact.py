@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import SolverError
 from .integrator import free_response
 
 
@@ -32,11 +33,20 @@ def impact_compliance(structure, law, *, peak: float, duration: float, dt: float
     then no window is needed and the discrete Fourier transform is the
     transform of the whole transient; zero-padding ``pad`` times interpolates
     the spectrum between the 1/length bins.
+
+    Raises ``SolverError`` naming the pulse when the response or the
+    compliance is not finite (a blow the integrator cannot follow): never NaNs.
     """
     n_steps = int(round(length / dt))
     force = half_sine(peak, duration, dt, n_steps)
     res = free_response(structure, law, q0=np.zeros(2), v0=np.zeros(2), dt=dt, n_steps=n_steps, force=force)
     x = res["x_p"]
+    what = f"the {peak:g} N, {duration * 1e3:g} ms pulse"
+    finite = np.isfinite(x)
+    if not (finite.all() and np.isfinite(res["q"]).all()):
+        since = f" from t = {int(np.argmin(finite)) * dt:.4g} s" if not finite.all() else ""
+        raise SolverError(f"{what}: the simulated response is not finite{since}; the blow is beyond what the "
+                          f"model and the integrator (dt = {dt:g} s) can follow")
     n_fft = pad * x.size
     freqs = np.fft.rfftfreq(n_fft, dt)
     keep = (freqs > 0) & (freqs <= f_max)
@@ -44,6 +54,10 @@ def impact_compliance(structure, law, *, peak: float, duration: float, dt: float
     freqs = freqs[keep]
     tail = np.abs(x[-max(int(0.05 * x.size), 1):]).max() / max(np.abs(x).max(), 1e-300)
     joints = np.abs(res["q"] @ np.asarray(structure.joint_matrix).T).max(axis=0)
+    if not (np.all(np.isfinite(compliance)) and compliance.size and np.all(np.isfinite(joints))
+            and np.isfinite(tail)):
+        raise SolverError(f"{what}: the compliance |X/F| is not finite on the bins up to {f_max:g} Hz "
+                          "(the force spectrum vanishes there, or the response overflowed)")
     return {"frequency": freqs, "compliance": compliance, "max_deflection": float(np.abs(x).max()),
             "max_joint_deflection": joints, "peak_frequency": float(freqs[np.argmax(compliance)]),
             "residual": float(tail)}

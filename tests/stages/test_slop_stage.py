@@ -117,3 +117,39 @@ def test_extending_the_cache_keeps_the_branches_apart(cfg_factory, tmp_path):
     differ = (a.stiffness.notnull() != b.stiffness.notnull()).any("joint")
     assert int(differ.sum()) <= 2
     assert np.all(np.abs(a["load"].values[differ.any("branch").values] - 176) <= 1)
+
+
+def test_slop_csv_holds_the_stores_limits_with_units_in_its_header(cfg_factory):
+    """``feed-<h>/slop.csv`` (for spreadsheets): one row per speed, the units in
+    the column names and the feed in the comment line, the values those of
+    slop.zarr (written to 6 significant digits; empty where b_crit is NaN, no
+    unstable width in range, or no lobe reaches the speed)."""
+    import pandas as pd
+
+    from ..conftest import store_path
+
+    cfg = cfg_factory("feed=0.04")
+    ds = run_slop(cfg)
+    csv = store_path(cfg, "slop").with_suffix(".csv")
+    assert csv.name == "slop.csv" and csv.parent.name == "feed-0.04"
+    first = csv.read_text(encoding="utf-8").splitlines()[0]
+    assert first.startswith("# SLOP limits at feed 0.04 mm/rev") and "b_crit" in first
+    df = pd.read_csv(csv, comment="#")
+    assert list(df.columns) == ["spindle_speed_rpm", "b_crit_mm", "linear_b_lim_mm"]
+    for column in df.columns:  # the unit in the name is the store's
+        name, unit = column.rsplit("_", 1)
+        assert ds[name].attrs["units"] == unit, column
+    assert len(df) == ds.sizes["spindle_speed"]
+    np.testing.assert_allclose(df.spindle_speed_rpm.to_numpy(), ds.spindle_speed.values, rtol=5e-6, atol=0)
+    b_crit = ds.b_crit.values
+    assert np.isfinite(b_crit).any()
+    np.testing.assert_array_equal(df.b_crit_mm.isna().to_numpy(), np.isnan(b_crit))
+    np.testing.assert_allclose(df.b_crit_mm.to_numpy(), b_crit, rtol=5e-6, atol=0)  # NaN where NaN
+    lin = ds.linear_b_lim.values
+    assert np.isfinite(lin).all()
+    np.testing.assert_array_equal(df.linear_b_lim_mm.isna().to_numpy(), ~np.isfinite(lin))
+    np.testing.assert_allclose(df.linear_b_lim_mm.to_numpy(), np.where(np.isfinite(lin), lin, np.nan), rtol=5e-6,
+                               atol=0)
+    # b_crit is a chip width of the grid: exact in the CSV
+    chip = ds.chip_width.values
+    assert all(np.isclose(chip, b, rtol=0, atol=1e-12).any() for b in df.b_crit_mm.dropna())
