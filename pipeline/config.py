@@ -467,7 +467,9 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
         raise ConfigError(f"timedomain.r0={_num(cfg, 'timedomain.r0'):g}: must be >= 0")
     if cfg.timedomain.start not in ("step", "static"):
         raise ConfigError(f"timedomain.start={cfg.timedomain.start!r}: allowed are 'step', 'static'")
-    h_um = _num(cfg, "feed") * 1e3
+    from .model import mm, to_um  # units at the one door
+
+    h_um = float(to_um(mm(_num(cfg, "feed"))))
     _within("timedomain.kick", _num(cfg, "timedomain.kick"), KICK_MIN_UM, KICK_MAX_FEEDS * h_um, "um",
             f"a small disturbance of the static equilibrium: at most {KICK_MAX_FEEDS:g} of the feed h = "
             f"{h_um:g} um, so that the tool stays in the cut; larger disturbances are the robust stage's, "
