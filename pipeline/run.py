@@ -15,7 +15,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from . import store
+from . import compile as compile_kernels, store
 from .config import ConfigError, check_keys, check_values
 from .context import Context
 from .experiment_store import Catalog, find_root, in_use, store_record
@@ -67,13 +67,20 @@ def run(cfg: DictConfig, echo=print) -> dict:
     catalog = Catalog(ctx.root)
     results = {}
     t_all = time.perf_counter()
+    compiling = compile_kernels.start(_compile_jobs(ctx, stages))  # a first run: on the other core
     with in_use(ctx.root, ctx.experiment_id):
         for name in stages:
             t0 = time.perf_counter()
+            if decl[name].integrates:
+                compiling.wait()
             try:
                 res = decl[name].run(ctx)
             except (ModelError, SolverError) as exc:
+                compiling.stop()
                 raise ConfigError(f"stage {name}: {exc} (model: {model_text(cfg)})") from None
+            except BaseException:
+                compiling.stop()
+                raise
             res.numbers["seconds"] = time.perf_counter() - t0
             for note in ctx.notes:
                 echo(f"[{name:>10}] note: {note}")
@@ -84,6 +91,7 @@ def run(cfg: DictConfig, echo=print) -> dict:
             _record(ctx, catalog, decl[name], res)
             if cfg.alone:
                 _dvc_record(ctx, decl[name], res)
+        compiling.stop()
         from .report import write as write_report, write_index
 
         echo(f"[    report] {write_report(ctx, results)}")
@@ -95,10 +103,25 @@ def run(cfg: DictConfig, echo=print) -> dict:
     return results
 
 
+def _compile_jobs(ctx: Context, stages: list[str]) -> dict:
+    """What a first run's second process compiles (``pipeline.compile``): the
+    sweep's kernel when a sweep runs, the impact integrator when impact does."""
+    jobs = {}
+    if "timedomain" in stages or "robust" in stages:
+        from .config import grid_values
+        from .timedomain import problem
+
+        td = ctx.cfg.timedomain
+        jobs["sweep"] = (problem(ctx), float(grid_values(td.spindle_speed).max()),
+                         float(grid_values(td.chip_width).min()))
+    if "impact" in stages:
+        jobs["impact"] = (ctx.model.structure, ctx.model.law)
+    return jobs
+
+
 def _announce_compile(echo) -> None:
     """Say once, on a first run, that the compiled kernels are being built."""
-    cache = Path(__file__).parent / "physics" / "__pycache__"
-    if not any(cache.glob("*.nbi")):
+    if compile_kernels.cold():
         echo("[   compile] first run: compiling the numerical kernels (once; they are cached for later runs)")
 
 

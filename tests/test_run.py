@@ -251,3 +251,25 @@ def test_the_report_marks_what_another_configuration_made(cfg_factory):
     assert section and "These numbers were made from another configuration than this run's: slop.zarr" in \
         section.group(1), html
     assert html.count("These numbers were made from another configuration") == 1
+
+
+def test_a_first_run_compiles_the_kernels_in_a_second_process(cfg_factory, monkeypatch):
+    """On a cold cache the sweep's and the impact's kernels are compiled by a second
+    process (pipeline.compile) while the run does its other stages; with a warm
+    cache nothing is started."""
+    from pipeline import compile as compile_kernels
+    from pipeline.run import _compile_jobs
+
+    from .conftest import context
+
+    ctx = context(cfg_factory())
+    jobs = _compile_jobs(ctx, ["linearize", "lobes", "slop", "timedomain", "impact"])
+    assert set(jobs) == {"sweep", "impact"}
+    assert _compile_jobs(ctx, ["linearize", "lobes", "slop"]) == {}
+    monkeypatch.setattr(compile_kernels, "cold", lambda: False)
+    assert compile_kernels.start(jobs).wait() is None  # warm: nothing to do
+    monkeypatch.setattr(compile_kernels, "cold", lambda: True)
+    compiling = compile_kernels.start(jobs)
+    assert compiling.proc is not None
+    assert compiling.wait() == 0  # it ran both kernels (from the cache here) and exited cleanly
+    assert compile_kernels.start({}).wait() is None
