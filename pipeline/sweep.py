@@ -305,9 +305,12 @@ class Background:
         for t in self.threads:
             t.start()
 
-    def result(self):
+    def join(self) -> None:
         for t in self.threads:
             t.join()
+
+    def result(self):
+        self.join()
         if "error" in self.box:
             raise self.box["error"]
         return self.box.get("prepared")
@@ -372,9 +375,11 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
               what: str = "a sweep") -> dict:
     """Run (or resume) the sweep of ``stage`` into its store: check the store
     (refusing one made from other inputs, marking damaged blocks not done),
-    start the cluster first (an unreachable ``cluster.address`` fails before
-    any file is made), then under the store's lock write the template if new
-    and compute the blocks not done. ``attrs`` go on the template, ``flags``
+    then under the store's lock write the template if new and compute the
+    blocks not done. A scheduler at ``cluster.address`` is reached before the
+    lock (one that does not answer fails before any file is made); a local
+    cluster starts under the lock while the kernel loads and the template is
+    written. ``attrs`` go on the template, ``flags``
     ({variable: (flag_values, flag_meanings)}) on its categorical variables.
     Returns the numbers of the run (``note``: what was found)."""
     from . import cost as costs, store
@@ -449,8 +454,11 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
                 fresh = done is None
                 background = Background(warm=warm, prepare=(lambda: write_template(make_template(), path, chunk))
                                         if fresh else None)
-                if local:
-                    client = running.enter_context(connect(ctx.cfg, preload=list(preload)))
+                try:
+                    if local:
+                        client = running.enter_context(connect(ctx.cfg, preload=list(preload)))
+                finally:
+                    background.join()  # never let go of the lock with the template being written
                 background.result()
                 stats = run_blocks(client, task, problem, chip_width, spindle_speed, pending,
                                    BlockWriter(path, variables, chunk), label=f"{stage} {feed_label(ctx.feed)}",
