@@ -154,14 +154,13 @@ def state(path: Path, variables, *, repair: bool = True, data: bool = True) -> S
     damaged = list(unreadable)
     if not data:
         return SweepState(dict(group.attrs), done, chunk, damaged)
-    if group.attrs.get("complete") is True:  # finished: a block not done whose chunk files are gone lost them
-        seen = {(r.start, c.start) for (r, c), _ in damaged}  # (a block repaired before keeps its files)
-        for rows, cols in blocks(n_rows, n_cols, chunk):
+    if group.attrs.get("complete") is True:  # finished: every block was done, so one that is not lost its data
+        seen = {(r.start, c.start) for (r, c), _ in damaged}  # (its chunk files gone, or marked not done by a
+        for rows, cols in blocks(n_rows, n_cols, chunk):     # reader that found them damaged)
             if (rows.start, cols.start) not in seen and not done[rows, cols].all():
                 i, j = rows.start // chunk, cols.start // chunk
                 lost = [name for name in ("done", *variables) if not _chunk_file(path, name, i, j).is_file()]
-                if lost:
-                    damaged.append(((rows, cols), lost))
+                damaged.append(((rows, cols), lost or ["done"]))
     whole = set()  # variables whose every chunk decodes with a matching checksum (one read each)
     for name in variables:
         try:
@@ -408,14 +407,14 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
                 f"{path} was computed from other inputs; refusing to mix results ({'; '.join(diff)}). "
                 f"Delete {path} to recompute it, or use another store.root.")
         note = ""
-        if st.damaged:
+        if found:  # what this run found first (a repaired block reads as "not done" afterwards)
+            note = found[0]
+        elif st.damaged:
             (rows, cols), names = st.damaged[0]
             note = (f" ({len(st.damaged)} damaged block(s), e.g. {', '.join(names)} of the block at chip_width "
                     f"{chip_width[rows.start]:g} mm, spindle_speed {spindle_speed[cols.start]:g} rpm: marked not "
                     "done and recomputed)")
             found.append(note)
-        elif found:
-            note = found[0]
         if st.chunk != chunk:
             note += f" (the store's chunk {st.chunk} kept; its chunk setting shapes new stores only)"
         return st.done, st.chunk, note

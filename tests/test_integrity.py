@@ -436,3 +436,22 @@ def test_a_store_root_written_under_umask_022_is_readable_by_others(tmp_path, um
         assert p.stat().st_mode & want == want, f"{p}: mode {p.stat().st_mode & 0o777:o}"
     assert {"report.html", "slop.csv", "stages.json", "catalog.json", "experiment.json", "manifest.json",
             "zarr.json", "slop.zarr"} <= names
+
+
+def test_a_finished_sweep_with_a_block_a_reader_marked_not_done_is_damaged(sweeps, tmp_path, capsys):
+    """A reader that finds a damaged block marks it not done (``state(repair=True)``, what the
+    comparison does); the store still says complete, so that block is damage for ``load`` and
+    the check until its stage recomputes it, not a finished store with holes."""
+    root = copy_root(sweeps["base"], tmp_path / "data")
+    path = sweep_of(root)
+    flip_bit(path, "amplitude/c/1/1")
+    from pipeline.sweep import state
+    from pipeline.timedomain import VARIABLES
+
+    assert state(path, VARIABLES).damaged  # found and repaired: block (1, 1) now reads not done
+    reported(root, path, "done/c/1/1", "timedomain", capsys, feed=0.04)
+    res, _ = quiet(cfg_at(root, "stage=timedomain"))
+    td = res["timedomain"]
+    assert td.numbers["computed"] == 16 and "damaged block(s)" in td.summary
+    assert_same_data(data_of(path), data_of(sweep_of(sweeps["base"])), SWEEP_VARS)
+    assert contract.check(root)[1] == []
