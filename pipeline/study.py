@@ -871,10 +871,12 @@ def statistics(ds, des: Design, cfg, base: dict) -> tuple:
     return xr.Dataset(data, coords=coords), heads
 
 
-def robust_zone_map(root: Path, cfg):
+def robust_zone_map(root: Path, cfg, notes: list | None = None):
     """The robust stage's map of configuration ``cfg`` at its feed, if the store
     holds it complete and made from exactly ``cfg``'s robust inputs: (zone (W, S),
-    chip width mm (W,), spindle speed rpm (S,)); else None. Nothing is created."""
+    chip width mm (W,), spindle speed rpm (S,)); else None. Read under the
+    store's lock; a damaged one is not used, and ``notes`` gets a line saying
+    how to repair it. Nothing is created."""
     import xarray as xr
 
     from . import store
@@ -882,25 +884,37 @@ def robust_zone_map(root: Path, cfg):
     from .experiment_store import Catalog, experiment_id, identity_params
     from .model import build
 
-    entry = Catalog(root).read()["experiments"].get(experiment_id(identity_params(cfg)))
+    eid = experiment_id(identity_params(cfg))
+    entry = Catalog(root).read()["experiments"].get(eid)
     if entry is None:
         return None
     ctx = Context(cfg=cfg, model=build(cfg), root=Path(root), experiment_dir=Path(root) / entry["dir"],
-                  experiment_id=experiment_id(identity_params(cfg)))
+                  experiment_id=eid)
     path = ctx.output("robust")
-    attrs = _attrs(path) if path.is_dir() else {}
-    if attrs.get("complete") is not True or attrs.get("input_key") != ctx.key("robust"):
+    if not path.is_dir():
         return None
-    store.verify(path)
-    with xr.open_zarr(path, consolidated=None) as ds:
-        return ds.zone.values, ds.chip_width.values, ds.spindle_speed.values
+    with store.lock(path):
+        attrs = _attrs(path)
+        if attrs.get("complete") is not True or attrs.get("input_key") != ctx.key("robust"):
+            return None
+        try:
+            store.verify(path)
+            with xr.open_zarr(path, consolidated=None, chunks=None) as ds:
+                return ds.zone.values, ds.chip_width.values, ds.spindle_speed.values
+        except store.DamagedStore as exc:
+            if notes is not None:
+                notes.append(f"{exc}: not used; `python -m pipeline stage=robust` with this point's values "
+                             "recomputes it")
+            return None
 
 
-def robust_cuts(root: Path, cfg, des: Design) -> "xr.Dataset":
+def robust_cuts(root: Path, cfg, des: Design, notes: list | None = None) -> "xr.Dataset":
     """Per point of a grid study, the most productive cut of the robust stage's
     map with its margins, where the store holds that map for the point's
     configuration (``robust_zone_map``; ``robust_map`` false and NaNs elsewhere,
-    where the point's cut stays the SLOP map's, ``best_*``)."""
+    where the point's cut stays the SLOP map's, ``best_*``). Cheap (no
+    simulation): made again on every run of the study, so that a robust map
+    made, recomputed or removed since is taken into account."""
     import xarray as xr
 
     from .model import cutting_speed
@@ -909,7 +923,7 @@ def robust_cuts(root: Path, cfg, des: Design) -> "xr.Dataset":
     best = np.full((3, des.n_points), np.nan)
     for k, row in enumerate(des.values):
         pcfg = _with(cfg, dict(zip(des.keys, row)))
-        zmap = robust_zone_map(root, pcfg)
+        zmap = robust_zone_map(root, pcfg, notes)
         if zmap is None:
             continue
         zone, chip, speeds = zmap
@@ -929,18 +943,31 @@ def robust_cuts(root: Path, cfg, des: Design) -> "xr.Dataset":
     })
 
 
+def _same_robust(ds, extra) -> bool:
+    """The stored robust cuts equal ``extra`` (NaN equal to NaN)."""
+    return all(name in ds and np.array_equal(np.asarray(ds[name].values), np.asarray(extra[name].values),
+                                             equal_nan=extra[name].dtype.kind == "f")
+               for name in extra.data_vars)
+
+
 def grid_headline(ds, des: Design) -> dict:
     share = np.asarray(ds.stable_share.values, dtype=float)
     i = np.unravel_index(int(np.nanargmax(share)), share.shape)
     best = {p.name: float(p.values[i[j]]) for j, p in enumerate(des.params)}
-    q = np.asarray(ds.best_removal_rate.values, dtype=float)
-    if "robust_map" in ds:  # the robust map's cut where the store has it for the point, else SLOP's
-        q = np.where(ds.robust_map.values, ds.robust_best_removal_rate.values, q)
-    iq = np.unravel_index(int(np.nanargmax(np.nan_to_num(q, nan=-1))), q.shape) if np.isfinite(q).any() else None
     out = {"points": des.n_points, "best_design": best, "best_stable_share": float(share[i])}
-    if iq is not None:
-        out["most_productive_design"] = {p.name: float(p.values[iq[j]]) for j, p in enumerate(des.params)}
-        out["best_removal_rate_cm3_min"] = float(q[iq])
+    # the SLOP maps' cuts rank every point alike; the robust maps' cuts (another grid, another check)
+    # rank only the points that have one, named apart
+    for prefix, name in (("", "best_removal_rate"), ("robust_", "robust_best_removal_rate")):
+        if name not in ds:
+            continue
+        q = np.asarray(ds[name].values, dtype=float)
+        if not np.isfinite(q).any():
+            continue
+        iq = np.unravel_index(int(np.nanargmax(np.nan_to_num(q, nan=-1))), q.shape)
+        out[f"most_productive_{prefix}design"] = {p.name: float(p.values[iq[j]]) for j, p in enumerate(des.params)}
+        out[f"best_{prefix}removal_rate_cm3_min"] = float(q[iq])
+    if "robust_map" in ds:
+        out["robust_points"] = int(np.asarray(ds.robust_map.values).sum())
     return out
 
 
@@ -1327,13 +1354,19 @@ def run(ctx):
                                                 ("best_chip_width", "best_spindle_speed")}
                 extra, headline = statistics(ds, des, cfg, base)
             else:
-                extra = robust_cuts(ctx.root, cfg, des)
-                ds = ds.merge(extra)
-                headline = grid_headline(ds, des)
-                extra = extra.drop_vars([c for c in extra.coords])
+                extra = robust_cuts(ctx.root, cfg, des, ctx.notes)
+                headline = grid_headline(ds.assign(extra.data_vars), des)
             finish(path, extra, complete=True, headline=json.dumps(headline))
             ds = ds.merge(extra) if extra is not None else ds
             ds.attrs.update(_attrs(path))
+        elif complete and des.kind == "grid":  # the robust maps of the points, as the store has them now
+            extra = robust_cuts(ctx.root, cfg, des, ctx.notes)
+            if not _same_robust(ds, extra):
+                headline = grid_headline(ds.assign(extra.data_vars), des)
+                finish(path, extra, complete=True, headline=json.dumps(headline))
+                ctx.notes.append(f"{path.name}: the robust maps of its points changed since it was made: "
+                                 "their cuts updated (robust_*)")
+                ds = _open(path)
     headline = json.loads(ds.attrs.get("headline", "{}"))
     figures = []
     if complete:
@@ -1403,6 +1436,10 @@ def headline_text(kind_: str, h: dict) -> str:
         if "most_productive_design" in h:
             prod = ", ".join(f"{k}={v:g}" for k, v in h["most_productive_design"].items())
             text += f", most productive cut {h['best_removal_rate_cm3_min']:.4g} cm3/min at {prod}"
+        if "most_productive_robust_design" in h:
+            prod = ", ".join(f"{k}={v:g}" for k, v in h["most_productive_robust_design"].items())
+            text += (f"; of the {h['robust_points']} point(s) with a robust map, the most productive robustly "
+                     f"stable cut {h['best_robust_removal_rate_cm3_min']:.4g} cm3/min at {prod}")
         return text
     text = (f"recommended cut {h.get('recommended_chip_width_mm', float('nan')):g} mm at "
             f"{h.get('recommended_spindle_speed_rpm', float('nan')):g} rpm "

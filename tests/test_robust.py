@@ -417,3 +417,34 @@ def test_a_grid_study_uses_the_robust_map_where_the_store_has_it(wedge):
         q = st.robust_best_removal_rate.sel(preload=140.0).item()
         assert q == pytest.approx(where[0] * float(cfg.feed) * math.pi * float(cfg.cutting.workpiece_diameter)
                                   * 1e-3 * where[1] / 60 * 60)
+    # the headline ranks all points by their SLOP cut, and the robust ones apart
+    import json
+
+    head = json.loads(st.attrs["headline"])
+    assert head["robust_points"] == 1 and "most_productive_design" in head
+    assert ("most_productive_robust_design" in head) == (where is not None)
+
+
+def test_a_grid_study_follows_the_robust_maps_as_the_store_has_them(tmp_path):
+    """The robust lookup is made on every run: a robust map that is damaged is not
+    used (the run says how to recompute it) and a study made before its point's
+    robust map picks it up on the next run."""
+    from pipeline import study
+
+    root = tmp_path / "data"
+    study_cfg = cfg_at(root, "study=preload", "study.parameters.joint.preload.values=[105.0,140.0]",
+                       stage="study")
+    quiet(study_cfg)
+    path = study.store_path(context(study_cfg))
+    assert not xr.open_zarr(path, consolidated=True).robust_map.values.any()
+    quiet(cfg_at(root))  # the robust map of the default preload, after the study
+    res = run_pipeline(study_cfg, echo=lambda *_: None)["study"]
+    st = xr.open_zarr(path, consolidated=True).load()
+    assert st.robust_map.sel(preload=140.0).item() and res.numbers["computed"] == 0
+    assert contract.check(root)[1] == []
+    robust_store = store_path(cfg_at(root), "robust")
+    (robust_store / "zone" / "c" / "0" / "0").unlink()
+    lines = []
+    run_pipeline(study_cfg, echo=lines.append)
+    assert any("is damaged" in line and "stage=robust" in line for line in lines), lines
+    assert not xr.open_zarr(path, consolidated=True).robust_map.values.any()
