@@ -68,34 +68,33 @@ def run(cfg: DictConfig, echo=print) -> dict:
     results = {}
     t_all = time.perf_counter()
     compiling = compile_kernels.start(_compile_jobs(ctx, stages))  # a first run: on the other core
-    with in_use(ctx.root, ctx.experiment_id):
-        for name in stages:
-            t0 = time.perf_counter()
-            if decl[name].integrates:
-                compiling.wait()
-            try:
-                res = decl[name].run(ctx)
-            except (ModelError, SolverError) as exc:
-                compiling.stop()
-                raise ConfigError(f"stage {name}: {exc} (model: {model_text(cfg)})") from None
-            except BaseException:
-                compiling.stop()
-                raise
-            res.numbers["seconds"] = time.perf_counter() - t0
-            for note in ctx.notes:
-                echo(f"[{name:>10}] note: {note}")
-            ctx.notes.clear()
-            where = ", ".join(str(p) for p in res.outputs[:3]) + (" ..." if len(res.outputs) > 3 else "")
-            echo(f"[{name:>10}] {res.summary} in {res.numbers['seconds']:.2f} s -> {where}")
-            results[name] = res
-            _record(ctx, catalog, decl[name], res)
-            if cfg.alone:
-                _dvc_record(ctx, decl[name], res)
-        compiling.stop()
-        from .report import write as write_report, write_index
+    try:
+        with in_use(ctx.root, ctx.experiment_id):
+            for name in stages:
+                t0 = time.perf_counter()
+                if name in COMPILES:
+                    compiling.wait(COMPILES[name])
+                try:
+                    res = decl[name].run(ctx)
+                except (ModelError, SolverError) as exc:
+                    raise ConfigError(f"stage {name}: {exc} (model: {model_text(cfg)})") from None
+                res.numbers["seconds"] = time.perf_counter() - t0
+                for note in ctx.notes:
+                    echo(f"[{name:>10}] note: {note}")
+                ctx.notes.clear()
+                where = ", ".join(str(p) for p in res.outputs[:3]) + (" ..." if len(res.outputs) > 3 else "")
+                echo(f"[{name:>10}] {res.summary} in {res.numbers['seconds']:.2f} s -> {where}")
+                results[name] = res
+                _record(ctx, catalog, decl[name], res)
+                if cfg.alone:
+                    _dvc_record(ctx, decl[name], res)
+            compiling.stop()
+            from .report import write as write_report, write_index
 
-        echo(f"[    report] {write_report(ctx, results)}")
-        write_index(ctx.root)
+            echo(f"[    report] {write_report(ctx, results)}")
+            write_index(ctx.root)
+    finally:
+        compiling.stop()  # also when a stage failed or the run was interrupted
     if "compare" in results:  # the answer of the validation, last on the screen
         echo(f"[   summary] SLOP vs time domain at feed {ctx.feed:g} mm/rev: {results['compare'].summary}")
     echo(f"[      done] {cfg.stage} in {time.perf_counter() - t_all:.2f} s (experiment {ctx.experiment_id}, "
@@ -103,18 +102,22 @@ def run(cfg: DictConfig, echo=print) -> dict:
     return results
 
 
+#: the kernel each integrating stage waits for, of those a first run compiles ahead (``pipeline.compile``)
+COMPILES = {"timedomain": "sweep", "robust": "sweep", "impact": "impact"}
+
+
 def _compile_jobs(ctx: Context, stages: list[str]) -> dict:
-    """What a first run's second process compiles (``pipeline.compile``): the
+    """What a first run compiles in second processes (``pipeline.compile``): the
     sweep's kernel when a sweep runs, the impact integrator when impact does."""
     jobs = {}
-    if "timedomain" in stages or "robust" in stages:
+    if any(COMPILES.get(s) == "sweep" for s in stages):
         from .config import grid_values
         from .timedomain import problem
 
         td = ctx.cfg.timedomain
         jobs["sweep"] = (problem(ctx), float(grid_values(td.spindle_speed).max()),
                          float(grid_values(td.chip_width).min()))
-    if "impact" in stages:
+    if any(COMPILES.get(s) == "impact" for s in stages):
         jobs["impact"] = (ctx.model.structure, ctx.model.law)
     return jobs
 

@@ -253,23 +253,42 @@ def test_the_report_marks_what_another_configuration_made(cfg_factory):
     assert html.count("These numbers were made from another configuration") == 1
 
 
-def test_a_first_run_compiles_the_kernels_in_a_second_process(cfg_factory, monkeypatch):
-    """On a cold cache the sweep's and the impact's kernels are compiled by a second
-    process (pipeline.compile) while the run does its other stages; with a warm
-    cache nothing is started."""
+def test_a_first_run_compiles_the_kernels_in_a_second_process(cfg_factory, monkeypatch, tmp_path):
+    """On a cold cache each integrating stage's kernel is compiled by a second
+    process (pipeline.compile) while the run does its other stages; a kernel
+    whose cache entry is there and newer than its source starts nothing."""
+    import numpy as np
+
     from pipeline import compile as compile_kernels
-    from pipeline.run import _compile_jobs
+    from pipeline.physics.integrator import free_response
+    from pipeline.timedomain import warm_kernel
+    from pipeline.run import COMPILES, _compile_jobs
 
     from .conftest import context
 
     ctx = context(cfg_factory())
     jobs = _compile_jobs(ctx, ["linearize", "lobes", "slop", "timedomain", "impact"])
-    assert set(jobs) == {"sweep", "impact"}
+    assert set(jobs) == {"sweep", "impact"} and set(COMPILES.values()) == set(jobs)
     assert _compile_jobs(ctx, ["linearize", "lobes", "slop"]) == {}
-    monkeypatch.setattr(compile_kernels, "cold", lambda: False)
-    assert compile_kernels.start(jobs).wait() is None  # warm: nothing to do
-    monkeypatch.setattr(compile_kernels, "cold", lambda: True)
+    warm_kernel(*jobs["sweep"])  # run (and so cache) both kernels here
+    free_response(*jobs["impact"], q0=np.zeros(2), v0=np.zeros(2), dt=1e-5, n_steps=2)
+    for kind, payload in jobs.items():
+        assert compile_kernels.cached(kind, payload), kind
+    assert compile_kernels.start(jobs).proc is None
+    # a kernel whose cache entry is missing or stale (a fresh clone, a pull that changed it): compiled ahead
+    monkeypatch.setattr(compile_kernels, "cached", lambda kind, payload: kind != "impact")
     compiling = compile_kernels.start(jobs)
-    assert compiling.proc is not None
-    assert compiling.wait() == 0  # it ran both kernels (from the cache here) and exited cleanly
-    assert compile_kernels.start({}).wait() is None
+    assert compiling.pending == {"impact"}
+    assert compiling.wait("impact") is True  # it ran the kernel (loading it from the cache here) and said so
+    assert compiling.wait("sweep") is None
+    compiling.stop()
+    monkeypatch.setattr(compile_kernels, "cached", lambda kind, payload: False)
+    compiling = compile_kernels.start(jobs)
+    assert compiling.wait("sweep") is True and compiling.wait("impact") is True  # in order, in one process
+    compiling.stop()
+    # a job whose process fails says nothing: the stage compiles for itself
+    compiling = compile_kernels.start({"impact": ("not a structure", None)})
+    assert compiling.wait("impact") is False
+    compiling = compile_kernels.start({"impact": jobs["impact"]})
+    compiling.stop()  # a run that ends first kills what is still compiling
+    assert compiling.proc is None and compiling.wait("impact") is None
