@@ -433,10 +433,15 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
     _range(cfg, "grid.chip_width", "mm")
     _range(cfg, "figures.wide_speed", "rpm")
     _list_within(cfg, "figures.feeds", *FEED_RANGE[:2], "mm/rev", FEED_RANGE[2])  # each one like `feed`
+    # the bounds that tie a key to another (a grid, the feed, impact.f_max) apply where the stage that
+    # uses the key runs: `stage=slop grid.chip_width.stop=3` need not move Fig. 10's widths
     b0, b1 = _num(cfg, "grid.chip_width.start"), _num(cfg, "grid.chip_width.stop")
-    _list_within(cfg, "figures.fig10_chip_widths", b0, b1, "mm",
-                 "Fig. 10 draws each width's lobe diagram on the SLOP map: within its chip widths, "
-                 "grid.chip_width.start..stop")
+    if "figures" in stages:
+        _list_within(cfg, "figures.fig10_chip_widths", b0, b1, "mm",
+                     "Fig. 10 draws each width's lobe diagram on the SLOP map: within its chip widths, "
+                     "grid.chip_width.start..stop")
+    else:
+        _list_within(cfg, "figures.fig10_chip_widths", 1e-9, math.inf, "mm", "chip widths of Fig. 10")
     if _num(cfg, "slop.baseline_load") < 0:
         raise ConfigError("slop.baseline_load: must be >= 0 N")
     if not isinstance(cfg.cluster.n_workers, int) or cfg.cluster.n_workers < 1:
@@ -470,7 +475,8 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
     from .model import mm, to_um  # units at the one door
 
     h_um = float(to_um(mm(_num(cfg, "feed"))))
-    _within("timedomain.kick", _num(cfg, "timedomain.kick"), KICK_MIN_UM, KICK_MAX_FEEDS * h_um, "um",
+    kick_max = KICK_MAX_FEEDS * h_um if {"timedomain", "robust"} & set(stages) else math.inf
+    _within("timedomain.kick", _num(cfg, "timedomain.kick"), KICK_MIN_UM, kick_max, "um",
             f"a small disturbance of the static equilibrium: at most {KICK_MAX_FEEDS:g} of the feed h = "
             f"{h_um:g} um, so that the tool stays in the cut; larger disturbances are the robust stage's, "
             "robust.max_perturbation")
@@ -482,7 +488,8 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
     peaks = _list_within(cfg, "impact.peak_forces", *PEAK_FORCE_RANGE[:2], "N", PEAK_FORCE_RANGE[2],
                          allow_empty=False)
     f_max = _num(cfg, "impact.f_max")
-    durations = _list_within(cfg, "impact.durations", PULSE_MIN_MS, PULSE_FT_MAX / f_max * 1e3, "ms",
+    pulse_max = PULSE_FT_MAX / f_max * 1e3 if "impact" in stages else math.inf
+    durations = _list_within(cfg, "impact.durations", PULSE_MIN_MS, pulse_max, "ms",
                              f"a half-sine pulse excites up to about {PULSE_FT_MAX:g} / duration: its force "
                              f"spectrum is -20 dB there and zero at 1.5 / duration, so a longer pulse does not "
                              f"measure the compliance up to impact.f_max={f_max:g} Hz")

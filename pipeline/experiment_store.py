@@ -437,8 +437,9 @@ def select(root, params: dict) -> tuple[str, dict]:
         eid, entry = next(iter(matches.items()))
         other = {k: v for k, v in differing(entry["params"], defaults).items() if k not in params}
         wanted = f"{describe(params)} with the defaults for the keys not given" if params else "the defaults"
-        warnings.warn(f"no experiment of {root} has {wanted}; opening the only one that matches, {eid}, which differs "
-                      f"from the defaults in {describe(other)} (give those keys to make this explicit)",
+        differs = f"differs from the defaults in {describe(other)}" if other else "has the defaults otherwise"
+        warnings.warn(f"no experiment of {root} has {wanted}; opening the only one that matches, {eid}, "
+                      f"which {differs} (give those keys to make this explicit)",
                       UserWarning, stacklevel=4)
         return eid, entry
     if not matches:

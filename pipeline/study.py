@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .config import FEED_RANGE, KICK_MIN_UM
+
 # ---------------------------------------------------------------------------
 # what a study may vary
 # ---------------------------------------------------------------------------
@@ -47,16 +49,17 @@ SAMPLINGS = ("random", "lhs", "sobol")
 INTERVALS = ("wilson", "clopper-pearson")
 #: groups whose numbers a study may vary (grid.*: the map's own axes; the rest: how runs run)
 GROUPS = ("feed", "structure", "joint", "cutting", "lobes", "slop", "timedomain", "impact")
-#: physical domain of the keys: (lower, lower excluded, upper, upper excluded)
+#: physical domain of the keys: (lower, lower excluded, upper, upper excluded); the feed's and the
+#: kick's are the configuration checks' own (pipeline.config)
 POSITIVE, NONNEGATIVE = (0.0, True, math.inf, False), (0.0, False, math.inf, False)
 DOMAIN = {
-    "feed": POSITIVE, "structure.mass": POSITIVE, "structure.inertia": POSITIVE, "structure.l1": POSITIVE,
+    "feed": (FEED_RANGE[0], False, FEED_RANGE[1], False), "structure.mass": POSITIVE, "structure.inertia": POSITIVE, "structure.l1": POSITIVE,
     "structure.l2": POSITIVE, "structure.l3": POSITIVE, "structure.b1": NONNEGATIVE,
     "structure.b2": NONNEGATIVE, "joint.k": POSITIVE, "joint.preload": POSITIVE, "joint.stiffness": POSITIVE,
     "cutting.ks": POSITIVE, "cutting.angle": (0.0, True, 90.0, True), "cutting.workpiece_diameter": POSITIVE,
     "lobes.f_min": POSITIVE, "lobes.f_max": POSITIVE, "lobes.df": POSITIVE, "lobes.load_step": POSITIVE,
     "slop.baseline_load": NONNEGATIVE, "timedomain.dt": POSITIVE, "timedomain.groove_depth": POSITIVE,
-    "timedomain.r1": POSITIVE, "timedomain.r0": NONNEGATIVE, "timedomain.kick": NONNEGATIVE,
+    "timedomain.r1": POSITIVE, "timedomain.r0": NONNEGATIVE, "timedomain.kick": (KICK_MIN_UM, False, math.inf, False),
     "impact.dt": POSITIVE, "impact.length": POSITIVE, "impact.f_max": POSITIVE,
 }
 #: names a parameter's coordinate may not take

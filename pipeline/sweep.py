@@ -299,14 +299,16 @@ class Background:
                 self.box.setdefault("error", exc)
 
         # two threads: loading the kernel holds the GIL for most of its time, a write mostly waits on files
-        self.threads = [threading.Thread(target=work, args=(name, fn), daemon=True)
+        self.threads = [(name, threading.Thread(target=work, args=(name, fn), daemon=True))
                         for name, fn in (("warmed", warm), ("prepared", prepare)) if fn is not None]
-        for t in self.threads:
+        for _, t in self.threads:
             t.start()
 
-    def join(self) -> None:
-        for t in self.threads:
-            t.join()
+    def join(self, name: str | None = None) -> None:
+        """Wait for the work ``name`` ("warmed", "prepared"; None: both)."""
+        for t_name, t in self.threads:
+            if name is None or t_name == name:
+                t.join()
 
     def result(self):
         self.join()
@@ -457,7 +459,7 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
                     if local:
                         client = running.enter_context(connect(ctx.cfg, preload=list(preload)))
                 finally:
-                    background.join()  # never let go of the lock with the template being written
+                    background.join("prepared")  # never let go of the lock with the template being written
                 background.result()
                 stats = run_blocks(client, task, problem, chip_width, spindle_speed, pending,
                                    BlockWriter(path, variables, chunk), label=f"{stage} {feed_label(ctx.feed)}",

@@ -279,3 +279,19 @@ def test_the_audits_commands_are_refused_with_exit_2(tmp_path, args, needle):
     assert needle in proc.stderr
     assert "Traceback" not in proc.stderr
     assert not root.exists()
+
+
+@pytest.mark.parametrize("overrides,stage", [
+    (["grid.chip_width.stop=3"], "figures"),            # Fig. 10's widths must lie on the map
+    (["feed=0.004", "timedomain.kick=0.5"], "timedomain"),  # the kick at most a tenth of the feed
+    (["impact.f_max=1000"], "impact"),                 # the pulses must excite up to f_max
+])
+def test_a_bound_tying_keys_together_applies_where_its_stage_runs(overrides, stage):
+    """`stage=slop` does not use Fig. 10's widths, the kick or the pulses: values that only
+    clash with another key there are accepted; the stage that uses them refuses them."""
+    from pipeline.config import check_values
+    from stages import plan
+
+    check_values(make_cfg(*overrides), plan("slop"))
+    with pytest.raises(ConfigError):
+        check_values(make_cfg(*overrides, f"stage={stage}"), plan(stage))
