@@ -64,6 +64,7 @@ from numba import njit
 
 from .integrator import lagrange4, positive, rk4_step, static_state, structure_tuple
 from .kernel_laws import law_args
+from .simd import always_inline
 
 #: names, units and meaning of the arrays ``simulate_cuts`` returns
 CUT_OUTPUTS = {
@@ -82,6 +83,23 @@ _MIN_REVS = 11  # first revolution + the two 5-revolution windows
 #: amplitudes below this fraction of max |x_P| are round-off for the verdict
 _ROUNDOFF = 1e-13
 
+
+
+@njit(cache=True, error_model="numpy")
+def criterion(mx, af, ae, ap, r1, r0):
+    """The stability verdict of a cut from max |x_P| and the half peak-to-peak
+    amplitudes of its first revolution (af), its last 5 (ae) and the 5 before
+    (ap): unstable when ae > r1 af, or ae > ap and ae > r0 af. Amplitudes at
+    the round-off level of x_P count as zero (a run resting exactly at
+    equilibrium is stable, not "growing" round-off); a non-finite run is
+    unstable. Both engines judge with it."""
+    always_inline()
+    floor = _ROUNDOFF * mx
+    af = af if af > floor else 0.0
+    ae = ae if ae > floor else 0.0
+    ap = ap if ap > floor else 0.0
+    unstable = (ae > r1 * af) or ((ae > ap) and (ae > r0 * af))
+    return not unstable and math.isfinite(mx)
 
 
 # ---------------------------------------------------------------------------
@@ -221,14 +239,7 @@ def _simulate_block(st, code, k0, k1, lp, gains, h0, delays, nsteps, dt,
         amp[c] = ae
         a_first[c] = af
         a_prev[c] = ap
-        # amplitudes at the round-off level of x_P count as zero (a run resting
-        # exactly at equilibrium is stable, not "growing" round-off)
-        floor = _ROUNDOFF * mx
-        af = af if af > floor else 0.0
-        ae = ae if ae > floor else 0.0
-        ap = ap if ap > floor else 0.0
-        unstable = (ae > r1 * af) or ((ae > ap) and (ae > r0 * af))
-        stable[c] = not unstable and math.isfinite(mx)
+        stable[c] = criterion(mx, af, ae, ap, r1, r0)
         p2p = _spectrum_row(xbuf, n + 1, n_dec[c], m_dec, spec[c])
         flat[c] = not (p2p > flat_tol * mx)
 

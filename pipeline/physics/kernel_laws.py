@@ -72,17 +72,26 @@ def ppoly_eval(lp, d):
 
 
 @njit(cache=True, error_model="numpy")
+def hertz_compressions(k1, d):
+    """The Hertz law's two contacts at joint deflection d: the preload deflection
+    k1 plus and minus d, each 0 where its side lifts off (NaN stays NaN)."""
+    always_inline()
+    up = k1 + d
+    if up < 0.0:
+        up = 0.0
+    dn = k1 - d
+    if dn < 0.0:
+        dn = 0.0
+    return up, dn
+
+
+@njit(cache=True, error_model="numpy")
 def law_eval(code, k0, k1, lp, d):
     """(force, stiffness) of the law ``code``; k0, k1 = params[0], params[1]
     pre-extracted (the integrators keep them in registers)."""
     always_inline()
     if code == HERTZ:
-        up = k1 + d
-        if up < 0.0:
-            up = 0.0
-        dn = k1 - d
-        if dn < 0.0:
-            dn = 0.0
+        up, dn = hertz_compressions(k1, d)
         su = math.sqrt(up)
         sd = math.sqrt(dn)
         return k0 * (up * su - dn * sd), 1.5 * k0 * (su + sd)
@@ -96,12 +105,7 @@ def law_force(code, k0, k1, lp, d):
     """Force only (what the equations of motion need)."""
     always_inline()
     if code == HERTZ:
-        up = k1 + d
-        if up < 0.0:
-            up = 0.0
-        dn = k1 - d
-        if dn < 0.0:
-            dn = 0.0
+        up, dn = hertz_compressions(k1, d)
         return k0 * (up * math.sqrt(up) - dn * math.sqrt(dn))
     if code == LINEAR:
         return k0 * d
@@ -196,12 +200,7 @@ def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh):
     interval: the bracket is unique)."""
     always_inline()
     if code == HERTZ:
-        up = k1 + d
-        if up < 0.0:
-            up = 0.0
-        dn = k1 - d
-        if dn < 0.0:
-            dn = 0.0
+        up, dn = hertz_compressions(k1, d)
         return k0 * (up * math.sqrt(up) - dn * math.sqrt(dn)), lo, xl, xh, True
     if code == LINEAR:
         return k0 * d, lo, xl, xh, True

@@ -104,7 +104,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .cut import _ROUNDOFF, CutProblem, empty_outputs, peak_frequency
+from .cut import CutProblem, criterion, empty_outputs, peak_frequency
 from .integrator import lagrange4
 from .kernel_laws import HERTZ, LANE_IDX as _IDX, LINEAR, PPOLY, PPOLY_BISECT, lane_force, lane_table
 from .simd import always_inline, vector_hints
@@ -625,12 +625,7 @@ def _verdicts(lane, n_dec, m_dec, i_lo, done, r1, r0, flat_tol, S, X, Y, wins, w
         amp[c] = ae
         a_first[c] = af
         a_prev[c] = ap
-        floor = _ROUNDOFF * mx
-        af = af if af > floor else 0.0
-        ae = ae if ae > floor else 0.0
-        ap = ap if ap > floor else 0.0
-        unstable = (ae > r1 * af) or ((ae > ap) and (ae > r0 * af))
-        stable[c] = not unstable and math.isfinite(mx)
+        stable[c] = criterion(mx, af, ae, ap, r1, r0)
         flat[c] = not (S[_P2P * L + l] > flat_tol * mx)
 
 
