@@ -96,8 +96,8 @@ class Compiling:
 
 def start(jobs: dict) -> Compiling:
     """Compile in a second process, one after another, the kernels of ``jobs``
-    that are not cached. ``jobs``: {"sweep": (the time-domain problem, speed
-    rpm, chip width mm), "impact": (structure, law)}, each optional, in the
+    that are not cached. ``jobs``: {"sweep": (the time-domain problem, its chip
+    widths mm, its spindle speeds rpm), "impact": (structure, law)}, each optional, in the
     order the stages need them."""
     todo = {kind: payload for kind, payload in jobs.items() if not cached(kind, payload)}
     if not todo:
@@ -124,8 +124,7 @@ def main() -> None:
         if kind == "sweep":
             from .timedomain import warm_kernel
 
-            prob, speed, width = payload
-            warm_kernel(prob, speed, width)
+            warm_kernel(*payload)
         elif kind == "impact":
             from .physics.integrator import free_response
 

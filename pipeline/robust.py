@@ -201,6 +201,7 @@ def simulate_block(prob: dict, chip_widths_mm, speeds_rpm, seed_frequency, step=
     return out
 
 
-def warm_kernel(prob: dict, speed_rpm: float, chip_width_mm: float) -> None:
-    """Load (or compile and cache) the kernels the task uses, with one cut."""
-    simulate_block(prob, [chip_width_mm], [speed_rpm], [[80.0]], None)
+def warm_kernel(prob: dict, chip_width_mm, spindle_speed_rpm) -> None:
+    """Load (or compile and cache) the kernels the task uses, with one cut of
+    the grid: its shortest (the fastest speed, the narrowest chip)."""
+    simulate_block(prob, [float(np.min(chip_width_mm))], [float(np.max(spindle_speed_rpm))], [[80.0]], None)

@@ -115,8 +115,7 @@ def _compile_jobs(ctx: Context, stages: list[str]) -> dict:
         from .timedomain import problem
 
         td = ctx.cfg.timedomain
-        jobs["sweep"] = (problem(ctx), float(grid_values(td.spindle_speed).max()),
-                         float(grid_values(td.chip_width).min()))
+        jobs["sweep"] = (problem(ctx), grid_values(td.chip_width), grid_values(td.spindle_speed))
     if any(COMPILES.get(s) == "impact" for s in stages):
         jobs["impact"] = (ctx.model.structure, ctx.model.law)
     return jobs

@@ -75,9 +75,10 @@ def simulate(prob: dict, chip_widths_mm, speeds_rpm) -> dict:
     return out
 
 
-def warm_kernel(prob: dict, speed_rpm: float, chip_width_mm: float) -> None:
-    """Load (or compile and cache) the kernel with one cut in this process."""
-    simulate(prob, [chip_width_mm], [speed_rpm])
+def warm_kernel(prob: dict, chip_width_mm, spindle_speed_rpm) -> None:
+    """Load (or compile and cache) the kernel in this process with one cut of
+    the grid: its shortest (the fastest speed, the narrowest chip)."""
+    simulate(prob, [float(np.min(chip_width_mm))], [float(np.max(spindle_speed_rpm))])
 
 
 def dask_setup(worker):  # noqa: ARG001 - called by distributed in each worker that preloads this module

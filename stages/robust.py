@@ -120,7 +120,7 @@ def run(ctx) -> StageResult:
 
     r = sweep.run_stage(ctx, "robust", variables=VARIABLES, task=simulate_block, problem=prob,
                         chip_width=chip_width, spindle_speed=spindle_speed, chunk=int(td.chunk), attrs=attrs,
-                        flags=FLAGS, warm=lambda: warm_kernel(prob, float(spindle_speed.max()), float(chip_width.min())),
+                        flags=FLAGS, warm=lambda: warm_kernel(prob, chip_width, spindle_speed),
                         args_of=args_of, preload=["pipeline.robust"], what="a robust-stability sweep")
     path = r["path"]
     numbers = {"cuts": r["n_total"], "done": r["n_done"], "complete": r["complete"],

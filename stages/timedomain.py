@@ -50,7 +50,7 @@ def run(ctx) -> StageResult:
                           "peak-to-peak of x_P; first revolution, last 5, the 5 before)"}
     r = sweep.run_stage(ctx, "timedomain", variables=VARIABLES, task=simulate_block, problem=prob,
                         chip_width=chip_width, spindle_speed=spindle_speed, chunk=int(td.chunk), attrs=attrs,
-                        warm=lambda: warm_kernel(prob, float(spindle_speed.max()), float(chip_width.min())),
+                        warm=lambda: warm_kernel(prob, chip_width, spindle_speed),
                         cost=_cost(chip_width, spindle_speed, prob), preload=["pipeline.timedomain"],
                         what="a time-domain sweep")
     stable = sweep.read(r["path"], "stable")
