@@ -874,12 +874,13 @@ def statistics(ds, des: Design, cfg, base: dict) -> tuple:
     return xr.Dataset(data, coords=coords), heads
 
 
-def robust_zone_map(root: Path, cfg, notes: list | None = None):
+def robust_zone_map(root: Path, cfg, notes: list | None = None, experiments: dict | None = None):
     """The robust stage's map of configuration ``cfg`` at its feed, if the store
     holds it complete and made from exactly ``cfg``'s robust inputs: (zone (W, S),
     chip width mm (W,), spindle speed rpm (S,)); else None. Read under the
     store's lock; a damaged one is not used, and ``notes`` gets a line saying
-    how to repair it. Nothing is created."""
+    how to repair it. ``experiments``: the catalogue's, when the caller has read
+    it already. Nothing is created."""
     import xarray as xr
 
     from . import store
@@ -888,7 +889,7 @@ def robust_zone_map(root: Path, cfg, notes: list | None = None):
     from .model import build
 
     eid = experiment_id(identity_params(cfg))
-    entry = Catalog(root).read()["experiments"].get(eid)
+    entry = (Catalog(root).read()["experiments"] if experiments is None else experiments).get(eid)
     if entry is None:
         return None
     ctx = Context(cfg=cfg, model=build(cfg), root=Path(root), experiment_dir=Path(root) / entry["dir"],
@@ -920,13 +921,15 @@ def robust_cuts(root: Path, cfg, des: Design, notes: list | None = None) -> "xr.
     made, recomputed or removed since is taken into account."""
     import xarray as xr
 
+    from .experiment_store import Catalog
     from .model import cutting_speed
 
+    experiments = Catalog(root).read()["experiments"]  # once for every point
     found = np.zeros(des.n_points, dtype=bool)
     best = np.full((3, des.n_points), np.nan)
     for k, row in enumerate(des.values):
         pcfg = _with(cfg, dict(zip(des.keys, row)))
-        zmap = robust_zone_map(root, pcfg, notes)
+        zmap = robust_zone_map(root, pcfg, notes, experiments)
         if zmap is None:
             continue
         zone, chip, speeds = zmap
