@@ -566,12 +566,30 @@ def feed_label(feed: float) -> str:
     return f"feed-{float(feed)!r}"
 
 
-def to_yaml(cfg: DictConfig, drop=()) -> str:
-    """The resolved configuration as YAML (without the top-level keys ``drop``);
-    the same text as ``OmegaConf.to_yaml``, made by the C YAML dumper."""
+def resolved(cfg: DictConfig) -> dict:
+    """The configuration as plain, resolved Python (dicts, lists, scalars):
+    what a run reads many times, converted once (``Context.tree``)."""
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+def select(tree: dict, key: str):
+    """The value at a dotted ``key`` of a resolved tree, None when absent (as
+    ``OmegaConf.select`` on the configuration)."""
+    node = tree
+    for part in key.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return None
+        node = node[part]
+    return node
+
+
+def to_yaml(cfg: DictConfig | dict, drop=()) -> str:
+    """The resolved configuration (or its ``resolved`` tree) as YAML, without
+    the top-level keys ``drop``; the same text as ``OmegaConf.to_yaml``, made
+    by the C YAML dumper."""
     import yaml
 
-    tree = OmegaConf.to_container(cfg, resolve=True)
+    tree = dict(cfg) if isinstance(cfg, dict) else resolved(cfg)
     for key in drop:
         tree.pop(key, None)
     return yaml.dump(tree, sort_keys=False, Dumper=getattr(yaml, "CSafeDumper", yaml.SafeDumper))

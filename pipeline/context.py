@@ -20,7 +20,7 @@ from typing import Callable
 
 from omegaconf import DictConfig, OmegaConf
 
-from .config import ConfigError, feed_label, plain
+from .config import ConfigError, feed_label, plain, resolved, select
 from .model import Model, law_identity
 
 
@@ -29,13 +29,15 @@ def digest(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def param_value(cfg: DictConfig, key: str):
+def param_value(cfg: DictConfig, key: str, tree: dict | None = None, joint: dict | None = None):
     """The value of a declared configuration key in a key: plain JSON; the joint
-    group (or any key in it) by the law's identity."""
+    group (or any key in it) by the law's identity. ``tree``: the resolved
+    configuration (``config.resolved(cfg)``) and ``joint``: the law's identity,
+    when the caller has them already."""
     if key == "joint" or key.startswith("joint."):
-        ident = law_identity(cfg)
+        ident = law_identity(cfg) if joint is None else joint
         return ident if key == "joint" else ident.get(key.split(".", 1)[1])
-    return plain(OmegaConf.select(cfg, key))
+    return plain(OmegaConf.select(cfg, key) if tree is None else select(tree, key))
 
 
 def flat(d: dict, prefix: str = "") -> dict:
@@ -70,6 +72,30 @@ class Context:
     echo: Callable = print
     notes: list = field(default_factory=list)
     _inputs: dict = field(default_factory=dict, repr=False)  # memo: the configuration does not change
+    _memo: dict = field(default_factory=dict, repr=False)  # the resolved configuration, its identity
+
+    # -- the configuration, converted once (a run reads it often; it does not change) -----
+    @property
+    def tree(self) -> dict:
+        """The resolved configuration as plain Python (``config.resolved``)."""
+        if "tree" not in self._memo:
+            self._memo["tree"] = resolved(self.cfg)
+        return self._memo["tree"]
+
+    def param(self, key: str):
+        """``param_value`` of a declared key."""
+        if "joint" not in self._memo:
+            self._memo["joint"] = law_identity(self.cfg)
+        return param_value(self.cfg, key, self.tree, self._memo["joint"])
+
+    @property
+    def identity(self) -> dict:
+        """The experiment identity of the configuration (``experiment_store.identity_params``)."""
+        if "identity" not in self._memo:
+            from .experiment_store import identity_params
+
+            self._memo["identity"] = identity_params(self.cfg, value=self.param)
+        return self._memo["identity"]
 
     # -- the configuration ------------------------------------------------------
     @property
@@ -79,7 +105,7 @@ class Context:
 
     def with_feed(self, feed: float) -> "Context":
         cfg = OmegaConf.merge(self.cfg, {"feed": float(feed)})
-        return replace(self, cfg=cfg, _inputs={})
+        return replace(self, cfg=cfg, _inputs={}, _memo={})
 
     # -- places -------------------------------------------------------------------
     def feed_dir(self, feed: float | None = None) -> Path:
@@ -102,7 +128,7 @@ class Context:
 
         st = registry()[stage]
         parts = {"format": st.format,
-                 "params": {p: param_value(self.cfg, p) for p in (*st.params, *st.private)},
+                 "params": {p: self.param(p) for p in (*st.params, *st.private)},
                  "needs": {dep: self.key(dep) for dep in st.needs}}
         if st.inputs is not None:
             parts.update(st.inputs(self))
@@ -124,7 +150,7 @@ class Context:
         st = registry()[stage]
         per_feed = st.per_feed if per_feed is None else per_feed
         inputs = self.inputs(stage)
-        config = to_yaml(self.cfg, drop=() if per_feed else ("feed", "stage", "alone"))
+        config = to_yaml(self.tree, drop=() if per_feed else ("feed", "stage", "alone"))
         ds.attrs.update({"config": config, "pipeline_version": __version__, "stage": stage,
                          "format": st.format, "input_key": digest(inputs),
                          "input": json.dumps(inputs, sort_keys=True), **attrs})

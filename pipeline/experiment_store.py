@@ -66,13 +66,15 @@ def identity_keys() -> list[str]:
     return sorted(keys - {"feed"})
 
 
-def identity_params(cfg) -> dict:
-    """The flat {dotted key: value} identity of a configuration."""
+def identity_params(cfg, value=None) -> dict:
+    """The flat {dotted key: value} identity of a configuration; ``value``: the
+    function giving a key's value (default ``context.param_value`` on ``cfg``)."""
     from .context import flat, param_value
 
+    value = value or (lambda key: param_value(cfg, key))
     values = {}
     for key in identity_keys():
-        v = param_value(cfg, key)
+        v = value(key)
         if isinstance(v, dict):
             values.update(flat(v, f"{key}."))
         else:
@@ -89,18 +91,26 @@ def experiment_id(params: dict) -> str:
 _DEFAULTS: dict = {}
 
 
+_CONF_DIGEST: dict = {}
+
+
 def conf_digest() -> str:
-    """A hash of every file of conf/ (what the defaults are made of)."""
+    """A hash of every file of conf/ (what the defaults are made of); read again
+    only when a file's size or modification time changed."""
     import hashlib
 
     from . import __version__
     from .config import CONF_DIR
 
-    h = hashlib.sha256(__version__.encode())
-    for p in sorted(CONF_DIR.rglob("*.yaml")):
-        h.update(p.relative_to(CONF_DIR).as_posix().encode())
-        h.update(p.read_bytes())
-    return h.hexdigest()[:16]
+    files = sorted(CONF_DIR.rglob("*.yaml"))
+    stats = tuple((p, p.stat().st_size, p.stat().st_mtime_ns) for p in files)
+    if _CONF_DIGEST.get("stats") != stats:
+        h = hashlib.sha256(__version__.encode())
+        for p in files:
+            h.update(p.relative_to(CONF_DIR).as_posix().encode())
+            h.update(p.read_bytes())
+        _CONF_DIGEST.update(stats=stats, digest=h.hexdigest()[:16])
+    return _CONF_DIGEST["digest"]
 
 
 def default_params(cat: dict | None = None) -> dict:
@@ -246,7 +256,9 @@ class Catalog:
         cat = {k: v for k, v in cat.items() if k != "rebuilt"}
         if "conf" in _DEFAULTS:  # what conf/'s defaults are, for listings without Hydra
             cat["defaults"] = {"conf": _DEFAULTS["conf"], "params": _DEFAULTS["params"]}
-        store.write_text(self.path, json.dumps(cat, indent=1, sort_keys=True))
+        # one line: json's C encoder (an indented dump is made in Python, 4x slower at every run's record;
+        # `python -m json.tool catalog.json` shows it indented)
+        store.write_text(self.path, json.dumps(cat, sort_keys=True))
 
     @contextmanager
     def editing(self):
@@ -257,17 +269,28 @@ class Catalog:
             self.write(cat)
 
     # -- experiments --------------------------------------------------------------
-    def ensure(self, cfg) -> tuple[str, Path, bool]:
-        """(id, folder, created) of the experiment of ``cfg``, created if new."""
-        params = identity_params(cfg)
+    def ensure(self, cfg, params: dict | None = None) -> tuple[str, Path, bool]:
+        """(id, folder, created) of the experiment of ``cfg`` (``params``: its
+        identity, when the caller has it), created if new."""
+        params = identity_params(cfg) if params is None else params
         eid = experiment_id(params)
-        with self.editing() as cat:
+        try:  # known already: no lock needed to read it (the catalogue is replaced whole, by a rename)
+            known = (store.read_json(self.path) or {}).get("experiments", {}).get(eid)
+        except store.DamagedStore:
+            known = None
+        if known and (self.root / known["dir"] / EXPERIMENT).is_file():
+            return eid, self.root / known["dir"], False
+        with store.lock(self.path, wait=60):  # read-modify-write, written only when it changes
+            cat = self.read()
             exps = cat["experiments"]
-            if eid in exps:
+            if eid in exps:  # created by another run meanwhile
+                if cat.get("rebuilt"):
+                    self.write(cat)
                 return eid, self.root / exps[eid]["dir"], False
             defaults = default_params(cat)
             adopted = self._adopt(exps, eid, params, defaults)
             if adopted is not None:
+                self.write(cat)
                 return eid, adopted, False
             diff = differing(params, defaults)
             taken = {e["dir"] for e in exps.values()}
@@ -284,6 +307,7 @@ class Catalog:
                 {"id": eid, "params": params, "created": now}, indent=1, sort_keys=True))
             exps[eid] = {"dir": rel, "params": params, "created": now, "updated": now,
                          "feeds": {}, "stages": {}, "caches": {}}
+            self.write(cat)
             return eid, folder, True
 
     def _adopt(self, exps: dict, eid: str, params: dict, defaults: dict) -> Path | None:
@@ -308,21 +332,23 @@ class Catalog:
                 return folder
         return None
 
-    def record(self, eid: str, stage: str, feed: float | None, info: dict, caches: dict | None = None) -> None:
-        """Note a finished stage of an experiment (``feed`` None: not per feed);
-        ``caches``: {name: path} of the shared caches it used."""
+    def record(self, eid: str, records: list[tuple[str, float | None, dict, dict | None]]) -> None:
+        """Note finished stages of an experiment, in one edit: (stage, feed or None
+        when not per feed, what the catalogue keeps of its store, {name: path} of
+        the shared caches it used)."""
         with self.editing() as cat:
             entry = cat["experiments"].get(eid)
             if entry is None:
                 return
-            if feed is None:
-                entry["stages"][stage] = info
-            else:
-                entry["feeds"].setdefault(repr(float(feed)), {})[stage] = info
-            for name, path in (caches or {}).items():
-                rel = Path(path).relative_to(self.root).as_posix()
-                entry["caches"][name] = rel
-                cat.setdefault("caches", {})[rel] = _size(Path(path)) if Path(path).exists() else 0
+            for stage, feed, info, caches in records:
+                if feed is None:
+                    entry["stages"][stage] = info
+                else:
+                    entry["feeds"].setdefault(repr(float(feed)), {})[stage] = info
+                for name, path in (caches or {}).items():
+                    rel = Path(path).relative_to(self.root).as_posix()
+                    entry["caches"][name] = rel
+                    cat.setdefault("caches", {})[rel] = _size(Path(path)) if Path(path).exists() else 0
             entry["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S")
 
 

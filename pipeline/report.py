@@ -161,9 +161,7 @@ def write(ctx: Context, results: dict | None = None) -> Path:
         stale = bool(rec) and not str(rec.get("key", "")).startswith(key)
         figures.append({"name": spec.name, "caption": spec.caption, "stale": stale,
                         "data": base64.b64encode(p.read_bytes()).decode()})
-    from .experiment_store import identity_params
-
-    params = identity_params(ctx.cfg)
+    params = ctx.identity
     defaults = default_params()
     diff = differing(params, defaults)
     page = _env().get_template("report.html.j2").render(
@@ -171,7 +169,7 @@ def write(ctx: Context, results: dict | None = None) -> Path:
         root=str(ctx.root), version=__version__, written=time.strftime("%Y-%m-%d %H:%M:%S"),
         index_link=os.path.relpath(ctx.root / "index.html", feed_dir),
         differing=[(k, v, defaults.get(k, "")) for k, v in diff.items()],
-        stages=stages, sections=sections(ctx), figures=figures, config=to_yaml(ctx.cfg, drop=("stage", "alone")),  # not how the last run started
+        stages=stages, sections=sections(ctx), figures=figures, config=to_yaml(ctx.tree, drop=("stage", "alone")),  # not how the last run started
         studies=study_sections(ctx))
     return store.write_text(feed_dir / "report.html", page)
 

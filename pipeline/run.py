@@ -2,8 +2,10 @@
 
 ``run(cfg)``: check every key and value, build the model (the SI door),
 estimate the cost, find or create the experiment, then run the stages of
-``stage=`` (``stages.plan``), record each in the catalogue and the feed's
-``stages.json``, and write the reports. Nothing is computed or written before
+``stage=`` (``stages.plan``), record them in the catalogue and the feed's
+``stages.json`` (one edit of each per run, and before a stage that
+integrates, so that a listing during a sweep shows what is done), and write
+the reports. Nothing is computed or written before
 all the checks have passed.
 """
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from omegaconf import DictConfig
@@ -51,8 +54,9 @@ def context(cfg: DictConfig, model=None, echo=print) -> Context:
     if model is None:
         model = build(cfg)
     root = find_root(str(cfg.store.root))
-    eid, folder, _ = Catalog(root).ensure(cfg)
-    return Context(cfg=cfg, model=model, root=root, experiment_dir=folder, experiment_id=eid, echo=echo)
+    unplaced = Context(cfg=cfg, model=model, root=root, experiment_dir=root, experiment_id="", echo=echo)
+    eid, folder, _ = Catalog(root).ensure(cfg, unplaced.identity)  # the identity, computed once per run
+    return replace(unplaced, experiment_dir=folder, experiment_id=eid)
 
 
 def run(cfg: DictConfig, echo=print) -> dict:
@@ -66,11 +70,14 @@ def run(cfg: DictConfig, echo=print) -> dict:
     decl = registry()
     catalog = Catalog(ctx.root)
     results = {}
+    pending = []  # finished stages not yet in the catalogue and stages.json (written in one edit each)
     t_all = time.perf_counter()
     compiling = compile_kernels.start(_compile_jobs(ctx, stages))  # a first run: on the other core
     try:
         with in_use(ctx.root, ctx.experiment_id):
             for name in stages:
+                if decl[name].integrates:  # long work ahead: the listing shows what is done meanwhile
+                    _record(ctx, catalog, pending)
                 t0 = time.perf_counter()
                 if name in COMPILES:
                     compiling.wait(COMPILES[name])
@@ -85,9 +92,10 @@ def run(cfg: DictConfig, echo=print) -> dict:
                 where = ", ".join(str(p) for p in res.outputs[:3]) + (" ..." if len(res.outputs) > 3 else "")
                 echo(f"[{name:>10}] {res.summary} in {res.numbers['seconds']:.2f} s -> {where}")
                 results[name] = res
-                _record(ctx, catalog, decl[name], res)
+                pending.append((decl[name], res))
                 if cfg.alone:
                     _dvc_record(ctx, decl[name], res)
+            _record(ctx, catalog, pending)
             compiling.stop()
             from .report import write as write_report, write_index
 
@@ -95,6 +103,8 @@ def run(cfg: DictConfig, echo=print) -> dict:
             write_index(ctx.root)
     finally:
         compiling.stop()  # also when a stage failed or the run was interrupted
+        if pending:  # a stage failed or the run was interrupted: the stages that finished are recorded
+            _record(ctx, catalog, pending)
     if "compare" in results:  # the answer of the validation, last on the screen
         echo(f"[   summary] SLOP vs time domain at feed {ctx.feed:g} mm/rev: {results['compare'].summary}")
     echo(f"[      done] {cfg.stage} in {time.perf_counter() - t_all:.2f} s (experiment {ctx.experiment_id}, "
@@ -133,25 +143,35 @@ def model_text(cfg) -> str:
             + ", ".join(f"joint.{k}={v}" for k, v in j.items()))
 
 
-def _record(ctx: Context, catalog: Catalog, stage, res) -> None:
-    """The stage's catalogue entry and its line in the feed's stages.json."""
-    numbers = {k: float(res.numbers[k]) for k in HEADLINE if k in res.numbers}
-    outputs = [p for p in res.outputs if str(p).endswith(".zarr")]
-    info = store_record(outputs[0], ctx.key(stage.name), numbers, complete=bool(res.numbers.get("complete", True))) \
-        if outputs else {"key": ctx.key(stage.name), "complete": True, "numbers": numbers, "bytes": 0}
-    caches = {stage.store: outputs[0]} if stage.scope == "cache" and outputs else None
-    catalog.record(ctx.experiment_id, stage.name, ctx.feed if stage.per_feed else None, info, caches)
+def _record(ctx: Context, catalog: Catalog, pending: list) -> None:
+    """The catalogue entries of the finished stages ``pending`` ([(stage, result)],
+    emptied) in one edit of the catalogue, and their lines in the feed's
+    stages.json in one edit of it."""
+    if not pending:
+        return
+    records = []
+    for stage, res in pending:
+        numbers = {k: float(res.numbers[k]) for k in HEADLINE if k in res.numbers}
+        outputs = [p for p in res.outputs if str(p).endswith(".zarr")]
+        complete = bool(res.numbers.get("complete", True))
+        info = store_record(outputs[0], ctx.key(stage.name), numbers, complete=complete) if outputs else \
+            {"key": ctx.key(stage.name), "complete": True, "numbers": numbers, "bytes": 0}
+        caches = {stage.store: outputs[0]} if stage.scope == "cache" and outputs else None
+        records.append((stage.name, ctx.feed if stage.per_feed else None, info, caches))
+    catalog.record(ctx.experiment_id, records)
     log_path = ctx.feed_dir() / "stages.json"
     with store.lock(log_path, wait=60):  # two runs of one feed never drop each other's line
         try:
             log = store.read_json(log_path, default={})
         except store.DamagedStore as exc:
-            ctx.echo(f"[{stage.name:>10}] note: {exc}; started afresh")
+            ctx.echo(f"[{pending[0][0].name:>10}] note: {exc}; started afresh")
             log = {}
-        log[stage.name] = {"summary": res.summary, "seconds": res.numbers.get("seconds"),
-                           "when": time.strftime("%Y-%m-%d %H:%M:%S"), "key": ctx.key(stage.name),
-                           "outputs": [str(p) for p in res.outputs], "numbers": _jsonable(res.numbers)}
+        for stage, res in pending:
+            log[stage.name] = {"summary": res.summary, "seconds": res.numbers.get("seconds"),
+                               "when": time.strftime("%Y-%m-%d %H:%M:%S"), "key": ctx.key(stage.name),
+                               "outputs": [str(p) for p in res.outputs], "numbers": _jsonable(res.numbers)}
         store.write_text(log_path, json.dumps(log, indent=1))
+    pending.clear()
 
 
 def _jsonable(numbers: dict) -> dict:

@@ -223,11 +223,13 @@ def write_atomic(ds, path: Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     recover(path)
+    files = encode(ds)
     tmp = fresh_dir(path, "tmp")
-    for name in ds.variables:  # drop encodings inherited from a store the data came from
-        ds[name].encoding = {}
-    ds.to_zarr(tmp, mode="w", zarr_format=3, consolidated=True, encoding=checksummed_encoding(ds))
-    write_manifest(tmp)
+    for rel, data in files.items():
+        target = tmp / rel
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_bytes(data)
+    write_manifest(tmp, {rel: [len(data), file_hash(data)] for rel, data in sorted(files.items())})
     old = None
     if path.exists():
         old = fresh_dir(path, "old")
@@ -237,6 +239,84 @@ def write_atomic(ds, path: Path) -> Path:
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
     return path
+
+
+def encode(ds) -> dict[str, bytes]:
+    """The files of ``ds`` as a checksummed, consolidated zarr v3 store:
+    {relative path: bytes}, the bytes ``ds.to_zarr(folder, mode="w",
+    zarr_format=3, consolidated=True, encoding=checksummed_encoding(ds))``
+    writes (tests/test_integrity.py compares them for every kind of store the
+    pipeline writes whole), made in memory (a ``zarr.storage.MemoryStore``).
+
+    xarray encodes the variables and attributes, with its own functions; zarr
+    creates and fills the arrays, all at once on its event loop
+    (``_encode_concurrently``), where ``to_zarr`` does them one after another,
+    each a round trip to that loop and its codec threads: 13 ms instead of 27 ms
+    for a SLOP map, most of what a new feed on a warm cache costs (README,
+    Speed). A dataset that function does not cover (a variable that is not
+    numeric or boolean) is written by ``to_zarr`` itself."""
+    from zarr.storage import MemoryStore
+
+    ds = ds.copy(deep=False)  # new variables sharing the data: the caller's encodings stay
+    for var in ds.variables.values():  # drop encodings inherited from a store the data came from
+        var.encoding = {}
+    encoding = checksummed_encoding(ds)
+    held: dict = {}
+    if not _encode_concurrently(ds, encoding, MemoryStore(held)):
+        ds.to_zarr(MemoryStore(held), mode="w", zarr_format=3, consolidated=True, encoding=encoding)
+    return {key: buf.to_bytes() for key, buf in held.items()}
+
+
+def _encode_concurrently(ds, encoding: dict, target) -> bool:
+    """``ds`` into the empty zarr store ``target`` as ``to_zarr(mode="w",
+    zarr_format=3, consolidated=True, encoding=encoding)`` does (the steps of
+    xarray's ``ZarrStore.store`` for new arrays), with every array created and
+    written concurrently. False, and nothing written, when a variable is not
+    numeric or boolean after xarray's encoding (then ``to_zarr`` writes it)."""
+    import asyncio
+
+    from xarray.backends.zarr import (FillValueCoder, encode_zarr_attr_value, encode_zarr_variable,
+                                      extract_zarr_variable_encoding)
+    from xarray.conventions import encode_dataset_coordinates
+    from zarr.api import asynchronous as zarr_async
+    from zarr.core.sync import sync
+
+    for name, var in ds.variables.items():  # as to_zarr(encoding=...) sets them
+        var.encoding = dict(encoding.get(name, {}))
+    variables, attributes = encode_dataset_coordinates(ds)
+    arrays = []
+    for name, var in variables.items():
+        var = encode_zarr_variable(var, name=name, zarr_format=3)
+        if var.dtype.kind not in "biuf":
+            return False
+        attrs = dict(var.attrs)
+        fill_value = var.encoding.pop("fill_value", None)
+        if fill_value is None and var.dtype.kind == "f":
+            fill_value = np.nan  # xarray's default for floating point data
+        if attrs.get("_FillValue") is not None:
+            attrs["_FillValue"] = FillValueCoder.encode(attrs["_FillValue"], var.dtype)
+        else:
+            attrs.pop("_FillValue", None)
+        kwargs = extract_zarr_variable_encoding(var, raise_on_invalid=name in encoding, name=name, zarr_format=3)
+        kwargs.pop("fill_value", None)
+        config = {c: kwargs.pop(c) for c in ("write_empty_chunks", "order") if c in kwargs}
+        arrays.append((name, var, fill_value, {k: encode_zarr_attr_value(v) for k, v in attrs.items()},
+                       dict(kwargs, config=config, dimension_names=var.dims)))
+    root_attrs = {k: encode_zarr_attr_value(v) for k, v in attributes.items()}
+
+    async def write():
+        group = await zarr_async.open_group(store=target, mode="w", zarr_format=3, attributes=root_attrs)
+
+        async def one(name, var, fill_value, attrs, kwargs):
+            array = await group.create_array(name, shape=var.shape, dtype=var.dtype, fill_value=fill_value,
+                                             attributes=attrs, overwrite=True, **kwargs)
+            await array.setitem(..., np.asarray(var.values))
+
+        await asyncio.gather(*(one(*a) for a in arrays))
+        await zarr_async.consolidate_metadata(target)
+
+    sync(write())
+    return True
 
 
 def fresh_dir(path: Path, kind: str) -> Path:

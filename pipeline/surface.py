@@ -55,7 +55,7 @@ def with_branch(ds: xr.Dataset) -> xr.Dataset:
     """The dataset with an explicit ``branch`` dim (stores omit it when there is one branch)."""
     if "branch" in ds.dims:
         return ds
-    return ds.expand_dims(branch=[0]).transpose("branch", ...)
+    return ds.expand_dims(branch=[0])  # the first dim of every data variable
 
 
 def without_single_branch(ds: xr.Dataset) -> xr.Dataset:

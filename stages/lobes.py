@@ -25,10 +25,13 @@ def run(ctx: Context) -> StageResult:
         if old is None and not note and nearest(ctx, "lobes"):
             ctx.notes.append(nearest(ctx, "lobes"))  # why nothing was reused: said, not stored
         note = f" ({note})" if note else ""
-        surf = of_run(ctx, lin=lin, lobes=old, reads=("linearize",))
         # the loads this run needs, and those the cache holds already (kept)
         need = load_grid(float(ctx.cfg.lobes.load_step), max_load(ctx))
         have = old["load"].values if old is not None else need[:0]
+        if np.isin(need, np.round(have, 9)).all():  # the cache has them all: nothing to assemble
+            return StageResult(f"0 loads computed, {have.size} reused{note}", [path],
+                               {"computed": 0, "reused": int(have.size)})
+        surf = of_run(ctx, lin=lin, lobes=old, reads=("linearize",))
         lob = surf.lobes(np.union1d(need, have))
         n_new = surf.computed["lobe_loads"]
         if n_new:

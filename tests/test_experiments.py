@@ -255,3 +255,47 @@ def test_the_root_is_found_from_a_notebook_folder_and_by_the_environment(tmp_pat
     monkeypatch.setenv("SLOP_STORE", str(tmp_path / "elsewhere"))
     assert find_root() == tmp_path / "elsewhere"
     assert find_root(tmp_path / "given") == tmp_path / "given"
+
+
+def test_a_run_records_its_stages_in_one_edit_and_before_a_sweep(tmp_path, monkeypatch):
+    """The catalogue and the feed's stages.json get one edit per run with every stage's record
+    (what makes a new feed cheap), and one before a stage that integrates, so that a listing
+    during a sweep shows what is done. A run whose stage fails still records the stages that
+    finished before it."""
+    from dataclasses import replace
+    from pathlib import Path
+
+    import stages
+    import stages.timedomain
+    from pipeline import store
+    from pipeline.config import ConfigError
+
+    root = tmp_path / "data"
+    base = [f"store.root={root}", *QUICK]
+    writes = []
+    real = store.write_text
+    monkeypatch.setattr(store, "write_text",
+                        lambda path, text: (writes.append(Path(path).name), real(path, text))[1])
+    quiet(make_cfg(*base, "stage=slop"))
+    assert writes.count("catalog.json") == 2  # the new experiment, then the records of its three stages
+    assert writes.count("stages.json") == 1
+    writes.clear()
+    quiet(make_cfg(*base, "stage=slop", "feed=0.03"))  # a new feed of that experiment
+    assert writes.count("catalog.json") == 1 and writes.count("stages.json") == 1
+    cat = json.loads((root / "catalog.json").read_text())
+    ((eid, entry),) = cat["experiments"].items()
+    assert set(entry["feeds"]["0.03"]) == {"slop"} and {"linearize", "lobes"} <= set(entry["stages"])
+
+    seen = {}
+
+    def sweep_seen(ctx):  # what a listing sees while the sweep runs; the sweep itself is left out
+        seen.update(json.loads((root / "catalog.json").read_text())["experiments"][ctx.experiment_id])
+        return stages.StageResult("no sweep", [], {})
+
+    monkeypatch.setattr(stages.timedomain, "STAGE", replace(stages.timedomain.STAGE, run=sweep_seen))
+    with pytest.raises(ConfigError, match="no time-domain sweep"):  # compare: the sweep store is missing
+        quiet(make_cfg(*base, "stage=compare", "feed=0.05"))
+    assert set(seen["feeds"]["0.05"]) == {"slop"} and {"linearize", "lobes"} <= set(seen["stages"])
+    log = json.loads((root / entry["dir"] / "feed-0.05" / "stages.json").read_text())
+    assert set(log) == {"linearize", "lobes", "slop", "timedomain"}  # compare failed: the rest is recorded
+    assert "timedomain" in json.loads((root / "catalog.json").read_text())["experiments"][eid]["feeds"]["0.05"]

@@ -455,3 +455,65 @@ def test_a_finished_sweep_with_a_block_a_reader_marked_not_done_is_damaged(sweep
     assert td.numbers["computed"] == 16 and "damaged block(s)" in td.summary
     assert_same_data(data_of(path), data_of(sweep_of(sweeps["base"])), SWEEP_VARS)
     assert contract.check(root)[1] == []
+
+
+def _to_zarr_files(ds) -> dict:
+    """The files xarray's own ``to_zarr`` writes for ``ds`` (what ``store.encode`` must give)."""
+    from zarr.storage import MemoryStore
+
+    ds = ds.copy(deep=False)
+    for var in ds.variables.values():
+        var.encoding = {}
+    held = {}
+    ds.to_zarr(MemoryStore(held), mode="w", zarr_format=3, consolidated=True,
+               encoding=store.checksummed_encoding(ds))
+    return {key: buf.to_bytes() for key, buf in held.items()}
+
+
+def _synthetic() -> xr.Dataset:
+    """What the stores hold, and more: floats with NaN, booleans, int64, a 3-D array, a scalar
+    coordinate and a non-dimension coordinate along one dim, numpy values in the attributes."""
+    rng = np.random.default_rng(7)
+    a = rng.normal(size=(3, 40, 17))
+    a[0, 2, 3] = np.nan
+    return xr.Dataset(
+        {"b_lim": (("branch", "load", "spindle_speed"), a, {"units": "mm", "long_name": "limit"}),
+         "stable": (("load", "spindle_speed"), a[0] > 0, {"units": "1", "long_name": "verdict"}),
+         "lobe_number": (("load", "spindle_speed"), rng.integers(-1, 9, size=(40, 17)),
+                         {"units": "1", "long_name": "lobe", "levels": np.arange(3)})},
+        coords={"branch": [0, 1, 2], "load": np.linspace(0, 78, 40), "spindle_speed": np.arange(17.0) * 12 + 3000,
+                "feed": ((), 0.04, {"units": "mm/rev", "long_name": "feed"}),
+                "speed_hz": ("spindle_speed", (np.arange(17.0) * 12 + 3000) / 60, {"units": "Hz", "long_name": "f"})},
+        attrs={"stage": "test", "format": np.int64(2), "headline": '{"a": 1}', "share": np.float64(0.25)})
+
+
+def test_encode_writes_the_bytes_of_xarrays_to_zarr_for_every_store_written_whole(sweeps, tmp_path):
+    """``store.encode`` (xarray's encoding, zarr's arrays written concurrently: half the time of
+    ``to_zarr``) gives, file for file, the bytes xarray's ``to_zarr`` writes: for each kind of store
+    the pipeline writes whole (linearization, lobes, SLOP map, comparison), for a synthetic dataset
+    with every dtype and kind of coordinate they use, and for one with a string variable (which
+    ``to_zarr`` itself writes). What is read back is the dataset written."""
+    kinds = {}
+    for path in sorted(Path(sweeps["ref"]).rglob("*.zarr")):
+        man = store.read_manifest(path)
+        if not store._is_sweep(man):
+            kinds[path.name.split(".")[0] if "cache" not in path.parts else path.parent.name] = path
+    assert {"linearization", "lobes", "slop", "comparison"} <= set(kinds), kinds
+    datasets = {name: data_of(path) for name, path in kinds.items()}
+    datasets["synthetic"] = _synthetic()
+    datasets["with a string variable"] = _synthetic().assign(label=("branch", np.array(["a", "bb", "c"])))
+    from zarr.storage import MemoryStore
+
+    for name, ds in datasets.items():
+        files = store.encode(ds)
+        assert files == _to_zarr_files(ds), name
+        plain = ds.copy(deep=False)
+        for var in plain.variables.values():
+            var.encoding = {}
+        concurrent = store._encode_concurrently(plain, store.checksummed_encoding(plain), MemoryStore({}))
+        assert concurrent is (name != "with a string variable"), name  # the path compared is the fast one
+        out = tmp_path / f"encoded-{name.replace(' ', '-')}"
+        for rel, data in files.items():
+            (out / rel).parent.mkdir(parents=True, exist_ok=True)
+            (out / rel).write_bytes(data)
+        xr.testing.assert_identical(xr.open_zarr(out, consolidated=True).load(), ds.load())
