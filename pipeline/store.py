@@ -319,6 +319,42 @@ def _encode_concurrently(ds, encoding: dict, target) -> bool:
     return True
 
 
+def consolidate(path: Path, **attrs) -> None:
+    """Set root attributes of a store written by regions (a sweep, a study) and
+    consolidate its metadata, without a moment where the root ``zarr.json``
+    disagrees with the manifest: the new root file is made on a copy of the
+    metadata (``<name>.meta-<random>``), the manifest first allows the old and
+    the new root file, the new one replaces the old with a rename, then the
+    manifest records the metadata as they are now (its other entries, the
+    coordinates and what a study records of its ``done`` chunks, as before)."""
+    import zarr
+
+    path = Path(path)
+    tmp = fresh_dir(path, "meta")
+    try:
+        for meta in path.rglob("zarr.json"):
+            target = tmp / meta.relative_to(path)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(meta, target)
+        group = zarr.open_group(str(tmp), mode="r+", zarr_format=3)
+        if attrs:
+            group.attrs.update(attrs)
+        zarr.consolidate_metadata(str(tmp))
+        new_root = (tmp / "zarr.json").read_bytes()
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    man = read_manifest(path)
+    extra = {k: v for k, v in man.items() if k not in ("files", "format")}
+    entries = man["files"]
+    old_root = entries.get("zarr.json")
+    entries["zarr.json"] = [old_root, [len(new_root), file_hash(new_root)]] if old_root else \
+        [len(new_root), file_hash(new_root)]
+    write_manifest(path, entries, **extra)
+    write_text(path / "zarr.json", new_root)
+    kept = {rel: entry for rel, entry in entries.items() if not rel.endswith("zarr.json")}
+    write_manifest(path, {**kept, **manifest_entries(path, list(path.rglob("zarr.json")))}, **extra)
+
+
 def fresh_dir(path: Path, kind: str) -> Path:
     """A new empty folder ``<name>.<kind>-<random>`` beside ``path``, with the
     mode a plain ``mkdir`` gives (``0o777`` less the umask): it becomes the

@@ -1162,42 +1162,11 @@ def _tmp_dir(path: Path) -> Path:
     return fresh_dir(path, "tmp")
 
 
-def _consolidate(path: Path, **attrs) -> None:
-    """Set root attributes and consolidate the metadata, without a moment where the
-    root ``zarr.json`` disagrees with the manifest: the new root file is made on a
-    copy of the metadata, the manifest first allows the old and the new one, then
-    the new one replaces the old with a rename."""
-    import zarr
-
-    from .store import manifest_entries, read_manifest, write_manifest, write_text
-
-    path = Path(path)
-    tmp = _tmp_dir(path)
-    try:
-        for meta in path.rglob("zarr.json"):
-            target = tmp / meta.relative_to(path)
-            target.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(meta, target)
-        group = zarr.open_group(str(tmp), mode="r+", zarr_format=3)
-        group.attrs.update(attrs)
-        zarr.consolidate_metadata(str(tmp))
-        new_root = (tmp / "zarr.json").read_bytes()
-        new_entry = manifest_entries(tmp, [tmp / "zarr.json"])["zarr.json"]
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    man = read_manifest(path)
-    extra = {k: v for k, v in man.items() if k not in ("files", "format")}
-    entries = man["files"]
-    old = entries.get("zarr.json")
-    entries["zarr.json"] = [old, new_entry] if old else new_entry
-    write_manifest(path, entries, **extra)
-    write_text(path / "zarr.json", new_root)
-
-
 def finish(path: Path, stats, **attrs) -> None:
     """Add the statistics (``stats``: a dataset of new variables, or None), set
-    attributes, consolidate the metadata and write a manifest of every file."""
-    from .store import checksummed_encoding, write_manifest
+    attributes, consolidate the metadata (``store.consolidate``) and write a
+    manifest of every file."""
+    from .store import checksummed_encoding, consolidate, write_manifest
 
     path = Path(path)
     if stats is not None and (stats.data_vars or stats.coords):
@@ -1210,7 +1179,7 @@ def finish(path: Path, stats, **attrs) -> None:
                     shutil.copytree(tmp / name, path / name)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
-    _consolidate(path, **attrs)
+    consolidate(path, **attrs)
     write_manifest(path, None, study_regions=True, whole=True)
 
 

@@ -34,8 +34,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
-import shutil
 import sys
 import threading
 import time
@@ -235,38 +233,11 @@ class BlockWriter:
 
 
 def finish(path: Path, **attrs) -> None:
-    """Set attributes and consolidate the metadata (once, at the end) without a
-    moment where the store's root ``zarr.json`` disagrees with its manifest: the
-    new root metadata is made on a copy of the metadata, the manifest first
-    allows the old and the new root file, the new one replaces the old with a
-    rename, then the manifest records it alone."""
-    import zarr
+    """Set attributes and consolidate the metadata, once, at the end
+    (``store.consolidate``)."""
+    from .store import consolidate
 
-    from .store import file_hash, fresh_dir, manifest_entries, read_manifest, write_manifest, write_text
-
-    path = Path(path)
-    tmp = fresh_dir(path, "meta")
-    for meta in path.rglob("zarr.json"):
-        target = tmp / meta.relative_to(path)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(meta, target)
-    group = zarr.open_group(str(tmp), mode="r+", zarr_format=3)
-    if attrs:
-        group.attrs.update(attrs)
-    zarr.consolidate_metadata(str(tmp))
-    new_root = (tmp / "zarr.json").read_bytes()
-    man = read_manifest(path)
-    extra = {k: v for k, v in man.items() if k not in ("files", "format")}
-    entries = man["files"]
-    old_root = entries.get("zarr.json")
-    entries["zarr.json"] = [old_root, [len(new_root), file_hash(new_root)]] if old_root else \
-        [len(new_root), file_hash(new_root)]
-    write_manifest(path, entries, **extra)
-    write_text(path / "zarr.json", new_root)
-    # the metadata as now, and the template's other files (coordinates) as recorded when it was written
-    kept = {rel: entry for rel, entry in entries.items() if not rel.endswith("zarr.json")}
-    write_manifest(path, {**kept, **manifest_entries(path, list(path.rglob("zarr.json")))}, **extra)
-    shutil.rmtree(tmp, ignore_errors=True)
+    consolidate(path, **attrs)
 
 
 def read(path: Path, name: str) -> np.ndarray:
