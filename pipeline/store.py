@@ -319,6 +319,33 @@ def _encode_concurrently(ds, encoding: dict, target) -> bool:
     return True
 
 
+def write_template(ds, path: Path, chunks: dict, *, entries=None, **manifest) -> None:
+    """The template of a store written by regions (a sweep, a study), written
+    atomically: ``ds`` (coordinates, attributes, every variable at its fill
+    value) with the checksummed codecs and the zarr ``chunks`` of each
+    variable named (a region is one chunk of each), floats filled with NaN and
+    integers with -1 (the zarr fill value itself: a cell not computed reads
+    -1). zarr writes no chunk equal to the fill value, so this writes the
+    metadata and the coordinates. Its manifest records those files (the
+    template's files never change until ``consolidate``), marked with
+    ``manifest``; ``entries(tmp, files) -> {path: entry}``: the entries instead,
+    from the files of the temporary store."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = fresh_dir(path, "tmp")
+    enc = checksummed_encoding(ds)
+    for name, shape in chunks.items():
+        enc.setdefault(name, {})["chunks"] = tuple(shape)
+        if ds[name].dtype.kind == "f":
+            enc[name]["_FillValue"] = np.nan
+        elif ds[name].dtype.kind in "iu":
+            enc[name]["fill_value"] = -1
+    ds.to_zarr(tmp, mode="w", zarr_format=3, consolidated=False, encoding=enc)
+    files = [p for p in tmp.rglob("*") if p.is_file()]
+    write_manifest(tmp, manifest_entries(tmp, files) if entries is None else entries(tmp, files), **manifest)
+    tmp.rename(path)
+
+
 def consolidate(path: Path, **attrs) -> None:
     """Set root attributes of a store written by regions (a sweep, a study) and
     consolidate its metadata, without a moment where the root ``zarr.json``

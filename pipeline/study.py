@@ -1044,37 +1044,27 @@ def template(des: Design, chip_width, spindle_speed, feed: float | None, base: d
 
 
 def write_template(ds, path: Path, batch: int) -> None:
-    """Write the template atomically, with a manifest of its files (``done``
-    chunks with both legal contents)."""
+    """Write the template atomically (``store.write_template``): every per-point
+    variable and ``done`` in chunks of ``batch`` points of the first point dim,
+    a manifest of its files with the ``done`` chunks' two legal contents."""
     import zarr
 
-    from .store import checksummed_encoding, manifest_entries, write_manifest
+    from .store import manifest_entries, write_template as write
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_dir(path)
-    enc = checksummed_encoding(ds)
-    pdims = ds.done.dims
-    for name in (*POINT_VARIABLES, "done"):
-        var = ds[name]
-        enc.setdefault(name, {})["chunks"] = tuple(batch if i == 0 else n for i, n in enumerate(var.shape))
-        if var.dtype.kind == "f":
-            enc[name]["_FillValue"] = np.nan
-    ds.to_zarr(tmp, mode="w", zarr_format=3, consolidated=False, encoding=enc)
-    done = zarr.open_group(str(tmp), mode="r+", zarr_format=3)["done"].with_config({"write_empty_chunks": True})
-    shape = tuple(done.shape)
-    files = [p for p in tmp.rglob("*") if p.is_file() and not p.relative_to(tmp).as_posix().startswith("done/c/")]
-    entries = manifest_entries(tmp, files)
-    legal = {}
-    for value in (True, False):  # the done chunks: all true, then all false (as they stay)
-        done[...] = np.full(shape, value)
-        for p in (tmp / "done" / "c").rglob("*"):
-            if p.is_file():
-                legal.setdefault(p.relative_to(tmp).as_posix(), []).append(manifest_entries(tmp, [p])[
-                    p.relative_to(tmp).as_posix()])
-    entries.update(legal)
-    write_manifest(tmp, entries, study_regions=True, point_dims=list(pdims))
-    tmp.rename(path)
+    def entries(tmp, files):
+        out = manifest_entries(tmp, [p for p in files if not p.relative_to(tmp).as_posix().startswith("done/c/")])
+        done = zarr.open_group(str(tmp), mode="r+", zarr_format=3)["done"].with_config({"write_empty_chunks": True})
+        for value in (True, False):  # the done chunks: all true, then all false (as they stay)
+            done[...] = np.full(tuple(done.shape), value)
+            for p in (tmp / "done" / "c").rglob("*"):
+                if p.is_file():
+                    rel = p.relative_to(tmp).as_posix()
+                    out.setdefault(rel, []).append(manifest_entries(tmp, [p])[rel])
+        return out
+
+    chunks = {name: tuple(batch if i == 0 else n for i, n in enumerate(ds[name].shape))
+              for name in (*POINT_VARIABLES, "done")}
+    write(ds, Path(path), chunks, entries=entries, study_regions=True, point_dims=list(ds.done.dims))
 
 
 @dataclass

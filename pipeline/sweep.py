@@ -71,24 +71,13 @@ def template(variables: dict, chip_width, spindle_speed):
 
 
 def write_template(ds, path: Path, chunk: int) -> None:
-    """Write the template (metadata, coordinates, fill values) atomically."""
-    from .store import checksummed_encoding, fresh_dir, manifest_entries, write_manifest
+    """Write the template (metadata, coordinates, fill values) atomically
+    (``store.write_template``): every data variable in chunks of ``chunk`` x
+    ``chunk`` cuts, its manifest marked ``sweep``, a store whose data chunks
+    are checked block by block (``state``, ``store.verify``)."""
+    from .store import write_template as write
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = fresh_dir(path, "tmp")
-    enc = checksummed_encoding(ds)
-    for name in ds.data_vars:
-        enc.setdefault(name, {})["chunks"] = (chunk, chunk)
-        if ds[name].dtype.kind == "f":
-            enc[name]["_FillValue"] = np.nan
-        elif ds[name].dtype.kind in "iu":  # the zarr fill value itself (no CF masking): not-done cells read -1
-            enc[name]["fill_value"] = -1
-    # zarr 3 writes no chunk equal to the fill value: this writes metadata and coordinates only
-    ds.to_zarr(tmp, mode="w", zarr_format=3, consolidated=False, encoding=enc)
-    # the files of the template (metadata and coordinates) never change until ``finish``; ``sweep``
-    # marks the store as one whose data chunks are checked block by block (``state``, ``store.verify``)
-    write_manifest(tmp, manifest_entries(tmp, [p for p in tmp.rglob("*") if p.is_file()]), sweep=True)
-    tmp.rename(path)
+    write(ds, Path(path), {name: (chunk, chunk) for name in ds.data_vars}, sweep=True)
 
 
 def _chunk_file(path: Path, name: str, i: int, j: int) -> Path:
