@@ -13,7 +13,6 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
-      - pipeline/cost.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
@@ -22,14 +21,13 @@ stages:
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lobes.py
-      - pipeline/physics/robust.py
       - pipeline/physics/simd.py
       - pipeline/physics/slop.py
       - pipeline/physics/static.py
       - pipeline/physics/structure.py
+      - pipeline/regions.py
       - pipeline/store.py
       - pipeline/surface.py
-      - pipeline/sweep.py
       - stages/__init__.py
       - stages/linearize.py
       - conf/joint
@@ -63,7 +61,6 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
-      - pipeline/cost.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
@@ -72,14 +69,13 @@ stages:
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lobes.py
-      - pipeline/physics/robust.py
       - pipeline/physics/simd.py
       - pipeline/physics/slop.py
       - pipeline/physics/static.py
       - pipeline/physics/structure.py
+      - pipeline/regions.py
       - pipeline/store.py
       - pipeline/surface.py
-      - pipeline/sweep.py
       - stages/__init__.py
       - stages/lobes.py
       - ${root}/dvc/linearize.json
@@ -106,7 +102,6 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
-      - pipeline/cost.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
@@ -115,14 +110,13 @@ stages:
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lobes.py
-      - pipeline/physics/robust.py
       - pipeline/physics/simd.py
       - pipeline/physics/slop.py
       - pipeline/physics/static.py
       - pipeline/physics/structure.py
+      - pipeline/regions.py
       - pipeline/store.py
       - pipeline/surface.py
-      - pipeline/sweep.py
       - stages/__init__.py
       - stages/slop.py
       - ${root}/dvc/lobes.json
@@ -145,7 +139,6 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
-      - pipeline/cost.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
@@ -154,16 +147,15 @@ stages:
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lobes.py
-      - pipeline/physics/robust.py
       - pipeline/physics/simd.py
       - pipeline/physics/slop.py
       - pipeline/physics/static.py
       - pipeline/physics/structure.py
       - pipeline/plotting/__init__.py
       - pipeline/plotting/paper.py
+      - pipeline/regions.py
       - pipeline/store.py
       - pipeline/surface.py
-      - pipeline/sweep.py
       - stages/__init__.py
       - stages/figures.py
       - ${root}/dvc/slop.json
@@ -197,6 +189,7 @@ stages:
       - pipeline/physics/simd.py
       - pipeline/physics/static.py
       - pipeline/physics/structure.py
+      - pipeline/regions.py
       - pipeline/store.py
       - pipeline/sweep.py
       - pipeline/timedomain.py
@@ -255,6 +248,7 @@ stages:
       - pipeline/physics/structure.py
       - pipeline/plotting/__init__.py
       - pipeline/plotting/validation.py
+      - pipeline/regions.py
       - pipeline/store.py
       - pipeline/surface.py
       - pipeline/sweep.py
@@ -284,7 +278,6 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
-      - pipeline/cost.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
@@ -294,13 +287,12 @@ stages:
       - pipeline/physics/integrator.py
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
-      - pipeline/physics/robust.py
       - pipeline/physics/simd.py
       - pipeline/physics/static.py
       - pipeline/physics/structure.py
       - pipeline/plotting/__init__.py
+      - pipeline/regions.py
       - pipeline/store.py
-      - pipeline/sweep.py
       - stages/__init__.py
       - stages/impact.py
       - conf/joint
@@ -343,6 +335,7 @@ stages:
       - pipeline/physics/structure.py
       - pipeline/plotting/__init__.py
       - pipeline/plotting/robust.py
+      - pipeline/regions.py
       - pipeline/robust.py
       - pipeline/store.py
       - pipeline/surface.py
@@ -420,6 +413,7 @@ stages:
       - pipeline/physics/structure.py
       - pipeline/plotting/__init__.py
       - pipeline/plotting/study.py
+      - pipeline/regions.py
       - pipeline/store.py
       - pipeline/study.py
       - pipeline/surface.py

@@ -17,7 +17,7 @@ against plain xarray/zarr, measured in one run (ratios from the same run).
    blocks of 16 x 16 (42 blocks, 7 variables + ``done``):
    - template: ``sweep.write_template`` (checksummed, with its manifest,
      renamed into place) vs plain ``to_zarr`` of the same template;
-   - every block written: ``sweep.BlockWriter`` (every chunk written, also
+   - every block written: ``regions.RegionWriter`` (every chunk written, also
      one equal to the fill value, with its CRC-32C; data first, then done) vs
      plain zarr region writes of the same blocks (default codec, empty chunks
      skipped); the difference per block is the per-block overhead;
@@ -46,7 +46,7 @@ sys.path.insert(0, str(REPO))
 
 import xarray as xr  # noqa: E402
 
-from pipeline import store, sweep  # noqa: E402
+from pipeline import regions, store, sweep  # noqa: E402
 from pipeline.timedomain import VARIABLES  # noqa: E402
 
 
@@ -178,9 +178,9 @@ def bench_sweep(base: Path, repeat: int) -> list[tuple]:
     t_tpl_plain = timed(write_plain_template, repeat, lambda: shutil.rmtree(plain, ignore_errors=True))
 
     def blocks_ours():
-        w = sweep.BlockWriter(ours, VARIABLES, chunk)
+        w = regions.RegionWriter(ours, VARIABLES)
         for rows, cols, res in work:
-            w.write(res, rows, cols)
+            w.write(res, (rows, cols))
 
     def blocks_plain():
         g = zarr.open_group(str(plain), mode="r+", zarr_format=3)

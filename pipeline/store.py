@@ -134,7 +134,7 @@ def verify(path: Path, *, only: list[str] | None = None) -> dict:
     """Check every file of the manifest (or the files ``only``); raise
     ``DamagedStore`` naming the first file that is missing, of another size or
     whose checksum differs. A sweep store (written block by block, its data
-    chunks not in the manifest: ``pipeline.sweep``) is checked by its blocks
+    chunks not in the manifest: ``pipeline.regions``) is checked by its blocks
     marked done too (nothing is changed). Returns the manifest."""
     path = Path(path)
     man = read_manifest(path)
@@ -142,13 +142,13 @@ def verify(path: Path, *, only: list[str] | None = None) -> dict:
         if only is None or rel in only:
             check_file(path, rel, entry)
     if only is None and _is_sweep(man):
-        from . import sweep
+        from . import regions
 
-        st = sweep.state(path, None, repair=False)
+        st = regions.state(path, None, repair=False)
         if st.damaged:
-            raise DamagedStore(path, sweep.damaged_file(st), f"missing or unreadable chunk of a finished block "
-                                                             f"({len(st.damaged)} damaged block(s); the next "
-                                                             "run of its stage recomputes them)")
+            raise DamagedStore(path, st.damaged_file(), f"missing or unreadable chunk of a finished block "
+                                                        f"({len(st.damaged)} damaged block(s); the next "
+                                                        "run of its stage recomputes them)")
     return man
 
 
@@ -317,69 +317,6 @@ def _encode_concurrently(ds, encoding: dict, target) -> bool:
 
     sync(write())
     return True
-
-
-def write_template(ds, path: Path, chunks: dict, *, entries=None, **manifest) -> None:
-    """The template of a store written by regions (a sweep, a study), written
-    atomically: ``ds`` (coordinates, attributes, every variable at its fill
-    value) with the checksummed codecs and the zarr ``chunks`` of each
-    variable named (a region is one chunk of each), floats filled with NaN and
-    integers with -1 (the zarr fill value itself: a cell not computed reads
-    -1). zarr writes no chunk equal to the fill value, so this writes the
-    metadata and the coordinates. Its manifest records those files (the
-    template's files never change until ``consolidate``), marked with
-    ``manifest``; ``entries(tmp, files) -> {path: entry}``: the entries instead,
-    from the files of the temporary store."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = fresh_dir(path, "tmp")
-    enc = checksummed_encoding(ds)
-    for name, shape in chunks.items():
-        enc.setdefault(name, {})["chunks"] = tuple(shape)
-        if ds[name].dtype.kind == "f":
-            enc[name]["_FillValue"] = np.nan
-        elif ds[name].dtype.kind in "iu":
-            enc[name]["fill_value"] = -1
-    ds.to_zarr(tmp, mode="w", zarr_format=3, consolidated=False, encoding=enc)
-    files = [p for p in tmp.rglob("*") if p.is_file()]
-    write_manifest(tmp, manifest_entries(tmp, files) if entries is None else entries(tmp, files), **manifest)
-    tmp.rename(path)
-
-
-def consolidate(path: Path, **attrs) -> None:
-    """Set root attributes of a store written by regions (a sweep, a study) and
-    consolidate its metadata, without a moment where the root ``zarr.json``
-    disagrees with the manifest: the new root file is made on a copy of the
-    metadata (``<name>.meta-<random>``), the manifest first allows the old and
-    the new root file, the new one replaces the old with a rename, then the
-    manifest records the metadata as they are now (its other entries, the
-    coordinates and what a study records of its ``done`` chunks, as before)."""
-    import zarr
-
-    path = Path(path)
-    tmp = fresh_dir(path, "meta")
-    try:
-        for meta in path.rglob("zarr.json"):
-            target = tmp / meta.relative_to(path)
-            target.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(meta, target)
-        group = zarr.open_group(str(tmp), mode="r+", zarr_format=3)
-        if attrs:
-            group.attrs.update(attrs)
-        zarr.consolidate_metadata(str(tmp))
-        new_root = (tmp / "zarr.json").read_bytes()
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    man = read_manifest(path)
-    extra = {k: v for k, v in man.items() if k not in ("files", "format")}
-    entries = man["files"]
-    old_root = entries.get("zarr.json")
-    entries["zarr.json"] = [old_root, [len(new_root), file_hash(new_root)]] if old_root else \
-        [len(new_root), file_hash(new_root)]
-    write_manifest(path, entries, **extra)
-    write_text(path / "zarr.json", new_root)
-    kept = {rel: entry for rel, entry in entries.items() if not rel.endswith("zarr.json")}
-    write_manifest(path, {**kept, **manifest_entries(path, list(path.rglob("zarr.json")))}, **extra)
 
 
 def fresh_dir(path: Path, kind: str) -> Path:

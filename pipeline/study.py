@@ -19,8 +19,8 @@ static branch (no interpolation in load).
 
 This module is what the dask workers import (``evaluate_batch``): numpy and
 the model at module level, the rest where it is needed. Layout of the
-store and how it resumes: ``template``, ``state``, ``RegionWriter``,
-``finish`` below.
+store and how it resumes: ``template``, ``write_template``, ``state`` and
+``finish`` below, on ``pipeline/regions.py``.
 """
 from __future__ import annotations
 
@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import regions
 from .config import FEED_RANGE, KICK_MIN_UM
 
 # ---------------------------------------------------------------------------
@@ -981,26 +982,20 @@ def grid_headline(ds, des: Design) -> dict:
 # the store: a template, then regions of points with done flags
 # ---------------------------------------------------------------------------
 #
-# A study's store is written like the time-domain sweep (pipeline/sweep.py), by regions: a
+# A study's store is written by regions (pipeline/regions.py), like the time-domain sweep: a
 # region is ``batch`` rows of the first point dim (all of the other point dims) and exactly one
 # zarr chunk of every per-point variable and of ``done``; it is one dask task. The template
 # (coordinates, the samples, fill values, ``done`` all false) is written whole, with a manifest of
 # its files; each ``done`` chunk is recorded with its two legal contents (all false, all true), so
-# the manifest checks it whichever it is. A finished region's data is written first, then its
-# ``done`` chunk. Resuming, ``state`` checks the manifest and every region marked done (each
-# chunk file present, its checksum good); a damaged region is marked not done and computed again.
-# When every region is done the statistics are added, the metadata consolidated, and a manifest
-# of every file written (``whole``): from then on the store is checked like any whole store.
+# the manifest checks it whichever it is. When every region is done the statistics are added, the
+# metadata consolidated, and a manifest of every file written (``whole``): from then on the store
+# is checked like any whole store.
 def store_path(ctx) -> Path:
     return ctx.experiment_dir / "studies" / f"{ctx.cfg.study.name}.zarr"
 
 
 def figures_dir(ctx) -> Path:
     return ctx.experiment_dir / "studies" / f"{ctx.cfg.study.name}-figures"
-
-
-def _chunk_file(name: str, ndim: int, i: int) -> str:
-    return f"{name}/c/" + "/".join([str(i)] + ["0"] * (ndim - 1)) if ndim else f"{name}/c/0"
 
 
 def template(des: Design, chip_width, spindle_speed, feed: float | None, base: dict | None = None):
@@ -1044,12 +1039,13 @@ def template(des: Design, chip_width, spindle_speed, feed: float | None, base: d
 
 
 def write_template(ds, path: Path, batch: int) -> None:
-    """Write the template atomically (``store.write_template``): every per-point
-    variable and ``done`` in chunks of ``batch`` points of the first point dim,
-    a manifest of its files with the ``done`` chunks' two legal contents."""
+    """Write the template atomically (``regions.write_template``): every
+    per-point variable and ``done`` in chunks of ``batch`` points of the first
+    point dim, a manifest of its files with the ``done`` chunks' two legal
+    contents."""
     import zarr
 
-    from .store import manifest_entries, write_template as write
+    from .store import manifest_entries
 
     def entries(tmp, files):
         out = manifest_entries(tmp, [p for p in files if not p.relative_to(tmp).as_posix().startswith("done/c/")])
@@ -1064,103 +1060,30 @@ def write_template(ds, path: Path, batch: int) -> None:
 
     chunks = {name: tuple(batch if i == 0 else n for i, n in enumerate(ds[name].shape))
               for name in (*POINT_VARIABLES, "done")}
-    write(ds, Path(path), chunks, entries=entries, study_regions=True, point_dims=list(ds.done.dims))
+    regions.write_template(ds, Path(path), chunks, entries=entries, study_regions=True,
+                           point_dims=list(ds.done.dims))
 
 
-@dataclass
-class StudyState:
-    attrs: dict
-    done: np.ndarray  # per point
-    batch: int
-    damaged: list = field(default_factory=list)  # (rows, [variables])
-    whole: bool = False  # finished: a manifest of every file
+def point_regions(shape: tuple, batch: int) -> list[tuple[slice, ...]]:
+    """The regions of a study of points ``shape``: ``batch`` rows of the first
+    point dim, all of the others."""
+    return regions.regions(shape, (batch, *shape[1:]))
 
 
-def regions(n_first: int, batch: int) -> list[slice]:
-    return [slice(r, min(r + batch, n_first)) for r in range(0, n_first, batch)]
-
-
-def state(path: Path, *, repair: bool = True, data: bool = True) -> StudyState:
-    """Check an existing study store and read its state: every file of its
-    manifest (``DamagedStore`` naming the file), and every region marked done
-    (each chunk file present and, with ``data``, its checksum good); damaged
-    regions come back not done (``repair``: and are marked so in the store)."""
-    import zarr
-
-    from .store import DamagedStore, check_file, read_manifest
-
-    path = Path(path)
-    man = read_manifest(path)
-    for rel, entry in sorted(man["files"].items()):
-        check_file(path, rel, entry)
-    data = data and not man.get("whole")  # a finished store's manifest covers every chunk file
-    try:
-        group = zarr.open_group(str(path), mode="r", zarr_format=3)
-        done_arr = group["done"]
-        batch = int(done_arr.chunks[0])
-        done = np.asarray(done_arr[...], dtype=bool)
-        names = [n for n in POINT_VARIABLES if n in group]
-        arrays = {n: group[n] for n in names}
-    except (ValueError, KeyError, OSError) as exc:
-        raise DamagedStore(path, "zarr.json", f"cannot be opened ({type(exc).__name__}: {exc})") from None
-    damaged = []
-    for i, rows in enumerate(regions(done.shape[0], batch)):
-        if not done[rows].any():
-            continue
-        bad = [n for n in names if not (path / _chunk_file(n, arrays[n].ndim, i)).is_file()]
-        if not bad and data:
-            for n in names:
-                try:
-                    arrays[n][rows]
-                except Exception:  # noqa: BLE001 - checksum mismatch or undecodable chunk
-                    bad.append(n)
-        if bad or not done[rows].all():
-            damaged.append((rows, bad or ["done"]))
-            done[rows] = False
-    if damaged and repair:
-        arr = zarr.open_group(str(path), mode="r+", zarr_format=3)["done"].with_config({"write_empty_chunks": True})
-        for rows, _ in damaged:
-            arr[rows] = np.zeros((rows.stop - rows.start,) + tuple(arr.shape[1:]), dtype=bool)
-    return StudyState(dict(group.attrs), done, batch, damaged, whole=bool(man.get("whole")))
-
-
-class RegionWriter:
-    """Writes finished regions (each one chunk of every variable): the data, then ``done``."""
-
-    def __init__(self, path: Path, batch: int, shape: tuple):
-        import zarr
-
-        group = zarr.open_group(str(path), mode="r+", zarr_format=3)
-        self.arrays = {n: group[n].with_config({"write_empty_chunks": True}) for n in (*POINT_VARIABLES, "done")}
-        self.batch, self.shape = batch, shape
-
-    def write(self, res: dict, rows: slice) -> None:
-        if rows.start % self.batch:
-            raise ValueError(f"region {rows} is not aligned to the chunk {self.batch}")
-        lead = (rows.stop - rows.start,) + tuple(self.shape[1:])
-        for name in POINT_VARIABLES:
-            v = np.asarray(res[name])
-            self.arrays[name][rows] = v.reshape(lead + v.shape[1:])
-        self.arrays["done"][rows] = np.ones(lead, dtype=bool)  # after the data
-
-
-def _tmp_dir(path: Path) -> Path:
-    """A new empty folder ``<name>.tmp-<random>`` beside the store, with a plain mkdir's mode
-    (``store.fresh_dir``; ``store.recover`` removes leftovers)."""
-    from .store import fresh_dir
-
-    return fresh_dir(path, "tmp")
+def state(path: Path, *, repair: bool = True, data: bool = True) -> regions.RegionState:
+    """The state of a study store (``regions.state`` of its per-point variables)."""
+    return regions.state(path, POINT_VARIABLES, repair=repair, data=data)
 
 
 def finish(path: Path, stats, **attrs) -> None:
     """Add the statistics (``stats``: a dataset of new variables, or None), set
-    attributes, consolidate the metadata (``store.consolidate``) and write a
+    attributes, consolidate the metadata (``regions.consolidate``) and write a
     manifest of every file."""
-    from .store import checksummed_encoding, consolidate, write_manifest
+    from .store import checksummed_encoding, fresh_dir, write_manifest
 
     path = Path(path)
     if stats is not None and (stats.data_vars or stats.coords):
-        tmp = _tmp_dir(path)
+        tmp = fresh_dir(path, "tmp")
         try:
             stats.to_zarr(tmp, mode="w", zarr_format=3, consolidated=False, encoding=checksummed_encoding(stats))
             for name in (*stats.data_vars, *stats.coords):
@@ -1169,7 +1092,7 @@ def finish(path: Path, stats, **attrs) -> None:
                     shutil.copytree(tmp / name, path / name)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
-    consolidate(path, **attrs)
+    regions.consolidate(path, **attrs)
     write_manifest(path, None, study_regions=True, whole=True)
 
 
@@ -1266,16 +1189,13 @@ def run(ctx):
                        f"results ({'; '.join(diff)}). Delete {path} to recompute it, or give the study another "
                        f"name (study.name=...)")
         if st.damaged:
-            rows, names = st.damaged[0]
+            (rows, *_), names = st.damaged[0]
             found.append(f" ({len(st.damaged)} damaged region(s), e.g. {', '.join(names)} of points "
                          f"{rows.start}..{rows.stop - 1}: marked not done and recomputed)")
-        return st.done, st.batch, st.whole
+        return st.done, st.chunks[0], st.whole
 
     def pending_of(done, batch_):
-        if done is None:
-            return regions(des.shape[0], batch_)
-        flat = done.reshape(done.shape[0], -1).all(axis=1)
-        return [r for r in regions(des.shape[0], batch_) if not flat[r].all()]
+        return [r for r in point_regions(des.shape, batch_) if done is None or not done[r].all()]
 
     stats = {"computed": 0, "workers": "no workers needed", "sweep_s": 0.0}
     batch = batch_size(cfg, des)
@@ -1305,7 +1225,7 @@ def run(ctx):
                     write_template(make_template(), path, batch)
                 already = 0 if done is None else int(done.sum())
                 if pending:
-                    stats = run_regions(client, problem(cfg, des), des, pending, RegionWriter(path, batch, des.shape),
+                    stats = run_regions(client, problem(cfg, des), des, pending, regions.RegionWriter(path, POINT_VARIABLES),
                                         label=label)
     with store.lock(path, wait=0, what=" (a study)"):
         # the regions were checked when this run read the store, or written by it since: the done flags suffice
@@ -1338,7 +1258,7 @@ def run(ctx):
         from .plotting.study import draw
 
         figures = draw(ds, ctx.key("study"), figures_dir(ctx), int(cfg.figures.dpi))
-    n_regions = len(regions(des.shape[0], batch))
+    n_regions = len(point_regions(des.shape, batch))
     summary = (f"{label}: {stats['computed']} computed, {already} already done, {len(pending or [])} of {n_regions} "
                f"regions run ({stats['workers']})" + (f"; {headline_text(des.kind, headline)}" if complete else
                                                       f"; {n_done} of {des.n_points} done") + "".join(found[:1]))
@@ -1419,41 +1339,15 @@ def headline_text(kind_: str, h: dict) -> str:
     return text
 
 
-def run_regions(client, prob: dict, des: Design, pending: list, writer: RegionWriter, *, label: str) -> dict:
-    """Run the pending regions as dask tasks and write each as it arrives."""
-    from distributed import as_completed
-    from tqdm import tqdm
-
-    from .cluster import describe, quiet_shutdown
-
-    inner = int(np.prod(des.shape[1:])) if len(des.shape) > 1 else 1
-    t0 = time.perf_counter()
+def run_regions(client, prob: dict, des: Design, pending: list, writer, *, label: str) -> dict:
+    """Run the pending regions as dask tasks and write each as it arrives (``regions.run``)."""
     scattered = client.scatter(prob, broadcast=True)
-    futures = {}
-    for rank, rows in enumerate(pending):
-        fut = client.submit(evaluate_batch, scattered, des.region_values(rows), retries=1, pure=False,
-                            priority=len(pending) - rank)
-        futures[fut] = rows
-    total = sum((r.stop - r.start) * inner for r in pending)
-    computed = 0
-    bar = tqdm(total=total, unit="point", desc=label, file=sys.stderr, mininterval=0.5, dynamic_ncols=True)
-    try:
-        for fut, res in as_completed(futures, loop=client.loop, with_results=True):
-            rows = futures.pop(fut)
-            writer.write(res, rows)
-            n = (rows.stop - rows.start) * inner
-            computed += n
-            bar.update(n)
-    except KeyboardInterrupt:
-        bar.close()
-        quiet_shutdown()
-        print(f"interrupted: {computed} more points are done; rerun the same command to compute the rest",
-              file=sys.stderr)
-        raise
-    finally:
-        bar.close()
-    return {"computed": computed, "workers": describe(client), "n_workers": len(client.nthreads()),
-            "sweep_s": time.perf_counter() - t0}
+
+    def submit(region, priority):
+        return client.submit(evaluate_batch, scattered, des.region_values(region[0]), retries=1, pure=False,
+                             priority=priority)
+
+    return regions.run(client, submit, pending, writer, label=label, unit="point", counts=())
 
 
 # ---------------------------------------------------------------------------

@@ -517,3 +517,36 @@ def test_encode_writes_the_bytes_of_xarrays_to_zarr_for_every_store_written_whol
             (out / rel).parent.mkdir(parents=True, exist_ok=True)
             (out / rel).write_bytes(data)
         xr.testing.assert_identical(xr.open_zarr(out, consolidated=True).load(), ds.load())
+
+
+@pytest.mark.parametrize("whole_read", [True, False])
+def test_a_damaged_block_is_found_whether_its_variable_is_read_whole_or_by_region(sweeps, tmp_path, monkeypatch,
+                                                                                   whole_read):
+    """``regions.state`` reads a small variable whole once, a large one (above
+    ``WHOLE_READ_BYTES``: a big study's) region by region: either way the damaged block, and only
+    it, comes back not done."""
+    from pipeline import regions
+    from pipeline.timedomain import VARIABLES
+
+    if not whole_read:
+        monkeypatch.setattr(regions, "WHOLE_READ_BYTES", 0)
+    root = copy_root(sweeps["base"], tmp_path / "data")
+    path = sweep_of(root)
+    flip_bit(path, "amplitude/c/1/2")
+    st = regions.state(path, VARIABLES, repair=False)
+    assert [(tuple(s.start for s in region), names) for region, names in st.damaged] == [((4, 8), ["amplitude"])]
+    assert st.damaged_file() == "amplitude/c/1/2"
+    assert not st.done[4:8, 8:11].any() and st.done.sum() == st.done.size - 4 * 3
+
+
+def test_a_study_store_gets_the_mode_of_a_plain_mkdir(tmp_path, umask_022):
+    """A store written by regions (here a study's) is created as a plain ``mkdir`` would
+    (0755 under umask 022), its files as a plain ``open`` (0644)."""
+    from pipeline import regions
+
+    ds = xr.Dataset({"done": (("point",), np.zeros(4, bool), {"units": "1", "long_name": "done"})},
+                    coords={"point": ("point", np.arange(4.0), {"units": "1", "long_name": "point"})})
+    path = tmp_path / "studies" / "s.zarr"
+    regions.write_template(ds, path, {"done": (2,)}, study_regions=True)
+    assert (path.stat().st_mode & 0o777) == 0o755
+    assert {p.stat().st_mode & 0o777 for p in path.rglob("*") if p.is_file()} == {0o644}

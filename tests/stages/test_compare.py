@@ -11,7 +11,7 @@ from pipeline.config import grid_values
 from pipeline.physics.compare import agreement, fractions
 from pipeline.physics.slop import smallest_unstable
 from pipeline.run import run
-from pipeline import sweep
+from pipeline import regions, sweep
 from pipeline.store import lock, variable
 from stages import compare
 from pipeline.timedomain import VARIABLES
@@ -56,9 +56,9 @@ def fake_timedomain(cfg, flip):
         shutil.rmtree(path, ignore_errors=True)
         template = sweep.template(VARIABLES, chip, speeds)
         sweep.write_template(ctx.stamp(template, "timedomain"), path, 4)
-        writer = sweep.BlockWriter(path, VARIABLES, 4)
+        writer = regions.RegionWriter(path, VARIABLES)
         for rows, cols in sweep.blocks(chip.size, speeds.size, 4):
-            writer.write({k: ds[k].values[rows, cols] for k in VARIABLES}, rows, cols)
+            writer.write({k: ds[k].values[rows, cols] for k in VARIABLES}, (rows, cols))
         sweep.finish(path, complete=True)
     return s, stable
 
