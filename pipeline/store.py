@@ -254,7 +254,9 @@ def encode(ds) -> dict[str, bytes]:
     each a round trip to that loop and its codec threads: 13 ms instead of 27 ms
     for a SLOP map, most of what a new feed on a warm cache costs (README,
     Speed). A dataset that function does not cover (a variable that is not
-    numeric or boolean) is written by ``to_zarr`` itself."""
+    numeric or boolean), or an xarray whose encoding functions moved, is
+    written by ``to_zarr`` itself (the test then fails: it checks which
+    path a numeric dataset takes)."""
     from zarr.storage import MemoryStore
 
     ds = ds.copy(deep=False)  # new variables sharing the data: the caller's encodings stay
@@ -262,7 +264,15 @@ def encode(ds) -> dict[str, bytes]:
         var.encoding = {}
     encoding = checksummed_encoding(ds)
     held: dict = {}
-    if not _encode_concurrently(ds, encoding, MemoryStore(held)):
+    try:
+        done = _encode_concurrently(ds, encoding, MemoryStore(held))
+    except (ImportError, AttributeError, TypeError):  # xarray's encoding functions moved or changed: its own
+        done = False                                   # to_zarr (tests/test_integrity.py fails on this)
+    if not done:
+        held = {}
+        ds = ds.copy(deep=False)
+        for var in ds.variables.values():
+            var.encoding = {}
         ds.to_zarr(MemoryStore(held), mode="w", zarr_format=3, consolidated=True, encoding=encoding)
     return {key: buf.to_bytes() for key, buf in held.items()}
 

@@ -550,3 +550,14 @@ def test_a_study_store_gets_the_mode_of_a_plain_mkdir(tmp_path, umask_022):
     regions.write_template(ds, path, {"done": (2,)}, study_regions=True)
     assert (path.stat().st_mode & 0o777) == 0o755
     assert {p.stat().st_mode & 0o777 for p in path.rglob("*") if p.is_file()} == {0o644}
+
+
+def test_encode_falls_back_to_to_zarr_when_xarrays_encoding_functions_move(monkeypatch):
+    """An xarray without the encoding functions ``store.encode`` calls (moved in a release) gives
+    the same files, written by ``to_zarr`` itself."""
+    import xarray.backends.zarr as xz
+
+    ds = _synthetic()
+    expected = _to_zarr_files(ds)
+    monkeypatch.delattr(xz, "FillValueCoder")
+    assert store.encode(ds) == expected

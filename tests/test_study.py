@@ -262,11 +262,14 @@ def test_ctrl_c_in_a_study_prints_one_message_and_keeps_the_work(tmp_path):
     one line saying how many points are done and kept (the regions' loop, shared with the sweeps)."""
     import re
 
+    from .stages.test_timedomain import ctrl_c_answered
+
     root = tmp_path / "data"
     args = [*SMALL, "stage=study", "study=uncertainty", "study.samples=24", "study.seed=5"]
     env = {**os.environ, study.TEST_SLEEP_ENV: "0.4"}
     proc = subprocess.Popen([sys.executable, "-m", "pipeline", f"store.root={root}", *args], cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=ctrl_c_answered)
     try:
         deadline = time.time() + 120
         while time.time() < deadline:

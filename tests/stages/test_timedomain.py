@@ -273,11 +273,18 @@ def test_a_failing_task_on_the_thread_workers_is_retried(reference, tmp_path, mo
     assert_same_results(load(cfg), ds)
 
 
+def ctrl_c_answered():
+    """In the child before it starts: Ctrl-C does what it does in a terminal, also when the tests
+    themselves run where it is ignored (started with ``&`` by a shell without job control, which
+    every child would inherit)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_prints_one_message_and_keeps_the_work(tmp_path):
     root = tmp_path / "data"
     path = store_path(make_cfg(f"store.root={root}", "stage=timedomain", *SLOW), "timedomain")
     proc = subprocess.Popen(cli(root, *SLOW), cwd=REPO, start_new_session=True, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=ctrl_c_answered)
     deadline = time.monotonic() + 60
     while done_count(path) < 40:
         assert proc.poll() is None and time.monotonic() < deadline
