@@ -553,11 +553,15 @@ def test_a_study_store_gets_the_mode_of_a_plain_mkdir(tmp_path, umask_022):
 
 
 def test_encode_falls_back_to_to_zarr_when_xarrays_encoding_functions_move(monkeypatch):
-    """An xarray without the encoding functions ``store.encode`` calls (moved in a release) gives
-    the same files, written by ``to_zarr`` itself."""
-    import xarray.backends.zarr as xz
-
+    """An xarray whose encoding functions moved or changed (the import or the call fails, here
+    halfway through) gives the same files, written by ``to_zarr`` itself."""
     ds = _synthetic()
     expected = _to_zarr_files(ds)
-    monkeypatch.delattr(xz, "FillValueCoder")
+    real = store._encode_concurrently
+
+    def moved(ds_, encoding, target):
+        real(ds_.drop_vars("stable"), encoding, target)  # something written already, then it fails
+        raise ImportError("cannot import name 'FillValueCoder' from 'xarray.backends.zarr'")
+
+    monkeypatch.setattr(store, "_encode_concurrently", moved)
     assert store.encode(ds) == expected
