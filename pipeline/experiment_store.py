@@ -269,29 +269,23 @@ class Catalog:
             self.write(cat)
 
     # -- experiments --------------------------------------------------------------
-    def ensure(self, cfg, params: dict | None = None) -> tuple[str, Path, bool]:
-        """(id, folder, created) of the experiment of ``cfg`` (``params``: its
-        identity, when the caller has it), created if new."""
+    def ensure(self, cfg, params: dict | None = None) -> tuple[str, Path, dict]:
+        """(id, folder, catalogue entry) of the experiment of ``cfg``
+        (``params``: its identity, when the caller has it), created if new."""
         params = identity_params(cfg) if params is None else params
         eid = experiment_id(params)
-        try:  # known already: no lock needed to read it (the catalogue is replaced whole, by a rename)
-            known = (store.read_json(self.path) or {}).get("experiments", {}).get(eid)
-        except store.DamagedStore:
-            known = None
-        if known and (self.root / known["dir"] / EXPERIMENT).is_file():
-            return eid, self.root / known["dir"], False
-        with store.lock(self.path, wait=60):  # read-modify-write, written only when it changes
+        with store.lock(self.path, wait=60):  # read-modify-write (waits for a gc), written only when it changes
             cat = self.read()
             exps = cat["experiments"]
-            if eid in exps:  # created by another run meanwhile
+            if eid in exps:
                 if cat.get("rebuilt"):
                     self.write(cat)
-                return eid, self.root / exps[eid]["dir"], False
+                return eid, self.root / exps[eid]["dir"], exps[eid]
             defaults = default_params(cat)
             adopted = self._adopt(exps, eid, params, defaults)
             if adopted is not None:
                 self.write(cat)
-                return eid, adopted, False
+                return eid, adopted, exps[eid]
             diff = differing(params, defaults)
             taken = {e["dir"] for e in exps.values()}
             if not diff and "." not in taken and not (self.root / EXPERIMENT).exists():
@@ -308,7 +302,7 @@ class Catalog:
             exps[eid] = {"dir": rel, "params": params, "created": now, "updated": now,
                          "feeds": {}, "stages": {}, "caches": {}}
             self.write(cat)
-            return eid, folder, True
+            return eid, folder, exps[eid]
 
     def _adopt(self, exps: dict, eid: str, params: dict, defaults: dict) -> Path | None:
         """An experiment recorded before some identity keys existed (a stage added
@@ -613,6 +607,20 @@ def gc(root=None, *, remove=(), older_than_days: float | None = None, dry_run: b
                     cat.get("caches", {}).pop(rel, None)
                     echo(f"removed unused cache {rel}")
     return removed
+
+
+def _in_use_now(root: Path, eid: str) -> bool:
+    """A run of the experiment holds its in-use lock now."""
+    from filelock import ReadWriteLock, Timeout
+
+    db = Path(root) / ".locks" / f"{eid}.db"
+    if not db.exists():
+        return False
+    try:
+        with ReadWriteLock(db, is_singleton=False).write_lock(timeout=0, blocking=False):
+            return False
+    except Timeout:
+        return True
 
 
 def _remove_experiment(root: Path, entry: dict) -> None:

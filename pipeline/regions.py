@@ -111,11 +111,12 @@ class RegionState:
     chunks: tuple
     damaged: list = field(default_factory=list)  # [(region, [variables])]
     whole: bool = False
+    ndims: dict = field(default_factory=dict)  # dims of each variable (done's and more)
 
     def damaged_file(self) -> str:
         """The chunk file (relative path) of the first damaged region."""
         region, names = self.damaged[0]
-        return chunk_file(names[0], region, self.chunks, len(region))
+        return chunk_file(names[0], region, self.chunks, self.ndims.get(names[0], len(region)))
 
 
 def data_variables(group) -> list[str]:
@@ -158,10 +159,9 @@ def state(path: Path, variables=None, *, repair: bool = True, data: bool = True)
             done[region] = np.asarray(done_arr[region], dtype=bool)
         except Exception:  # noqa: BLE001 - a damaged done chunk: its region is not done
             damaged.append((region, ["done"]))
-    if not data or whole:
-        return RegionState(dict(group.attrs), done, chunks, damaged, whole)
-
     ndims = {"done": done_arr.ndim, **{name: arrays[name].ndim for name in names}}
+    if not data or whole:
+        return RegionState(dict(group.attrs), done, chunks, damaged, whole, ndims)
 
     def missing(region, names_):
         return [n for n in names_ if not (path / chunk_file(n, region, chunks, ndims[n])).is_file()]
@@ -199,7 +199,7 @@ def state(path: Path, variables=None, *, repair: bool = True, data: bool = True)
         arr = zarr.open_group(str(path), mode="r+", zarr_format=3)["done"].with_config({"write_empty_chunks": True})
         for region, _ in damaged:
             arr[region] = np.zeros(tuple(s.stop - s.start for s in region), dtype=bool)
-    return RegionState(dict(group.attrs), done, chunks, damaged, whole)
+    return RegionState(dict(group.attrs), done, chunks, damaged, whole, ndims)
 
 
 class RegionWriter:
@@ -232,15 +232,26 @@ class RegionWriter:
         if any(s.start % c for s, c in zip(region, self.chunks)):
             raise ValueError(f"region {region} is not aligned to the chunks {self.chunks}")
         lead = tuple(s.stop - s.start for s in region)
+        values = {name: self._shaped(name, res[name], lead) for name in self.names}
 
         async def data():
-            await asyncio.gather(*(
-                self.arrays[name].async_array.setitem(
-                    region, np.asarray(res[name]).reshape(lead + tuple(self.arrays[name].shape[len(lead):])))
-                for name in self.names))
+            await asyncio.gather(*(self.arrays[name].async_array.setitem(region, values[name])
+                                   for name in self.names))
 
         sync(data())
         self.arrays["done"][region] = np.ones(lead, dtype=bool)  # after the data
+
+    def _shaped(self, name: str, value, lead: tuple) -> np.ndarray:
+        """``value`` in the region's shape: as it is, or with the region's cells
+        flattened into its first dim (a study's points); any other shape (a
+        block transposed, a point missing) is refused, never reshaped."""
+        v = np.asarray(value)
+        shape = lead + tuple(self.arrays[name].shape[len(lead):])
+        if v.shape == shape:
+            return v
+        if v.ndim == len(shape) - len(lead) + 1 and v.shape == (int(np.prod(lead)), *shape[len(lead):]):
+            return v.reshape(shape)
+        raise ValueError(f"{name}: a result of shape {v.shape} for a region of shape {shape}")
 
 
 def consolidate(path: Path, **attrs) -> None:

@@ -3,9 +3,10 @@
 ``run(cfg)``: check every key and value, build the model (the SI door),
 estimate the cost, find or create the experiment, then run the stages of
 ``stage=`` (``stages.plan``), record them in the catalogue and the feed's
-``stages.json`` (one edit of each per run, and before a stage that
-integrates, so that a listing during a sweep shows what is done), and write
-the reports. Nothing is computed or written before
+``stages.json`` (one edit of each per run; also at once after a stage that
+made or first used a shared cache, so that no gc takes it as unused, and
+before a stage that integrates, so that a listing during a sweep shows what
+is done), and write the reports. Nothing is computed or written before
 all the checks have passed.
 """
 from __future__ import annotations
@@ -55,7 +56,8 @@ def context(cfg: DictConfig, model=None, echo=print) -> Context:
         model = build(cfg)
     root = find_root(str(cfg.store.root))
     unplaced = Context(cfg=cfg, model=model, root=root, experiment_dir=root, experiment_id="", echo=echo)
-    eid, folder, _ = Catalog(root).ensure(cfg, unplaced.identity)  # the identity, computed once per run
+    eid, folder, entry = Catalog(root).ensure(cfg, unplaced.identity)  # the identity, computed once per run
+    unplaced._memo["recorded_caches"] = set(entry.get("caches", {}).values())
     return replace(unplaced, experiment_dir=folder, experiment_id=eid)
 
 
@@ -75,27 +77,32 @@ def run(cfg: DictConfig, echo=print) -> dict:
     compiling = compile_kernels.start(_compile_jobs(ctx, stages))  # a first run: on the other core
     try:
         with in_use(ctx.root, ctx.experiment_id):
-            for name in stages:
-                if decl[name].integrates:  # long work ahead: the listing shows what is done meanwhile
-                    _record(ctx, catalog, pending)
-                t0 = time.perf_counter()
-                if name in COMPILES:
-                    compiling.wait(COMPILES[name])
-                try:
-                    res = decl[name].run(ctx)
-                except (ModelError, SolverError) as exc:
-                    raise ConfigError(f"stage {name}: {exc} (model: {model_text(cfg)})") from None
-                res.numbers["seconds"] = time.perf_counter() - t0
-                for note in ctx.notes:
-                    echo(f"[{name:>10}] note: {note}")
-                ctx.notes.clear()
-                where = ", ".join(str(p) for p in res.outputs[:3]) + (" ..." if len(res.outputs) > 3 else "")
-                echo(f"[{name:>10}] {res.summary} in {res.numbers['seconds']:.2f} s -> {where}")
-                results[name] = res
-                pending.append((decl[name], res))
-                if cfg.alone:
-                    _dvc_record(ctx, decl[name], res)
-            _record(ctx, catalog, pending)
+            ctx = _still_there(ctx)
+            try:
+                for name in stages:
+                    if decl[name].integrates:  # long work ahead: the listing shows what is done meanwhile
+                        _record(ctx, catalog, pending)
+                    t0 = time.perf_counter()
+                    if name in COMPILES:
+                        compiling.wait(COMPILES[name])
+                    try:
+                        res = decl[name].run(ctx)
+                    except (ModelError, SolverError) as exc:
+                        raise ConfigError(f"stage {name}: {exc} (model: {model_text(cfg)})") from None
+                    res.numbers["seconds"] = time.perf_counter() - t0
+                    for note in ctx.notes:
+                        echo(f"[{name:>10}] note: {note}")
+                    ctx.notes.clear()
+                    where = ", ".join(str(p) for p in res.outputs[:3]) + (" ..." if len(res.outputs) > 3 else "")
+                    echo(f"[{name:>10}] {res.summary} in {res.numbers['seconds']:.2f} s -> {where}")
+                    results[name] = res
+                    pending.append((decl[name], res))
+                    if _new_cache(ctx, decl[name], res):  # recorded at once, so no gc takes it as unused
+                        _record(ctx, catalog, pending)
+                    if cfg.alone:
+                        _dvc_record(ctx, decl[name], res)
+            finally:  # also when a stage failed or the run was interrupted: what finished is recorded,
+                _record(ctx, catalog, pending)  # still under the in-use lock (no gc in between)
             compiling.stop()
             from .report import write as write_report, write_index
 
@@ -103,13 +110,37 @@ def run(cfg: DictConfig, echo=print) -> dict:
             write_index(ctx.root)
     finally:
         compiling.stop()  # also when a stage failed or the run was interrupted
-        if pending:  # a stage failed or the run was interrupted: the stages that finished are recorded
-            _record(ctx, catalog, pending)
     if "compare" in results:  # the answer of the validation, last on the screen
         echo(f"[   summary] SLOP vs time domain at feed {ctx.feed:g} mm/rev: {results['compare'].summary}")
     echo(f"[      done] {cfg.stage} in {time.perf_counter() - t_all:.2f} s (experiment {ctx.experiment_id}, "
          f"{ctx.experiment_dir})")
     return results
+
+
+def _new_cache(ctx: Context, stage, res) -> bool:
+    """The stage wrote or used a shared cache that the experiment's catalogue
+    entry does not record yet (a gc removes the caches no entry records)."""
+    if stage.scope != "cache":
+        return False
+    recorded = ctx._memo.setdefault("recorded_caches", set())
+    paths = {Path(p).relative_to(ctx.root).as_posix() for p in res.outputs if str(p).endswith(".zarr")}
+    if paths <= recorded:
+        return False
+    recorded.update(paths)
+    return True
+
+
+def _still_there(ctx: Context) -> Context:
+    """The run's context once it holds the experiment's in-use lock (gc cannot
+    remove it from then on): the same, or, when a gc removed the experiment
+    between finding it and taking the lock, the experiment made again."""
+    from .experiment_store import EXPERIMENT
+
+    if (ctx.experiment_dir / EXPERIMENT).is_file():
+        return ctx
+    eid, folder, entry = Catalog(ctx.root).ensure(ctx.cfg, ctx.identity)
+    ctx._memo["recorded_caches"] = set(entry.get("caches", {}).values())
+    return replace(ctx, experiment_dir=folder, experiment_id=eid)
 
 
 #: the kernel each integrating stage waits for, of those a first run compiles ahead (``pipeline.compile``)

@@ -1226,7 +1226,7 @@ def run(ctx):
                 already = 0 if done is None else int(done.sum())
                 if pending:
                     stats = run_regions(client, problem(cfg, des), des, pending, regions.RegionWriter(path, POINT_VARIABLES),
-                                        label=label)
+                                        label=label, already=already)
     with store.lock(path, wait=0, what=" (a study)"):
         # the regions were checked when this run read the store, or written by it since: the done flags suffice
         st = state(path, data=False)
@@ -1339,15 +1339,17 @@ def headline_text(kind_: str, h: dict) -> str:
     return text
 
 
-def run_regions(client, prob: dict, des: Design, pending: list, writer, *, label: str) -> dict:
-    """Run the pending regions as dask tasks and write each as it arrives (``regions.run``)."""
+def run_regions(client, prob: dict, des: Design, pending: list, writer, *, label: str, already: int = 0) -> dict:
+    """Run the pending regions as dask tasks and write each as it arrives
+    (``regions.run``; ``already``: the points done before)."""
     scattered = client.scatter(prob, broadcast=True)
 
     def submit(region, priority):
         return client.submit(evaluate_batch, scattered, des.region_values(region[0]), retries=1, pure=False,
                              priority=priority)
 
-    return regions.run(client, submit, pending, writer, label=label, unit="point", counts=())
+    return regions.run(client, submit, pending, writer, label=label, unit="point", total=des.n_points,
+                       already=already, counts=())
 
 
 # ---------------------------------------------------------------------------

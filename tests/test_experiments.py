@@ -259,9 +259,9 @@ def test_the_root_is_found_from_a_notebook_folder_and_by_the_environment(tmp_pat
 
 def test_a_run_records_its_stages_in_one_edit_and_before_a_sweep(tmp_path, monkeypatch):
     """The catalogue and the feed's stages.json get one edit per run with every stage's record
-    (what makes a new feed cheap), and one before a stage that integrates, so that a listing
-    during a sweep shows what is done. A run whose stage fails still records the stages that
-    finished before it."""
+    (what makes a new feed cheap), one at once after a stage that made a cache the experiment does
+    not record yet, and one before a stage that integrates, so that a listing during a sweep shows
+    what is done. A run whose stage fails still records the stages that finished before it."""
     from dataclasses import replace
     from pathlib import Path
 
@@ -277,8 +277,9 @@ def test_a_run_records_its_stages_in_one_edit_and_before_a_sweep(tmp_path, monke
     monkeypatch.setattr(store, "write_text",
                         lambda path, text: (writes.append(Path(path).name), real(path, text))[1])
     quiet(make_cfg(*base, "stage=slop"))
-    assert writes.count("catalog.json") == 2  # the new experiment, then the records of its three stages
-    assert writes.count("stages.json") == 1
+    # the new experiment; each new cache's record at once (linearize, lobes: no gc may take them as
+    # unused); then the rest
+    assert writes.count("catalog.json") == 4 and writes.count("stages.json") == 3
     writes.clear()
     quiet(make_cfg(*base, "stage=slop", "feed=0.03"))  # a new feed of that experiment
     assert writes.count("catalog.json") == 1 and writes.count("stages.json") == 1
@@ -299,3 +300,55 @@ def test_a_run_records_its_stages_in_one_edit_and_before_a_sweep(tmp_path, monke
     log = json.loads((root / entry["dir"] / "feed-0.05" / "stages.json").read_text())
     assert set(log) == {"linearize", "lobes", "slop", "timedomain"}  # compare failed: the rest is recorded
     assert "timedomain" in json.loads((root / "catalog.json").read_text())["experiments"][eid]["feeds"]["0.05"]
+
+
+def test_records_are_written_under_the_in_use_lock_and_a_gc_keeps_the_caches_a_run_uses(tmp_path, monkeypatch):
+    """Every record of a run, also those a failing stage leaves (``finally``), is written while the run
+    holds its experiment's in-use lock, so a gc cannot remove the experiment in between. A cache a run
+    makes, or uses for the first time, is recorded at once: a gc during the rest of the run sees it used."""
+    import stages.slop
+    from dataclasses import replace
+
+    from pipeline import experiment_store, run as run_module
+    from pipeline.config import ConfigError
+
+    root = tmp_path / "data"
+    base = [f"store.root={root}", *QUICK, "stage=slop"]
+    other = make_cfg(*base, "cutting.ks=2000")
+    quiet(other)  # an experiment to remove: it shares the linearization cache, and has its own lobe cache
+    other_lobes = store_path(other, "lobes")
+    held = []
+    real = run_module._record
+
+    def record(ctx, catalog, pending):
+        held.append(experiment_store._in_use_now(ctx.root, ctx.experiment_id))
+        return real(ctx, catalog, pending)
+
+    monkeypatch.setattr(run_module, "_record", record)
+
+    def failing(ctx):  # a gc while this run is between its stages, then the stage fails
+        assert gc(root, remove=[context(other).experiment_id], echo=lambda *_: None)
+        raise ConfigError("slop failed")
+
+    monkeypatch.setattr(stages.slop, "STAGE", replace(stages.slop.STAGE, run=failing))
+    with pytest.raises(ConfigError, match="slop failed"):
+        quiet(make_cfg(*base))
+    assert held and all(held)
+    cat = json.loads((root / "catalog.json").read_text())
+    (entry,) = cat["experiments"].values()
+    assert set(entry["caches"]) == {"linearization", "lobes"}
+    for rel in entry["caches"].values():  # recorded before the gc ran, so still there
+        assert (root / rel).is_dir()
+    assert not other_lobes.exists()  # the removed experiment's own cache went with it
+    log = json.loads((root / entry["dir"] / "feed-0.04" / "stages.json").read_text())
+    assert set(log) == {"linearize", "lobes"}
+
+
+def test_a_catalogue_of_another_shape_is_rebuilt_when_an_experiment_is_found(tmp_path):
+    root = tmp_path / "data"
+    cfg = make_cfg(f"store.root={root}", *QUICK, "stage=slop")
+    quiet(cfg)
+    eid = context(cfg).experiment_id
+    (root / "catalog.json").write_text(json.dumps({"format": 1, "experiments": []}))
+    quiet(cfg)
+    assert eid in json.loads((root / "catalog.json").read_text())["experiments"]

@@ -565,3 +565,40 @@ def test_encode_falls_back_to_to_zarr_when_xarrays_encoding_functions_move(monke
 
     monkeypatch.setattr(store, "_encode_concurrently", moved)
     assert store.encode(ds) == expected
+
+
+def _tiny_region_store(path):
+    """A store written by regions: ``done`` over 6 points in regions of 2, and ``curve`` with a trailing
+    dim of 3 (as a study's per-point variables)."""
+    from pipeline import regions
+
+    ds = xr.Dataset({"curve": (("point", "speed"), np.full((6, 3), np.nan), {"units": "mm", "long_name": "c"}),
+                     "done": (("point",), np.zeros(6, bool), {"units": "1", "long_name": "done"})},
+                    coords={"point": ("point", np.arange(6.0), {"units": "1", "long_name": "point"}),
+                            "speed": ("speed", np.arange(3.0), {"units": "rpm", "long_name": "speed"})})
+    regions.write_template(ds, path, {"curve": (2, 3), "done": (2,)}, sweep=True)
+    return regions.RegionWriter(path, ["curve"])
+
+
+def test_a_region_writer_refuses_a_result_of_another_shape(tmp_path):
+    """A region's result is written as it is, or with its cells flattened into the first dim (a study's
+    points); a result of any other shape (a block transposed) is refused, never reshaped into place."""
+    writer = _tiny_region_store(tmp_path / "s.zarr")
+    writer.write({"curve": np.arange(6.0).reshape(2, 3)}, (slice(0, 2),))
+    with pytest.raises(ValueError, match=r"curve: a result of shape \(3, 2\)"):
+        writer.write({"curve": np.arange(6.0).reshape(3, 2)}, (slice(2, 4),))
+    ds = data_of(tmp_path / "s.zarr")
+    np.testing.assert_array_equal(ds.curve.values[:2], np.arange(6.0).reshape(2, 3))
+    assert ds.done.values.tolist() == [True, True, False, False, False, False]
+
+
+def test_the_damaged_file_of_a_variable_with_trailing_dims_is_named_right(tmp_path):
+    from pipeline import regions
+
+    path = tmp_path / "s.zarr"
+    writer = _tiny_region_store(path)
+    for start in (0, 2, 4):
+        writer.write({"curve": np.ones((2, 3))}, (slice(start, start + 2),))
+    flip_bit(path, "curve/c/1/0")
+    st = regions.state(path, ["curve"], repair=False)
+    assert st.damaged_file() == "curve/c/1/0" and st.done.tolist() == [True, True, False, False, True, True]

@@ -259,7 +259,8 @@ def test_a_study_needs_a_definition_and_other_runs_are_unaffected(tmp_path):
 
 def test_ctrl_c_in_a_study_prints_one_message_and_keeps_the_work(tmp_path):
     """Ctrl-C (SIGINT to the process group, as a terminal sends it) stops a study with exit 130 and
-    one line saying how many points are done and kept (the regions' loop, shared with the sweeps)."""
+    one line saying how many of all its points are done and kept (the regions' loop, shared with the
+    sweeps), also in a run that resumed a study interrupted before."""
     import re
 
     from .stages.test_timedomain import ctrl_c_answered
@@ -267,27 +268,39 @@ def test_ctrl_c_in_a_study_prints_one_message_and_keeps_the_work(tmp_path):
     root = tmp_path / "data"
     args = [*SMALL, "stage=study", "study=uncertainty", "study.samples=24", "study.seed=5"]
     env = {**os.environ, study.TEST_SLEEP_ENV: "0.4"}
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline", f"store.root={root}", *args], cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-                            preexec_fn=ctrl_c_answered)
-    try:
-        deadline = time.time() + 120
-        while time.time() < deadline:
-            found = list(root.glob("experiments/*/studies/uncertainty.zarr"))
-            if found and (found[0] / "manifest.json").exists() and study.state(found[0], repair=False).done.any():
-                break
-            assert proc.poll() is None
-            time.sleep(0.1)
-        else:
-            pytest.fail("the study never had a point done")
-        os.killpg(proc.pid, signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-    assert proc.returncode == 130
-    lines = [line for line in err.replace("\r", "\n").splitlines() if line.strip() and "point/s" not in line
-             and not line.startswith("study uncertainty")]
-    assert len(lines) == 1, lines
-    assert re.match(r"interrupted: \d+ of 24 points are done and kept; rerun the same command", lines[0])
+
+    def interrupted_after(more_than: int) -> tuple[int, int]:
+        """Start the study, Ctrl-C it once more than ``more_than`` points are done: (points done
+        said, points done in the store)."""
+        proc = subprocess.Popen([sys.executable, "-m", "pipeline", f"store.root={root}", *args], cwd=REPO,
+                                env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                start_new_session=True, preexec_fn=ctrl_c_answered)
+        try:
+            deadline = time.time() + 120
+            while time.time() < deadline:
+                found = list(root.glob("experiments/*/studies/uncertainty.zarr"))
+                if (found and (found[0] / "manifest.json").exists()
+                        and study.state(found[0], repair=False).done.sum() > more_than):
+                    break
+                assert proc.poll() is None
+                time.sleep(0.1)
+            else:
+                pytest.fail(f"the study never had more than {more_than} points done")
+            os.killpg(proc.pid, signal.SIGINT)
+            _, err = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+        assert proc.returncode == 130
+        lines = [line for line in err.replace("\r", "\n").splitlines() if line.strip() and "point/s" not in line
+                 and not line.startswith("study uncertainty")]
+        assert len(lines) == 1, lines
+        said = re.match(r"interrupted: (\d+) of 24 points are done and kept; rerun the same command", lines[0])
+        assert said, lines[0]
+        return int(said.group(1)), int(study.state(found[0], repair=False).done.sum())
+
+    said, done = interrupted_after(0)
+    assert 0 < said <= done < 24
+    said_again, done_again = interrupted_after(done)  # the resumed run counts the points done before too
+    assert done < said_again <= done_again
