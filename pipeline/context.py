@@ -73,6 +73,8 @@ class Context:
     notes: list = field(default_factory=list)
     _inputs: dict = field(default_factory=dict, repr=False)  # memo: the configuration does not change
     _memo: dict = field(default_factory=dict, repr=False)  # the resolved configuration, its identity
+    #: the shared caches (paths under root) the experiment's catalogue entry records (``run._new_cache``)
+    recorded_caches: set = field(default_factory=set, repr=False)
 
     # -- the configuration, converted once (a run reads it often; it does not change) -----
     @property

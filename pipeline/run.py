@@ -57,8 +57,8 @@ def context(cfg: DictConfig, model=None, echo=print) -> Context:
     root = find_root(str(cfg.store.root))
     unplaced = Context(cfg=cfg, model=model, root=root, experiment_dir=root, experiment_id="", echo=echo)
     eid, folder, entry = Catalog(root).ensure(cfg, unplaced.identity)  # the identity, computed once per run
-    unplaced._memo["recorded_caches"] = set(entry.get("caches", {}).values())
-    return replace(unplaced, experiment_dir=folder, experiment_id=eid)
+    return replace(unplaced, experiment_dir=folder, experiment_id=eid,
+                   recorded_caches=set(entry.get("caches", {}).values()))
 
 
 def run(cfg: DictConfig, echo=print) -> dict:
@@ -122,11 +122,10 @@ def _new_cache(ctx: Context, stage, res) -> bool:
     entry does not record yet (a gc removes the caches no entry records)."""
     if stage.scope != "cache":
         return False
-    recorded = ctx._memo.setdefault("recorded_caches", set())
     paths = {Path(p).relative_to(ctx.root).as_posix() for p in res.outputs if str(p).endswith(".zarr")}
-    if paths <= recorded:
+    if paths <= ctx.recorded_caches:
         return False
-    recorded.update(paths)
+    ctx.recorded_caches.update(paths)
     return True
 
 
@@ -139,8 +138,8 @@ def _still_there(ctx: Context) -> Context:
     if (ctx.experiment_dir / EXPERIMENT).is_file():
         return ctx
     eid, folder, entry = Catalog(ctx.root).ensure(ctx.cfg, ctx.identity)
-    ctx._memo["recorded_caches"] = set(entry.get("caches", {}).values())
-    return replace(ctx, experiment_dir=folder, experiment_id=eid)
+    return replace(ctx, experiment_dir=folder, experiment_id=eid,
+                   recorded_caches=set(entry.get("caches", {}).values()))
 
 
 #: the kernel each integrating stage waits for, of those a first run compiles ahead (``pipeline.compile``)
