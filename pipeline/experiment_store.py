@@ -609,20 +609,6 @@ def gc(root=None, *, remove=(), older_than_days: float | None = None, dry_run: b
     return removed
 
 
-def _in_use_now(root: Path, eid: str) -> bool:
-    """A run of the experiment holds its in-use lock now."""
-    from filelock import ReadWriteLock, Timeout
-
-    db = Path(root) / ".locks" / f"{eid}.db"
-    if not db.exists():
-        return False
-    try:
-        with ReadWriteLock(db, is_singleton=False).write_lock(timeout=0, blocking=False):
-            return False
-    except Timeout:
-        return True
-
-
 def _remove_experiment(root: Path, entry: dict) -> None:
     folder = root / entry["dir"]
     if entry["dir"] == ".":

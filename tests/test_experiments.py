@@ -309,7 +309,7 @@ def test_records_are_written_under_the_in_use_lock_and_a_gc_keeps_the_caches_a_r
     import stages.slop
     from dataclasses import replace
 
-    from pipeline import experiment_store, run as run_module
+    from pipeline import run as run_module
     from pipeline.config import ConfigError
 
     root = tmp_path / "data"
@@ -320,8 +320,15 @@ def test_records_are_written_under_the_in_use_lock_and_a_gc_keeps_the_caches_a_r
     held = []
     real = run_module._record
 
-    def record(ctx, catalog, pending):
-        held.append(experiment_store._in_use_now(ctx.root, ctx.experiment_id))
+    def record(ctx, catalog, pending):  # is the run's in-use lock held (can gc not take it)?
+        from filelock import ReadWriteLock, Timeout
+
+        try:
+            with ReadWriteLock(ctx.root / ".locks" / f"{ctx.experiment_id}.db", is_singleton=False).write_lock(
+                    timeout=0, blocking=False):
+                held.append(False)
+        except Timeout:
+            held.append(True)
         return real(ctx, catalog, pending)
 
     monkeypatch.setattr(run_module, "_record", record)
