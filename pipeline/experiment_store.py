@@ -237,7 +237,7 @@ class Catalog:
                      "created": info.get("created", ""), "updated": info.get("created", ""),
                      "feeds": {}, "stages": {}, "caches": {}}
             for zarr_dir in sorted(folder.glob("*.zarr")) + sorted(folder.glob("feed-*/*.zarr")):
-                attrs = _attrs(zarr_dir)
+                attrs = store.root_attrs(zarr_dir)
                 if not attrs or "stage" not in attrs:
                     continue
                 record = {"key": attrs.get("input_key"), "complete": bool(attrs.get("complete", True)),
@@ -344,14 +344,6 @@ class Catalog:
                     entry["caches"][name] = rel
                     cat.setdefault("caches", {})[rel] = _size(Path(path)) if Path(path).exists() else 0
             entry["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S")
-
-
-def _attrs(path: Path) -> dict:
-    try:
-        meta = json.loads((path / "zarr.json").read_text())
-        return meta.get("attributes", {})
-    except (OSError, ValueError):
-        return {}
 
 
 def _size(path: Path) -> int:

@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .store import (DamagedStore, check_file, checksummed_encoding, file_hash, fresh_dir, manifest_entries,
+from .store import (DamagedStore, check_file, checksummed_encoding, fresh_dir, manifest_entries, manifest_entry,
                     read_manifest, write_manifest, write_text)
 
 
@@ -282,8 +282,7 @@ def consolidate(path: Path, **attrs) -> None:
     extra = {k: v for k, v in man.items() if k not in ("files", "format")}
     entries = man["files"]
     old_root = entries.get("zarr.json")
-    entries["zarr.json"] = [old_root, [len(new_root), file_hash(new_root)]] if old_root else \
-        [len(new_root), file_hash(new_root)]
+    entries["zarr.json"] = [old_root, manifest_entry(new_root)] if old_root else manifest_entry(new_root)
     write_manifest(path, entries, **extra)
     write_text(path / "zarr.json", new_root)
     kept = {rel: entry for rel, entry in entries.items() if not rel.endswith("zarr.json")}

@@ -41,18 +41,11 @@ def _num(x, unit):
     return "" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{float(x):.3f} {unit}"
 
 
-def _attrs(path: Path) -> dict:
-    try:
-        return json.loads((path / "zarr.json").read_text()).get("attributes", {})
-    except (OSError, ValueError):
-        return {}
-
-
 def sections(ctx: Context) -> list[dict]:
     """Numbers of the feed's stores, each marked when its key is not this run's."""
     out = []
     cmp_path = ctx.output("compare")
-    a = _attrs(cmp_path)
+    a = store.root_attrs(cmp_path)
     if a:
         rows = [("agreement (both stable + both unstable)", _pct(a.get("agreement_fraction"))),
                 ("both stable", _pct(a.get("fraction_both_stable"))),
@@ -64,10 +57,10 @@ def sections(ctx: Context) -> list[dict]:
                 ("median |chatter-frequency error|", _num(a.get("median_abs_frequency_error_hz"), "Hz"))]
         out.append({"title": "SLOP vs time domain", "rows": rows,
                     "stale": "" if a.get("input_key") == ctx.key("compare") else "comparison.zarr"})
-    r = _attrs(ctx.output("robust"))
+    r = store.root_attrs(ctx.output("robust"))
     if r.get("complete"):
         out.append(robust_section(ctx, r))
-    s = _attrs(ctx.output("slop"))
+    s = store.root_attrs(ctx.output("slop"))
     if s:
         h = json.loads(s.get("headline", "{}"))
         out.insert(0, {"title": "SLOP map", "rows": [("unstable share of the grid", _pct(h.get("unstable_share"))),
@@ -106,7 +99,7 @@ def study_sections(ctx: Context, embed: bool = True) -> list[dict]:
     out = []
     folder = ctx.experiment_dir / "studies"
     for path in sorted(folder.glob("*.zarr")) if folder.is_dir() else []:
-        a = _attrs(path)
+        a = store.root_attrs(path)
         if a.get("stage") != "study" or abs(float(a.get("feed", -1)) - ctx.feed) > 1e-12:
             continue
         h = json.loads(a.get("headline", "{}"))
@@ -206,7 +199,7 @@ def _studies(root: Path) -> list[dict]:
     for e in cat["experiments"].values():
         folder = root / e["dir"] / "studies"
         for path in sorted(folder.glob("*.zarr")) if folder.is_dir() else []:
-            a = _attrs(path)
+            a = store.root_attrs(path)
             if a.get("stage") != "study":
                 continue
             report = root / e["dir"] / feed_label(float(a.get("feed", 0.04))) / "report.html"

@@ -96,6 +96,11 @@ def file_hash(data: bytes) -> str:
     return hashlib.blake2b(data, digest_size=8).hexdigest()
 
 
+def manifest_entry(data: bytes) -> list:
+    """The manifest's entry of a file: ``[size, hash]`` of its bytes."""
+    return [len(data), file_hash(data)]
+
+
 def _files(path: Path) -> list[Path]:
     return sorted(p for p in path.rglob("*") if p.is_file() and p.name != MANIFEST)
 
@@ -103,7 +108,7 @@ def _files(path: Path) -> list[Path]:
 def manifest_entries(path: Path, files=None) -> dict:
     """{relative path: [size, hash]} of the files of a store."""
     path = Path(path)
-    return {p.relative_to(path).as_posix(): [p.stat().st_size, file_hash(p.read_bytes())]
+    return {p.relative_to(path).as_posix(): manifest_entry(p.read_bytes())
             for p in (_files(path) if files is None else files)}
 
 
@@ -229,7 +234,7 @@ def write_atomic(ds, path: Path) -> Path:
         target = tmp / rel
         target.parent.mkdir(parents=True, exist_ok=True)
         target.write_bytes(data)
-    write_manifest(tmp, {rel: [len(data), file_hash(data)] for rel, data in sorted(files.items())})
+    write_manifest(tmp, {rel: manifest_entry(data) for rel, data in sorted(files.items())})
     old = None
     if path.exists():
         old = fresh_dir(path, "old")
@@ -259,22 +264,26 @@ def encode(ds) -> dict[str, bytes]:
     path a numeric dataset takes)."""
     from zarr.storage import MemoryStore
 
-    ds = ds.copy(deep=False)  # new variables sharing the data: the caller's encodings stay
-    for var in ds.variables.values():  # drop encodings inherited from a store the data came from
-        var.encoding = {}
     encoding = checksummed_encoding(ds)
     held: dict = {}
     try:
-        done = _encode_concurrently(ds, encoding, MemoryStore(held))
+        done = _encode_concurrently(_unencoded(ds), encoding, MemoryStore(held))
     except (ImportError, AttributeError, TypeError):  # xarray's encoding functions moved or changed: its own
         done = False                                   # to_zarr (tests/test_integrity.py fails on this)
     if not done:
         held = {}
-        ds = ds.copy(deep=False)
-        for var in ds.variables.values():
-            var.encoding = {}
-        ds.to_zarr(MemoryStore(held), mode="w", zarr_format=3, consolidated=True, encoding=encoding)
+        _unencoded(ds).to_zarr(MemoryStore(held), mode="w", zarr_format=3, consolidated=True, encoding=encoding)
     return {key: buf.to_bytes() for key, buf in held.items()}
+
+
+def _unencoded(ds):
+    """A shallow copy of ``ds`` (new variables sharing the data, so the caller's
+    encodings stay) without the encodings inherited from a store the data came
+    from."""
+    ds = ds.copy(deep=False)
+    for var in ds.variables.values():
+        var.encoding = {}
+    return ds
 
 
 def _encode_concurrently(ds, encoding: dict, target) -> bool:
@@ -312,10 +321,10 @@ def _encode_concurrently(ds, encoding: dict, target) -> bool:
         config = {c: kwargs.pop(c) for c in ("write_empty_chunks", "order") if c in kwargs}
         arrays.append((name, var, fill_value, {k: encode_zarr_attr_value(v) for k, v in attrs.items()},
                        dict(kwargs, config=config, dimension_names=var.dims)))
-    root_attrs = {k: encode_zarr_attr_value(v) for k, v in attributes.items()}
+    group_attrs = {k: encode_zarr_attr_value(v) for k, v in attributes.items()}
 
     async def write():
-        group = await zarr_async.open_group(store=target, mode="w", zarr_format=3, attributes=root_attrs)
+        group = await zarr_async.open_group(store=target, mode="w", zarr_format=3, attributes=group_attrs)
 
         async def one(name, var, fill_value, attrs, kwargs):
             array = await group.create_array(name, shape=var.shape, dtype=var.dtype, fill_value=fill_value,
@@ -455,6 +464,16 @@ def write_text(path: Path, text: str | bytes) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def root_attrs(path: Path) -> dict:
+    """The root attributes of a zarr store, read from its ``zarr.json`` without
+    opening it ({} when missing or unreadable: listings, reports and the
+    sweeps' "finished before?" look, which never trust them as data)."""
+    try:
+        return json.loads((Path(path) / "zarr.json").read_text()).get("attributes", {})
+    except (OSError, ValueError):
+        return {}
 
 
 def read_json(path: Path, default=None):

@@ -899,7 +899,7 @@ def robust_zone_map(root: Path, cfg, notes: list | None = None, experiments: dic
     if not path.is_dir():
         return None
     with store.lock(path):
-        attrs = _attrs(path)
+        attrs = store.root_attrs(path)
         if attrs.get("complete") is not True or attrs.get("input_key") != ctx.key("robust"):
             return None
         try:
@@ -1096,13 +1096,6 @@ def finish(path: Path, stats, **attrs) -> None:
     write_manifest(path, None, study_regions=True, whole=True)
 
 
-def _attrs(path: Path) -> dict:
-    try:
-        return json.loads((Path(path) / "zarr.json").read_text()).get("attributes", {})
-    except (OSError, ValueError):
-        return {}
-
-
 # ---------------------------------------------------------------------------
 # the run (the stage's body)
 # ---------------------------------------------------------------------------
@@ -1243,7 +1236,7 @@ def run(ctx):
                 headline = grid_headline(ds.assign(extra.data_vars), des)
             finish(path, extra, complete=True, headline=json.dumps(headline))
             ds = ds.merge(extra) if extra is not None else ds
-            ds.attrs.update(_attrs(path))
+            ds.attrs.update(store.root_attrs(path))
         elif complete and des.kind == "grid":  # the robust maps of the points, as the store has them now
             extra = robust_cuts(ctx.root, cfg, des, ctx.notes)
             if not _same_robust(ds, extra):

@@ -133,13 +133,6 @@ def run_blocks(client, task, problem, chip_width, spindle_speed, pending, writer
 # ---------------------------------------------------------------------------
 # a sweep stage, resumable
 # ---------------------------------------------------------------------------
-def root_attrs(path) -> dict:
-    try:
-        return json.loads((Path(path) / "zarr.json").read_text()).get("attributes", {})
-    except (OSError, ValueError):
-        return {}
-
-
 def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, spindle_speed, chunk: int,
               attrs: dict, flags: dict | None = None, warm=None, cost=None, args_of=None, preload=(),
               what: str = "a sweep") -> dict:
@@ -195,7 +188,7 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
                 if done is None or not done[r, c].all()]
 
     stats = {"computed": 0, "steps": 0, "workers": "no workers needed"}
-    old = root_attrs(path)
+    old = store.root_attrs(path)
     pending = None
     if old.get("complete") is True and old.get("input_key") == key:  # finished before: no cluster needed
         with store.lock(path, wait=0, what=f" ({what})"):
@@ -249,5 +242,5 @@ def finish_stage(path, headline: dict) -> None:
     from . import store
 
     with store.lock(path, wait=0):
-        if not root_attrs(path).get("complete"):
+        if not store.root_attrs(path).get("complete"):
             finish(path, complete=True, headline=json.dumps(headline))

@@ -25,14 +25,14 @@ def _step_verdicts(ctx, chip_width, spindle_speed, prob):
     """The sweep's step-start results {"stable", "amplitude", "chatter_frequency"}
     (W, S) when they can stand in for ours (complete, same inputs, the sweep's
     number of revolutions, run to the end), else None."""
-    from pipeline import sweep
+    from pipeline import store, sweep
 
     cfg = ctx.cfg
     if (not cfg.robust.reuse_sweep or str(cfg.timedomain.start) != "step" or cfg.robust.revolutions is not None
             or cfg.timedomain.early_stop):
         return None
     path = ctx.output("timedomain")
-    attrs = sweep.root_attrs(path)
+    attrs = store.root_attrs(path)
     if attrs.get("complete") is not True or attrs.get("input_key") != ctx.key("timedomain"):
         return None
     try:
