@@ -113,22 +113,45 @@ def conf_digest() -> str:
     return _CONF_DIGEST["digest"]
 
 
-def default_params(cat: dict | None = None) -> dict:
+def default_params(cat: dict | None = None, run_params: dict | None = None) -> dict:
     """The identity of conf/'s defaults: composed once per process, or taken from
     the catalogue ``cat`` when it recorded them for the same conf/ files (so a
-    listing needs neither Hydra nor the stage modules)."""
+    listing needs neither Hydra nor the stage modules), or ``run_params``, the
+    identity of this Hydra run, when its command line changes no identity key
+    (``stage=timedomain store.root=...``: the defaults are what it runs)."""
     digest = conf_digest()
     if _DEFAULTS.get("conf") == digest:
         return _DEFAULTS["params"]
     recorded = (cat or {}).get("defaults") or {}
     if recorded.get("conf") == digest:
         params = recorded["params"]
+    elif run_params is not None and _overrides_keep_identity():
+        params = run_params
     else:
         from .config import compose
 
         params = identity_params(compose())
     _DEFAULTS.update(conf=digest, params=params)
     return params
+
+
+def _overrides_keep_identity() -> bool:
+    """This process is a Hydra run whose overrides name no identity key, no
+    group of one and no key inside one (``feed``, ``stage``, ``store.*``,
+    ``cluster.*`` keep it; ``joint=linear``, ``joint.preload=...``,
+    ``timedomain.dt=...`` do not)."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        overrides = list(HydraConfig.get().overrides.task)
+    except (ImportError, ValueError):  # not a Hydra run (a notebook, a test composing its own)
+        return False
+    keys = identity_keys()
+    for item in overrides:
+        key = item.split("=", 1)[0].lstrip("+~").strip()
+        if not key or any(k == key or k.startswith(key + ".") or key.startswith(k + ".") for k in keys):
+            return False
+    return True
 
 
 def _same(a, b) -> bool:
@@ -281,7 +304,7 @@ class Catalog:
                 if cat.get("rebuilt"):
                     self.write(cat)
                 return eid, self.root / exps[eid]["dir"], exps[eid]
-            defaults = default_params(cat)
+            defaults = default_params(cat, run_params=params)
             adopted = self._adopt(exps, eid, params, defaults)
             if adopted is not None:
                 self.write(cat)

@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .store import (DamagedStore, check_file, checksummed_encoding, fresh_dir, manifest_entries, manifest_entry,
+from .store import (DamagedStore, check_file, encode, fresh_dir, manifest_entries, manifest_entry,
                     read_manifest, write_manifest, write_text)
 
 
@@ -87,18 +87,30 @@ def write_template(ds, path: Path, chunks: dict, *, entries=None, **manifest) ->
     entry}``: the entries instead, from the files of the temporary store."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    data = encode(ds, template_encoding(ds, chunks), consolidated=False)  # to_zarr's bytes, made at once
     tmp = fresh_dir(path, "tmp")
-    enc = checksummed_encoding(ds)
+    files = []
+    for rel, blob in data.items():
+        (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp / rel).write_bytes(blob)
+        files.append(tmp / rel)
+    write_manifest(tmp, {rel: manifest_entry(blob) for rel, blob in data.items()} if entries is None
+                   else entries(tmp, files), **manifest)
+    tmp.rename(path)
+
+
+def template_encoding(ds, chunks: dict) -> dict:
+    """The encoding a template adds to the checksummed codecs: the zarr
+    ``chunks`` of each variable named, the fill value NaN for floats and -1
+    for integers."""
+    enc = {}
     for name, shape in chunks.items():
-        enc.setdefault(name, {})["chunks"] = tuple(shape)
+        enc[name] = {"chunks": tuple(shape)}
         if ds[name].dtype.kind == "f":
             enc[name]["_FillValue"] = np.nan
         elif ds[name].dtype.kind in "iu":
             enc[name]["fill_value"] = -1
-    ds.to_zarr(tmp, mode="w", zarr_format=3, consolidated=False, encoding=enc)
-    files = [p for p in tmp.rglob("*") if p.is_file()]
-    write_manifest(tmp, manifest_entries(tmp, files) if entries is None else entries(tmp, files), **manifest)
-    tmp.rename(path)
+    return enc
 
 
 @dataclass
@@ -299,8 +311,10 @@ def run(client, submit, pending: list, writer: RegionWriter, *, label: str, unit
     progress bar of ``unit`` (``cells(region)`` per region; ``total`` and
     ``already``: the bar's whole and what was done before). Ctrl-C stops the
     cluster quietly and raises ``Interrupted`` saying what is done and kept.
-    Returns what was computed, the sums of the results' ``counts``, the
-    workers and the seconds."""
+    ``writer`` may be a callable that returns the writer: it is called
+    once every region is submitted, so what it does (writing a new store's
+    template) runs while the first tasks compute. Returns what was computed,
+    the sums of the results' ``counts``, the workers and the seconds."""
     from distributed import as_completed
     from tqdm import tqdm
 
@@ -310,9 +324,12 @@ def run(client, submit, pending: list, writer: RegionWriter, *, label: str, unit
     futures = {submit(region, len(pending) - rank): region for rank, region in enumerate(pending)}
     total = sum(cells(r) for r in pending) + already if total is None else total
     out = {"computed": 0, **{k: 0 for k in counts}}
-    bar = tqdm(total=total, initial=already, unit=unit, desc=label, file=sys.stderr, mininterval=0.5,
-               dynamic_ncols=True)
+    bar = None
     try:
+        if not isinstance(writer, RegionWriter):
+            writer = writer()
+        bar = tqdm(total=total, initial=already, unit=unit, desc=label, file=sys.stderr, mininterval=0.5,
+                   dynamic_ncols=True)
         for fut, res in as_completed(futures, loop=client.loop, with_results=True):
             region = futures.pop(fut)
             writer.write(res, region)
@@ -322,12 +339,14 @@ def run(client, submit, pending: list, writer: RegionWriter, *, label: str, unit
                 out[k] += int(res.get(k, 0))
             bar.update(n)
     except KeyboardInterrupt:
-        bar.close()
+        if bar is not None:
+            bar.close()
         quiet_shutdown()
         raise Interrupted(f"interrupted: {already + out['computed']} of {total} {unit}s are done and kept; rerun "
                           "the same command to compute the rest") from None
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
     return {**out, "workers": describe(client),
             "n_workers": sum(client.nthreads().values()),  # the threads that run tasks, over all workers
             "sweep_s": time.perf_counter() - t_go}

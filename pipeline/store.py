@@ -246,12 +246,14 @@ def write_atomic(ds, path: Path) -> Path:
     return path
 
 
-def encode(ds) -> dict[str, bytes]:
-    """The files of ``ds`` as a checksummed, consolidated zarr v3 store:
-    {relative path: bytes}, the bytes ``ds.to_zarr(folder, mode="w",
-    zarr_format=3, consolidated=True, encoding=checksummed_encoding(ds))``
-    writes (tests/test_integrity.py compares them for every kind of store the
-    pipeline writes whole), made in memory (a ``zarr.storage.MemoryStore``).
+def encode(ds, encoding: dict | None = None, *, consolidated: bool = True) -> dict[str, bytes]:
+    """The files of ``ds`` as a checksummed zarr v3 store: {relative path:
+    bytes}, the bytes ``ds.to_zarr(folder, mode="w", zarr_format=3,
+    consolidated=consolidated, encoding=...)`` writes, with the encoding
+    ``checksummed_encoding(ds)`` updated per variable by ``encoding`` (chunks,
+    fill values: a sweep's template). tests/test_integrity.py compares them
+    for every kind of store the pipeline writes whole and for the templates;
+    made in memory (a ``zarr.storage.MemoryStore``).
 
     xarray encodes the variables and attributes, with its own functions; zarr
     creates and fills the arrays, all at once on its event loop
@@ -264,15 +266,18 @@ def encode(ds) -> dict[str, bytes]:
     path a numeric dataset takes)."""
     from zarr.storage import MemoryStore
 
-    encoding = checksummed_encoding(ds)
+    full = checksummed_encoding(ds)
+    for name, extra in (encoding or {}).items():
+        full[name] = {**full.get(name, {}), **extra}
     held: dict = {}
     try:
-        done = _encode_concurrently(_unencoded(ds), encoding, MemoryStore(held))
+        done = _encode_concurrently(_unencoded(ds), full, MemoryStore(held), consolidated=consolidated)
     except (ImportError, AttributeError, TypeError):  # xarray's encoding functions moved or changed: its own
         done = False                                   # to_zarr (tests/test_integrity.py fails on this)
     if not done:
         held = {}
-        _unencoded(ds).to_zarr(MemoryStore(held), mode="w", zarr_format=3, consolidated=True, encoding=encoding)
+        _unencoded(ds).to_zarr(MemoryStore(held), mode="w", zarr_format=3, consolidated=consolidated,
+                               encoding=full)
     return {key: buf.to_bytes() for key, buf in held.items()}
 
 
@@ -286,9 +291,9 @@ def _unencoded(ds):
     return ds
 
 
-def _encode_concurrently(ds, encoding: dict, target) -> bool:
+def _encode_concurrently(ds, encoding: dict, target, *, consolidated: bool = True) -> bool:
     """``ds`` into the empty zarr store ``target`` as ``to_zarr(mode="w",
-    zarr_format=3, consolidated=True, encoding=encoding)`` does (the steps of
+    zarr_format=3, consolidated=consolidated, encoding=encoding)`` does (the steps of
     xarray's ``ZarrStore.store`` for new arrays), with every array created and
     written concurrently. False, and nothing written, when a variable is not
     numeric or boolean after xarray's encoding (then ``to_zarr`` writes it)."""
@@ -329,13 +334,25 @@ def _encode_concurrently(ds, encoding: dict, target) -> bool:
         async def one(name, var, fill_value, attrs, kwargs):
             array = await group.create_array(name, shape=var.shape, dtype=var.dtype, fill_value=fill_value,
                                              attributes=attrs, overwrite=True, **kwargs)
-            await array.setitem(..., np.asarray(var.values))
+            values = np.asarray(var.values)
+            if kwargs["config"].get("write_empty_chunks") or not _all_fill(values, array.metadata.fill_value):
+                await array.setitem(..., values)  # (zarr writes no chunk equal to the fill value: a template's)
 
         await asyncio.gather(*(one(*a) for a in arrays))
-        await zarr_async.consolidate_metadata(target)
+        if consolidated:
+            await zarr_async.consolidate_metadata(target)
 
     sync(write())
     return True
+
+
+def _all_fill(values: np.ndarray, fill) -> bool:
+    """Every value equals the fill value (NaN equal to NaN), as zarr compares
+    a chunk with it before writing."""
+    fill = np.asarray(fill)
+    if values.dtype.kind == "f" and fill.dtype.kind == "f" and np.isnan(fill):
+        return bool(np.isnan(values).all())
+    return bool((values == fill).all())
 
 
 def fresh_dir(path: Path, kind: str) -> Path:

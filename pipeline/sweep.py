@@ -80,37 +80,29 @@ def read(path: Path, name: str) -> np.ndarray:
 # the cluster loop
 # ---------------------------------------------------------------------------
 class Background:
-    """Work of this process while the cluster starts: ``warm()`` loads (or
-    compiles) the kernels once, so that the workers load them from the cache
-    and never compile them; ``prepare()`` builds what the first write needs
-    (its result is ``result()``)."""
+    """Work of this process while the cluster starts and the first tasks run:
+    ``warm()`` loads (or compiles) the kernels once, so that the workers load
+    them from the cache and never compile them. ``result()`` waits for it and
+    raises what it raised."""
 
-    def __init__(self, warm=None, prepare=None):
+    def __init__(self, warm=None):
         self.box: dict = {}
 
-        def work(name, fn):
+        def work():
             try:
-                self.box[name] = fn()
+                warm()
             except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread
-                self.box.setdefault("error", exc)
+                self.box["error"] = exc
 
-        # two threads: loading the kernel holds the GIL for most of its time, a write mostly waits on files
-        self.threads = [(name, threading.Thread(target=work, args=(name, fn), daemon=True))
-                        for name, fn in (("warmed", warm), ("prepared", prepare)) if fn is not None]
-        for _, t in self.threads:
-            t.start()
+        self.thread = threading.Thread(target=work, daemon=True) if warm is not None else None
+        if self.thread is not None:
+            self.thread.start()
 
-    def join(self, name: str | None = None) -> None:
-        """Wait for the work ``name`` ("warmed", "prepared"; None: both)."""
-        for t_name, t in self.threads:
-            if name is None or t_name == name:
-                t.join()
-
-    def result(self):
-        self.join()
+    def result(self) -> None:
+        if self.thread is not None:
+            self.thread.join()
         if "error" in self.box:
             raise self.box["error"]
-        return self.box.get("prepared")
 
 
 def run_blocks(client, task, problem, chip_width, spindle_speed, pending, writer, *, label: str,
@@ -204,8 +196,9 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
             return ctx.stamp(ds, stage)
 
         # A scheduler at cluster.address is reached first (one that does not answer fails before any file,
-        # the lock's included, is made); a local cluster cannot fail so, and starts while the kernel loads
-        # and the template is written (under the lock, in the background)
+        # the lock's included, is made); a local cluster cannot fail so, and starts while the kernel loads.
+        # The blocks are submitted before a new store's template is written: the first tasks compute
+        # while this thread writes it (under the lock)
         local = not ctx.cfg.cluster.address
         with contextlib.ExitStack() as running:
             client = None if local else running.enter_context(connect(ctx.cfg, preload=list(preload)))
@@ -215,17 +208,19 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
             already = 0 if done is None else int(done.sum())
             if pending:
                 fresh = done is None
-                background = Background(warm=warm, prepare=(lambda: write_template(make_template(), path, chunk))
-                                        if fresh else None)
-                try:
-                    if local:
-                        client = running.enter_context(connect(ctx.cfg, preload=list(preload)))
-                finally:
-                    background.join("prepared")  # never let go of the lock with the template being written
-                background.result()
-                stats = run_blocks(client, task, problem, chip_width, spindle_speed, pending,
-                                   regions.RegionWriter(path, variables), label=f"{stage} {feed_label(ctx.feed)}",
-                                   n_total=n_total, already=already, cost=cost, args_of=args_of)
+                background = Background(warm=warm)
+                if local:
+                    client = running.enter_context(connect(ctx.cfg, preload=list(preload)))
+
+                def open_writer():
+                    if fresh:
+                        write_template(make_template(), path, chunk)
+                    background.result()
+                    return regions.RegionWriter(path, variables)
+
+                stats = run_blocks(client, task, problem, chip_width, spindle_speed, pending, open_writer,
+                                   label=f"{stage} {feed_label(ctx.feed)}", n_total=n_total, already=already,
+                                   cost=cost, args_of=args_of)
                 costs.record_rate(ctx.root, stats["steps"], stats["sweep_s"], stats["n_workers"])
     with store.lock(path, wait=0, what=f" ({what})"):
         # the blocks were checked when this run read the store, or written by it since: the done flags suffice

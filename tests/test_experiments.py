@@ -359,3 +359,39 @@ def test_a_catalogue_of_another_shape_is_rebuilt_when_an_experiment_is_found(tmp
     (root / "catalog.json").write_text(json.dumps({"format": 1, "experiments": []}))
     quiet(cfg)
     assert eid in json.loads((root / "catalog.json").read_text())["experiments"]
+
+
+@pytest.mark.parametrize("overrides, own", [
+    (["stage=timedomain", "store.root=/elsewhere", "feed=0.16", "cluster.n_workers=1", "alone=true"], True),
+    ([], True),
+    (["joint.preload=105"], False),
+    (["joint=linear"], False),
+    (["timedomain.dt=1e-5"], False),
+    (["timedomain.spindle_speed.step=15"], False),
+    (["cutting=grooving"], False),
+])
+def test_a_hydra_run_that_changes_no_identity_key_takes_its_own_identity_as_the_defaults(overrides, own):
+    """The defaults (what a folder name and a listing's "differs" compare with) come without a
+    second composition when the run's command line names no identity key, no group of one and no
+    key inside one; any other command line composes conf/ without overrides."""
+    from hydra import compose as hydra_compose, initialize_config_dir
+    from hydra.core.hydra_config import HydraConfig
+
+    from pipeline import experiment_store as es
+    from pipeline.config import CONF_DIR, compose
+
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
+        cfg = hydra_compose(config_name="config", overrides=overrides, return_hydra_config=True)
+    assert list(cfg.hydra.overrides.task) == overrides
+    marker = {"marker": 1.0}
+    HydraConfig.instance().set_config(cfg)
+    try:
+        es._DEFAULTS.clear()
+        got = es.default_params(None, run_params=marker)
+    finally:
+        HydraConfig.instance().cfg = None
+        es._DEFAULTS.clear()
+    assert (got == marker) is own
+    if not own:
+        assert got == es.identity_params(compose())
+    assert not es._overrides_keep_identity()  # outside a Hydra run: never

@@ -519,6 +519,41 @@ def test_encode_writes_the_bytes_of_xarrays_to_zarr_for_every_store_written_whol
         xr.testing.assert_identical(xr.open_zarr(out, consolidated=True).load(), ds.load())
 
 
+def test_a_template_holds_the_bytes_of_xarrays_to_zarr(tmp_path):
+    """A sweep's and a study's template (``regions.write_template``, through ``store.encode``
+    with the template's chunks and fill values, unconsolidated; the data variables, at their fill
+    values, have no chunk to write) are, file for file, what ``to_zarr`` writes with the same
+    encoding; and a template whose data is not all fill values has its chunks written too."""
+    from zarr.storage import MemoryStore
+
+    from pipeline import regions, sweep
+    from pipeline.timedomain import VARIABLES
+
+    chip, speed = np.round(0.5 + 0.25 * np.arange(7), 10), np.round(3000.0 + 500 * np.arange(5), 10)
+    sweep_ds = sweep.template(VARIABLES, chip, speed).assign_attrs(stage="timedomain", chunk=4)
+    study_ds = xr.Dataset({"done": (("point",), np.zeros(6, bool), {"units": "1", "long_name": "done"}),
+                           "b_lim": (("point",), np.full(6, np.nan), {"units": "mm", "long_name": "b"}),
+                           "n": (("point",), np.full(6, -1, dtype=np.int64), {"units": "1", "long_name": "n"}),
+                           "given": (("point",), np.arange(6.0), {"units": "N", "long_name": "not a fill"})},
+                          coords={"point": ("point", np.arange(6), {"units": "1", "long_name": "point"})})
+    for ds, chunks in ((sweep_ds, {name: (4, 4) for name in sweep_ds.data_vars}),
+                       (study_ds, {name: (4,) for name in study_ds.data_vars})):
+        enc = store.checksummed_encoding(ds)
+        for name, extra in regions.template_encoding(ds, chunks).items():
+            enc[name] = {**enc.get(name, {}), **extra}
+        held = {}
+        store._unencoded(ds).to_zarr(MemoryStore(held), mode="w", zarr_format=3, consolidated=False,
+                                     encoding=enc)
+        expected = {key: buf.to_bytes() for key, buf in held.items()}
+        path = tmp_path / f"{len(chunks)}.zarr"
+        regions.write_template(ds, path, chunks)
+        written = {p.relative_to(path).as_posix(): p.read_bytes() for p in path.rglob("*")
+                   if p.is_file() and p.name != store.MANIFEST}
+        assert written == expected
+        assert store.read_manifest(path)["files"] == store.manifest_entries(path)
+    assert "given/c/0" in written and not any(k.startswith("b_lim/c") for k in written)
+
+
 @pytest.mark.parametrize("whole_read", [True, False])
 def test_a_damaged_block_is_found_whether_its_variable_is_read_whole_or_by_region(sweeps, tmp_path, monkeypatch,
                                                                                    whole_read):
