@@ -1,6 +1,6 @@
 """Speed of the time-domain sweep on the paper's grid, printed as tables.
 
-    python benchmarks/bench_timedomain.py [--repeat 2] [--no-jitcdde]
+    python benchmarks/bench_timedomain.py [--repeat 2] [--rounds 3] [--no-scaling] [--no-jitcdde]
 
 1. Whole ``python -m pipeline stage=timedomain`` processes (interpreter start,
    Hydra, cluster start-up with cluster.n_workers local workers, the sweep, zarr
@@ -8,7 +8,10 @@
    (9191 cuts), feed 0.04 mm/rev, groove 2.4 mm (60 revolutions), dt 5e-5 s,
    each into a fresh temporary store root, numba cache warm; then one rerun on
    a finished store (everything done: nothing computed, no cluster).
-2. ONE cut of the same equations in a general DDE solver, jitcdde (installed
+2. Scaling: the same process on 1 and 2 workers, in rounds that alternate
+   them, beside the bare sweep on 1 and 2 threads (best and median of each),
+   and at 2x and 4x the cuts.
+3. ONE cut of the same equations in a general DDE solver, jitcdde (installed
    for the benchmark only: ``pip install jitcdde``; skipped with a note when it
    cannot be imported or compiled), at comparable accuracy, against the
    pipeline's compiled kernel on the same cut in this process (one core).
@@ -135,38 +138,59 @@ def sweep_table(repeat: int) -> None:
           f"{min(walls) * cores / cuts * 1e3:.2f} core-ms per cut (the paper: 4.9e5 - 2.4e6 s in MATLAB/Simulink)\n")
 
 
-def scaling_table() -> None:
-    """Whole processes on 1 and 2 workers, and at 2x and 4x the cuts (finer grids)."""
+def _sweep_run(root: Path, *overrides: str) -> tuple[float, float, int, float]:
+    """(wall s, sweep s, cuts, steps) of one whole stage=timedomain process into a fresh root."""
+    wall, line = whole_process(root, *overrides)
+    cuts = int(re.search(r"(\d+) cuts computed", line).group(1))
+    steps = float(re.search(r"\(([0-9.e+]+) steps\)", line).group(1))
+    log = json.loads(next(root.rglob("feed-0.04/stages.json")).read_text())
+    return wall, float(log["timedomain"]["numbers"]["sweep_s"]), cuts, steps
+
+
+def scaling_table(rounds: int) -> None:
+    """Whole processes on 1 and 2 workers (``rounds`` rounds, the two alternating, with the bare
+    sweep on 1 and 2 threads in the same rounds: the machine is shared and noisy, so each is
+    given as best and median), and at 2x and 4x the cuts (finer grids)."""
     cores = os.cpu_count() or 1
-    runs = [("paper grid, 1 worker", ["cluster.n_workers=1"], 1),
-            ("paper grid, 2 workers", [], 1),
-            ("2x cuts (chip width step 0.025 mm), 2 workers", ["timedomain.chip_width.step=0.025"], 2),
-            ("4x cuts (and speed step 15 rpm), 2 workers",
-             ["timedomain.chip_width.step=0.025", "timedomain.spindle_speed.step=15"], 4)]
-    print(f"scaling, whole `python -m pipeline stage=timedomain` processes, os.cpu_count() = {cores}")
-    head = f"{'run':<48} {'cuts':>7} {'steps':>13} {'wall s':>7} {'sweep s':>8} {'per cut ms':>10}"
+    print(f"scaling, whole `python -m pipeline stage=timedomain` processes, os.cpu_count() = {cores}; "
+          f"{rounds} rounds of 1 and 2 workers alternating (best / median)")
+    head = f"{'run':<48} {'cuts':>7} {'steps':>10} {'wall s':>13} {'sweep s':>13} {'sweep ms/cut':>13}"
     print(head)
     print("-" * len(head))
-    out = {}
+    fmt = lambda xs: f"{min(xs):.2f} / {float(np.median(xs)):.2f}"  # noqa: E731
+    runs = {1: [], 2: []}
+    bare = {1: [], 2: []}
     with tempfile.TemporaryDirectory() as tmp:
-        for k, (name, over, _) in enumerate(runs):
-            wall, line = whole_process(Path(tmp) / f"s{k}", *over)
-            cuts = int(re.search(r"(\d+) cuts computed", line).group(1))
-            st = float(re.search(r"\(([0-9.e+]+) steps\)", line).group(1))
-            log = json.loads(next((Path(tmp) / f"s{k}").rglob("feed-0.04/stages.json")).read_text())
-            sweep_s = float(log["timedomain"]["numbers"]["sweep_s"])
-            out[name] = (wall, sweep_s, cuts)
-            print(f"{name:<48} {cuts:>7} {st:>13.3g} {wall:>7.2f} {sweep_s:>8.2f} {wall / cuts * 1e3:>10.3f}")
-        # the machine's own ceiling, in the same run: the bare sweep (no pipeline) on 1 and 2 threads
-        bare1 = bare_process(Path(tmp) / "b1.npy", "lanes", workers=1)
-        bare2 = bare_process(Path(tmp) / "b2.npy", "lanes", workers=2)
-        print(f"{'bare sweep (numpy + lanes), 1 thread':<48} {9191:>7} {'':>13} {bare1:>7.2f}")
-        print(f"{'bare sweep (numpy + lanes), 2 threads':<48} {9191:>7} {'':>13} {bare2:>7.2f}")
-    one, two = out[runs[0][0]], out[runs[1][0]]
-    print(f"2 threads vs 1 on the bare sweep (what this machine's two cores give): {bare1 / bare2:.2f}x")
-    print(f"2 workers vs 1: {one[1] / two[1]:.2f}x on the sweep, {one[0] / two[0]:.2f}x whole process; "
-          f"sweep seconds per cut at 1x / 2x / 4x: "
-          + " / ".join(f"{out[r[0]][1] / out[r[0]][2] * 1e3:.3f} ms" for r in runs[1:]) + "\n")
+        for k in range(rounds):
+            for n in (1, 2):
+                runs[n].append(_sweep_run(Path(tmp) / f"w{n}-{k}", f"cluster.n_workers={n}"))
+                bare[n].append(bare_process(Path(tmp) / f"b{n}-{k}.npy", "lanes", workers=n))
+        for n in (1, 2):
+            walls, sweeps = [r[0] for r in runs[n]], [r[1] for r in runs[n]]
+            cuts, steps = runs[n][0][2], runs[n][0][3]
+            print(f"{f'paper grid, {n} worker' + ('s' if n > 1 else ''):<48} {cuts:>7} {steps:>10.3g} {fmt(walls):>13} "
+                  f"{fmt(sweeps):>13} {min(sweeps) / cuts * 1e3:>13.3f}")
+        finer = {}
+        for factor, name, over in ((2, "2x cuts (chip width step 0.025 mm), 2 workers", ["timedomain.chip_width.step=0.025"]),
+                                   (4, "4x cuts (and speed step 15 rpm), 2 workers",
+                                    ["timedomain.chip_width.step=0.025", "timedomain.spindle_speed.step=15"])):
+            wall, sweep_s, cuts, steps = _sweep_run(Path(tmp) / f"x{factor}", *over)
+            finer[factor] = (sweep_s, cuts)
+            print(f"{name:<48} {cuts:>7} {steps:>10.3g} {wall:>13.2f} {sweep_s:>13.2f} {sweep_s / cuts * 1e3:>13.3f}")
+        for n in (1, 2):
+            print(f"{f'bare sweep (numpy + lanes), {n} thread' + ('s' if n > 1 else ''):<48} {9191:>7} {'':>10} "
+                  f"{fmt(bare[n]):>13}")
+    best = {n: min(r[1] for r in runs[n]) for n in (1, 2)}
+    med = {n: float(np.median([r[1] for r in runs[n]])) for n in (1, 2)}
+    per_round = [a[1] / b[1] for a, b in zip(runs[1], runs[2])]
+    print(f"2 workers vs 1 on the sweep: {best[1] / best[2]:.2f}x best against best, {med[1] / med[2]:.2f}x median "
+          f"against median, per round {', '.join(f'{x:.2f}x' for x in per_round)}; whole process "
+          f"{min(r[0] for r in runs[1]) / min(r[0] for r in runs[2]):.2f}x (best)")
+    print(f"2 threads vs 1 on the bare sweep (what this machine's two cores give): "
+          f"{min(bare[1]) / min(bare[2]):.2f}x best, {float(np.median(bare[1])) / float(np.median(bare[2])):.2f}x median")
+    paper = (best[2], runs[2][0][2])
+    print("sweep seconds per cut at 1x / 2x / 4x (2 workers): "
+          + " / ".join(f"{s / c * 1e3:.3f} ms" for s, c in (paper, finer[2], finer[4])) + "\n")
 
 
 # ---------------------------------------------------------------------------
@@ -292,10 +316,11 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=2, help="fresh-store whole-process runs")
     ap.add_argument("--no-jitcdde", action="store_true", help="skip the jitcdde comparison")
     ap.add_argument("--no-scaling", action="store_true", help="skip the 1-vs-2-worker and 2x/4x-cuts table")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds of the 1- and 2-worker runs, alternating")
     args = ap.parse_args(argv)
     sweep_table(args.repeat)
     if not args.no_scaling:
-        scaling_table()
+        scaling_table(args.rounds)
     if not args.no_jitcdde:
         with tempfile.TemporaryDirectory() as tmp:  # jitcdde writes its compiled module here
             cwd = os.getcwd()

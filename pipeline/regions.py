@@ -216,9 +216,9 @@ def state(path: Path, variables=None, *, repair: bool = True, data: bool = True)
 
 class RegionWriter:
     """Writes finished regions into the store's zarr arrays (opened once): the
-    data of every variable at once (one trip to zarr's event loop: half the
-    time of one write after another, and the client's writes compete with the
-    tasks' threads for the cores), then the region's ``done`` chunk, so a cell
+    data of every variable at once, then, once they are written, the region's
+    ``done`` chunk, all in one trip to zarr's event loop (the client's writes
+    compete with the tasks' threads for the cores), so a cell
     is never marked done without its data (zarr's local store writes each
     chunk file atomically). Every chunk is written, also one equal to the fill
     value. A result's arrays may have the region's cells flattened (a study's
@@ -246,12 +246,12 @@ class RegionWriter:
         lead = tuple(s.stop - s.start for s in region)
         values = {name: self._shaped(name, res[name], lead) for name in self.names}
 
-        async def data():
+        async def data_then_done():
             await asyncio.gather(*(self.arrays[name].async_array.setitem(region, values[name])
                                    for name in self.names))
+            await self.arrays["done"].async_array.setitem(region, np.ones(lead, dtype=bool))  # after the data
 
-        sync(data())
-        self.arrays["done"][region] = np.ones(lead, dtype=bool)  # after the data
+        sync(data_then_done())
 
     def _shaped(self, name: str, value, lead: tuple) -> np.ndarray:
         """``value`` in the region's shape: as it is, or with the region's cells
