@@ -64,7 +64,9 @@ def whole_process(root: Path, *overrides: str) -> tuple[float, str]:
 
 
 #: the second, independent sweep: the same grid in a bare process (numpy, the compiled engine, a thread
-#: pool; no Hydra, dask, zarr or store), results saved with numpy; ``engine`` lanes or scalar
+#: pool; no Hydra, dask, zarr or store), results saved with numpy; ``engine`` lanes or scalar; ``speeds``
+#: a slice of the grid's speeds (every other one: half the grid). It loads the kernel with one short cut,
+#: then prints the seconds of the sweep alone (no start-up)
 BARE = """
 import sys, time, numpy as np
 from concurrent.futures import ThreadPoolExecutor
@@ -74,25 +76,47 @@ from pipeline.physics.cut import simulate_cuts
 from pipeline.physics.structure import Slide
 slide = Slide(mass=85.0, inertia=6.0, l1=0.21, l2=0.02, l3=0.14, b1=6e3, b2=6e3)
 law = HertzJoint(k=7.55e9, preload=140.0)
-speeds = np.round(3000.0 + 30.0 * np.arange(101), 10)
+speeds = np.round(3000.0 + 30.0 * np.arange(101), 10)[{speeds}]
 widths = np.round(0.5 + 0.05 * np.arange(91), 10) * 1e-3
-def block(n):
-    return simulate_cuts(slide, law, ks={ks!r}, direction={u!r}, feed={feed!r}, speeds_rpm=np.full(widths.size, n),
-                         chip_widths=widths, dt={dt!r}, groove_depth={depth!r}, engine={engine!r})
+def block(n, w=widths):
+    return simulate_cuts(slide, law, ks={ks!r}, direction={u!r}, feed={feed!r}, speeds_rpm=np.full(w.size, n),
+                         chip_widths=w, dt={dt!r}, groove_depth={depth!r}, engine={engine!r})
+block(speeds.max(), widths[:1])
+t0 = time.perf_counter()
 with ThreadPoolExecutor({workers}) as pool:
     out = list(pool.map(block, speeds))
+print(time.perf_counter() - t0)
 np.save({path!r}, np.array([o["stable"] for o in out]))
 """
 
 
-def bare_process(path: Path, engine: str, workers: int = 2) -> float:
+def _bare_command(path: Path, engine: str, workers: int, speeds: str) -> list[str]:
     code = BARE.format(repo=str(REPO), ks=KS, u=U, feed=FEED, dt=DT, depth=DEPTH, engine=engine, workers=workers,
-                       path=str(path))
+                       path=str(path), speeds=speeds)
+    return [sys.executable, "-c", code]
+
+
+def bare_process(path: Path, engine: str, workers: int = 2, *, sweep_only: bool = False):
+    """Wall seconds of the bare sweep's whole process ((wall, sweep seconds) with ``sweep_only``)."""
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    proc = subprocess.run(_bare_command(path, engine, workers, ":"), capture_output=True, text=True)
     if proc.returncode != 0:
         raise SystemExit(f"the bare sweep failed:\n{proc.stderr}")
-    return time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    return (wall, float(proc.stdout.split()[-1])) if sweep_only else wall
+
+
+def halves(tmp: Path) -> tuple[float, float, float]:
+    """The machine's two cores without any start-up: half the grid (every other speed) in one
+    thread alone, then both halves side by side as two processes. (sweep s alone, the two side
+    by side)."""
+    alone = subprocess.run(_bare_command(tmp / "h.npy", "lanes", 1, "0::2"), capture_output=True, text=True)
+    procs = [subprocess.Popen(_bare_command(tmp / f"h{k}.npy", "lanes", 1, f"{k}::2"), stdout=subprocess.PIPE,
+                              text=True) for k in (0, 1)]
+    both = [float(p.communicate()[0].split()[-1]) for p in procs]
+    if alone.returncode != 0 or any(p.returncode for p in procs):
+        raise SystemExit(f"the bare half sweeps failed:\n{alone.stderr}")
+    return float(alone.stdout.split()[-1]), both[0], both[1]
 
 
 def sweep_table(repeat: int) -> None:
@@ -159,38 +183,48 @@ def scaling_table(rounds: int) -> None:
     print("-" * len(head))
     fmt = lambda xs: f"{min(xs):.2f} / {float(np.median(xs)):.2f}"  # noqa: E731
     runs = {1: [], 2: []}
-    bare = {1: [], 2: []}
+    bare = {1: [], 2: []}  # (whole process, sweep alone)
+    halved = []  # (half the grid alone, the two halves side by side)
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(rounds):
             for n in (1, 2):
                 runs[n].append(_sweep_run(Path(tmp) / f"w{n}-{k}", f"cluster.n_workers={n}"))
-                bare[n].append(bare_process(Path(tmp) / f"b{n}-{k}.npy", "lanes", workers=n))
+                bare[n].append(bare_process(Path(tmp) / f"b{n}-{k}.npy", "lanes", workers=n, sweep_only=True))
+            halved.append(halves(Path(tmp)))
         for n in (1, 2):
             walls, sweeps = [r[0] for r in runs[n]], [r[1] for r in runs[n]]
             cuts, steps = runs[n][0][2], runs[n][0][3]
             print(f"{f'paper grid, {n} worker' + ('s' if n > 1 else ''):<48} {cuts:>7} {steps:>10.3g} {fmt(walls):>13} "
                   f"{fmt(sweeps):>13} {min(sweeps) / cuts * 1e3:>13.3f}")
         finer = {}
-        for factor, name, over in ((2, "2x cuts (chip width step 0.025 mm), 2 workers", ["timedomain.chip_width.step=0.025"]),
-                                   (4, "4x cuts (and speed step 15 rpm), 2 workers",
-                                    ["timedomain.chip_width.step=0.025", "timedomain.spindle_speed.step=15"])):
-            wall, sweep_s, cuts, steps = _sweep_run(Path(tmp) / f"x{factor}", *over)
-            finer[factor] = (sweep_s, cuts)
+        x4 = ["timedomain.chip_width.step=0.025", "timedomain.spindle_speed.step=15"]
+        for key, name, over in (((2, 2), "2x cuts (chip width step 0.025 mm), 2 workers",
+                                 ["timedomain.chip_width.step=0.025"]),
+                                ((4, 2), "4x cuts (and speed step 15 rpm), 2 workers", x4),
+                                ((4, 1), "4x cuts, 1 worker", [*x4, "cluster.n_workers=1"])):
+            wall, sweep_s, cuts, steps = _sweep_run(Path(tmp) / f"x{key[0]}-{key[1]}", *over)
+            finer[key] = (sweep_s, cuts)
             print(f"{name:<48} {cuts:>7} {steps:>10.3g} {wall:>13.2f} {sweep_s:>13.2f} {sweep_s / cuts * 1e3:>13.3f}")
         for n in (1, 2):
             print(f"{f'bare sweep (numpy + lanes), {n} thread' + ('s' if n > 1 else ''):<48} {9191:>7} {'':>10} "
-                  f"{fmt(bare[n]):>13}")
+                  f"{fmt([b[0] for b in bare[n]]):>13} {fmt([b[1] for b in bare[n]]):>13}")
     best = {n: min(r[1] for r in runs[n]) for n in (1, 2)}
     med = {n: float(np.median([r[1] for r in runs[n]])) for n in (1, 2)}
     per_round = [a[1] / b[1] for a, b in zip(runs[1], runs[2])]
     print(f"2 workers vs 1 on the sweep: {best[1] / best[2]:.2f}x best against best, {med[1] / med[2]:.2f}x median "
           f"against median, per round {', '.join(f'{x:.2f}x' for x in per_round)}; whole process "
-          f"{min(r[0] for r in runs[1]) / min(r[0] for r in runs[2]):.2f}x (best)")
-    print(f"2 threads vs 1 on the bare sweep (what this machine's two cores give): "
-          f"{min(bare[1]) / min(bare[2]):.2f}x best, {float(np.median(bare[1])) / float(np.median(bare[2])):.2f}x median")
+          f"{min(r[0] for r in runs[1]) / min(r[0] for r in runs[2]):.2f}x (best); at 4x the cuts (the sweep's fixed "
+          f"start shared by 4x the work) {finer[4, 1][0] / finer[4, 2][0]:.2f}x on the sweep")
+    for i, what in ((0, "whole process"), (1, "sweep alone, after the kernel is loaded")):
+        one, two = [b[i] for b in bare[1]], [b[i] for b in bare[2]]
+        print(f"2 threads vs 1 on the bare sweep, {what}: {min(one) / min(two):.2f}x best, "
+              f"{float(np.median(one)) / float(np.median(two)):.2f}x median")
+    print("half the grid alone / the two halves side by side, as two processes (s): "
+          + ", ".join(f"{a:.2f} / {b:.2f} {c:.2f}" for a, b, c in halved)
+          + " (equal: the two cores scale; more: the machine is busy)")
     paper = (best[2], runs[2][0][2])
     print("sweep seconds per cut at 1x / 2x / 4x (2 workers): "
-          + " / ".join(f"{s / c * 1e3:.3f} ms" for s, c in (paper, finer[2], finer[4])) + "\n")
+          + " / ".join(f"{s / c * 1e3:.3f} ms" for s, c in (paper, finer[2, 2], finer[4, 2])) + "\n")
 
 
 # ---------------------------------------------------------------------------

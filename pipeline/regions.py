@@ -311,10 +311,8 @@ def run(client, submit, pending: list, writer: RegionWriter, *, label: str, unit
     progress bar of ``unit`` (``cells(region)`` per region; ``total`` and
     ``already``: the bar's whole and what was done before). Ctrl-C stops the
     cluster quietly and raises ``Interrupted`` saying what is done and kept.
-    ``writer`` may be a callable that returns the writer: it is called
-    once every region is submitted, so what it does (writing a new store's
-    template) runs while the first tasks compute. Returns what was computed,
-    the sums of the results' ``counts``, the workers and the seconds."""
+    Returns what was computed, the sums of the results' ``counts``, the
+    workers and the seconds."""
     from distributed import as_completed
     from tqdm import tqdm
 
@@ -324,12 +322,9 @@ def run(client, submit, pending: list, writer: RegionWriter, *, label: str, unit
     futures = {submit(region, len(pending) - rank): region for rank, region in enumerate(pending)}
     total = sum(cells(r) for r in pending) + already if total is None else total
     out = {"computed": 0, **{k: 0 for k in counts}}
-    bar = None
+    bar = tqdm(total=total, initial=already, unit=unit, desc=label, file=sys.stderr, mininterval=0.5,
+               dynamic_ncols=True)
     try:
-        if not isinstance(writer, RegionWriter):
-            writer = writer()
-        bar = tqdm(total=total, initial=already, unit=unit, desc=label, file=sys.stderr, mininterval=0.5,
-                   dynamic_ncols=True)
         for fut, res in as_completed(futures, loop=client.loop, with_results=True):
             region = futures.pop(fut)
             writer.write(res, region)
@@ -339,14 +334,12 @@ def run(client, submit, pending: list, writer: RegionWriter, *, label: str, unit
                 out[k] += int(res.get(k, 0))
             bar.update(n)
     except KeyboardInterrupt:
-        if bar is not None:
-            bar.close()
+        bar.close()
         quiet_shutdown()
         raise Interrupted(f"interrupted: {already + out['computed']} of {total} {unit}s are done and kept; rerun "
                           "the same command to compute the rest") from None
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
     return {**out, "workers": describe(client),
             "n_workers": sum(client.nthreads().values()),  # the threads that run tasks, over all workers
             "sweep_s": time.perf_counter() - t_go}

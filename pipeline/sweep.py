@@ -80,10 +80,10 @@ def read(path: Path, name: str) -> np.ndarray:
 # the cluster loop
 # ---------------------------------------------------------------------------
 class Background:
-    """Work of this process while the cluster starts and the first tasks run:
-    ``warm()`` loads (or compiles) the kernels once, so that the workers load
-    them from the cache and never compile them. ``result()`` waits for it and
-    raises what it raised."""
+    """Work of this process while the cluster starts and the template is
+    written: ``warm()`` loads (or compiles) the kernels once, so that the
+    workers load them from the cache and never compile them. ``result()``
+    waits for it and raises what it raised."""
 
     def __init__(self, warm=None):
         self.box: dict = {}
@@ -197,8 +197,8 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
 
         # A scheduler at cluster.address is reached first (one that does not answer fails before any file,
         # the lock's included, is made); a local cluster cannot fail so, and starts while the kernel loads.
-        # The blocks are submitted before a new store's template is written: the first tasks compute
-        # while this thread writes it (under the lock)
+        # A new store's template is written before the first task: written meanwhile, it would take turns
+        # with the tasks for the cores (about 0.4 s of CPU, most of it xarray's import of dask.array)
         local = not ctx.cfg.cluster.address
         with contextlib.ExitStack() as running:
             client = None if local else running.enter_context(connect(ctx.cfg, preload=list(preload)))
@@ -211,16 +211,12 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
                 background = Background(warm=warm)
                 if local:
                     client = running.enter_context(connect(ctx.cfg, preload=list(preload)))
-
-                def open_writer():
-                    if fresh:
-                        write_template(make_template(), path, chunk)
-                    background.result()
-                    return regions.RegionWriter(path, variables)
-
-                stats = run_blocks(client, task, problem, chip_width, spindle_speed, pending, open_writer,
-                                   label=f"{stage} {feed_label(ctx.feed)}", n_total=n_total, already=already,
-                                   cost=cost, args_of=args_of)
+                if fresh:
+                    write_template(make_template(), path, chunk)
+                background.result()
+                stats = run_blocks(client, task, problem, chip_width, spindle_speed, pending,
+                                   regions.RegionWriter(path, variables), label=f"{stage} {feed_label(ctx.feed)}",
+                                   n_total=n_total, already=already, cost=cost, args_of=args_of)
                 costs.record_rate(ctx.root, stats["steps"], stats["sweep_s"], stats["n_workers"])
     with store.lock(path, wait=0, what=f" ({what})"):
         # the blocks were checked when this run read the store, or written by it since: the done flags suffice
