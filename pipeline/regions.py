@@ -215,20 +215,35 @@ def state(path: Path, variables=None, *, repair: bool = True, data: bool = True)
 
 
 class RegionWriter:
-    """Writes finished regions into the store's zarr arrays (opened once): the
-    data of every variable at once, then, once they are written, the region's
-    ``done`` chunk, all in one trip to zarr's event loop (the client's writes
-    compete with the tasks' threads for the cores), so a cell
-    is never marked done without its data (zarr's local store writes each
-    chunk file atomically). Every chunk is written, also one equal to the fill
-    value. A result's arrays may have the region's cells flattened (a study's
-    points): they are reshaped to the region."""
+    """Writes finished regions into the store: the chunks of every variable,
+    then the region's ``done`` chunk, so a cell is never marked done without
+    its data. Every chunk is written, also one equal to the fill value. A
+    result's arrays may have the region's cells flattened (a study's points):
+    they are reshaped to the region.
+
+    zarr encodes the chunks, with the store's own metadata, into memory (a
+    ``MemoryStore`` holding a copy of the arrays' ``zarr.json``), all in one
+    trip to its event loop; the chunk files are then written here, each
+    atomically (a temporary file, then a rename), the ``done`` chunk last. The
+    bytes are those zarr writes to the store itself (tests/test_integrity.py
+    compares them): what is saved is zarr's round trips through its thread
+    pool for each file, about half the cost of a region on the client, whose
+    writes take turns with the tasks' threads for the cores."""
 
     def __init__(self, path: Path, variables):
         import zarr
+        from zarr.core.buffer import default_buffer_prototype
+        from zarr.storage import MemoryStore
 
-        group = zarr.open_group(str(path), mode="r+", zarr_format=3)
+        self.path = Path(path)
         self.names = list(variables)
+        self.held: dict = {}
+        buffer = default_buffer_prototype().buffer
+        for name in ("", *self.names, "done"):  # the metadata the chunks are encoded with
+            key = f"{name}/zarr.json" if name else "zarr.json"
+            self.held[key] = buffer.from_bytes((self.path / key).read_bytes())
+        self.metadata = set(self.held)
+        group = zarr.open_group(MemoryStore(self.held), mode="r+", zarr_format=3)
         self.arrays = {name: group[name].with_config({"write_empty_chunks": True}) for name in (*self.names, "done")}
         self.chunks = tuple(self.arrays["done"].chunks)
         for name in self.names:
@@ -246,12 +261,15 @@ class RegionWriter:
         lead = tuple(s.stop - s.start for s in region)
         values = {name: self._shaped(name, res[name], lead) for name in self.names}
 
-        async def data_then_done():
+        async def encode():
             await asyncio.gather(*(self.arrays[name].async_array.setitem(region, values[name])
-                                   for name in self.names))
-            await self.arrays["done"].async_array.setitem(region, np.ones(lead, dtype=bool))  # after the data
+                                   for name in (*self.names, "done")))
 
-        sync(data_then_done())
+        values["done"] = np.ones(lead, dtype=bool)
+        sync(encode())
+        chunks = sorted(key for key in self.held if key not in self.metadata)
+        for key in sorted(chunks, key=lambda k: k.startswith("done/")):  # the done chunk last
+            write_text(self.path / key, self.held.pop(key).to_bytes())
 
     def _shaped(self, name: str, value, lead: tuple) -> np.ndarray:
         """``value`` in the region's shape: as it is, or with the region's cells

@@ -554,6 +554,43 @@ def test_a_template_holds_the_bytes_of_xarrays_to_zarr(tmp_path):
     assert "given/c/0" in written and not any(k.startswith("b_lim/c") for k in written)
 
 
+def test_the_region_writer_writes_the_chunk_files_zarr_writes(tmp_path):
+    """``RegionWriter`` has zarr encode a region's chunks in memory and writes the files itself:
+    file for file the bytes zarr writes into the store (every chunk, also one at the fill value,
+    a variable with a trailing dim, the ``done`` chunk), and nothing else changes in the store."""
+    import shutil
+
+    import zarr
+
+    from pipeline import regions
+
+    ds = xr.Dataset({"done": (("a", "b"), np.zeros((6, 5), bool), {"units": "1", "long_name": "done"}),
+                     "x": (("a", "b"), np.full((6, 5), np.nan), {"units": "m", "long_name": "x"}),
+                     "n": (("a", "b"), np.full((6, 5), -1, dtype=np.int64), {"units": "1", "long_name": "n"}),
+                     "f": (("a", "b", "k"), np.full((6, 5, 3), np.nan), {"units": "Hz", "long_name": "f"})},
+                    coords={"a": ("a", np.arange(6.0), {"units": "mm", "long_name": "a"}),
+                            "b": ("b", np.arange(5.0), {"units": "rpm", "long_name": "b"})})
+    ours, theirs = tmp_path / "ours.zarr", tmp_path / "theirs.zarr"
+    regions.write_template(ds, ours, {"done": (4, 4), "x": (4, 4), "n": (4, 4), "f": (4, 4, 3)})
+    shutil.copytree(ours, theirs)
+    rng = np.random.default_rng(3)
+    writer = regions.RegionWriter(ours, ["x", "n", "f"])
+    group = zarr.open_group(str(theirs), mode="r+", zarr_format=3)
+    direct = {name: group[name].with_config({"write_empty_chunks": True}) for name in ("x", "n", "f", "done")}
+    for k, region in enumerate(regions.regions((6, 5), (4, 4))):
+        shape = tuple(s.stop - s.start for s in region)
+        res = {"x": np.full(shape, np.nan) if k == 1 else rng.random(shape),  # one chunk at the fill value
+               "n": rng.integers(0, 9, shape), "f": rng.random((*shape, 3))}
+        writer.write(res, region)
+        for name in ("x", "n", "f"):
+            direct[name][region] = res[name]
+        direct["done"][region] = np.ones(shape, bool)
+    files = {p.relative_to(theirs).as_posix(): p.read_bytes() for p in theirs.rglob("*") if p.is_file()}
+    assert {p.relative_to(ours).as_posix(): p.read_bytes() for p in ours.rglob("*") if p.is_file()} == files
+    assert "x/c/0/1" in files and len([k for k in files if k.startswith("f/c/")]) == 4
+    assert not writer.held.keys() - writer.metadata  # nothing kept in memory after a write
+
+
 @pytest.mark.parametrize("whole_read", [True, False])
 def test_a_damaged_block_is_found_whether_its_variable_is_read_whole_or_by_region(sweeps, tmp_path, monkeypatch,
                                                                                    whole_read):
