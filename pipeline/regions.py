@@ -266,6 +266,8 @@ class RegionWriter:
                                    for name in (*self.names, "done")))
 
         values["done"] = np.ones(lead, dtype=bool)
+        for key in [k for k in self.held if k not in self.metadata]:  # what a failed write left
+            del self.held[key]
         sync(encode())
         chunks = sorted(key for key in self.held if key not in self.metadata)
         for key in sorted(chunks, key=lambda k: k.startswith("done/")):  # the done chunk last

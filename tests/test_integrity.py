@@ -591,6 +591,36 @@ def test_the_region_writer_writes_the_chunk_files_zarr_writes(tmp_path):
     assert not writer.held.keys() - writer.metadata  # nothing kept in memory after a write
 
 
+def test_a_region_write_that_failed_leaves_nothing_for_the_next_one(tmp_path, monkeypatch):
+    """A region whose files could not all be written (here: its first file fails) is not done, and
+    what zarr had encoded for it (its done chunk) is not written with the next region."""
+    from pipeline import regions
+
+    ds = xr.Dataset({"done": (("a",), np.zeros(8, bool), {"units": "1", "long_name": "done"}),
+                     "x": (("a",), np.full(8, np.nan), {"units": "m", "long_name": "x"})},
+                    coords={"a": ("a", np.arange(8.0), {"units": "mm", "long_name": "a"})})
+    path = tmp_path / "s.zarr"
+    regions.write_template(ds, path, {"done": (4,), "x": (4,)})
+    writer = regions.RegionWriter(path, ["x"])
+    real, calls = regions.write_text, []
+
+    def failing(target, data):
+        calls.append(target)
+        if len(calls) == 1:
+            raise OSError("disk full")
+        return real(target, data)
+
+    monkeypatch.setattr(regions, "write_text", failing)
+    with pytest.raises(OSError):
+        writer.write({"x": np.arange(4.0)}, (slice(0, 4),))
+    monkeypatch.setattr(regions, "write_text", real)
+    writer.write({"x": np.arange(4.0) + 10}, (slice(4, 8),))
+    assert not (path / "done" / "c" / "0").exists()  # the failed region is not done
+    st = regions.state(path, ["x"], repair=False)
+    assert st.done.tolist() == [False] * 4 + [True] * 4
+    assert sorted(p.relative_to(path).as_posix() for p in path.rglob("c/*")) == ["a/c/0", "done/c/1", "x/c/1"]
+
+
 @pytest.mark.parametrize("whole_read", [True, False])
 def test_a_damaged_block_is_found_whether_its_variable_is_read_whole_or_by_region(sweeps, tmp_path, monkeypatch,
                                                                                    whole_read):
