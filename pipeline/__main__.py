@@ -36,12 +36,14 @@ def hydra_main(cfg: DictConfig) -> str:
     from hydra.core.hydra_config import HydraConfig
     from hydra.types import RunMode
 
+    from pipeline.experiment_store import overrides_keep_identity
     from pipeline.run import run
     from pipeline.store import DamagedStore, StoreBusy
 
     lines = []
     try:
-        run(cfg, echo=lambda line: (print(line, flush=True), lines.append(line)))
+        run(cfg, echo=lambda line: (print(line, flush=True), lines.append(line)),
+            own_defaults=overrides_keep_identity(HydraConfig.get()))
     except (ConfigError, FileNotFoundError, MissingMandatoryValue, DamagedStore, StoreBusy) as exc:
         if HydraConfig.get().mode == RunMode.MULTIRUN:
             print(f"error: {exc}", file=sys.stderr)

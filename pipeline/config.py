@@ -612,17 +612,37 @@ def plain(value):
     return value
 
 
+def from_conf_alone(sources) -> bool:
+    """Hydra's config sources ``[(provider, scheme, path), ...]`` are conf/
+    alone: Hydra's own, this project's conf/ as the primary config dir, the
+    schema (no ``-cd DIR``, no added search path)."""
+    return [tuple(map(str, src)) for src in sources] == [
+        ("hydra", "pkg", "hydra.conf"), ("main", "file", str(CONF_DIR)), ("schema", "structured", "")]
+
+
 def compose(overrides=()) -> DictConfig:
     """The configuration of ``conf/`` with ``overrides``, as the command line
-    composes it (for notebooks, tests and the store's notion of the defaults)."""
+    composes it (for notebooks, tests and the store's notion of the defaults):
+    always conf/'s, also inside a Hydra app started with another config dir
+    (``-cd DIR``), whose own composition is left as it was."""
     from hydra import compose as hydra_compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
     register()
-    if GlobalHydra.instance().is_initialized():  # inside a Hydra app or an initialize() block
-        return hydra_compose(config_name="config", overrides=list(overrides))
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
-        return hydra_compose(config_name="config", overrides=list(overrides))
+    outer = GlobalHydra.instance()
+    if not outer.is_initialized():
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
+            return hydra_compose(config_name="config", overrides=list(overrides))
+    if from_conf_alone((s.provider, s.scheme(), s.path) for s in outer.config_loader().get_sources()):
+        return hydra_compose(config_name="config", overrides=list(overrides))  # inside a Hydra app of conf/
+    app = outer.hydra
+    outer.clear()
+    try:
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
+            return hydra_compose(config_name="config", overrides=list(overrides))
+    finally:
+        GlobalHydra.instance().clear()
+        GlobalHydra.instance().initialize(app)
 
 
 #: units of the configuration keys users vary (listings, stacked datasets, studies)

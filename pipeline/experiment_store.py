@@ -116,16 +116,16 @@ def conf_digest() -> str:
 def default_params(cat: dict | None = None, run_params: dict | None = None) -> dict:
     """The identity of conf/'s defaults: composed once per process, or taken from
     the catalogue ``cat`` when it recorded them for the same conf/ files (so a
-    listing needs neither Hydra nor the stage modules), or ``run_params``, the
-    identity of this Hydra run, when its command line changes no identity key
-    (``stage=timedomain store.root=...``: the defaults are what it runs)."""
+    listing needs neither Hydra nor the stage modules), or ``run_params``: the
+    identity of a run its caller knows to be the defaults' (a command line
+    that changes no identity key, ``overrides_keep_identity``)."""
     digest = conf_digest()
     if _DEFAULTS.get("conf") == digest:
         return _DEFAULTS["params"]
     recorded = (cat or {}).get("defaults") or {}
     if recorded.get("conf") == digest:
         params = recorded["params"]
-    elif run_params is not None and _overrides_keep_identity():
+    elif run_params is not None:
         params = run_params
     else:
         from .config import compose
@@ -135,21 +135,26 @@ def default_params(cat: dict | None = None, run_params: dict | None = None) -> d
     return params
 
 
-def _overrides_keep_identity() -> bool:
-    """This process is a Hydra run whose overrides name no identity key, no
-    group of one and no key inside one (``feed``, ``stage``, ``store.*``,
-    ``cluster.*`` keep it; ``joint=linear``, ``joint.preload=...``,
-    ``timedomain.dt=...`` do not)."""
-    try:
-        from hydra.core.hydra_config import HydraConfig
+def overrides_keep_identity(hydra_cfg) -> bool:
+    """A Hydra run (``hydra_cfg``: its ``hydra`` node) composed conf/config.yaml,
+    from conf/ alone, with overrides that name no identity key, no group of one
+    and no key inside one (``feed``, ``stage``, ``store.*``, ``cluster.*`` keep
+    it; ``joint=linear``, ``joint.preload=...``, ``timedomain.dt=...``, another
+    primary config (``-cn``, ``-cd``) or search path do not): its identity is
+    the defaults' (``run.run(..., own_defaults=True)``)."""
+    from .config import from_conf_alone
 
-        overrides = list(HydraConfig.get().overrides.task)
-    except (ImportError, ValueError):  # not a Hydra run (a notebook, a test composing its own)
+    sources = [(src.provider, src.schema, src.path) for src in hydra_cfg.runtime.config_sources]
+    if hydra_cfg.job.config_name != "config" or not from_conf_alone(sources) or list(hydra_cfg.searchpath):
         return False
     keys = identity_keys()
-    for item in overrides:
+    for item in hydra_cfg.overrides.task:
         key = item.split("=", 1)[0].lstrip("+~").strip()
-        if not key or any(k == key or k.startswith(key + ".") or key.startswith(k + ".") for k in keys):
+        group, _, package = key.partition("@")
+        for part in (group, package):
+            if part and any(k == part or k.startswith(part + ".") or part.startswith(k + ".") for k in keys):
+                return False
+        if not group:
             return False
     return True
 
@@ -292,9 +297,11 @@ class Catalog:
             self.write(cat)
 
     # -- experiments --------------------------------------------------------------
-    def ensure(self, cfg, params: dict | None = None) -> tuple[str, Path, dict]:
+    def ensure(self, cfg, params: dict | None = None, *, own_defaults: bool = False) -> tuple[str, Path, dict]:
         """(id, folder, catalogue entry) of the experiment of ``cfg``
-        (``params``: its identity, when the caller has it), created if new."""
+        (``params``: its identity, when the caller has it), created if new
+        (``own_defaults``: the caller knows ``cfg``'s identity to be the
+        defaults', see ``default_params``)."""
         params = identity_params(cfg) if params is None else params
         eid = experiment_id(params)
         with store.lock(self.path, wait=60):  # read-modify-write (waits for a gc), written only when it changes
@@ -304,7 +311,7 @@ class Catalog:
                 if cat.get("rebuilt"):
                     self.write(cat)
                 return eid, self.root / exps[eid]["dir"], exps[eid]
-            defaults = default_params(cat, run_params=params)
+            defaults = default_params(cat, run_params=params if own_defaults else None)
             adopted = self._adopt(exps, eid, params, defaults)
             if adopted is not None:
                 self.write(cat)

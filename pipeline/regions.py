@@ -14,10 +14,11 @@ region writes never share a chunk.
    files and renamed into place: the store exists whole or not at all
    (``write_template``).
 2. As each region's task finishes (``run``: ``distributed.as_completed``, a
-   tqdm bar on stderr) the client writes its data, every variable at once,
-   then, in a separate write, its ``done`` chunk (``RegionWriter``). Every
-   chunk of a finished region is written, also one equal to the fill value,
-   and carries a CRC-32C checksum.
+   tqdm bar on stderr) the client writes it (``RegionWriter``): zarr encodes
+   the chunks of every variable and of ``done`` into memory, then their
+   files are written one by one, each atomically, the ``done`` chunk last.
+   Every chunk of a finished region is written, also one equal to the fill
+   value, and carries a CRC-32C checksum.
 3. Resuming, ``state`` checks the store before trusting it: the files of its
    manifest (a damaged ``zarr.json`` is refused, naming it), and every region
    marked done: each variable's chunk file must exist and read back with a
@@ -256,8 +257,10 @@ class RegionWriter:
 
         from zarr.core.sync import sync
 
-        if any(s.start % c for s, c in zip(region, self.chunks)):
-            raise ValueError(f"region {region} is not aligned to the chunks {self.chunks}")
+        shape = self.arrays["done"].shape
+        if any(s.start % c or s.stop != min(s.start + c, n) for s, c, n in zip(region, self.chunks, shape)):
+            raise ValueError(f"region {region} is not one chunk of the chunks {self.chunks} (a region is "
+                             "written whole: its chunks are encoded from the region alone)")
         lead = tuple(s.stop - s.start for s in region)
         values = {name: self._shaped(name, res[name], lead) for name in self.names}
 

@@ -50,24 +50,29 @@ def prepare(cfg: DictConfig, echo=print) -> tuple[list[str], object]:
     return stages, model
 
 
-def context(cfg: DictConfig, model=None, echo=print) -> Context:
-    """The run context of ``cfg`` (its experiment found or created)."""
+def context(cfg: DictConfig, model=None, echo=print, *, own_defaults: bool = False) -> Context:
+    """The run context of ``cfg`` (its experiment found or created;
+    ``own_defaults``: ``cfg``'s identity is known to be the defaults',
+    ``experiment_store.overrides_keep_identity``)."""
     if model is None:
         model = build(cfg)
     root = find_root(str(cfg.store.root))
     unplaced = Context(cfg=cfg, model=model, root=root, experiment_dir=root, experiment_id="", echo=echo)
-    eid, folder, entry = Catalog(root).ensure(cfg, unplaced.identity)  # the identity, computed once per run
+    eid, folder, entry = Catalog(root).ensure(cfg, unplaced.identity,  # the identity, computed once per run
+                                              own_defaults=own_defaults)
     return replace(unplaced, experiment_dir=folder, experiment_id=eid,
                    recorded_caches=set(entry.get("caches", {}).values()))
 
 
-def run(cfg: DictConfig, echo=print) -> dict:
+def run(cfg: DictConfig, echo=print, *, own_defaults: bool = False) -> dict:
     """Validate ``cfg`` and run its stage with what it needs; returns the
-    StageResult of every stage run, by name."""
+    StageResult of every stage run, by name (``own_defaults``: see
+    ``context``; the command line says so when its overrides keep the
+    defaults' identity)."""
     from stages import registry
 
     stages, model = prepare(cfg, echo=echo)
-    ctx = context(cfg, model, echo=echo)
+    ctx = context(cfg, model, echo=echo, own_defaults=own_defaults)
     _announce_compile(echo)
     decl = registry()
     catalog = Catalog(ctx.root)

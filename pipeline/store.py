@@ -335,7 +335,7 @@ def _encode_concurrently(ds, encoding: dict, target, *, consolidated: bool = Tru
             array = await group.create_array(name, shape=var.shape, dtype=var.dtype, fill_value=fill_value,
                                              attributes=attrs, overwrite=True, **kwargs)
             values = np.asarray(var.values)
-            if kwargs["config"].get("write_empty_chunks") or not _all_fill(values, array.metadata.fill_value):
+            if array.config.write_empty_chunks or not _all_fill(values, array.metadata.fill_value):
                 await array.setitem(..., values)  # (zarr writes no chunk equal to the fill value: a template's)
 
         await asyncio.gather(*(one(*a) for a in arrays))
@@ -347,12 +347,12 @@ def _encode_concurrently(ds, encoding: dict, target, *, consolidated: bool = Tru
 
 
 def _all_fill(values: np.ndarray, fill) -> bool:
-    """Every value equals the fill value (NaN equal to NaN), as zarr compares
-    a chunk with it before writing."""
-    fill = np.asarray(fill)
-    if values.dtype.kind == "f" and fill.dtype.kind == "f" and np.isnan(fill):
-        return bool(np.isnan(values).all())
-    return bool((values == fill).all())
+    """Every value equals the fill value, by zarr's own comparison of a chunk
+    with it before writing (NaN equal to NaN, -0.0 not equal to 0.0): then
+    zarr writes no chunk of it."""
+    from zarr.core.buffer import default_buffer_prototype
+
+    return bool(default_buffer_prototype().nd_buffer.from_numpy_array(values).all_equal(fill))
 
 
 def fresh_dir(path: Path, kind: str) -> Path:

@@ -369,29 +369,70 @@ def test_a_catalogue_of_another_shape_is_rebuilt_when_an_experiment_is_found(tmp
     (["timedomain.dt=1e-5"], False),
     (["timedomain.spindle_speed.step=15"], False),
     (["cutting=grooving"], False),
+    (["hydra.searchpath=[file:///tmp]"], False),
 ])
-def test_a_hydra_run_that_changes_no_identity_key_takes_its_own_identity_as_the_defaults(overrides, own):
+def test_a_command_line_that_changes_no_identity_key_gives_its_own_identity_as_the_defaults(overrides, own):
     """The defaults (what a folder name and a listing's "differs" compare with) come without a
-    second composition when the run's command line names no identity key, no group of one and no
-    key inside one; any other command line composes conf/ without overrides."""
+    second composition when the run composed conf/config.yaml from conf/ alone and its command line
+    names no identity key, no group of one and no key inside one; any other run composes conf/
+    without overrides (a notebook's, a test's: ``own_defaults`` is false unless the command line
+    says so)."""
     from hydra import compose as hydra_compose, initialize_config_dir
-    from hydra.core.hydra_config import HydraConfig
 
     from pipeline import experiment_store as es
     from pipeline.config import CONF_DIR, compose
 
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
         cfg = hydra_compose(config_name="config", overrides=overrides, return_hydra_config=True)
-    assert list(cfg.hydra.overrides.task) == overrides
+    assert es.overrides_keep_identity(cfg.hydra) is own
     marker = {"marker": 1.0}
-    HydraConfig.instance().set_config(cfg)
+    es._DEFAULTS.clear()
     try:
-        es._DEFAULTS.clear()
-        got = es.default_params(None, run_params=marker)
+        assert es.default_params(None, run_params=marker if own else None) == (
+            marker if own else es.identity_params(compose()))
     finally:
-        HydraConfig.instance().cfg = None
         es._DEFAULTS.clear()
-    assert (got == marker) is own
-    if not own:
-        assert got == es.identity_params(compose())
-    assert not es._overrides_keep_identity()  # outside a Hydra run: never
+
+
+def test_a_primary_config_from_elsewhere_is_never_taken_for_the_defaults(tmp_path):
+    """``-cd DIR -cn mine``: a primary config of its own (conf/'s config with another preload). Its
+    command line names no identity key, but its configuration is not conf/'s: the run is an
+    experiment beside the defaults, and the catalogue records conf/'s own defaults (a review found
+    the run taken for the defaults and its preload recorded as theirs)."""
+    extra = tmp_path / "extra"
+    extra.mkdir()
+    (extra / "mine.yaml").write_text("defaults:\n  - config\n  - _self_\n\njoint:\n  preload: 200.0\n")
+    root = tmp_path / "data"
+    out = cli("-cd", str(extra), "-cn", "mine", "stage=linearize", f"store.root={root}")
+    assert out.returncode == 0, out.stderr
+    cat = json.loads((root / "catalog.json").read_text())
+    (entry,) = cat["experiments"].values()
+    assert entry["params"]["joint.preload"] == 200.0
+    assert entry["dir"] == "experiments/joint.preload=200", entry["dir"]
+    assert cat["defaults"]["params"]["joint.preload"] == 140.0
+    out = cli("stage=linearize", f"store.root={root}")
+    assert out.returncode == 0, out.stderr
+    assert {e["dir"] for e in json.loads((root / "catalog.json").read_text())["experiments"].values()} == {
+        entry["dir"], "."}
+
+
+def test_compose_gives_confs_configuration_inside_a_hydra_app_of_another_config_dir(tmp_path):
+    """``pipeline.config.compose`` (the defaults, notebooks) composes conf/ even inside a Hydra
+    context whose config dir is another (here a copy of conf/ with another preload), and leaves that
+    context as it was."""
+    import shutil
+
+    from hydra import compose as hydra_compose, initialize_config_dir
+
+    from pipeline.config import CONF_DIR, compose
+
+    other = tmp_path / "conf"
+    shutil.copytree(CONF_DIR, other)
+    hertz = other / "joint" / "hertz.yaml"
+    hertz.write_text(hertz.read_text().replace("preload: 140.0", "preload: 200.0"))
+    with initialize_config_dir(config_dir=str(other), version_base=None):
+        assert hydra_compose(config_name="config").joint.preload == 200.0
+        assert compose().joint.preload == 140.0
+        assert compose(["joint.preload=105"]).joint.preload == 105.0
+        assert hydra_compose(config_name="config").joint.preload == 200.0  # the context is as it was
+    assert compose().joint.preload == 140.0

@@ -554,6 +554,41 @@ def test_a_template_holds_the_bytes_of_xarrays_to_zarr(tmp_path):
     assert "given/c/0" in written and not any(k.startswith("b_lim/c") for k in written)
 
 
+@pytest.mark.parametrize("case", ["-0.0 at fill 0.0", "int coordinate 0", "float coordinate all NaN",
+                                  "bool all False", "int at fill -1", "NaN, write_empty_chunks in zarr's config",
+                                  "NaN, write_empty_chunks in the encoding"])
+def test_encode_leaves_out_only_the_chunks_zarr_does_not_write(case):
+    """``encode`` skips writing a variable that is its fill value throughout only where zarr itself
+    would write no chunk: by zarr's comparison (-0.0 is not the fill value 0.0; NaN is NaN) and its
+    ``write_empty_chunks``, from the encoding or from zarr's configuration: the bytes are
+    ``to_zarr``'s."""
+    import contextlib
+
+    import zarr
+    from zarr.storage import MemoryStore
+
+    nan3 = xr.Dataset({"x": ("a", np.full(3, np.nan))})
+    ds, extra = {
+        "-0.0 at fill 0.0": (xr.Dataset({"x": ("a", np.array([-0.0, -0.0]))}), {"x": {"fill_value": 0.0}}),
+        "int coordinate 0": (xr.Dataset({"x": ("a", [1.0])}, coords={"a": ("a", np.array([0]))}), {}),
+        "float coordinate all NaN": (xr.Dataset({"x": ("a", [1.0, 2.0])}, coords={"c": ("a", [np.nan] * 2)}), {}),
+        "bool all False": (xr.Dataset({"x": ("a", np.zeros(3, bool))}), {}),
+        "int at fill -1": (xr.Dataset({"x": ("a", np.full(3, -1))}), {"x": {"fill_value": -1}}),
+        "NaN, write_empty_chunks in zarr's config": (nan3, {}),
+        "NaN, write_empty_chunks in the encoding": (nan3, {"x": {"write_empty_chunks": True}}),
+    }[case]
+    setting = (zarr.config.set({"array.write_empty_chunks": True}) if "zarr's config" in case
+               else contextlib.nullcontext())
+    with setting:
+        ours = store.encode(ds, extra, consolidated=False)
+        enc = store.checksummed_encoding(ds)
+        for name, more in extra.items():
+            enc[name] = {**enc.get(name, {}), **more}
+        held = {}
+        store._unencoded(ds).to_zarr(MemoryStore(held), mode="w", zarr_format=3, consolidated=False, encoding=enc)
+    assert ours == {key: buf.to_bytes() for key, buf in held.items()}
+
+
 def test_the_region_writer_writes_the_chunk_files_zarr_writes(tmp_path):
     """``RegionWriter`` has zarr encode a region's chunks in memory and writes the files itself:
     file for file the bytes zarr writes into the store (every chunk, also one at the fill value,
@@ -589,6 +624,48 @@ def test_the_region_writer_writes_the_chunk_files_zarr_writes(tmp_path):
     assert {p.relative_to(ours).as_posix(): p.read_bytes() for p in ours.rglob("*") if p.is_file()} == files
     assert "x/c/0/1" in files and len([k for k in files if k.startswith("f/c/")]) == 4
     assert not writer.held.keys() - writer.metadata  # nothing kept in memory after a write
+
+
+def test_the_region_writer_refuses_a_region_that_is_not_one_whole_chunk(tmp_path):
+    """A region is encoded from its own values alone: one that is not exactly one chunk (part of
+    one, or two) would overwrite its neighbours with fill values, and is refused, writing nothing."""
+    from pipeline import regions
+
+    ds = xr.Dataset({"done": (("a",), np.zeros(10, bool), {"units": "1", "long_name": "done"}),
+                     "x": (("a",), np.full(10, np.nan), {"units": "m", "long_name": "x"})},
+                    coords={"a": ("a", np.arange(10.0), {"units": "mm", "long_name": "a"})})
+    path = tmp_path / "s.zarr"
+    regions.write_template(ds, path, {"done": (4,), "x": (4,)})
+    writer = regions.RegionWriter(path, ["x"])
+    before = sorted(p.relative_to(path).as_posix() for p in path.rglob("*"))
+    for region in ((slice(0, 2),), (slice(0, 8),), (slice(2, 6),), (slice(8, 9),)):
+        n = region[0].stop - region[0].start
+        with pytest.raises(ValueError, match="not one chunk"):
+            writer.write({"x": np.ones(n)}, region)
+    assert sorted(p.relative_to(path).as_posix() for p in path.rglob("*")) == before
+    writer.write({"x": np.ones(2)}, (slice(8, 10),))  # the last, shorter chunk is whole
+    assert regions.state(path, ["x"], repair=False).done.tolist() == [False] * 8 + [True] * 2
+
+
+def test_the_region_writer_writes_the_done_chunk_after_every_data_chunk(tmp_path, monkeypatch):
+    """A cell is never marked done without its data: of a region's files, the ``done`` chunk is
+    written last."""
+    from pipeline import regions
+
+    ds = xr.Dataset({"done": (("a",), np.zeros(8, bool), {"units": "1", "long_name": "done"}),
+                     **{name: (("a",), np.full(8, np.nan), {"units": "m", "long_name": name})
+                        for name in ("x", "y", "z")}},
+                    coords={"a": ("a", np.arange(8.0), {"units": "mm", "long_name": "a"})})
+    path = tmp_path / "s.zarr"
+    regions.write_template(ds, path, {name: (4,) for name in ("done", "x", "y", "z")})
+    writer = regions.RegionWriter(path, ["z", "x", "y"])
+    real, order = regions.write_text, []
+    monkeypatch.setattr(regions, "write_text", lambda target, data: (order.append(target), real(target, data))[1])
+    for region in ((slice(4, 8),), (slice(0, 4),)):
+        order.clear()
+        writer.write({name: np.arange(4.0) for name in ("x", "y", "z")}, region)
+        rel = [p.relative_to(path).as_posix() for p in order]
+        assert len(rel) == 4 and rel[-1] == f"done/c/{region[0].start // 4}", rel
 
 
 def test_a_region_write_that_failed_leaves_nothing_for_the_next_one(tmp_path, monkeypatch):
@@ -661,12 +738,16 @@ def test_encode_falls_back_to_to_zarr_when_xarrays_encoding_functions_move(monke
     expected = _to_zarr_files(ds)
     real = store._encode_concurrently
 
-    def moved(ds_, encoding, target):
-        real(ds_.drop_vars("stable"), encoding, target)  # something written already, then it fails
+    entered = []
+
+    def moved(ds_, encoding, target, **kwargs):
+        entered.append(kwargs)
+        real(ds_.drop_vars("stable"), encoding, target, **kwargs)  # something written already, then it fails
         raise ImportError("cannot import name 'FillValueCoder' from 'xarray.backends.zarr'")
 
     monkeypatch.setattr(store, "_encode_concurrently", moved)
     assert store.encode(ds) == expected
+    assert entered == [{"consolidated": True}]  # the stand-in ran, past a partial write
 
 
 def _tiny_region_store(path):
