@@ -626,17 +626,25 @@ def test_the_region_writer_writes_the_chunk_files_zarr_writes(tmp_path):
     assert not writer.held.keys() - writer.metadata  # nothing kept in memory after a write
 
 
+def _line_store(tmp_path, n: int, names=("x",)):
+    """A store written by regions along one dim of ``n`` cells in chunks of 4: ``done`` and float
+    variables ``names`` at NaN; (its path, a RegionWriter of it)."""
+    from pipeline import regions
+
+    ds = xr.Dataset({"done": (("a",), np.zeros(n, bool), {"units": "1", "long_name": "done"}),
+                     **{name: (("a",), np.full(n, np.nan), {"units": "m", "long_name": name}) for name in names}},
+                    coords={"a": ("a", np.arange(float(n)), {"units": "mm", "long_name": "a"})})
+    path = tmp_path / "s.zarr"
+    regions.write_template(ds, path, {name: (4,) for name in ("done", *names)})
+    return path, regions.RegionWriter(path, list(names))
+
+
 def test_the_region_writer_refuses_a_region_that_is_not_one_whole_chunk(tmp_path):
     """A region is encoded from its own values alone: one that is not exactly one chunk (part of
     one, or two) would overwrite its neighbours with fill values, and is refused, writing nothing."""
     from pipeline import regions
 
-    ds = xr.Dataset({"done": (("a",), np.zeros(10, bool), {"units": "1", "long_name": "done"}),
-                     "x": (("a",), np.full(10, np.nan), {"units": "m", "long_name": "x"})},
-                    coords={"a": ("a", np.arange(10.0), {"units": "mm", "long_name": "a"})})
-    path = tmp_path / "s.zarr"
-    regions.write_template(ds, path, {"done": (4,), "x": (4,)})
-    writer = regions.RegionWriter(path, ["x"])
+    path, writer = _line_store(tmp_path, 10)
     before = sorted(p.relative_to(path).as_posix() for p in path.rglob("*"))
     for region in ((slice(0, 2),), (slice(0, 8),), (slice(2, 6),), (slice(8, 9),)):
         n = region[0].stop - region[0].start
@@ -652,13 +660,7 @@ def test_the_region_writer_writes_the_done_chunk_after_every_data_chunk(tmp_path
     written last."""
     from pipeline import regions
 
-    ds = xr.Dataset({"done": (("a",), np.zeros(8, bool), {"units": "1", "long_name": "done"}),
-                     **{name: (("a",), np.full(8, np.nan), {"units": "m", "long_name": name})
-                        for name in ("x", "y", "z")}},
-                    coords={"a": ("a", np.arange(8.0), {"units": "mm", "long_name": "a"})})
-    path = tmp_path / "s.zarr"
-    regions.write_template(ds, path, {name: (4,) for name in ("done", "x", "y", "z")})
-    writer = regions.RegionWriter(path, ["z", "x", "y"])
+    path, writer = _line_store(tmp_path, 8, ("z", "x", "y"))
     real, order = regions.write_text, []
     monkeypatch.setattr(regions, "write_text", lambda target, data: (order.append(target), real(target, data))[1])
     for region in ((slice(4, 8),), (slice(0, 4),)):
@@ -673,12 +675,7 @@ def test_a_region_write_that_failed_leaves_nothing_for_the_next_one(tmp_path, mo
     what zarr had encoded for it (its done chunk) is not written with the next region."""
     from pipeline import regions
 
-    ds = xr.Dataset({"done": (("a",), np.zeros(8, bool), {"units": "1", "long_name": "done"}),
-                     "x": (("a",), np.full(8, np.nan), {"units": "m", "long_name": "x"})},
-                    coords={"a": ("a", np.arange(8.0), {"units": "mm", "long_name": "a"})})
-    path = tmp_path / "s.zarr"
-    regions.write_template(ds, path, {"done": (4,), "x": (4,)})
-    writer = regions.RegionWriter(path, ["x"])
+    path, writer = _line_store(tmp_path, 8)
     real, calls = regions.write_text, []
 
     def failing(target, data):
