@@ -9,8 +9,10 @@
    each into a fresh temporary store root, numba cache warm; then one rerun on
    a finished store (everything done: nothing computed, no cluster).
 2. Scaling: the same process on 1 and 2 workers, in rounds that alternate
-   them, beside the bare sweep on 1 and 2 threads (best and median of each),
-   and at 2x and 4x the cuts.
+   them (``--rounds``), beside the bare sweep on 1 and 2 threads (its whole
+   process and its sweep alone) and two halves of the grid side by side as
+   two processes against one alone (whether the machine was quiet), best and
+   median of each; then 2x and 4x the cuts on 2 workers, and 4x on 1.
 3. ONE cut of the same equations in a general DDE solver, jitcdde (installed
    for the benchmark only: ``pip install jitcdde``; skipped with a note when it
    cannot be imported or compiled), at comparable accuracy, against the
