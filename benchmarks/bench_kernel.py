@@ -14,8 +14,10 @@ step of one cut (padding lanes are not counted). Both engines are warmed up
 once per row, the lane engine ``--repeat`` times (best time); the wall time
 includes everything ``simulate_cuts*`` does (static equilibria of the static
 start, verdicts, spectra, FFTs). The last column says whether the two engines
-gave bit-identical outputs. A last line shows what ``early_stop=True`` saves
-on the Hertz / step row (same cuts; only the verdicts are compared).
+gave bit-identical outputs. Then the Hertz / step row at twice the groove
+depth, which splits its time into the step loop and what each cut costs
+once (setup, spectrum, verdict). A last line shows what ``early_stop=True``
+saves on the Hertz / step row (same cuts; only the verdicts are compared).
 """
 from __future__ import annotations
 
@@ -124,6 +126,21 @@ def main(argv=None):
               f"{'yes' if identical(ref, out) else 'NO':>10}", flush=True)
         if law == "hertz" and start == "step":
             full = (t_lanes, out)
+
+    if full is not None:
+        # where the time of a cut goes: the step loop against what a cut costs once (setup, the
+        # spectrum's FFT and peak in numpy, the verdict), from the same cuts at twice the groove
+        # depth (twice the steps, the same fixed part)
+        t_full, out = full
+        kw2 = dict(cut, speeds_rpm=speeds, chip_widths=widths, start="step", groove_depth=2 * cut["groove_depth"])
+        t_double, out2 = timed(lambda: simulate_cuts_lanes(SLIDE, HERTZ, **kw2), args.repeat)
+        s1, s2 = int(out["n_steps"].sum()), int(out2["n_steps"].sum())
+        loop = (t_double - t_full) / (s2 - s1)  # s per step of the loop
+        fixed = t_full - loop * s1
+        print(f"\nhertz, step, the lane engine at {cut['groove_depth'] * 2e3:g} mm groove ({s2:,} steps): "
+              f"{t_double:.3f} s; so the step loop runs at {1e-6 / loop:.1f} M steps/s and each cut costs "
+              f"{fixed / speeds.size * 1e6:.1f} us once ({fixed / t_full:.1%} of the {cut['groove_depth'] * 1e3:g} "
+              f"mm row)")
 
     if full is not None and not args.no_early:
         t_full, out = full
