@@ -228,9 +228,9 @@ class RegionWriter:
     atomically (a temporary file, then a rename), the ``done`` chunk last. The
     bytes are those zarr writes to the store itself (tests/test_integrity.py
     compares them): what is saved is zarr's round trips through its thread
-    pool for each file, a third of the client's CPU per region (0.20 s
-    instead of 0.30 s for the paper grid's 42 blocks), which takes turns with
-    the tasks' threads for the cores."""
+    pool for each file, a third to a half of the client's CPU per region
+    (``benchmarks/bench_writes.py``), which takes turns with the tasks'
+    threads for the cores."""
 
     def __init__(self, path: Path, variables):
         import zarr
