@@ -628,18 +628,20 @@ def compose(overrides=()) -> DictConfig:
     from hydra import compose as hydra_compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
+    def of_conf():
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
+            return hydra_compose(config_name="config", overrides=list(overrides))
+
     register()
     outer = GlobalHydra.instance()
     if not outer.is_initialized():
-        with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
-            return hydra_compose(config_name="config", overrides=list(overrides))
+        return of_conf()
     if from_conf_alone((s.provider, s.scheme(), s.path) for s in outer.config_loader().get_sources()):
         return hydra_compose(config_name="config", overrides=list(overrides))  # inside a Hydra app of conf/
     app = outer.hydra
     outer.clear()
     try:
-        with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
-            return hydra_compose(config_name="config", overrides=list(overrides))
+        return of_conf()
     finally:
         GlobalHydra.instance().clear()
         GlobalHydra.instance().initialize(app)

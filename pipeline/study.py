@@ -1156,6 +1156,7 @@ def run(ctx):
     from .cluster import connect
     from .config import grid_values
     from .context import differences
+    from .sweep import Background
 
     cfg = ctx.cfg
     path = store_path(ctx)
@@ -1208,7 +1209,7 @@ def run(ctx):
             ds.attrs.update(_describe(cfg, des, batch))
             return ctx.stamp(ds, "study", per_feed=False)
 
-        background = store_bg(warm)
+        background = Background(warm=warm)
         with connect(cluster_cfg(cfg), preload=["pipeline.study"]) as client:
             with store.lock(path, wait=0, what=" (a study)"):
                 done, batch, whole = read_state(batch)
@@ -1282,12 +1283,6 @@ def _with_value(cfg, key, value):
     c = copy.deepcopy(cfg)
     OmegaConf.update(c, key, value, merge=False)
     return c
-
-
-def store_bg(warm):
-    from .sweep import Background
-
-    return Background(warm=warm)
 
 
 def _open(path: Path):
