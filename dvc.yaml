@@ -18,6 +18,7 @@ stages:
       - pipeline/model.py
       - pipeline/physics/__init__.py
       - pipeline/physics/cutting.py
+      - pipeline/physics/jit.py
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lobes.py
@@ -66,6 +67,7 @@ stages:
       - pipeline/model.py
       - pipeline/physics/__init__.py
       - pipeline/physics/cutting.py
+      - pipeline/physics/jit.py
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lobes.py
@@ -107,6 +109,7 @@ stages:
       - pipeline/model.py
       - pipeline/physics/__init__.py
       - pipeline/physics/cutting.py
+      - pipeline/physics/jit.py
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lobes.py
@@ -144,6 +147,7 @@ stages:
       - pipeline/model.py
       - pipeline/physics/__init__.py
       - pipeline/physics/cutting.py
+      - pipeline/physics/jit.py
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lobes.py
@@ -172,6 +176,7 @@ stages:
     deps:
       - pipeline/__init__.py
       - pipeline/cluster.py
+      - pipeline/compile.py
       - pipeline/config.py
       - pipeline/context.py
       - pipeline/cost.py
@@ -182,6 +187,7 @@ stages:
       - pipeline/physics/cut.py
       - pipeline/physics/cutting.py
       - pipeline/physics/integrator.py
+      - pipeline/physics/jit.py
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lanes.py
@@ -226,6 +232,7 @@ stages:
     deps:
       - pipeline/__init__.py
       - pipeline/cluster.py
+      - pipeline/compile.py
       - pipeline/config.py
       - pipeline/context.py
       - pipeline/cost.py
@@ -237,6 +244,7 @@ stages:
       - pipeline/physics/cut.py
       - pipeline/physics/cutting.py
       - pipeline/physics/integrator.py
+      - pipeline/physics/jit.py
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lanes.py
@@ -285,6 +293,7 @@ stages:
       - pipeline/physics/cutting.py
       - pipeline/physics/impact.py
       - pipeline/physics/integrator.py
+      - pipeline/physics/jit.py
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/simd.py
@@ -314,6 +323,7 @@ stages:
     deps:
       - pipeline/__init__.py
       - pipeline/cluster.py
+      - pipeline/compile.py
       - pipeline/config.py
       - pipeline/context.py
       - pipeline/cost.py
@@ -324,6 +334,7 @@ stages:
       - pipeline/physics/cut.py
       - pipeline/physics/cutting.py
       - pipeline/physics/integrator.py
+      - pipeline/physics/jit.py
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lanes.py
@@ -340,6 +351,7 @@ stages:
       - pipeline/store.py
       - pipeline/surface.py
       - pipeline/sweep.py
+      - pipeline/timedomain.py
       - stages/__init__.py
       - stages/robust.py
       - ${root}/dvc/linearize.json
@@ -402,6 +414,7 @@ stages:
       - pipeline/physics/cut.py
       - pipeline/physics/cutting.py
       - pipeline/physics/integrator.py
+      - pipeline/physics/jit.py
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lanes.py

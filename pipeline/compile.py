@@ -14,16 +14,46 @@ are the same functions, compiled once instead of in the stage.
 A kernel is compiled ahead only when its own cache entry is missing or stale
 (``cached``: numba's check of the source's stamp), so a run after the first,
 or a run of stages that do not integrate, starts nothing.
+
+The sweep's kernel, ahead of time
+---------------------------------
+The lane kernel of a sweep (``physics.lanes``, one per joint law and
+``early_stop``) is compiled ahead of time into an extension module
+(``numba.pycc``; ``build_lanes``), so that a sweep process loads it in a
+millisecond and never imports numba (half a second of interpreter time, plus
+0.3 s to load numba's cached kernel; ``physics.jit``). The module holds the
+same functions numba's JIT compiles, from the same typed IR, for this CPU
+(``target_cpu`` the host, as the JIT), with numba's options of the kernels
+(``error_model`` numpy, no bounds checks, the interpreter's lock released),
+so its results are the JIT's bit for bit (tests/physics/test_ahead.py). It
+lives beside numba's cache, named by a digest of everything its code depends
+on (``_fingerprint``: the sources of pipeline/physics, numba's and
+llvmlite's versions, the interpreter and the CPU), so a changed source, a new
+numba or another machine never loads a stale module: it is not found, and
+the kernel comes from numba's JIT as before. A sidecar file lists the types
+the module was compiled for; every call is checked against it
+(``_Checked``), since the module itself would read a wrong dtype or a strided
+array without complaint.
 """
 from __future__ import annotations
 
+import hashlib
+import json
+import os
 import pickle
 import subprocess
 import sys
+import sysconfig
+import tempfile
+import threading
 from pathlib import Path
+
+import numpy as np
 
 #: where numba caches the kernels of pipeline.physics by default (``cache=True``)
 CACHE = Path(__file__).parent / "physics" / "__pycache__"
+#: the extension modules of the lane kernels compiled ahead of time
+_EXT = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
 
 
 def cold() -> bool:
@@ -32,24 +62,215 @@ def cold() -> bool:
     return not any(CACHE.glob("*.nbi"))
 
 
-def _dispatcher(kind: str, payload):
-    """The numba dispatcher a job compiles."""
-    if kind == "sweep":
-        from .physics.kernel_laws import law_args
-        from .physics.lanes import _KERNELS
+# ---------------------------------------------------------------------------
+# the lane kernels, ahead of time
+# ---------------------------------------------------------------------------
+_fingerprints: dict = {}
+_modules: dict = {}
+_lock = threading.Lock()
 
-        prob = payload[0]
-        return _KERNELS[law_args(prob["law"])[0], bool(prob.get("early_stop", False))]
-    from .physics.integrator import _free_run
 
-    return _free_run
+def _cpu() -> str:
+    """This machine's CPU as the compiler sees it: model and feature flags."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            lines = [ln for ln in fh if ln.startswith(("model name", "flags"))][:2]
+        if lines:
+            return "".join(lines)
+    except OSError:
+        pass
+    import platform
+
+    return f"{platform.machine()} {platform.processor()}"
+
+
+def _fingerprint(physics: Path | None = None) -> str:
+    """Digest of what the compiled lane kernels depend on: every source file of
+    pipeline/physics (``physics``: another copy of it), numba's and llvmlite's
+    versions, the interpreter, the CPU. Read again when a source's size or
+    modification time changes."""
+    from importlib.util import find_spec
+
+    physics = Path(physics) if physics is not None else Path(__file__).parent / "physics"
+    files = sorted(physics.glob("*.py"))
+    stamp = (str(physics),) + tuple((f.name, f.stat().st_mtime_ns, f.stat().st_size) for f in files)
+    with _lock:
+        if stamp in _fingerprints:
+            return _fingerprints[stamp]
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
+    for package in ("numba", "llvmlite"):
+        spec = find_spec(package)
+        if spec is None or not spec.submodule_search_locations:
+            h.update(f"{package} missing".encode())
+            continue
+        version = Path(list(spec.submodule_search_locations)[0]) / "_version.py"
+        h.update(version.read_bytes() if version.exists() else package.encode())
+    h.update(f"{sys.version}\0{_EXT}\0{_cpu()}".encode())
+    digest = h.hexdigest()[:20]
+    with _lock:
+        _fingerprints[stamp] = digest
+    return digest
+
+
+def lanes_module(code: int, early_stop: bool) -> Path:
+    """Where the ahead-of-time module of the lane kernel ``(code, early_stop)``
+    of these sources, this numba and this machine is (or would be)."""
+    return CACHE / f"lanes_{int(code)}_{int(bool(early_stop))}_{_fingerprint()}{_EXT}"
+
+
+def _sidecar(path: Path) -> Path:
+    """The argument types a module was compiled for (JSON), beside it."""
+    return path.parent / (path.name[:-len(_EXT)] + ".json")
+
+
+class _Checked:
+    """A compiled function called only with the argument types it was compiled
+    for (``kinds``, from its sidecar file): a wrong type raises TypeError."""
+
+    def __init__(self, func, kinds: list):
+        self.func = func
+        self.kinds = kinds
+
+    def __call__(self, *args):
+        if len(args) != len(self.kinds):
+            raise TypeError(f"{self.func.__name__}: {len(args)} arguments, compiled for {len(self.kinds)}")
+        for i, (a, kind) in enumerate(zip(args, self.kinds)):
+            if _kind(a) != kind:
+                raise TypeError(f"{self.func.__name__}: argument {i} is {_kind(a)}, compiled for {kind}")
+        return self.func(*args)
+
+
+def _kind(a):
+    """The type of an argument as the sidecar records it (JSON-able)."""
+    if isinstance(a, np.ndarray):
+        return ["array", a.dtype.str, a.ndim, bool(a.flags.c_contiguous and a.flags.aligned)]
+    if isinstance(a, tuple):
+        return ["tuple", [_kind(v) for v in a]]
+    if isinstance(a, (bool, np.bool_)):
+        return ["bool"]
+    if isinstance(a, (int, np.integer)):
+        return ["int"]
+    if isinstance(a, (float, np.floating)):
+        return ["float"]
+    return ["other", type(a).__name__]
+
+
+def lane_kernels(code: int, early_stop: bool):
+    """``(groups, hann)`` of the lane kernel compiled ahead of time for
+    ``(code, early_stop)``, or None when there is none for these sources, this
+    numba and this machine (``physics.lanes.run_lanes`` then uses numba's)."""
+    path = lanes_module(code, early_stop)
+    with _lock:
+        found = _modules.get(path)
+    if found is None:
+        sidecar = _sidecar(path)
+        if not (path.exists() and sidecar.exists()):
+            return None
+        import importlib.machinery
+        import importlib.util
+
+        name = path.name[:-len(_EXT)]
+        kinds = json.loads(sidecar.read_text())
+        loader = importlib.machinery.ExtensionFileLoader(name, str(path))
+        module = importlib.util.module_from_spec(importlib.util.spec_from_file_location(name, path, loader=loader))
+        loader.exec_module(module)
+        found = (_Checked(module.groups, kinds["groups"]), _Checked(module.hann, kinds["hann"]))
+        with _lock:
+            _modules[path] = found
+    return found
+
+
+class _Typed(Exception):
+    """Raised by the recording kernel once it has the arguments' types."""
+
+
+def build_lanes(prob: dict, chip_width_mm, spindle_speed_rpm) -> Path:
+    """Compile ahead of time the lane kernel of the sweep problem ``prob`` (its
+    joint law, its ``early_stop``) into ``lanes_module``, for the argument types
+    ``run_lanes`` passes on one cut of the grid. Written atomically (a temporary
+    folder, then renamed), the sidecar first; older modules of the same kernel
+    are removed."""
+    from .physics import jit, lanes
+    from .physics.kernel_laws import law_args
+    from .timedomain import simulate
+
+    jit.materialize()
+    import llvmlite.binding as llvm
+    import numba
+    import numba.pycc.compiler as pycc_compiler
+    from numba.pycc import CC
+
+    code, early = law_args(prob["law"])[0], bool(prob.get("early_stop", False))
+    path = lanes_module(code, early)
+    seen = {}
+
+    def hann(*args):
+        seen["hann"] = args
+        lanes._hann(*args)
+
+    def groups(*args):
+        seen["groups"] = args
+        raise _Typed
+
+    try:
+        simulate(prob, [float(np.min(chip_width_mm))], [float(np.max(spindle_speed_rpm))],
+                 kernels=lambda c, e: (groups, hann))
+    except _Typed:
+        pass
+    sigs = {"groups": numba.types.int64(*map(numba.typeof, seen["groups"])),
+            "hann": numba.types.none(*map(numba.typeof, seen["hann"]))}
+    CACHE.mkdir(parents=True, exist_ok=True)
+    name = path.name[:-len(_EXT)]
+    with tempfile.TemporaryDirectory(dir=CACHE, prefix=".build-") as tmp:
+        cc = CC(name)
+        cc.output_dir = tmp
+        cc.target_cpu = llvm.get_host_cpu_name()
+        cc.verbose = False
+        cc.export("groups", sigs["groups"])(lanes.kernel_of(code, early).py_func)
+        cc.export("hann", sigs["hann"])(lanes._hann.py_func)
+        base = pycc_compiler.Flags
+
+        class KernelFlags(base):  # numba's options of the kernels (lanes._JIT)
+            def __init__(self, *args, **kwargs):
+                super().__init__(*args, **kwargs)
+                self.release_gil = True
+                self.error_model = "numpy"
+                self.boundscheck = False
+
+        pycc_compiler.Flags = KernelFlags
+        try:
+            cc.compile()
+        finally:
+            pycc_compiler.Flags = base
+        built = Path(tmp) / Path(cc.output_file).name
+        sidecar = _sidecar(path)
+        kinds = {k: [_kind(a) for a in v] for k, v in seen.items()}
+        tmp_json = Path(tmp) / sidecar.name
+        tmp_json.write_text(json.dumps(kinds))
+        os.replace(tmp_json, sidecar)
+        os.replace(built, path)
+    for old in CACHE.glob(f"lanes_{int(code)}_{int(early)}_*"):
+        if old.name not in (path.name, sidecar.name):
+            old.unlink(missing_ok=True)
+    return path
 
 
 def cached(kind: str, payload) -> bool:
-    """The job's kernel has a fresh entry in numba's cache: an index at numba's
-    cache location whose source stamp is the source file's now (numba's own
-    check, ``IndexDataCacheFile._load_index``: empty when missing or stale)."""
-    disp = _dispatcher(kind, payload)
+    """The job's kernel is compiled: the sweep's, ahead of time
+    (``lanes_module`` exists); the impact integrator's, a fresh entry in
+    numba's cache: an index at numba's cache location whose source stamp is
+    the source file's now (numba's own check,
+    ``IndexDataCacheFile._load_index``: empty when missing or stale)."""
+    if kind == "sweep":
+        from .physics.kernel_laws import law_args
+
+        prob = payload[0]
+        path = lanes_module(law_args(prob["law"])[0], bool(prob.get("early_stop", False)))
+        return path.exists() and _sidecar(path).exists()
+    from .physics.integrator import _free_run as disp
+
     try:
         return bool(disp._cache._cache_file._load_index())
     except Exception:  # noqa: BLE001 - another numba's internals: compile ahead, which is harmless
@@ -122,9 +343,7 @@ def main() -> None:
     jobs = pickle.loads(sys.stdin.buffer.read())
     for kind, payload in jobs.items():
         if kind == "sweep":
-            from .timedomain import warm_kernel
-
-            warm_kernel(*payload)
+            build_lanes(*payload)
         elif kind == "impact":
             from .physics.integrator import free_response
 

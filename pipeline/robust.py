@@ -32,6 +32,7 @@ import numpy as np
 
 from .model import mm
 from .physics import robust as rb
+from .compile import lane_kernels
 from .physics.cut import simulate_cuts
 from .physics.integrator import static_state
 
@@ -81,7 +82,7 @@ def _run(prob, speeds, widths, *, start, q_static=None, surface=None, revolution
     if revolutions is not None:
         kw["groove_depth"] = revolutions * kw["feed"]
     return simulate_cuts(prob["structure"], prob["law"], speeds_rpm=speeds, chip_widths=widths, surface=surface,
-                         **kw)
+                         kernels=lane_kernels, **kw)
 
 
 def _refined(prob, speeds, widths, undecided, *, start, q_static=None, surface=None):

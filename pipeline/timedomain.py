@@ -14,6 +14,7 @@ import signal
 
 import numpy as np
 
+from .compile import lane_kernels
 from .model import mm
 from .physics.cut import simulate_cuts
 
@@ -63,13 +64,15 @@ def simulate_block(prob: dict, chip_widths_mm, speeds_rpm) -> dict:
     return simulate(prob, chip_widths_mm, speeds_rpm)
 
 
-def simulate(prob: dict, chip_widths_mm, speeds_rpm) -> dict:
+def simulate(prob: dict, chip_widths_mm, speeds_rpm, kernels=lane_kernels) -> dict:
+    """The block's cuts with the lane kernel compiled ahead of time when there is
+    one (``pipeline.compile``), else numba's (``kernels`` None: numba's)."""
     kw = dict(prob)
     structure, law = kw.pop("structure"), kw.pop("law")
     widths = mm(chip_widths_mm)
     speeds = np.asarray(speeds_rpm, dtype=float)
     ss, bb = np.meshgrid(speeds, widths)  # (width, speed), row-major
-    res = simulate_cuts(structure, law, speeds_rpm=ss.ravel(), chip_widths=bb.ravel(), **kw)
+    res = simulate_cuts(structure, law, speeds_rpm=ss.ravel(), chip_widths=bb.ravel(), kernels=kernels, **kw)
     out = {name: res[name].reshape(ss.shape).astype(dtype) for name, (dtype, *_) in VARIABLES.items()}
     out["steps"] = int(res["n_steps"].sum())
     return out

@@ -60,7 +60,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from .jit import njit
 
 from .integrator import lagrange4, positive, rk4_step, static_state, structure_tuple
 from .kernel_laws import law_args
@@ -386,7 +386,7 @@ def empty_outputs(prob: CutProblem) -> dict:
 def simulate_cuts(structure, law, *, ks, direction, feed, speeds_rpm, chip_widths, dt,
                   groove_depth, r1=1.0, r0=1e-6, start="step", kick=1e-7, q_static=None,
                   spectrum_revs=20, spectrum_rate=5000.0, flat_tol=1e-12, engine="lanes",
-                  early_stop=False, block=32, surface=None):
+                  early_stop=False, block=32, surface=None, kernels=None):
     """Simulate a flat list of grooving cuts.
 
     Parameters (SI): ``ks`` specific cutting force N/m^2; ``direction`` the
@@ -405,7 +405,8 @@ def simulate_cuts(structure, law, *, ks, direction, feed, speeds_rpm, chip_width
     ``surface`` (n_cuts, n_hist) with start "static": the surface r left by the
     previous revolution at the steps ``k - n_hist``, k = 0..n_hist-1, before
     t = 0 (n_hist >= T/dt + 3), e.g. a waviness (``physics.robust.waviness``),
-    instead of the smooth rest surface.
+    instead of the smooth rest surface. ``kernels`` (lanes only): the lane
+    kernels compiled ahead of time to use (``lanes.run_lanes``).
 
     Returns a dict of arrays of shape (n_cuts,): ``max_deflection`` m,
     ``amplitude`` m, ``chatter_frequency`` Hz (NaN if flat), ``lost_contact``
@@ -421,7 +422,7 @@ def simulate_cuts(structure, law, *, ks, direction, feed, speeds_rpm, chip_width
     if engine == "lanes":
         from .lanes import run_lanes
 
-        return run_lanes(prob, early_stop=bool(early_stop))
+        return run_lanes(prob, early_stop=bool(early_stop), kernels=kernels)
     if engine != "scalar":
         raise ValueError(f"engine={engine!r}: allowed are 'lanes', 'scalar'")
     if early_stop:

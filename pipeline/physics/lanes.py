@@ -102,7 +102,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from .jit import njit
 
 from .cut import CutProblem, criterion, empty_outputs, peak_frequency
 from .integrator import lagrange4
@@ -736,14 +736,22 @@ _KERNELS = {(HERTZ, False): _groups_hertz, (HERTZ, True): _groups_hertz_early,
             (PPOLY, False): _groups_ppoly, (PPOLY, True): _groups_ppoly_early}
 
 
+def kernel_of(code: int, early_stop: bool):
+    """The compiled group kernel of a joint law code and ``early_stop``."""
+    return _KERNELS[code, bool(early_stop)]
+
+
 # ---------------------------------------------------------------------------
 # public API
 # ---------------------------------------------------------------------------
-def run_lanes(prob: CutProblem, *, early_stop: bool = False) -> dict:
+def run_lanes(prob: CutProblem, *, early_stop: bool = False, kernels=None) -> dict:
     """Integrate the cuts of ``prob`` in lanes (module docstring); the outputs of
     ``cut.simulate_cuts``, bit for bit the scalar engine's. ``early_stop``: end
     a group of cuts once all of them are decided unstable (module docstring,
-    "Early decisions": the bound used and the outputs that then differ)."""
+    "Early decisions": the bound used and the outputs that then differ).
+    ``kernels(code, early_stop)``: optional, the compiled ``(groups, hann)`` to
+    use, the same functions as ``kernel(code, early_stop)`` compiled ahead of
+    time (``pipeline.compile``), or None for numba's."""
     n_cuts = prob.n_cuts
     delays, nsteps, n_dec, nfft_cut = prob.delays, prob.nsteps, prob.n_dec, prob.nfft_cut
     if nsteps.max() + delays.max() >= _IDX // 64:
@@ -752,7 +760,8 @@ def run_lanes(prob: CutProblem, *, early_stop: bool = False) -> dict:
     tab, pc = lane_table(prob.code, prob.lp)
     out = empty_outputs(prob)
     L = _L
-    kernel = _KERNELS[prob.code, bool(early_stop)]
+    ahead = kernels(prob.code, bool(early_stop)) if kernels is not None else None
+    kernel, hann = ahead if ahead is not None else (kernel_of(prob.code, early_stop), _hann)
     S = np.zeros(_NROWS * L)
     OFF = np.zeros(L, dtype=np.int64)
     slots = 1 << int(math.ceil(math.log2(math.ceil(delays.max()) + 8)))
@@ -765,7 +774,7 @@ def run_lanes(prob: CutProblem, *, early_stop: bool = False) -> dict:
     starts = np.concatenate([[0], np.cumsum(nd_values)])
     wins = np.zeros(int(starts[-1]))
     for k, nd in enumerate(nd_values):
-        _hann(int(nd), wins[starts[k]:starts[k + 1]])
+        hann(int(nd), wins[starts[k]:starts[k + 1]])
     win_of = np.ascontiguousarray(starts[:-1][inverse.ravel()], dtype=np.int64)
     d_l, n_l, g_l, q_l, r_l = (np.empty(L), np.empty(L, dtype=np.int64), np.empty(L), np.empty((L, 2)),
                                np.empty((L, prob.r_init.shape[1])))

@@ -17,7 +17,7 @@ Everything is vectorized over any leading axes of G (a whole load grid).
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from .jit import njit
 
 
 def lobe_envelope(G: np.ndarray, freq_hz: np.ndarray, ks: float, speeds_rpm: np.ndarray):

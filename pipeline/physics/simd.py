@@ -1,10 +1,9 @@
 """LLVM hints for the lane kernels, as numba intrinsics (lowered into the
-function that calls them): the lane loops need them to vectorize fully."""
+function that calls them): the lane loops need them to vectorize fully.
+numba and llvmlite are imported when they are lowered (``jit``)."""
 from __future__ import annotations
 
-from llvmlite import ir
-from numba import types
-from numba.extending import intrinsic
+from .jit import intrinsic
 
 
 @intrinsic
@@ -15,6 +14,9 @@ def vector_hints(typingctx):
     the gathers of the joint table or the ring loads do not alias the lane
     state) and ``prefer-vector-width=512`` (LLVM's default for AVX-512 cores
     is 256 bits)."""
+    from llvmlite import ir
+    from numba import types
+
     def codegen(context, builder, signature, args):
         fn = builder.function
         for a in fn.args:
@@ -32,6 +34,8 @@ def always_inline(typingctx):
     every call site and makes compilation very slow) and LLVM inlines them
     into the kernels, where the law code is a constant and the lane loops
     vectorize."""
+    from numba import types
+
     def codegen(context, builder, signature, args):
         builder.function.attributes.add("alwaysinline")
         return context.get_dummy_value()

@@ -1,0 +1,106 @@
+"""numba, imported the first time a kernel runs.
+
+Importing numba costs about half a second of interpreter time, and loading a
+cached kernel another 0.3 s. A process that only prepares problems, or runs
+the sweep kernels compiled ahead of time (``pipeline.compile``), needs
+neither. So the physics modules decorate their kernels with ``njit`` and
+``intrinsic`` from here instead of numba's: each returns a placeholder that
+records the function and numba's options. The first call of any placeholder
+(or a look at a dispatcher attribute such as ``signatures``) runs
+``materialize``: it imports numba, makes every recorded function what numba's
+own decorator would have made (same function, same options, so numba's cache
+entries are the same), and puts those in place of the placeholders in every
+module of this package. Compiled code only ever sees numba's objects: a
+kernel that calls another finds a dispatcher in its module's globals.
+Functions decorated after that get numba's objects at once.
+"""
+from __future__ import annotations
+
+import sys
+import threading
+
+_PACKAGE = __name__.split(".")[0]
+_lock = threading.RLock()
+_pending: list["Lazy"] = []
+_numba = None  # set by materialize
+
+
+class Lazy:
+    """A function decorated for numba before numba is imported: calling it (or
+    reading a dispatcher attribute) materializes every placeholder and then
+    uses numba's object."""
+
+    __slots__ = ("py_func", "_make", "real", "__weakref__")
+
+    def __init__(self, py_func, make):
+        self.py_func = py_func
+        self._make = make
+        self.real = None
+
+    def __call__(self, *args, **kwargs):
+        return (self.real or materialize(self))(*args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self.real or materialize(self), name)
+
+    def __repr__(self):
+        return f"<numba placeholder of {self.py_func.__module__}.{self.py_func.__qualname__}>"
+
+
+def _decorate(make, func):
+    with _lock:
+        if _numba is not None:
+            return make(func)
+        lazy = Lazy(func, make)
+        _pending.append(lazy)
+        return lazy
+
+
+def njit(*args, **options):
+    """``numba.njit`` (bare, or with options), applied when numba is first needed."""
+    def make(f):
+        import numba
+
+        return numba.njit(**options)(f)
+    if args and callable(args[0]) and not options:
+        return _decorate(make, args[0])
+    if args:
+        raise TypeError("njit: pass numba's options as keywords")
+    return lambda func: _decorate(make, func)
+
+
+def intrinsic(func):
+    """``numba.extending.intrinsic``, applied when numba is first needed."""
+    def make(f):
+        from numba.extending import intrinsic as numba_intrinsic
+
+        return numba_intrinsic(f)
+    return _decorate(make, func)
+
+
+def materialized() -> bool:
+    """numba is imported and the placeholders are replaced."""
+    return _numba is not None
+
+
+def materialize(lazy: Lazy | None = None):
+    """Import numba, make numba's object of every placeholder and put it in their
+    place in the modules of this package; return ``lazy``'s (thread-safe; once)."""
+    global _numba
+    with _lock:
+        if _numba is None:
+            import numba
+
+            for item in _pending:
+                item.real = item._make(item.py_func)
+            real = {id(item): item.real for item in _pending}
+            for name, module in list(sys.modules.items()):
+                if name != _PACKAGE and not name.startswith(_PACKAGE + "."):
+                    continue
+                namespace = getattr(module, "__dict__", None) or {}
+                for key, value in list(namespace.items()):
+                    if isinstance(value, Lazy):
+                        namespace[key] = real[id(value)]
+            _pending.clear()
+            _numba = numba
+    return lazy.real if lazy is not None else None

@@ -1,0 +1,198 @@
+"""The lane kernel compiled ahead of time (pipeline.compile) and numba imported
+only when a kernel first runs (pipeline.physics.jit)."""
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline import compile as compile_kernels
+from pipeline.physics import cut
+from pipeline.physics.joints import HertzJoint
+from pipeline.physics.kernel_laws import HERTZ
+from pipeline.physics.structure import Slide
+from pipeline.timedomain import simulate
+
+ROOT = Path(__file__).resolve().parents[2]
+SLIDE = Slide(mass=85.0, inertia=6.0, l1=0.21, l2=0.02, l3=0.14, b1=6e3, b2=6e3)
+HERTZ_LAW = HertzJoint(k=7.55e9, preload=140.0)
+
+
+def _problem(start="step", early_stop=False):
+    return {"structure": SLIDE, "law": HERTZ_LAW, "ks": 3500e6, "direction": math.sin(math.radians(30.0)),
+            "feed": 0.04e-3, "dt": 5e-5, "groove_depth": 2.4e-3, "start": start, "early_stop": early_stop}
+
+
+@pytest.fixture(scope="module")
+def ahead():
+    """The Hertz lane kernel compiled ahead of time, where the pipeline keeps it
+    (built here when no run has built it yet for these sources)."""
+    prob = _problem()
+    if compile_kernels.lane_kernels(HERTZ, False) is None:
+        compile_kernels.build_lanes(prob, [0.5], [6000.0])
+    kernels = compile_kernels.lane_kernels(HERTZ, False)
+    assert kernels is not None
+    return kernels
+
+
+# a few hundred cuts of the paper grid: every 5th chip width 0.5-5 mm at 6 speeds across 3000-6000 rpm
+WIDTHS = np.round(0.5 + 0.25 * np.arange(19), 10)
+SPEEDS = np.array([3000.0, 3550.0, 4125.0, 4700.0, 5275.0, 6000.0])
+
+
+@pytest.mark.parametrize("start", ["step", "static"])
+def test_the_kernel_compiled_ahead_gives_numbas_bits(ahead, start):
+    prob = _problem(start)
+    mine = simulate(prob, WIDTHS, SPEEDS, kernels=compile_kernels.lane_kernels)
+    numbas = simulate(prob, WIDTHS, SPEEDS, kernels=None)
+    assert mine["steps"] == numbas["steps"] > 0
+    for name in numbas:
+        assert np.array_equal(mine[name], numbas[name], equal_nan=True), name
+    # and it ran: the module's kernel, not numba's (a recording stand-in sees the call)
+    calls = []
+    groups, hann = ahead
+
+    def counting(code, early):
+        return (lambda *a: calls.append(1) or groups(*a)), hann
+    again = simulate(prob, WIDTHS[:2], SPEEDS[:1], kernels=counting)
+    assert calls and np.array_equal(again["stable"], mine["stable"][:2, :1])
+
+
+def test_the_kernel_compiled_ahead_refuses_arguments_it_was_not_compiled_for(ahead):
+    groups, hann = ahead
+    win = np.zeros(16)
+    hann(16, win)
+    expected = 0.5 - 0.5 * np.cos(2.0 * np.pi * (np.arange(16) + 0.5) / 16)
+    assert np.allclose(win, expected, rtol=0, atol=1e-15)
+    with pytest.raises(TypeError, match="argument 1"):
+        hann(16, np.zeros(16, dtype=np.float32))  # another dtype
+    with pytest.raises(TypeError, match="argument 1"):
+        hann(16, np.zeros(32)[::2])  # strided: the module would read it as contiguous
+    with pytest.raises(TypeError, match="argument 0"):
+        hann(16.0, win)
+    with pytest.raises(TypeError, match="2 arguments, compiled for"):
+        groups(1, 2)
+
+
+def test_the_kernel_compiled_ahead_releases_the_interpreter_lock(ahead):
+    """Worker threads run it side by side: while one thread is inside the
+    kernel, this thread keeps running Python."""
+    prob = _problem()
+    started, done = threading.Event(), threading.Event()
+    seen = []
+    groups, hann = ahead
+
+    def marking(code, early):
+        def run(*args):
+            started.set()
+            try:
+                return groups(*args)
+            finally:
+                done.set()
+        return run, hann
+
+    worker = threading.Thread(target=lambda: seen.append(
+        simulate(prob, np.round(0.5 + 0.05 * np.arange(48), 10), np.array([3000.0]), kernels=marking)))
+    worker.start()
+    assert started.wait(60)
+    spins = 0
+    while not done.is_set():
+        spins += 1
+    worker.join()
+    assert seen and seen[0]["steps"] > 0
+    # a kernel that held the lock would let this loop run only between its thread's switches
+    # (a few hundred spins); released, it spins through the whole call (tens of millions per second)
+    assert spins > 200_000, spins
+
+
+def test_a_sweep_process_with_the_kernel_compiled_ahead_never_imports_numba(ahead):
+    code = (
+        "import sys, math, numpy as np\n"
+        "from pipeline.timedomain import simulate\n"
+        "from pipeline.physics.joints import HertzJoint\n"
+        "from pipeline.physics.structure import Slide\n"
+        "prob = {'structure': Slide(mass=85.0, inertia=6.0, l1=0.21, l2=0.02, l3=0.14, b1=6e3, b2=6e3),\n"
+        "        'law': HertzJoint(k=7.55e9, preload=140.0), 'ks': 3500e6,\n"
+        "        'direction': math.sin(math.radians(30.0)), 'feed': 0.04e-3, 'dt': 5e-5,\n"
+        "        'groove_depth': 2.4e-3, 'start': 'step', 'early_stop': False}\n"
+        "out = simulate(prob, [1.0, 3.0], [4000.0])\n"
+        "print(int(out['steps']), bool(out['stable'][0, 0]), 'numba' in sys.modules)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    steps, stable, imported = res.stdout.split()
+    ref = simulate(_problem(), [1.0, 3.0], [4000.0], kernels=None)
+    assert int(steps) == ref["steps"] and (stable == "True") == bool(ref["stable"][0, 0])
+    assert imported == "False"
+
+
+def test_without_a_module_for_this_kernel_numbas_is_used(ahead, monkeypatch, tmp_path):
+    """Another machine, another numba or changed sources: no module is found
+    (its name is another digest), and the results are numba's JIT's."""
+    monkeypatch.setattr(compile_kernels, "CACHE", tmp_path)
+    assert compile_kernels.lane_kernels(HERTZ, False) is None
+    assert not compile_kernels.cached("sweep", (_problem(), None, None))
+    out = simulate(_problem(), [1.0], [4000.0])
+    ref = simulate(_problem(), [1.0], [4000.0], kernels=None)
+    assert all(np.array_equal(out[k], ref[k], equal_nan=True) for k in ref)
+
+
+def test_the_modules_name_changes_with_the_sources_and_the_machine(tmp_path, monkeypatch):
+    physics = tmp_path / "physics"
+    shutil.copytree(ROOT / "pipeline" / "physics", physics, ignore=shutil.ignore_patterns("__pycache__"))
+    first = compile_kernels._fingerprint(physics)
+    assert compile_kernels._fingerprint(physics) == first == compile_kernels._fingerprint()
+    lanes = physics / "lanes.py"
+    lanes.write_text(lanes.read_text() + "\n# a comment\n")
+    second = compile_kernels._fingerprint(physics)
+    assert second != first
+    monkeypatch.setattr(compile_kernels, "_cpu", lambda: "another machine")
+    monkeypatch.setattr(compile_kernels, "_fingerprints", {})
+    assert compile_kernels._fingerprint(physics) not in (first, second)
+
+
+def test_the_sidecar_lists_the_types_the_module_was_compiled_for(ahead):
+    path = compile_kernels.lanes_module(HERTZ, False)
+    kinds = json.loads(compile_kernels._sidecar(path).read_text())
+    assert kinds["hann"] == [["int"], ["array", "<f8", 1, True]]
+    from pipeline.physics.lanes import kernel_of
+
+    assert len(kinds["groups"]) == kernel_of(HERTZ, False).py_func.__code__.co_argcount
+    assert kinds["groups"][0] == ["tuple", [["float"]] * 12]  # the structure
+
+
+def test_numba_is_imported_only_when_a_kernel_first_runs():
+    code = (
+        "import sys\n"
+        "import pipeline.timedomain, pipeline.robust, pipeline.physics.lanes as lanes\n"
+        "from pipeline.physics import cut, jit\n"
+        "before = 'numba' in sys.modules\n"
+        "placeholder = type(cut.criterion).__name__\n"
+        "assert cut.criterion(1.0, 1.0, 1.0, 1.0, 1.0, 0.0) in (True, False)\n"
+        "import numba\n"
+        "from numba.core.registry import CPUDispatcher\n"
+        "replaced = all(isinstance(f, CPUDispatcher) for f in (cut.criterion, lanes.criterion, lanes._hann,\n"
+        "                                                     cut._run_cut))\n"
+        "print(before, placeholder, jit.materialized(), replaced)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split() == ["False", "Lazy", "True", "True"]
+
+
+def test_the_engines_still_agree_with_numba_imported_lazily():
+    """The placeholders change nothing in what numba compiles: the two engines
+    give the same bits on a few cuts."""
+    kw = dict(_problem(), speeds_rpm=np.array([3300.0, 5100.0, 5100.0]), chip_widths=np.array([1e-3, 2e-3, 4e-3]))
+    kw.pop("early_stop")
+    structure, law = kw.pop("structure"), kw.pop("law")
+    a = cut.simulate_cuts(structure, law, engine="lanes", **kw)
+    b = cut.simulate_cuts(structure, law, engine="scalar", **kw)
+    assert all(np.array_equal(a[k], b[k], equal_nan=True) for k in a)
