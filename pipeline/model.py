@@ -26,6 +26,10 @@ from .physics.joints import LAWS, JointLaw
 from .physics.structure import Slide, integrable, modes
 
 
+class ModelError(ValueError):
+    """The model has no answer where one is asked (names the loads)."""
+
+
 @dataclass(frozen=True)
 class Model:
     """The slide, its joint law and the cutting process, in SI."""

@@ -23,9 +23,8 @@ from . import compile as compile_kernels, store
 from .config import ConfigError, check_keys, check_values
 from .context import Context
 from .experiment_store import Catalog, find_root, in_use, store_record
-from .model import build
+from .model import ModelError, build
 from .physics import SolverError
-from .surface import ModelError
 
 #: numbers of a stage result that the catalogue keeps (the experiment listing's headline numbers)
 HEADLINE = ("unstable_share", "min_b_crit_mm", "agreement", "unsafe_share", "done_share")

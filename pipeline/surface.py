@@ -24,12 +24,13 @@ surface (a test checks it), at a fraction of the cost.
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import math
 
 import numpy as np
-import xarray as xr
 
-from .model import Model, cut_loads, to_mm
+from .model import Model, ModelError, cut_loads, to_mm
 from .physics import SolverError
 from .physics.lobes import lobe_envelope, unconditional_limit
 from .physics.slop import stability_map, surface_at_loads
@@ -37,12 +38,11 @@ from .physics.static import solve_static
 from .physics.structure import modes, receptance
 from .store import variable
 
+if TYPE_CHECKING:
+    import xarray as xr
+
 #: loads per vectorized block of the lobe computation (bounds the receptance grid's memory)
 BLOCK = 256
-
-
-class ModelError(ValueError):
-    """The model has no answer where one is asked (names the loads)."""
 
 
 def load_grid(step: float, f_max: float) -> np.ndarray:
@@ -69,6 +69,8 @@ def without_single_branch(ds: xr.Dataset) -> xr.Dataset:
 # ---------------------------------------------------------------------------
 def linearize(model: Model, loads: np.ndarray) -> xr.Dataset:
     """Linearizations at ``loads`` (N) as a dataset with a ``branch`` dim."""
+    import xarray as xr
+
     structure, law = model.structure, model.law
     try:
         sol = solve_static(structure, law, loads)
@@ -105,6 +107,8 @@ def linearize(model: Model, loads: np.ndarray) -> xr.Dataset:
 
 def lobe_diagrams(model: Model, lin: xr.Dataset, frequencies: np.ndarray, speeds: np.ndarray) -> xr.Dataset:
     """Lobe surface over (branch, load, spindle_speed) from a linearization dataset."""
+    import xarray as xr
+
     lin = with_branch(lin)
     omega = 2 * np.pi * frequencies
     u, ks = model.cutting.direction, model.cutting.ks
@@ -144,6 +148,8 @@ def slop_map(model: Model, lob: xr.Dataset, feed: float, chip_width: np.ndarray,
              baseline_load: float) -> xr.Dataset:
     """SLOP map of ``feed`` (m/rev) over ``chip_width`` (mm) x the surface's speeds,
     with the linear baseline at ``baseline_load`` (N)."""
+    import xarray as xr
+
     lob = with_branch(lob)
     b_lim = lob.b_lim.transpose("branch", "load", "spindle_speed").values
     f_ch = lob.chatter_frequency.transpose("branch", "load", "spindle_speed").values
@@ -188,6 +194,8 @@ def grow(old: xr.Dataset | None, fresh: xr.Dataset) -> xr.Dataset:
     """A cache (``branch``, ``load``, ...) extended by ``fresh`` loads: concatenated
     along ``load`` (branch ids are path-order numbers from the unloaded state,
     so they line up by value), sorted, attributes of the fresh data."""
+    import xarray as xr
+
     if old is None:
         return fresh
     full = xr.concat([with_branch(old), fresh], dim="load", join="outer", data_vars="all",

@@ -11,10 +11,11 @@ as DVC plots (``<root>/dvc/``).
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import json
 
 import numpy as np
-import xarray as xr
 
 from pipeline import store, sweep
 from pipeline.context import Context, MissingInput, existing
@@ -28,6 +29,9 @@ from pipeline.timedomain import VARIABLES
 
 from . import Stage, StageResult
 
+if TYPE_CHECKING:
+    import xarray as xr
+
 
 def slop_on_grid(ctx: Context, chip_width: np.ndarray, spindle_speed: np.ndarray) -> xr.Dataset:
     """SLOP map of the current feed on the given grid (in memory)."""
@@ -38,6 +42,8 @@ def slop_on_grid(ctx: Context, chip_width: np.ndarray, spindle_speed: np.ndarray
 
 
 def compute(ctx: Context, td: xr.Dataset) -> xr.Dataset:
+    import xarray as xr
+
     chip = td.chip_width.values
     speeds = td.spindle_speed.values
     s = slop_on_grid(ctx, chip, speeds)
@@ -85,6 +91,8 @@ def compute(ctx: Context, td: xr.Dataset) -> xr.Dataset:
 
 def read_sweep(ctx: Context) -> xr.Dataset:
     """The feed's time-domain store in memory, checked and complete."""
+    import xarray as xr
+
     path = ctx.output("timedomain")
     if not path.exists():
         raise MissingInput("no time-domain sweep for this feed: run stage=timedomain")

@@ -7,8 +7,9 @@ and the force. The linearized receptance at zero load is stored beside it for
 reference."""
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import xarray as xr
 
 from pipeline import store
 from pipeline.context import Context, existing
@@ -20,8 +21,13 @@ from pipeline.store import variable
 
 from . import Stage, StageResult
 
+if TYPE_CHECKING:
+    import xarray as xr
+
 
 def compute(ctx: Context) -> xr.Dataset:
+    import xarray as xr
+
     structure, law = ctx.model.structure, ctx.model.law
     peaks, durations = pulses(ctx.cfg)
     imp = ctx.cfg.impact
