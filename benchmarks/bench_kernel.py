@@ -18,6 +18,9 @@ gave bit-identical outputs. Then the Hertz / step row at twice the groove
 depth, which splits its time into the step loop and what each cut costs
 once (setup, spectrum, verdict). A last line shows what ``early_stop=True``
 saves on the Hertz / step row (same cuts; only the verdicts are compared).
+Before it, the Hertz / step row with the kernel compiled ahead of time
+(``pipeline.compile``, what a sweep process loads), timed alternately with
+numba's JIT of the same kernel; it is compiled first if missing (about 6 s).
 """
 from __future__ import annotations
 
@@ -141,6 +144,31 @@ def main(argv=None):
               f"{t_double:.3f} s; so the step loop runs at {1e-6 / loop:.1f} M steps/s and each cut costs "
               f"{fixed / speeds.size * 1e6:.1f} us once ({fixed / t_full:.1%} of the {cut['groove_depth'] * 1e3:g} "
               f"mm row)")
+
+    if full is not None:
+        # what a sweep process runs: the same kernel compiled ahead of time (pipeline.compile), loaded
+        # without numba; timed alternately with numba's JIT of it, in this process
+        t_full, out = full
+        from pipeline import compile as compile_kernels
+        from pipeline.physics.kernel_laws import HERTZ as HERTZ_CODE
+
+        prob = dict(cut, structure=SLIDE, law=HERTZ, start="step", early_stop=False)
+        if compile_kernels.lane_kernels(HERTZ_CODE, False) is None:
+            t0 = time.perf_counter()
+            compile_kernels.build_lanes(prob, widths * 1e3, speeds)
+            print(f"\n(compiled the Hertz lane kernel ahead of time in {time.perf_counter() - t0:.1f} s)")
+        kw = dict(cut, speeds_rpm=speeds, chip_widths=widths, start="step")
+        ahead = partial(simulate_cuts_lanes, kernels=compile_kernels.lane_kernels)
+        t_jit, t_aot = math.inf, math.inf
+        for _ in range(args.repeat):
+            t_aot = min(t_aot, timed(lambda: ahead(SLIDE, HERTZ, **kw), 1)[0])
+            t_jit = min(t_jit, timed(lambda: simulate_cuts_lanes(SLIDE, HERTZ, **kw), 1)[0])
+        out_aot = ahead(SLIDE, HERTZ, **kw)
+        steps = int(out["n_steps"].sum())
+        print(f"\nhertz, step, the kernel compiled ahead of time (what a sweep process loads, without numba): "
+              f"{t_aot:.3f} s = {steps / t_aot / 1e6:.1f} M steps/s, numba's JIT of it alternately "
+              f"{t_jit:.3f} s = {steps / t_jit / 1e6:.1f} M steps/s ({t_jit / t_aot:.2f}x); outputs "
+              f"{'identical' if identical(out, out_aot) else 'DIFFERENT'}")
 
     if full is not None and not args.no_early:
         t_full, out = full

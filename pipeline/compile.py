@@ -33,7 +33,9 @@ numba or another machine never loads a stale module: it is not found, and
 the kernel comes from numba's JIT as before. A sidecar file lists the types
 the module was compiled for; every call is checked against it
 (``_Checked``), since the module itself would read a wrong dtype or a strided
-array without complaint.
+array without complaint. It also holds the module's SHA-256, checked before
+the module is loaded (a truncated shared library would crash the process);
+a module that does not load is left for numba's JIT, with a warning.
 """
 from __future__ import annotations
 
@@ -172,11 +174,24 @@ def lane_kernels(code: int, early_stop: bool):
         import importlib.util
 
         name = path.name[:-len(_EXT)]
-        kinds = json.loads(sidecar.read_text())
-        loader = importlib.machinery.ExtensionFileLoader(name, str(path))
-        module = importlib.util.module_from_spec(importlib.util.spec_from_file_location(name, path, loader=loader))
-        loader.exec_module(module)
-        found = (_Checked(module.groups, kinds["groups"]), _Checked(module.hann, kinds["hann"]))
+        try:
+            kinds = json.loads(sidecar.read_text())
+            digest = hashlib.sha256(path.read_bytes()).hexdigest()
+            if digest != kinds["sha256"]:  # loading a truncated module would crash the process (SIGBUS)
+                raise ValueError(f"its digest is {digest[:12]}..., its sidecar records {kinds['sha256'][:12]}...")
+            loader = importlib.machinery.ExtensionFileLoader(name, str(path))
+            module = importlib.util.module_from_spec(importlib.util.spec_from_file_location(name, path,
+                                                                                           loader=loader))
+            loader.exec_module(module)
+            found = (_Checked(module.groups, kinds["groups"]), _Checked(module.hann, kinds["hann"]))
+        except (ImportError, OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+            # a damaged module or sidecar (a disk that filled up, a killed copy): numba's JIT instead
+            import warnings
+
+            warnings.warn(f"{path.name}: the lane kernel compiled ahead of time does not load ({exc}); "
+                          "using numba's JIT of it. Delete the file to have the next first run rebuild it.",
+                          RuntimeWarning, stacklevel=2)
+            return None
         with _lock:
             _modules[path] = found
     return found
@@ -197,10 +212,16 @@ def build_lanes(prob: dict, chip_width_mm, spindle_speed_rpm) -> Path:
     from .timedomain import simulate
 
     jit.materialize()
+    import warnings
+
     import llvmlite.binding as llvm
     import numba
-    import numba.pycc.compiler as pycc_compiler
-    from numba.pycc import CC
+    from numba.core.errors import NumbaPendingDeprecationWarning
+
+    with warnings.catch_warnings():  # numba.pycc is pending deprecation, with no replacement yet (README, Speed)
+        warnings.simplefilter("ignore", NumbaPendingDeprecationWarning)
+        import numba.pycc.compiler as pycc_compiler
+        from numba.pycc import CC
 
     code, early = law_args(prob["law"])[0], bool(prob.get("early_stop", False))
     path = lanes_module(code, early)
@@ -247,6 +268,7 @@ def build_lanes(prob: dict, chip_width_mm, spindle_speed_rpm) -> Path:
         built = Path(tmp) / Path(cc.output_file).name
         sidecar = _sidecar(path)
         kinds = {k: [_kind(a) for a in v] for k, v in seen.items()}
+        kinds["sha256"] = hashlib.sha256(built.read_bytes()).hexdigest()
         tmp_json = Path(tmp) / sidecar.name
         tmp_json.write_text(json.dumps(kinds))
         os.replace(tmp_json, sidecar)

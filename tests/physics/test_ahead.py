@@ -196,3 +196,25 @@ def test_the_engines_still_agree_with_numba_imported_lazily():
     a = cut.simulate_cuts(structure, law, engine="lanes", **kw)
     b = cut.simulate_cuts(structure, law, engine="scalar", **kw)
     assert all(np.array_equal(a[k], b[k], equal_nan=True) for k in a)
+
+
+@pytest.mark.parametrize("damage", ["module", "sidecar"])
+def test_a_damaged_module_or_sidecar_falls_back_to_numba(ahead, monkeypatch, tmp_path, damage):
+    """A truncated module (a full disk, a killed copy) or an unreadable sidecar
+    is never loaded: a warning names the file, and numba's JIT gives the results."""
+    real = compile_kernels.lanes_module(HERTZ, False)
+    monkeypatch.setattr(compile_kernels, "CACHE", tmp_path)
+    monkeypatch.setattr(compile_kernels, "_modules", {})
+    path = compile_kernels.lanes_module(HERTZ, False)
+    shutil.copy(real, path)
+    shutil.copy(compile_kernels._sidecar(real), compile_kernels._sidecar(path))
+    if damage == "module":
+        path.write_bytes(path.read_bytes()[:4096])
+    else:
+        compile_kernels._sidecar(path).write_text('{"groups": [')
+    with pytest.warns(RuntimeWarning, match=path.name):
+        assert compile_kernels.lane_kernels(HERTZ, False) is None
+    with pytest.warns(RuntimeWarning):
+        out = simulate(_problem(), [1.0], [4000.0])
+    ref = simulate(_problem(), [1.0], [4000.0], kernels=None)
+    assert all(np.array_equal(out[k], ref[k], equal_nan=True) for k in ref)
