@@ -23,7 +23,7 @@ The lane kernel of a sweep (``physics.lanes``, one per joint law and
 millisecond and never imports numba (half a second of interpreter time, plus
 0.3 s to load numba's cached kernel; ``physics.jit``). The module holds the
 same functions numba's JIT compiles, from the same typed IR, for this CPU
-(``target_cpu`` the host, as the JIT), with numba's options of the kernels
+(the host's CPU name and features, as the JIT), with numba's options of the kernels
 (``error_model`` numpy, no bounds checks, the interpreter's lock released),
 so its results are the JIT's bit for bit (tests/physics/test_ahead.py). It
 lives beside numba's cache, named by a digest of everything its code depends
@@ -216,6 +216,7 @@ def build_lanes(prob: dict, chip_width_mm, spindle_speed_rpm) -> Path:
 
     import llvmlite.binding as llvm
     import numba
+    from numba.core import codegen as numba_codegen
     from numba.core.errors import NumbaPendingDeprecationWarning
 
     with warnings.catch_warnings():  # numba.pycc is pending deprecation, with no replacement yet (README, Speed)
@@ -260,11 +261,17 @@ def build_lanes(prob: dict, chip_width_mm, spindle_speed_rpm) -> Path:
                 self.error_model = "numpy"
                 self.boundscheck = False
 
+        # and the host's CPU features, as numba's JIT selects them (pycc takes them from the CPU's name
+        # alone, which may name features a virtual machine does not have)
+        aot = numba_codegen.AOTCPUCodegen
+        features = aot._customize_tm_features
         pycc_compiler.Flags = KernelFlags
+        aot._customize_tm_features = aot._get_host_cpu_features
         try:
             cc.compile()
         finally:
             pycc_compiler.Flags = base
+            aot._customize_tm_features = features
         built = Path(tmp) / Path(cc.output_file).name
         sidecar = _sidecar(path)
         kinds = {k: [_kind(a) for a in v] for k, v in seen.items()}

@@ -37,10 +37,16 @@ class Lazy:
         self._make = make
         self.real = None
 
+    # what introspection asks first (inspect, functools, reprs) answered without numba
+    __name__ = property(lambda self: self.py_func.__name__)
+    __wrapped__ = property(lambda self: self.py_func)
+
     def __call__(self, *args, **kwargs):
         return (self.real or materialize(self))(*args, **kwargs)
 
     def __getattr__(self, name):
+        if name.startswith("__") and name.endswith("__"):  # introspection (inspect, copy, pickle): not numba's
+            raise AttributeError(name)
         return getattr(self.real or materialize(self), name)
 
     def __repr__(self):

@@ -30,6 +30,13 @@ def _problem(start="step", early_stop=False):
             "feed": 0.04e-3, "dt": 5e-5, "groove_depth": 2.4e-3, "start": start, "early_stop": early_stop}
 
 
+def _python(code: str) -> list[str]:
+    """The words a fresh interpreter prints running ``code`` in the repository."""
+    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    return res.stdout.split()
+
+
 @pytest.fixture(scope="module")
 def ahead():
     """The Hertz lane kernel compiled ahead of time, where the pipeline keeps it
@@ -125,9 +132,7 @@ def test_a_sweep_process_with_the_kernel_compiled_ahead_never_imports_numba(ahea
         "out = simulate(prob, [1.0, 3.0], [4000.0])\n"
         "print(int(out['steps']), bool(out['stable'][0, 0]), 'numba' in sys.modules)\n"
     )
-    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert res.returncode == 0, res.stderr
-    steps, stable, imported = res.stdout.split()
+    steps, stable, imported = _python(code)
     ref = simulate(_problem(), [1.0, 3.0], [4000.0], kernels=None)
     assert int(steps) == ref["steps"] and (stable == "True") == bool(ref["stable"][0, 0])
     assert imported == "False"
@@ -173,6 +178,8 @@ def test_numba_is_imported_only_when_a_kernel_first_runs():
         "import sys\n"
         "import pipeline.timedomain, pipeline.robust, pipeline.physics.lanes as lanes\n"
         "from pipeline.physics import cut, jit\n"
+        "import inspect\n"
+        "assert str(inspect.signature(cut.criterion)) == '(mx, af, ae, ap, r1, r0)'\n"
         "before = 'numba' in sys.modules\n"
         "placeholder = type(cut.criterion).__name__\n"
         "assert cut.criterion(1.0, 1.0, 1.0, 1.0, 1.0, 0.0) in (True, False)\n"
@@ -182,9 +189,7 @@ def test_numba_is_imported_only_when_a_kernel_first_runs():
         "                                                     cut._run_cut))\n"
         "print(before, placeholder, jit.materialized(), replaced)\n"
     )
-    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stderr
-    assert res.stdout.split() == ["False", "Lazy", "True", "True"]
+    assert _python(code) == ["False", "Lazy", "True", "True"]
 
 
 def test_the_engines_still_agree_with_numba_imported_lazily():
