@@ -10,7 +10,10 @@ at 41 points over +-20 um (CSV, ``TabulatedJoint.from_csv``) at 0.04 mm/rev.
 Both engines run in this process; for every case and output the script
 prints whether the arrays are bit-identical (``np.array_equal`` with
 ``equal_nan``), and otherwise how many cuts differ, the largest relative
-difference and the number of flipped verdicts. Exit code 1 on any difference.
+difference and the number of flipped verdicts. The lane engine runs twice:
+numba's JIT of its kernel, and the kernel compiled ahead of time
+(``pipeline.compile``, what a sweep process loads; compiled first when this
+machine has none for the law, about 6 s). Exit code 1 on any difference.
 """
 from __future__ import annotations
 
@@ -26,7 +29,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from pipeline import compile as compile_kernels  # noqa: E402
 from pipeline.physics.joints import HertzJoint, TabulatedJoint  # noqa: E402
+from pipeline.physics.kernel_laws import law_args  # noqa: E402
 from pipeline.physics import cut  # noqa: E402
 from pipeline.physics.structure import Slide  # noqa: E402
 
@@ -98,15 +103,22 @@ def main(argv=None) -> int:
             t1 = time.perf_counter()
             out = simulate_cuts_lanes(SLIDE, laws[law], **kw)
             t2 = time.perf_counter()
-            lines = compare(ref, out)
-            ok = all(line.endswith("identical") for line in lines)
-            failed |= not ok
-            flips = int(np.sum(ref["stable"] != out["stable"]))
-            print(f"{name}: {speeds.size} cuts, {int(ref['n_steps'].sum()):,} steps, scalar {t1 - t0:.1f} s, "
-                  f"lanes {t2 - t1:.1f} s (incl. compile or cache load on first use): "
-                  f"{'BIT-IDENTICAL' if ok else 'DIFFERENT'}, {flips} verdict flips, "
-                  f"{int(ref['stable'].sum())} stable")
-            print("\n".join(lines), flush=True)
+            if compile_kernels.lane_kernels(law_args(laws[law])[0], False) is None:
+                prob = {k: v for k, v in kw.items() if k not in ("speeds_rpm", "chip_widths")}
+                compile_kernels.build_lanes(dict(prob, structure=SLIDE, law=laws[law]), [0.5], [6000.0])
+            t3 = time.perf_counter()
+            ahead = simulate_cuts_lanes(SLIDE, laws[law], kernels=compile_kernels.lane_kernels, **kw)
+            t4 = time.perf_counter()
+            for engine, res, secs in (("lanes", out, t2 - t1), ("lanes, compiled ahead of time", ahead, t4 - t3)):
+                lines = compare(ref, res)
+                ok = all(line.endswith("identical") for line in lines)
+                failed |= not ok
+                flips = int(np.sum(ref["stable"] != res["stable"]))
+                print(f"{name}: {speeds.size} cuts, {int(ref['n_steps'].sum()):,} steps, scalar {t1 - t0:.1f} s, "
+                      f"{engine} {secs:.1f} s (incl. compile or cache load on first use): "
+                      f"{'BIT-IDENTICAL' if ok else 'DIFFERENT'}, {flips} verdict flips, "
+                      f"{int(ref['stable'].sum())} stable")
+                print("\n".join(lines), flush=True)
     print("all cases bit-identical" if not failed else "DIFFERENCES FOUND")
     return 1 if failed else 0
 
