@@ -33,7 +33,8 @@ numba or another machine never loads a stale module: it is not found, and
 the kernel comes from numba's JIT as before. A sidecar file lists the types
 the module was compiled for; every call is checked against it
 (``_Checked``), since the module itself would read a wrong dtype or a strided
-array without complaint. It also holds the module's SHA-256, checked before
+array without complaint: a call with other types goes to numba's JIT, with a
+warning. It also holds the module's SHA-256, checked before
 the module is loaded (a truncated shared library would crash the process);
 a module that does not load is left for numba's JIT, with a warning.
 """
@@ -129,19 +130,31 @@ def _sidecar(path: Path) -> Path:
 
 class _Checked:
     """A compiled function called only with the argument types it was compiled
-    for (``kinds``, from its sidecar file): a wrong type raises TypeError."""
+    for (``kinds``, from its sidecar file). A call with other types (which the
+    module would misread) goes to ``fallback()``, numba's JIT of the same
+    function, with a warning naming the argument."""
 
-    def __init__(self, func, kinds: list):
+    def __init__(self, func, kinds: list, fallback):
         self.func = func
         self.kinds = kinds
+        self.fallback = fallback
 
     def __call__(self, *args):
+        why = None
         if len(args) != len(self.kinds):
-            raise TypeError(f"{self.func.__name__}: {len(args)} arguments, compiled for {len(self.kinds)}")
-        for i, (a, kind) in enumerate(zip(args, self.kinds)):
-            if _kind(a) != kind:
-                raise TypeError(f"{self.func.__name__}: argument {i} is {_kind(a)}, compiled for {kind}")
-        return self.func(*args)
+            why = f"{len(args)} arguments, compiled for {len(self.kinds)}"
+        else:
+            for i, (a, kind) in enumerate(zip(args, self.kinds)):
+                if _kind(a) != kind:
+                    why = f"argument {i} is {_kind(a)}, compiled for {kind}"
+                    break
+        if why is None:
+            return self.func(*args)
+        import warnings
+
+        warnings.warn(f"{self.func.__name__} compiled ahead of time: {why}; using numba's JIT of it",
+                      RuntimeWarning, stacklevel=2)
+        return self.fallback()(*args)
 
 
 def _kind(a):
@@ -157,6 +170,12 @@ def _kind(a):
     if isinstance(a, (float, np.floating)):
         return ["float"]
     return ["other", type(a).__name__]
+
+
+def _jit_lanes():
+    from .physics import lanes
+
+    return lanes
 
 
 def lane_kernels(code: int, early_stop: bool):
@@ -183,7 +202,8 @@ def lane_kernels(code: int, early_stop: bool):
             module = importlib.util.module_from_spec(importlib.util.spec_from_file_location(name, path,
                                                                                            loader=loader))
             loader.exec_module(module)
-            found = (_Checked(module.groups, kinds["groups"]), _Checked(module.hann, kinds["hann"]))
+            found = (_Checked(module.groups, kinds["groups"], lambda: _jit_lanes().kernel_of(code, early_stop)),
+                     _Checked(module.hann, kinds["hann"], lambda: _jit_lanes()._hann))
         except (ImportError, OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
             # a damaged module or sidecar (a disk that filled up, a killed copy): numba's JIT instead
             import warnings

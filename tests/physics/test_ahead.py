@@ -72,20 +72,24 @@ def test_the_kernel_compiled_ahead_gives_numbas_bits(ahead, start):
     assert calls and np.array_equal(again["stable"], mine["stable"][:2, :1])
 
 
-def test_the_kernel_compiled_ahead_refuses_arguments_it_was_not_compiled_for(ahead):
+def test_arguments_the_module_was_not_compiled_for_go_to_numbas_jit(ahead):
+    """The module would read another dtype or a strided array as the types it
+    was compiled for: such a call goes to numba's JIT, with a warning."""
+    from pipeline.physics import lanes
+
     groups, hann = ahead
     win = np.zeros(16)
     hann(16, win)
     expected = 0.5 - 0.5 * np.cos(2.0 * np.pi * (np.arange(16) + 0.5) / 16)
     assert np.allclose(win, expected, rtol=0, atol=1e-15)
-    with pytest.raises(TypeError, match="argument 1"):
-        hann(16, np.zeros(16, dtype=np.float32))  # another dtype
-    with pytest.raises(TypeError, match="argument 1"):
-        hann(16, np.zeros(32)[::2])  # strided: the module would read it as contiguous
-    with pytest.raises(TypeError, match="argument 0"):
-        hann(16.0, win)
-    with pytest.raises(TypeError, match="2 arguments, compiled for"):
-        groups(1, 2)
+    for bad in (np.zeros(16, dtype=np.float32), np.zeros(32)[::2]):  # another dtype; strided
+        with pytest.warns(RuntimeWarning, match="argument 1 is"):
+            hann(16, bad)
+        ref = np.zeros(16, dtype=bad.dtype)
+        lanes._hann(16, ref)
+        assert np.array_equal(bad, ref) and bad.any()
+    with pytest.warns(RuntimeWarning, match="2 arguments, compiled for"), pytest.raises(Exception):
+        groups(1, 2)  # numba's JIT refuses what nothing was compiled for
 
 
 def test_the_kernel_compiled_ahead_releases_the_interpreter_lock(ahead):
