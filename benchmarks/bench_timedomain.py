@@ -6,7 +6,8 @@
    Hydra, cluster start-up with cluster.n_workers local workers, the sweep, zarr
    writes, exit) on the paper grid: 3000-6000 rpm step 30 x 0.5-5 mm step 0.05
    (9191 cuts), feed 0.04 mm/rev, groove 2.4 mm (60 revolutions), dt 5e-5 s,
-   each into a fresh temporary store root, numba cache warm; then one rerun on
+   each into a fresh temporary store root, numba cache and the sweep's kernel
+   compiled ahead of time (``pipeline.compile``) warm; then one rerun on
    a finished store (everything done: nothing computed, no cluster).
 2. Scaling: the same process on 1 and 2 workers, in rounds that alternate
    them (``--rounds``), beside the bare sweep on 1 and 2 threads (its whole
@@ -127,12 +128,19 @@ def sweep_table(repeat: int) -> None:
     cores = os.cpu_count() or 1
     steps = grid_steps()
     cuts = SPEEDS.size * WIDTHS.size
-    # warm the numba caches (compiles and caches once if cold; the stage would do it too)
+    # warm the numba caches and the sweep's kernel compiled ahead of time (compiled once if cold; a first
+    # run of the stage would do it too)
     for engine in ("lanes", "scalar"):
         simulate_cuts(SLIDE, HERTZ, ks=KS, direction=U, feed=FEED, speeds_rpm=[6000.0], chip_widths=[1e-3],
                       dt=DT, groove_depth=DEPTH, engine=engine)
+    from pipeline import compile as compile_kernels
+    from pipeline.physics.kernel_laws import law_args
+
+    if compile_kernels.lane_kernels(law_args(HERTZ)[0], False) is None:
+        compile_kernels.build_lanes(dict(structure=SLIDE, law=HERTZ, ks=KS, direction=U, feed=FEED, dt=DT,
+                                         groove_depth=DEPTH, start="step"), [0.5], [6000.0])
     print(f"time-domain sweep, whole processes, paper grid ({SPEEDS.size} speeds x {WIDTHS.size} chip widths), "
-          f"feed 0.04 mm/rev, 60 revolutions, dt {DT:g} s, numba cache warm, os.cpu_count() = {cores}")
+          f"feed 0.04 mm/rev, 60 revolutions, dt {DT:g} s, compiled kernels warm, os.cpu_count() = {cores}")
     head = (f"{'run':<52} {'cuts':>6} {'steps':>13} {'wall s':>7} {'Msteps/s/core':>14} {'x bare':>7} "
             f"{'cores':>5}")
     print(head)
