@@ -12,7 +12,11 @@ own decorator would have made (same function, same options, so numba's cache
 entries are the same), and puts those in place of the placeholders in every
 module of this package. Compiled code only ever sees numba's objects: a
 kernel that calls another finds a dispatcher in its module's globals.
-Functions decorated after that get numba's objects at once.
+Functions decorated after that get numba's objects at once. A placeholder
+held outside this package is typed as its numba object by code numba
+compiles after ``materialize`` (code compiled by numba's own decorator
+before any kernel of this package ran should call ``materialize()`` first).
+Kernels of this package are decorated with ``njit`` from here.
 """
 from __future__ import annotations
 
@@ -108,5 +112,10 @@ def materialize(lazy: Lazy | None = None):
                     if isinstance(value, Lazy):
                         namespace[key] = real[id(value)]
             _pending.clear()
+            # a placeholder held elsewhere (a module outside this package that imported a kernel before
+            # numba was needed) is typed as numba's object by code numba compiles later
+            from numba.extending import typeof_impl
+
+            typeof_impl.register(Lazy)(lambda value, c: numba.typeof(value.real))
             _numba = numba
     return lazy.real if lazy is not None else None

@@ -227,3 +227,20 @@ def test_a_damaged_module_or_sidecar_falls_back_to_numba(ahead, monkeypatch, tmp
         out = simulate(_problem(), [1.0], [4000.0])
     ref = simulate(_problem(), [1.0], [4000.0], kernels=None)
     assert all(np.array_equal(out[k], ref[k], equal_nan=True) for k in ref)
+
+
+def test_a_placeholder_held_outside_the_package_is_typed_as_numbas_dispatcher():
+    """Code outside pipeline/ that imported a kernel before numba was needed,
+    then calls it from its own numba function once the kernels are numba's."""
+    code = (
+        "from pipeline.physics.cut import criterion\n"
+        "from pipeline.physics import jit\n"
+        "held = type(criterion).__name__\n"
+        "jit.materialize()\n"
+        "import numba\n"
+        "@numba.njit\n"
+        "def mine(a):\n"
+        "    return criterion(1.0, 1.0, a, 1.0, 1.0, 0.0)\n"
+        "print(held, mine(0.5), mine(2.0))\n"
+    )
+    assert _python(code) == ["Lazy", "True", "False"]
