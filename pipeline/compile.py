@@ -27,10 +27,12 @@ same functions numba's JIT compiles, from the same typed IR, for this CPU
 (``error_model`` numpy, no bounds checks, the interpreter's lock released),
 so its results are the JIT's bit for bit (tests/physics/test_ahead.py). It
 lives beside numba's cache, named by a digest of everything its code depends
-on (``_fingerprint``: the sources of pipeline/physics, numba's and
-llvmlite's versions, the interpreter and the CPU), so a changed source, a new
-numba or another machine never loads a stale module: it is not found, and
-the kernel comes from numba's JIT as before. A sidecar file lists the types
+on (``_fingerprint``: the sources of pipeline/physics as this process
+imported them, taken once; the interpreter, numpy's, numba's and llvmlite's
+versions, numba's ``NUMBA_*`` settings, this file and the CPU), so a changed
+source, a new numba or another machine never loads a stale module: it is not
+found, and the kernel comes from numba's JIT as before. A build removes the
+modules of the same kernel from older sources in the same environment only. A sidecar file lists the types
 the module was compiled for; every call is checked against it
 (``_Checked``), since the module itself would read a wrong dtype or a strided
 array without complaint: a call with other types goes to numba's JIT, with a
@@ -40,6 +42,7 @@ a module that does not load is left for numba's JIT, with a warning.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -68,41 +71,40 @@ def cold() -> bool:
 # ---------------------------------------------------------------------------
 # the lane kernels, ahead of time
 # ---------------------------------------------------------------------------
-_fingerprints: dict = {}
+_fingerprint_of_process: list = []  # this process's digest, taken once
 _modules: dict = {}
 _lock = threading.Lock()
+#: lines of /proc/cpuinfo that change while the machine runs (not what the compiler targets)
+_VOLATILE = ("cpu mhz", "bogomips", "processor")
 
 
 def _cpu() -> str:
-    """This machine's CPU as the compiler sees it: model and feature flags."""
+    """This machine's CPU as the compiler sees it: the first processor's entry of
+    /proc/cpuinfo (model, feature flags; on ARM its part and features) without
+    what changes while it runs, or elsewhere LLVM's name and features of the host
+    (what numba's JIT compiles for)."""
     try:
         with open("/proc/cpuinfo") as fh:
-            lines = [ln for ln in fh if ln.startswith(("model name", "flags"))][:2]
+            first = fh.read().split("\n\n")[0]
+        lines = [ln for ln in first.splitlines() if ln.split(":")[0].strip().lower() not in _VOLATILE]
         if lines:
-            return "".join(lines)
+            return "\n".join(lines)
     except OSError:
         pass
-    import platform
+    import llvmlite.binding as llvm
 
-    return f"{platform.machine()} {platform.processor()}"
+    return f"{llvm.get_host_cpu_name()} {llvm.get_host_cpu_features().flatten()}"
 
 
-def _fingerprint(physics: Path | None = None) -> str:
-    """Digest of what the compiled lane kernels depend on: every source file of
-    pipeline/physics (``physics``: another copy of it), numba's and llvmlite's
-    versions, the interpreter, the CPU. Read again when a source's size or
-    modification time changes."""
+@functools.lru_cache(maxsize=1)
+def _environment() -> str:
+    """Digest of what the compiled code depends on besides the physics sources:
+    the interpreter, numpy's, numba's and llvmlite's versions, numba's settings
+    (every ``NUMBA_*`` variable: optimization level, CPU name and features,
+    ...), the way ``build_lanes`` compiles (this file) and the CPU."""
     from importlib.util import find_spec
 
-    physics = Path(physics) if physics is not None else Path(__file__).parent / "physics"
-    files = sorted(physics.glob("*.py"))
-    stamp = (str(physics),) + tuple((f.name, f.stat().st_mtime_ns, f.stat().st_size) for f in files)
-    with _lock:
-        if stamp in _fingerprints:
-            return _fingerprints[stamp]
     h = hashlib.sha256()
-    for f in files:
-        h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
     for package in ("numba", "llvmlite"):
         spec = find_spec(package)
         if spec is None or not spec.submodule_search_locations:
@@ -110,17 +112,59 @@ def _fingerprint(physics: Path | None = None) -> str:
             continue
         version = Path(list(spec.submodule_search_locations)[0]) / "_version.py"
         h.update(version.read_bytes() if version.exists() else package.encode())
-    h.update(f"{sys.version}\0{_EXT}\0{_cpu()}".encode())
-    digest = h.hexdigest()[:20]
+    numba_env = sorted((k, v) for k, v in os.environ.items() if k.startswith("NUMBA_"))
+    h.update(f"{sys.version}\0{_EXT}\0{np.__version__}\0{numba_env}\0{_cpu()}\0".encode())
+    h.update(Path(__file__).read_bytes())
+    return h.hexdigest()[:8]
+
+
+def _sources(physics: Path) -> str:
+    """Digest of every source file of pipeline/physics (``physics``)."""
+    h = hashlib.sha256()
+    for f in sorted(physics.glob("*.py")):
+        h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
+def _fingerprint(physics: Path | None = None) -> str:
+    """``<environment>_<sources>``: the digest the lane kernel's module is named
+    by. For this process's own physics (``physics`` None) it is taken once,
+    right after the lane engine is imported, and kept: a process never loads a
+    module built from sources other than those it runs, whatever happens on
+    disk afterwards (a pull, another checkout). ``physics``: the digest of
+    another copy of pipeline/physics, read now."""
+    if physics is not None:
+        return f"{_environment()}_{_sources(Path(physics))}"
     with _lock:
-        _fingerprints[stamp] = digest
-    return digest
+        if not _fingerprint_of_process:
+            from .physics import lanes  # noqa: F401 - the code this process runs, imported before its digest
+
+            _fingerprint_of_process.append(f"{_environment()}_{_sources(Path(__file__).parent / 'physics')}")
+        return _fingerprint_of_process[0]
 
 
 def lanes_module(code: int, early_stop: bool) -> Path:
     """Where the ahead-of-time module of the lane kernel ``(code, early_stop)``
     of these sources, this numba and this machine is (or would be)."""
     return CACHE / f"lanes_{int(code)}_{int(bool(early_stop))}_{_fingerprint()}{_EXT}"
+
+
+def _failed(path: Path) -> Path:
+    """Why the module could not be built here (no C compiler, a read-only
+    folder): written by the compiling process, so that later runs do not try
+    again for these sources and this environment."""
+    return path.parent / (path.name[:-len(_EXT)] + ".failed")
+
+
+def build_failure(prob: dict) -> str | None:
+    """Why the sweep problem's module could not be built here, or None."""
+    from .physics.kernel_laws import law_args
+
+    marker = _failed(lanes_module(law_args(prob["law"])[0], bool(prob.get("early_stop", False))))
+    try:
+        return marker.read_text().strip() or "unknown"
+    except OSError:
+        return None
 
 
 def _sidecar(path: Path) -> Path:
@@ -160,7 +204,7 @@ class _Checked:
 def _kind(a):
     """The type of an argument as the sidecar records it (JSON-able)."""
     if isinstance(a, np.ndarray):
-        return ["array", a.dtype.str, a.ndim, bool(a.flags.c_contiguous and a.flags.aligned)]
+        return ["array", a.dtype.str, a.ndim, bool(a.flags.c_contiguous and a.flags.aligned and a.flags.writeable)]
     if isinstance(a, tuple):
         return ["tuple", [_kind(v) for v in a]]
     if isinstance(a, (bool, np.bool_)):
@@ -268,7 +312,7 @@ def build_lanes(prob: dict, chip_width_mm, spindle_speed_rpm) -> Path:
     with tempfile.TemporaryDirectory(dir=CACHE, prefix=".build-") as tmp:
         cc = CC(name)
         cc.output_dir = tmp
-        cc.target_cpu = llvm.get_host_cpu_name()
+        cc.target_cpu = numba.config.CPU_NAME or llvm.get_host_cpu_name()  # as numba's JIT chooses it
         cc.verbose = False
         cc.export("groups", sigs["groups"])(lanes.kernel_of(code, early).py_func)
         cc.export("hann", sigs["hann"])(lanes._hann.py_func)
@@ -300,7 +344,9 @@ def build_lanes(prob: dict, chip_width_mm, spindle_speed_rpm) -> Path:
         tmp_json.write_text(json.dumps(kinds))
         os.replace(tmp_json, sidecar)
         os.replace(built, path)
-    for old in CACHE.glob(f"lanes_{int(code)}_{int(early)}_*"):
+    # modules of this kernel from older sources, in this environment (other interpreters, numbas or
+    # machines sharing the folder keep theirs)
+    for old in CACHE.glob(f"lanes_{int(code)}_{int(early)}_{_environment()}_*"):
         if old.name not in (path.name, sidecar.name):
             old.unlink(missing_ok=True)
     return path
@@ -317,7 +363,7 @@ def cached(kind: str, payload) -> bool:
 
         prob = payload[0]
         path = lanes_module(law_args(prob["law"])[0], bool(prob.get("early_stop", False)))
-        return path.exists() and _sidecar(path).exists()
+        return (path.exists() and _sidecar(path).exists()) or _failed(path).exists()
     from .physics.integrator import _free_run as disp
 
     try:
@@ -392,7 +438,18 @@ def main() -> None:
     jobs = pickle.loads(sys.stdin.buffer.read())
     for kind, payload in jobs.items():
         if kind == "sweep":
-            build_lanes(*payload)
+            try:
+                build_lanes(*payload)
+            except Exception as exc:  # noqa: BLE001 - no compiler, a read-only folder: the sweep uses numba's JIT
+                from .physics.kernel_laws import law_args
+
+                prob = payload[0]
+                marker = _failed(lanes_module(law_args(prob["law"])[0], bool(prob.get("early_stop", False))))
+                try:
+                    marker.write_text(f"{type(exc).__name__}: {exc}"[:2000])
+                except OSError:
+                    pass
+                continue
         elif kind == "impact":
             from .physics.integrator import free_response
 

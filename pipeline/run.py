@@ -78,7 +78,8 @@ def run(cfg: DictConfig, echo=print, *, own_defaults: bool = False) -> dict:
     results = {}
     pending = []  # finished stages not yet in the catalogue and stages.json (written in one edit each)
     t_all = time.perf_counter()
-    compiling = compile_kernels.start(_compile_jobs(ctx, stages))  # a first run: on the other core
+    jobs = _compile_jobs(ctx, stages)
+    compiling = compile_kernels.start(jobs)  # a first run: on the other core
     try:
         with in_use(ctx.root, ctx.experiment_id):
             ctx = _still_there(ctx)
@@ -87,8 +88,11 @@ def run(cfg: DictConfig, echo=print, *, own_defaults: bool = False) -> dict:
                     if decl[name].integrates:  # long work ahead: the listing shows what is done meanwhile
                         _record(ctx, catalog, pending)
                     t0 = time.perf_counter()
-                    if name in COMPILES:
-                        compiling.wait(COMPILES[name])
+                    if name in COMPILES and compiling.wait(COMPILES[name]) is False and COMPILES[name] == "sweep":
+                        why = compile_kernels.build_failure(jobs["sweep"][0])
+                        if why:
+                            echo(f"[{name:>10}] note: the sweep's kernel could not be compiled ahead of time here "
+                                 f"({why}); the sweep uses numba's JIT of it (slower to start; README, Speed)")
                     try:
                         res = decl[name].run(ctx)
                     except (ModelError, SolverError) as exc:

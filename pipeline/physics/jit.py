@@ -53,8 +53,20 @@ class Lazy:
             raise AttributeError(name)
         return getattr(self.real or materialize(self), name)
 
+    def __reduce__(self):  # pickled and copied by name, like numba's dispatchers: what the module holds then
+        return _by_name, (self.py_func.__module__, self.py_func.__qualname__)
+
     def __repr__(self):
         return f"<numba placeholder of {self.py_func.__module__}.{self.py_func.__qualname__}>"
+
+
+def _by_name(module: str, qualname: str):
+    import importlib
+
+    obj = importlib.import_module(module)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    return obj
 
 
 def _decorate(make, func):

@@ -161,10 +161,32 @@ def test_the_modules_name_changes_with_the_sources_and_the_machine(tmp_path, mon
     lanes = physics / "lanes.py"
     lanes.write_text(lanes.read_text() + "\n# a comment\n")
     second = compile_kernels._fingerprint(physics)
-    assert second != first
-    monkeypatch.setattr(compile_kernels, "_cpu", lambda: "another machine")
-    monkeypatch.setattr(compile_kernels, "_fingerprints", {})
-    assert compile_kernels._fingerprint(physics) not in (first, second)
+    assert second != first and second.split("_")[0] == first.split("_")[0]  # same environment
+    # the process keeps the digest of what it imported, whatever the disk says later
+    assert compile_kernels._fingerprint() == first
+    for change in (lambda: monkeypatch.setattr(compile_kernels, "_cpu", lambda: "another machine"),
+                   lambda: monkeypatch.setenv("NUMBA_OPT", "0")):
+        compile_kernels._environment.cache_clear()
+        change()
+        assert compile_kernels._fingerprint(physics).split("_")[0] != first.split("_")[0]
+        monkeypatch.undo()
+        compile_kernels._environment.cache_clear()
+    assert compile_kernels._fingerprint(physics) == second
+
+
+def test_a_build_keeps_the_modules_of_other_environments(ahead, tmp_path, monkeypatch):
+    """Other interpreters, numbas or machines sharing the folder keep their
+    modules; only this environment's modules of older sources are replaced."""
+    real = compile_kernels.lanes_module(HERTZ, False)
+    monkeypatch.setattr(compile_kernels, "CACHE", tmp_path)
+    env, src = compile_kernels._fingerprint().split("_")
+    other_env = tmp_path / f"lanes_{HERTZ}_0_00000000_{src}{compile_kernels._EXT}"
+    older = tmp_path / f"lanes_{HERTZ}_0_{env}_{'0' * 16}{compile_kernels._EXT}"
+    for f in (other_env, older):
+        f.write_bytes(b"a module")
+    path = compile_kernels.build_lanes(_problem(), [0.5], [6000.0])
+    assert path.name == real.name and path.exists()
+    assert other_env.exists() and not older.exists()
 
 
 def test_the_sidecar_lists_the_types_the_module_was_compiled_for(ahead):
@@ -184,6 +206,8 @@ def test_numba_is_imported_only_when_a_kernel_first_runs():
         "from pipeline.physics import cut, jit\n"
         "import inspect\n"
         "assert str(inspect.signature(cut.criterion)) == '(mx, af, ae, ap, r1, r0)'\n"
+        "import copy, pickle\n"
+        "assert pickle.loads(pickle.dumps(cut.criterion)) is cut.criterion is copy.copy(cut.criterion)\n"
         "before = 'numba' in sys.modules\n"
         "placeholder = type(cut.criterion).__name__\n"
         "assert cut.criterion(1.0, 1.0, 1.0, 1.0, 1.0, 0.0) in (True, False)\n"
@@ -191,6 +215,7 @@ def test_numba_is_imported_only_when_a_kernel_first_runs():
         "from numba.core.registry import CPUDispatcher\n"
         "replaced = all(isinstance(f, CPUDispatcher) for f in (cut.criterion, lanes.criterion, lanes._hann,\n"
         "                                                     cut._run_cut))\n"
+        "replaced = replaced and pickle.loads(pickle.dumps(lanes.criterion)) is cut.criterion\n"
         "print(before, placeholder, jit.materialized(), replaced)\n"
     )
     assert _python(code) == ["False", "Lazy", "True", "True"]
@@ -244,3 +269,25 @@ def test_a_placeholder_held_outside_the_package_is_typed_as_numbas_dispatcher():
         "print(held, mine(0.5), mine(2.0))\n"
     )
     assert _python(code) == ["Lazy", "True", "False"]
+
+
+def test_a_build_that_fails_here_is_recorded_and_not_tried_again(ahead, tmp_path, monkeypatch):
+    """No C compiler (or a read-only folder): the compiling process records why,
+    later runs do not start it again for these sources, and the sweep runs
+    numba's JIT."""
+    import io
+    import pickle
+
+    monkeypatch.setattr(compile_kernels, "CACHE", tmp_path)
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
+    payload = (_problem(), [0.5], [6000.0])
+    assert not compile_kernels.cached("sweep", payload)
+    stdin = type("Stdin", (), {"buffer": io.BytesIO(pickle.dumps({"sweep": payload}))})()
+    monkeypatch.setattr(sys, "stdin", stdin)
+    compile_kernels.main()  # the compiling process's work, here: it says nothing for a job it failed
+    why = compile_kernels.build_failure(_problem())
+    assert why and "Error" in why.split(":")[0], why
+    assert compile_kernels.cached("sweep", payload)  # so no process is started for it again
+    assert compile_kernels.start({"sweep": payload}).proc is None
+    assert compile_kernels.lane_kernels(HERTZ, False) is None
+    assert not list(tmp_path.glob("*.so"))
