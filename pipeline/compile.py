@@ -11,9 +11,10 @@ the stage that needs a kernel waits until that one is done
 (``Compiling.wait``) and then loads it from the cache. Nothing here changes a result: the kernels
 are the same functions, compiled once instead of in the stage.
 
-A kernel is compiled ahead only when its own cache entry is missing or stale
-(``cached``: numba's check of the source's stamp), so a run after the first,
-or a run of stages that do not integrate, starts nothing.
+A kernel is compiled ahead only when it is missing or stale (``cached``:
+numba's check of the source's stamp for the impact integrator; for the
+sweep's kernel, its module below), so a run after the first, or a run of
+stages that do not integrate, starts nothing.
 
 The sweep's kernel, ahead of time
 ---------------------------------
@@ -23,22 +24,27 @@ The lane kernel of a sweep (``physics.lanes``, one per joint law and
 millisecond and never imports numba (half a second of interpreter time, plus
 0.3 s to load numba's cached kernel; ``physics.jit``). The module holds the
 same functions numba's JIT compiles, from the same typed IR, for this CPU
-(the host's CPU name and features, as the JIT), with numba's options of the kernels
-(``error_model`` numpy, no bounds checks, the interpreter's lock released),
-so its results are the JIT's bit for bit (tests/physics/test_ahead.py). It
-lives beside numba's cache, named by a digest of everything its code depends
-on (``_fingerprint``: the sources of pipeline/physics as this process
+(the host's CPU name and features, as the JIT), with numba's options of the
+kernels (``error_model`` numpy, no bounds checks, the interpreter's lock
+released), so its results are the JIT's bit for bit
+(tests/physics/test_ahead.py, benchmarks/check_lanes_identity.py).
+
+It lives beside numba's cache, named by a digest of everything its code
+depends on (``_fingerprint``: the sources of pipeline/physics as this process
 imported them, taken once; the interpreter, numpy's, numba's and llvmlite's
 versions, numba's ``NUMBA_*`` settings, this file and the CPU), so a changed
 source, a new numba or another machine never loads a stale module: it is not
 found, and the kernel comes from numba's JIT as before. A build removes the
-modules of the same kernel from older sources in the same environment only. A sidecar file lists the types
-the module was compiled for; every call is checked against it
-(``_Checked``), since the module itself would read a wrong dtype or a strided
-array without complaint: a call with other types goes to numba's JIT, with a
-warning. It also holds the module's SHA-256, checked before
-the module is loaded (a truncated shared library would crash the process);
-a module that does not load is left for numba's JIT, with a warning.
+modules of the same kernel from older sources in the same environment only.
+
+A sidecar file lists the types the module was compiled for; every call is
+checked against it (``_Checked``), since the module itself would read a
+wrong dtype or a strided array without complaint: a call with other types
+goes to numba's JIT, with a warning. It also holds the module's SHA-256,
+checked before the module is loaded (a truncated shared library would crash
+the process); a module that does not load is left for numba's JIT, with a
+warning. A build that fails (no C compiler, a read-only folder) is recorded
+beside it (``.failed``) and not tried again for these sources here.
 """
 from __future__ import annotations
 
@@ -269,8 +275,8 @@ def build_lanes(prob: dict, chip_width_mm, spindle_speed_rpm) -> Path:
     """Compile ahead of time the lane kernel of the sweep problem ``prob`` (its
     joint law, its ``early_stop``) into ``lanes_module``, for the argument types
     ``run_lanes`` passes on one cut of the grid. Written atomically (a temporary
-    folder, then renamed), the sidecar first; older modules of the same kernel
-    are removed."""
+    folder, then renamed), the sidecar first; this environment's modules of the
+    same kernel from older sources are removed."""
     from .physics import jit, lanes
     from .physics.kernel_laws import law_args
     from .timedomain import simulate

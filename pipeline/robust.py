@@ -30,9 +30,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from .compile import lane_kernels
 from .model import mm
 from .physics import robust as rb
-from .compile import lane_kernels
 from .physics.cut import simulate_cuts
 from .physics.integrator import static_state
 

@@ -24,9 +24,8 @@ surface (a test checks it), at a fraction of the cost.
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 

@@ -11,9 +11,8 @@ as DVC plots (``<root>/dvc/``).
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import json
+from typing import TYPE_CHECKING
 
 import numpy as np
 

@@ -60,9 +60,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from .jit import njit
 
 from .integrator import lagrange4, positive, rk4_step, static_state, structure_tuple
+from .jit import njit
 from .kernel_laws import law_args
 from .simd import always_inline
 

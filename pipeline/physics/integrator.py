@@ -30,8 +30,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from .jit import njit
 
+from .jit import njit
 from .kernel_laws import law_args, law_force
 from .simd import always_inline
 

@@ -28,8 +28,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from .jit import njit
 
+from .jit import njit
 from .simd import always_inline
 
 LINEAR, HERTZ, PPOLY = 0, 1, 2

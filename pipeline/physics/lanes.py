@@ -102,10 +102,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from .jit import njit
 
 from .cut import CutProblem, criterion, empty_outputs, peak_frequency
 from .integrator import lagrange4
+from .jit import njit
 from .kernel_laws import HERTZ, LANE_IDX as _IDX, LINEAR, PPOLY, PPOLY_BISECT, lane_force, lane_table
 from .simd import always_inline, vector_hints
 
@@ -750,8 +750,8 @@ def run_lanes(prob: CutProblem, *, early_stop: bool = False, kernels=None) -> di
     a group of cuts once all of them are decided unstable (module docstring,
     "Early decisions": the bound used and the outputs that then differ).
     ``kernels(code, early_stop)``: optional, the compiled ``(groups, hann)`` to
-    use, the same functions as ``kernel(code, early_stop)`` compiled ahead of
-    time (``pipeline.compile``), or None for numba's."""
+    use, the same functions as ``kernel_of(code, early_stop)`` and ``_hann``
+    compiled ahead of time (``pipeline.compile``), or None for numba's."""
     n_cuts = prob.n_cuts
     delays, nsteps, n_dec, nfft_cut = prob.delays, prob.nsteps, prob.n_dec, prob.nfft_cut
     if nsteps.max() + delays.max() >= _IDX // 64:

@@ -17,6 +17,7 @@ Everything is vectorized over any leading axes of G (a whole load grid).
 from __future__ import annotations
 
 import numpy as np
+
 from .jit import njit
 
 

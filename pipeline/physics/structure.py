@@ -22,9 +22,9 @@ from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
-from .jit import njit
 
 from . import ParameterError
+from .jit import njit
 
 #: DOFs and joints of the compiled time-domain integrators
 INTEGRATOR_DOFS, INTEGRATOR_JOINTS = 2, 2

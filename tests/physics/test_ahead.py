@@ -7,6 +7,7 @@ import math
 import shutil
 import subprocess
 import sys
+import sysconfig
 import threading
 from pathlib import Path
 
@@ -43,14 +44,17 @@ def ahead():
     (built here when no run has built it yet for these sources)."""
     prob = _problem()
     if compile_kernels.lane_kernels(HERTZ, False) is None:
+        if not shutil.which(sysconfig.get_config_var("CC").split()[0] if sysconfig.get_config_var("CC") else "cc"):
+            pytest.skip("no C compiler here: the lane kernel cannot be compiled ahead of time "
+                        "(the sweeps use numba's JIT)")
         compile_kernels.build_lanes(prob, [0.5], [6000.0])
     kernels = compile_kernels.lane_kernels(HERTZ, False)
     assert kernels is not None
     return kernels
 
 
-# a few hundred cuts of the paper grid: every 5th chip width 0.5-5 mm at 6 speeds across 3000-6000 rpm
-WIDTHS = np.round(0.5 + 0.25 * np.arange(19), 10)
+# a few hundred cuts of the paper grid: every other chip width 0.5-5 mm at 6 speeds across 3000-6000 rpm
+WIDTHS = np.round(0.5 + 0.1 * np.arange(46), 10)
 SPEEDS = np.array([3000.0, 3550.0, 4125.0, 4700.0, 5275.0, 6000.0])
 
 
