@@ -63,7 +63,8 @@ from pathlib import Path
 import numpy as np
 
 #: where numba caches the kernels of pipeline.physics by default (``cache=True``)
-CACHE = Path(__file__).parent / "physics" / "__pycache__"
+PHYSICS = Path(__file__).parent / "physics"
+CACHE = PHYSICS / "__pycache__"
 #: the extension modules of the lane kernels compiled ahead of time
 _EXT = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
 
@@ -145,8 +146,15 @@ def _fingerprint(physics: Path | None = None) -> str:
         if not _fingerprint_of_process:
             from .physics import lanes  # noqa: F401 - the code this process runs, imported before its digest
 
-            _fingerprint_of_process.append(f"{_environment()}_{_sources(Path(__file__).parent / 'physics')}")
+            _fingerprint_of_process.append(f"{_environment()}_{_sources(PHYSICS)}")
         return _fingerprint_of_process[0]
+
+
+def _kernel_of(prob: dict) -> tuple[int, bool]:
+    """The lane kernel a sweep problem runs: its joint law's code and ``early_stop``."""
+    from .physics.kernel_laws import law_args
+
+    return law_args(prob["law"])[0], bool(prob.get("early_stop", False))
 
 
 def lanes_module(code: int, early_stop: bool) -> Path:
@@ -164,9 +172,7 @@ def _failed(path: Path) -> Path:
 
 def build_failure(prob: dict) -> str | None:
     """Why the sweep problem's module could not be built here, or None."""
-    from .physics.kernel_laws import law_args
-
-    marker = _failed(lanes_module(law_args(prob["law"])[0], bool(prob.get("early_stop", False))))
+    marker = _failed(lanes_module(*_kernel_of(prob)))
     try:
         return marker.read_text().strip() or "unknown"
     except OSError:
@@ -278,7 +284,6 @@ def build_lanes(prob: dict, chip_width_mm, spindle_speed_rpm) -> Path:
     folder, then renamed), the sidecar first; this environment's modules of the
     same kernel from older sources are removed."""
     from .physics import jit, lanes
-    from .physics.kernel_laws import law_args
     from .timedomain import simulate
 
     jit.materialize()
@@ -294,7 +299,7 @@ def build_lanes(prob: dict, chip_width_mm, spindle_speed_rpm) -> Path:
         import numba.pycc.compiler as pycc_compiler
         from numba.pycc import CC
 
-    code, early = law_args(prob["law"])[0], bool(prob.get("early_stop", False))
+    code, early = _kernel_of(prob)
     path = lanes_module(code, early)
     seen = {}
 
@@ -324,12 +329,14 @@ def build_lanes(prob: dict, chip_width_mm, spindle_speed_rpm) -> Path:
         cc.export("hann", sigs["hann"])(lanes._hann.py_func)
         base = pycc_compiler.Flags
 
-        class KernelFlags(base):  # numba's options of the kernels (lanes._JIT)
+        options = lanes._JIT
+
+        class KernelFlags(base):  # numba's options of the kernels, lanes._JIT, as pycc's compile flags
             def __init__(self, *args, **kwargs):
                 super().__init__(*args, **kwargs)
-                self.release_gil = True
-                self.error_model = "numpy"
-                self.boundscheck = False
+                self.release_gil = bool(options["nogil"])
+                self.error_model = options["error_model"]
+                self.boundscheck = bool(options["boundscheck"])
 
         # and the host's CPU features, as numba's JIT selects them (pycc takes them from the CPU's name
         # alone, which may name features a virtual machine does not have)
@@ -365,10 +372,7 @@ def cached(kind: str, payload) -> bool:
     the source file's now (numba's own check,
     ``IndexDataCacheFile._load_index``: empty when missing or stale)."""
     if kind == "sweep":
-        from .physics.kernel_laws import law_args
-
-        prob = payload[0]
-        path = lanes_module(law_args(prob["law"])[0], bool(prob.get("early_stop", False)))
+        path = lanes_module(*_kernel_of(payload[0]))
         return (path.exists() and _sidecar(path).exists()) or _failed(path).exists()
     from .physics.integrator import _free_run as disp
 
@@ -447,10 +451,7 @@ def main() -> None:
             try:
                 build_lanes(*payload)
             except Exception as exc:  # noqa: BLE001 - no compiler, a read-only folder: the sweep uses numba's JIT
-                from .physics.kernel_laws import law_args
-
-                prob = payload[0]
-                marker = _failed(lanes_module(law_args(prob["law"])[0], bool(prob.get("early_stop", False))))
+                marker = _failed(lanes_module(*_kernel_of(payload[0])))
                 try:
                     marker.write_text(f"{type(exc).__name__}: {exc}"[:2000])
                 except OSError:
