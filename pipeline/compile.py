@@ -357,12 +357,18 @@ def build_lanes(prob: dict, chip_width_mm, spindle_speed_rpm) -> Path:
         tmp_json.write_text(json.dumps(kinds))
         os.replace(tmp_json, sidecar)
         os.replace(built, path)
-    # modules of this kernel from older sources, in this environment (other interpreters, numbas or
-    # machines sharing the folder keep theirs)
-    for old in CACHE.glob(f"lanes_{int(code)}_{int(early)}_{_environment()}_*"):
-        if old.name not in (path.name, sidecar.name):
-            old.unlink(missing_ok=True)
+    _remove_older(path, code, early)
     return path
+
+
+def _remove_older(path: Path, code: int, early_stop: bool) -> None:
+    """Remove this environment's modules (and sidecars, failure records) of the
+    kernel ``(code, early_stop)`` other than ``path``'s: those of older sources.
+    Other interpreters, numbas or machines sharing the folder keep theirs."""
+    keep = {path.name, _sidecar(path).name}
+    for old in CACHE.glob(f"lanes_{int(code)}_{int(bool(early_stop))}_{_environment()}_*"):
+        if old.name not in keep:
+            old.unlink(missing_ok=True)
 
 
 def cached(kind: str, payload) -> bool:

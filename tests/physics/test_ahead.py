@@ -178,19 +178,23 @@ def test_the_modules_name_changes_with_the_sources_and_the_machine(tmp_path, mon
     assert compile_kernels._fingerprint(physics) == second
 
 
-def test_a_build_keeps_the_modules_of_other_environments(ahead, tmp_path, monkeypatch):
+def test_a_build_keeps_the_modules_of_other_environments(tmp_path, monkeypatch):
     """Other interpreters, numbas or machines sharing the folder keep their
-    modules; only this environment's modules of older sources are replaced."""
-    real = compile_kernels.lanes_module(HERTZ, False)
+    modules; only this environment's modules of older sources are replaced
+    (what build_lanes does once its module is in place)."""
     monkeypatch.setattr(compile_kernels, "CACHE", tmp_path)
+    path = compile_kernels.lanes_module(HERTZ, False)
     env, src = compile_kernels._fingerprint().split("_")
     other_env = tmp_path / f"lanes_{HERTZ}_0_00000000_{src}{compile_kernels._EXT}"
     older = tmp_path / f"lanes_{HERTZ}_0_{env}_{'0' * 16}{compile_kernels._EXT}"
-    for f in (other_env, older):
+    older_sidecar = compile_kernels._sidecar(older)
+    other_kernel = tmp_path / f"lanes_{HERTZ}_1_{env}_{'0' * 16}{compile_kernels._EXT}"
+    for f in (path, compile_kernels._sidecar(path), other_env, older, older_sidecar, other_kernel):
         f.write_bytes(b"a module")
-    path = compile_kernels.build_lanes(_problem(), [0.5], [6000.0])
-    assert path.name == real.name and path.exists()
-    assert other_env.exists() and not older.exists()
+    compile_kernels._remove_older(path, HERTZ, False)
+    assert path.exists() and compile_kernels._sidecar(path).exists()
+    assert other_env.exists() and other_kernel.exists()
+    assert not older.exists() and not older_sidecar.exists()
 
 
 def test_the_sidecar_lists_the_types_the_module_was_compiled_for(ahead):
