@@ -9,6 +9,7 @@ import subprocess
 import sys
 import sysconfig
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -101,30 +102,37 @@ def test_the_kernel_compiled_ahead_releases_the_interpreter_lock(ahead):
     kernel, this thread keeps running Python."""
     prob = _problem()
     started, done = threading.Event(), threading.Event()
-    seen = []
+    seen, call = [], {}
     groups, hann = ahead
 
     def marking(code, early):
         def run(*args):
             started.set()
+            call["t0"] = time.perf_counter()
             try:
                 return groups(*args)
             finally:
+                call["t1"] = time.perf_counter()
                 done.set()
         return run, hann
 
     worker = threading.Thread(target=lambda: seen.append(
-        simulate(prob, np.round(0.5 + 0.05 * np.arange(48), 10), np.array([3000.0]), kernels=marking)))
+        simulate(prob, np.round(0.5 + 0.05 * np.arange(96), 10), np.array([3000.0]), kernels=marking)))
     worker.start()
     assert started.wait(60)
-    spins = 0
+    ticks = [time.perf_counter()]
     while not done.is_set():
-        spins += 1
+        ticks.append(time.perf_counter())
     worker.join()
     assert seen and seen[0]["steps"] > 0
-    # a kernel that held the lock would let this loop run only between its thread's switches
-    # (a few hundred spins); released, it spins through the whole call (tens of millions per second)
-    assert spins > 200_000, spins
+    # a kernel that held the lock would stop this loop for the whole call (one gap as long as the
+    # call); released, the loop runs on beside it, its gaps only the OS's scheduling (machine-speed
+    # independent: the gaps are compared with the call's own duration)
+    inside = np.array([t for t in ticks if call["t0"] <= t <= call["t1"]])
+    duration = call["t1"] - call["t0"]
+    gaps = np.diff(np.concatenate([[call["t0"]], inside, [call["t1"]]]))
+    assert inside.size > 100, (inside.size, duration)
+    assert gaps.max() < 0.5 * duration, (gaps.max(), duration)
 
 
 def test_a_sweep_process_with_the_kernel_compiled_ahead_never_imports_numba(ahead):
