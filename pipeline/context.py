@@ -141,9 +141,22 @@ class Context:
 
     def stamp(self, ds, stage: str, *, per_feed: bool | None = None, **attrs):
         """Attach the inputs and key of ``stage``, the configuration it was made
-        from and the package version. A store shared across feeds gets the
-        configuration without ``feed`` and ``stage`` (it would only name
-        whichever run wrote it last)."""
+        from and the package version (``stamp_attrs``), and to a per-feed store
+        the feed as a scalar coordinate."""
+        extra, feed = self.stamp_attrs(stage, per_feed=per_feed, **attrs)
+        ds.attrs.update(extra)
+        if feed is not None:
+            from .store import variable
+
+            ds = ds.assign_coords(feed=variable((), feed, *FEED))
+        return ds
+
+    def stamp_attrs(self, stage: str, *, per_feed: bool | None = None, **attrs) -> tuple[dict, float | None]:
+        """What ``stamp`` attaches: the attributes, and the feed (mm/rev) of the
+        scalar coordinate ``feed`` (``FEED``), None for a store shared across
+        feeds, which gets the configuration without ``feed`` and ``stage`` (it
+        would only name whichever run wrote it last). For stores written
+        without xarray (``sweep.template_files``)."""
         from stages import registry
 
         from . import __version__
@@ -153,16 +166,17 @@ class Context:
         per_feed = st.per_feed if per_feed is None else per_feed
         inputs = self.inputs(stage)
         config = to_yaml(self.tree, drop=() if per_feed else ("feed", "stage", "alone"))
-        ds.attrs.update({"config": config, "pipeline_version": __version__, "stage": stage,
-                         "format": st.format, "input_key": digest(inputs),
-                         "input": json.dumps(inputs, sort_keys=True), **attrs})
-        ds.attrs["experiment"] = self.experiment_id
-        if per_feed:
-            from .store import variable
+        out = {"config": config, "pipeline_version": __version__, "stage": stage, "format": st.format,
+               "input_key": digest(inputs), "input": json.dumps(inputs, sort_keys=True), **attrs}
+        out["experiment"] = self.experiment_id
+        if not per_feed:
+            return out, None
+        out.update({"feed": self.feed, "feed_units": "mm/rev"})
+        return out, self.feed
 
-            ds = ds.assign_coords(feed=variable((), self.feed, "mm/rev", "feed per revolution"))
-            ds.attrs.update({"feed": self.feed, "feed_units": "mm/rev"})
-        return ds
+
+#: the scalar coordinate ``feed`` of a per-feed store: (units, long_name)
+FEED = ("mm/rev", "feed per revolution")
 
 
 def existing(ctx: Context, stage: str, path: Path):

@@ -413,6 +413,15 @@ def table(root=None):
     incomplete stages, headline numbers and size. Reads only the catalogue."""
     import pandas as pd
 
+    rows, attrs = listing(root)
+    df = pd.DataFrame(rows)
+    df.attrs.update(attrs)
+    return df
+
+
+def listing(root=None) -> tuple[list[dict], dict]:
+    """The rows of ``table`` (dicts) and its attributes (``root``, ``rebuilt``,
+    ``total_bytes``), without pandas (the index a run writes at its end)."""
     root = find_root(root)
     cat = Catalog(root).read()
     defaults = default_params(cat)
@@ -438,11 +447,7 @@ def table(root=None):
                 "size_mb": sum(r.get("bytes", 0) for r in stages.values()) / 1e6,
                 "updated": e.get("updated", ""),
             })
-    df = pd.DataFrame(rows)
-    df.attrs["root"] = str(root)
-    df.attrs["rebuilt"] = bool(cat.get("rebuilt"))
-    df.attrs["total_bytes"] = total_size(root, cat)
-    return df
+    return rows, {"root": str(root), "rebuilt": bool(cat.get("rebuilt")), "total_bytes": total_size(root, cat)}
 
 
 def total_size(root: Path, cat: dict) -> int:

@@ -86,9 +86,16 @@ def write_template(ds, path: Path, chunks: dict, *, entries=None, **manifest) ->
     coordinates. Its manifest records those files (they never change until
     ``consolidate``), marked with ``manifest``; ``entries(tmp, files) -> {path:
     entry}``: the entries instead, from the files of the temporary store."""
+    write_files(path, encode(ds, template_encoding(ds, chunks), consolidated=False),  # to_zarr's bytes
+                entries=entries, **manifest)
+
+
+def write_files(path: Path, data: dict, *, entries=None, **manifest) -> None:
+    """A template's files ``data`` ({relative path: bytes}: ``store.encode``'s
+    or ``store.encode_arrays``') written atomically as the store ``path``, with
+    their manifest (``write_template``)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    data = encode(ds, template_encoding(ds, chunks), consolidated=False)  # to_zarr's bytes, made at once
     tmp = fresh_dir(path, "tmp")
     files = []
     for rel, blob in data.items():

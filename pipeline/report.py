@@ -169,18 +169,18 @@ def write(ctx: Context, results: dict | None = None) -> Path:
 
 def write_index(root: Path) -> Path:
     """The experiment index at the store root."""
-    from .experiment_store import table
+    from .experiment_store import listing
 
-    df = table(root)
+    records, attrs = listing(root)
     rows = []
-    for r in df.to_dict("records"):
+    for r in records:
         report = Path(r["path"]) / "report.html"
         rows.append({"experiment": r["experiment"], "differs": r["differs"],
                      "feed": "" if math.isnan(r["feed"]) else f"{r['feed']:g}", "complete": r["complete"],
                      "unstable": _pct(r["unstable_share"]), "b_crit": _num(r["min_b_crit_mm"], ""),
                      "agreement": _pct(r["agreement"]),
                      "link": os.path.relpath(report, root) if report.is_file() else ""})
-    size = df.attrs.get("total_bytes", 0)
+    size = attrs.get("total_bytes", 0)
     page = _env().get_template("index.html.j2").render(
         root=str(root), rows=rows, size=f"{size / 1e6:.1f} MB", written=time.strftime("%Y-%m-%d %H:%M:%S"),
         studies=_studies(Path(root)))

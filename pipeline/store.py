@@ -40,6 +40,7 @@ import shutil
 import sys
 import warnings
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -77,16 +78,18 @@ def variable(dims, data, units: str, long_name: str, **attrs):
     return xr.Variable(dims, np.asarray(data), attrs={"units": units, "long_name": long_name, **attrs})
 
 
-def checksummed_encoding(ds) -> dict:
-    """zarr encoding of every numeric or boolean variable: zstd, then a CRC-32C
-    checksum per chunk."""
+def checksummed_codecs() -> list:
+    """The compressors of every stored array: zstd, then a CRC-32C checksum per
+    chunk."""
     from zarr.codecs import Crc32cCodec, ZstdCodec
 
-    enc = {}
-    for name in ds.variables:
-        if ds[name].dtype.kind in "biuf":
-            enc[name] = {"compressors": [ZstdCodec(level=0), Crc32cCodec()]}
-    return enc
+    return [ZstdCodec(level=0), Crc32cCodec()]
+
+
+def checksummed_encoding(ds) -> dict:
+    """zarr encoding of every numeric or boolean variable: ``checksummed_codecs``."""
+    return {name: {"compressors": checksummed_codecs()} for name in ds.variables
+            if ds[name].dtype.kind in "biuf"}
 
 
 def file_hash(data: bytes) -> str:
@@ -297,13 +300,9 @@ def _encode_concurrently(ds, encoding: dict, target, *, consolidated: bool = Tru
     xarray's ``ZarrStore.store`` for new arrays), with every array created and
     written concurrently. False, and nothing written, when a variable is not
     numeric or boolean after xarray's encoding (then ``to_zarr`` writes it)."""
-    import asyncio
-
     from xarray.backends.zarr import (FillValueCoder, encode_zarr_attr_value, encode_zarr_variable,
                                       extract_zarr_variable_encoding)
     from xarray.conventions import encode_dataset_coordinates
-    from zarr.api import asynchronous as zarr_async
-    from zarr.core.sync import sync
 
     for name, var in ds.variables.items():  # as to_zarr(encoding=...) sets them
         var.encoding = dict(encoding.get(name, {}))
@@ -324,26 +323,62 @@ def _encode_concurrently(ds, encoding: dict, target, *, consolidated: bool = Tru
         kwargs = extract_zarr_variable_encoding(var, raise_on_invalid=name in encoding, name=name, zarr_format=3)
         kwargs.pop("fill_value", None)
         config = {c: kwargs.pop(c) for c in ("write_empty_chunks", "order") if c in kwargs}
-        arrays.append((name, var, fill_value, {k: encode_zarr_attr_value(v) for k, v in attrs.items()},
-                       dict(kwargs, config=config, dimension_names=var.dims)))
-    group_attrs = {k: encode_zarr_attr_value(v) for k, v in attributes.items()}
+        arrays.append(Array(name, np.asarray(var.values), fill_value,
+                            {k: encode_zarr_attr_value(v) for k, v in attrs.items()},
+                            dict(kwargs, config=config, dimension_names=var.dims)))
+    write_arrays({k: encode_zarr_attr_value(v) for k, v in attributes.items()}, arrays, target,
+                 consolidated=consolidated)
+    return True
+
+
+@dataclass(frozen=True)
+class Array:
+    """One array of a zarr group as zarr's ``create_array`` takes it, already
+    encoded (attributes JSON-ready, the fill value zarr's): what
+    ``_encode_concurrently`` makes of an xarray variable, and what a store
+    written without xarray describes directly (``sweep.template_files``)."""
+    name: str
+    values: np.ndarray
+    fill_value: object
+    attrs: dict
+    kwargs: dict  # chunks, compressors, config, dimension_names
+
+
+def write_arrays(group_attrs: dict, arrays: list, target, *, consolidated: bool = True) -> None:
+    """A zarr v3 group of ``group_attrs`` and the ``arrays`` (``Array``) into the
+    empty store ``target``, every array created and written at once on
+    zarr's event loop (``encode``); zarr writes no chunk that equals the
+    fill value."""
+    import asyncio
+
+    from zarr.api import asynchronous as zarr_async
+    from zarr.core.sync import sync
 
     async def write():
         group = await zarr_async.open_group(store=target, mode="w", zarr_format=3, attributes=group_attrs)
 
-        async def one(name, var, fill_value, attrs, kwargs):
-            array = await group.create_array(name, shape=var.shape, dtype=var.dtype, fill_value=fill_value,
-                                             attributes=attrs, overwrite=True, **kwargs)
-            values = np.asarray(var.values)
-            if array.config.write_empty_chunks or not _all_fill(values, array.metadata.fill_value):
-                await array.setitem(..., values)  # (zarr writes no chunk equal to the fill value: a template's)
+        async def one(a: Array):
+            array = await group.create_array(a.name, shape=a.values.shape, dtype=a.values.dtype,
+                                             fill_value=a.fill_value, attributes=a.attrs, overwrite=True,
+                                             **a.kwargs)
+            if array.config.write_empty_chunks or not _all_fill(a.values, array.metadata.fill_value):
+                await array.setitem(..., a.values)  # (zarr writes no chunk equal to the fill value: a template's)
 
-        await asyncio.gather(*(one(*a) for a in arrays))
+        await asyncio.gather(*(one(a) for a in arrays))
         if consolidated:
             await zarr_async.consolidate_metadata(target)
 
     sync(write())
-    return True
+
+
+def encode_arrays(group_attrs: dict, arrays: list, *, consolidated: bool = True) -> dict[str, bytes]:
+    """The files of the group ``write_arrays`` writes: {relative path: bytes},
+    made in memory."""
+    from zarr.storage import MemoryStore
+
+    held: dict = {}
+    write_arrays(group_attrs, arrays, MemoryStore(held), consolidated=consolidated)
+    return {key: buf.to_bytes() for key, buf in held.items()}
 
 
 def _all_fill(values: np.ndarray, fill) -> bool:

@@ -1019,7 +1019,9 @@ def template(des: Design, chip_width, spindle_speed, feed: float | None, base: d
         for j, p in enumerate(des.params):
             coords[p.name] = variable(("sample",), des.values[:, j], p.units, f"configuration key {p.key} ({p.text()})")
     if feed is not None:
-        coords["feed"] = variable((), feed, "mm/rev", "feed per revolution")
+        from .context import FEED
+
+        coords["feed"] = variable((), feed, *FEED)
     sizes = {"chip_width": len(chip_width), "spindle_speed": len(spindle_speed)}
     data = {}
     for name, (dtype, units, long_name, trail) in POINT_VARIABLES.items():

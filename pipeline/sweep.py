@@ -14,6 +14,7 @@ is identical to an uninterrupted one.
 """
 from __future__ import annotations
 
+import base64
 import contextlib
 import json
 import threading
@@ -33,6 +34,11 @@ def blocks(n_rows: int, n_cols: int, chunk: int) -> list[tuple[slice, slice]]:
     return regions.regions((n_rows, n_cols), (chunk, chunk))
 
 
+def _fill(dtype: str):
+    """A template's fill value: NaN for floats, -1 for integers, False for booleans."""
+    return np.nan if dtype == "f8" else (-1 if dtype.startswith("i") else False)
+
+
 def template(variables: dict, chip_width, spindle_speed):
     """The store's dataset before any cut: fill values and coordinates
     (``variables``: name -> (dtype, units, long_name); ``done`` is added)."""
@@ -43,12 +49,55 @@ def template(variables: dict, chip_width, spindle_speed):
     shape = (chip_width.size, spindle_speed.size)
     data = {}
     for name, (dtype, units, long_name) in {**variables, "done": DONE}.items():
-        fill = np.nan if dtype == "f8" else (-1 if dtype.startswith("i") else False)
-        data[name] = variable(DIMS, np.full(shape, fill, dtype=dtype), units, long_name)
+        data[name] = variable(DIMS, np.full(shape, _fill(dtype), dtype=dtype), units, long_name)
     return xr.Dataset(data, coords={
         "chip_width": variable(("chip_width",), chip_width, "mm", "chip width"),
         "spindle_speed": variable(("spindle_speed",), spindle_speed, "rpm", "spindle speed"),
     })
+
+
+#: xarray's encoding of the attribute ``_FillValue`` NaN of a float64 variable (base64 of its bytes)
+_NAN_FILL = base64.standard_b64encode(np.array(np.nan).tobytes()).decode()
+
+
+def template_files(variables: dict, chip_width, spindle_speed, chunk: int, *, attrs: dict, flags=None,
+                   feed=None) -> dict[str, bytes]:
+    """The files of a new sweep store, made without xarray: byte for byte what
+    ``write_template`` writes for ``template(variables, chip_width,
+    spindle_speed)`` with the dataset attributes ``attrs``, the ``flags`` on
+    their variables and, unless None, the scalar coordinate ``feed``
+    (``Context.stamp``); tests/test_integrity.py compares the two. A sweep
+    starts on this: xarray's import, with the ``dask.array`` it brings, is
+    about a quarter of a warm sweep's whole process (README, Speed)."""
+    from .context import FEED
+    from .store import Array, checksummed_codecs, encode_arrays
+
+    def array(name, dims, values, units, long_name, chunks, **extra):
+        at = {"units": units, "long_name": long_name,
+              **{k: v.tolist() if isinstance(v, (np.ndarray, np.generic)) else v for k, v in extra.items()}}
+        if feed is not None and name not in ("chip_width", "spindle_speed", "feed"):
+            at["coordinates"] = "feed"  # xarray names a data variable's scalar coordinates so
+        kind = values.dtype.kind
+        if kind == "f":
+            at["_FillValue"] = _NAN_FILL
+        fill = np.nan if kind == "f" else (-1 if kind in "iu" else None)
+        return Array(name, values, fill, at, {"compressors": checksummed_codecs(), "chunks": chunks, "config": {},
+                                               "dimension_names": dims})
+
+    shape = (chip_width.size, spindle_speed.size)
+    flags = flags or {}
+    arrays = []
+    for name, (dtype, units, long_name) in {**variables, "done": DONE}.items():
+        extra = {"flag_values": flags[name][0], "flag_meanings": flags[name][1]} if name in flags else {}
+        arrays.append(array(name, DIMS, np.full(shape, _fill(dtype), dtype=dtype), units, long_name,
+                            (chunk, chunk), **extra))
+    arrays.append(array("chip_width", ("chip_width",), np.asarray(chip_width, dtype=float), "mm", "chip width",
+                        "auto"))
+    arrays.append(array("spindle_speed", ("spindle_speed",), np.asarray(spindle_speed, dtype=float), "rpm",
+                        "spindle speed", "auto"))
+    if feed is not None:
+        arrays.append(array("feed", (), np.asarray(float(feed)), *FEED, "auto"))
+    return encode_arrays(attrs, arrays, consolidated=False)
 
 
 def write_template(ds, path: Path, chunk: int) -> None:
@@ -56,6 +105,12 @@ def write_template(ds, path: Path, chunk: int) -> None:
     (``regions.write_template``): every data variable in chunks of ``chunk`` x
     ``chunk`` cuts, its manifest marked ``sweep``."""
     regions.write_template(ds, Path(path), {name: (chunk, chunk) for name in ds.data_vars}, sweep=True)
+
+
+def write_files(data: dict, path: Path) -> None:
+    """Write a template's files (``template_files``) atomically, its manifest
+    marked ``sweep``, as ``write_template`` does."""
+    regions.write_files(Path(path), data, sweep=True)
 
 
 def state(path: Path, variables, *, repair: bool = True, data: bool = True) -> regions.RegionState:
@@ -188,12 +243,10 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
             pending = pending_of(done, chunk)
             already = int(done.sum())
     if pending is None or pending:
-        def make_template():
-            ds = template(variables, chip_width, spindle_speed)
-            ds.attrs.update({**attrs, "chunk": int(chunk), "complete": False})
-            for name, (values, meanings) in (flags or {}).items():
-                ds[name].attrs.update({"flag_values": values, "flag_meanings": meanings})
-            return ctx.stamp(ds, stage)
+        def make_template():  # the files of template(...) stamped (Context.stamp), made without xarray
+            stamped, feed = ctx.stamp_attrs(stage)
+            return template_files(variables, chip_width, spindle_speed, chunk, flags=flags, feed=feed,
+                                  attrs={**attrs, "chunk": int(chunk), "complete": False, **stamped})
 
         # A scheduler at cluster.address is reached first (one that does not answer fails before any file,
         # the lock's included, is made); a local cluster cannot fail so, and starts while the kernel loads.
@@ -212,7 +265,7 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
                 if local:
                     client = running.enter_context(connect(ctx.cfg, preload=list(preload)))
                 if fresh:
-                    write_template(make_template(), path, chunk)
+                    write_files(make_template(), path)
                 background.result()
                 stats = run_blocks(client, task, problem, chip_width, spindle_speed, pending,
                                    regions.RegionWriter(path, variables), label=f"{stage} {feed_label(ctx.feed)}",

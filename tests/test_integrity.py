@@ -554,6 +554,57 @@ def test_a_template_holds_the_bytes_of_xarrays_to_zarr(tmp_path):
     assert "given/c/0" in written and not any(k.startswith("b_lim/c") for k in written)
 
 
+@pytest.mark.parametrize("which", ["timedomain, per feed", "robust, flags, per feed", "timedomain, no feed"])
+def test_a_sweep_template_made_without_xarray_holds_the_bytes_of_the_xarray_one(tmp_path, which):
+    """``sweep.template_files`` (what a sweep starts on, without importing
+    xarray) writes, file for file and with the same manifest, what
+    ``write_template`` writes for the xarray template with the same
+    attributes, flags and feed coordinate: the conventions it repeats
+    (``coordinates``, ``_FillValue``, fill values, chunks, codecs) are
+    xarray's own."""
+    from pipeline import robust, sweep
+    from pipeline.context import FEED
+
+    chip, speed = np.round(0.5 + 0.25 * np.arange(7), 10), np.round(3000.0 + 500 * np.arange(5), 10)
+    variables, flags = (robust.VARIABLES, robust.FLAGS) if which.startswith("robust") else (VARIABLES, None)
+    feed = None if "no feed" in which else 0.16
+    attrs = {"dt": 5e-5, "dt_units": "s", "r1": 1.5, "complete": False, "chunk": 4, "config": "feed: 0.16\n",
+             "format": 2, "input": json.dumps({"a": [1, 2]}), "experiment": "abc", "flag": True,
+             **({"feed": feed, "feed_units": "mm/rev"} if feed is not None else {})}
+    ds = sweep.template(variables, chip, speed)
+    ds.attrs.update(attrs)
+    for name, (values, meanings) in (flags or {}).items():
+        ds[name].attrs.update({"flag_values": values, "flag_meanings": meanings})
+    if feed is not None:
+        ds = ds.assign_coords(feed=store.variable((), feed, *FEED))
+    sweep.write_template(ds, tmp_path / "xarray.zarr", 4)
+    sweep.write_files(sweep.template_files(variables, chip, speed, 4, attrs=attrs, flags=flags, feed=feed),
+                      tmp_path / "direct.zarr")
+
+    def files(path):
+        return {p.relative_to(path).as_posix(): p.read_bytes() for p in path.rglob("*") if p.is_file()}
+    expected, written = files(tmp_path / "xarray.zarr"), files(tmp_path / "direct.zarr")
+    assert sorted(written) == sorted(expected)
+    for rel in expected:
+        assert written[rel] == expected[rel], rel
+    assert "feed/zarr.json" in written if feed is not None else "feed/zarr.json" not in written
+
+
+def test_a_sweep_starts_without_importing_xarray(tmp_path):
+    """The template a sweep writes before its first task needs neither xarray
+    nor dask.array (their import is most of a warm sweep's start)."""
+    code = (
+        "import sys, numpy as np\n"
+        "from pipeline import sweep\n"
+        "from pipeline.timedomain import VARIABLES\n"
+        f"sweep.write_files(sweep.template_files(VARIABLES, np.arange(1.0, 3.0), np.arange(3000.0, 3003.0), 4, "
+        f"attrs={{'a': 1}}, feed=0.04), {str(tmp_path / 't.zarr')!r})\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('xarray', 'pandas', 'dask')))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
+    assert xr.open_zarr(tmp_path / "t.zarr", consolidated=False).feed.attrs["units"] == "mm/rev"
+
+
 @pytest.mark.parametrize("case", ["-0.0 at fill 0.0", "int coordinate 0", "float coordinate all NaN",
                                   "bool all False", "int at fill -1", "NaN, write_empty_chunks in zarr's config",
                                   "NaN, write_empty_chunks in the encoding"])
