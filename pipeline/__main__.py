@@ -128,7 +128,25 @@ def main() -> None:
         key, hint = bad[0]
         _exit_error(ConfigError(f"{key}: not a configuration key" + (f"; {hint}" if hint else "")
                                 + " (README: command-line keys; `+key=value` cannot add keys either)"))
+    _mode_from_the_command_line(argv)
     hydra_main()
+
+
+def _mode_from_the_command_line(argv) -> None:
+    """Before a run Hydra composes the whole configuration once more, only to
+    read ``hydra.mode`` from it (``Hydra.get_mode``; 0.1-0.3 s). conf/ leaves
+    it null (tests/test_config.py checks), and then Hydra takes the mode from
+    the command line (``-m`` or not). When no argument names a ``hydra`` key
+    or group, or another config (``-cn``, ``-cp``, ``-cd``), nothing else can
+    set it either, so that composition is skipped: ``get_mode`` answers None,
+    what it would have found, without composing. Any other command line
+    keeps Hydra's own."""
+    if any(a.lstrip("+~").startswith("hydra") or a.startswith(("-c", "--config")) for a in argv):
+        return
+    from hydra._internal.hydra import Hydra
+
+    if callable(getattr(Hydra, "get_mode", None)):
+        Hydra.get_mode = lambda self, config_name, overrides: None
 
 
 if __name__ == "__main__":

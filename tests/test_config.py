@@ -295,3 +295,33 @@ def test_a_bound_tying_keys_together_applies_where_its_stage_runs(overrides, sta
     check_values(make_cfg(*overrides), plan("slop"))
     with pytest.raises(ConfigError):
         check_values(make_cfg(*overrides, f"stage={stage}"), plan(stage))
+
+
+def test_a_run_composes_its_configuration_once_and_keeps_hydras_run_mode(tmp_path):
+    """Hydra's own extra composition, only to read ``hydra.mode``, is skipped
+    (``pipeline.__main__._mode_from_the_command_line``): conf/ leaves the mode
+    null, so a plain command line runs in RUN mode (an error exits 2, no
+    multirun summary) and composes once; an argument naming a ``hydra`` key
+    keeps Hydra's own two compositions."""
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(CONF), version_base=None):
+        assert compose(config_name="config", return_hydra_config=True).hydra.mode is None
+    code = ("import sys\n"
+            "from hydra._internal.config_loader_impl import ConfigLoaderImpl\n"
+            "real = ConfigLoaderImpl.load_configuration\n"
+            "count = [0]\n"
+            "def counted(*a, **k):\n"
+            "    count[0] += 1\n"
+            "    return real(*a, **k)\n"
+            "ConfigLoaderImpl.load_configuration = counted\n"
+            "import atexit; atexit.register(lambda: print('compositions', count[0], file=sys.stderr))\n"
+            "import runpy\n"
+            "sys.argv = ['pipeline'] + sys.argv[1:]\n"
+            "runpy.run_module('pipeline', run_name='__main__', alter_sys=True)\n")
+    for extra, n in (([], 1), (["hydra.job.chdir=false"], 2)):
+        proc = subprocess.run([sys.executable, "-c", code, "feed=5", f"store.root={tmp_path / 'data'}", *extra],
+                              cwd=REPO, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 2, proc.stderr
+        assert "error: feed" in proc.stderr and "[  multirun]" not in proc.stdout, proc.stdout + proc.stderr
+        assert f"compositions {n}" in proc.stderr, proc.stderr
