@@ -25,6 +25,8 @@ import numpy as np
 from . import regions
 
 DIMS = ("chip_width", "spindle_speed")
+#: the coordinates of a sweep store: name -> (units, long_name)
+COORDS = {"chip_width": ("mm", "chip width"), "spindle_speed": ("rpm", "spindle speed")}
 DONE = ("bool", "1", "the cut is computed and its values are written (elsewhere the variables hold "
                      "their fill values: NaN, False)")
 
@@ -50,10 +52,8 @@ def template(variables: dict, chip_width, spindle_speed):
     data = {}
     for name, (dtype, units, long_name) in {**variables, "done": DONE}.items():
         data[name] = variable(DIMS, np.full(shape, _fill(dtype), dtype=dtype), units, long_name)
-    return xr.Dataset(data, coords={
-        "chip_width": variable(("chip_width",), chip_width, "mm", "chip width"),
-        "spindle_speed": variable(("spindle_speed",), spindle_speed, "rpm", "spindle speed"),
-    })
+    return xr.Dataset(data, coords={name: variable((name,), values, *COORDS[name])
+                                    for name, values in zip(DIMS, (chip_width, spindle_speed))})
 
 
 #: xarray's encoding of the attribute ``_FillValue`` NaN of a float64 variable (base64 of its bytes)
@@ -73,9 +73,8 @@ def template_files(variables: dict, chip_width, spindle_speed, chunk: int, *, at
     from .store import Array, checksummed_codecs, encode_arrays
 
     def array(name, dims, values, units, long_name, chunks, **extra):
-        at = {"units": units, "long_name": long_name,
-              **{k: v.tolist() if isinstance(v, (np.ndarray, np.generic)) else v for k, v in extra.items()}}
-        if feed is not None and name not in ("chip_width", "spindle_speed", "feed"):
+        at = {"units": units, "long_name": long_name, **_json_ready(extra)}
+        if feed is not None and name not in (*DIMS, "feed"):
             at["coordinates"] = "feed"  # xarray names a data variable's scalar coordinates so
         kind = values.dtype.kind
         if kind == "f":
@@ -91,13 +90,17 @@ def template_files(variables: dict, chip_width, spindle_speed, chunk: int, *, at
         extra = {"flag_values": flags[name][0], "flag_meanings": flags[name][1]} if name in flags else {}
         arrays.append(array(name, DIMS, np.full(shape, _fill(dtype), dtype=dtype), units, long_name,
                             (chunk, chunk), **extra))
-    arrays.append(array("chip_width", ("chip_width",), np.asarray(chip_width, dtype=float), "mm", "chip width",
-                        "auto"))
-    arrays.append(array("spindle_speed", ("spindle_speed",), np.asarray(spindle_speed, dtype=float), "rpm",
-                        "spindle speed", "auto"))
+    for name, values in zip(DIMS, (chip_width, spindle_speed)):
+        arrays.append(array(name, (name,), np.asarray(values, dtype=float), *COORDS[name], "auto"))
     if feed is not None:
         arrays.append(array("feed", (), np.asarray(float(feed)), *FEED, "auto"))
-    return encode_arrays(attrs, arrays, consolidated=False)
+    return encode_arrays(_json_ready(attrs), arrays, consolidated=False)
+
+
+def _json_ready(attrs: dict) -> dict:
+    """Attributes as xarray encodes them for zarr: numpy values as lists and
+    Python scalars."""
+    return {k: v.tolist() if isinstance(v, (np.ndarray, np.generic)) else v for k, v in attrs.items()}
 
 
 def write_template(ds, path: Path, chunk: int) -> None:

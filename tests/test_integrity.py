@@ -569,6 +569,7 @@ def test_a_sweep_template_made_without_xarray_holds_the_bytes_of_the_xarray_one(
     variables, flags = (robust.VARIABLES, robust.FLAGS) if which.startswith("robust") else (VARIABLES, None)
     feed = None if "no feed" in which else 0.16
     attrs = {"dt": 5e-5, "dt_units": "s", "r1": 1.5, "complete": False, "chunk": 4, "config": "feed: 0.16\n",
+             "revolutions": np.int64(60), "rho": np.float64(1e-3), "band": np.array([0.5, 2.0]),
              "format": 2, "input": json.dumps({"a": [1, 2]}), "experiment": "abc", "flag": True,
              **({"feed": feed, "feed_units": "mm/rev"} if feed is not None else {})}
     ds = sweep.template(variables, chip, speed)
