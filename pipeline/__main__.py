@@ -140,13 +140,17 @@ def _mode_from_the_command_line(argv) -> None:
     or group, or another config (``-cn``, ``-cp``, ``-cd``), nothing else can
     set it either, so that composition is skipped: ``get_mode`` answers None,
     what it would have found, without composing. Any other command line
-    keeps Hydra's own."""
-    if any(a.lstrip("+~").startswith("hydra") or a.startswith(("-c", "--config")) for a in argv):
-        return
+    keeps Hydra's own (restored, for a second command line in one process)."""
     from hydra._internal.hydra import Hydra
 
-    if callable(getattr(Hydra, "get_mode", None)):
-        Hydra.get_mode = lambda self, config_name, overrides: None
+    own = _HYDRA_GET_MODE.setdefault("own", getattr(Hydra, "get_mode", None))
+    if not callable(own):
+        return
+    skip = not any(a.lstrip("+~").startswith("hydra") or a.startswith(("-c", "--config")) for a in argv)
+    Hydra.get_mode = (lambda self, config_name, overrides: None) if skip else own
+
+
+_HYDRA_GET_MODE: dict = {}  # Hydra's own get_mode, kept by _mode_from_the_command_line
 
 
 if __name__ == "__main__":
