@@ -153,5 +153,37 @@ def _mode_from_the_command_line(argv) -> None:
 _HYDRA_GET_MODE: dict = {}  # Hydra's own get_mode, kept by _mode_from_the_command_line
 
 
+def _leave(run) -> None:
+    """Run ``run()`` and end the process with its exit status, without Python's
+    teardown of the modules, which only frees memory the system frees anyway:
+    0.25-0.3 s of a 3 s sweep process (0.08 s after importing zarr alone,
+    0.16 s after distributed; README, Speed). What a normal exit does that
+    matters is done first: the atexit handlers (logging's flush and close of
+    its files among them) and the flush of stdout and stderr. A run that
+    leaves a thread other than daemons running, or ends with an exception
+    other than ``SystemExit``, exits the usual way (tests/test_config.py)."""
+    import atexit
+    import os
+    import threading
+
+    try:
+        run()
+        code = 0
+    except SystemExit as exc:
+        code = exc.code
+    if code is not None and not isinstance(code, int):  # SystemExit("message"): printed, status 1
+        print(code, file=sys.stderr)
+        code = 1
+    if any(t is not threading.main_thread() and t.is_alive() and not t.daemon for t in threading.enumerate()):
+        sys.exit(code)
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing more can reach the reader
+            pass
+    os._exit(code or 0)
+
+
 if __name__ == "__main__":
-    main()
+    _leave(main)

@@ -325,3 +325,47 @@ def test_a_run_composes_its_configuration_once_and_keeps_hydras_run_mode(tmp_pat
         assert proc.returncode == 2, proc.stderr
         assert "error: feed" in proc.stderr and "[  multirun]" not in proc.stdout, proc.stdout + proc.stderr
         assert f"compositions {n}" in proc.stderr, proc.stderr
+
+
+LEAVE = """
+import atexit, sys, threading, time
+from pipeline.__main__ import _leave
+class Teardown:
+    def __del__(self):
+        print('module teardown ran', flush=True)
+kept = Teardown()  # deleted only by Python's teardown of this module
+atexit.register(lambda: print('atexit ran'))
+case = sys.argv[1]
+def run():
+    print('out', end='')  # unflushed: a pipe buffers it
+    print('err', end='', file=sys.stderr)
+    if case == 'thread':  # a thread still working when run() returns
+        threading.Thread(target=lambda: (time.sleep(0.3), print('thread done'))).start()
+    if case.isdigit():
+        sys.exit(int(case))
+    if case == 'message':
+        sys.exit('a message')
+    if case == 'raise':
+        raise RuntimeError('boom')
+_leave(run)
+"""
+
+
+@pytest.mark.parametrize("case,code,teardown", [
+    ("none", 0, False), ("3", 3, False), ("message", 1, False), ("thread", 0, True), ("raise", 1, True)])
+def test_a_command_line_run_ends_without_the_module_teardown_and_loses_nothing(case, code, teardown):
+    """``python -m pipeline`` ends through ``pipeline.__main__._leave``: the
+    exit status of ``run()`` (``sys.exit`` codes and messages as Python gives
+    them), buffered output and the atexit handlers all kept, and Python's
+    teardown of the modules skipped (an object freed only by it says so); with
+    a non-daemon thread still running, or an exception, the usual exit (the
+    thread finishes, the traceback is printed)."""
+    proc = subprocess.run([sys.executable, "-c", LEAVE, case], cwd=REPO, capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == code, proc.stderr
+    assert proc.stdout.startswith("out") and proc.stderr.startswith("err"), (proc.stdout, proc.stderr)
+    assert "atexit ran" in proc.stdout
+    assert ("module teardown ran" in proc.stdout) == teardown, proc.stdout
+    assert ("thread done" in proc.stdout) == (case == "thread")
+    assert ("a message" in proc.stderr) == (case == "message")
+    assert ("RuntimeError: boom" in proc.stderr) == (case == "raise")
