@@ -58,6 +58,7 @@ import sys
 import sysconfig
 import tempfile
 import threading
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -320,7 +321,7 @@ def build_lanes(prob: dict, chip_width_mm, spindle_speed_rpm) -> Path:
             "hann": numba.types.none(*map(numba.typeof, seen["hann"]))}
     CACHE.mkdir(parents=True, exist_ok=True)
     name = path.name[:-len(_EXT)]
-    with tempfile.TemporaryDirectory(dir=CACHE, prefix=".build-") as tmp:
+    with tempfile.TemporaryDirectory(dir=CACHE, prefix=".build-") as tmp, _temporary_files_in(tmp):
         cc = CC(name)
         cc.output_dir = tmp
         cc.target_cpu = numba.config.CPU_NAME or llvm.get_host_cpu_name()  # as numba's JIT chooses it
@@ -345,7 +346,7 @@ def build_lanes(prob: dict, chip_width_mm, spindle_speed_rpm) -> Path:
         pycc_compiler.Flags = KernelFlags
         aot._customize_tm_features = aot._get_host_cpu_features
         try:
-            cc.compile()
+            _compile(cc, Path(tmp))
         finally:
             pycc_compiler.Flags = base
             aot._customize_tm_features = features
@@ -359,6 +360,60 @@ def build_lanes(prob: dict, chip_width_mm, spindle_speed_rpm) -> Path:
         os.replace(built, path)
     _remove_older(path, code, early)
     return path
+
+
+@contextmanager
+def _temporary_files_in(folder):
+    """The system's temporary folder is ``folder`` for the block: pycc's check
+    of the C compiler (``numba.pycc.platform.external_compiler_works``)
+    leaves a folder with its test source behind at every build (it passes
+    the file object, not its name, to ``os.remove``), and ``cc.compile``
+    leaves its build folder when it fails. Here they go with ``folder``."""
+    before = tempfile.tempdir
+    tempfile.tempdir = str(folder)
+    try:
+        yield
+    finally:
+        tempfile.tempdir = before
+
+
+def _compile(cc, build: Path) -> None:
+    """``cc.compile()`` with its two independent halves side by side: the C
+    compiler builds pycc's C wrappers (``_compile_mixins``: gcc in
+    subprocesses, 3.4 s here) while numba and LLVM make the kernel's object
+    file (12.3 s), then both are linked. A first run's compiling process
+    finished the same module 3.4 s sooner (README, Speed). The build folder
+    is inside ``build``, so a build that fails leaves nothing in the system's
+    temporary folder (``cc.compile`` removes its own only when it succeeds).
+    A numba whose ``CC`` lacks these steps gets ``cc.compile()`` itself."""
+    steps = ("_compile_object_files", "_compile_mixins", "_toolchain", "_get_extra_ldflags", "_output_dir",
+             "_output_file")
+    if not all(hasattr(cc, name) for name in steps):
+        cc.compile()
+        return
+    build_dir = str(build / "pycc")
+    os.mkdir(build_dir)
+    cc._toolchain.verbose = cc.verbose
+    mixins: dict = {}
+
+    def compile_mixins():
+        try:
+            mixins["objects"] = cc._compile_mixins(build_dir)
+        except BaseException as exc:  # noqa: BLE001 - re-raised below, in this thread
+            mixins["error"] = exc
+
+    thread = threading.Thread(target=compile_mixins, name="pycc-mixins", daemon=True)
+    thread.start()
+    try:
+        objects, dll_exports = cc._compile_object_files(build_dir)
+    finally:
+        thread.join()
+    if "error" in mixins:
+        raise mixins["error"]
+    tc = cc._toolchain
+    tc.link_shared(os.path.join(cc._output_dir, cc._output_file), objects + mixins["objects"],
+                   tc.get_python_libraries(), tc.get_python_library_dirs(), export_symbols=dll_exports,
+                   extra_ldflags=cc._get_extra_ldflags())
 
 
 def _remove_older(path: Path, code: int, early_stop: bool) -> None:

@@ -290,11 +290,16 @@ def test_a_placeholder_held_outside_the_package_is_typed_as_numbas_dispatcher():
 def test_a_build_that_fails_here_is_recorded_and_not_tried_again(ahead, tmp_path, monkeypatch):
     """No C compiler (or a read-only folder): the compiling process records why,
     later runs do not start it again for these sources, and the sweep runs
-    numba's JIT."""
+    numba's JIT. The failed build leaves no folder behind, in the cache or in
+    the system's temporary folder (pycc removes its own only on success)."""
     import io
     import pickle
+    import tempfile
 
-    monkeypatch.setattr(compile_kernels, "CACHE", tmp_path)
+    system_tmp = tmp_path / "system-tmp"
+    system_tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(system_tmp))
+    monkeypatch.setattr(compile_kernels, "CACHE", tmp_path / "cache")
     monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
     payload = (_problem(), [0.5], [6000.0])
     assert not compile_kernels.cached("sweep", payload)
@@ -306,4 +311,7 @@ def test_a_build_that_fails_here_is_recorded_and_not_tried_again(ahead, tmp_path
     assert compile_kernels.cached("sweep", payload)  # so no process is started for it again
     assert compile_kernels.start({"sweep": payload}).proc is None
     assert compile_kernels.lane_kernels(HERTZ, False) is None
-    assert not list(tmp_path.glob("*.so"))
+    assert not list(tmp_path.rglob("*.so"))
+    assert not list(system_tmp.iterdir())
+    left = sorted(p.name for p in (tmp_path / "cache").iterdir())
+    assert left and all(name.endswith(".failed") for name in left), left  # the record of why, nothing else
