@@ -606,6 +606,30 @@ def test_a_sweep_starts_without_importing_xarray(tmp_path):
     assert xr.open_zarr(tmp_path / "t.zarr", consolidated=False).feed.attrs["units"] == "mm/rev"
 
 
+def test_a_whole_sweep_process_imports_no_xarray_pandas_dask_array_or_scipy(tmp_path):
+    """``python -m pipeline stage=timedomain`` into a fresh store, from its start
+    to its exit (the template, the tasks, the writes, the consolidation, the
+    report and the index): none of xarray, pandas, dask.array or scipy is
+    imported, and the store reads back whole (README, Speed: their imports
+    were most of a warm sweep's start). The names are taken at exit, by an
+    atexit handler, as the run's own ``_leave`` runs them."""
+    root = tmp_path / "data"
+    code = ("import atexit, runpy, sys\n"
+            "heavy = ('xarray', 'pandas', 'dask.array', 'scipy')\n"
+            "atexit.register(lambda: print('imported:', sorted(m for m in sys.modules\n"
+            "                                                  if m in heavy or m.startswith(tuple(h + '.' for h in heavy)))))\n"
+            "sys.argv = ['pipeline'] + sys.argv[1:]\n"
+            "runpy.run_module('pipeline', run_name='__main__', alter_sys=True)\n")
+    overrides = ["stage=timedomain", f"store.root={root}", "timedomain.spindle_speed.step=300",
+                 "timedomain.chip_width.step=0.5", "timedomain.chunk=4", "timedomain.dt=2e-4"]
+    proc = subprocess.run([sys.executable, "-c", code, *overrides], capture_output=True, text=True, cwd=REPO,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "imported: []" in proc.stdout, proc.stdout
+    assert "110 cuts computed" in proc.stdout, proc.stdout
+    assert contract.check(root)[1] == []
+
+
 @pytest.mark.parametrize("case", ["-0.0 at fill 0.0", "int coordinate 0", "float coordinate all NaN",
                                   "bool all False", "int at fill -1", "NaN, write_empty_chunks in zarr's config",
                                   "NaN, write_empty_chunks in the encoding"])
