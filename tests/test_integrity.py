@@ -612,12 +612,15 @@ def test_a_whole_sweep_process_imports_no_xarray_pandas_dask_array_or_scipy(tmp_
     report and the index): none of xarray, pandas, dask.array or scipy is
     imported, and the store reads back whole (README, Speed: their imports
     were most of a warm sweep's start). The names are taken at exit, by an
-    atexit handler, as the run's own ``_leave`` runs them."""
+    atexit handler, as the run's own ``_leave`` runs them. (Where the sweep's
+    kernel cannot be compiled ahead of time, no C compiler, numba's JIT is
+    imported instead, and numba imports scipy: then scipy is allowed.)"""
     root = tmp_path / "data"
     code = ("import atexit, runpy, sys\n"
-            "heavy = ('xarray', 'pandas', 'dask.array', 'scipy')\n"
-            "atexit.register(lambda: print('imported:', sorted(m for m in sys.modules\n"
-            "                                                  if m in heavy or m.startswith(tuple(h + '.' for h in heavy)))))\n"
+            "def heavy():\n"
+            "    names = ('xarray', 'pandas', 'dask.array') + (() if 'numba' in sys.modules else ('scipy',))\n"
+            "    return sorted(m for m in sys.modules if m in names or m.startswith(tuple(n + '.' for n in names)))\n"
+            "atexit.register(lambda: print('imported:', heavy()))\n"
             "sys.argv = ['pipeline'] + sys.argv[1:]\n"
             "runpy.run_module('pipeline', run_name='__main__', alter_sys=True)\n")
     overrides = ["stage=timedomain", f"store.root={root}", "timedomain.spindle_speed.step=300",
