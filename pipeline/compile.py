@@ -391,25 +391,19 @@ def _compile(cc, build: Path) -> None:
     if not all(hasattr(cc, name) for name in steps):
         cc.compile()
         return
+    from .sweep import Background
+
     build_dir = str(build / "pycc")
     os.mkdir(build_dir)
     cc._toolchain.verbose = cc.verbose
     mixins: dict = {}
-
-    def compile_mixins():
-        try:
-            mixins["objects"] = cc._compile_mixins(build_dir)
-        except BaseException as exc:  # noqa: BLE001 - re-raised below, in this thread
-            mixins["error"] = exc
-
-    thread = threading.Thread(target=compile_mixins, name="pycc-mixins", daemon=True)
-    thread.start()
+    background = Background(warm=lambda: mixins.update(objects=cc._compile_mixins(build_dir)))
     try:
         objects, dll_exports = cc._compile_object_files(build_dir)
-    finally:
-        thread.join()
-    if "error" in mixins:
-        raise mixins["error"]
+    except BaseException:  # the object file's error is the one to report; the wrappers' build is let end
+        background.thread.join()
+        raise
+    background.result()  # raises what the wrappers' build raised
     tc = cc._toolchain
     tc.link_shared(os.path.join(cc._output_dir, cc._output_file), objects + mixins["objects"],
                    tc.get_python_libraries(), tc.get_python_library_dirs(), export_symbols=dll_exports,

@@ -623,10 +623,8 @@ def test_a_whole_sweep_process_imports_no_xarray_pandas_dask_array_or_scipy(tmp_
             "atexit.register(lambda: print('imported:', heavy()))\n"
             "sys.argv = ['pipeline'] + sys.argv[1:]\n"
             "runpy.run_module('pipeline', run_name='__main__', alter_sys=True)\n")
-    overrides = ["stage=timedomain", f"store.root={root}", "timedomain.spindle_speed.step=300",
-                 "timedomain.chip_width.step=0.5", "timedomain.chunk=4", "timedomain.dt=2e-4"]
-    proc = subprocess.run([sys.executable, "-c", code, *overrides], capture_output=True, text=True, cwd=REPO,
-                          timeout=300)
+    proc = subprocess.run([sys.executable, "-c", code, "stage=timedomain", f"store.root={root}", *PLUMBING],
+                          capture_output=True, text=True, cwd=REPO, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert "imported: []" in proc.stdout, proc.stdout
     assert "110 cuts computed" in proc.stdout, proc.stdout
