@@ -63,6 +63,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .physics.jit import sources_digest
+
 #: where numba caches the kernels of pipeline.physics by default (``cache=True``)
 PHYSICS = Path(__file__).parent / "physics"
 CACHE = PHYSICS / "__pycache__"
@@ -128,10 +130,7 @@ def _environment() -> str:
 
 def _sources(physics: Path) -> str:
     """Digest of every source file of pipeline/physics (``physics``)."""
-    h = hashlib.sha256()
-    for f in sorted(physics.glob("*.py")):
-        h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
-    return h.hexdigest()[:16]
+    return sources_digest(physics)
 
 
 def _fingerprint(physics: Path | None = None) -> str:

@@ -17,11 +17,22 @@ held outside this package is typed as its numba object by code numba
 compiles after ``materialize`` (code compiled by numba's own decorator
 before any kernel of this package ran should call ``materialize()`` first).
 Kernels of this package are decorated with ``njit`` from here.
+
+numba keys a cached kernel by its own file's modification time and size
+only, but a kernel compiles in the functions of other files it calls (the
+joint laws of ``kernel_laws`` inlined into the integrators and the lane
+engine): after an edit or a pull that changed only those, numba would load
+the old machine code and the engine would compute with the old law. So
+``njit`` adds the digest of every source file of the kernel's folder
+(``sources_digest``) to the stamp numba's cache index is checked against:
+any change of the package's sources recompiles its kernels.
 """
 from __future__ import annotations
 
+import hashlib
 import sys
 import threading
+from pathlib import Path
 
 _PACKAGE = __name__.split(".")[0]
 _lock = threading.RLock()
@@ -78,12 +89,38 @@ def _decorate(make, func):
         return lazy
 
 
+def sources_digest(folder: Path) -> str:
+    """Digest of every ``*.py`` file of ``folder`` (names and contents)."""
+    h = hashlib.sha256()
+    for f in sorted(Path(folder).glob("*.py")):
+        h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
+_digests: dict[str, str] = {}  # folder -> sources_digest, taken once per process
+
+
+def _stamp_with_sources(dispatcher, func):
+    """Add the digest of the sources of ``func``'s folder to the stamp of
+    ``dispatcher``'s cache index (module docstring). numba keeps the stamp as
+    ``_cache._cache_file._source_stamp``; a numba without it keeps its own."""
+    cache_file = getattr(getattr(dispatcher, "_cache", None), "_cache_file", None)
+    if cache_file is None or not hasattr(cache_file, "_source_stamp"):
+        return dispatcher
+    folder = str(Path(func.__code__.co_filename).resolve().parent)
+    with _lock:
+        if folder not in _digests:
+            _digests[folder] = sources_digest(Path(folder))
+    cache_file._source_stamp = (cache_file._source_stamp, _digests[folder])
+    return dispatcher
+
+
 def njit(*args, **options):
     """``numba.njit`` (bare, or with options), applied when numba is first needed."""
     def make(f):
         import numba
 
-        return numba.njit(**options)(f)
+        return _stamp_with_sources(numba.njit(**options)(f), f)
     if args and callable(args[0]) and not options:
         return _decorate(make, args[0])
     if args:

@@ -287,6 +287,33 @@ def test_a_placeholder_held_outside_the_package_is_typed_as_numbas_dispatcher():
     assert _python(code) == ["Lazy", "True", "False"]
 
 
+def test_a_cached_kernel_is_compiled_again_when_a_function_it_inlines_changes(tmp_path):
+    """numba keys a cached kernel by its own file only; a kernel that inlines a
+    function of another file of its package (the joint laws) must not come back
+    from the cache with the old function once only that file changed."""
+    pkg = tmp_path / "kernels"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "law.py").write_text(
+        "from pipeline.physics.jit import njit\n"
+        "@njit(cache=True)\n"
+        "def force(d):\n"
+        "    return 1.0 * d\n")
+    (pkg / "engine.py").write_text(
+        "from pipeline.physics.jit import njit\n"
+        "from .law import force\n"
+        "@njit(cache=True)\n"
+        "def run(d):\n"
+        "    return force(d) + 0.5\n")
+    code = (f"import sys; sys.path.insert(0, {str(tmp_path)!r})\n"
+            "from kernels.engine import run\n"
+            "print(run(2.0), sum(run.stats.cache_hits.values()))\n")
+    assert _python(code) == ["2.5", "0"]
+    assert _python(code) == ["2.5", "1"]  # from the cache
+    (pkg / "law.py").write_text((pkg / "law.py").read_text().replace("1.0 * d", "3.0 * d"))
+    assert _python(code) == ["6.5", "0"]  # engine.py unchanged: numba alone would load 2.5's code
+
+
 def test_a_build_that_fails_here_is_recorded_and_not_tried_again(ahead, tmp_path, monkeypatch):
     """No C compiler (or a read-only folder): the compiling process records why,
     later runs do not start it again for these sources, and the sweep runs
