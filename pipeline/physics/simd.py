@@ -13,7 +13,12 @@ def vector_hints(typingctx):
     callers pass distinct arrays; without it the vectorizer cannot prove that
     the gathers of the joint table or the ring loads do not alias the lane
     state) and ``prefer-vector-width=512`` (LLVM's default for AVX-512 cores
-    is 256 bits)."""
+    is 256 bits), and ``prefer-no-gather``: the lanes' loads from the joint
+    table become scalar loads and inserts instead of ``vgatherqpd``. That
+    gives the same values (a load is a load) and made the tabulated law's
+    kernel 1.4-1.6x faster on AMD Zen 4 (see README, Speed), whose gathers are
+    microcoded and slow, as they are on Intel cores since the Gather Data
+    Sampling mitigation (why LLVM has this tuning flag)."""
     from llvmlite import ir
     from numba import types
 
@@ -23,8 +28,25 @@ def vector_hints(typingctx):
             if isinstance(a.type, ir.PointerType) and a.name.startswith("arg.") and a.name.endswith(".4"):
                 a.add_attribute("noalias")
         set.add(fn.attributes, '"prefer-vector-width"="512"')
+        features = target_features(context.codegen())
+        if features is not None:
+            set.add(fn.attributes, f'"target-features"="{features}"')
         return context.get_dummy_value()
     return types.none(), codegen
+
+
+def target_features(codegen) -> str | None:
+    """The LLVM feature string of a kernel, or None to keep its target
+    machine's: on x86, the target machine's features (a function's
+    ``target-features`` replaces them, it does not add to them; numba keeps
+    them as ``_tm_features``, the host's for its JIT and for
+    ``pipeline.compile``'s builds; empty means the CPU name's own) and
+    ``+prefer-no-gather`` (an x86 tuning flag; elsewhere None)."""
+    triple = str(getattr(getattr(codegen, "_llvm_module", None), "triple", "") or "")
+    if triple.split("-")[0] not in ("x86_64", "i386", "i686"):
+        return None
+    features = str(getattr(codegen, "_tm_features", "") or "")
+    return ",".join(f for f in (features, "+prefer-no-gather") if f)
 
 
 @intrinsic
