@@ -172,13 +172,20 @@ def evaluate_kernel_law(code: int, params: np.ndarray, d: float) -> tuple[float,
 #: PPOLY evaluated by bisection (the lane engine's fallback when a deflection
 #: crossed more than one break within one stage)
 PPOLY_BISECT = 3
+#: PPOLY on the interval of the previous evaluation, with its coefficients
+#: kept by the lane (no table read; the lane engine's fast step)
+PPOLY_STAY = 4
 #: masks that keep the lane engine's indices provably >= 0 (no wraparound test)
 LANE_IDX = 0x3FFFFFFF
 
 
 @njit(cache=True, nogil=True, error_model="numpy", boundscheck=False)
-def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh):
-    """Joint force of one lane: (force, interval, its bounds, verified).
+def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf):
+    """Joint force of one lane: (force, interval, its bounds, verified, the
+    interval's coefficients ``cf``).
+
+    ``cf`` = (a, b, c, e, origin) of the interval ``lo`` (piecewise cubic;
+    the other laws pass it through).
 
     HERTZ, LINEAR: the expressions of ``law_force``.
 
@@ -192,18 +199,27 @@ def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh):
     for finite t; at d = x_first, interval 0 gives e, as the scalar left
     extension does).
 
-    PPOLY: the interval ``lo`` with bounds [xl, xh) moved by at most one; of
-    the new bounds one is known (xl or xh) and the other is gathered, and the
+    PPOLY: the interval ``lo`` with bounds [xl, xh) moved by at most one; the
+    new row's bounds and coefficients are read (one row index per lane, so
+    one index to move from the vector to a register for the 6 loads), and the
     bracket lb <= d < ub verifies the move (a move by more, an infinite or a
     NaN deflection fails it: the caller redoes the step with PPOLY_BISECT).
     PPOLY_BISECT: ``ppoly_eval``, with a branchless bisection (the same
-    interval: the bracket is unique)."""
+    interval: the bracket is unique).
+    PPOLY_STAY: the interval ``lo`` and the coefficients ``cf``, verified by
+    xl <= d < xh: when that holds it is PPOLY's result with i = lo, bit for
+    bit (same test, same coefficients, same expression)."""
     always_inline()
     if code == HERTZ:
         up, dn = hertz_compressions(k1, d)
-        return k0 * (up * math.sqrt(up) - dn * math.sqrt(dn)), lo, xl, xh, True
+        return k0 * (up * math.sqrt(up) - dn * math.sqrt(dn)), lo, xl, xh, True, cf
     if code == LINEAR:
-        return k0 * d, lo, xl, xh, True
+        return k0 * d, lo, xl, xh, True, cf
+    if code == PPOLY_STAY:
+        a, b, c, e, x0 = cf
+        t = d - x0
+        ok = (xl <= d) & (d < xh) & (d > -np.inf)
+        return ((a * t + b) * t + c) * t + e, lo, xl, xh, ok, cf
     n, x_first, x_last, f_l, s_l, f_r, s_r, nit = pc
     if code == PPOLY:
         i = lo
@@ -215,27 +231,16 @@ def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh):
             i = -1
         if i > n:
             i = n
-        k = lo + 1  # row whose lb is the unknown new bound (any row when staying)
-        if i < lo:
-            k = lo
-        if i > lo:
-            k = lo + 3
-        g = tab[(8 * k) & LANE_IDX]
-        lb = xl
-        ub = xh
-        if i < lo:
-            lb = g
-            ub = xl
-        if i > lo:
-            lb = xh
-            ub = g
+        o = (8 * (i + 1)) & LANE_IDX
+        lb = tab[o]
+        ub = tab[o + 1]
         ok = (lb <= d) & (d < ub) & (d > -np.inf)
         x0 = lb
         if i == -1:
             x0 = ub
-        o = (8 * (i + 1)) & LANE_IDX
         t = d - x0
-        return ((tab[o + 2] * t + tab[o + 3]) * t + tab[o + 4]) * t + tab[o + 5], i, lb, ub, ok
+        a, b, c, e = tab[o + 2], tab[o + 3], tab[o + 4], tab[o + 5]
+        return ((a * t + b) * t + c) * t + e, i, lb, ub, ok, (a, b, c, e, x0)
     # PPOLY_BISECT: the scalar law's interval
     if d <= x_first:
         i = -1
@@ -254,7 +259,7 @@ def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh):
         t = d - tab[o + 6]
         f = ((tab[o + 2] * t + tab[o + 3]) * t + tab[o + 4]) * t + tab[o + 5]
     o = (8 * (i + 1)) & LANE_IDX
-    return f, i, tab[o], tab[o + 1], True
+    return f, i, tab[o], tab[o + 1], True, (tab[o + 2], tab[o + 3], tab[o + 4], tab[o + 5], tab[o + 6])
 
 
 def lane_table(code, lp):

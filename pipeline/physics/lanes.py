@@ -61,22 +61,33 @@ length.
 
 The tabulated (piecewise-cubic) law needs the interval of each deflection;
 the scalar code bisects. A lane keeps, per joint, the interval of its previous
-evaluation and its bounds, moves it by at most one interval (one new bound is
-gathered, the other is the old one), gathers the 4 coefficients of the new
-interval and checks the bracket ``x_i <= d < x_(i+1)``; the interval that
-passes is unique, so it is the one bisection finds (the linear extensions
-beyond the table are two more intervals, see ``_force``). A lane whose
+evaluation, its bounds and its 4 coefficients. A step is first tried on
+these intervals with the kept coefficients (``PPOLY_STAY``: no table reads),
+checking the bracket ``x_i <= d < x_(i+1)`` at every stage; if every lane of
+the group passes, that is the step (the interval that passes is unique, so it
+is the one bisection finds, and its coefficients are the table's). Otherwise
+the group's step is done again from the state kept before it (``PPOLY``): each
+evaluation moves the interval by at most one, reads the new row's bounds and
+coefficients from the table and checks the bracket (the linear extensions
+beyond the table are two more intervals, see ``kernel_laws.lane_force``); and
+the next try of the fast step waits 1, 2, 4, ... up to ``_STAY_WAIT`` steps
+(a chattering group leaves its intervals at most steps). A lane whose
 deflection crossed more than one break within one stage (about 1 % of the
-lane-steps on the paper grid with a 1 um table: violent chatter) fails the
-check, and its step is redone in scalar form with the scalar law from the
-state kept before the step.
+lane-steps on the paper grid with a 1 um table: violent chatter) fails that
+check too, and its step is redone in scalar form with the scalar law from the
+state kept before the step. On bench_kernel's slice of the paper grid the fast
+step is taken in 38 % of the group steps from the step start and in 69 % from
+the static start.
 
 Machine code
 ------------
 On AVX-512 the step loop is vectorized 8 doubles wide (zmm): 16 ``vsqrtpd``
 per 8 lanes for the Hertz law (2 joints x 2 rows x 4 stages), no ``vfmadd``
-(checked with ``dispatcher.inspect_asm``), 40 ``vgatherqpd`` per 8 lanes for
-the tabulated law. The Hertz kernel is bound by the divider: 16 square roots
+(checked with ``dispatcher.inspect_asm``). The tabulated law reads 40 table
+entries per 8 lanes and step (per joint and stage the new bound and the 4
+coefficients); the kernels are compiled with LLVM's ``prefer-no-gather``
+(``simd.vector_hints``), so these are scalar loads inserted into the vectors
+rather than ``vgatherqpd``, which are microcoded and slower. The Hertz kernel is bound by the divider: 16 square roots
 per step at about 0.9 ns per zmm element on the development machine, i.e.
 about 14.4 ns per step; the kernel runs within a few per cent of that.
 
@@ -106,7 +117,7 @@ import numpy as np
 from .cut import CutProblem, criterion, empty_outputs, peak_frequency
 from .integrator import lagrange4
 from .jit import njit
-from .kernel_laws import HERTZ, LANE_IDX as _IDX, LINEAR, PPOLY, PPOLY_BISECT, lane_force, lane_table
+from .kernel_laws import HERTZ, LANE_IDX as _IDX, LINEAR, PPOLY, PPOLY_BISECT, PPOLY_STAY, lane_force, lane_table
 from .simd import always_inline, vector_hints
 
 __all__ = ["run_lanes", "LANES"]
@@ -130,11 +141,15 @@ _WB0, _WB1, _WB2, _WB3, _WC0, _WC1, _WC2, _WC3, _SH = 30, 31, 32, 33, 34, 35, 36
 _NL, _W1, _IAP, _IAE = 39, 40, 41, 42        # per-lane sample bounds (as doubles)
 _ACC, _SY, _YM, _ST, _P2P, _DONE = 43, 44, 45, 46, 47, 48  # spectral windows
 _CUT, _PH, _RLO, _RHI, _RLOST, _NG, _THR, _QLO, _QHI, _DEC = 49, 50, 51, 52, 53, 54, 55, 56, 57, 58  # early stop
-_NROWS = 59
+_CF1, _CF2 = 59, 64                          # coefficients of the law intervals (5 rows each)
+_NROWS = 69
 #: early stop: a lane is decided unstable after this many consecutive revolutions
 #: with lost contact and half peak-to-peak > _EARLY_GAIN * r1 * A_first
 _EARLY_REVS = 5
 _EARLY_GAIN = 2.0
+#: tabulated law: after a fast step in which a lane left its interval, the next
+#: try waits 1, 2, 4, ... up to this many steps (a group that chatters tries rarely)
+_STAY_WAIT = 64
 
 
 # ---------------------------------------------------------------------------
@@ -143,17 +158,17 @@ _EARLY_GAIN = 2.0
 @njit(**_JIT)
 def _accel(st, code, k0, k1, tab, pc, q1, q2, v1, v2, force, j1):
     always_inline()
-    lo1, xl1, xh1, lo2, xl2, xh2, ok = j1
+    lo1, xl1, xh1, lo2, xl2, xh2, ok, cf1, cf2 = j1
     d1 = st[4] * q1 + st[5] * q2
     d2 = st[6] * q1 + st[7] * q2
-    F1, lo1, xl1, xh1, ok1 = lane_force(code, k0, k1, tab, pc, d1, lo1, xl1, xh1)
-    F2, lo2, xl2, xh2, ok2 = lane_force(code, k0, k1, tab, pc, d2, lo2, xl2, xh2)
+    F1, lo1, xl1, xh1, ok1, cf1 = lane_force(code, k0, k1, tab, pc, d1, lo1, xl1, xh1, cf1)
+    F2, lo2, xl2, xh2, ok2, cf2 = lane_force(code, k0, k1, tab, pc, d2, lo2, xl2, xh2, cf2)
     f1 = F1 + st[10] * (st[4] * v1 + st[5] * v2)
     f2 = F2 + st[11] * (st[6] * v1 + st[7] * v2)
     g1 = st[8] * force - (st[4] * f1 + st[6] * f2)
     g2 = st[9] * force - (st[5] * f1 + st[7] * f2)
     return (st[0] * g1 + st[1] * g2, st[2] * g1 + st[3] * g2,
-            (lo1, xl1, xh1, lo2, xl2, xh2, ok & ok1 & ok2))
+            (lo1, xl1, xh1, lo2, xl2, xh2, ok & ok1 & ok2, cf1, cf2))
 
 
 @njit(**_JIT)
@@ -169,7 +184,8 @@ def _cut_force(st, gain, h0, q1, q2, rdel):
 @njit(**_JIT)
 def _step(st, code, k0, k1, tab, pc, q1, q2, v1, v2, dt, gain, h0, ra, rb, rc, j):
     """One RK4 step of one lane (integrator.rk4_step without external force);
-    j = the law intervals (lo1, xl1, xh1, lo2, xl2, xh2, verified)."""
+    j = the law intervals (lo1, xl1, xh1, lo2, xl2, xh2, verified, their
+    coefficients cf1, cf2)."""
     always_inline()
     hdt = 0.5 * dt
     a1, a2, j = _accel(st, code, k0, k1, tab, pc, q1, q2, v1, v2,
@@ -200,18 +216,45 @@ def _step(st, code, k0, k1, tab, pc, q1, q2, v1, v2, dt, gain, h0, ra, rb, rc, j
 
 
 @njit(**_JIT)
+def _advance(st, code, k0, k1, tab, pc, h0, dt, S, R, l, s0, s1, s2, s3, s4):
+    """One step of lane l from its state in S, the surface's stencil from the
+    ring slots s0..s4 (see the module docstring): the new state, the delayed
+    surface at t + dt/2 and t + dt, the law intervals."""
+    always_inline()
+    L = _L
+    r0_ = R[s0 + l]
+    r1_ = R[s1 + l]
+    r2_ = R[s2 + l]
+    r3_ = R[s3 + l]
+    r4_ = R[s4 + l]
+    rdb = (S[_WB0 * L + l] * r0_ + S[_WB1 * L + l] * r1_ + S[_WB2 * L + l] * r2_
+           + S[_WB3 * L + l] * r3_)
+    sh = S[_SH * L + l] != 0.0
+    rdc = (S[_WC0 * L + l] * (r1_ if sh else r0_) + S[_WC1 * L + l] * (r2_ if sh else r1_)
+           + S[_WC2 * L + l] * (r3_ if sh else r2_) + S[_WC3 * L + l] * (r4_ if sh else r3_))
+    q1, q2, v1, v2, j = _step(st, code, k0, k1, tab, pc,
+                              S[_Q1 * L + l], S[_Q2 * L + l], S[_V1 * L + l], S[_V2 * L + l],
+                              dt, S[_GAIN * L + l], h0, S[_RD * L + l], rdb, rdc, _load_j(S, l))
+    return q1, q2, v1, v2, rdb, rdc, j
+
+
+@njit(**_JIT)
 def _load_j(S, l):
     always_inline()
     L = _L
     return (int(S[_LO1 * L + l]), S[_XL1 * L + l], S[_XH1 * L + l],
-            int(S[_LO2 * L + l]), S[_XL2 * L + l], S[_XH2 * L + l], True)
+            int(S[_LO2 * L + l]), S[_XL2 * L + l], S[_XH2 * L + l], True,
+            (S[_CF1 * L + l], S[(_CF1 + 1) * L + l], S[(_CF1 + 2) * L + l], S[(_CF1 + 3) * L + l],
+             S[(_CF1 + 4) * L + l]),
+            (S[_CF2 * L + l], S[(_CF2 + 1) * L + l], S[(_CF2 + 2) * L + l], S[(_CF2 + 3) * L + l],
+             S[(_CF2 + 4) * L + l]))
 
 
 @njit(**_JIT)
 def _store_j(S, l, j):
     always_inline()
     L = _L
-    lo1, xl1, xh1, lo2, xl2, xh2, ok = j
+    lo1, xl1, xh1, lo2, xl2, xh2, ok, cf1, cf2 = j
     S[_LO1 * L + l] = lo1
     S[_XL1 * L + l] = xl1
     S[_XH1 * L + l] = xh1
@@ -219,6 +262,9 @@ def _store_j(S, l, j):
     S[_XL2 * L + l] = xl2
     S[_XH2 * L + l] = xh2
     S[_OK * L + l] = 1.0 if ok else 0.0
+    for k in range(5):
+        S[(_CF1 + k) * L + l] = cf1[k]
+        S[(_CF2 + k) * L + l] = cf2[k]
 
 
 @njit(**_JIT)
@@ -335,11 +381,14 @@ def _setup(st, code, k0, k1, tab, pc, h0, delays, nsteps, gains, q0, r_init, S, 
         S[_QLO * L + l] = np.inf
         S[_QHI * L + l] = -np.inf
         S[_DEC * L + l] = 0.0
-        j = (0, 0.0, 0.0, 0, 0.0, 0.0, True)
+        cf = (0.0, 0.0, 0.0, 0.0, 0.0)
+        j = (0, 0.0, 0.0, 0, 0.0, 0.0, True, cf, cf)
         if code == PPOLY:  # start intervals by bisection
-            _, lo1, xl1, xh1, _ = lane_force(PPOLY_BISECT, k0, k1, tab, pc, st[4] * q1 + st[5] * q2, 0, 0.0, 0.0)
-            _, lo2, xl2, xh2, _ = lane_force(PPOLY_BISECT, k0, k1, tab, pc, st[6] * q1 + st[7] * q2, 0, 0.0, 0.0)
-            j = (lo1, xl1, xh1, lo2, xl2, xh2, True)
+            _, lo1, xl1, xh1, _, cf1 = lane_force(PPOLY_BISECT, k0, k1, tab, pc, st[4] * q1 + st[5] * q2,
+                                                  0, 0.0, 0.0, cf)
+            _, lo2, xl2, xh2, _, cf2 = lane_force(PPOLY_BISECT, k0, k1, tab, pc, st[6] * q1 + st[7] * q2,
+                                                  0, 0.0, 0.0, cf)
+            j = (lo1, xl1, xh1, lo2, xl2, xh2, True, cf1, cf2)
         _store_j(S, l, j)
     return af_end, ap_start
 
@@ -353,6 +402,8 @@ def _integrate(st, code, k0, k1, tab, pc, h0, dt, n_max, off0, af_end, ap_start,
     pm = (R.shape[0] // L - 1) & _IDX
     p0 = st[8]
     p1 = st[9]
+    retry = 0  # tabulated law: the step of the next try of the fast step, and the wait after a miss
+    wait = 1
     for n in range(n_max):
         s0 = (n & pm) * L
         s1 = ((n + 1) & pm) * L
@@ -361,43 +412,52 @@ def _integrate(st, code, k0, k1, tab, pc, h0, dt, n_max, off0, af_end, ap_start,
         s4 = ((n + 4) & pm) * L
         i = n + 1  # sample index of x_P after the step
         fi = float(i)
-        for l in range(L):
-            r0_ = R[s0 + l]
-            r1_ = R[s1 + l]
-            r2_ = R[s2 + l]
-            r3_ = R[s3 + l]
-            r4_ = R[s4 + l]
-            rdb = (S[_WB0 * L + l] * r0_ + S[_WB1 * L + l] * r1_ + S[_WB2 * L + l] * r2_
-                   + S[_WB3 * L + l] * r3_)
-            sh = S[_SH * L + l] != 0.0
-            rdc = (S[_WC0 * L + l] * (r1_ if sh else r0_) + S[_WC1 * L + l] * (r2_ if sh else r1_)
-                   + S[_WC2 * L + l] * (r3_ if sh else r2_) + S[_WC3 * L + l] * (r4_ if sh else r3_))
-            q1, q2, v1, v2, j = _step(st, code, k0, k1, tab, pc,
-                                      S[_Q1 * L + l], S[_Q2 * L + l], S[_V1 * L + l], S[_V2 * L + l],
-                                      dt, S[_GAIN * L + l], h0, S[_RD * L + l], rdb, rdc,
-                                      _load_j(S, l))
-            if code == PPOLY:  # keep the old state until the intervals are verified
-                S[_N1 * L + l] = q1
-                S[_N2 * L + l] = q2
-                S[_N3 * L + l] = v1
-                S[_N4 * L + l] = v2
-                S[_RDB * L + l] = rdb
-                S[_RDC * L + l] = rdc
-                _store_j(S, l, j)
-            else:
+        if code != PPOLY:
+            for l in range(L):
+                q1, q2, v1, v2, rdb, rdc, j = _advance(st, code, k0, k1, tab, pc, h0, dt, S, R, l,
+                                                       s0, s1, s2, s3, s4)
                 _finish(S, l, q1, q2, v1, v2, rdc, fi, h0, p0, p1, early, r1)
-        if code == PPOLY:
-            for l in range(L):  # an interval moved by more than one: redo by bisection
-                if S[_OK * L + l] == 0.0:
-                    q1, q2, v1, v2, j = _step(st, PPOLY_BISECT, k0, k1, tab, pc,
-                                              S[_Q1 * L + l], S[_Q2 * L + l], S[_V1 * L + l],
-                                              S[_V2 * L + l], dt, S[_GAIN * L + l], h0, S[_RD * L + l],
-                                              S[_RDB * L + l], S[_RDC * L + l], _load_j(S, l))
+        else:  # keep the old state until the intervals are verified
+            stay = n >= retry
+            if stay:  # every lane on its intervals, with their coefficients kept (no table reads)
+                moved = 0
+                for l in range(L):
+                    q1, q2, v1, v2, rdb, rdc, j = _advance(st, PPOLY_STAY, k0, k1, tab, pc, h0, dt, S, R, l,
+                                                           s0, s1, s2, s3, s4)
                     S[_N1 * L + l] = q1
                     S[_N2 * L + l] = q2
                     S[_N3 * L + l] = v1
                     S[_N4 * L + l] = v2
+                    S[_RDC * L + l] = rdc
+                    moved += 0 if j[6] else 1
+                if moved == 0:
+                    wait = 1
+                else:  # a lane left an interval: the step again with table reads, and a wait
+                    stay = False
+                    retry = n + wait
+                    wait = min(2 * wait, _STAY_WAIT)
+            if not stay:
+                for l in range(L):
+                    q1, q2, v1, v2, rdb, rdc, j = _advance(st, PPOLY, k0, k1, tab, pc, h0, dt, S, R, l,
+                                                           s0, s1, s2, s3, s4)
+                    S[_N1 * L + l] = q1
+                    S[_N2 * L + l] = q2
+                    S[_N3 * L + l] = v1
+                    S[_N4 * L + l] = v2
+                    S[_RDB * L + l] = rdb
+                    S[_RDC * L + l] = rdc
                     _store_j(S, l, j)
+                for l in range(L):  # an interval moved by more than one: redo by bisection
+                    if S[_OK * L + l] == 0.0:
+                        q1, q2, v1, v2, j = _step(st, PPOLY_BISECT, k0, k1, tab, pc,
+                                                  S[_Q1 * L + l], S[_Q2 * L + l], S[_V1 * L + l],
+                                                  S[_V2 * L + l], dt, S[_GAIN * L + l], h0, S[_RD * L + l],
+                                                  S[_RDB * L + l], S[_RDC * L + l], _load_j(S, l))
+                        S[_N1 * L + l] = q1
+                        S[_N2 * L + l] = q2
+                        S[_N3 * L + l] = v1
+                        S[_N4 * L + l] = v2
+                        _store_j(S, l, j)
             for l in range(L):
                 _finish(S, l, S[_N1 * L + l], S[_N2 * L + l], S[_N3 * L + l], S[_N4 * L + l],
                         S[_RDC * L + l], fi, h0, p0, p1, early, r1)
