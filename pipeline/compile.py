@@ -73,9 +73,19 @@ _EXT = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
 
 
 def cold() -> bool:
-    """No compiled kernel is cached at all (a fresh clone, or a cleared cache):
-    what the run's one-line notice says."""
-    return not any(CACHE.glob("*.nbi"))
+    """No kernel compiled from these physics sources is cached (a fresh clone,
+    a cleared cache, or sources changed since): what the run's one-line notice
+    says. numba's index of each cached kernel holds the digest of the physics
+    sources it was compiled from (``physics.jit``), as a plain string in the
+    pickle, so it is found without importing numba."""
+    digest = sources_digest(PHYSICS).encode()
+    for index in CACHE.glob("*.nbi"):
+        try:
+            if digest in index.read_bytes():
+                return False
+        except OSError:
+            continue
+    return True
 
 
 # ---------------------------------------------------------------------------

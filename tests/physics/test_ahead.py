@@ -314,6 +314,26 @@ def test_a_cached_kernel_is_compiled_again_when_a_function_it_inlines_changes(tm
     assert _python(code) == ["6.5", "0"]  # engine.py unchanged: numba alone would load 2.5's code
 
 
+def test_the_first_run_notice_looks_for_kernels_of_these_sources(tmp_path, monkeypatch):
+    """cold(): no cached kernel at all, or only kernels of other sources (after
+    a pull), means compiling; a kernel of these sources means not."""
+    assert cut.criterion(1.0, 1.0, 1.0, 1.0, 1.0, 0.0) in (True, False)  # compiled or loaded: indexed now
+    digest = compile_kernels.sources_digest(compile_kernels.PHYSICS).encode()
+    ours = [f for f in compile_kernels.CACHE.glob("*.nbi") if digest in f.read_bytes()]
+    assert ours and not compile_kernels.cold()
+    monkeypatch.setattr(compile_kernels, "CACHE", tmp_path)
+    assert compile_kernels.cold()
+    (tmp_path / "old.nbi").write_bytes(ours[0].read_bytes().replace(digest, b"0" * len(digest)))
+    lines = []
+    from pipeline.run import _announce_compile
+
+    _announce_compile(lines.append)
+    assert compile_kernels.cold() and len(lines) == 1 and "compiling" in lines[0]
+    shutil.copy(ours[0], tmp_path / "ours.nbi")
+    _announce_compile(lines.append)
+    assert not compile_kernels.cold() and len(lines) == 1
+
+
 def test_a_build_that_fails_here_is_recorded_and_not_tried_again(ahead, tmp_path, monkeypatch):
     """No C compiler (or a read-only folder): the compiling process records why,
     later runs do not start it again for these sources, and the sweep runs
