@@ -406,7 +406,11 @@ def _compile(cc, build: Path) -> None:
     os.mkdir(build_dir)
     cc._toolchain.verbose = cc.verbose
     mixins: dict = {}
-    background = Background(warm=lambda: mixins.update(objects=cc._compile_mixins(build_dir)))
+
+    def wrappers():
+        _yield_the_cpu()
+        mixins.update(objects=cc._compile_mixins(build_dir))
+    background = Background(warm=wrappers)
     try:
         objects, dll_exports = cc._compile_object_files(build_dir)
     except BaseException:  # the object file's error is the one to report; the wrappers' build is let end
@@ -417,6 +421,20 @@ def _compile(cc, build: Path) -> None:
     tc.link_shared(os.path.join(cc._output_dir, cc._output_file), objects + mixins["objects"],
                    tc.get_python_libraries(), tc.get_python_library_dirs(), export_symbols=dll_exports,
                    extra_ldflags=cc._get_extra_ldflags())
+
+
+def _yield_the_cpu() -> None:
+    """Lower the priority of the calling thread and of the processes it starts
+    (Linux: a thread's nice value is its own, and its children inherit it).
+    The C wrappers' build has 9 s of slack beside the object file; at nice 10
+    it takes a core only when the run's stages and numba leave one free
+    (a first run has three CPU-bound tasks for the 2 cores then). Elsewhere
+    ``os.nice`` would lower the whole process: nothing is done."""
+    if sys.platform.startswith("linux"):
+        try:
+            os.nice(10)
+        except OSError:
+            pass
 
 
 def _remove_older(path: Path, code: int, early_stop: bool) -> None:

@@ -334,6 +334,28 @@ def test_the_first_run_notice_looks_for_kernels_of_these_sources(tmp_path, monke
     assert not compile_kernels.cold() and len(lines) == 1
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="a thread's own nice value is Linux's")
+def test_the_wrappers_build_yields_the_cpu_but_the_object_files_does_not():
+    """_yield_the_cpu lowers the priority of its thread and of what that thread
+    starts (the C compiler), not of the thread that runs numba and LLVM."""
+    import os
+
+    before = os.getpriority(os.PRIO_PROCESS, 0)
+    seen = {}
+
+    def wrappers():
+        compile_kernels._yield_the_cpu()
+        seen["thread"] = os.getpriority(os.PRIO_PROCESS, 0)
+        seen["child"] = subprocess.run([sys.executable, "-c", "import os; print(os.nice(0))"],
+                                       capture_output=True, text=True, check=True).stdout.strip()
+    t = threading.Thread(target=wrappers)
+    t.start()
+    t.join()
+    expected = min(before + 10, 19)
+    assert seen == {"thread": expected, "child": str(expected)}
+    assert os.getpriority(os.PRIO_PROCESS, 0) == before
+
+
 def test_a_build_that_fails_here_is_recorded_and_not_tried_again(ahead, tmp_path, monkeypatch):
     """No C compiler (or a read-only folder): the compiling process records why,
     later runs do not start it again for these sources, and the sweep runs
