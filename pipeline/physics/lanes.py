@@ -239,6 +239,18 @@ def _advance(st, code, k0, k1, tab, pc, h0, dt, S, R, l, s0, s1, s2, s3, s4):
 
 
 @njit(**_JIT)
+def _keep(S, l, q1, q2, v1, v2):
+    """The state after the step of lane l, kept apart from its state before it
+    until the step is verified (tabulated law)."""
+    always_inline()
+    L = _L
+    S[_N1 * L + l] = q1
+    S[_N2 * L + l] = q2
+    S[_N3 * L + l] = v1
+    S[_N4 * L + l] = v2
+
+
+@njit(**_JIT)
 def _load_j(S, l):
     always_inline()
     L = _L
@@ -424,10 +436,7 @@ def _integrate(st, code, k0, k1, tab, pc, h0, dt, n_max, off0, af_end, ap_start,
                 for l in range(L):
                     q1, q2, v1, v2, rdb, rdc, j = _advance(st, PPOLY_STAY, k0, k1, tab, pc, h0, dt, S, R, l,
                                                            s0, s1, s2, s3, s4)
-                    S[_N1 * L + l] = q1
-                    S[_N2 * L + l] = q2
-                    S[_N3 * L + l] = v1
-                    S[_N4 * L + l] = v2
+                    _keep(S, l, q1, q2, v1, v2)
                     S[_RDC * L + l] = rdc
                     moved += 0 if j[6] else 1
                 if moved == 0:
@@ -440,10 +449,7 @@ def _integrate(st, code, k0, k1, tab, pc, h0, dt, n_max, off0, af_end, ap_start,
                 for l in range(L):
                     q1, q2, v1, v2, rdb, rdc, j = _advance(st, PPOLY, k0, k1, tab, pc, h0, dt, S, R, l,
                                                            s0, s1, s2, s3, s4)
-                    S[_N1 * L + l] = q1
-                    S[_N2 * L + l] = q2
-                    S[_N3 * L + l] = v1
-                    S[_N4 * L + l] = v2
+                    _keep(S, l, q1, q2, v1, v2)
                     S[_RDB * L + l] = rdb
                     S[_RDC * L + l] = rdc
                     _store_j(S, l, j)
@@ -453,10 +459,7 @@ def _integrate(st, code, k0, k1, tab, pc, h0, dt, n_max, off0, af_end, ap_start,
                                                   S[_Q1 * L + l], S[_Q2 * L + l], S[_V1 * L + l],
                                                   S[_V2 * L + l], dt, S[_GAIN * L + l], h0, S[_RD * L + l],
                                                   S[_RDB * L + l], S[_RDC * L + l], _load_j(S, l))
-                        S[_N1 * L + l] = q1
-                        S[_N2 * L + l] = q2
-                        S[_N3 * L + l] = v1
-                        S[_N4 * L + l] = v2
+                        _keep(S, l, q1, q2, v1, v2)
                         _store_j(S, l, j)
             for l in range(L):
                 _finish(S, l, S[_N1 * L + l], S[_N2 * L + l], S[_N3 * L + l], S[_N4 * L + l],
