@@ -79,7 +79,7 @@ def cold() -> bool:
     sources it was compiled from (``physics.jit``), as a plain string in the
     pickle, so it is found without importing numba."""
     digest = sources_digest(PHYSICS).encode()
-    for index in CACHE.glob("*.nbi"):
+    for index in CACHE.glob(f"*.py{sys.version_info[0]}{sys.version_info[1]}.nbi"):  # numba's names, this Python
         try:
             if digest in index.read_bytes():
                 return False
@@ -428,8 +428,11 @@ def _yield_the_cpu() -> None:
     (Linux: a thread's nice value is its own, and its children inherit it).
     The C wrappers' build has 9 s of slack beside the object file; at nice 10
     it takes a core only when the run's stages and numba leave one free
-    (a first run has three CPU-bound tasks for the 2 cores then). Elsewhere
-    ``os.nice`` would lower the whole process: nothing is done."""
+    (a first run has three CPU-bound tasks for the 2 cores then). The thread
+    itself only starts gcc and waits for it: it holds the interpreter's lock
+    for moments between two gcc calls, so numba's thread, at the usual
+    priority, does not wait on it for long. Elsewhere ``os.nice`` would lower
+    the whole process: nothing is done."""
     if sys.platform.startswith("linux"):
         try:
             os.nice(10)

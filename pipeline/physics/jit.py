@@ -81,10 +81,11 @@ def _by_name(module: str, qualname: str):
 
 
 def _decorate(make, func):
+    digest = _folder_digest(func)
     with _lock:
         if _numba is not None:
-            return make(func)
-        lazy = Lazy(func, make)
+            return make(func, digest)
+        lazy = Lazy(func, lambda f: make(f, digest))
         _pending.append(lazy)
         return lazy
 
@@ -100,27 +101,35 @@ def sources_digest(folder: Path) -> str:
 _digests: dict[str, str] = {}  # folder -> sources_digest, taken once per process
 
 
-def _stamp_with_sources(dispatcher, func):
-    """Add the digest of the sources of ``func``'s folder to the stamp of
+def _folder_digest(func) -> str:
+    """``sources_digest`` of ``func``'s folder, taken the first time a function
+    of that folder is decorated, i.e. when its modules are imported: a kernel
+    compiled minutes later, after a pull changed the files, must not be
+    cached under the new files' digest (it runs the code imported before)."""
+    folder = str(Path(func.__code__.co_filename).resolve().parent)
+    with _lock:
+        if folder not in _digests:
+            _digests[folder] = sources_digest(Path(folder))
+        return _digests[folder]
+
+
+def _stamp_with_sources(dispatcher, digest: str):
+    """Add ``digest`` (the sources of the kernel's folder) to the stamp of
     ``dispatcher``'s cache index (module docstring). numba keeps the stamp as
     ``_cache._cache_file._source_stamp``; a numba without it keeps its own."""
     cache_file = getattr(getattr(dispatcher, "_cache", None), "_cache_file", None)
     if cache_file is None or not hasattr(cache_file, "_source_stamp"):
         return dispatcher
-    folder = str(Path(func.__code__.co_filename).resolve().parent)
-    with _lock:
-        if folder not in _digests:
-            _digests[folder] = sources_digest(Path(folder))
-    cache_file._source_stamp = (cache_file._source_stamp, _digests[folder])
+    cache_file._source_stamp = (cache_file._source_stamp, digest)
     return dispatcher
 
 
 def njit(*args, **options):
     """``numba.njit`` (bare, or with options), applied when numba is first needed."""
-    def make(f):
+    def make(f, digest):
         import numba
 
-        return _stamp_with_sources(numba.njit(**options)(f), f)
+        return _stamp_with_sources(numba.njit(**options)(f), digest)
     if args and callable(args[0]) and not options:
         return _decorate(make, args[0])
     if args:
@@ -130,7 +139,7 @@ def njit(*args, **options):
 
 def intrinsic(func):
     """``numba.extending.intrinsic``, applied when numba is first needed."""
-    def make(f):
+    def make(f, digest):
         from numba.extending import intrinsic as numba_intrinsic
 
         return numba_intrinsic(f)

@@ -193,8 +193,7 @@ def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf):
     interval i in -1..n is row i + 1 with bounds [lb, ub): i = -1 the linear
     extension left of the table ((-inf, x_first), origin x_first, a = b = 0,
     c, e its slope and value), 0..n-1 the table intervals (origin = lb = x_i),
-    n the right extension ([x_last, inf), origin x_last); row n + 2 has lb =
-    inf. ((a t + b) t + c) t + e with t = d - origin is the scalar expression
+    n the right extension ([x_last, inf), origin x_last). ((a t + b) t + c) t + e with t = d - origin is the scalar expression
     on every row (on the extensions ((0 t + 0) t + c) t + e = e + c t exactly
     for finite t; at d = x_first, interval 0 gives e, as the scalar left
     extension does).
@@ -278,13 +277,12 @@ def lane_table(code, lp):
     f_r = ((a * t + b) * t + cc) * t + e  # Python floats: IEEE double, no FMA
     s_r = (3.0 * a * t + 2.0 * b) * t + cc
     f_l, s_l = float(c[0, 3]), float(c[0, 2])
-    tab = np.zeros((n + 3, 8))
+    tab = np.zeros((n + 2, 8))
     tab[0, :7] = [-np.inf, x[0], 0.0, 0.0, s_l, f_l, x[0]]
     tab[1:n + 1, 0] = x[:-1]
     tab[1:n + 1, 1] = x[1:]
     tab[1:n + 1, 2:6] = c
     tab[1:n + 1, 6] = x[:-1]
     tab[n + 1, :7] = [x[n], np.inf, 0.0, 0.0, s_r, f_r, x[n]]
-    tab[n + 2, :2] = [np.inf, np.inf]
     nit = max(1, int(n - 1).bit_length())  # steps of 2^k covering 0..n-1
     return tab.ravel(), (n, float(x[0]), float(x[n]), f_l, s_l, f_r, s_r, nit)

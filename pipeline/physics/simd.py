@@ -19,6 +19,7 @@ def vector_hints(typingctx):
     kernel 1.4-1.6x faster on AMD Zen 4 (see README, Speed), whose gathers are
     microcoded and slow, as they are on Intel cores since the Gather Data
     Sampling mitigation (why LLVM has this tuning flag)."""
+    import llvmlite.binding as llvm
     from llvmlite import ir
     from numba import types
 
@@ -28,24 +29,32 @@ def vector_hints(typingctx):
             if isinstance(a.type, ir.PointerType) and a.name.startswith("arg.") and a.name.endswith(".4"):
                 a.add_attribute("noalias")
         set.add(fn.attributes, '"prefer-vector-width"="512"')
-        features = target_features(context.codegen())
+        features = target_features(context.codegen(), llvm.llvm_version_info)
         if features is not None:
             set.add(fn.attributes, f'"target-features"="{features}"')
         return context.get_dummy_value()
     return types.none(), codegen
 
 
-def target_features(codegen) -> str | None:
+#: x86 architectures of LLVM target triples
+_X86 = ("x86_64", "x86_64h", "i386", "i486", "i586", "i686")
+
+
+def target_features(codegen, llvm_version: tuple) -> str | None:
     """The LLVM feature string of a kernel, or None to keep its target
-    machine's: on x86, the target machine's features (a function's
-    ``target-features`` replaces them, it does not add to them; numba keeps
-    them as ``_tm_features``, the host's for its JIT and for
-    ``pipeline.compile``'s builds; empty means the CPU name's own) and
-    ``+prefer-no-gather`` (an x86 tuning flag; elsewhere None)."""
+    machine's: on x86 with an LLVM that knows the flag (LLVM 18 and later;
+    older ones would warn at every compile and ignore it), the target
+    machine's features and ``+prefer-no-gather``. A function's
+    ``target-features`` replaces the target machine's, it does not add to
+    them; numba keeps those as ``_tm_features`` (the host's for its JIT and
+    for ``pipeline.compile``'s builds; empty means the CPU name's own). A
+    numba without ``_tm_features`` gets None: the CPU name's features could
+    include some the machine lacks (a virtual machine) or that
+    ``NUMBA_CPU_FEATURES`` turned off."""
     triple = str(getattr(getattr(codegen, "_llvm_module", None), "triple", "") or "")
-    if triple.split("-")[0] not in ("x86_64", "i386", "i686"):
+    if triple.split("-")[0] not in _X86 or tuple(llvm_version) < (18,) or not hasattr(codegen, "_tm_features"):
         return None
-    features = str(getattr(codegen, "_tm_features", "") or "")
+    features = str(codegen._tm_features or "")
     return ",".join(f for f in (features, "+prefer-no-gather") if f)
 
 

@@ -312,6 +312,13 @@ def test_a_cached_kernel_is_compiled_again_when_a_function_it_inlines_changes(tm
     assert _python(code) == ["2.5", "1"]  # from the cache
     (pkg / "law.py").write_text((pkg / "law.py").read_text().replace("1.0 * d", "3.0 * d"))
     assert _python(code) == ["6.5", "0"]  # engine.py unchanged: numba alone would load 2.5's code
+    # the files change between the import and the first compile (a pull during a long run): that run
+    # computes with the code it imported, and a later process must not load it as the new files' code
+    during = code.replace("print(", f"p = {str(pkg / 'law.py')!r}\n"
+                          "text = open(p).read()\n"
+                          "open(p, 'w').write(text.replace('3.0 * d', '5.0 * d'))\nprint(", 1)
+    assert _python(during)[0] == "6.5"
+    assert _python(code) == ["10.5", "0"]
 
 
 def test_the_first_run_notice_looks_for_kernels_of_these_sources(tmp_path, monkeypatch):
@@ -323,13 +330,15 @@ def test_the_first_run_notice_looks_for_kernels_of_these_sources(tmp_path, monke
     assert ours and not compile_kernels.cold()
     monkeypatch.setattr(compile_kernels, "CACHE", tmp_path)
     assert compile_kernels.cold()
-    (tmp_path / "old.nbi").write_bytes(ours[0].read_bytes().replace(digest, b"0" * len(digest)))
+    tag = f"py{sys.version_info[0]}{sys.version_info[1]}"
+    (tmp_path / f"old-1.{tag}.nbi").write_bytes(ours[0].read_bytes().replace(digest, b"0" * len(digest)))
+    shutil.copy(ours[0], tmp_path / "other_python-1.py29.nbi")  # another interpreter's index
     lines = []
     from pipeline.run import _announce_compile
 
     _announce_compile(lines.append)
     assert compile_kernels.cold() and len(lines) == 1 and "compiling" in lines[0]
-    shutil.copy(ours[0], tmp_path / "ours.nbi")
+    shutil.copy(ours[0], tmp_path / f"ours-1.{tag}.nbi")
     _announce_compile(lines.append)
     assert not compile_kernels.cold() and len(lines) == 1
 
@@ -341,6 +350,8 @@ def test_the_wrappers_build_yields_the_cpu_but_the_object_files_does_not():
     import os
 
     before = os.getpriority(os.PRIO_PROCESS, 0)
+    if before >= 10:
+        pytest.skip(f"the tests run at nice {before}: 10 more is the most there is, 19")
     seen = {}
 
     def wrappers():
@@ -351,8 +362,7 @@ def test_the_wrappers_build_yields_the_cpu_but_the_object_files_does_not():
     t = threading.Thread(target=wrappers)
     t.start()
     t.join()
-    expected = min(before + 10, 19)
-    assert seen == {"thread": expected, "child": str(expected)}
+    assert seen == {"thread": before + 10, "child": str(before + 10)}
     assert os.getpriority(os.PRIO_PROCESS, 0) == before
 
 
