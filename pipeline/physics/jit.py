@@ -18,8 +18,8 @@ compiles after ``materialize`` (code compiled by numba's own decorator
 before any kernel of this package ran should call ``materialize()`` first).
 Kernels of this package are decorated with ``njit`` from here.
 
-numba keys a cached kernel by its own file's modification time and size
-only, but a kernel compiles in the functions of other files it calls (the
+numba checks a cached kernel against its own source file only, but a
+kernel compiles in the functions of other files it calls (the
 joint laws of ``kernel_laws`` inlined into the integrators and the lane
 engine): after an edit or a pull that changed only those, numba would load
 the old machine code and the engine would compute with the old law. So

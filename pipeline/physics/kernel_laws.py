@@ -193,7 +193,8 @@ def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf):
     interval i in -1..n is row i + 1 with bounds [lb, ub): i = -1 the linear
     extension left of the table ((-inf, x_first), origin x_first, a = b = 0,
     c, e its slope and value), 0..n-1 the table intervals (origin = lb = x_i),
-    n the right extension ([x_last, inf), origin x_last). ((a t + b) t + c) t + e with t = d - origin is the scalar expression
+    n the right extension ([x_last, inf), origin x_last).
+    ((a t + b) t + c) t + e with t = d - origin is the scalar expression
     on every row (on the extensions ((0 t + 0) t + c) t + e = e + c t exactly
     for finite t; at d = x_first, interval 0 gives e, as the scalar left
     extension does).
