@@ -63,7 +63,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .physics.jit import sources_digest
+from .physics.jit import digest_of, sources_digest
 
 #: where numba caches the kernels of pipeline.physics by default (``cache=True``)
 PHYSICS = Path(__file__).parent / "physics"
@@ -78,7 +78,7 @@ def cold() -> bool:
     says. numba's index of each cached kernel holds the digest of the physics
     sources it was compiled from (``physics.jit``), as a plain string in the
     pickle, so it is found without importing numba."""
-    digest = sources_digest(PHYSICS).encode()
+    digest = digest_of(PHYSICS).encode()
     for index in CACHE.glob(f"*.py{sys.version_info[0]}{sys.version_info[1]}.nbi"):  # numba's names, this Python
         try:
             if digest in index.read_bytes():
@@ -91,7 +91,6 @@ def cold() -> bool:
 # ---------------------------------------------------------------------------
 # the lane kernels, ahead of time
 # ---------------------------------------------------------------------------
-_fingerprint_of_process: list = []  # this process's digest, taken once
 _modules: dict = {}
 _lock = threading.Lock()
 #: lines of /proc/cpuinfo that change while the machine runs (not what the compiler targets)
@@ -138,26 +137,20 @@ def _environment() -> str:
     return h.hexdigest()[:8]
 
 
-def _sources(physics: Path) -> str:
-    """Digest of every source file of pipeline/physics (``physics``)."""
-    return sources_digest(physics)
-
-
 def _fingerprint(physics: Path | None = None) -> str:
     """``<environment>_<sources>``: the digest the lane kernel's module is named
-    by. For this process's own physics (``physics`` None) it is taken once,
-    right after the lane engine is imported, and kept: a process never loads a
-    module built from sources other than those it runs, whatever happens on
-    disk afterwards (a pull, another checkout). ``physics``: the digest of
-    another copy of pipeline/physics, read now."""
+    by. For this process's own physics (``physics`` None) the sources' digest
+    is the one ``physics.jit.digest_of`` took when the kernels' modules were
+    imported (the lane engine is imported first), the same numba's cache of
+    the kernels is stamped with: a process never loads a module built from
+    sources other than those it runs, whatever happens on disk afterwards (a
+    pull, another checkout). ``physics``: the digest of another copy of
+    pipeline/physics, read now."""
     if physics is not None:
-        return f"{_environment()}_{_sources(Path(physics))}"
-    with _lock:
-        if not _fingerprint_of_process:
-            from .physics import lanes  # noqa: F401 - the code this process runs, imported before its digest
+        return f"{_environment()}_{sources_digest(Path(physics))}"
+    from .physics import lanes  # noqa: F401 - the code this process runs, imported before its digest
 
-            _fingerprint_of_process.append(f"{_environment()}_{_sources(PHYSICS)}")
-        return _fingerprint_of_process[0]
+    return f"{_environment()}_{digest_of(PHYSICS)}"
 
 
 def _kernel_of(prob: dict) -> tuple[int, bool]:

@@ -81,7 +81,7 @@ def _by_name(module: str, qualname: str):
 
 
 def _decorate(make, func):
-    digest = _folder_digest(func)
+    digest = digest_of(Path(func.__code__.co_filename).parent)
     with _lock:
         if _numba is not None:
             return make(func, digest)
@@ -101,16 +101,18 @@ def sources_digest(folder: Path) -> str:
 _digests: dict[str, str] = {}  # folder -> sources_digest, taken once per process
 
 
-def _folder_digest(func) -> str:
-    """``sources_digest`` of ``func``'s folder, taken the first time a function
-    of that folder is decorated, i.e. when its modules are imported: a kernel
-    compiled minutes later, after a pull changed the files, must not be
-    cached under the new files' digest (it runs the code imported before)."""
-    folder = str(Path(func.__code__.co_filename).resolve().parent)
+def digest_of(folder: Path) -> str:
+    """``sources_digest`` of ``folder`` as this process took it, the first time
+    it was asked for: for a kernels' folder, when the first of them was
+    decorated, i.e. when its modules were imported. A kernel compiled minutes
+    later, after a pull changed the files, must not be cached under the new
+    files' digest (it runs the code imported before), nor the module compiled
+    ahead of time looked up by it (``pipeline.compile``)."""
+    key = str(Path(folder).resolve())
     with _lock:
-        if folder not in _digests:
-            _digests[folder] = sources_digest(Path(folder))
-        return _digests[folder]
+        if key not in _digests:
+            _digests[key] = sources_digest(Path(key))
+        return _digests[key]
 
 
 def _stamp_with_sources(dispatcher, digest: str):
