@@ -180,6 +180,40 @@ LANE_IDX = 0x3FFFFFFF
 
 
 @njit(cache=True, nogil=True, error_model="numpy", boundscheck=False)
+def lane_interval(d, lo, xl, xh, n):
+    """PPOLY's interval of deflection d (``lane_force``): the interval ``lo``
+    with bounds [xl, xh), moved by at most one, within -1..n (integers, or
+    doubles holding them: the lane engine keeps them as doubles, so that
+    its lane loops have no integer arithmetic with overflow checks, which
+    LLVM does not vectorize)."""
+    always_inline()
+    i = lo
+    if d < xl:
+        i = lo - 1
+    if d >= xh:
+        i = lo + 1
+    if i < -1:
+        i = -1
+    if i > n:
+        i = n
+    return i
+
+
+@njit(cache=True, nogil=True, error_model="numpy", boundscheck=False)
+def lane_cubic(d, left, lb, ub, a, b, c, e):
+    """PPOLY's force at d on the interval whose row holds lb, ub, a, b, c, e
+    (``lane_force``; ``left``: it is the left extension, whose origin is
+    its ub): (force, verified by lb <= d < ub, the origin)."""
+    always_inline()
+    ok = (lb <= d) & (d < ub) & (d > -np.inf)
+    x0 = lb
+    if left:
+        x0 = ub
+    t = d - x0
+    return ((a * t + b) * t + c) * t + e, ok, x0
+
+
+@njit(cache=True, nogil=True, error_model="numpy", boundscheck=False)
 def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf):
     """Joint force of one lane: (force, interval, its bounds, verified, the
     interval's coefficients ``cf``).
@@ -199,11 +233,12 @@ def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf):
     for finite t; at d = x_first, interval 0 gives e, as the scalar left
     extension does).
 
-    PPOLY: the interval ``lo`` with bounds [xl, xh) moved by at most one; the
-    new row's bounds and coefficients are read (one row index per lane, so
-    one index to move from the vector to a register for the 6 loads), and the
-    bracket lb <= d < ub verifies the move (a move by more, an infinite or a
-    NaN deflection fails it: the caller redoes the step with PPOLY_BISECT).
+    PPOLY, the step with table reads, is done by the lane engine in two halves
+    around its reads of whole rows (``lanes._chain``): ``lane_interval``
+    (the interval ``lo`` with bounds [xl, xh) moved by at most one) and
+    ``lane_cubic`` (the new row's cubic, and the bracket lb <= d < ub that
+    verifies the move: a move by more, an infinite or a NaN deflection fails
+    it, and the caller redoes the step with PPOLY_BISECT).
     PPOLY_BISECT: ``ppoly_eval``, with a branchless bisection (the same
     interval: the bracket is unique).
     PPOLY_STAY: the interval ``lo`` and the coefficients ``cf``, verified by
@@ -221,26 +256,6 @@ def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf):
         ok = (xl <= d) & (d < xh) & (d > -np.inf)
         return ((a * t + b) * t + c) * t + e, lo, xl, xh, ok, cf
     n, x_first, x_last, f_l, s_l, f_r, s_r, nit = pc
-    if code == PPOLY:
-        i = lo
-        if d < xl:
-            i = lo - 1
-        if d >= xh:
-            i = lo + 1
-        if i < -1:
-            i = -1
-        if i > n:
-            i = n
-        o = (8 * (i + 1)) & LANE_IDX
-        lb = tab[o]
-        ub = tab[o + 1]
-        ok = (lb <= d) & (d < ub) & (d > -np.inf)
-        x0 = lb
-        if i == -1:
-            x0 = ub
-        t = d - x0
-        a, b, c, e = tab[o + 2], tab[o + 3], tab[o + 4], tab[o + 5]
-        return ((a * t + b) * t + c) * t + e, i, lb, ub, ok, (a, b, c, e, x0)
     # PPOLY_BISECT: the scalar law's interval
     if d <= x_first:
         i = -1
