@@ -25,7 +25,9 @@ Layout
 ------
 - ``S``: per-lane state and parameters, one row of ``LANES`` doubles per
   quantity (q, q', gain, delayed surface, Lagrange weights, window bounds and
-  running min / max, lost contact, max |x_P|, joint-law intervals), in one
+  running min / max, lost contact, max |x_P|, joint-law intervals; for the
+  tabulated law's step with table reads also the stage accelerations, the
+  table rows of the stage's intervals and their entries), in one
   flat array indexed ``row * LANES + lane`` with compile-time row numbers, so
   the lane loops touch one base pointer at constant offsets.
 - ``R``: the surface memory r, a ring buffer ``R[slot * LANES + lane]`` of a
@@ -86,8 +88,8 @@ On AVX-512 the step loop is vectorized 8 doubles wide (zmm): 16 ``vsqrtpd``
 per 8 lanes for the Hertz law (2 joints x 2 rows x 4 stages), no ``vfmadd``
 (checked with ``dispatcher.inspect_asm``). A tabulated-law step with table
 reads needs, per lane, joint and stage, the new row's 2 bounds and 4
-coefficients, a fast step none. Read one by one, they are 48 scalar loads
-per lane and step, each inserted into a vector: the kernels are compiled with
+coefficients (48 entries per lane and step), a fast step none. Read one by
+one, each is a scalar load inserted into a vector: the kernels are compiled with
 LLVM's ``prefer-no-gather`` (``simd.vector_hints``), because ``vgatherqpd``
 is microcoded and slower. So ``_chain`` splits each stage into two lane
 loops around ``simd.rows_to_lanes``, which loads the rows of 8 lanes whole
@@ -153,7 +155,7 @@ _ACC, _SY, _YM, _ST, _P2P, _DONE = 43, 44, 45, 46, 47, 48  # spectral windows
 _CUT, _PH, _RLO, _RHI, _RLOST, _NG, _THR, _QLO, _QHI, _DEC = 49, 50, 51, 52, 53, 54, 55, 56, 57, 58  # early stop
 _CF1, _CF2 = 59, 64                          # coefficients of the law intervals (5 rows each)
 _A1, _A2, _B1, _B2, _C1, _C2 = 69, 70, 71, 72, 73, 74  # RK4 stages (tabulated law)
-_O1, _O2 = 75, 76                            # table rows of the stage's intervals (as doubles)
+_ROW1, _ROW2 = 75, 76                        # table rows of the stage's intervals (interval + 1, as doubles)
 _T1, _T2 = 77, 83                            # ... and their entries lb, ub, a, b, c, e (6 rows each)
 _NROWS = 89
 #: early stop: a lane is decided unstable after this many consecutive revolutions
@@ -203,7 +205,9 @@ def _cut_force(st, gain, h0, q1, q2, rdel):
 
 @njit(**_JIT)
 def _step(st, code, k0, k1, tab, pc, q1, q2, v1, v2, dt, gain, h0, ra, rb, rc, j):
-    """One RK4 step of one lane (integrator.rk4_step without external force);
+    """One RK4 step of one lane (integrator.rk4_step without external force;
+    ``_stage_at`` and ``_chain_stage`` repeat its expressions stage by stage
+    for the tabulated law's step with table reads: change them together);
     j = the law intervals (lo1, xl1, xh1, lo2, xl2, xh2, verified, their
     coefficients cf1, cf2)."""
     always_inline()
@@ -283,15 +287,15 @@ def _stage_at(S, l, dt, k):
 def _chain_rows(st, pc, dt, S, l, k):
     """Stage k of the tabulated law's step with table reads, first half: the
     interval of each joint's deflection (moved by at most one from the
-    previous evaluation's), as the table row to read (rows _O1, _O2)."""
+    previous evaluation's), as the table row to read (rows _ROW1, _ROW2)."""
     always_inline()
     L = _L
     x1, x2, _, _, _ = _stage_at(S, l, dt, k)
     n = float(pc[0])  # intervals as doubles (exact), as the rows keep them
     i1 = lane_interval(st[4] * x1 + st[5] * x2, S[_LO1 * L + l], S[_XL1 * L + l], S[_XH1 * L + l], n)
     i2 = lane_interval(st[6] * x1 + st[7] * x2, S[_LO2 * L + l], S[_XL2 * L + l], S[_XH2 * L + l], n)
-    S[_O1 * L + l] = i1 + 1.0
-    S[_O2 * L + l] = i2 + 1.0
+    S[_ROW1 * L + l] = i1 + 1.0
+    S[_ROW2 * L + l] = i2 + 1.0
 
 
 @njit(**_JIT)
@@ -305,19 +309,19 @@ def _chain_stage(st, h0, dt, S, l, k):
     x1, x2, y1, y2, r = _stage_at(S, l, dt, k)
     d1 = st[4] * x1 + st[5] * x2
     d2 = st[6] * x1 + st[7] * x2
-    r1 = S[_O1 * L + l]  # table rows: interval + 1
-    r2 = S[_O2 * L + l]
-    lb1, ub1, a1_, b1_, c1_, e1_ = (S[_T1 * L + l], S[(_T1 + 1) * L + l], S[(_T1 + 2) * L + l],
+    row1 = S[_ROW1 * L + l]  # interval + 1 (row 0: the left extension)
+    row2 = S[_ROW2 * L + l]
+    lb1, ub1, pa1, pb1, pc1, pe1 = (S[_T1 * L + l], S[(_T1 + 1) * L + l], S[(_T1 + 2) * L + l],
                                     S[(_T1 + 3) * L + l], S[(_T1 + 4) * L + l], S[(_T1 + 5) * L + l])
-    lb2, ub2, a2_, b2_, c2_, e2_ = (S[_T2 * L + l], S[(_T2 + 1) * L + l], S[(_T2 + 2) * L + l],
+    lb2, ub2, pa2, pb2, pc2, pe2 = (S[_T2 * L + l], S[(_T2 + 1) * L + l], S[(_T2 + 2) * L + l],
                                     S[(_T2 + 3) * L + l], S[(_T2 + 4) * L + l], S[(_T2 + 5) * L + l])
-    F1, ok1, x01 = lane_cubic(d1, r1 == 0.0, lb1, ub1, a1_, b1_, c1_, e1_)
-    F2, ok2, x02 = lane_cubic(d2, r2 == 0.0, lb2, ub2, a2_, b2_, c2_, e2_)
+    F1, ok1, x01 = lane_cubic(d1, row1 == 0.0, lb1, ub1, pa1, pb1, pc1, pe1)
+    F2, ok2, x02 = lane_cubic(d2, row2 == 0.0, lb2, ub2, pa2, pb2, pc2, pe2)
     g1, g2 = _accel_of(st, y1, y2, 0.0 + _cut_force(st, S[_GAIN * L + l], h0, x1, x2, r), F1, F2)
     ok = ok1 & ok2
     if k > 1:
         ok = ok & (S[_OK * L + l] != 0.0)
-    _store_j(S, l, (r1 - 1.0, lb1, ub1, r2 - 1.0, lb2, ub2, ok, (a1_, b1_, c1_, e1_, x01), (a2_, b2_, c2_, e2_, x02)))
+    _store_j(S, l, (row1 - 1.0, lb1, ub1, row2 - 1.0, lb2, ub2, ok, (pa1, pb1, pc1, pe1, x01), (pa2, pb2, pc2, pe2, x02)))
     if k == 1:
         S[_A1 * L + l] = g1
         S[_A2 * L + l] = g2
@@ -350,13 +354,16 @@ def _chain_stage(st, h0, dt, S, l, k):
 def _chain(st, tab, pc, h0, dt, S, k):
     """Stage k of the tabulated law's step with table reads, for every lane:
     the rows of the intervals are read 8 lanes at a time, whole rows
-    transposed (``simd.rows_to_lanes``), between the two lane loops."""
+    transposed (``simd.rows_to_lanes``), between the two lane loops. Inlined
+    into ``_integrate`` by numba, as ``_integrate`` is into the kernels, so
+    that its lane loops are compiled in the kernel function that carries
+    ``vector_hints``' attributes (noalias, 512-bit vectors)."""
     L = _L
     for l in range(L):
         _chain_rows(st, pc, dt, S, l, k)
     for l0 in range(0, L, 8):
-        rows_to_lanes(tab, S, _O1, _T1, L, l0)
-        rows_to_lanes(tab, S, _O2, _T2, L, l0)
+        rows_to_lanes(tab, S, _ROW1, _T1, L, l0)
+        rows_to_lanes(tab, S, _ROW2, _T2, L, l0)
     for l in range(L):
         _chain_stage(st, h0, dt, S, l, k)
 

@@ -11,14 +11,15 @@ def vector_hints(typingctx):
     """Attributes of the function being compiled (an intrinsic is lowered into
     its caller): ``noalias`` on the data pointers of its array arguments (the
     callers pass distinct arrays; without it the vectorizer cannot prove that
-    the gathers of the joint table or the ring loads do not alias the lane
-    state) and ``prefer-vector-width=512`` (LLVM's default for AVX-512 cores
-    is 256 bits), and ``prefer-no-gather``: the lanes' loads from the joint
-    table become scalar loads and inserts instead of ``vgatherqpd``. That
-    gives the same values (a load is a load) and made the tabulated law's
-    kernel about 1.6x faster on AMD Zen 4 (20.6 -> 33.8 M steps/s; README,
-    Speed), whose gathers are microcoded and slow, as they are on Intel cores
-    since the Gather Data Sampling mitigation (why LLVM has this flag)."""
+    the ring loads do not alias the lane state), ``prefer-vector-width=512``
+    (LLVM's default for AVX-512 cores is 256 bits), and ``prefer-no-gather``:
+    loads at per-lane indices become scalar loads and inserts instead of
+    ``vgatherqpd``, which AMD Zen 4 runs as slow microcode (as Intel cores do
+    since the Gather Data Sampling mitigation, why LLVM has this flag). Same
+    values (a load is a load). While the tabulated law's lane loops read the
+    table entry by entry, it made that kernel about 1.6x faster (20.6 -> 33.8
+    M steps/s; README, Speed); they now read whole rows (``rows_to_lanes``),
+    and the flag stays for any per-lane load LLVM would otherwise gather."""
     import llvmlite.binding as llvm
     from llvmlite import ir
     from numba import types
@@ -82,23 +83,31 @@ def rows_to_lanes(typingctx, tab, S, row_of, out, stride, l0):
     shuffles (LLVM's generic vectors: unpacks and two-source permutes with
     AVX-512), where the lane loops would otherwise read the 48 entries one
     by one and insert each into a vector. The same values: loads and
-    shuffles move bits."""
+    shuffles move bits.
+
+    ``tab`` and ``S`` must be C-contiguous 1-D float64 arrays (anything else
+    is refused at typing), and every row number in range: nothing is checked
+    when it runs (the lane engine's rows come from intervals clamped to the
+    table)."""
     from llvmlite import ir
     from numba import types
 
+    if not all(isinstance(a, types.Array) and a.dtype == types.float64 and a.ndim == 1 and a.layout == "C"
+               for a in (tab, S)):
+        return None
     sig = types.none(tab, S, types.intp, types.intp, types.intp, types.intp)
 
     def codegen(context, builder, signature, args):
         tab_v, s_v, row_of_v, out_v, stride_v, l0_v = args
         tab_a = context.make_array(signature.args[0])(context, builder, tab_v)
         s_a = context.make_array(signature.args[1])(context, builder, s_v)
-        i64 = ir.IntType(64)
+        ix = row_of_v.type  # intp
         vec = ir.VectorType(ir.DoubleType(), 8)
         vptr = vec.as_pointer()
         base = builder.add(builder.mul(row_of_v, stride_v), l0_v)
         # the 8 row numbers as one vector (the lane loop stored them so: a load of the same width)
         r = builder.load(builder.bitcast(builder.gep(s_a.data, [base]), vptr), align=8)
-        o = builder.shl(builder.fptosi(r, ir.VectorType(i64, 8)), ir.Constant(ir.VectorType(i64, 8), [3] * 8))
+        o = builder.shl(builder.fptosi(r, ir.VectorType(ix, 8)), ir.Constant(ir.VectorType(ix, 8), [3] * 8))
         rows = []
         for k in range(8):
             ok = builder.extract_element(o, ir.Constant(ir.IntType(32), k))
@@ -123,7 +132,7 @@ def rows_to_lanes(typingctx, tab, S, row_of, out, stride, l0):
         for c in range(6):
             m, q = pair_of_column[c]
             col = shuf(u[0][m], u[1][m], q)
-            at = builder.add(builder.mul(builder.add(out_v, ir.Constant(i64, c)), stride_v), l0_v)
+            at = builder.add(builder.mul(builder.add(out_v, ir.Constant(out_v.type, c)), stride_v), l0_v)
             builder.store(col, builder.bitcast(builder.gep(s_a.data, [at]), vptr), align=8)
         return context.get_dummy_value()
     return sig, codegen
