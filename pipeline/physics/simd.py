@@ -110,8 +110,8 @@ def rows_to_lanes(typingctx, tab, S, row_of, out, stride, l0):
         o = builder.shl(builder.fptosi(r, ir.VectorType(ix, 8)), ir.Constant(ir.VectorType(ix, 8), [3] * 8))
         rows = []
         for k in range(8):
-            ok = builder.extract_element(o, ir.Constant(ir.IntType(32), k))
-            rows.append(builder.load(builder.bitcast(builder.gep(tab_a.data, [ok]), vptr), align=8))
+            at = builder.extract_element(o, ir.Constant(ir.IntType(32), k))  # the row's first entry
+            rows.append(builder.load(builder.bitcast(builder.gep(tab_a.data, [at]), vptr), align=8))
 
         def shuf(a, b, idx):
             return builder.shuffle_vector(a, b, ir.Constant(ir.VectorType(ir.IntType(32), 8), idx))
