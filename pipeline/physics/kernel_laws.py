@@ -180,40 +180,6 @@ LANE_IDX = 0x3FFFFFFF
 
 
 @njit(cache=True, nogil=True, error_model="numpy", boundscheck=False)
-def lane_interval(d, lo, xl, xh, n):
-    """PPOLY's interval of deflection d (``lane_force``): the interval ``lo``
-    with bounds [xl, xh), moved by at most one, within -1..n. The lane engine
-    passes doubles holding the integers (exact): with integers, LLVM turned
-    ``i - 1`` next to the test ``i == -1`` into an overflow intrinsic, which
-    it does not vectorize."""
-    always_inline()
-    i = lo
-    if d < xl:
-        i = lo - 1
-    if d >= xh:
-        i = lo + 1
-    if i < -1:
-        i = -1
-    if i > n:
-        i = n
-    return i
-
-
-@njit(cache=True, nogil=True, error_model="numpy", boundscheck=False)
-def lane_cubic(d, left, lb, ub, a, b, c, e):
-    """PPOLY's force at d on the interval whose row holds lb, ub, a, b, c, e
-    (``lane_force``; ``left``: it is the left extension, whose origin is
-    its ub): (force, verified by lb <= d < ub, the origin)."""
-    always_inline()
-    ok = (lb <= d) & (d < ub) & (d > -np.inf)
-    x0 = lb
-    if left:
-        x0 = ub
-    t = d - x0
-    return ((a * t + b) * t + c) * t + e, ok, x0
-
-
-@njit(cache=True, nogil=True, error_model="numpy", boundscheck=False)
 def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf):
     """Joint force of one lane: (force, interval, its bounds, verified, the
     interval's coefficients ``cf``).
@@ -233,14 +199,13 @@ def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf):
     for finite t; at d = x_first, interval 0 gives e, as the scalar left
     extension does).
 
-    PPOLY, the step with table reads, is done by the lane engine in two halves
-    around its reads of whole rows (``lanes._chain``): ``lane_interval``
-    (the interval ``lo`` with bounds [xl, xh) moved by at most one) and
-    ``lane_cubic`` (the new row's cubic, and the bracket lb <= d < ub that
-    verifies the move: a move by more, an infinite or a NaN deflection fails
-    it, and the caller redoes the step with PPOLY_BISECT).
-    PPOLY_BISECT (and PPOLY, which this function no longer gets): ``ppoly_eval``,
-    with a branchless bisection (the same interval: the bracket is unique).
+    PPOLY: the interval ``lo`` with bounds [xl, xh) moved by at most one; the
+    new row's bounds and coefficients are read (one row index per lane, so
+    one index to move from the vector to a register for the 6 loads), and the
+    bracket lb <= d < ub verifies the move (a move by more, an infinite or a
+    NaN deflection fails it: the caller redoes the step with PPOLY_BISECT).
+    PPOLY_BISECT: ``ppoly_eval``, with a branchless bisection (the same
+    interval: the bracket is unique).
     PPOLY_STAY: the interval ``lo`` and the coefficients ``cf``, verified by
     xl <= d < xh: when that holds it is PPOLY's result with i = lo, bit for
     bit (same test, same coefficients, same expression)."""
@@ -256,7 +221,27 @@ def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf):
         ok = (xl <= d) & (d < xh) & (d > -np.inf)
         return ((a * t + b) * t + c) * t + e, lo, xl, xh, ok, cf
     n, x_first, x_last, f_l, s_l, f_r, s_r, nit = pc
-    # PPOLY_BISECT (or PPOLY): the scalar law's interval
+    if code == PPOLY:
+        i = lo
+        if d < xl:
+            i = lo - 1
+        if d >= xh:
+            i = lo + 1
+        if i < -1:
+            i = -1
+        if i > n:
+            i = n
+        o = (8 * (i + 1)) & LANE_IDX
+        lb = tab[o]
+        ub = tab[o + 1]
+        ok = (lb <= d) & (d < ub) & (d > -np.inf)
+        x0 = lb
+        if i == -1:
+            x0 = ub
+        t = d - x0
+        a, b, c, e = tab[o + 2], tab[o + 3], tab[o + 4], tab[o + 5]
+        return ((a * t + b) * t + c) * t + e, i, lb, ub, ok, (a, b, c, e, x0)
+    # PPOLY_BISECT: the scalar law's interval
     if d <= x_first:
         i = -1
         f = f_l + s_l * (d - x_first)
@@ -277,13 +262,6 @@ def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf):
     return f, i, tab[o], tab[o + 1], True, (tab[o + 2], tab[o + 3], tab[o + 4], tab[o + 5], tab[o + 6])
 
 
-def _zeros_on_64_bytes(n: int) -> np.ndarray:
-    """n float64 zeros whose first one starts a 64-byte cache line."""
-    buf = np.zeros(n + 8)
-    skip = (-buf.ctypes.data % 64) // 8
-    return buf[skip:skip + n]
-
-
 def lane_table(code, lp):
     """The rows of 8 of a piecewise-cubic kernel law (see ``lane_force``) and its
     constants (n, x_first, x_last, f_left, s_left, f_right, s_right, bisection
@@ -300,7 +278,7 @@ def lane_table(code, lp):
     f_r = ((a * t + b) * t + cc) * t + e  # Python floats: IEEE double, no FMA
     s_r = (3.0 * a * t + 2.0 * b) * t + cc
     f_l, s_l = float(c[0, 3]), float(c[0, 2])
-    tab = _zeros_on_64_bytes((n + 2) * 8).reshape(n + 2, 8)  # a row per cache line (rows are read whole)
+    tab = np.zeros((n + 2, 8))
     tab[0, :7] = [-np.inf, x[0], 0.0, 0.0, s_l, f_l, x[0]]
     tab[1:n + 1, 0] = x[:-1]
     tab[1:n + 1, 1] = x[1:]

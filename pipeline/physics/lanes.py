@@ -25,9 +25,7 @@ Layout
 ------
 - ``S``: per-lane state and parameters, one row of ``LANES`` doubles per
   quantity (q, q', gain, delayed surface, Lagrange weights, window bounds and
-  running min / max, lost contact, max |x_P|, joint-law intervals; for the
-  tabulated law's step with table reads also the stage accelerations, the
-  table rows of the stage's intervals and their entries), in one
+  running min / max, lost contact, max |x_P|, joint-law intervals), in one
   flat array indexed ``row * LANES + lane`` with compile-time row numbers, so
   the lane loops touch one base pointer at constant offsets.
 - ``R``: the surface memory r, a ring buffer ``R[slot * LANES + lane]`` of a
@@ -68,11 +66,10 @@ these intervals with the kept coefficients (``PPOLY_STAY``: no table reads),
 checking the bracket ``x_i <= d < x_(i+1)`` at every stage; if every lane of
 the group passes, that is the step (the interval that passes is unique, so it
 is the one bisection finds, and its coefficients are the table's). Otherwise
-the group's step is done again from the state kept before it (``PPOLY``,
-``_chain``), one stage at a time over all lanes: each evaluation moves the
-interval by at most one, reads the new row's bounds and coefficients from the
-table and checks the bracket (the linear extensions beyond the table are two
-more intervals, see ``kernel_laws.lane_force``); and
+the group's step is done again from the state kept before it (``PPOLY``): each
+evaluation moves the interval by at most one, reads the new row's bounds and
+coefficients from the table and checks the bracket (the linear extensions
+beyond the table are two more intervals, see ``kernel_laws.lane_force``); and
 the next try of the fast step waits 1, 2, 4, ... up to ``_STAY_WAIT`` steps
 (a chattering group leaves its intervals at most steps). A lane whose
 deflection crossed more than one break within one stage (about 1 % of the
@@ -87,16 +84,10 @@ Machine code
 On AVX-512 the step loop is vectorized 8 doubles wide (zmm): 16 ``vsqrtpd``
 per 8 lanes for the Hertz law (2 joints x 2 rows x 4 stages), no ``vfmadd``
 (checked with ``dispatcher.inspect_asm``). A tabulated-law step with table
-reads needs, per lane, joint and stage, the new row's 2 bounds and 4
-coefficients (48 entries per lane and step), a fast step none. Read one by
-one, each is a scalar load inserted into a vector: the kernels are compiled with
-LLVM's ``prefer-no-gather`` (``simd.vector_hints``), because ``vgatherqpd``
-is microcoded and slower. So ``_chain`` splits each stage into two lane
-loops around ``simd.rows_to_lanes``, which loads the rows of 8 lanes whole
-(one 64-byte load each) and transposes them with shuffles (about 17 % fewer
-instructions per step, and 8-12 % less time on the development machine). The
-stage's state is recomputed from the stored accelerations with the same
-expressions, so the values are the same. The Hertz
+reads reads 48 table entries per lane (per joint and stage the new row's 2
+bounds and 4 coefficients), a fast step none; the kernels are compiled with LLVM's ``prefer-no-gather``
+(``simd.vector_hints``), so these are scalar loads inserted into the vectors
+rather than ``vgatherqpd``, which are microcoded and slower. The Hertz
 kernel is bound by the divider: 16 square roots per step at about 0.9 ns per
 zmm element on the development machine, i.e. about 14.4 ns per step; the
 kernel runs within a few per cent of that.
@@ -127,16 +118,14 @@ import numpy as np
 from .cut import CutProblem, criterion, empty_outputs, peak_frequency
 from .integrator import lagrange4
 from .jit import njit
-from .kernel_laws import (HERTZ, LANE_IDX as _IDX, LINEAR, PPOLY, PPOLY_BISECT, PPOLY_STAY, lane_cubic, lane_force,
-                          lane_interval, lane_table)
-from .simd import always_inline, rows_to_lanes, vector_hints
+from .kernel_laws import HERTZ, LANE_IDX as _IDX, LINEAR, PPOLY, PPOLY_BISECT, PPOLY_STAY, lane_force, lane_table
+from .simd import always_inline, vector_hints
 
 __all__ = ["run_lanes", "LANES"]
 
 #: cuts integrated in lockstep (a compile-time constant of the kernels)
 LANES = 16
 _L = LANES
-assert LANES % 8 == 0, "simd.rows_to_lanes reads the table rows of 8 lanes at a time"
 _C = 1  # ring slot of r(step 0 + jb) (see the module docstring)
 
 _JIT = dict(cache=True, nogil=True, error_model="numpy", boundscheck=False)
@@ -154,10 +143,7 @@ _NL, _W1, _IAP, _IAE = 39, 40, 41, 42        # per-lane sample bounds (as double
 _ACC, _SY, _YM, _ST, _P2P, _DONE = 43, 44, 45, 46, 47, 48  # spectral windows
 _CUT, _PH, _RLO, _RHI, _RLOST, _NG, _THR, _QLO, _QHI, _DEC = 49, 50, 51, 52, 53, 54, 55, 56, 57, 58  # early stop
 _CF1, _CF2 = 59, 64                          # coefficients of the law intervals (5 rows each)
-_A1, _A2, _B1, _B2, _C1, _C2 = 69, 70, 71, 72, 73, 74  # RK4 stages (tabulated law)
-_ROW1, _ROW2 = 75, 76                        # table rows of the stage's intervals (interval + 1, as doubles)
-_T1, _T2 = 77, 83                            # ... and their entries lb, ub, a, b, c, e (6 rows each)
-_NROWS = 89
+_NROWS = 69
 #: early stop: a lane is decided unstable after this many consecutive revolutions
 #: with lost contact and half peak-to-peak > _EARLY_GAIN * r1 * A_first
 _EARLY_REVS = 5
@@ -178,19 +164,12 @@ def _accel(st, code, k0, k1, tab, pc, q1, q2, v1, v2, force, j1):
     d2 = st[6] * q1 + st[7] * q2
     F1, lo1, xl1, xh1, ok1, cf1 = lane_force(code, k0, k1, tab, pc, d1, lo1, xl1, xh1, cf1)
     F2, lo2, xl2, xh2, ok2, cf2 = lane_force(code, k0, k1, tab, pc, d2, lo2, xl2, xh2, cf2)
-    g1, g2 = _accel_of(st, v1, v2, force, F1, F2)
-    return g1, g2, (lo1, xl1, xh1, lo2, xl2, xh2, ok & ok1 & ok2, cf1, cf2)
-
-
-@njit(**_JIT)
-def _accel_of(st, v1, v2, force, F1, F2):
-    """The accelerations from the joint forces F1, F2 and the cutting force."""
-    always_inline()
     f1 = F1 + st[10] * (st[4] * v1 + st[5] * v2)
     f2 = F2 + st[11] * (st[6] * v1 + st[7] * v2)
     g1 = st[8] * force - (st[4] * f1 + st[6] * f2)
     g2 = st[9] * force - (st[5] * f1 + st[7] * f2)
-    return st[0] * g1 + st[1] * g2, st[2] * g1 + st[3] * g2
+    return (st[0] * g1 + st[1] * g2, st[2] * g1 + st[3] * g2,
+            (lo1, xl1, xh1, lo2, xl2, xh2, ok & ok1 & ok2, cf1, cf2))
 
 
 @njit(**_JIT)
@@ -205,9 +184,7 @@ def _cut_force(st, gain, h0, q1, q2, rdel):
 
 @njit(**_JIT)
 def _step(st, code, k0, k1, tab, pc, q1, q2, v1, v2, dt, gain, h0, ra, rb, rc, j):
-    """One RK4 step of one lane (integrator.rk4_step without external force;
-    ``_stage_at`` and ``_chain_stage`` repeat its expressions stage by stage
-    for the tabulated law's step with table reads: change them together);
+    """One RK4 step of one lane (integrator.rk4_step without external force);
     j = the law intervals (lo1, xl1, xh1, lo2, xl2, xh2, verified, their
     coefficients cf1, cf2)."""
     always_inline()
@@ -240,9 +217,10 @@ def _step(st, code, k0, k1, tab, pc, q1, q2, v1, v2, dt, gain, h0, ra, rb, rc, j
 
 
 @njit(**_JIT)
-def _surface(S, R, l, s0, s1, s2, s3, s4):
-    """The delayed surface of lane l at t + dt/2 and t + dt, from the ring
-    slots s0..s4 (see the module docstring)."""
+def _advance(st, code, k0, k1, tab, pc, h0, dt, S, R, l, s0, s1, s2, s3, s4):
+    """One step of lane l from its state in S, the surface's stencil from the
+    ring slots s0..s4 (see the module docstring): the new state, the delayed
+    surface at t + dt/2 and t + dt, the law intervals."""
     always_inline()
     L = _L
     r0_ = R[s0 + l]
@@ -255,127 +233,6 @@ def _surface(S, R, l, s0, s1, s2, s3, s4):
     sh = S[_SH * L + l] != 0.0
     rdc = (S[_WC0 * L + l] * (r1_ if sh else r0_) + S[_WC1 * L + l] * (r2_ if sh else r1_)
            + S[_WC2 * L + l] * (r3_ if sh else r2_) + S[_WC3 * L + l] * (r4_ if sh else r3_))
-    return rdb, rdc
-
-
-@njit(**_JIT)
-def _stage_at(S, l, dt, k):
-    """Stage k (1..4) of the RK4 step of lane l (``_step``'s expressions):
-    position, velocity and delayed surface, from the state in S and the
-    accelerations of the stages before it (rows _A1 .. _C2)."""
-    always_inline()
-    L = _L
-    hdt = 0.5 * dt
-    q1 = S[_Q1 * L + l]
-    q2 = S[_Q2 * L + l]
-    v1 = S[_V1 * L + l]
-    v2 = S[_V2 * L + l]
-    if k == 1:
-        return q1, q2, v1, v2, S[_RD * L + l]
-    v1b = v1 + hdt * S[_A1 * L + l]
-    v2b = v2 + hdt * S[_A2 * L + l]
-    if k == 2:
-        return q1 + hdt * v1, q2 + hdt * v2, v1b, v2b, S[_RDB * L + l]
-    v1c = v1 + hdt * S[_B1 * L + l]
-    v2c = v2 + hdt * S[_B2 * L + l]
-    if k == 3:
-        return q1 + hdt * v1b, q2 + hdt * v2b, v1c, v2c, S[_RDB * L + l]
-    return q1 + dt * v1c, q2 + dt * v2c, v1 + dt * S[_C1 * L + l], v2 + dt * S[_C2 * L + l], S[_RDC * L + l]
-
-
-@njit(**_JIT)
-def _chain_rows(st, pc, dt, S, l, k):
-    """Stage k of the tabulated law's step with table reads, first half: the
-    interval of each joint's deflection (moved by at most one from the
-    previous evaluation's), as the table row to read (rows _ROW1, _ROW2)."""
-    always_inline()
-    L = _L
-    x1, x2, _, _, _ = _stage_at(S, l, dt, k)
-    n = float(pc[0])  # intervals as doubles (exact), as the rows keep them
-    i1 = lane_interval(st[4] * x1 + st[5] * x2, S[_LO1 * L + l], S[_XL1 * L + l], S[_XH1 * L + l], n)
-    i2 = lane_interval(st[6] * x1 + st[7] * x2, S[_LO2 * L + l], S[_XL2 * L + l], S[_XH2 * L + l], n)
-    S[_ROW1 * L + l] = i1 + 1.0
-    S[_ROW2 * L + l] = i2 + 1.0
-
-
-@njit(**_JIT)
-def _chain_stage(st, h0, dt, S, l, k):
-    """... second half, once the rows are read into _T1, _T2: the joint forces
-    (``kernel_laws.lane_cubic``, verified), the stage's accelerations, the
-    intervals for the next evaluation; stage 4 keeps the state after the
-    step (``_keep``)."""
-    always_inline()
-    L = _L
-    x1, x2, y1, y2, r = _stage_at(S, l, dt, k)
-    d1 = st[4] * x1 + st[5] * x2
-    d2 = st[6] * x1 + st[7] * x2
-    row1 = S[_ROW1 * L + l]  # interval + 1 (row 0: the left extension)
-    row2 = S[_ROW2 * L + l]
-    lb1, ub1, pa1, pb1, pc1, pe1 = (S[_T1 * L + l], S[(_T1 + 1) * L + l], S[(_T1 + 2) * L + l],
-                                    S[(_T1 + 3) * L + l], S[(_T1 + 4) * L + l], S[(_T1 + 5) * L + l])
-    lb2, ub2, pa2, pb2, pc2, pe2 = (S[_T2 * L + l], S[(_T2 + 1) * L + l], S[(_T2 + 2) * L + l],
-                                    S[(_T2 + 3) * L + l], S[(_T2 + 4) * L + l], S[(_T2 + 5) * L + l])
-    F1, ok1, x01 = lane_cubic(d1, row1 == 0.0, lb1, ub1, pa1, pb1, pc1, pe1)
-    F2, ok2, x02 = lane_cubic(d2, row2 == 0.0, lb2, ub2, pa2, pb2, pc2, pe2)
-    g1, g2 = _accel_of(st, y1, y2, 0.0 + _cut_force(st, S[_GAIN * L + l], h0, x1, x2, r), F1, F2)
-    ok = ok1 & ok2
-    if k > 1:
-        ok = ok & (S[_OK * L + l] != 0.0)
-    _store_j(S, l, (row1 - 1.0, lb1, ub1, row2 - 1.0, lb2, ub2, ok, (pa1, pb1, pc1, pe1, x01), (pa2, pb2, pc2, pe2, x02)))
-    if k == 1:
-        S[_A1 * L + l] = g1
-        S[_A2 * L + l] = g2
-    elif k == 2:
-        S[_B1 * L + l] = g1
-        S[_B2 * L + l] = g2
-    elif k == 3:
-        S[_C1 * L + l] = g1
-        S[_C2 * L + l] = g2
-    else:
-        hdt = 0.5 * dt
-        q1 = S[_Q1 * L + l]
-        q2 = S[_Q2 * L + l]
-        v1 = S[_V1 * L + l]
-        v2 = S[_V2 * L + l]
-        a1 = S[_A1 * L + l]
-        a2 = S[_A2 * L + l]
-        b1 = S[_B1 * L + l]
-        b2 = S[_B2 * L + l]
-        v1b = v1 + hdt * a1
-        v2b = v2 + hdt * a2
-        v1c = v1 + hdt * b1
-        v2c = v2 + hdt * b2
-        s = dt / 6.0
-        _keep(S, l, q1 + s * (v1 + 2.0 * (v1b + v1c) + y1), q2 + s * (v2 + 2.0 * (v2b + v2c) + y2),
-              v1 + s * (a1 + 2.0 * (b1 + S[_C1 * L + l]) + g1), v2 + s * (a2 + 2.0 * (b2 + S[_C2 * L + l]) + g2))
-
-
-@njit(inline="always", **_JIT)
-def _chain(st, tab, pc, h0, dt, S, k):
-    """Stage k of the tabulated law's step with table reads, for every lane:
-    the rows of the intervals are read 8 lanes at a time, whole rows
-    transposed (``simd.rows_to_lanes``), between the two lane loops. Inlined
-    into ``_integrate`` by numba, as ``_integrate`` is into the kernels, so
-    that its lane loops are compiled in the kernel function that carries
-    ``vector_hints``' attributes (noalias, 512-bit vectors)."""
-    L = _L
-    for l in range(L):
-        _chain_rows(st, pc, dt, S, l, k)
-    for l0 in range(0, L, 8):
-        rows_to_lanes(tab, S, _ROW1, _T1, L, l0)
-        rows_to_lanes(tab, S, _ROW2, _T2, L, l0)
-    for l in range(L):
-        _chain_stage(st, h0, dt, S, l, k)
-
-
-@njit(**_JIT)
-def _advance(st, code, k0, k1, tab, pc, h0, dt, S, R, l, s0, s1, s2, s3, s4):
-    """One step of lane l from its state in S, the surface's stencil from the
-    ring slots s0..s4 (see the module docstring): the new state, the delayed
-    surface at t + dt/2 and t + dt, the law intervals."""
-    always_inline()
-    L = _L
-    rdb, rdc = _surface(S, R, l, s0, s1, s2, s3, s4)
     q1, q2, v1, v2, j = _step(st, code, k0, k1, tab, pc,
                               S[_Q1 * L + l], S[_Q2 * L + l], S[_V1 * L + l], S[_V2 * L + l],
                               dt, S[_GAIN * L + l], h0, S[_RD * L + l], rdb, rdc, _load_j(S, l))
@@ -591,13 +448,12 @@ def _integrate(st, code, k0, k1, tab, pc, h0, dt, n_max, off0, af_end, ap_start,
                     wait = min(2 * wait, _STAY_WAIT)
             if not stay:
                 for l in range(L):
-                    rdb, rdc = _surface(S, R, l, s0, s1, s2, s3, s4)
+                    q1, q2, v1, v2, rdb, rdc, j = _advance(st, PPOLY, k0, k1, tab, pc, h0, dt, S, R, l,
+                                                           s0, s1, s2, s3, s4)
+                    _keep(S, l, q1, q2, v1, v2)
                     S[_RDB * L + l] = rdb
                     S[_RDC * L + l] = rdc
-                _chain(st, tab, pc, h0, dt, S, 1)
-                _chain(st, tab, pc, h0, dt, S, 2)
-                _chain(st, tab, pc, h0, dt, S, 3)
-                _chain(st, tab, pc, h0, dt, S, 4)
+                    _store_j(S, l, j)
                 for l in range(L):  # an interval moved by more than one: redo by bisection
                     if S[_OK * L + l] == 0.0:
                         q1, q2, v1, v2, j = _step(st, PPOLY_BISECT, k0, k1, tab, pc,

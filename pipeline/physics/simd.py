@@ -11,15 +11,14 @@ def vector_hints(typingctx):
     """Attributes of the function being compiled (an intrinsic is lowered into
     its caller): ``noalias`` on the data pointers of its array arguments (the
     callers pass distinct arrays; without it the vectorizer cannot prove that
-    the ring loads do not alias the lane state), ``prefer-vector-width=512``
-    (LLVM's default for AVX-512 cores is 256 bits), and ``prefer-no-gather``:
-    loads at per-lane indices become scalar loads and inserts instead of
-    ``vgatherqpd``, which AMD Zen 4 runs as slow microcode (as Intel cores do
-    since the Gather Data Sampling mitigation, why LLVM has this flag). Same
-    values (a load is a load). While the tabulated law's lane loops read the
-    table entry by entry, it made that kernel about 1.6x faster (20.6 -> 33.8
-    M steps/s; README, Speed); they now read whole rows (``rows_to_lanes``),
-    and the flag stays for any per-lane load LLVM would otherwise gather."""
+    the gathers of the joint table or the ring loads do not alias the lane
+    state) and ``prefer-vector-width=512`` (LLVM's default for AVX-512 cores
+    is 256 bits), and ``prefer-no-gather``: the lanes' loads from the joint
+    table become scalar loads and inserts instead of ``vgatherqpd``. That
+    gives the same values (a load is a load) and made the tabulated law's
+    kernel about 1.6x faster on AMD Zen 4 (20.6 -> 33.8 M steps/s; README,
+    Speed), whose gathers are microcoded and slow, as they are on Intel cores
+    since the Gather Data Sampling mitigation (why LLVM has this flag)."""
     import llvmlite.binding as llvm
     from llvmlite import ir
     from numba import types
@@ -72,67 +71,3 @@ def always_inline(typingctx):
         builder.function.attributes.add("alwaysinline")
         return context.get_dummy_value()
     return types.none(), codegen
-
-
-@intrinsic
-def rows_to_lanes(typingctx, tab, S, row_of, out, stride, l0):
-    """Read 8 rows of 8 doubles of ``tab`` and write them transposed into the
-    lane state: for lanes k = 0..7, the row ``r = int(S[row_of * stride + l0 +
-    k])`` (tab[8 r .. 8 r + 7]) goes to S[(out + c) * stride + l0 + k], c =
-    0..5 (its first 6 entries). Eight whole-row loads and an 8x8 transpose of
-    shuffles (LLVM's generic vectors: unpacks and two-source permutes with
-    AVX-512), where the lane loops would otherwise read the 48 entries one
-    by one and insert each into a vector. The same values: loads and
-    shuffles move bits.
-
-    ``tab`` and ``S`` must be C-contiguous 1-D float64 arrays (anything else
-    is refused at typing), and every row number in range: nothing is checked
-    when it runs (the lane engine's rows come from intervals clamped to the
-    table)."""
-    from llvmlite import ir
-    from numba import types
-
-    if not all(isinstance(a, types.Array) and a.dtype == types.float64 and a.ndim == 1 and a.layout == "C"
-               for a in (tab, S)):
-        return None
-    sig = types.none(tab, S, types.intp, types.intp, types.intp, types.intp)
-
-    def codegen(context, builder, signature, args):
-        tab_v, s_v, row_of_v, out_v, stride_v, l0_v = args
-        tab_a = context.make_array(signature.args[0])(context, builder, tab_v)
-        s_a = context.make_array(signature.args[1])(context, builder, s_v)
-        ix = row_of_v.type  # intp
-        vec = ir.VectorType(ir.DoubleType(), 8)
-        vptr = vec.as_pointer()
-        base = builder.add(builder.mul(row_of_v, stride_v), l0_v)
-        # the 8 row numbers as one vector (the lane loop stored them so: a load of the same width)
-        r = builder.load(builder.bitcast(builder.gep(s_a.data, [base]), vptr), align=8)
-        o = builder.shl(builder.fptosi(r, ir.VectorType(ix, 8)), ir.Constant(ir.VectorType(ix, 8), [3] * 8))
-        rows = []
-        for k in range(8):
-            at = builder.extract_element(o, ir.Constant(ir.IntType(32), k))  # the row's first entry
-            rows.append(builder.load(builder.bitcast(builder.gep(tab_a.data, [at]), vptr), align=8))
-
-        def shuf(a, b, idx):
-            return builder.shuffle_vector(a, b, ir.Constant(ir.VectorType(ir.IntType(32), 8), idx))
-        lo, hi = [0, 8, 2, 10, 4, 12, 6, 14], [1, 9, 3, 11, 5, 13, 7, 15]
-        t = []
-        for k in range(0, 8, 2):  # t[2m], t[2m+1]: even and odd columns of rows 2m, 2m+1
-            t += [shuf(rows[k], rows[k + 1], lo), shuf(rows[k], rows[k + 1], hi)]
-        p_lo, p_hi = [0, 1, 8, 9, 4, 5, 12, 13], [2, 3, 10, 11, 6, 7, 14, 15]
-        # u: columns (0, 4), (2, 6), (1, 5), (3, 7) of rows 0..3 and of rows 4..7
-        u = []
-        for g0 in (0, 4):
-            tt = t[g0:g0 + 4]
-            u.append([shuf(tt[0], tt[2], p_lo), shuf(tt[0], tt[2], p_hi), shuf(tt[1], tt[3], p_lo),
-                      shuf(tt[1], tt[3], p_hi)])
-        q_lo, q_hi = [0, 1, 2, 3, 8, 9, 10, 11], [4, 5, 6, 7, 12, 13, 14, 15]
-        pair_of_column = {0: (0, q_lo), 4: (0, q_hi), 2: (1, q_lo), 6: (1, q_hi),
-                          1: (2, q_lo), 5: (2, q_hi), 3: (3, q_lo), 7: (3, q_hi)}
-        for c in range(6):
-            m, q = pair_of_column[c]
-            col = shuf(u[0][m], u[1][m], q)
-            at = builder.add(builder.mul(builder.add(out_v, ir.Constant(out_v.type, c)), stride_v), l0_v)
-            builder.store(col, builder.bitcast(builder.gep(s_a.data, [at]), vptr), align=8)
-        return context.get_dummy_value()
-    return sig, codegen

@@ -201,35 +201,3 @@ def test_a_waved_surface_is_the_same_in_both_engines(slide, hertz):
     assert np.all(flat["max_deflection"] - np.abs(xp0) < 1e-12)  # a flat surface leaves it at rest
     with pytest.raises(ValueError, match="surface"):
         simulate_cuts_lanes(slide, hertz, surface=surface[:, :10], **args)
-
-
-def test_rows_to_lanes_writes_each_lanes_row_transposed_and_nothing_else():
-    """simd.rows_to_lanes: lane k of the 8 gets row r_k of the table in rows
-    out..out+5 of the state (the table's first 6 columns); other rows stay."""
-    from numba import njit
-    from numba.core.errors import TypingError
-
-    from pipeline.physics.simd import rows_to_lanes
-
-    @njit
-    def run(tab, S, row_of, out, stride, l0):
-        rows_to_lanes(tab, S, row_of, out, stride, l0)
-
-    n_rows, stride = 11, 16
-    tab = np.arange(8.0 * n_rows) + 0.25  # entry (r, c) = 8 r + c + 0.25: every value names its place
-    rng = np.random.default_rng(3)
-    for l0 in (0, 8):
-        S = rng.random(12 * stride)
-        rows = rng.integers(0, n_rows, 8)
-        rows[:2] = 0, n_rows - 1  # the first and the last row
-        S[2 * stride + l0:2 * stride + l0 + 8] = rows
-        before = S.copy()
-        run(tab, S, 2, 5, stride, l0)
-        got = S.reshape(12, stride)
-        want = before.reshape(12, stride).copy()
-        want[5:11, l0:l0 + 8] = (8.0 * rows[None, :] + np.arange(6)[:, None]) + 0.25
-        np.testing.assert_array_equal(got, want)
-    with pytest.raises(TypingError):  # only contiguous float64 vectors
-        run(tab.astype(np.float32), S, 2, 5, stride, 0)
-    with pytest.raises(TypingError):
-        run(tab, S.reshape(12, stride), 2, 5, stride, 0)
