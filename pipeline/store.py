@@ -503,14 +503,19 @@ def open_dataset(path: Path, *, eager: bool = True, check: bool = True):
 # ---------------------------------------------------------------------------
 def write_text(path: Path, text: str | bytes) -> Path:
     """Write a file atomically (temporary file ``.<name>.tmp-<random>`` beside
-    it, then rename), with the mode a plain ``open()`` gives a new file
-    (``0o666`` less the umask: 0644 under umask 022)."""
+    it, flushed to the disk, then renamed over the old one: after a crash or
+    a power cut the name holds the old text or the whole new one, never a
+    part), with the mode a plain ``open()`` gives a new file (``0o666`` less
+    the umask: 0644 under umask 022). The text files (catalogue, CSVs,
+    reports, stage logs) carry no checksum, unlike the stores."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp, fd = _create_new(path.parent, f".{path.name}.tmp-", directory=False)
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(text if isinstance(text, bytes) else text.encode("utf-8"))
+            fh.flush()
+            os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

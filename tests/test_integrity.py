@@ -859,3 +859,23 @@ def test_the_damaged_file_of_a_variable_with_trailing_dims_is_named_right(tmp_pa
     flip_bit(path, "curve/c/1/0")
     st = regions.state(path, ["curve"], repair=False)
     assert st.damaged_file() == "curve/c/1/0" and st.done.tolist() == [True, True, False, False, True, True]
+
+
+def test_an_atomically_written_text_reaches_the_disk_before_its_rename(tmp_path, monkeypatch):
+    """write_text: the temporary file is fsynced, then renamed (a rename
+    without it can leave an empty file under the name after a power cut)."""
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd):
+        events.append(("fsync", os.fstat(fd).st_size))
+        return real_fsync(fd)
+
+    def replace(src, dst):
+        events.append(("replace", Path(dst).name))
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    store.write_text(tmp_path / "catalog.json", '{"experiments": {}}')
+    assert events == [("fsync", len('{"experiments": {}}')), ("replace", "catalog.json")]
