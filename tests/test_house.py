@@ -19,7 +19,7 @@ from pipeline.physics.kernel_laws import PPOLY
 from pipeline.physics.structure import Slide, integrable, receptance
 from stages import MODULES, plan, registry
 
-from .conftest import REPO, SMALL, context, make_cfg, open_store, run_stages
+from .conftest import REPO, SMALL, SWEEP_GRID, context, make_cfg, open_store, run_stages
 
 sys.path.insert(0, str(REPO / "benchmarks"))
 
@@ -324,8 +324,7 @@ def test_a_three_dof_structure_linearizes_and_has_lobes_but_the_integrator_refus
 
 # --------------------------------------------------------------------------- behaviour kept
 #: the run of tests/fixtures/baseline_small_hashes.json (made by the code before the restructuring)
-BASELINE = [*SMALL, "timedomain.spindle_speed.step=300", "timedomain.chip_width.step=0.5", "timedomain.chunk=4",
-            "timedomain.dt=1e-4"]
+BASELINE = [*SMALL, *SWEEP_GRID, "timedomain.dt=1e-4"]
 
 
 def test_results_are_bit_identical_to_the_code_before(tmp_path):

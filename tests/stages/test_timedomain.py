@@ -27,13 +27,12 @@ from pipeline.run import run as run_pipeline
 from pipeline.timedomain import TEST_CRASH_ENV
 from stages import timedomain
 
-from ..conftest import REPO, context, make_cfg, store_path
+from ..conftest import REPO, SWEEP_GRID, context, make_cfg, store_path
 
 DATA_VARS = [*timedomain.VARIABLES, "done"]
 
-#: 10 chip widths x 11 speeds = 110 cuts in 3 x 3 = 9 blocks of 4 x 4, dt 2e-4 s (50 steps/rev at 6000 rpm)
-PLUMBING = ["timedomain.spindle_speed.step=300", "timedomain.chip_width.step=0.5", "timedomain.chunk=4",
-            "timedomain.dt=2e-4"]
+#: the small sweep grid at dt 2e-4 s (50 steps/rev at 6000 rpm)
+PLUMBING = [*SWEEP_GRID, "timedomain.dt=2e-4"]
 
 
 def cfg_at(root, *overrides):
