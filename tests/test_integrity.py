@@ -35,13 +35,12 @@ from pipeline.run import run
 from pipeline.store import DamagedStore
 from pipeline.timedomain import VARIABLES
 
-from .conftest import REPO, context, make_cfg, store_path
+from .conftest import REPO, SWEEP_GRID, context, make_cfg, store_path
 
 #: the cache grid: 19 chip widths x 51 speeds, loads every 2 N (0..350 N at feed 0.04)
 CACHE = ["grid.spindle_speed.step=60", "grid.chip_width.step=0.25", "lobes.df=1", "lobes.load_step=2"]
-#: 10 chip widths x 11 speeds = 110 cuts in 3 x 3 blocks of 4 x 4 (the last row and column of blocks smaller)
-PLUMBING = ["timedomain.spindle_speed.step=300", "timedomain.chip_width.step=0.5", "timedomain.chunk=4",
-            "timedomain.dt=2e-4"]
+#: the small sweep grid (the last row and column of blocks smaller) at dt 2e-4 s
+PLUMBING = [*SWEEP_GRID, "timedomain.dt=2e-4"]
 SWEEP_VARS = [*VARIABLES, "done"]
 
 
