@@ -16,7 +16,7 @@ register()
 SMALL = ["grid.spindle_speed.step=30", "grid.chip_width.step=0.1", "lobes.df=0.5", "lobes.load_step=1.0",
          "figures.wide_speed.step=100"]
 #: a small sweep grid: 10 chip widths x 11 speeds = 110 cuts in 3 x 3 = 9 blocks of 4 x 4 (each test
-#: that uses it sets its own time step)
+#: that uses it sets its own time step; tests/test_house.py's recorded hashes were made with it)
 SWEEP_GRID = ["timedomain.spindle_speed.step=300", "timedomain.chip_width.step=0.5", "timedomain.chunk=4"]
 
 
