@@ -84,10 +84,11 @@ Machine code
 On AVX-512 the step loop is vectorized 8 doubles wide (zmm): 16 ``vsqrtpd``
 per 8 lanes for the Hertz law (2 joints x 2 rows x 4 stages), no ``vfmadd``
 (checked with ``dispatcher.inspect_asm``). A tabulated-law step with table
-reads reads 48 table entries per lane (per joint and stage the new row's 2
-bounds and 4 coefficients), a fast step none; the kernels are compiled with LLVM's ``prefer-no-gather``
-(``simd.vector_hints``), so these are scalar loads inserted into the vectors
-rather than ``vgatherqpd``, which are microcoded and slower. The Hertz
+reads takes 48 table entries per lane (per joint and stage the new row's 2
+bounds and 4 coefficients), a fast step none; the kernels are compiled with
+LLVM's ``prefer-no-gather`` (``simd.vector_hints``), so these are scalar
+loads inserted into the vectors rather than ``vgatherqpd``, which are
+microcoded and slower. The Hertz
 kernel is bound by the divider: 16 square roots per step at about 0.9 ns per
 zmm element on the development machine, i.e. about 14.4 ns per step; the
 kernel runs within a few per cent of that.
