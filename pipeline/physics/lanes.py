@@ -257,7 +257,7 @@ def _load_j(S, l):
     always_inline()
     L = _L
     return (int(S[_LO1 * L + l]), S[_XL1 * L + l], S[_XH1 * L + l],
-            int(S[_LO2 * L + l]), S[_XL2 * L + l], S[_XH2 * L + l], True,
+            int(S[_LO2 * L + l]), S[_XL2 * L + l], S[_XH2 * L + l], np.bool_(True),
             (S[_CF1 * L + l], S[(_CF1 + 1) * L + l], S[(_CF1 + 2) * L + l], S[(_CF1 + 3) * L + l],
              S[(_CF1 + 4) * L + l]),
             (S[_CF2 * L + l], S[(_CF2 + 1) * L + l], S[(_CF2 + 2) * L + l], S[(_CF2 + 3) * L + l],
@@ -282,7 +282,7 @@ def _store_j(S, l, j):
 
 
 @njit(**_JIT)
-def _finish(S, l, q1, q2, v1, v2, rdc, fi, h0, p0, p1, early, r1):
+def _finish(S, l, q1, q2, v1, v2, rdc, fi, h0, p0, p1):
     """After the step of lane l: new state, x_P, new surface r (to the RNEW
     row), lost contact, max |x_P| (both up to the lane's own last step)."""
     always_inline()
@@ -311,15 +311,13 @@ def _finish(S, l, q1, q2, v1, v2, rdc, fi, h0, p0, p1, early, r1):
     if act:
         xf = xp
     S[_XF * L + l] = xf
-    if early:
-        _early_lane(S, l, fi, r1)
 
 
 # ---------------------------------------------------------------------------
 # one group of LANES cuts
 # ---------------------------------------------------------------------------
 @njit(**_JIT)
-def _setup(st, code, k0, k1, tab, pc, h0, delays, nsteps, gains, q0, r_init, S, R, OFF):
+def _setup(st, h0, delays, nsteps, gains, q0, r_init, S, R, OFF):
     """Per-lane parameters (Lagrange weights and stencil shift, ring offsets,
     window bounds as in cut._run_cut / _simulate_block), the start (q' =
     0), the surface history r_init (column 0: r(-T); the others, if any, r at the
@@ -396,15 +394,24 @@ def _setup(st, code, k0, k1, tab, pc, h0, delays, nsteps, gains, q0, r_init, S, 
         S[_QHI * L + l] = -np.inf
         S[_DEC * L + l] = 0.0
         cf = (0.0, 0.0, 0.0, 0.0, 0.0)
-        j = (0, 0.0, 0.0, 0, 0.0, 0.0, True, cf, cf)
-        if code == PPOLY:  # start intervals by bisection
-            _, lo1, xl1, xh1, _, cf1 = lane_force(PPOLY_BISECT, k0, k1, tab, pc, st[4] * q1 + st[5] * q2,
-                                                  0, 0.0, 0.0, cf)
-            _, lo2, xl2, xh2, _, cf2 = lane_force(PPOLY_BISECT, k0, k1, tab, pc, st[6] * q1 + st[7] * q2,
-                                                  0, 0.0, 0.0, cf)
-            j = (lo1, xl1, xh1, lo2, xl2, xh2, True, cf1, cf2)
-        _store_j(S, l, j)
+        _store_j(S, l, (0, 0.0, 0.0, 0, 0.0, 0.0, np.bool_(True), cf, cf))
     return af_end, ap_start
+
+
+@njit(**_JIT)
+def _start_intervals(st, k0, k1, tab, pc, S):
+    """Tabulated law: each lane's intervals at its start, by bisection (after
+    ``_setup``; its own function, so the other laws' kernels never type it)."""
+    L = _L
+    cf = (0.0, 0.0, 0.0, 0.0, 0.0)
+    for l in range(L):
+        q1 = S[_Q1 * L + l]
+        q2 = S[_Q2 * L + l]
+        _, lo1, xl1, xh1, _, cf1 = lane_force(PPOLY_BISECT, k0, k1, tab, pc, st[4] * q1 + st[5] * q2,
+                                              0, 0.0, 0.0, cf)
+        _, lo2, xl2, xh2, _, cf2 = lane_force(PPOLY_BISECT, k0, k1, tab, pc, st[6] * q1 + st[7] * q2,
+                                              0, 0.0, 0.0, cf)
+        _store_j(S, l, (lo1, xl1, xh1, lo2, xl2, xh2, np.bool_(True), cf1, cf2))
 
 
 @njit(inline="always", **_JIT)
@@ -430,7 +437,9 @@ def _integrate(st, code, k0, k1, tab, pc, h0, dt, n_max, off0, af_end, ap_start,
             for l in range(L):
                 q1, q2, v1, v2, rdb, rdc, j = _advance(st, code, k0, k1, tab, pc, h0, dt, S, R, l,
                                                        s0, s1, s2, s3, s4)
-                _finish(S, l, q1, q2, v1, v2, rdc, fi, h0, p0, p1, early, r1)
+                _finish(S, l, q1, q2, v1, v2, rdc, fi, h0, p0, p1)
+                if early:  # a constant of each kernel (inlined): pruned in the others
+                    _early_lane(S, l, fi, r1)
         else:  # keep the old state until the intervals are verified
             stay = n >= retry
             if stay:  # every lane on its intervals, with their coefficients kept (no table reads)
@@ -465,7 +474,9 @@ def _integrate(st, code, k0, k1, tab, pc, h0, dt, n_max, off0, af_end, ap_start,
                         _store_j(S, l, j)
             for l in range(L):
                 _finish(S, l, S[_N1 * L + l], S[_N2 * L + l], S[_N3 * L + l], S[_N4 * L + l],
-                        S[_RDC * L + l], fi, h0, p0, p1, early, r1)
+                        S[_RDC * L + l], fi, h0, p0, p1)
+                if early:
+                    _early_lane(S, l, fi, r1)
         # r of this step into each lane's ring slot
         if off0 >= 0:
             w = ((i + off0) & pm) * L
@@ -707,8 +718,8 @@ def _run_groups(st, code, early, law, cuts, prm, work, outs):
     done = 0
     for g in range(groups.shape[0]):
         lane = groups[g]
-        n_max = 0
-        i_lo = 1 << 62
+        n_max = np.int64(0)  # typed int64 from the start (a literal 0 would type _verdicts once more)
+        i_lo = np.int64(1 << 62)
         for l in range(L):
             c = lane[l] if lane[l] >= 0 else lane[0]
             d_l[l] = delays[c]
@@ -720,7 +731,9 @@ def _run_groups(st, code, early, law, cuts, prm, work, outs):
                 r_l[l, k] = r_init[c, k]
             n_max = max(n_max, nsteps[c])
             i_lo = min(i_lo, nsteps[c] + 1 - n_dec[c] * m_dec)
-        af_end, ap_start = _setup(st, code, k0, k1, tab, pc, h0, d_l, n_l, g_l, q_l, r_l, S, R, OFF)
+        af_end, ap_start = _setup(st, h0, d_l, n_l, g_l, q_l, r_l, S, R, OFF)
+        if code == PPOLY:  # a constant of each kernel: pruned in the others
+            _start_intervals(st, k0, k1, tab, pc, S)
         off0 = OFF[0]
         for l in range(L):
             if OFF[l] != off0:

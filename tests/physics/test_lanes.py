@@ -10,6 +10,7 @@ from functools import partial
 
 from pipeline.physics import cut
 from pipeline.physics.cut import CUT_OUTPUTS
+from pipeline.physics.kernel_laws import PPOLY, PPOLY_BISECT, PPOLY_STAY
 from pipeline.physics.lanes import LANES
 
 simulate_cuts = partial(cut.simulate_cuts, engine="scalar")
@@ -201,3 +202,54 @@ def test_a_waved_surface_is_the_same_in_both_engines(slide, hertz):
     assert np.all(flat["max_deflection"] - np.abs(xp0) < 1e-12)  # a flat surface leaves it at rest
     with pytest.raises(ValueError, match="surface"):
         simulate_cuts_lanes(slide, hertz, surface=surface[:, :10], **args)
+
+
+
+_TYPED = r"""
+import inspect, json
+from pipeline.physics import cut, jit, kernel_laws, lanes
+from pipeline.physics.joints import HertzJoint
+from pipeline.physics.structure import Slide
+jit.materialize()
+import numba
+for early in (False, True):  # each kernel compiled afresh; the functions it calls compiled, or reused from the first
+    fresh = numba.njit(**dict(lanes._JIT, cache=False))(lanes.kernel_of(kernel_laws.HERTZ, early).py_func)
+    cut.simulate_cuts(Slide(mass=85.0, inertia=6.0, l1=0.21, l2=0.02, l3=0.14, b1=6e3, b2=6e3),
+                      HertzJoint(k=7.55e9, preload=140.0), ks=3500e6, direction=0.5, feed=0.04e-3,
+                      speeds_rpm=[4000.0], chip_widths=[1e-3], dt=1e-4, groove_depth=30 * 0.04e-3,
+                      early_stop=early, kernels=lambda code, e: (fresh, lanes._hann))
+    typed = {}
+    for module in (lanes, kernel_laws):
+        for name, obj in vars(module).items():
+            if isinstance(obj, numba.core.registry.CPUDispatcher) and obj.py_func.__module__ == module.__name__:
+                params = list(inspect.signature(obj.py_func).parameters)
+                typed[name] = [[str(t) for t in sig] for sig in obj.signatures], params
+    print(json.dumps(typed))
+"""
+
+
+def test_a_kernel_types_each_function_once_and_only_what_it_uses(tmp_path):
+    """Compile only what is used (a first run compiles the kernel it runs):
+    the Hertz law's kernel, compiled with an empty numba cache, types each
+    function it calls once per law code (no second signature from a literal
+    that numba's type inference saw before a loop's type: that compiled
+    _verdicts, _spectra and _accel twice, about 3 s of a 15 s build), never
+    the tabulated law's start (_start_intervals) nor its law codes, and
+    early_stop's bookkeeping (_early_lane) only in early_stop's kernel."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
+    run = subprocess.run([sys.executable, "-c", _TYPED], capture_output=True, text=True, timeout=900, env=env)
+    assert run.returncode == 0, run.stderr[-3000:]
+    plain, early = (json.loads(line) for line in run.stdout.strip().splitlines()[-2:])
+    table_codes = {f"Literal[int]({c})" for c in (PPOLY, PPOLY_BISECT, PPOLY_STAY)}
+    assert plain["_accel"][0] and plain["_verdicts"][0], "the kernel's functions were not typed"
+    for name, (sigs, params) in early.items():
+        keys = [sig[params.index("code")] if "code" in params else None for sig in sigs]
+        assert len(set(keys)) == len(keys), f"{name} typed {len(sigs)} times: {sigs}"
+        assert not any(t in table_codes for sig in sigs for t in sig), f"{name} typed for the table law: {sigs}"
+    assert not early["_start_intervals"][0]
+    assert not plain["_early_lane"][0] and early["_early_lane"][0]
