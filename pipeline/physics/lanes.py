@@ -11,7 +11,7 @@ loop advances every lane by one RK4 step, and the loops over the lanes have a
 compile-time trip count and no branches (the contact test ``h > 0``, the
 clamps ``max(., 0)`` of the Hertz law, the window updates are selects), so
 LLVM vectorizes them: 2 vectors of 8 doubles with AVX-512 (the kernels ask
-for 512-bit vectors, see ``_simd_hints``), 4 of 4 with AVX2.
+for 512-bit vectors, see ``simd.vector_hints``), 4 of 4 with AVX2.
 
 Cuts are grouped by spindle speed: ``run_lanes`` sorts them by
 delay ``T/dt`` and cuts the sorted list into groups of ``LANES``, so a group
@@ -92,6 +92,21 @@ microcoded and slower. The Hertz
 kernel is bound by the divider: 16 square roots per step at about 0.9 ns per
 zmm element on the development machine, i.e. about 14.4 ns per step; the
 kernel runs within a few per cent of that.
+
+Compiling
+---------
+One kernel per joint law and ``early_stop`` (``kernel_of``), each compiled
+the first time it is used (a first run compiles the one it runs). They come
+from one source, the closure ``_kernel(code, early)``: ``code`` and ``early``
+are its constants, so numba prunes the other laws' branches and early_stop's
+bookkeeping before typing anything (an argument's literal value is not
+pruned; numba's cache tells the six apart by the closure's values). The
+functions a kernel calls are typed once per law code: a variable numba first
+sees as a literal (``n = 0`` before a loop makes it int64) would type its
+callee a second time. Numba's ``inline="always"`` is not used: it
+deep-copies the callee's IR, and LLVM inlines the helpers anyway
+(``simd.always_inline``). A cold build of the Hertz kernel: 15.4 s before
+these three changes, 9.2-9.3 s after them (README, Speed).
 
 Early decisions
 ---------------
@@ -414,118 +429,6 @@ def _start_intervals(st, k0, k1, tab, pc, S):
         _store_j(S, l, (lo1, xl1, xh1, lo2, xl2, xh2, np.bool_(True), cf1, cf2))
 
 
-@njit(inline="always", **_JIT)
-def _integrate(st, code, k0, k1, tab, pc, h0, dt, n_max, off0, af_end, ap_start, i_lo,
-               early, r1, r0, S, R, X, OFF):
-    """Integrate all lanes for n_max steps (off0 >= 0: every lane has ring
-    offset off0). Returns the number of steps done."""
-    L = _L
-    pm = (R.shape[0] // L - 1) & _IDX
-    p0 = st[8]
-    p1 = st[9]
-    retry = 0  # tabulated law: the step of the next try of the fast step, and the wait after a miss
-    wait = 1
-    for n in range(n_max):
-        s0 = (n & pm) * L
-        s1 = ((n + 1) & pm) * L
-        s2 = ((n + 2) & pm) * L
-        s3 = ((n + 3) & pm) * L
-        s4 = ((n + 4) & pm) * L
-        i = n + 1  # sample index of x_P after the step
-        fi = float(i)
-        if code != PPOLY:
-            for l in range(L):
-                q1, q2, v1, v2, rdb, rdc, j = _advance(st, code, k0, k1, tab, pc, h0, dt, S, R, l,
-                                                       s0, s1, s2, s3, s4)
-                _finish(S, l, q1, q2, v1, v2, rdc, fi, h0, p0, p1)
-                if early:  # a constant of each kernel (inlined): pruned in the others
-                    _early_lane(S, l, fi, r1)
-        else:  # keep the old state until the intervals are verified
-            stay = n >= retry
-            if stay:  # every lane on its intervals, with their coefficients kept (no table reads)
-                moved = 0
-                for l in range(L):
-                    q1, q2, v1, v2, rdb, rdc, j = _advance(st, PPOLY_STAY, k0, k1, tab, pc, h0, dt, S, R, l,
-                                                           s0, s1, s2, s3, s4)
-                    _keep(S, l, q1, q2, v1, v2)
-                    S[_RDC * L + l] = rdc
-                    moved += 0 if j[6] else 1
-                if moved == 0:
-                    wait = 1
-                else:  # a lane left an interval: the step again with table reads, and a wait
-                    stay = False
-                    retry = n + wait
-                    wait = min(2 * wait, _STAY_WAIT)
-            if not stay:
-                for l in range(L):
-                    q1, q2, v1, v2, rdb, rdc, j = _advance(st, PPOLY, k0, k1, tab, pc, h0, dt, S, R, l,
-                                                           s0, s1, s2, s3, s4)
-                    _keep(S, l, q1, q2, v1, v2)
-                    S[_RDB * L + l] = rdb
-                    S[_RDC * L + l] = rdc
-                    _store_j(S, l, j)
-                for l in range(L):  # an interval moved by more than one: redo by bisection
-                    if S[_OK * L + l] == 0.0:
-                        q1, q2, v1, v2, j = _step(st, PPOLY_BISECT, k0, k1, tab, pc,
-                                                  S[_Q1 * L + l], S[_Q2 * L + l], S[_V1 * L + l],
-                                                  S[_V2 * L + l], dt, S[_GAIN * L + l], h0, S[_RD * L + l],
-                                                  S[_RDB * L + l], S[_RDC * L + l], _load_j(S, l))
-                        _keep(S, l, q1, q2, v1, v2)
-                        _store_j(S, l, j)
-            for l in range(L):
-                _finish(S, l, S[_N1 * L + l], S[_N2 * L + l], S[_N3 * L + l], S[_N4 * L + l],
-                        S[_RDC * L + l], fi, h0, p0, p1)
-                if early:
-                    _early_lane(S, l, fi, r1)
-        # r of this step into each lane's ring slot
-        if off0 >= 0:
-            w = ((i + off0) & pm) * L
-            for l in range(L):
-                R[w + l] = S[_RNEW * L + l]
-        else:
-            for l in range(L):
-                R[((i + OFF[l]) & pm) * L + l] = S[_RNEW * L + l]
-        # criterion windows (per-lane bounds; skipped where no lane has one)
-        if i <= af_end:
-            for l in range(L):
-                v = S[_XP * L + l]
-                m = fi <= S[_W1 * L + l]
-                lo = S[_AFL * L + l]
-                hi = S[_AFH * L + l]
-                S[_AFL * L + l] = v if m & (v < lo) else lo
-                S[_AFH * L + l] = v if m & (v > hi) else hi
-        if i >= ap_start:
-            for l in range(L):
-                v = S[_XP * L + l]
-                iap = S[_IAP * L + l]
-                iae = S[_IAE * L + l]
-                lo = S[_APL * L + l]
-                hi = S[_APH * L + l]
-                first = fi == iap
-                m = (fi > iap) & (fi <= iae)
-                S[_APL * L + l] = v if first | (m & (v < lo)) else lo
-                S[_APH * L + l] = v if first | (m & (v > hi)) else hi
-                lo = S[_AEL * L + l]
-                hi = S[_AEH * L + l]
-                first = fi == iae
-                m = (fi > iae) & (fi <= S[_NL * L + l])
-                S[_AEL * L + l] = v if first | (m & (v < lo)) else lo
-                S[_AEH * L + l] = v if first | (m & (v > hi)) else hi
-        if i >= i_lo:
-            k = ((i - i_lo) & _IDX) * L
-            for l in range(L):
-                X[k + l] = S[_XP * L + l]
-        if early:
-            if (i & 63) == 0:  # every lane decided (or through its own run): stop the group
-                settled = True
-                for l in range(L):
-                    if S[_DEC * L + l] == 0.0 and fi < S[_NL * L + l]:
-                        settled = False
-                if settled:
-                    return i
-    return n_max
-
-
 @njit(**_JIT)
 def _early_lane(S, l, fi, r1):
     """Per-revolution bookkeeping of early_stop for lane l after the step to
@@ -705,118 +608,165 @@ def _verdicts(lane, n_dec, m_dec, i_lo, done, r1, r0, flat_tol, S, X, Y, wins, w
         flat[c] = not (S[_P2P * L + l] > flat_tol * mx)
 
 
-@njit(inline="always", **_JIT)
-def _run_groups(st, code, early, law, cuts, prm, work, outs):
-    """Set up, integrate and judge the groups (rows of cut indices, -1 =
-    padding); spectral rows of group g to spec[g * LANES:]."""
-    k0, k1, tab, pc = law
-    groups, delays, nsteps, gains, q0, r_init, n_dec = cuts
-    h0, dt, m_dec, r1, r0, flat_tol = prm
-    S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l = work
-    max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out = outs
-    L = _L
-    done = 0
-    for g in range(groups.shape[0]):
-        lane = groups[g]
-        n_max = np.int64(0)  # typed int64 from the start (a literal 0 would type _verdicts once more)
-        i_lo = np.int64(1 << 62)
-        for l in range(L):
-            c = lane[l] if lane[l] >= 0 else lane[0]
-            d_l[l] = delays[c]
-            n_l[l] = nsteps[c]
-            g_l[l] = gains[c]
-            q_l[l, 0] = q0[c, 0]
-            q_l[l, 1] = q0[c, 1]
-            for k in range(r_init.shape[1]):
-                r_l[l, k] = r_init[c, k]
-            n_max = max(n_max, nsteps[c])
-            i_lo = min(i_lo, nsteps[c] + 1 - n_dec[c] * m_dec)
-        af_end, ap_start = _setup(st, h0, d_l, n_l, g_l, q_l, r_l, S, R, OFF)
-        if code == PPOLY:  # a constant of each kernel: pruned in the others
-            _start_intervals(st, k0, k1, tab, pc, S)
-        off0 = OFF[0]
-        for l in range(L):
-            if OFF[l] != off0:
-                off0 = -1
-        n_done = _integrate(st, code, k0, k1, tab, pc, h0, dt, n_max, off0, af_end, ap_start, i_lo,
-                            early, r1, r0, S, R, X, OFF)
-        done += n_done
-        _verdicts(lane, n_dec, m_dec, i_lo, n_done, r1, r0, flat_tol, S, X, Y, wins, win_of, g * L,
-                  max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out)
-    return done
+def _kernel(code, early):
+    """The group kernel of the joint law ``code`` and ``early`` (early_stop):
+    set up, integrate and judge the groups (rows of cut indices, -1 =
+    padding); spectral rows of group g to spec[g * LANES:]. Returns the steps
+    done. ``code`` and ``early`` are constants of the closure (module
+    docstring, "Compiling"); the array arguments must be distinct buffers
+    (noalias, ``simd.vector_hints``)."""
+    def groups_kernel(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0, r_init,
+                      n_dec, m_dec, r1, r0, flat_tol, S, R, X, Y, OFF, wins, win_of,
+                      d_l, n_l, g_l, q_l, r_l, max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
+        vector_hints()
+        L = _L
+        pm = (R.shape[0] // L - 1) & _IDX
+        p0 = st[8]
+        p1 = st[9]
+        done = 0
+        for g in range(groups.shape[0]):
+            lane = groups[g]
+            n_max = np.int64(0)  # typed int64 from the start (a literal 0 would type _verdicts once more)
+            i_lo = np.int64(1 << 62)
+            for l in range(L):
+                c = lane[l] if lane[l] >= 0 else lane[0]
+                d_l[l] = delays[c]
+                n_l[l] = nsteps[c]
+                g_l[l] = gains[c]
+                q_l[l, 0] = q0[c, 0]
+                q_l[l, 1] = q0[c, 1]
+                for k in range(r_init.shape[1]):
+                    r_l[l, k] = r_init[c, k]
+                n_max = max(n_max, nsteps[c])
+                i_lo = min(i_lo, nsteps[c] + 1 - n_dec[c] * m_dec)
+            af_end, ap_start = _setup(st, h0, d_l, n_l, g_l, q_l, r_l, S, R, OFF)
+            if code == PPOLY:
+                _start_intervals(st, k0, k1, tab, pc, S)
+            off0 = OFF[0]  # >= 0: every lane has ring offset off0
+            for l in range(L):
+                if OFF[l] != off0:
+                    off0 = -1
+            # integrate all lanes for n_max steps (fewer: early_stop)
+            n_done = n_max
+            retry = 0  # tabulated law: the step of the next try of the fast step, and the wait after a miss
+            wait = 1
+            for n in range(n_max):
+                s0 = (n & pm) * L
+                s1 = ((n + 1) & pm) * L
+                s2 = ((n + 2) & pm) * L
+                s3 = ((n + 3) & pm) * L
+                s4 = ((n + 4) & pm) * L
+                i = n + 1  # sample index of x_P after the step
+                fi = float(i)
+                if code != PPOLY:
+                    for l in range(L):
+                        q1, q2, v1, v2, rdb, rdc, j = _advance(st, code, k0, k1, tab, pc, h0, dt, S, R, l,
+                                                               s0, s1, s2, s3, s4)
+                        _finish(S, l, q1, q2, v1, v2, rdc, fi, h0, p0, p1)
+                        if early:  # a constant of the closure: pruned in the other kernels
+                            _early_lane(S, l, fi, r1)
+                else:  # keep the old state until the intervals are verified
+                    stay = n >= retry
+                    if stay:  # every lane on its intervals, with their coefficients kept (no table reads)
+                        moved = 0
+                        for l in range(L):
+                            q1, q2, v1, v2, rdb, rdc, j = _advance(st, PPOLY_STAY, k0, k1, tab, pc, h0, dt, S, R,
+                                                                   l, s0, s1, s2, s3, s4)
+                            _keep(S, l, q1, q2, v1, v2)
+                            S[_RDC * L + l] = rdc
+                            moved += 0 if j[6] else 1
+                        if moved == 0:
+                            wait = 1
+                        else:  # a lane left an interval: the step again with table reads, and a wait
+                            stay = False
+                            retry = n + wait
+                            wait = min(2 * wait, _STAY_WAIT)
+                    if not stay:
+                        for l in range(L):
+                            q1, q2, v1, v2, rdb, rdc, j = _advance(st, PPOLY, k0, k1, tab, pc, h0, dt, S, R, l,
+                                                                   s0, s1, s2, s3, s4)
+                            _keep(S, l, q1, q2, v1, v2)
+                            S[_RDB * L + l] = rdb
+                            S[_RDC * L + l] = rdc
+                            _store_j(S, l, j)
+                        for l in range(L):  # an interval moved by more than one: redo by bisection
+                            if S[_OK * L + l] == 0.0:
+                                q1, q2, v1, v2, j = _step(st, PPOLY_BISECT, k0, k1, tab, pc,
+                                                          S[_Q1 * L + l], S[_Q2 * L + l], S[_V1 * L + l],
+                                                          S[_V2 * L + l], dt, S[_GAIN * L + l], h0, S[_RD * L + l],
+                                                          S[_RDB * L + l], S[_RDC * L + l], _load_j(S, l))
+                                _keep(S, l, q1, q2, v1, v2)
+                                _store_j(S, l, j)
+                    for l in range(L):
+                        _finish(S, l, S[_N1 * L + l], S[_N2 * L + l], S[_N3 * L + l], S[_N4 * L + l],
+                                S[_RDC * L + l], fi, h0, p0, p1)
+                        if early:
+                            _early_lane(S, l, fi, r1)
+                # r of this step into each lane's ring slot
+                if off0 >= 0:
+                    w = ((i + off0) & pm) * L
+                    for l in range(L):
+                        R[w + l] = S[_RNEW * L + l]
+                else:
+                    for l in range(L):
+                        R[((i + OFF[l]) & pm) * L + l] = S[_RNEW * L + l]
+                # criterion windows (per-lane bounds; skipped where no lane has one)
+                if i <= af_end:
+                    for l in range(L):
+                        v = S[_XP * L + l]
+                        m = fi <= S[_W1 * L + l]
+                        lo = S[_AFL * L + l]
+                        hi = S[_AFH * L + l]
+                        S[_AFL * L + l] = v if m & (v < lo) else lo
+                        S[_AFH * L + l] = v if m & (v > hi) else hi
+                if i >= ap_start:
+                    for l in range(L):
+                        v = S[_XP * L + l]
+                        iap = S[_IAP * L + l]
+                        iae = S[_IAE * L + l]
+                        lo = S[_APL * L + l]
+                        hi = S[_APH * L + l]
+                        first = fi == iap
+                        m = (fi > iap) & (fi <= iae)
+                        S[_APL * L + l] = v if first | (m & (v < lo)) else lo
+                        S[_APH * L + l] = v if first | (m & (v > hi)) else hi
+                        lo = S[_AEL * L + l]
+                        hi = S[_AEH * L + l]
+                        first = fi == iae
+                        m = (fi > iae) & (fi <= S[_NL * L + l])
+                        S[_AEL * L + l] = v if first | (m & (v < lo)) else lo
+                        S[_AEH * L + l] = v if first | (m & (v > hi)) else hi
+                if i >= i_lo:
+                    k = ((i - i_lo) & _IDX) * L
+                    for l in range(L):
+                        X[k + l] = S[_XP * L + l]
+                if early:
+                    if (i & 63) == 0:  # every lane decided (or through its own run): stop the group
+                        settled = True
+                        for l in range(L):
+                            if S[_DEC * L + l] == 0.0 and fi < S[_NL * L + l]:
+                                settled = False
+                        if settled:
+                            n_done = i
+                            break
+            done += n_done
+            _verdicts(lane, n_dec, m_dec, i_lo, n_done, r1, r0, flat_tol, S, X, Y, wins, win_of, g * L,
+                      max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out)
+        return done
+    return njit(**_JIT)(groups_kernel)
 
 
-# one compiled kernel per law and early_stop (constants inside each, so their
-# branches fold away; only the kernels in use are compiled); the array
-# arguments must be distinct buffers (noalias, see _simd_hints)
-@njit(**_JIT)
-def _groups_hertz(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0, r_init,
-                  n_dec, m_dec, r1, r0, flat_tol, S, R, X, Y, OFF, wins, win_of,
-                  d_l, n_l, g_l, q_l, r_l, max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
-    vector_hints()
-    return _run_groups(st, HERTZ, False, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
-                       (h0, dt, m_dec, r1, r0, flat_tol), (S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l),
-                       (max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out))
-
-
-@njit(**_JIT)
-def _groups_hertz_early(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0, r_init,
-                        n_dec, m_dec, r1, r0, flat_tol, S, R, X, Y, OFF, wins, win_of,
-                        d_l, n_l, g_l, q_l, r_l, max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
-    vector_hints()
-    return _run_groups(st, HERTZ, True, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
-                       (h0, dt, m_dec, r1, r0, flat_tol), (S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l),
-                       (max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out))
-
-
-@njit(**_JIT)
-def _groups_linear(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0, r_init,
-                   n_dec, m_dec, r1, r0, flat_tol, S, R, X, Y, OFF, wins, win_of,
-                   d_l, n_l, g_l, q_l, r_l, max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
-    vector_hints()
-    return _run_groups(st, LINEAR, False, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
-                       (h0, dt, m_dec, r1, r0, flat_tol), (S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l),
-                       (max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out))
-
-
-@njit(**_JIT)
-def _groups_linear_early(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0, r_init,
-                         n_dec, m_dec, r1, r0, flat_tol, S, R, X, Y, OFF, wins, win_of,
-                         d_l, n_l, g_l, q_l, r_l, max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
-    vector_hints()
-    return _run_groups(st, LINEAR, True, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
-                       (h0, dt, m_dec, r1, r0, flat_tol), (S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l),
-                       (max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out))
-
-
-@njit(**_JIT)
-def _groups_ppoly(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0, r_init,
-                  n_dec, m_dec, r1, r0, flat_tol, S, R, X, Y, OFF, wins, win_of,
-                  d_l, n_l, g_l, q_l, r_l, max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
-    vector_hints()
-    return _run_groups(st, PPOLY, False, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
-                       (h0, dt, m_dec, r1, r0, flat_tol), (S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l),
-                       (max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out))
-
-
-@njit(**_JIT)
-def _groups_ppoly_early(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0, r_init,
-                        n_dec, m_dec, r1, r0, flat_tol, S, R, X, Y, OFF, wins, win_of,
-                        d_l, n_l, g_l, q_l, r_l, max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
-    vector_hints()
-    return _run_groups(st, PPOLY, True, (k0, k1, tab, pc), (groups, delays, nsteps, gains, q0, r_init, n_dec),
-                       (h0, dt, m_dec, r1, r0, flat_tol), (S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l),
-                       (max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out))
-
-
-_KERNELS = {(HERTZ, False): _groups_hertz, (HERTZ, True): _groups_hertz_early,
-            (LINEAR, False): _groups_linear, (LINEAR, True): _groups_linear_early,
-            (PPOLY, False): _groups_ppoly, (PPOLY, True): _groups_ppoly_early}
+_KERNELS: dict = {}
 
 
 def kernel_of(code: int, early_stop: bool):
     """The compiled group kernel of a joint law code and ``early_stop``."""
-    return _KERNELS[code, bool(early_stop)]
+    key = (int(code), bool(early_stop))
+    if key not in _KERNELS:
+        if key[0] not in (HERTZ, LINEAR, PPOLY):
+            raise ValueError(f"law code {code!r}: the lane engine has kernels for {HERTZ, LINEAR, PPOLY}")
+        _KERNELS.setdefault(key, _kernel(*key))
+    return _KERNELS[key]
 
 
 # ---------------------------------------------------------------------------
