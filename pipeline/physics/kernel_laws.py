@@ -179,7 +179,8 @@ PPOLY_STAY = 4
 LANE_IDX = 0x3FFFFFFF
 
 
-@njit(cache=True, nogil=True, error_model="numpy", boundscheck=False)
+@njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, no_cpython_wrapper=True,
+      no_cfunc_wrapper=True)  # called by the lane kernels only (lanes._INNER)
 def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf):
     """Joint force of one lane: (force, interval, its bounds, verified, the
     interval's coefficients ``cf``).

@@ -145,6 +145,9 @@ _L = LANES
 _C = 1  # ring slot of r(step 0 + jb) (see the module docstring)
 
 _JIT = dict(cache=True, nogil=True, error_model="numpy", boundscheck=False)
+#: the functions the kernels call (never called from Python): without numba's
+#: Python and C entry points, which each compile would build and cache in vain
+_INNER = dict(_JIT, no_cpython_wrapper=True, no_cfunc_wrapper=True)
 
 
 # rows of the lane state S (each LANES doubles)
@@ -172,7 +175,7 @@ _STAY_WAIT = 64
 # ---------------------------------------------------------------------------
 # per-lane arithmetic: the scalar engine's expressions (cut, integrator, kernel_laws), in their order
 # ---------------------------------------------------------------------------
-@njit(**_JIT)
+@njit(**_INNER)
 def _accel(st, code, k0, k1, tab, pc, q1, q2, v1, v2, force, j1):
     always_inline()
     lo1, xl1, xh1, lo2, xl2, xh2, ok, cf1, cf2 = j1
@@ -188,7 +191,7 @@ def _accel(st, code, k0, k1, tab, pc, q1, q2, v1, v2, force, j1):
             (lo1, xl1, xh1, lo2, xl2, xh2, ok & ok1 & ok2, cf1, cf2))
 
 
-@njit(**_JIT)
+@njit(**_INNER)
 def _cut_force(st, gain, h0, q1, q2, rdel):
     always_inline()
     h = h0 - (st[8] * q1 + st[9] * q2) - rdel
@@ -198,7 +201,7 @@ def _cut_force(st, gain, h0, q1, q2, rdel):
     return f
 
 
-@njit(**_JIT)
+@njit(**_INNER)
 def _step(st, code, k0, k1, tab, pc, q1, q2, v1, v2, dt, gain, h0, ra, rb, rc, j):
     """One RK4 step of one lane (integrator.rk4_step without external force);
     j = the law intervals (lo1, xl1, xh1, lo2, xl2, xh2, verified, their
@@ -232,7 +235,7 @@ def _step(st, code, k0, k1, tab, pc, q1, q2, v1, v2, dt, gain, h0, ra, rb, rc, j
             v2 + s * (a2 + 2.0 * (b2 + c2) + e2), j)
 
 
-@njit(**_JIT)
+@njit(**_INNER)
 def _advance(st, code, k0, k1, tab, pc, h0, dt, S, R, l, s0, s1, s2, s3, s4):
     """One step of lane l from its state in S, the surface's stencil from the
     ring slots s0..s4 (see the module docstring): the new state, the delayed
@@ -255,7 +258,7 @@ def _advance(st, code, k0, k1, tab, pc, h0, dt, S, R, l, s0, s1, s2, s3, s4):
     return q1, q2, v1, v2, rdb, rdc, j
 
 
-@njit(**_JIT)
+@njit(**_INNER)
 def _keep(S, l, q1, q2, v1, v2):
     """The state after the step of lane l, kept apart from its state before it
     until the step is verified (tabulated law)."""
@@ -267,7 +270,7 @@ def _keep(S, l, q1, q2, v1, v2):
     S[_N4 * L + l] = v2
 
 
-@njit(**_JIT)
+@njit(**_INNER)
 def _load_j(S, l):
     always_inline()
     L = _L
@@ -279,7 +282,7 @@ def _load_j(S, l):
              S[(_CF2 + 4) * L + l]))
 
 
-@njit(**_JIT)
+@njit(**_INNER)
 def _store_j(S, l, j):
     always_inline()
     L = _L
@@ -296,7 +299,7 @@ def _store_j(S, l, j):
         S[(_CF2 + k) * L + l] = cf2[k]
 
 
-@njit(**_JIT)
+@njit(**_INNER)
 def _finish(S, l, q1, q2, v1, v2, rdc, fi, h0, p0, p1):
     """After the step of lane l: new state, x_P, new surface r (to the RNEW
     row), lost contact, max |x_P| (both up to the lane's own last step)."""
@@ -331,7 +334,7 @@ def _finish(S, l, q1, q2, v1, v2, rdc, fi, h0, p0, p1):
 # ---------------------------------------------------------------------------
 # one group of LANES cuts
 # ---------------------------------------------------------------------------
-@njit(**_JIT)
+@njit(**_INNER)
 def _setup(st, h0, delays, nsteps, gains, q0, r_init, S, R, OFF):
     """Per-lane parameters (Lagrange weights and stencil shift, ring offsets,
     window bounds as in cut._run_cut / _simulate_block), the start (q' =
@@ -413,7 +416,7 @@ def _setup(st, h0, delays, nsteps, gains, q0, r_init, S, R, OFF):
     return af_end, ap_start
 
 
-@njit(**_JIT)
+@njit(**_INNER)
 def _start_intervals(st, k0, k1, tab, pc, S):
     """Tabulated law: each lane's intervals at its start, by bisection (after
     ``_setup``; its own function, so the other laws' kernels never type it)."""
@@ -429,7 +432,7 @@ def _start_intervals(st, k0, k1, tab, pc, S):
         _store_j(S, l, (lo1, xl1, xh1, lo2, xl2, xh2, np.bool_(True), cf1, cf2))
 
 
-@njit(**_JIT)
+@njit(**_INNER)
 def _early_lane(S, l, fi, r1):
     """Per-revolution bookkeeping of early_stop for lane l after the step to
     sample fi (revolutions of round(T/dt) steps, counted from the end of the
@@ -489,7 +492,7 @@ def _hann(n_dec, win):
         win[j] = 0.5 - 0.5 * math.cos(2.0 * math.pi * (j + 0.5) / n_dec)
 
 
-@njit(**_JIT)
+@njit(**_INNER)
 def _spectra(lane, n_dec, m_dec, i_lo, done, S, X, Y, wins, win_of, row0, spec):
     """cut._spectrum_row of every real lane (peak-to-peak to the P2P row,
     windowed rows to spec[row0 + l]). Lanes with the same window (start and
@@ -557,7 +560,7 @@ def _spectra(lane, n_dec, m_dec, i_lo, done, S, X, Y, wins, win_of, row0, spec):
             S[_P2P * L + l] = hi - lo
 
 
-@njit(**_JIT)
+@njit(**_INNER)
 def _verdicts(lane, n_dec, m_dec, i_lo, done, r1, r0, flat_tol, S, X, Y, wins, win_of, row0,
               max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
     """Outputs of the real lanes (lane[l] >= 0: cut index) from the lane state,
