@@ -328,6 +328,7 @@ def build_lanes(prob: dict, chip_width_mm, spindle_speed_rpm) -> Path:
         cc.output_dir = tmp
         cc.target_cpu = numba.config.CPU_NAME or llvm.get_host_cpu_name()  # as numba's JIT chooses it
         cc.verbose = False
+        _unoptimized_wrappers(cc)
         cc.export("groups", sigs["groups"])(lanes.kernel_of(code, early).py_func)
         cc.export("hann", sigs["hann"])(lanes._hann.py_func)
         base = pycc_compiler.Flags
@@ -364,6 +365,20 @@ def build_lanes(prob: dict, chip_width_mm, spindle_speed_rpm) -> Path:
     return path
 
 
+def _unoptimized_wrappers(cc) -> None:
+    """pycc's C sources (its module's init and wrappers, numba's runtime and
+    typed containers: nothing the kernel's loops run) compiled with ``-O0
+    -g0``, after Python's ``-O3 -g`` (the last ``-O`` and ``-g`` count): 1.2 s
+    of gcc instead of 2.9 s, on the 2 cores a first run keeps busy with its
+    stages and the kernel's build. The kernel itself is LLVM's object file,
+    optimized as before. Only with a gcc-like compiler (POSIX) and a numba
+    whose ``CC`` keeps its flags in ``_extra_cflags``; otherwise nothing."""
+    flags = getattr(cc, "_extra_cflags", None)
+    if os.name != "posix" or not isinstance(flags, dict) or not hasattr(cc, "_get_extra_cflags"):
+        return
+    cc._extra_cflags = {**flags, sys.platform: [*cc._get_extra_cflags(), "-O0", "-g0"]}
+
+
 @contextmanager
 def _temporary_files_in(folder):
     """The system's temporary folder is ``folder`` for the block: pycc's check
@@ -382,9 +397,10 @@ def _temporary_files_in(folder):
 def _compile(cc, build: Path) -> None:
     """``cc.compile()`` with its two independent halves side by side: the C
     compiler builds pycc's C wrappers (``_compile_mixins``: gcc in
-    subprocesses, 3.4 s here) while numba and LLVM make the kernel's object
-    file (12.3 s), then both are linked. A first run's compiling process
-    finished the same module 3.4 s sooner (README, Speed). The build folder
+    subprocesses, 1.2 s here, ``_unoptimized_wrappers``) while numba and
+    LLVM make the kernel's object file (7-8 s), then both are linked. When
+    the object file took 12.3 s and the wrappers 3.4 s, a first run's
+    compiling process finished the module 3.4 s sooner (README, Speed). The build folder
     is inside ``build``, so a build that fails leaves nothing in the system's
     temporary folder (``cc.compile`` removes its own only when it succeeds).
     A numba whose ``CC`` lacks these steps gets ``cc.compile()`` itself."""

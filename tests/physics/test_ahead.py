@@ -394,3 +394,26 @@ def test_a_build_that_fails_here_is_recorded_and_not_tried_again(ahead, tmp_path
     assert not list(system_tmp.iterdir())
     left = sorted(p.name for p in (tmp_path / "cache").iterdir())
     assert left and all(name.endswith(".failed") for name in left), left  # the record of why, nothing else
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="gcc-like flags")
+def test_pycc_s_c_sources_are_compiled_without_optimization(tmp_path):
+    """The module's C sources (pycc's wrappers, numba's runtime; not the
+    kernel, which is LLVM's object file) go to gcc with -O0 -g0 after
+    Python's own -O and -g flags, so those are the ones that count."""
+    import warnings
+
+    from numba.core.errors import NumbaPendingDeprecationWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NumbaPendingDeprecationWarning)
+        from numba.pycc import CC
+    cc = CC("flags_probe")
+    compile_kernels._unoptimized_wrappers(cc)
+    commands = []
+    cc._toolchain._compiler.spawn = commands.append  # record gcc's command lines instead of running them
+    cc._compile_mixins(str(tmp_path))
+    assert commands
+    for cmd in commands:
+        assert [a for a in cmd if a.startswith("-O")][-1] == "-O0", cmd
+        assert [a for a in cmd if a.startswith("-g")][-1] == "-g0", cmd
