@@ -105,8 +105,9 @@ functions a kernel calls are typed once per law code: a variable numba first
 sees as a literal (``n = 0`` before a loop makes it int64) would type its
 callee a second time. Numba's ``inline="always"`` is not used: it
 deep-copies the callee's IR, and LLVM inlines the helpers anyway
-(``simd.always_inline``). A cold build of the Hertz kernel: 15.4 s before
-these three changes, 9.2-9.3 s after them (README, Speed).
+(``simd.always_inline``). The inner functions have no Python or C entry
+points (``_INNER``). A cold build of the Hertz kernel: 14.3-15.7 s before
+these changes, 8.7-8.8 s after them (README, Speed).
 
 Early decisions
 ---------------
