@@ -1,7 +1,7 @@
 """The first run's compilation, in second processes.
 
 On a fresh clone numba compiles the time-domain kernels the first time they
-are called (about 10 s for the lane engine, 1-2 s for the impact integrator)
+are called (about 7 s for the lane engine, 1-2 s for the impact integrator)
 and caches them on disk (``cache=True``; later runs load them in a fraction
 of a second). Compiling is Python work that holds the interpreter's lock, so
 a thread of the run itself would only take turns with the stages before the
@@ -435,7 +435,7 @@ def _compile(cc, build: Path) -> None:
 def _yield_the_cpu() -> None:
     """Lower the priority of the calling thread and of the processes it starts
     (Linux: a thread's nice value is its own, and its children inherit it).
-    The C wrappers' build has 9 s of slack beside the object file; at nice 10
+    The C wrappers' build has about 6 s of slack beside the object file; at nice 10
     it takes a core only when the run's stages and numba leave one free
     (a first run has three CPU-bound tasks for the 2 cores then). The thread
     itself only starts gcc and waits for it: it holds the interpreter's lock

@@ -100,14 +100,19 @@ the first time it is used (a first run compiles the one it runs). They come
 from one source, the closure ``_kernel(code, early)``: ``code`` and ``early``
 are its constants, so numba prunes the other laws' branches and early_stop's
 bookkeeping before typing anything (an argument's literal value is not
-pruned; numba's cache tells the six apart by the closure's values). The
+pruned). Each kernel has its own name (``_groups_hertz``,
+``_groups_hertz_early``, ...), a module attribute, and so its own index
+file in numba's cache: numba saves an index without a lock, and two
+processes saving two kernels to one file at once could file one's machine
+code under the other's key. The
 functions a kernel calls are typed once per law code: a variable numba first
 sees as a literal (``n = 0`` before a loop makes it int64) would type its
 callee a second time. Numba's ``inline="always"`` is not used: it
 deep-copies the callee's IR, and LLVM inlines the helpers anyway
 (``simd.always_inline``). The inner functions have no Python or C entry
-points (``_INNER``). A cold build of the Hertz kernel: 14.3-15.7 s before
-these changes, 8.7-8.8 s after them (README, Speed).
+points (``_INNER``). A cold JIT build of the Hertz kernel, old and new
+code alternating: 14.3-15.7 s before these changes, 8.7-8.8 s after them
+(README, Speed).
 
 Early decisions
 ---------------
@@ -135,7 +140,7 @@ import numpy as np
 from .cut import CutProblem, criterion, empty_outputs, peak_frequency
 from .integrator import lagrange4
 from .jit import njit
-from .kernel_laws import HERTZ, LANE_IDX as _IDX, LINEAR, PPOLY, PPOLY_BISECT, PPOLY_STAY, lane_force, lane_table
+from .kernel_laws import CODES, LANE_IDX as _IDX, PPOLY, PPOLY_BISECT, PPOLY_STAY, lane_force, lane_table
 from .simd import always_inline, vector_hints
 
 __all__ = ["run_lanes", "LANES"]
@@ -757,20 +762,40 @@ def _kernel(code, early):
             _verdicts(lane, n_dec, m_dec, i_lo, n_done, r1, r0, flat_tol, S, X, Y, wins, win_of, g * L,
                       max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out)
         return done
+    # each kernel under its own name (_groups_hertz, _groups_hertz_early, ...): numba's cache keeps one
+    # index file per name, and two processes saving two kernels of one name at once could file one's
+    # machine code under the other's key (its save does not lock the index); a module attribute of
+    # that name, so that the kernel is pickled and copied by name (jit.Lazy) like numba's dispatchers
+    groups_kernel.__name__ = groups_kernel.__qualname__ = _kernel_name(code, early)
     return njit(**_JIT)(groups_kernel)
 
 
-_KERNELS: dict = {}
+def _kernel_name(code: int, early: bool) -> str:
+    law = {c: name for name, c in CODES.items()}[code]
+    return f"_groups_{law}_early" if early else f"_groups_{law}"
+
+
+def _make_kernels() -> dict:
+    """The six kernels as attributes of this module; their names by (code, early)."""
+    names = {}
+    for code in CODES.values():
+        for early in (False, True):
+            names[code, early] = _kernel_name(code, early)
+            globals()[names[code, early]] = _kernel(code, early)
+    return names
+
+
+_KERNELS = _make_kernels()
 
 
 def kernel_of(code: int, early_stop: bool):
-    """The compiled group kernel of a joint law code and ``early_stop``."""
-    key = (int(code), bool(early_stop))
-    if key not in _KERNELS:
-        if key[0] not in (HERTZ, LINEAR, PPOLY):
-            raise ValueError(f"law code {code!r}: the lane engine has kernels for {HERTZ, LINEAR, PPOLY}")
-        _KERNELS.setdefault(key, _kernel(*key))
-    return _KERNELS[key]
+    """The compiled group kernel of a joint law code and ``early_stop``
+    (compiled when first called)."""
+    try:
+        return globals()[_KERNELS[int(code), bool(early_stop)]]  # numba's dispatcher once materialized
+    except KeyError:
+        raise ValueError(f"law code {code!r}: the lane engine has kernels for the codes "
+                         f"{sorted(set(CODES.values()))}") from None
 
 
 # ---------------------------------------------------------------------------

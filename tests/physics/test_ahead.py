@@ -366,7 +366,26 @@ def test_the_wrappers_build_yields_the_cpu_but_the_object_files_does_not():
     assert os.getpriority(os.PRIO_PROCESS, 0) == before
 
 
-def test_a_build_that_fails_here_is_recorded_and_not_tried_again(ahead, tmp_path, monkeypatch):
+@pytest.fixture
+def compiler_checked_afresh():
+    """numba.pycc remembers its check of the C compiler for the process
+    (``external_compiler_works``, lru_cache): forgotten before and after a
+    test that changes the compiler, so that no other test inherits its answer."""
+    import warnings
+
+    from numba.core.errors import NumbaPendingDeprecationWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NumbaPendingDeprecationWarning)
+        from numba.pycc import platform
+    forget = getattr(platform.external_compiler_works, "cache_clear", lambda: None)
+    forget()
+    yield
+    forget()
+
+
+def test_a_build_that_fails_here_is_recorded_and_not_tried_again(ahead, tmp_path, monkeypatch,
+                                                                   compiler_checked_afresh):
     """No C compiler (or a read-only folder): the compiling process records why,
     later runs do not start it again for these sources, and the sweep runs
     numba's JIT. The failed build leaves no folder behind, in the cache or in
@@ -397,7 +416,7 @@ def test_a_build_that_fails_here_is_recorded_and_not_tried_again(ahead, tmp_path
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="gcc-like flags")
-def test_pycc_s_c_sources_are_compiled_without_optimization(tmp_path):
+def test_pycc_s_c_sources_are_compiled_without_optimization(tmp_path, compiler_checked_afresh):
     """The module's C sources (pycc's wrappers, numba's runtime; not the
     kernel, which is LLVM's object file) go to gcc with -O0 -g0 after
     Python's own -O and -g flags, so those are the ones that count."""
@@ -405,13 +424,18 @@ def test_pycc_s_c_sources_are_compiled_without_optimization(tmp_path):
 
     from numba.core.errors import NumbaPendingDeprecationWarning
 
+    if not shutil.which(sysconfig.get_config_var("CC").split()[0] if sysconfig.get_config_var("CC") else "cc"):
+        pytest.skip("no C compiler here: nothing is compiled ahead of time")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", NumbaPendingDeprecationWarning)
         from numba.pycc import CC
-    cc = CC("flags_probe")
+    with compile_kernels._temporary_files_in(tmp_path):  # CC() checks the C compiler in a temporary folder
+        cc = CC("flags_probe")
+    if not isinstance(getattr(cc, "_extra_cflags", None), dict):
+        pytest.skip("this numba's CC keeps no _extra_cflags: its C sources are compiled as numba sets them")
     compile_kernels._unoptimized_wrappers(cc)
     commands = []
-    cc._toolchain._compiler.spawn = commands.append  # record gcc's command lines instead of running them
+    cc._toolchain._compiler.spawn = lambda cmd, **kw: commands.append(cmd)  # gcc's command lines, not run
     cc._compile_mixins(str(tmp_path))
     assert commands
     for cmd in commands:

@@ -1,6 +1,7 @@
 """The lane engine (pipeline.physics.lanes) against the scalar engine
 (simulate_cuts(..., engine="scalar")): every output of every cut bit-identical."""
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -242,7 +243,8 @@ def test_a_kernel_types_each_function_once_and_only_what_it_uses(tmp_path):
     import sys
 
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
-    run = subprocess.run([sys.executable, "-c", _TYPED], capture_output=True, text=True, timeout=900, env=env)
+    run = subprocess.run([sys.executable, "-c", _TYPED], capture_output=True, text=True, timeout=900, env=env,
+                         cwd=Path(__file__).resolve().parents[2])
     assert run.returncode == 0, run.stderr[-3000:]
     plain, early = (json.loads(line) for line in run.stdout.strip().splitlines()[-2:])
     table_codes = {f"Literal[int]({c})" for c in (PPOLY, PPOLY_BISECT, PPOLY_STAY)}
@@ -253,3 +255,26 @@ def test_a_kernel_types_each_function_once_and_only_what_it_uses(tmp_path):
         assert not any(t in table_codes for sig in sigs for t in sig), f"{name} typed for the table law: {sigs}"
     assert not early["_start_intervals"][0]
     assert not plain["_early_lane"][0] and early["_early_lane"][0]
+
+
+def test_each_kernel_has_its_own_name_and_pickles_by_it():
+    """The six kernels of one closure (lanes._kernel) under six names, module
+    attributes: numba's cache keeps one index file per name (two processes
+    saving two kernels to one index at once could file one's machine code
+    under the other's key), and a kernel is pickled and copied by its name."""
+    import copy
+    import pickle
+
+    from pipeline.physics import lanes
+    from pipeline.physics.kernel_laws import CODES
+
+    kernels = {(code, early): lanes.kernel_of(code, early) for code in CODES.values() for early in (False, True)}
+    names = {k.py_func.__qualname__ for k in kernels.values()}
+    assert len(names) == len(kernels) == 2 * len(CODES)
+    for (code, early), k in kernels.items():
+        assert getattr(lanes, k.py_func.__qualname__) is k
+        assert pickle.loads(pickle.dumps(k)).py_func is k.py_func
+        assert copy.copy(k).py_func is k.py_func
+        assert k.py_func.__closure__ is not None and ("early" in k.py_func.__qualname__) == early
+    with pytest.raises(ValueError, match="law code 7"):
+        lanes.kernel_of(7, False)
