@@ -205,7 +205,6 @@ def test_a_waved_surface_is_the_same_in_both_engines(slide, hertz):
         simulate_cuts_lanes(slide, hertz, surface=surface[:, :10], **args)
 
 
-
 _TYPED = r"""
 import inspect, json
 from pipeline.physics import cut, jit, kernel_laws, lanes
