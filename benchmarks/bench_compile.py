@@ -38,12 +38,11 @@ REPO = Path(__file__).resolve().parents[1]
 _BUILD = r"""
 import json, sys, time
 kind = sys.argv[1]
-from pipeline.config import compose, grid_values
-from pipeline.run import context
-from pipeline.timedomain import problem, simulate
+from pipeline.config import compose
+from pipeline.run import _compile_jobs, context
+from pipeline.timedomain import simulate
 ctx = context(compose([f"store.root={sys.argv[2]}"]), echo=lambda *a: None)
-td = ctx.cfg.timedomain
-prob, widths, speeds = problem(ctx), grid_values(td.chip_width), grid_values(td.spindle_speed)
+prob, widths, speeds = _compile_jobs(ctx, ["timedomain"])["sweep"]  # what a first run's compiling process builds
 from pipeline.physics import jit
 jit.materialize()
 import numba

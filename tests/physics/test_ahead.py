@@ -39,13 +39,31 @@ def _python(code: str) -> list[str]:
     return res.stdout.split()
 
 
+def _c_compiler_here() -> bool:
+    """Python's C compiler (what pycc calls) is on this machine."""
+    cc = sysconfig.get_config_var("CC")
+    return shutil.which(cc.split()[0] if cc else "cc") is not None
+
+
+def _pycc(name: str):
+    """``numba.pycc.<name>``, imported without numba's pending-deprecation warning of pycc."""
+    import importlib
+    import warnings
+
+    from numba.core.errors import NumbaPendingDeprecationWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NumbaPendingDeprecationWarning)
+        return importlib.import_module(f"numba.pycc.{name}")
+
+
 @pytest.fixture(scope="module")
 def ahead():
     """The Hertz lane kernel compiled ahead of time, where the pipeline keeps it
     (built here when no run has built it yet for these sources)."""
     prob = _problem()
     if compile_kernels.lane_kernels(HERTZ, False) is None:
-        if not shutil.which(sysconfig.get_config_var("CC").split()[0] if sysconfig.get_config_var("CC") else "cc"):
+        if not _c_compiler_here():
             pytest.skip("no C compiler here: the lane kernel cannot be compiled ahead of time "
                         "(the sweeps use numba's JIT)")
         compile_kernels.build_lanes(prob, [0.5], [6000.0])
@@ -371,14 +389,7 @@ def compiler_checked_afresh():
     """numba.pycc remembers its check of the C compiler for the process
     (``external_compiler_works``, lru_cache): forgotten before and after a
     test that changes the compiler, so that no other test inherits its answer."""
-    import warnings
-
-    from numba.core.errors import NumbaPendingDeprecationWarning
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", NumbaPendingDeprecationWarning)
-        from numba.pycc import platform
-    forget = getattr(platform.external_compiler_works, "cache_clear", lambda: None)
+    forget = getattr(_pycc("platform").external_compiler_works, "cache_clear", lambda: None)
     forget()
     yield
     forget()
@@ -420,17 +431,10 @@ def test_pycc_s_c_sources_are_compiled_without_optimization(tmp_path, compiler_c
     """The module's C sources (pycc's wrappers, numba's runtime; not the
     kernel, which is LLVM's object file) go to gcc with -O0 -g0 after
     Python's own -O and -g flags, so those are the ones that count."""
-    import warnings
-
-    from numba.core.errors import NumbaPendingDeprecationWarning
-
-    if not shutil.which(sysconfig.get_config_var("CC").split()[0] if sysconfig.get_config_var("CC") else "cc"):
+    if not _c_compiler_here():
         pytest.skip("no C compiler here: nothing is compiled ahead of time")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", NumbaPendingDeprecationWarning)
-        from numba.pycc import CC
     with compile_kernels._temporary_files_in(tmp_path):  # CC() checks the C compiler in a temporary folder
-        cc = CC("flags_probe")
+        cc = _pycc("cc").CC("flags_probe")
     if not isinstance(getattr(cc, "_extra_cflags", None), dict):
         pytest.skip("this numba's CC keeps no _extra_cflags: its C sources are compiled as numba sets them")
     compile_kernels._unoptimized_wrappers(cc)
