@@ -181,7 +181,7 @@ LANE_IDX = 0x3FFFFFFF
 
 @njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, no_cpython_wrapper=True,
       no_cfunc_wrapper=True)  # called by the lane kernels only (lanes._INNER)
-def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf):
+def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf, win):
     """Joint force of one lane: (force, interval, its bounds, verified, the
     interval's coefficients ``cf``).
 
@@ -200,11 +200,14 @@ def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf):
     for finite t; at d = x_first, interval 0 gives e, as the scalar left
     extension does).
 
-    PPOLY: the interval ``lo`` with bounds [xl, xh) moved by at most one; the
-    new row's bounds and coefficients are read (one row index per lane, so
-    one index to move from the vector to a register for the 6 loads), and the
-    bracket lb <= d < ub verifies the move (a move by more, an infinite or a
-    NaN deflection fails it: the caller redoes the step with PPOLY_BISECT).
+    PPOLY: the interval of d among the three of the window ``win`` (built
+    by ``lane_window`` before the step; ``lo``, ``xl``, ``xh``, ``cf`` are
+    not used): two comparisons with its inner bounds choose the row, with
+    selects, and the bracket lb <= d < ub verifies it (a deflection outside
+    the window, an infinite or a NaN one fails it: the caller redoes the step
+    with PPOLY_BISECT). The origin is the lower bound, the upper one for the
+    left extension (i = -1), as in the table's rows. The other codes ignore
+    ``win`` (the kernels pass zeros of the same type).
     PPOLY_BISECT: ``ppoly_eval``, with a branchless bisection (the same
     interval: the bracket is unique).
     PPOLY_STAY: the interval ``lo`` and the coefficients ``cf``, verified by
@@ -222,26 +225,21 @@ def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf):
         ok = (xl <= d) & (d < xh) & (d > -np.inf)
         return ((a * t + b) * t + c) * t + e, lo, xl, xh, ok, cf
     n, x_first, x_last, f_l, s_l, f_r, s_r, nit = pc
-    if code == PPOLY:
-        i = lo
-        if d < xl:
-            i = lo - 1
-        if d >= xh:
-            i = lo + 1
-        if i < -1:
-            i = -1
-        if i > n:
-            i = n
-        o = (8 * (i + 1)) & LANE_IDX
-        lb = tab[o]
-        ub = tab[o + 1]
+    if code == PPOLY:  # the row of d among the three of the window (lane_window)
+        w0, w1, w2, w3, a0, b0, c0, e0, a1, b1, c1, e1, a2, b2, c2, e2, first = win
+        up1 = d >= w1  # d in the second interval of the window or above
+        up2 = d >= w2  # in the third
+        lb = w2 if up2 else (w1 if up1 else w0)
+        ub = w3 if up2 else (w2 if up1 else w1)
+        a = a2 if up2 else (a1 if up1 else a0)
+        b = b2 if up2 else (b1 if up1 else b0)
+        c = c2 if up2 else (c1 if up1 else c0)
+        e = e2 if up2 else (e1 if up1 else e0)
+        i = first + 2.0 if up2 else (first + 1.0 if up1 else first)
+        x0 = ub if i == -1.0 else lb  # the origin: the lower bound, the upper one left of the table
         ok = (lb <= d) & (d < ub) & (d > -np.inf)
-        x0 = lb
-        if i == -1:
-            x0 = ub
         t = d - x0
-        a, b, c, e = tab[o + 2], tab[o + 3], tab[o + 4], tab[o + 5]
-        return ((a * t + b) * t + c) * t + e, i, lb, ub, ok, (a, b, c, e, x0)
+        return ((a * t + b) * t + c) * t + e, int(i), lb, ub, ok, (a, b, c, e, x0)
     # PPOLY_BISECT: the scalar law's interval
     if d <= x_first:
         i = -1
@@ -261,6 +259,43 @@ def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf):
         f = ((tab[o + 2] * t + tab[o + 3]) * t + tab[o + 4]) * t + tab[o + 5]
     o = (8 * (i + 1)) & LANE_IDX
     return f, i, tab[o], tab[o + 1], True, (tab[o + 2], tab[o + 3], tab[o + 4], tab[o + 5], tab[o + 6])
+
+
+@njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, no_cpython_wrapper=True,
+      no_cfunc_wrapper=True)  # called by the lane kernels only (lanes._INNER)
+def lane_window(tab, pc, lo, xl, xh, cf, rate):
+    """The window of a piecewise-cubic step (``lane_force``'s ``win``): three
+    consecutive intervals, the lane's kept interval ``lo`` (bounds [xl, xh),
+    coefficients ``cf``) and the next two in the direction of the deflection's
+    ``rate`` at the start of the step (up where rate >= 0), read from the
+    table. As 17 doubles: the 4 bounds of the three intervals in increasing
+    order, (a, b, c, e) of each, the first interval. A row's upper bound is
+    the next row's lower bound (``lane_table``), so these are the table's
+    bounds. At the ends of the table a missing interval repeats the end row,
+    whose bracket in the window is empty (from inf to inf above the table,
+    from -inf to -inf below it), so it is never chosen. The loads depend on
+    lo and the rate's sign only, not on the deflections of the step's
+    stages: they are off the chain of dependent operations from stage to
+    stage, which the old form (a row read at every stage, its index from the
+    previous stage's interval) lengthened by an index extraction and a load."""
+    always_inline()
+    n = pc[0]
+    up = rate >= 0.0
+    near = lo + 1 if up else lo - 1
+    far = lo + 2 if up else lo - 2
+    near = -1 if near < -1 else (n if near > n else near)
+    far = -1 if far < -1 else (n if far > n else far)
+    bound = 1 if up else 0  # the outer bound of near and far: ub above, lb below
+    on = (8 * (near + 1)) & LANE_IDX
+    of = (8 * (far + 1)) & LANE_IDX
+    bn = tab[on + bound]
+    bf = tab[of + bound]
+    cn = (tab[on + 2], tab[on + 3], tab[on + 4], tab[on + 5])
+    cg = (tab[of + 2], tab[of + 3], tab[of + 4], tab[of + 5])
+    ck = (cf[0], cf[1], cf[2], cf[3])
+    if up:
+        return (xl, xh, bn, bf) + ck + cn + cg + (float(lo),)
+    return (bf, bn, xl, xh) + cg + cn + ck + (float(lo) - 2.0,)
 
 
 def lane_table(code, lp):

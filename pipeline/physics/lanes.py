@@ -61,31 +61,48 @@ length.
 
 The tabulated (piecewise-cubic) law needs the interval of each deflection;
 the scalar code bisects. A lane keeps, per joint, the interval of its previous
-evaluation, its bounds and its 4 coefficients. A step is first tried on
-these intervals with the kept coefficients (``PPOLY_STAY``: no table reads),
-checking the bracket ``x_i <= d < x_(i+1)`` at every stage; if every lane of
-the group passes, that is the step (the interval that passes is unique, so it
-is the one bisection finds, and its coefficients are the table's). Otherwise
-the group's step is done again from the state kept before it (``PPOLY``): each
-evaluation moves the interval by at most one, reads the new row's bounds and
-coefficients from the table and checks the bracket (the linear extensions
-beyond the table are two more intervals, see ``kernel_laws.lane_force``); and
-the next try of the fast step waits 1, 2, 4, ... up to ``_STAY_WAIT`` steps
-(a chattering group leaves its intervals at most steps). A lane whose
-deflection crossed more than one break within one stage (about 1 % of the
-lane-steps on the paper grid with a 1 um table: violent chatter) fails that
-check too, and its step is redone in scalar form with the scalar law from the
-state kept before the step. On bench_kernel's slice of the paper grid the fast
-step is taken in 38 % of the group steps from the step start and in 69 % from
-the static start.
+evaluation, its bounds and its 4 coefficients. Each half of a group (a
+*block* of ``_BLOCK`` = 8 lanes, one zmm) decides on its own. A block's step
+is first tried on these intervals with the kept coefficients
+(``PPOLY_STAY``: no table reads), checking the bracket
+``x_i <= d < x_(i+1)`` at every stage; if every lane of the block passes,
+that is the step (the interval that passes is unique, so it is the one
+bisection finds, and its coefficients are the table's). Otherwise the
+block's step is done again from the state kept before it (``PPOLY``), on a
+*window* of three intervals per lane and joint: the kept one and the next
+two in the direction the deflection moves at the start of the step, their
+bounds and coefficients read from the table before the step
+(``kernel_laws.lane_window``; the linear extensions beyond the table are two
+more intervals). Each evaluation chooses its interval among the three by two
+comparisons and selects, and checks the bracket; and the block's next try of
+the fast step waits 1, 2, 4, ... up to ``_STAY_WAIT`` steps (a chattering
+block leaves its intervals at most steps). A lane whose deflection left its
+window within the step (moved by three intervals or more: violent chatter;
+0.84 % of the lane-steps on bench_kernel's slice of the paper grid with a
+1 um table from the step start, 0.40 % from the static start) fails that
+check too, and its step is redone in scalar form with the scalar law from
+the state kept before the step. On that slice the fast step is taken in
+56 % of the block steps from the step start and in 78 % from the static
+start.
+
+The window's reads depend on the interval and the direction at the start
+of the step only, so they are not on the chain of dependent operations from
+stage to stage. The form before it (until 2026-12-21) read at every stage
+the row its previous stage's interval pointed to, so each of the 8
+evaluations of a step waited for an index extraction and a load; and it
+decided for the whole group of 16. Window and blocks together made the
+tabulated law's kernel 1.11-1.23x faster from the step start and about 1.05x
+from the static start, in one process alternating with the old kernel (README,
+Speed); a window of four intervals (fewer scalar redos) was slower, its
+registers spill.
 
 Machine code
 ------------
 On AVX-512 the step loop is vectorized 8 doubles wide (zmm): 16 ``vsqrtpd``
 per 8 lanes for the Hertz law (2 joints x 2 rows x 4 stages), no ``vfmadd``
 (checked with ``dispatcher.inspect_asm``). A tabulated-law step with table
-reads takes 48 table entries per lane (per joint and stage the new row's 2
-bounds and 4 coefficients), a fast step none; the kernels are compiled with
+reads takes 20 table entries per lane (per joint the window's 2 new bounds
+and 8 new coefficients), a fast step none; the kernels are compiled with
 LLVM's ``prefer-no-gather`` (``simd.vector_hints``), so these are scalar
 loads inserted into the vectors rather than ``vgatherqpd``, which are
 microcoded and slower. The Hertz
@@ -140,7 +157,7 @@ import numpy as np
 from .cut import CutProblem, criterion, empty_outputs, peak_frequency
 from .integrator import lagrange4
 from .jit import njit
-from .kernel_laws import CODES, LANE_IDX as _IDX, PPOLY, PPOLY_BISECT, PPOLY_STAY, lane_force, lane_table
+from .kernel_laws import CODES, LANE_IDX as _IDX, PPOLY, PPOLY_BISECT, PPOLY_STAY, lane_force, lane_table, lane_window
 from .simd import always_inline, vector_hints
 
 __all__ = ["run_lanes", "LANES"]
@@ -175,20 +192,26 @@ _EARLY_REVS = 5
 _EARLY_GAIN = 2.0
 #: tabulated law: after a fast step in which a lane left its interval, the next
 #: try waits 1, 2, 4, ... up to this many steps (a group that chatters tries rarely)
-_STAY_WAIT = 64
+_STAY_WAIT = 16
+#: tabulated law: lanes that try the fast step together, the two halves of a group
+#: (one zmm of 8 doubles each; they decide apart, and 8 lanes at a time keep the
+#: windows in registers)
+_BLOCK = LANES // 2
+#: the ``win`` of lane_force for the laws and forms that have none (two joints)
+_NO_WINDOW = ((0.0,) * 17, (0.0,) * 17)
 
 
 # ---------------------------------------------------------------------------
 # per-lane arithmetic: the scalar engine's expressions (cut, integrator, kernel_laws), in their order
 # ---------------------------------------------------------------------------
 @njit(**_INNER)
-def _accel(st, code, k0, k1, tab, pc, q1, q2, v1, v2, force, j1):
+def _accel(st, code, k0, k1, tab, pc, q1, q2, v1, v2, force, j1, win):
     always_inline()
     lo1, xl1, xh1, lo2, xl2, xh2, ok, cf1, cf2 = j1
     d1 = st[4] * q1 + st[5] * q2
     d2 = st[6] * q1 + st[7] * q2
-    F1, lo1, xl1, xh1, ok1, cf1 = lane_force(code, k0, k1, tab, pc, d1, lo1, xl1, xh1, cf1)
-    F2, lo2, xl2, xh2, ok2, cf2 = lane_force(code, k0, k1, tab, pc, d2, lo2, xl2, xh2, cf2)
+    F1, lo1, xl1, xh1, ok1, cf1 = lane_force(code, k0, k1, tab, pc, d1, lo1, xl1, xh1, cf1, win[0])
+    F2, lo2, xl2, xh2, ok2, cf2 = lane_force(code, k0, k1, tab, pc, d2, lo2, xl2, xh2, cf2, win[1])
     f1 = F1 + st[10] * (st[4] * v1 + st[5] * v2)
     f2 = F2 + st[11] * (st[6] * v1 + st[7] * v2)
     g1 = st[8] * force - (st[4] * f1 + st[6] * f2)
@@ -208,32 +231,32 @@ def _cut_force(st, gain, h0, q1, q2, rdel):
 
 
 @njit(**_INNER)
-def _step(st, code, k0, k1, tab, pc, q1, q2, v1, v2, dt, gain, h0, ra, rb, rc, j):
+def _step(st, code, k0, k1, tab, pc, q1, q2, v1, v2, dt, gain, h0, ra, rb, rc, j, win):
     """One RK4 step of one lane (integrator.rk4_step without external force);
     j = the law intervals (lo1, xl1, xh1, lo2, xl2, xh2, verified, their
     coefficients cf1, cf2)."""
     always_inline()
     hdt = 0.5 * dt
     a1, a2, j = _accel(st, code, k0, k1, tab, pc, q1, q2, v1, v2,
-                       0.0 + _cut_force(st, gain, h0, q1, q2, ra), j)
+                       0.0 + _cut_force(st, gain, h0, q1, q2, ra), j, win)
     q1b = q1 + hdt * v1
     q2b = q2 + hdt * v2
     v1b = v1 + hdt * a1
     v2b = v2 + hdt * a2
     b1, b2, j = _accel(st, code, k0, k1, tab, pc, q1b, q2b, v1b, v2b,
-                       0.0 + _cut_force(st, gain, h0, q1b, q2b, rb), j)
+                       0.0 + _cut_force(st, gain, h0, q1b, q2b, rb), j, win)
     q1c = q1 + hdt * v1b
     q2c = q2 + hdt * v2b
     v1c = v1 + hdt * b1
     v2c = v2 + hdt * b2
     c1, c2, j = _accel(st, code, k0, k1, tab, pc, q1c, q2c, v1c, v2c,
-                       0.0 + _cut_force(st, gain, h0, q1c, q2c, rb), j)
+                       0.0 + _cut_force(st, gain, h0, q1c, q2c, rb), j, win)
     q1d = q1 + dt * v1c
     q2d = q2 + dt * v2c
     v1d = v1 + dt * c1
     v2d = v2 + dt * c2
     e1, e2, j = _accel(st, code, k0, k1, tab, pc, q1d, q2d, v1d, v2d,
-                       0.0 + _cut_force(st, gain, h0, q1d, q2d, rc), j)
+                       0.0 + _cut_force(st, gain, h0, q1d, q2d, rc), j, win)
     s = dt / 6.0
     return (q1 + s * (v1 + 2.0 * (v1b + v1c) + v1d),
             q2 + s * (v2 + 2.0 * (v2b + v2c) + v2d),
@@ -242,7 +265,7 @@ def _step(st, code, k0, k1, tab, pc, q1, q2, v1, v2, dt, gain, h0, ra, rb, rc, j
 
 
 @njit(**_INNER)
-def _advance(st, code, k0, k1, tab, pc, h0, dt, S, R, l, s0, s1, s2, s3, s4):
+def _advance(st, code, k0, k1, tab, pc, h0, dt, S, R, l, s0, s1, s2, s3, s4, win):
     """One step of lane l from its state in S, the surface's stencil from the
     ring slots s0..s4 (see the module docstring): the new state, the delayed
     surface at t + dt/2 and t + dt, the law intervals."""
@@ -260,7 +283,7 @@ def _advance(st, code, k0, k1, tab, pc, h0, dt, S, R, l, s0, s1, s2, s3, s4):
            + S[_WC2 * L + l] * (r3_ if sh else r2_) + S[_WC3 * L + l] * (r4_ if sh else r3_))
     q1, q2, v1, v2, j = _step(st, code, k0, k1, tab, pc,
                               S[_Q1 * L + l], S[_Q2 * L + l], S[_V1 * L + l], S[_V2 * L + l],
-                              dt, S[_GAIN * L + l], h0, S[_RD * L + l], rdb, rdc, _load_j(S, l))
+                              dt, S[_GAIN * L + l], h0, S[_RD * L + l], rdb, rdc, _load_j(S, l), win)
     return q1, q2, v1, v2, rdb, rdc, j
 
 
@@ -432,9 +455,9 @@ def _start_intervals(st, k0, k1, tab, pc, S):
         q1 = S[_Q1 * L + l]
         q2 = S[_Q2 * L + l]
         _, lo1, xl1, xh1, _, cf1 = lane_force(PPOLY_BISECT, k0, k1, tab, pc, st[4] * q1 + st[5] * q2,
-                                              0, 0.0, 0.0, cf)
+                                              0, 0.0, 0.0, cf, _NO_WINDOW[0])
         _, lo2, xl2, xh2, _, cf2 = lane_force(PPOLY_BISECT, k0, k1, tab, pc, st[6] * q1 + st[7] * q2,
-                                              0, 0.0, 0.0, cf)
+                                              0, 0.0, 0.0, cf, _NO_WINDOW[1])
         _store_j(S, l, (lo1, xl1, xh1, lo2, xl2, xh2, np.bool_(True), cf1, cf2))
 
 
@@ -617,6 +640,53 @@ def _verdicts(lane, n_dec, m_dec, i_lo, done, r1, r0, flat_tol, S, X, Y, wins, w
         flat[c] = not (S[_P2P * L + l] > flat_tol * mx)
 
 
+@njit(**_INNER)
+def _table_block(st, k0, k1, tab, pc, h0, dt, S, R, b, s0, s1, s2, s3, s4, n, retry, wait):
+    """Tabulated law: the step of the lanes b .. b + _BLOCK - 1 (their new
+    state to the N rows, RDC, their intervals), from their state before it;
+    ``retry``, ``wait``: the block's next try of the fast step and its wait
+    after a miss, returned updated (module docstring)."""
+    always_inline()
+    L = _L
+    stay = n >= retry
+    if stay:  # every lane on its intervals, with their coefficients kept (no table reads)
+        moved = 0
+        for l in range(b, b + _BLOCK):
+            q1, q2, v1, v2, rdb, rdc, j = _advance(st, PPOLY_STAY, k0, k1, tab, pc, h0, dt, S, R,
+                                                   l, s0, s1, s2, s3, s4, _NO_WINDOW)
+            _keep(S, l, q1, q2, v1, v2)
+            S[_RDC * L + l] = rdc
+            moved += 0 if j[6] else 1
+        if moved == 0:
+            wait = 1
+        else:  # a lane left an interval: the step again with table reads, and a wait
+            stay = False
+            retry = n + wait
+            wait = min(2 * wait, _STAY_WAIT)
+    if not stay:  # each lane's window of three intervals read, then the step
+        for l in range(b, b + _BLOCK):
+            j = _load_j(S, l)
+            v1 = S[_V1 * L + l]
+            v2 = S[_V2 * L + l]
+            win = (lane_window(tab, pc, j[0], j[1], j[2], j[7], st[4] * v1 + st[5] * v2),
+                   lane_window(tab, pc, j[3], j[4], j[5], j[8], st[6] * v1 + st[7] * v2))
+            q1, q2, v1, v2, rdb, rdc, j = _advance(st, PPOLY, k0, k1, tab, pc, h0, dt, S, R, l,
+                                                   s0, s1, s2, s3, s4, win)
+            _keep(S, l, q1, q2, v1, v2)
+            S[_RDB * L + l] = rdb
+            S[_RDC * L + l] = rdc
+            _store_j(S, l, j)
+        for l in range(b, b + _BLOCK):  # a deflection left its window: redo by bisection
+            if S[_OK * L + l] == 0.0:
+                q1, q2, v1, v2, j = _step(st, PPOLY_BISECT, k0, k1, tab, pc,
+                                          S[_Q1 * L + l], S[_Q2 * L + l], S[_V1 * L + l],
+                                          S[_V2 * L + l], dt, S[_GAIN * L + l], h0, S[_RD * L + l],
+                                          S[_RDB * L + l], S[_RDC * L + l], _load_j(S, l), _NO_WINDOW)
+                _keep(S, l, q1, q2, v1, v2)
+                _store_j(S, l, j)
+    return retry, wait
+
+
 def _kernel(code, early):
     """The group kernel of the joint law ``code`` and ``early`` (early_stop):
     set up, integrate and judge the groups (rows of cut indices, -1 =
@@ -657,8 +727,10 @@ def _kernel(code, early):
                     off0 = -1
             # integrate all lanes for n_max steps (fewer: early_stop)
             n_done = n_max
-            retry = 0  # tabulated law: the step of the next try of the fast step, and the wait after a miss
-            wait = 1
+            retry0 = 0  # tabulated law: each block's step of its next try of the fast step, and its wait after a miss
+            wait0 = 1
+            retry1 = 0
+            wait1 = 1
             for n in range(n_max):
                 s0 = (n & pm) * L
                 s1 = ((n + 1) & pm) * L
@@ -670,42 +742,18 @@ def _kernel(code, early):
                 if code != PPOLY:
                     for l in range(L):
                         q1, q2, v1, v2, rdb, rdc, j = _advance(st, code, k0, k1, tab, pc, h0, dt, S, R, l,
-                                                               s0, s1, s2, s3, s4)
+                                                               s0, s1, s2, s3, s4, _NO_WINDOW)
                         _finish(S, l, q1, q2, v1, v2, rdc, fi, h0, p0, p1)
                         if early:  # a constant of the closure: pruned in the other kernels
                             _early_lane(S, l, fi, r1)
-                else:  # keep the old state until the intervals are verified
-                    stay = n >= retry
-                    if stay:  # every lane on its intervals, with their coefficients kept (no table reads)
-                        moved = 0
-                        for l in range(L):
-                            q1, q2, v1, v2, rdb, rdc, j = _advance(st, PPOLY_STAY, k0, k1, tab, pc, h0, dt, S, R,
-                                                                   l, s0, s1, s2, s3, s4)
-                            _keep(S, l, q1, q2, v1, v2)
-                            S[_RDC * L + l] = rdc
-                            moved += 0 if j[6] else 1
-                        if moved == 0:
-                            wait = 1
-                        else:  # a lane left an interval: the step again with table reads, and a wait
-                            stay = False
-                            retry = n + wait
-                            wait = min(2 * wait, _STAY_WAIT)
-                    if not stay:
-                        for l in range(L):
-                            q1, q2, v1, v2, rdb, rdc, j = _advance(st, PPOLY, k0, k1, tab, pc, h0, dt, S, R, l,
-                                                                   s0, s1, s2, s3, s4)
-                            _keep(S, l, q1, q2, v1, v2)
-                            S[_RDB * L + l] = rdb
-                            S[_RDC * L + l] = rdc
-                            _store_j(S, l, j)
-                        for l in range(L):  # an interval moved by more than one: redo by bisection
-                            if S[_OK * L + l] == 0.0:
-                                q1, q2, v1, v2, j = _step(st, PPOLY_BISECT, k0, k1, tab, pc,
-                                                          S[_Q1 * L + l], S[_Q2 * L + l], S[_V1 * L + l],
-                                                          S[_V2 * L + l], dt, S[_GAIN * L + l], h0, S[_RD * L + l],
-                                                          S[_RDB * L + l], S[_RDC * L + l], _load_j(S, l))
-                                _keep(S, l, q1, q2, v1, v2)
-                                _store_j(S, l, j)
+                else:  # keep the old state until the intervals are verified; each block of lanes on its own
+                    for h in range(2):  # a loop, not two calls: one copy of the block's code
+                        retry, wait = _table_block(st, k0, k1, tab, pc, h0, dt, S, R, h * _BLOCK, s0, s1, s2, s3, s4,
+                                                   n, retry0 if h == 0 else retry1, wait0 if h == 0 else wait1)
+                        if h == 0:
+                            retry0, wait0 = retry, wait
+                        else:
+                            retry1, wait1 = retry, wait
                     for l in range(L):
                         _finish(S, l, S[_N1 * L + l], S[_N2 * L + l], S[_N3 * L + l], S[_N4 * L + l],
                                 S[_RDC * L + l], fi, h0, p0, p1)

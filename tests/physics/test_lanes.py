@@ -89,6 +89,67 @@ def test_fine_table_falls_back_to_bisection(slide):
     _assert_identical(simulate_cuts(slide, law, **args), simulate_cuts_lanes(slide, law, **args))
 
 
+def _window_probe():
+    """An njit caller of the lane engine's piecewise-cubic helpers (they have
+    no Python entry points): PPOLY on the window of (lo, rate) at d, and
+    PPOLY_BISECT at d, each as (force, interval, lb, ub, verified, cf)."""
+    from numba import njit
+
+    from pipeline.physics.kernel_laws import lane_force, lane_window
+
+    @njit(cache=False)
+    def probe(tab, pc, lo, rate, d):
+        o = 8 * (lo + 1)
+        cf = (tab[o + 2], tab[o + 3], tab[o + 4], tab[o + 5], tab[o + 6])
+        win = lane_window(tab, pc, lo, tab[o], tab[o + 1], cf, rate)
+        nowin = (0.0,) * 17
+        return (lane_force(PPOLY, 0.0, 0.0, tab, pc, d, lo, 0.0, 0.0, cf, win),
+                lane_force(PPOLY_BISECT, 0.0, 0.0, tab, pc, d, 0, 0.0, 0.0, cf, nowin))
+    return probe
+
+
+def test_the_window_gives_the_bisection_interval_or_refuses():
+    """kernel_laws.lane_window / lane_force(PPOLY): on a table of 5 unequal
+    pieces, from every kept interval lo = -1..n in both directions and at
+    deflections on and between all breaks, beyond both ends, +-inf and NaN.
+    Where d lies in one of the window's three intervals (lo, lo + s, lo + 2s,
+    clamped to the table: s the sign of the rate) the step is verified and
+    gives bisection's force bit for bit, with that interval's bounds and
+    coefficients; anywhere else it refuses (and the kernel redoes the step
+    by bisection)."""
+    from pipeline.physics.kernel_laws import lane_table
+
+    x = np.array([-3.0, -1.5, -0.25, 0.5, 2.0, 4.5]) * 1e-6
+    rng = np.random.default_rng(7)
+    coef = rng.normal(size=(5, 4)) * np.array([1e15, 1e9, 1e7, 1.0])
+    n = 5
+    lp = np.concatenate([[n], x, coef.ravel()])
+    tab, pc = lane_table(PPOLY, lp)
+    rows = tab.reshape(n + 2, 8)
+    probe = _window_probe()
+    mids = (x[:-1] + x[1:]) / 2
+    ds = np.concatenate([x, mids, np.nextafter(x, -np.inf), [-9e-6, 9e-6, -np.inf, np.inf, np.nan, 0.0]])
+    verified = refused = 0
+    for lo in range(-1, n + 1):
+        for rate in (1.0, -1.0, 0.0):
+            s = 1 if rate >= 0.0 else -1
+            window = {min(max(lo + k * s, -1), n) for k in range(3)}
+            for d in ds:
+                (f, i, lb, ub, ok, cf), (fb, ib, lbb, ubb, _, cfb) = probe(tab, pc, lo, rate, d)
+                inside = [r for r in range(-1, n + 1) if rows[r + 1, 0] <= d < rows[r + 1, 1] and d > -np.inf]
+                if inside and inside[0] in window:
+                    r = inside[0]
+                    assert ok, (lo, rate, d)
+                    assert (i, lb, ub) == (r, rows[r + 1, 0], rows[r + 1, 1]), (lo, rate, d)
+                    assert np.float64(f).tobytes() == np.float64(fb).tobytes(), (lo, rate, d, f, fb)
+                    assert cf == tuple(rows[r + 1, 2:7]), (lo, rate, d)
+                    verified += 1
+                else:
+                    assert not ok, (lo, rate, d, i)
+                    refused += 1
+    assert verified > 100 and refused > 100  # both outcomes exercised
+
+
 def test_linear_bit_identical(slide):
     law = LinearJoint(k=5.995083e7)
     speeds, widths = _subgrid()
