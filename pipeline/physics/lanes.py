@@ -640,53 +640,6 @@ def _verdicts(lane, n_dec, m_dec, i_lo, done, r1, r0, flat_tol, S, X, Y, wins, w
         flat[c] = not (S[_P2P * L + l] > flat_tol * mx)
 
 
-@njit(**_INNER)
-def _table_block(st, k0, k1, tab, pc, h0, dt, S, R, b, s0, s1, s2, s3, s4, n, retry, wait):
-    """Tabulated law: the step of the lanes b .. b + _BLOCK - 1 (their new
-    state to the N rows, RDC, their intervals), from their state before it;
-    ``retry``, ``wait``: the block's next try of the fast step and its wait
-    after a miss, returned updated (module docstring)."""
-    always_inline()
-    L = _L
-    stay = n >= retry
-    if stay:  # every lane on its intervals, with their coefficients kept (no table reads)
-        moved = 0
-        for l in range(b, b + _BLOCK):
-            q1, q2, v1, v2, rdb, rdc, j = _advance(st, PPOLY_STAY, k0, k1, tab, pc, h0, dt, S, R,
-                                                   l, s0, s1, s2, s3, s4, _NO_WINDOW)
-            _keep(S, l, q1, q2, v1, v2)
-            S[_RDC * L + l] = rdc
-            moved += 0 if j[6] else 1
-        if moved == 0:
-            wait = 1
-        else:  # a lane left an interval: the step again with table reads, and a wait
-            stay = False
-            retry = n + wait
-            wait = min(2 * wait, _STAY_WAIT)
-    if not stay:  # each lane's window of three intervals read, then the step
-        for l in range(b, b + _BLOCK):
-            j = _load_j(S, l)
-            v1 = S[_V1 * L + l]
-            v2 = S[_V2 * L + l]
-            win = (lane_window(tab, pc, j[0], j[1], j[2], j[7], st[4] * v1 + st[5] * v2),
-                   lane_window(tab, pc, j[3], j[4], j[5], j[8], st[6] * v1 + st[7] * v2))
-            q1, q2, v1, v2, rdb, rdc, j = _advance(st, PPOLY, k0, k1, tab, pc, h0, dt, S, R, l,
-                                                   s0, s1, s2, s3, s4, win)
-            _keep(S, l, q1, q2, v1, v2)
-            S[_RDB * L + l] = rdb
-            S[_RDC * L + l] = rdc
-            _store_j(S, l, j)
-        for l in range(b, b + _BLOCK):  # a deflection left its window: redo by bisection
-            if S[_OK * L + l] == 0.0:
-                q1, q2, v1, v2, j = _step(st, PPOLY_BISECT, k0, k1, tab, pc,
-                                          S[_Q1 * L + l], S[_Q2 * L + l], S[_V1 * L + l],
-                                          S[_V2 * L + l], dt, S[_GAIN * L + l], h0, S[_RD * L + l],
-                                          S[_RDB * L + l], S[_RDC * L + l], _load_j(S, l), _NO_WINDOW)
-                _keep(S, l, q1, q2, v1, v2)
-                _store_j(S, l, j)
-    return retry, wait
-
-
 def _kernel(code, early):
     """The group kernel of the joint law ``code`` and ``early`` (early_stop):
     set up, integrate and judge the groups (rows of cut indices, -1 =
@@ -746,14 +699,54 @@ def _kernel(code, early):
                         _finish(S, l, q1, q2, v1, v2, rdc, fi, h0, p0, p1)
                         if early:  # a constant of the closure: pruned in the other kernels
                             _early_lane(S, l, fi, r1)
-                else:  # keep the old state until the intervals are verified; each block of lanes on its own
-                    for h in range(2):  # a loop, not two calls: one copy of the block's code
-                        retry, wait = _table_block(st, k0, k1, tab, pc, h0, dt, S, R, h * _BLOCK, s0, s1, s2, s3, s4,
-                                                   n, retry0 if h == 0 else retry1, wait0 if h == 0 else wait1)
+                else:  # keep the old state until the intervals are verified; each half (block) on its own, in a
+                    for h in range(2):  # loop written out here: a function would incref its arrays at every call
+                        lh = h * _BLOCK
+                        retry = retry0 if h == 0 else retry1
+                        wait = wait0 if h == 0 else wait1
+                        stay = n >= retry
+                        if stay:  # every lane on its intervals, with their coefficients kept (no table reads)
+                            moved = 0
+                            for l in range(lh, lh + _BLOCK):
+                                q1, q2, v1, v2, rdb, rdc, j = _advance(st, PPOLY_STAY, k0, k1, tab, pc, h0, dt, S, R,
+                                                                       l, s0, s1, s2, s3, s4, _NO_WINDOW)
+                                _keep(S, l, q1, q2, v1, v2)
+                                S[_RDC * L + l] = rdc
+                                moved += 0 if j[6] else 1
+                            if moved == 0:
+                                wait = 1
+                            else:  # a lane left an interval: the step again with table reads, and a wait
+                                stay = False
+                                retry = n + wait
+                                wait = min(2 * wait, _STAY_WAIT)
+                        if not stay:  # each lane's window of three intervals read, then the step
+                            for l in range(lh, lh + _BLOCK):
+                                j = _load_j(S, l)
+                                v1 = S[_V1 * L + l]
+                                v2 = S[_V2 * L + l]
+                                win = (lane_window(tab, pc, j[0], j[1], j[2], j[7], st[4] * v1 + st[5] * v2),
+                                       lane_window(tab, pc, j[3], j[4], j[5], j[8], st[6] * v1 + st[7] * v2))
+                                q1, q2, v1, v2, rdb, rdc, j = _advance(st, PPOLY, k0, k1, tab, pc, h0, dt, S, R, l,
+                                                                       s0, s1, s2, s3, s4, win)
+                                _keep(S, l, q1, q2, v1, v2)
+                                S[_RDB * L + l] = rdb
+                                S[_RDC * L + l] = rdc
+                                _store_j(S, l, j)
+                            for l in range(lh, lh + _BLOCK):  # a deflection left its window: redo by bisection
+                                if S[_OK * L + l] == 0.0:
+                                    q1, q2, v1, v2, j = _step(st, PPOLY_BISECT, k0, k1, tab, pc,
+                                                              S[_Q1 * L + l], S[_Q2 * L + l], S[_V1 * L + l],
+                                                              S[_V2 * L + l], dt, S[_GAIN * L + l], h0, S[_RD * L + l],
+                                                              S[_RDB * L + l], S[_RDC * L + l], _load_j(S, l),
+                                                              _NO_WINDOW)
+                                    _keep(S, l, q1, q2, v1, v2)
+                                    _store_j(S, l, j)
                         if h == 0:
-                            retry0, wait0 = retry, wait
+                            retry0 = retry
+                            wait0 = wait
                         else:
-                            retry1, wait1 = retry, wait
+                            retry1 = retry
+                            wait1 = wait
                     for l in range(L):
                         _finish(S, l, S[_N1 * L + l], S[_N2 * L + l], S[_N3 * L + l], S[_N4 * L + l],
                                 S[_RDC * L + l], fi, h0, p0, p1)
