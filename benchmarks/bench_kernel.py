@@ -11,7 +11,9 @@ the paper. Rows: joint law (Hertz; the Hertz law tabulated at 41 points over
 static). One process, one thread: M steps/s per core. A step is one RK4
 step of one cut (padding lanes are not counted). Both engines are warmed up
 (compiled or loaded from the cache) before timing; the scalar engine runs
-once per row, the lane engine ``--repeat`` times (best time); the wall time
+once per row, the lane engine ``--repeat`` times (best time), or with
+``--scalar-repeat`` both ``--repeat`` times, alternating (best time of each:
+a ratio less exposed to a slow minute of this shared machine); the wall time
 includes everything ``simulate_cuts*`` does (static equilibria of the static
 start, verdicts, spectra, FFTs). The last column says whether the two engines
 gave bit-identical outputs. Then the Hertz / step row at twice the groove
@@ -91,6 +93,8 @@ def main(argv=None):
     ap.add_argument("--laws", default="hertz,table,linear")
     ap.add_argument("--starts", default="step,static")
     ap.add_argument("--no-early", action="store_true", help="skip the early_stop row")
+    ap.add_argument("--scalar-repeat", action="store_true",
+                    help="time the scalar engine --repeat times too, alternating with the lane engine (best of each)")
     args = ap.parse_args(argv)
 
     speeds, widths = grid_slice(args.speed_step)
@@ -121,8 +125,12 @@ def main(argv=None):
     print("-" * len(head))
     for law, start in rows:
         kw = dict(cut, speeds_rpm=speeds, chip_widths=widths, start=start)
-        t_lanes, out = timed(lambda: simulate_cuts_lanes(SLIDE, laws[law], **kw), args.repeat)
-        t_scalar, ref = timed(lambda: simulate_cuts(SLIDE, laws[law], **kw), 1)
+        t_lanes = t_scalar = math.inf
+        for _ in range(args.repeat if args.scalar_repeat else 1):  # the two engines alternately
+            t, out = timed(lambda: simulate_cuts_lanes(SLIDE, laws[law], **kw), 1 if args.scalar_repeat else args.repeat)
+            t_lanes = min(t_lanes, t)
+            t, ref = timed(lambda: simulate_cuts(SLIDE, laws[law], **kw), 1)
+            t_scalar = min(t_scalar, t)
         steps = int(ref["n_steps"].sum())
         print(f"{law:<7} {start:<7} {steps:>12,} {t_lanes:>8.3f} {steps / t_lanes / 1e6:>10.1f} "
               f"{t_scalar:>9.3f} {steps / t_scalar / 1e6:>11.1f} {t_scalar / t_lanes:>13.2f} "
