@@ -91,10 +91,12 @@ stage to stage. The form before it (until 2026-12-21) read at every stage
 the row its previous stage's interval pointed to, so each of the 8
 evaluations of a step waited for an index extraction and a load; and it
 decided for the whole group of 16. Window and blocks together made the
-tabulated law's kernel 1.11-1.23x faster from the step start and about 1.05x
-from the static start, in one process alternating with the old kernel (README,
-Speed); a window of four intervals (fewer scalar redos) was slower, its
-registers spill.
+tabulated law's kernel 1.2x faster from the step start and 1.08x from the
+static start, in one process alternating with the old kernel
+(``benchmarks/bench_ab.py``; README, Speed); a window of four intervals
+(fewer scalar redos) was slower, its registers spill. The blocks' step is
+written out in the kernel, not a function: numba increfs a function's
+array arguments at every call.
 
 Machine code
 ------------

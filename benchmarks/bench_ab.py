@@ -1,0 +1,119 @@
+"""Two versions of the lane engine in one process, timed alternately: the
+ratio of a change, measured so that a slow minute of this shared machine
+slows both sides alike.
+
+    python benchmarks/bench_ab.py a3365ed            # that commit against the working tree
+    python benchmarks/bench_ab.py a3365ed HEAD --law hertz --start static --rounds 20
+
+Each side's ``pipeline`` package (``git archive`` of a revision, or the
+working tree for ``.``) is copied into a temporary folder under its own
+package name (the physics imports itself relatively), so both are imported
+side by side, each with its own numba cache. The workload is
+``bench_kernel.py``'s row (1911 cuts of the paper grid, feed 0.04 mm/rev,
+dt 5e-5 s; ``--law`` hertz, table or linear, ``--start`` step or static).
+After a first call of each (compile or cache load, and a check that both
+give the same outputs bit for bit), ``--rounds`` rounds time one run of each,
+the order alternating. Printed: each side's best and median time and M
+steps/s, and the median over the rounds of A's time / B's time (> 1: B is
+faster), with the machine's core count.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import io
+import math
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def export(rev: str, dest: Path) -> None:
+    """The ``pipeline`` package of ``rev`` (``.``: the working tree) as the folder ``dest``."""
+    if rev == ".":
+        shutil.copytree(ROOT / "pipeline", dest, ignore=shutil.ignore_patterns("__pycache__"))
+        return
+    try:
+        blob = subprocess.run(["git", "archive", "--format=tar", rev, "pipeline"], cwd=ROOT, check=True,
+                              capture_output=True).stdout
+    except subprocess.CalledProcessError as e:
+        raise SystemExit(f"rev={rev!r}: git archive failed: {e.stderr.decode().strip()}") from None
+    with tempfile.TemporaryDirectory() as tmp:
+        with tarfile.open(fileobj=io.BytesIO(blob)) as tar:
+            # our own repository's archive; the "data" filter where this Python has it (3.11.4 and later)
+            tar.extractall(tmp, **({"filter": "data"} if hasattr(tarfile, "data_filter") else {}))
+        shutil.move(os.path.join(tmp, "pipeline"), dest)
+
+
+def workload(name: str, law_name: str, start: str):
+    """A call of side ``name``'s lane engine on bench_kernel's row."""
+    cut = importlib.import_module(f"{name}.physics.cut")
+    joints = importlib.import_module(f"{name}.physics.joints")
+    structure = importlib.import_module(f"{name}.physics.structure")
+    slide = structure.Slide(mass=85.0, inertia=6.0, l1=0.21, l2=0.02, l3=0.14, b1=6e3, b2=6e3)
+    hertz = joints.HertzJoint(k=7.55e9, preload=140.0)
+    d = np.linspace(-20e-6, 20e-6, 41)
+    law = {"hertz": hertz, "table": joints.TabulatedJoint(d, hertz.force(d)),
+           "linear": joints.LinearJoint(3.0 * hertz.k * math.sqrt(hertz.x0))}[law_name]
+    speeds = np.round(np.arange(3000.0, 6000.0 + 1e-9, 150.0), 10)
+    widths = np.round(0.5 + 0.05 * np.arange(91), 10) * 1e-3
+    ss, bb = np.meshgrid(speeds, widths)
+    kw = dict(ks=3500e6, direction=math.sin(math.radians(30.0)), feed=0.04e-3, dt=5e-5, groove_depth=2.4e-3,
+              speeds_rpm=ss.ravel(), chip_widths=bb.ravel(), start=start)
+    return lambda: cut.simulate_cuts(slide, law, engine="lanes", **kw)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("a", help="revision A (git), or . for the working tree")
+    ap.add_argument("b", nargs="?", default=".", help="revision B (default: the working tree)")
+    ap.add_argument("--law", choices=("hertz", "table", "linear"), default="table")
+    ap.add_argument("--start", choices=("step", "static"), default="step")
+    ap.add_argument("--rounds", type=int, default=12, help="timed runs of each side (at least 1)")
+    args = ap.parse_args(argv)
+    if args.rounds < 1:
+        ap.error(f"--rounds={args.rounds}: must be at least 1")
+
+    with tempfile.TemporaryDirectory(prefix="bench_ab_") as tmp:
+        names = {"A": "pipeline_a", "B": "pipeline_b"}
+        for side, rev in (("A", args.a), ("B", args.b)):
+            export(rev, Path(tmp) / names[side])
+        sys.path.insert(0, tmp)
+        runs, outs = {}, {}
+        for side, name in names.items():
+            runs[side] = workload(name, args.law, args.start)
+            t = time.perf_counter()
+            outs[side] = runs[side]()
+            print(f"{side} = {getattr(args, side.lower())}: first call (compile or cache load) "
+                  f"{time.perf_counter() - t:.1f} s", flush=True)
+        same = all(np.array_equal(outs["A"][k], outs["B"][k], equal_nan=True) for k in outs["A"])
+        steps = int(outs["A"]["n_steps"].sum())
+        times = {"A": [], "B": []}
+        for r in range(args.rounds):
+            for side in (("A", "B") if r % 2 == 0 else ("B", "A")):
+                t = time.perf_counter()
+                runs[side]()
+                times[side].append(time.perf_counter() - t)
+    print(f"os.cpu_count() = {os.cpu_count()}; {args.law} law, {args.start} start, {steps:,} steps, "
+          f"{args.rounds} rounds, outputs {'identical' if same else 'DIFFERENT'}")
+    for side in ("A", "B"):
+        ts = times[side]
+        print(f"{side}: best {min(ts):.3f} s ({steps / min(ts) / 1e6:.1f} M steps/s), "
+              f"median {statistics.median(ts):.3f} s")
+    ratio = statistics.median(a / b for a, b in zip(times["A"], times["B"]))
+    print(f"A / B time, median over the rounds: {ratio:.3f} (B faster if > 1)")
+    return 0 if same else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
