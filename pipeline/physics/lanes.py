@@ -192,8 +192,8 @@ _NROWS = 69
 #: with lost contact and half peak-to-peak > _EARLY_GAIN * r1 * A_first
 _EARLY_REVS = 5
 _EARLY_GAIN = 2.0
-#: tabulated law: after a fast step in which a lane left its interval, the next
-#: try waits 1, 2, 4, ... up to this many steps (a group that chatters tries rarely)
+#: tabulated law: after a fast step in which a lane left its interval, the block's
+#: next try waits 1, 2, 4, ... up to this many steps (a block that chatters tries rarely)
 _STAY_WAIT = 16
 #: tabulated law: lanes that try the fast step together, the two halves of a group
 #: (one zmm of 8 doubles each; they decide apart, and 8 lanes at a time keep the
