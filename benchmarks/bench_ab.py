@@ -5,8 +5,8 @@ slows both sides alike.
     python benchmarks/bench_ab.py a3365ed            # that commit against the working tree
     python benchmarks/bench_ab.py a3365ed HEAD --law hertz --start static --rounds 20
 
-Each side's ``pipeline`` package (``git archive`` of a revision, or the
-working tree for ``.``) is copied into a temporary folder under its own
+Each side's ``pipeline`` package (``git archive`` of a revision, the
+working tree for ``.``, or a folder holding a changed copy of the tree) is copied into a temporary folder under its own
 package name (the physics imports itself relatively), so both are imported
 side by side, each with its own numba cache. The workload is
 ``bench_kernel.py``'s row (1911 cuts of the paper grid, feed 0.04 mm/rev,
@@ -39,9 +39,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def export(rev: str, dest: Path) -> None:
-    """The ``pipeline`` package of ``rev`` (``.``: the working tree) as the folder ``dest``."""
-    if rev == ".":
-        shutil.copytree(ROOT / "pipeline", dest, ignore=shutil.ignore_patterns("__pycache__"))
+    """The ``pipeline`` package of ``rev`` as the folder ``dest``: ``.`` the working tree, a
+    folder that holds a ``pipeline`` package (a changed copy of the tree), else a git revision."""
+    if rev == "." or (Path(rev) / "pipeline" / "__init__.py").is_file():
+        src = ROOT if rev == "." else Path(rev)
+        shutil.copytree(src / "pipeline", dest, ignore=shutil.ignore_patterns("__pycache__"))
         return
     try:
         blob = subprocess.run(["git", "archive", "--format=tar", rev, "pipeline"], cwd=ROOT, check=True,
@@ -75,8 +77,8 @@ def workload(name: str, law_name: str, start: str):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("a", help="revision A (git), or . for the working tree")
-    ap.add_argument("b", nargs="?", default=".", help="revision B (default: the working tree)")
+    ap.add_argument("a", help="revision A (git), . for the working tree, or a folder with a pipeline package")
+    ap.add_argument("b", nargs="?", default=".", help="revision B, likewise (default: the working tree)")
     ap.add_argument("--law", choices=("hertz", "table", "linear"), default="table")
     ap.add_argument("--start", choices=("step", "static"), default="step")
     ap.add_argument("--rounds", type=int, default=12, help="timed runs of each side (at least 1)")
