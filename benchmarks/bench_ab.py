@@ -11,11 +11,14 @@ package name (the physics imports itself relatively), so both are imported
 side by side, each with its own numba cache. The workload is
 ``bench_kernel.py``'s row (1911 cuts of the paper grid, feed 0.04 mm/rev,
 dt 5e-5 s; ``--law`` hertz, table or linear, ``--start`` step or static).
-After a first call of each (compile or cache load, and a check that both
-give the same outputs bit for bit), ``--rounds`` rounds time one run of each,
-the order alternating. Printed: each side's best and median time and M
-steps/s, and the median over the rounds of A's time / B's time (> 1: B is
-faster), with the machine's core count.
+After a first call of each (a cold compile, about 10-15 s: each side's numba
+cache is in the temporary folder; and a check that both give equal outputs,
+``np.array_equal`` with NaN equal to NaN, as the tests compare), ``--rounds``
+rounds time one run of each, the order alternating. A run is a whole
+``simulate_cuts`` call (setup, kernel, spectra, verdicts). Printed: each
+side's best and median time and M steps/s, and the median over the rounds
+of A's time / B's time (> 1: B is faster), with the machine's core count.
+Exit status 0, 1 if the outputs differ, 2 if a side names no package.
 """
 from __future__ import annotations
 
@@ -38,18 +41,30 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
+class BadSide(Exception):
+    """A side that names no pipeline package."""
+
+
 def export(rev: str, dest: Path) -> None:
     """The ``pipeline`` package of ``rev`` as the folder ``dest``: ``.`` the working tree, a
     folder that holds a ``pipeline`` package (a changed copy of the tree), else a git revision."""
-    if rev == "." or (Path(rev) / "pipeline" / "__init__.py").is_file():
+    if rev == "." or Path(rev).is_dir():
         src = ROOT if rev == "." else Path(rev)
+        if not (src / "pipeline" / "__init__.py").is_file():
+            raise BadSide(f"{rev!r}: a folder without a pipeline package (pipeline/__init__.py); "
+                          "give the folder that holds it, a git revision, or .")
         shutil.copytree(src / "pipeline", dest, ignore=shutil.ignore_patterns("__pycache__"))
         return
+    verify = subprocess.run(["git", "rev-parse", "--verify", "--quiet", "--end-of-options", f"{rev}^{{tree}}"],
+                            cwd=ROOT, capture_output=True, text=True)
+    if verify.returncode != 0:
+        raise BadSide(f"{rev!r}: not a git revision of {ROOT} (nor a folder, nor .)")
+    tree = verify.stdout.strip()  # a hash: nothing git could read as an option
     try:
-        blob = subprocess.run(["git", "archive", "--format=tar", rev, "pipeline"], cwd=ROOT, check=True,
+        blob = subprocess.run(["git", "archive", "--format=tar", tree, "pipeline"], cwd=ROOT, check=True,
                               capture_output=True).stdout
     except subprocess.CalledProcessError as e:
-        raise SystemExit(f"rev={rev!r}: git archive failed: {e.stderr.decode().strip()}") from None
+        raise BadSide(f"{rev!r}: git archive failed: {e.stderr.decode().strip()}") from None
     with tempfile.TemporaryDirectory() as tmp:
         with tarfile.open(fileobj=io.BytesIO(blob)) as tar:
             # our own repository's archive; the "data" filter where this Python has it (3.11.4 and later)
@@ -89,14 +104,19 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench_ab_") as tmp:
         names = {"A": "pipeline_a", "B": "pipeline_b"}
         for side, rev in (("A", args.a), ("B", args.b)):
-            export(rev, Path(tmp) / names[side])
+            try:
+                export(rev, Path(tmp) / names[side])
+            except BadSide as e:
+                print(f"bench_ab.py: {side} = {e}", file=sys.stderr)
+                return 2
         sys.path.insert(0, tmp)
         runs, outs = {}, {}
         for side, name in names.items():
             runs[side] = workload(name, args.law, args.start)
             t = time.perf_counter()
             outs[side] = runs[side]()
-            print(f"{side} = {getattr(args, side.lower())}: first call (compile or cache load) "
+            print(f"{side} = {getattr(args, side.lower())}: first call (a cold compile: each side's numba cache "
+                  f"is in the temporary folder) "
                   f"{time.perf_counter() - t:.1f} s", flush=True)
         same = all(np.array_equal(outs["A"][k], outs["B"][k], equal_nan=True) for k in outs["A"])
         steps = int(outs["A"]["n_steps"].sum())

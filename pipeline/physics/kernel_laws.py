@@ -170,7 +170,7 @@ def evaluate_kernel_law(code: int, params: np.ndarray, d: float) -> tuple[float,
 # the lane engine's form of the same laws (pipeline/physics/lanes.py)
 # ---------------------------------------------------------------------------
 #: PPOLY evaluated by bisection (the lane engine's fallback when a deflection
-#: crossed more than one break within one stage)
+#: left its window of three intervals within a step; lane_window)
 PPOLY_BISECT = 3
 #: PPOLY on the interval of the previous evaluation, with its coefficients
 #: kept by the lane (no table read; the lane engine's fast step)
