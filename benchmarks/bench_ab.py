@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import io
-import math
 import os
 import shutil
 import statistics
@@ -39,6 +38,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import bench_kernel  # noqa: E402  (the workload's parameters)
 
 
 class BadSide(Exception):
@@ -73,20 +74,15 @@ def export(rev: str, dest: Path) -> None:
 
 
 def workload(name: str, law_name: str, start: str):
-    """A call of side ``name``'s lane engine on bench_kernel's row."""
+    """A call of side ``name``'s lane engine on bench_kernel's row (its
+    parameters, this side's classes)."""
     cut = importlib.import_module(f"{name}.physics.cut")
     joints = importlib.import_module(f"{name}.physics.joints")
     structure = importlib.import_module(f"{name}.physics.structure")
-    slide = structure.Slide(mass=85.0, inertia=6.0, l1=0.21, l2=0.02, l3=0.14, b1=6e3, b2=6e3)
-    hertz = joints.HertzJoint(k=7.55e9, preload=140.0)
-    d = np.linspace(-20e-6, 20e-6, 41)
-    law = {"hertz": hertz, "table": joints.TabulatedJoint(d, hertz.force(d)),
-           "linear": joints.LinearJoint(3.0 * hertz.k * math.sqrt(hertz.x0))}[law_name]
-    speeds = np.round(np.arange(3000.0, 6000.0 + 1e-9, 150.0), 10)
-    widths = np.round(0.5 + 0.05 * np.arange(91), 10) * 1e-3
-    ss, bb = np.meshgrid(speeds, widths)
-    kw = dict(ks=3500e6, direction=math.sin(math.radians(30.0)), feed=0.04e-3, dt=5e-5, groove_depth=2.4e-3,
-              speeds_rpm=ss.ravel(), chip_widths=bb.ravel(), start=start)
+    slide = structure.Slide(**bench_kernel.SLIDE_ARGS)
+    law = bench_kernel.make_laws(joints)[law_name]
+    speeds, widths = bench_kernel.grid_slice(150.0)
+    kw = dict(bench_kernel.cut_args(0.04), speeds_rpm=speeds, chip_widths=widths, start=start)
     return lambda: cut.simulate_cuts(slide, law, engine="lanes", **kw)
 
 

@@ -38,7 +38,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.physics.joints import HertzJoint, LinearJoint, TabulatedJoint  # noqa: E402
+from pipeline.physics import joints  # noqa: E402
+from pipeline.physics.joints import HertzJoint  # noqa: E402
 from pipeline.physics.lanes import LANES  # noqa: E402
 from pipeline.physics import cut  # noqa: E402
 from pipeline.physics.structure import Slide  # noqa: E402
@@ -46,8 +47,27 @@ from pipeline.physics.structure import Slide  # noqa: E402
 simulate_cuts = partial(cut.simulate_cuts, engine="scalar")  # the reference
 simulate_cuts_lanes = partial(cut.simulate_cuts, engine="lanes")
 
-SLIDE = Slide(mass=85.0, inertia=6.0, l1=0.21, l2=0.02, l3=0.14, b1=6e3, b2=6e3)
-HERTZ = HertzJoint(k=7.55e9, preload=140.0)
+#: the workload's parameters (also bench_ab.py's, with its sides' own classes)
+SLIDE_ARGS = dict(mass=85.0, inertia=6.0, l1=0.21, l2=0.02, l3=0.14, b1=6e3, b2=6e3)
+HERTZ_ARGS = dict(k=7.55e9, preload=140.0)
+SLIDE = Slide(**SLIDE_ARGS)
+HERTZ = HertzJoint(**HERTZ_ARGS)
+
+
+def make_laws(joints) -> dict:
+    """The rows' joint laws, from the module ``joints`` (pipeline.physics.joints
+    or another version's): Hertz, Hertz tabulated at 41 points over +-20 um,
+    linear with the Hertz stiffness at zero load."""
+    hertz = joints.HertzJoint(**HERTZ_ARGS)
+    d = np.linspace(-20e-6, 20e-6, 41)
+    return {"hertz": hertz, "table": joints.TabulatedJoint(d, hertz.force(d)),
+            "linear": joints.LinearJoint(3.0 * hertz.k * math.sqrt(hertz.x0))}
+
+
+def cut_args(feed_mm: float) -> dict:
+    """The cut's parameters at ``feed_mm`` mm/rev (SI)."""
+    return dict(ks=3500e6, direction=math.sin(math.radians(30.0)), feed=feed_mm * 1e-3, dt=5e-5,
+                groove_depth=2.4e-3)
 
 
 def simd_width() -> str:
@@ -98,14 +118,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     speeds, widths = grid_slice(args.speed_step)
-    d = np.linspace(-20e-6, 20e-6, 41)
-    laws = {
-        "hertz": HERTZ,
-        "table": TabulatedJoint(d, HERTZ.force(d)),
-        "linear": LinearJoint(3.0 * HERTZ.k * math.sqrt(HERTZ.x0)),
-    }
-    cut = dict(ks=3500e6, direction=math.sin(math.radians(30.0)), feed=args.feed * 1e-3, dt=5e-5,
-               groove_depth=2.4e-3)
+    laws = make_laws(joints)
+    cut = cut_args(args.feed)
     rows = [(law, start) for law in args.laws.split(",") for start in args.starts.split(",")]
     full = None
 

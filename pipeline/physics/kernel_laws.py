@@ -261,6 +261,10 @@ def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf, win):
     return f, i, tab[o], tab[o + 1], True, (tab[o + 2], tab[o + 3], tab[o + 4], tab[o + 5], tab[o + 6])
 
 
+#: lane_window's size: what lane_force's ``win`` is for the other codes and forms (zeros)
+NO_WINDOW = (0.0,) * 17
+
+
 @njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, no_cpython_wrapper=True,
       no_cfunc_wrapper=True)  # called by the lane kernels only (lanes._INNER)
 def lane_window(tab, pc, lo, xl, xh, cf, rate):

@@ -161,7 +161,8 @@ import numpy as np
 from .cut import CutProblem, criterion, empty_outputs, peak_frequency
 from .integrator import lagrange4
 from .jit import njit
-from .kernel_laws import CODES, LANE_IDX as _IDX, PPOLY, PPOLY_BISECT, PPOLY_STAY, lane_force, lane_table, lane_window
+from .kernel_laws import (CODES, LANE_IDX as _IDX, NO_WINDOW, PPOLY, PPOLY_BISECT, PPOLY_STAY, lane_force, lane_table,
+                          lane_window)
 from .simd import always_inline, vector_hints
 
 __all__ = ["run_lanes", "LANES"]
@@ -202,7 +203,7 @@ _STAY_WAIT = 16
 #: windows in registers)
 _BLOCK = LANES // 2
 #: the ``win`` of lane_force for the laws and forms that have none (two joints)
-_NO_WINDOW = ((0.0,) * 17, (0.0,) * 17)
+_NO_WINDOW = (NO_WINDOW, NO_WINDOW)
 
 
 # ---------------------------------------------------------------------------

@@ -95,16 +95,15 @@ def _window_probe():
     PPOLY_BISECT at d, each as (force, interval, lb, ub, verified, cf)."""
     from numba import njit
 
-    from pipeline.physics.kernel_laws import lane_force, lane_window
+    from pipeline.physics.kernel_laws import NO_WINDOW, lane_force, lane_window
 
     @njit(cache=False)
     def probe(tab, pc, lo, rate, d):
         o = 8 * (lo + 1)
         cf = (tab[o + 2], tab[o + 3], tab[o + 4], tab[o + 5], tab[o + 6])
         win = lane_window(tab, pc, lo, tab[o], tab[o + 1], cf, rate)
-        nowin = (0.0,) * 17
         return (lane_force(PPOLY, 0.0, 0.0, tab, pc, d, lo, 0.0, 0.0, cf, win),
-                lane_force(PPOLY_BISECT, 0.0, 0.0, tab, pc, d, 0, 0.0, 0.0, cf, nowin))
+                lane_force(PPOLY_BISECT, 0.0, 0.0, tab, pc, d, 0, 0.0, 0.0, cf, NO_WINDOW))
     return probe
 
 
@@ -296,7 +295,8 @@ def test_a_kernel_types_each_function_once_and_only_what_it_uses(tmp_path):
     that numba's type inference saw before a loop's type: that compiled
     _verdicts, _spectra and _accel twice, about 3 s of a 15 s build), never
     the tabulated law's start (_start_intervals) nor its law codes, and
-    early_stop's bookkeeping (_early_lane) only in early_stop's kernel."""
+    early_stop's bookkeeping (_early_lane) only in early_stop's kernel; nor
+    the table's window (lane_window)."""
     import json
     import os
     import subprocess
@@ -313,7 +313,7 @@ def test_a_kernel_types_each_function_once_and_only_what_it_uses(tmp_path):
         keys = [sig[params.index("code")] if "code" in params else None for sig in sigs]
         assert len(set(keys)) == len(keys), f"{name} typed {len(sigs)} times: {sigs}"
         assert not any(t in table_codes for sig in sigs for t in sig), f"{name} typed for the table law: {sigs}"
-    assert not early["_start_intervals"][0]
+    assert not early["_start_intervals"][0] and not early["lane_window"][0]
     assert not plain["_early_lane"][0] and early["_early_lane"][0]
 
 
