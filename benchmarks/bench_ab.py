@@ -128,8 +128,12 @@ def main(argv=None) -> int:
         ts = times[side]
         print(f"{side}: best {min(ts):.3f} s ({steps / min(ts) / 1e6:.1f} M steps/s), "
               f"median {statistics.median(ts):.3f} s")
-    ratio = statistics.median(a / b for a, b in zip(times["A"], times["B"]))
-    print(f"A / B time, median over the rounds: {ratio:.3f} (B faster if > 1)")
+    ratios = [a / b for a, b in zip(times["A"], times["B"])]
+    spread = ""
+    if len(ratios) >= 4:  # the quartiles of the rounds' ratios: how far apart this machine's rounds were
+        q1, _, q3 = statistics.quantiles(ratios, n=4)
+        spread = f", quartiles {q1:.3f} - {q3:.3f}"
+    print(f"A / B time, median over the rounds: {statistics.median(ratios):.3f}{spread} (B faster if > 1)")
     return 0 if same else 1
 
 
