@@ -200,7 +200,7 @@ def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf, win):
     for finite t; at d = x_first, interval 0 gives e, as the scalar left
     extension does).
 
-    PPOLY: the interval of d among the three of the window ``win`` (built
+    PPOLY: the interval of d among the three of the window ``win`` (read
     by ``lane_window`` before the step; ``lo``, ``xl``, ``xh``, ``cf`` are
     not used): two comparisons with its inner bounds choose the row, with
     selects, and the bracket lb <= d < ub verifies it (a deflection outside
@@ -267,39 +267,31 @@ NO_WINDOW = (0.0,) * 17
 
 @njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, no_cpython_wrapper=True,
       no_cfunc_wrapper=True)  # called by the lane kernels only (lanes._INNER)
-def lane_window(tab, pc, lo, xl, xh, cf, rate):
+def lane_window(tab, pc, lo, rate):
     """The window of a piecewise-cubic step (``lane_force``'s ``win``): three
-    consecutive intervals, the lane's kept interval ``lo`` (bounds [xl, xh),
-    coefficients ``cf``) and the next two in the direction of the deflection's
-    ``rate`` at the start of the step (up where rate >= 0), read from the
-    table. As 17 doubles: the 4 bounds of the three intervals in increasing
-    order, (a, b, c, e) of each, the first interval. A row's upper bound is
-    the next row's lower bound (``lane_table``), so these are the table's
-    bounds. At the ends of the table a missing interval repeats the end row,
-    whose bracket in the window is empty (from inf to inf above the table,
-    from -inf to -inf below it), so it is never chosen. The loads depend on
-    lo and the rate's sign only, not on the deflections of the step's
-    stages: they are off the chain of dependent operations from stage to
-    stage, which the old form (a row read at every stage, its index from the
-    previous stage's interval) lengthened by an index extraction and a load."""
+    consecutive intervals of the table that hold the lane's kept interval
+    ``lo``, read from the table. From ``lo`` on where the deflection's
+    ``rate`` at the start of the step is >= 0 (``lo`` and the next two up),
+    else ending at ``lo`` (the two below and ``lo``), so the deflection can
+    move by two intervals in the direction it starts in; shifted inwards at
+    the ends of the table (-1..n), where fewer intervals lie ahead. As 17
+    doubles: the 4 bounds of the three intervals in increasing order (a row's
+    upper bound is the next row's lower bound, ``lane_table``), (a, b, c, e)
+    of each, the first interval. One index per lane: 16 loads at fixed
+    offsets of the first row. The loads depend on lo and the rate's sign
+    only, not on the deflections of the step's stages: they are off the
+    chain of dependent operations from stage to stage, which the old form (a
+    row read at every stage, its index from the previous stage's interval)
+    lengthened by an index extraction and a load."""
     always_inline()
     n = pc[0]
-    up = rate >= 0.0
-    near = lo + 1 if up else lo - 1
-    far = lo + 2 if up else lo - 2
-    near = -1 if near < -1 else (n if near > n else near)
-    far = -1 if far < -1 else (n if far > n else far)
-    bound = 1 if up else 0  # the outer bound of near and far: ub above, lb below
-    on = (8 * (near + 1)) & LANE_IDX
-    of = (8 * (far + 1)) & LANE_IDX
-    bn = tab[on + bound]
-    bf = tab[of + bound]
-    cn = (tab[on + 2], tab[on + 3], tab[on + 4], tab[on + 5])
-    cg = (tab[of + 2], tab[of + 3], tab[of + 4], tab[of + 5])
-    ck = (cf[0], cf[1], cf[2], cf[3])
-    if up:
-        return (xl, xh, bn, bf) + ck + cn + cg + (float(lo),)
-    return (bf, bn, xl, xh) + cg + cn + ck + (float(lo) - 2.0,)
+    base = lo if rate >= 0.0 else lo - 2  # the first of the three, clamped to the table's -1..n
+    base = -1 if base < -1 else (n - 2 if base > n - 2 else base)
+    o = (8 * (base + 1)) & LANE_IDX
+    return (tab[o], tab[o + 8], tab[o + 16], tab[o + 17],
+            tab[o + 2], tab[o + 3], tab[o + 4], tab[o + 5],
+            tab[o + 10], tab[o + 11], tab[o + 12], tab[o + 13],
+            tab[o + 18], tab[o + 19], tab[o + 20], tab[o + 21], float(base))
 
 
 def lane_table(code, lp):

@@ -69,11 +69,12 @@ is first tried on these intervals with the kept coefficients
 that is the step (the interval that passes is unique, so it is the one
 bisection finds, and its coefficients are the table's). Otherwise the
 block's step is done again from the state kept before it (``PPOLY``), on a
-*window* of three intervals per lane and joint: the kept one and the next
-two in the direction the deflection moves at the start of the step, their
-bounds and coefficients read from the table before the step
-(``kernel_laws.lane_window``; the linear extensions beyond the table are two
-more intervals). Each evaluation chooses its interval among the three by two
+*window* of three consecutive intervals per lane and joint: the kept one
+and the next two in the direction the deflection moves at the start of the
+step (shifted inwards at the ends of the table), their bounds and
+coefficients read from the table before the step, 16 loads at fixed offsets
+of one row index (``kernel_laws.lane_window``; the linear extensions beyond
+the table are two more intervals). Each evaluation chooses its interval among the three by two
 comparisons and selects, and checks the bracket; and the block's next try of
 the fast step waits 1, 2, 4, ... up to ``_STAY_WAIT`` steps (a chattering
 block leaves its intervals at most steps). A lane whose deflection left its
@@ -96,7 +97,11 @@ decided for the whole group of 16. Window and blocks together made the
 tabulated law's kernel 1.2x faster from the step start and 1.08x from the
 static start, in one process alternating with the old kernel
 (``benchmarks/bench_ab.py``; README, Speed); a window of four intervals
-(fewer scalar redos) was slower, its registers spill. The blocks' step is
+(fewer scalar redos) was slower, its registers spill. The window is
+three consecutive table rows, one index per lane and joint (a second
+change of 2026-12-21): the form before it read the two rows ahead by
+direction and put them and the kept interval in increasing order by
+selects; this one is simpler and 1.00-1.07x as fast. The blocks' step is
 written out in the kernel, not a function: numba increfs a function's
 array arguments at every call.
 
@@ -105,8 +110,8 @@ Machine code
 On AVX-512 the step loop is vectorized 8 doubles wide (zmm): 16 ``vsqrtpd``
 per 8 lanes for the Hertz law (2 joints x 2 rows x 4 stages), no ``vfmadd``
 (checked with ``dispatcher.inspect_asm``). A tabulated-law step with table
-reads takes 20 table entries per lane (per joint the window's 2 new bounds
-and 8 new coefficients), a fast step none; the kernels are compiled with
+reads takes 32 table entries per lane (per joint the window's 4 bounds
+and 12 coefficients), a fast step none; the kernels are compiled with
 LLVM's ``prefer-no-gather`` (``simd.vector_hints``), so these are scalar
 loads inserted into the vectors rather than ``vgatherqpd``, which are
 microcoded and slower. The Hertz
@@ -729,8 +734,8 @@ def _kernel(code, early):
                                 j = _load_j(S, l)
                                 v1 = S[_V1 * L + l]
                                 v2 = S[_V2 * L + l]
-                                win = (lane_window(tab, pc, j[0], j[1], j[2], j[7], st[4] * v1 + st[5] * v2),
-                                       lane_window(tab, pc, j[3], j[4], j[5], j[8], st[6] * v1 + st[7] * v2))
+                                win = (lane_window(tab, pc, j[0], st[4] * v1 + st[5] * v2),
+                                       lane_window(tab, pc, j[3], st[6] * v1 + st[7] * v2))
                                 q1, q2, v1, v2, rdb, rdc, j = _advance(st, PPOLY, k0, k1, tab, pc, h0, dt, S, R, l,
                                                                        s0, s1, s2, s3, s4, win)
                                 _keep(S, l, q1, q2, v1, v2)

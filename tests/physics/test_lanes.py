@@ -101,27 +101,27 @@ def _window_probe():
     def probe(tab, pc, lo, rate, d):
         o = 8 * (lo + 1)
         cf = (tab[o + 2], tab[o + 3], tab[o + 4], tab[o + 5], tab[o + 6])
-        win = lane_window(tab, pc, lo, tab[o], tab[o + 1], cf, rate)
+        win = lane_window(tab, pc, lo, rate)
         return (lane_force(PPOLY, 0.0, 0.0, tab, pc, d, lo, 0.0, 0.0, cf, win),
                 lane_force(PPOLY_BISECT, 0.0, 0.0, tab, pc, d, 0, 0.0, 0.0, cf, NO_WINDOW))
     return probe
 
 
-def test_the_window_gives_the_bisection_interval_or_refuses():
-    """kernel_laws.lane_window / lane_force(PPOLY): on a table of 5 unequal
-    pieces, from every kept interval lo = -1..n in both directions and at
-    deflections on and between all breaks, beyond both ends, +-inf and NaN.
-    Where d lies in one of the window's three intervals (lo, lo + s, lo + 2s,
-    clamped to the table: s the sign of the rate) the step is verified and
-    gives bisection's force bit for bit, with that interval's bounds and
-    coefficients; anywhere else it refuses (and the kernel redoes the step
-    by bisection)."""
+@pytest.mark.parametrize("n", [1, 2, 5])
+def test_the_window_gives_the_bisection_interval_or_refuses(n):
+    """kernel_laws.lane_window / lane_force(PPOLY): on tables of 1, 2 and 5
+    unequal pieces, from every kept interval lo = -1..n in both directions
+    and at deflections on and between all breaks, beyond both ends, +-inf
+    and NaN. Where d lies in one of the window's three intervals (lo and the
+    next two in the direction of the rate, shifted inwards at the ends of
+    the table) the step is verified and gives bisection's force bit for bit,
+    with that interval's bounds and coefficients; anywhere else it refuses
+    (and the kernel redoes the step by bisection)."""
     from pipeline.physics.kernel_laws import lane_table
 
-    x = np.array([-3.0, -1.5, -0.25, 0.5, 2.0, 4.5]) * 1e-6
+    x = np.array([-3.0, -1.5, -0.25, 0.5, 2.0, 4.5])[:n + 1] * 1e-6
     rng = np.random.default_rng(7)
-    coef = rng.normal(size=(5, 4)) * np.array([1e15, 1e9, 1e7, 1.0])
-    n = 5
+    coef = rng.normal(size=(n, 4)) * np.array([1e15, 1e9, 1e7, 1.0])
     lp = np.concatenate([[n], x, coef.ravel()])
     tab, pc = lane_table(PPOLY, lp)
     rows = tab.reshape(n + 2, 8)
@@ -131,8 +131,9 @@ def test_the_window_gives_the_bisection_interval_or_refuses():
     verified = refused = 0
     for lo in range(-1, n + 1):
         for rate in (1.0, -1.0, 0.0):
-            s = 1 if rate >= 0.0 else -1
-            window = {min(max(lo + k * s, -1), n) for k in range(3)}
+            base = min(max(lo if rate >= 0.0 else lo - 2, -1), n - 2)  # three consecutive intervals, lo among them
+            window = {base, base + 1, base + 2}
+            assert lo in window
             for d in ds:
                 (f, i, lb, ub, ok, cf), (fb, ib, lbb, ubb, _, cfb) = probe(tab, pc, lo, rate, d)
                 inside = [r for r in range(-1, n + 1) if rows[r + 1, 0] <= d < rows[r + 1, 1] and d > -np.inf]
@@ -146,7 +147,7 @@ def test_the_window_gives_the_bisection_interval_or_refuses():
                 else:
                     assert not ok, (lo, rate, d, i)
                     refused += 1
-    assert verified > 100 and refused > 100  # both outcomes exercised
+    assert verified > 10 * n and refused > 10 * n  # both outcomes exercised
 
 
 def test_linear_bit_identical(slide):
