@@ -10,7 +10,8 @@ working tree for ``.``, or a folder holding a changed copy of the tree) is copie
 package name (the physics imports itself relatively), so both are imported
 side by side, each with its own numba cache. The workload is
 ``bench_kernel.py``'s row (1911 cuts of the paper grid, feed 0.04 mm/rev,
-dt 5e-5 s; ``--law`` hertz, table or linear, ``--start`` step or static).
+dt 5e-5 s; ``--law`` hertz, table, linear or table_wide, ``--start`` step
+or static).
 After a first call of each (a cold compile, about 10-15 s: each side's numba
 cache is in the temporary folder; and a check that both give equal outputs,
 ``np.array_equal`` with NaN equal to NaN, as the tests compare), ``--rounds``
@@ -90,7 +91,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("a", help="revision A (git), . for the working tree, or a folder with a pipeline package")
     ap.add_argument("b", nargs="?", default=".", help="revision B, likewise (default: the working tree)")
-    ap.add_argument("--law", choices=("hertz", "table", "linear"), default="table")
+    ap.add_argument("--law", choices=("hertz", "table", "linear", "table_wide"), default="table")
     ap.add_argument("--start", choices=("step", "static"), default="step")
     ap.add_argument("--rounds", type=int, default=12, help="timed runs of each side (at least 1)")
     args = ap.parse_args(argv)

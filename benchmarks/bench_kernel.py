@@ -57,11 +57,16 @@ HERTZ = HertzJoint(**HERTZ_ARGS)
 def make_laws(joints) -> dict:
     """The rows' joint laws, from the module ``joints`` (pipeline.physics.joints
     or another version's): Hertz, Hertz tabulated at 41 points over +-20 um,
-    linear with the Hertz stiffness at zero load."""
+    linear with the Hertz stiffness at zero load; and ``table_wide``, not a
+    default row: a table of 5 points over +-1 m (the linear law plus a small
+    cubic term) that no deflection of the workload leaves, so that every
+    step of the lane engine is a fast step, its bound for a tabulated law."""
     hertz = joints.HertzJoint(**HERTZ_ARGS)
     d = np.linspace(-20e-6, 20e-6, 41)
-    return {"hertz": hertz, "table": joints.TabulatedJoint(d, hertz.force(d)),
-            "linear": joints.LinearJoint(3.0 * hertz.k * math.sqrt(hertz.x0))}
+    k = 3.0 * hertz.k * math.sqrt(hertz.x0)
+    wide = np.linspace(-1.0, 1.0, 5)
+    return {"hertz": hertz, "table": joints.TabulatedJoint(d, hertz.force(d)), "linear": joints.LinearJoint(k),
+            "table_wide": joints.TabulatedJoint(wide, k * wide + 1e3 * wide**3)}
 
 
 def cut_args(feed_mm: float) -> dict:
@@ -110,7 +115,8 @@ def main(argv=None):
     ap.add_argument("--speed-step", type=float, default=150.0, help="rpm between the sampled speeds")
     ap.add_argument("--feed", type=float, default=0.04, help="mm/rev")
     ap.add_argument("--repeat", type=int, default=3, help="runs of the lane engine (best time)")
-    ap.add_argument("--laws", default="hertz,table,linear")
+    ap.add_argument("--laws", default="hertz,table,linear",
+                    help="rows, comma-separated: hertz, table, linear, table_wide (a table no deflection leaves)")
     ap.add_argument("--starts", default="step,static")
     ap.add_argument("--no-early", action="store_true", help="skip the early_stop row")
     ap.add_argument("--scalar-repeat", action="store_true",
@@ -120,6 +126,10 @@ def main(argv=None):
     speeds, widths = grid_slice(args.speed_step)
     laws = make_laws(joints)
     cut = cut_args(args.feed)
+    for key, given, known in (("--laws", args.laws, laws), ("--starts", args.starts, ("step", "static"))):
+        unknown = [v for v in given.split(",") if v not in known]
+        if unknown:
+            ap.error(f"{key}={given!r}: unknown {', '.join(map(repr, unknown))} (known: {', '.join(known)})")
     rows = [(law, start) for law in args.laws.split(",") for start in args.starts.split(",")]
     full = None
 
@@ -133,7 +143,7 @@ def main(argv=None):
           f"one process, one thread; warm-up {warm:.1f} s")
     print(f"workload: {speeds.size} cuts of the paper grid ({np.unique(speeds).size} speeds x 91 widths), "
           f"feed {args.feed:g} mm/rev, dt 5e-5 s")
-    head = (f"{'law':<7} {'start':<7} {'steps':>12} {'lanes s':>8} {'lanes M/s':>10} {'scalar s':>9} "
+    head = (f"{'law':<10} {'start':<7} {'steps':>12} {'lanes s':>8} {'lanes M/s':>10} {'scalar s':>9} "
             f"{'scalar M/s':>11} {'lanes/scalar':>13} {'identical':>10}")
     print(head)
     print("-" * len(head))
@@ -146,7 +156,7 @@ def main(argv=None):
             t, ref = timed(lambda: simulate_cuts(SLIDE, laws[law], **kw), 1)
             t_scalar = min(t_scalar, t)
         steps = int(ref["n_steps"].sum())
-        print(f"{law:<7} {start:<7} {steps:>12,} {t_lanes:>8.3f} {steps / t_lanes / 1e6:>10.1f} "
+        print(f"{law:<10} {start:<7} {steps:>12,} {t_lanes:>8.3f} {steps / t_lanes / 1e6:>10.1f} "
               f"{t_scalar:>9.3f} {steps / t_scalar / 1e6:>11.1f} {t_scalar / t_lanes:>13.2f} "
               f"{'yes' if identical(ref, out) else 'NO':>10}", flush=True)
         if law == "hertz" and start == "step":
