@@ -7,7 +7,8 @@ Workload: a slice of the paper's time-domain grid, every chip width (0.5-5 mm
 step 0.05 mm) at every ``--speed-step`` rpm of 3000-6000 rpm (default 150:
 21 speeds, 1911 cuts), feed 0.04 mm/rev, groove 2.4 mm, dt 5e-5 s, Slide of
 the paper. Rows: joint law (Hertz; the Hertz law tabulated at 41 points over
-+-20 um; linear with the Hertz stiffness at zero load) x start (step,
++-20 um; linear with the Hertz stiffness at zero load; on request, with
+``--laws``, ``table_wide``, a table no deflection leaves) x start (step,
 static). One process, one thread: M steps/s per core. A step is one RK4
 step of one cut (padding lanes are not counted). Both engines are warmed up
 (compiled or loaded from the cache) before timing; the scalar engine runs

@@ -74,9 +74,10 @@ and the next two in the direction the deflection moves at the start of the
 step (shifted inwards at the ends of the table), their bounds and
 coefficients read from the table before the step, 16 loads at fixed offsets
 of one row index (``kernel_laws.lane_window``; the linear extensions beyond
-the table are two more intervals). Each evaluation chooses its interval among the three by two
-comparisons and selects, and checks the bracket; and the block's next try of
-the fast step waits 1, 2, 4, ... up to ``_STAY_WAIT`` steps (a chattering
+the table are two more intervals). Each evaluation chooses its interval
+among the three by two comparisons and selects, and checks the bracket; and
+the block's next try of the fast step waits 1, 2, 4, ... up to
+``_STAY_WAIT`` steps (a chattering
 block leaves its intervals at most steps). A lane whose deflection left its
 window within the step (moved by three intervals or more ahead, violent
 chatter, or, in under 0.1 % of these, by one against the direction it
