@@ -91,8 +91,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("a", help="revision A (git), . for the working tree, or a folder with a pipeline package")
     ap.add_argument("b", nargs="?", default=".", help="revision B, likewise (default: the working tree)")
-    ap.add_argument("--law", choices=("hertz", "table", "linear", "table_wide"), default="table")
-    ap.add_argument("--start", choices=("step", "static"), default="step")
+    ap.add_argument("--law", choices=tuple(bench_kernel.make_laws(bench_kernel.joints)), default="table")
+    ap.add_argument("--start", choices=bench_kernel.STARTS, default="step")
     ap.add_argument("--rounds", type=int, default=12, help="timed runs of each side (at least 1)")
     args = ap.parse_args(argv)
     if args.rounds < 1:

@@ -70,6 +70,10 @@ def make_laws(joints) -> dict:
             "table_wide": joints.TabulatedJoint(wide, k * wide + 1e3 * wide**3)}
 
 
+#: the starts of the workload's rows (cut.simulate_cuts's ``start``)
+STARTS = ("step", "static")
+
+
 def cut_args(feed_mm: float) -> dict:
     """The cut's parameters at ``feed_mm`` mm/rev (SI)."""
     return dict(ks=3500e6, direction=math.sin(math.radians(30.0)), feed=feed_mm * 1e-3, dt=5e-5,
@@ -118,7 +122,7 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=3, help="runs of the lane engine (best time)")
     ap.add_argument("--laws", default="hertz,table,linear",
                     help="rows, comma-separated: hertz, table, linear, table_wide (a table no deflection leaves)")
-    ap.add_argument("--starts", default="step,static")
+    ap.add_argument("--starts", default=",".join(STARTS))
     ap.add_argument("--no-early", action="store_true", help="skip the early_stop row")
     ap.add_argument("--scalar-repeat", action="store_true",
                     help="time the scalar engine --repeat times too, alternating with the lane engine (best of each)")
@@ -127,7 +131,7 @@ def main(argv=None):
     speeds, widths = grid_slice(args.speed_step)
     laws = make_laws(joints)
     cut = cut_args(args.feed)
-    for key, given, known in (("--laws", args.laws, laws), ("--starts", args.starts, ("step", "static"))):
+    for key, given, known in (("--laws", args.laws, laws), ("--starts", args.starts, STARTS)):
         unknown = [v for v in given.split(",") if v not in known]
         if unknown:
             ap.error(f"{key}={given!r}: unknown {', '.join(map(repr, unknown))} (known: {', '.join(known)})")

@@ -77,15 +77,14 @@ of one row index (``kernel_laws.lane_window``; the linear extensions beyond
 the table are two more intervals). Each evaluation chooses its interval
 among the three by two comparisons and selects, and checks the bracket; and
 the block's next try of the fast step waits 1, 2, 4, ... up to
-``_STAY_WAIT`` steps (a chattering
-block leaves its intervals at most steps). A lane whose deflection left its
-window within the step (moved by three intervals or more ahead, violent
-chatter, or, in under 0.1 % of these, by one against the direction it
-started in; 0.84 % of the lane-steps on bench_kernel's slice of the paper
-grid with a 1 um table from the step start at feed 0.04 mm/rev, 1.2 % at
-0.16, 0.40 % from the static start at 0.04) fails that
-check too, and its step is redone in scalar form with the scalar law from
-the state kept before the step. On that slice the fast step is taken in
+``_STAY_WAIT`` steps (a chattering block leaves its intervals at most
+steps). A lane whose deflection left its window within the step (moved by
+three intervals or more ahead, violent chatter, or, in under 0.1 % of
+these, by one against the direction it started in; 0.84 % of the
+lane-steps on bench_kernel's slice of the paper grid with a 1 um table from
+the step start at feed 0.04 mm/rev, 1.2 % at 0.16, 0.40 % from the static
+start at 0.04) fails that check too, and its step is redone in scalar form
+with the scalar law from the state kept before the step. On that slice the fast step is taken in
 56 % of the block steps from the step start and in 78 % from the static
 start.
 
