@@ -17,7 +17,10 @@ once per row, the lane engine ``--repeat`` times (best time), or with
 a ratio less exposed to a slow minute of this shared machine); the wall time
 includes everything ``simulate_cuts*`` does (static equilibria of the static
 start, verdicts, spectra, FFTs). The last column says whether the two engines
-gave bit-identical outputs. Then the Hertz / step row at twice the groove
+gave bit-identical outputs. Under the table, for the tabulated laws, the
+forms the lane engine's block steps took (``lanes.TALLY``: fast steps
+without table reads, window steps, missed fast tries, lane steps redone by
+bisection). Then the Hertz / step row at twice the groove
 depth, which splits its time into the step loop and what each cut costs
 once (setup, spectrum, verdict). A last line shows what ``early_stop=True``
 saves on the Hertz / step row (same cuts; only the verdicts are compared).
@@ -41,7 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline.physics import joints  # noqa: E402
 from pipeline.physics.joints import HertzJoint  # noqa: E402
-from pipeline.physics.lanes import LANES  # noqa: E402
+from pipeline.physics.lanes import LANES, TALLY  # noqa: E402
 from pipeline.physics import cut  # noqa: E402
 from pipeline.physics.structure import Slide  # noqa: E402
 
@@ -152,11 +155,14 @@ def main(argv=None):
             f"{'scalar M/s':>11} {'lanes/scalar':>13} {'identical':>10}")
     print(head)
     print("-" * len(head))
+    tallies = []
     for law, start in rows:
         kw = dict(cut, speeds_rpm=speeds, chip_widths=widths, start=start)
         t_lanes = t_scalar = math.inf
+        tally = np.zeros(len(TALLY), dtype=np.int64)  # summed over the lane engine's args.repeat runs
         for _ in range(args.repeat if args.scalar_repeat else 1):  # the two engines alternately
-            t, out = timed(lambda: simulate_cuts_lanes(SLIDE, laws[law], **kw), 1 if args.scalar_repeat else args.repeat)
+            t, out = timed(lambda: simulate_cuts_lanes(SLIDE, laws[law], tally=tally, **kw),
+                           1 if args.scalar_repeat else args.repeat)
             t_lanes = min(t_lanes, t)
             t, ref = timed(lambda: simulate_cuts(SLIDE, laws[law], **kw), 1)
             t_scalar = min(t_scalar, t)
@@ -166,6 +172,15 @@ def main(argv=None):
               f"{'yes' if identical(ref, out) else 'NO':>10}", flush=True)
         if law == "hertz" and start == "step":
             full = (t_lanes, out)
+        if tally.any():
+            tallies.append((law, start, tally // args.repeat))
+
+    for law, start, tally in tallies:  # the forms of the tabulated law's steps (lanes.TALLY)
+        n = dict(zip(TALLY, tally.tolist()))
+        blocks = n["fast"] + n["window"]
+        print(f"{law}, {start}: of {blocks:,} block steps (8 lanes) {n['fast'] / blocks:.1%} fast (no table "
+              f"reads), {n['window'] / blocks:.1%} with the window's reads ({n['missed'] / blocks:.1%} after a "
+              f"missed fast try); {n['redone'] / (8 * blocks):.2%} of the lane steps redone by bisection")
 
     if full is not None:
         # where the time of a cut goes: the step loop against what a cut costs once (setup, the

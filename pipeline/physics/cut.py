@@ -386,7 +386,7 @@ def empty_outputs(prob: CutProblem) -> dict:
 def simulate_cuts(structure, law, *, ks, direction, feed, speeds_rpm, chip_widths, dt,
                   groove_depth, r1=1.0, r0=1e-6, start="step", kick=1e-7, q_static=None,
                   spectrum_revs=20, spectrum_rate=5000.0, flat_tol=1e-12, engine="lanes",
-                  early_stop=False, block=32, surface=None, kernels=None):
+                  early_stop=False, block=32, surface=None, kernels=None, tally=None):
     """Simulate a flat list of grooving cuts.
 
     Parameters (SI): ``ks`` specific cutting force N/m^2; ``direction`` the
@@ -406,7 +406,9 @@ def simulate_cuts(structure, law, *, ks, direction, feed, speeds_rpm, chip_width
     previous revolution at the steps ``k - n_hist``, k = 0..n_hist-1, before
     t = 0 (n_hist >= T/dt + 3), e.g. a waviness (``physics.robust.waviness``),
     instead of the smooth rest surface. ``kernels`` (lanes only): the lane
-    kernels compiled ahead of time to use (``lanes.run_lanes``).
+    kernels compiled ahead of time to use (``lanes.run_lanes``); ``tally``
+    (lanes only): an int64 array to which the run adds its counts of fast,
+    missed, window and redone steps of the tabulated law (``lanes.run_lanes``).
 
     Returns a dict of arrays of shape (n_cuts,): ``max_deflection`` m,
     ``amplitude`` m, ``chatter_frequency`` Hz (NaN if flat), ``lost_contact``
@@ -415,6 +417,16 @@ def simulate_cuts(structure, law, *, ks, direction, feed, speeds_rpm, chip_width
     """
     if int(block) < 1:
         raise ValueError(f"block={block!r}: must be >= 1")
+    if engine not in ("lanes", "scalar"):  # checked before the work of prepare (static equilibria)
+        raise ValueError(f"engine={engine!r}: allowed are 'lanes', 'scalar'")
+    if engine == "scalar" and early_stop:
+        raise ValueError("early_stop: only the lane engine stops early")
+    if engine == "scalar" and tally is not None:
+        raise ValueError("tally: only the lane engine counts its steps (engine='lanes')")
+    if tally is not None:
+        from .lanes import check_tally
+
+        check_tally(tally)
     prob = prepare(structure, law, ks=ks, direction=direction, feed=feed, speeds_rpm=speeds_rpm,
                    chip_widths=chip_widths, dt=dt, groove_depth=groove_depth, r1=r1, r0=r0, start=start,
                    kick=kick, q_static=q_static, spectrum_revs=spectrum_revs, spectrum_rate=spectrum_rate,
@@ -422,11 +434,7 @@ def simulate_cuts(structure, law, *, ks, direction, feed, speeds_rpm, chip_width
     if engine == "lanes":
         from .lanes import run_lanes
 
-        return run_lanes(prob, early_stop=bool(early_stop), kernels=kernels)
-    if engine != "scalar":
-        raise ValueError(f"engine={engine!r}: allowed are 'lanes', 'scalar'")
-    if early_stop:
-        raise ValueError("early_stop: only the lane engine stops early")
+        return run_lanes(prob, early_stop=bool(early_stop), kernels=kernels, tally=tally)
     return run_scalar(prob, int(block))
 
 

@@ -170,7 +170,7 @@ from .kernel_laws import (CODES, LANE_IDX as _IDX, NO_WINDOW, PPOLY, PPOLY_BISEC
                           lane_window)
 from .simd import always_inline, vector_hints
 
-__all__ = ["run_lanes", "LANES"]
+__all__ = ["run_lanes", "LANES", "TALLY"]
 
 #: cuts integrated in lockstep (a compile-time constant of the kernels)
 LANES = 16
@@ -207,6 +207,11 @@ _STAY_WAIT = 16
 #: (one zmm of 8 doubles each; they decide apart, and 8 lanes at a time keep the
 #: windows in registers)
 _BLOCK = LANES // 2
+#: the kernels' ``tally`` (tabulated law; zeros for the others): block steps
+#: taken as fast steps, fast steps tried and missed (then taken as window
+#: steps), block steps taken as window steps, lane steps redone by bisection
+_T_FAST, _T_MISS, _T_WINDOW, _T_REDO = 0, 1, 2, 3
+TALLY = ("fast", "missed", "window", "redone")
 #: the ``win`` of lane_force for the laws and forms that have none (two joints)
 _NO_WINDOW = (NO_WINDOW, NO_WINDOW)
 
@@ -659,7 +664,7 @@ def _kernel(code, early):
     (noalias, ``simd.vector_hints``)."""
     def groups_kernel(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0, r_init,
                       n_dec, m_dec, r1, r0, flat_tol, S, R, X, Y, OFF, wins, win_of,
-                      d_l, n_l, g_l, q_l, r_l, max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out):
+                      d_l, n_l, g_l, q_l, r_l, max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out, tally):
         vector_hints()
         L = _L
         pm = (R.shape[0] // L - 1) & _IDX
@@ -725,11 +730,14 @@ def _kernel(code, early):
                                 moved += 0 if j[6] else 1
                             if moved == 0:
                                 wait = 1
+                                tally[_T_FAST] += 1
                             else:  # a lane left an interval: the step again with table reads, and a wait
                                 stay = False
+                                tally[_T_MISS] += 1
                                 retry = n + wait
                                 wait = min(2 * wait, _STAY_WAIT)
                         if not stay:  # each lane's window of three intervals read, then the step
+                            tally[_T_WINDOW] += 1
                             for l in range(lh, lh + _BLOCK):
                                 j = _load_j(S, l)
                                 v1 = S[_V1 * L + l]
@@ -744,6 +752,7 @@ def _kernel(code, early):
                                 _store_j(S, l, j)
                             for l in range(lh, lh + _BLOCK):  # a deflection left its window: redo by bisection
                                 if S[_OK * L + l] == 0.0:
+                                    tally[_T_REDO] += 1
                                     q1, q2, v1, v2, j = _step(st, PPOLY_BISECT, k0, k1, tab, pc,
                                                               S[_Q1 * L + l], S[_Q2 * L + l], S[_V1 * L + l],
                                                               S[_V2 * L + l], dt, S[_GAIN * L + l], h0, S[_RD * L + l],
@@ -852,14 +861,31 @@ def kernel_of(code: int, early_stop: bool):
 # ---------------------------------------------------------------------------
 # public API
 # ---------------------------------------------------------------------------
-def run_lanes(prob: CutProblem, *, early_stop: bool = False, kernels=None) -> dict:
+def check_tally(tally) -> None:
+    """Refuse a ``tally`` for ``run_lanes`` that is not None or an int64 array of ``len(TALLY)``."""
+    if tally is not None and not (isinstance(tally, np.ndarray) and tally.dtype == np.int64
+                                  and tally.shape == (len(TALLY),)):
+        raise ValueError(f"tally: an int64 array of shape ({len(TALLY)},) ({', '.join(TALLY)}), not "
+                         f"{type(tally).__name__} {getattr(tally, 'dtype', '')} {getattr(tally, 'shape', '')}".rstrip())
+
+
+def run_lanes(prob: CutProblem, *, early_stop: bool = False, kernels=None, tally=None) -> dict:
     """Integrate the cuts of ``prob`` in lanes (module docstring); the outputs of
     ``cut.simulate_cuts``, bit for bit the scalar engine's. ``early_stop``: end
     a group of cuts once all of them are decided unstable (module docstring,
     "Early decisions": the bound used and the outputs that then differ).
     ``kernels(code, early_stop)``: optional, the compiled ``(groups, hann)`` to
     use, the same functions as ``kernel_of(code, early_stop)`` and ``_hann``
-    compiled ahead of time (``pipeline.compile``), or None for numba's."""
+    compiled ahead of time (``pipeline.compile``), or None for numba's.
+    ``tally``: optional, an int64 array of ``len(TALLY)`` to which the run adds
+    its counts of the tabulated law's steps, in the order of ``TALLY``: block
+    steps (8 lanes) taken as fast steps, fast steps tried and missed (then
+    done again as window steps), block steps taken as window steps (missed
+    ones included), lane steps redone by bisection (zeros for the other
+    laws). Every block step is a fast or a window step: fast + window = 2 x
+    the steps of each group (padding lanes and groups' own lengths aside)."""
+    check_tally(tally)
+    counts = np.zeros(len(TALLY), dtype=np.int64)
     n_cuts = prob.n_cuts
     delays, nsteps, n_dec, nfft_cut = prob.delays, prob.nsteps, prob.n_dec, prob.nfft_cut
     if nsteps.max() + delays.max() >= _IDX // 64:
@@ -902,7 +928,7 @@ def run_lanes(prob: CutProblem, *, early_stop: bool = False, kernels=None) -> di
         kernel(*args, gs, delays, nsteps, gains, q0, r_init, n_dec, m_dec, r1, r0, prob.flat_tol,
                S, R, X, Y, OFF, wins, win_of, d_l, n_l, g_l, q_l, r_l,
                out["max_deflection"], out["amplitude"], out["a_first"], out["a_prev"],
-               out["lost_contact"], out["stable"], flat, spec, out["n_steps"])
+               out["lost_contact"], out["stable"], flat, spec, out["n_steps"], counts)
         cuts = gs.ravel()
         real = np.flatnonzero(cuts >= 0)
         nfr = nfft_cut[cuts[real]]
@@ -912,4 +938,6 @@ def run_lanes(prob: CutProblem, *, early_stop: bool = False, kernels=None) -> di
                 rows = slice(rows[0], rows[-1] + 1)
             c = cuts[rows]
             out["chatter_frequency"][c] = peak_frequency(spec[rows, :nf], prob.fs, flat[c])
+    if tally is not None:
+        tally += counts
     return out

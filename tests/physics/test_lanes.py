@@ -9,7 +9,7 @@ import pytest
 from pipeline.physics.joints import HertzJoint, LinearJoint, TabulatedJoint
 from functools import partial
 
-from pipeline.physics import cut
+from pipeline.physics import cut, lanes
 from pipeline.physics.cut import CUT_OUTPUTS
 from pipeline.physics.kernel_laws import PPOLY, PPOLY_BISECT, PPOLY_STAY
 from pipeline.physics.lanes import LANES
@@ -70,11 +70,32 @@ def test_hertz_bit_identical(slide, hertz, feed_mm, start):
     assert ref["lost_contact"].any() or start == "static"
 
 
+def _block_steps(slide, law, args):
+    """Block steps of a run: 2 per step of each group of LANES cuts (grouped as
+    run_lanes groups them, by delay), each group running to its longest cut."""
+    prob = cut.prepare(slide, law, **args)
+    order = np.argsort(prob.delays, kind="stable")
+    return 2 * sum(int(prob.nsteps[order[g:g + LANES]].max()) for g in range(0, order.size, LANES))
+
+
+def _tallied(slide, law, args):
+    tally = np.zeros(len(lanes.TALLY), dtype=np.int64)
+    out = simulate_cuts_lanes(slide, law, tally=tally, **args)
+    return out, dict(zip(lanes.TALLY, tally.tolist()))
+
+
 @pytest.mark.parametrize("start", ["step", "static"])
 def test_tabulated_bit_identical(slide, table_law, start):
+    """Bit-identical, and both of the lane engine's forms of the step are
+    taken: every block step is a fast step or a window step, some of each."""
     speeds, widths = _subgrid()
     args = _args(speeds, widths, 0.04, start)
-    _assert_identical(simulate_cuts(slide, table_law, **args), simulate_cuts_lanes(slide, table_law, **args))
+    out, tally = _tallied(slide, table_law, args)
+    _assert_identical(simulate_cuts(slide, table_law, **args), out)
+    assert tally["fast"] + tally["window"] == _block_steps(slide, table_law, args)
+    assert 0 < tally["missed"] <= tally["window"]
+    assert tally["fast"] > 0.2 * (tally["fast"] + tally["window"])  # 56 % / 78 % on bench_kernel's slice
+    assert tally["window"] > 0
 
 
 def test_fine_table_falls_back_to_bisection(slide):
@@ -86,7 +107,42 @@ def test_fine_table_falls_back_to_bisection(slide):
     speeds = np.repeat([3000.0, 4470.0], 24)
     widths = np.tile(np.linspace(1e-3, 5e-3, 24), 2)
     args = _args(speeds, widths, 0.16, "step")
-    _assert_identical(simulate_cuts(slide, law, **args), simulate_cuts_lanes(slide, law, **args))
+    out, tally = _tallied(slide, law, args)
+    _assert_identical(simulate_cuts(slide, law, **args), out)
+    assert tally["redone"] > 0
+    assert tally["fast"] + tally["window"] == _block_steps(slide, law, args)
+
+
+def test_the_tally_counts_the_tabulated_law_only(slide, hertz):
+    """The other laws have no fast and window steps: their tally stays zero,
+    and a run adds to a tally rather than overwriting it."""
+    speeds, widths = _subgrid()
+    args = _args(speeds[:20], widths[:20], 0.04, "step")
+    out, tally = _tallied(slide, hertz, args)
+    assert set(tally.values()) == {0}
+    hz = HertzJoint(k=7.55e9, preload=140.0)
+    d = np.linspace(-20e-6, 20e-6, 41)
+    law = TabulatedJoint(d, hz.force(d))
+    counts = np.zeros(len(lanes.TALLY), dtype=np.int64)
+    simulate_cuts_lanes(slide, law, tally=counts, **args)
+    once = counts.copy()
+    simulate_cuts_lanes(slide, law, tally=counts, **args)
+    assert once.sum() > 0 and np.array_equal(counts, 2 * once)
+
+
+@pytest.mark.parametrize("engine, tally, match", [
+    ("lanes", np.zeros(4), "int64"),
+    ("lanes", np.zeros(3, dtype=np.int64), "shape"),
+    ("lanes", [0, 0, 0, 0], "int64"),
+    ("scalar", np.zeros(4, dtype=np.int64), "only the lane engine"),
+])
+def test_a_bad_tally_is_refused_before_the_work(slide, hertz, monkeypatch, engine, tally, match):
+    def no_work(*a, **k):
+        raise AssertionError("prepare ran before the tally was checked")
+
+    monkeypatch.setattr(cut, "prepare", no_work)
+    with pytest.raises(ValueError, match=f"tally.*{match}"):
+        cut.simulate_cuts(slide, hertz, engine=engine, tally=tally, **_args([4000.0], [1e-3], 0.04, "step"))
 
 
 def _window_probe():
