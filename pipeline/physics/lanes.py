@@ -882,8 +882,9 @@ def run_lanes(prob: CutProblem, *, early_stop: bool = False, kernels=None, tally
     steps (8 lanes) taken as fast steps, fast steps tried and missed (then
     done again as window steps), block steps taken as window steps (missed
     ones included), lane steps redone by bisection (zeros for the other
-    laws). Every block step is a fast or a window step: fast + window = 2 x
-    the steps of each group (padding lanes and groups' own lengths aside)."""
+    laws). Every block step is a fast or a window step: fast + window = 2
+    per step of each group (a group runs to the step count of its longest
+    cut)."""
     check_tally(tally)
     counts = np.zeros(len(TALLY), dtype=np.int64)
     n_cuts = prob.n_cuts

@@ -131,10 +131,10 @@ def test_the_tally_counts_the_tabulated_law_only(slide, hertz):
 
 
 @pytest.mark.parametrize("engine, tally, match", [
-    ("lanes", np.zeros(4), "int64"),
-    ("lanes", np.zeros(3, dtype=np.int64), "shape"),
-    ("lanes", [0, 0, 0, 0], "int64"),
-    ("scalar", np.zeros(4, dtype=np.int64), "only the lane engine"),
+    ("lanes", np.zeros(len(lanes.TALLY)), r"not ndarray float64"),
+    ("lanes", np.zeros(3, dtype=np.int64), r"not ndarray int64 \(3,\)"),
+    ("lanes", [0] * len(lanes.TALLY), r"not list$"),
+    ("scalar", np.zeros(len(lanes.TALLY), dtype=np.int64), "only the lane engine"),
 ])
 def test_a_bad_tally_is_refused_before_the_work(slide, hertz, monkeypatch, engine, tally, match):
     def no_work(*a, **k):
