@@ -19,7 +19,7 @@ includes everything ``simulate_cuts*`` does (static equilibria of the static
 start, verdicts, spectra, FFTs). The last column says whether the two engines
 gave bit-identical outputs. Under the table, for the tabulated laws, the
 forms the lane engine's block steps took (``lanes.TALLY``: fast steps
-without table reads, window steps, missed fast tries, lane steps redone by
+without table reads, missed fast tries, window steps, lane steps redone by
 bisection). Then the Hertz / step row at twice the groove
 depth, which splits its time into the step loop and what each cut costs
 once (setup, spectrum, verdict). A last line shows what ``early_stop=True``
@@ -44,7 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline.physics import joints  # noqa: E402
 from pipeline.physics.joints import HertzJoint  # noqa: E402
-from pipeline.physics.lanes import LANES, TALLY  # noqa: E402
+from pipeline.physics.lanes import BLOCK, LANES, TALLY  # noqa: E402
 from pipeline.physics import cut  # noqa: E402
 from pipeline.physics.structure import Slide  # noqa: E402
 
@@ -178,24 +178,34 @@ def main(argv=None):
     for law, start, tally in tallies:  # the forms of the tabulated law's steps (lanes.TALLY)
         n = dict(zip(TALLY, tally.tolist()))
         blocks = n["fast"] + n["window"]
-        print(f"{law}, {start}: of {blocks:,} block steps (8 lanes) {n['fast'] / blocks:.1%} fast (no table "
+        print(f"{law}, {start}: of {blocks:,} block steps ({BLOCK} lanes) {n['fast'] / blocks:.1%} fast (no table "
               f"reads), {n['window'] / blocks:.1%} with the window's reads ({n['missed'] / blocks:.1%} after a "
-              f"missed fast try); {n['redone'] / (8 * blocks):.2%} of the lane steps redone by bisection")
+              f"missed fast try); {n['redone'] / (BLOCK * blocks):.2%} of the lane steps redone by bisection")
 
     if full is not None:
         # where the time of a cut goes: the step loop against what a cut costs once (setup, the
         # spectrum's FFT and peak in numpy, the verdict), from the same cuts at twice the groove
-        # depth (twice the steps, the same fixed part)
-        t_full, out = full
-        kw2 = dict(cut, speeds_rpm=speeds, chip_widths=widths, start="step", groove_depth=2 * cut["groove_depth"])
-        t_double, out2 = timed(lambda: simulate_cuts_lanes(SLIDE, HERTZ, **kw2), args.repeat)
+        # depth (twice the steps, the same fixed part); the two depths timed alternately, best of each
+        _, out = full
+        kw1 = dict(cut, speeds_rpm=speeds, chip_widths=widths, start="step")
+        kw2 = dict(kw1, groove_depth=2 * cut["groove_depth"])
+        t_full = t_double = math.inf
+        for _ in range(args.repeat):
+            t_full = min(t_full, timed(lambda: simulate_cuts_lanes(SLIDE, HERTZ, **kw1), 1)[0])
+            t, out2 = timed(lambda: simulate_cuts_lanes(SLIDE, HERTZ, **kw2), 1)
+            t_double = min(t_double, t)
         s1, s2 = int(out["n_steps"].sum()), int(out2["n_steps"].sum())
         loop = (t_double - t_full) / (s2 - s1)  # s per step of the loop
         fixed = t_full - loop * s1
-        print(f"\nhertz, step, the lane engine at {cut['groove_depth'] * 2e3:g} mm groove ({s2:,} steps): "
-              f"{t_double:.3f} s; so the step loop runs at {1e-6 / loop:.1f} M steps/s and each cut costs "
-              f"{fixed / speeds.size * 1e6:.1f} us once ({fixed / t_full:.1%} of the {cut['groove_depth'] * 1e3:g} "
-              f"mm row)")
+        head = (f"\nhertz, step, the lane engine at {cut['groove_depth'] * 2e3:g} mm groove ({s2:,} steps): "
+                f"{t_double:.3f} s against {t_full:.3f} s at {cut['groove_depth'] * 1e3:g} mm")
+        if loop <= 0.0 or fixed < 0.0:  # a slow minute in one of the two: no split to report
+            print(f"{head}; the machine's noise hides the split into the step loop and the cost per cut "
+                  f"(rerun with a larger --repeat)")
+        else:
+            print(f"{head}; so the step loop runs at {1e-6 / loop:.1f} M steps/s and each cut costs "
+                  f"{fixed / speeds.size * 1e6:.1f} us once ({fixed / t_full:.1%} of the "
+                  f"{cut['groove_depth'] * 1e3:g} mm row)")
 
     if full is not None:
         # what a sweep process runs: the same kernel compiled ahead of time (pipeline.compile), loaded

@@ -62,7 +62,7 @@ length.
 The tabulated (piecewise-cubic) law needs the interval of each deflection;
 the scalar code bisects. A lane keeps, per joint, the interval of its previous
 evaluation, its bounds and its 4 coefficients. Each half of a group (a
-*block* of ``_BLOCK`` = 8 lanes, one zmm) decides on its own. A block's step
+*block* of ``BLOCK`` = 8 lanes, one zmm) decides on its own. A block's step
 is first tried on these intervals with the kept coefficients
 (``PPOLY_STAY``: no table reads), checking the bracket
 ``x_i <= d < x_(i+1)`` at every stage; if every lane of the block passes,
@@ -170,7 +170,7 @@ from .kernel_laws import (CODES, LANE_IDX as _IDX, NO_WINDOW, PPOLY, PPOLY_BISEC
                           lane_window)
 from .simd import always_inline, vector_hints
 
-__all__ = ["run_lanes", "LANES", "TALLY"]
+__all__ = ["run_lanes", "LANES", "BLOCK", "TALLY"]
 
 #: cuts integrated in lockstep (a compile-time constant of the kernels)
 LANES = 16
@@ -206,11 +206,13 @@ _STAY_WAIT = 16
 #: tabulated law: lanes that try the fast step together, the two halves of a group
 #: (one zmm of 8 doubles each; they decide apart, and 8 lanes at a time keep the
 #: windows in registers)
-_BLOCK = LANES // 2
+BLOCK = LANES // 2
 #: the kernels' ``tally`` (tabulated law; zeros for the others): block steps
 #: taken as fast steps, fast steps tried and missed (then taken as window
 #: steps), block steps taken as window steps, lane steps redone by bisection
 _T_FAST, _T_MISS, _T_WINDOW, _T_REDO = 0, 1, 2, 3
+#: groups per compiled call of run_lanes (their spectral rows go to one FFT)
+_PER_CALL = 32
 TALLY = ("fast", "missed", "window", "redone")
 #: the ``win`` of lane_force for the laws and forms that have none (two joints)
 _NO_WINDOW = (NO_WINDOW, NO_WINDOW)
@@ -716,13 +718,13 @@ def _kernel(code, early):
                             _early_lane(S, l, fi, r1)
                 else:  # keep the old state until the intervals are verified; each half (block) on its own, in a
                     for h in range(2):  # loop written out here: a function would incref its arrays at every call
-                        lh = h * _BLOCK
+                        lh = h * BLOCK
                         retry = retry0 if h == 0 else retry1
                         wait = wait0 if h == 0 else wait1
                         stay = n >= retry
                         if stay:  # every lane on its intervals, with their coefficients kept (no table reads)
                             moved = 0
-                            for l in range(lh, lh + _BLOCK):
+                            for l in range(lh, lh + BLOCK):
                                 q1, q2, v1, v2, rdb, rdc, j = _advance(st, PPOLY_STAY, k0, k1, tab, pc, h0, dt, S, R,
                                                                        l, s0, s1, s2, s3, s4, _NO_WINDOW)
                                 _keep(S, l, q1, q2, v1, v2)
@@ -738,7 +740,7 @@ def _kernel(code, early):
                                 wait = min(2 * wait, _STAY_WAIT)
                         if not stay:  # each lane's window of three intervals read, then the step
                             tally[_T_WINDOW] += 1
-                            for l in range(lh, lh + _BLOCK):
+                            for l in range(lh, lh + BLOCK):
                                 j = _load_j(S, l)
                                 v1 = S[_V1 * L + l]
                                 v2 = S[_V2 * L + l]
@@ -750,7 +752,7 @@ def _kernel(code, early):
                                 S[_RDB * L + l] = rdb
                                 S[_RDC * L + l] = rdc
                                 _store_j(S, l, j)
-                            for l in range(lh, lh + _BLOCK):  # a deflection left its window: redo by bisection
+                            for l in range(lh, lh + BLOCK):  # a deflection left its window: redo by bisection
                                 if S[_OK * L + l] == 0.0:
                                     tally[_T_REDO] += 1
                                     q1, q2, v1, v2, j = _step(st, PPOLY_BISECT, k0, k1, tab, pc,
@@ -862,11 +864,17 @@ def kernel_of(code: int, early_stop: bool):
 # public API
 # ---------------------------------------------------------------------------
 def check_tally(tally) -> None:
-    """Refuse a ``tally`` for ``run_lanes`` that is not None or an int64 array of ``len(TALLY)``."""
-    if tally is not None and not (isinstance(tally, np.ndarray) and tally.dtype == np.int64
-                                  and tally.shape == (len(TALLY),)):
-        raise ValueError(f"tally: an int64 array of shape ({len(TALLY)},) ({', '.join(TALLY)}), not "
-                         f"{type(tally).__name__} {getattr(tally, 'dtype', '')} {getattr(tally, 'shape', '')}".rstrip())
+    """Refuse a ``tally`` for ``run_lanes`` that is not None or a writeable int64
+    array of ``len(TALLY)`` (before the run, not after it)."""
+    if tally is None:
+        return
+    if not isinstance(tally, np.ndarray):
+        given = type(tally).__name__
+    elif tally.dtype != np.int64 or tally.shape != (len(TALLY),) or not tally.flags.writeable:
+        given = f"ndarray {tally.dtype} {tally.shape}" + ("" if tally.flags.writeable else " read-only")
+    else:
+        return
+    raise ValueError(f"tally: a writeable int64 array of shape ({len(TALLY)},) ({', '.join(TALLY)}), not {given}")
 
 
 def run_lanes(prob: CutProblem, *, early_stop: bool = False, kernels=None, tally=None) -> dict:
@@ -883,8 +891,9 @@ def run_lanes(prob: CutProblem, *, early_stop: bool = False, kernels=None, tally
     done again as window steps), block steps taken as window steps (missed
     ones included), lane steps redone by bisection (zeros for the other
     laws). Every block step is a fast or a window step: fast + window = 2
-    per step of each group (a group runs to the step count of its longest
-    cut)."""
+    per step each group ran (to the step count of its longest cut, or fewer
+    with ``early_stop``); the lane steps counted include padding lanes and
+    lanes past their own last step."""
     check_tally(tally)
     counts = np.zeros(len(TALLY), dtype=np.int64)
     n_cuts = prob.n_cuts
@@ -920,7 +929,7 @@ def run_lanes(prob: CutProblem, *, early_stop: bool = False, kernels=None, tally
     groups = np.full(n_groups * L, -1, dtype=np.int64)
     groups[:n_cuts] = np.argsort(delays, kind="stable")
     groups = groups.reshape(n_groups, L)
-    per_call = 32  # groups per compiled call (spectral rows for their FFT)
+    per_call = _PER_CALL
     spec = np.zeros((per_call * L, int(nfft_cut.max())))
     args = (prob.st, prob.k0, prob.k1, tab, pc, prob.h0, prob.dt)
     gains, q0, r_init, r1, r0 = prob.gains, prob.q0, prob.r_init, prob.r1, prob.r0

@@ -95,7 +95,6 @@ def test_tabulated_bit_identical(slide, table_law, start):
     assert tally["fast"] + tally["window"] == _block_steps(slide, table_law, args)
     assert 0 < tally["missed"] <= tally["window"]
     assert tally["fast"] > 0.2 * (tally["fast"] + tally["window"])  # 56 % / 78 % on bench_kernel's slice
-    assert tally["window"] > 0
 
 
 def test_fine_table_falls_back_to_bisection(slide):
@@ -109,7 +108,7 @@ def test_fine_table_falls_back_to_bisection(slide):
     args = _args(speeds, widths, 0.16, "step")
     out, tally = _tallied(slide, law, args)
     _assert_identical(simulate_cuts(slide, law, **args), out)
-    assert tally["redone"] > 0
+    assert 0 < tally["redone"] <= lanes.BLOCK * tally["window"]  # lanes, only in window steps
     assert tally["fast"] + tally["window"] == _block_steps(slide, law, args)
 
 
@@ -118,7 +117,7 @@ def test_the_tally_counts_the_tabulated_law_only(slide, hertz):
     and a run adds to a tally rather than overwriting it."""
     speeds, widths = _subgrid()
     args = _args(speeds[:20], widths[:20], 0.04, "step")
-    out, tally = _tallied(slide, hertz, args)
+    _, tally = _tallied(slide, hertz, args)
     assert set(tally.values()) == {0}
     hz = HertzJoint(k=7.55e9, preload=140.0)
     d = np.linspace(-20e-6, 20e-6, 41)
@@ -130,19 +129,36 @@ def test_the_tally_counts_the_tabulated_law_only(slide, hertz):
     assert once.sum() > 0 and np.array_equal(counts, 2 * once)
 
 
-@pytest.mark.parametrize("engine, tally, match", [
-    ("lanes", np.zeros(len(lanes.TALLY)), r"not ndarray float64"),
-    ("lanes", np.zeros(3, dtype=np.int64), r"not ndarray int64 \(3,\)"),
-    ("lanes", [0] * len(lanes.TALLY), r"not list$"),
-    ("scalar", np.zeros(len(lanes.TALLY), dtype=np.int64), "only the lane engine"),
+def test_the_tally_adds_over_the_compiled_calls(slide, monkeypatch):
+    """run_lanes calls the kernel once per _PER_CALL groups: with one group per
+    call the counts are the same as with all groups in one call."""
+    hz = HertzJoint(k=7.55e9, preload=140.0)
+    d = np.linspace(-20e-6, 20e-6, 41)
+    law = TabulatedJoint(d, hz.force(d))
+    speeds, widths = _subgrid()
+    args = _args(speeds[::3], widths[::3], 0.04, "step")  # 83 cuts: 6 groups
+    _, whole = _tallied(slide, law, args)
+    monkeypatch.setattr(lanes, "_PER_CALL", 1)
+    _, apart = _tallied(slide, law, args)
+    assert whole == apart and whole["fast"] + whole["window"] == _block_steps(slide, law, args)
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(tally=np.zeros(len(lanes.TALLY))), r"tally: .*not ndarray float64"),
+    (dict(tally=np.zeros(3, dtype=np.int64)), r"tally: .*not ndarray int64 \(3,\)"),
+    (dict(tally=[0] * len(lanes.TALLY)), r"tally: .*not list$"),
+    (dict(tally=np.broadcast_to(np.zeros(1, dtype=np.int64), (len(lanes.TALLY),))), r"tally: .*not ndarray int64 \(4,\) read-only$"),
+    (dict(engine="scalar", tally=np.zeros(len(lanes.TALLY), dtype=np.int64)), "tally: only the lane engine"),
+    (dict(engine="scalar", early_stop=True), "early_stop: only the lane engine"),
+    (dict(engine="gpu"), "engine='gpu': allowed are 'lanes', 'scalar'"),
 ])
-def test_a_bad_tally_is_refused_before_the_work(slide, hertz, monkeypatch, engine, tally, match):
+def test_bad_engine_options_are_refused_before_the_work(slide, hertz, monkeypatch, kw, match):
     def no_work(*a, **k):
-        raise AssertionError("prepare ran before the tally was checked")
+        raise AssertionError("prepare ran before the engine options were checked")
 
     monkeypatch.setattr(cut, "prepare", no_work)
-    with pytest.raises(ValueError, match=f"tally.*{match}"):
-        cut.simulate_cuts(slide, hertz, engine=engine, tally=tally, **_args([4000.0], [1e-3], 0.04, "step"))
+    with pytest.raises(ValueError, match=match):
+        cut.simulate_cuts(slide, hertz, **kw, **_args([4000.0], [1e-3], 0.04, "step"))
 
 
 def _window_probe():
