@@ -209,11 +209,12 @@ _STAY_WAIT = 16
 BLOCK = LANES // 2
 #: the kernels' ``tally`` (tabulated law; zeros for the others): block steps
 #: taken as fast steps, fast steps tried and missed (then taken as window
-#: steps), block steps taken as window steps, lane steps redone by bisection
-_T_FAST, _T_MISS, _T_WINDOW, _T_REDO = 0, 1, 2, 3
+#: steps), block steps taken as window steps, lane steps redone by bisection;
+#: the kernels' indices into it follow from these names
+TALLY = ("fast", "missed", "window", "redone")
+_T_FAST, _T_MISS, _T_WINDOW, _T_REDO = range(len(TALLY))
 #: groups per compiled call of run_lanes (their spectral rows go to one FFT)
 _PER_CALL = 32
-TALLY = ("fast", "missed", "window", "redone")
 #: the ``win`` of lane_force for the laws and forms that have none (two joints)
 _NO_WINDOW = (NO_WINDOW, NO_WINDOW)
 
