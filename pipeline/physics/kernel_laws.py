@@ -229,16 +229,19 @@ def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf, win):
         w0, w1, w2, w3, a0, b0, c0, e0, a1, b1, c1, e1, a2, b2, c2, e2, first = win
         up1 = d >= w1  # d in the second interval of the window or above
         up2 = d >= w2  # in the third
-        lb = w2 if up2 else (w1 if up1 else w0)
-        ub = w3 if up2 else (w2 if up1 else w1)
         a = a2 if up2 else (a1 if up1 else a0)
         b = b2 if up2 else (b1 if up1 else b0)
         c = c2 if up2 else (c1 if up1 else c0)
         e = e2 if up2 else (e1 if up1 else e0)
-        i = first + 2.0 if up2 else (first + 1.0 if up1 else first)
-        x0 = ub if i == -1.0 else lb  # the origin: the lower bound, the upper one left of the table
-        ok = (lb <= d) & (d < ub) & (d > -np.inf)
+        # the origin: the lower bound, the upper one left of the table (i = -1, only the first interval)
+        x0 = w2 if up2 else (w1 if up1 else (w1 if first == -1.0 else w0))
+        # the chosen interval brackets d iff the window does (its bounds increase; NaN fails both)
+        ok = (w0 <= d) & (d < w3) & (d > -np.inf)
         t = d - x0
+        # the interval and its bounds: what the lane keeps after the step (dead at the stages before)
+        i = first + 2.0 if up2 else (first + 1.0 if up1 else first)
+        lb = w2 if up2 else (w1 if up1 else w0)
+        ub = w3 if up2 else (w2 if up1 else w1)
         return ((a * t + b) * t + c) * t + e, int(i), lb, ub, ok, (a, b, c, e, x0)
     # PPOLY_BISECT: the scalar law's interval
     if d <= x_first:
