@@ -205,8 +205,12 @@ def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf, win):
     not used): two comparisons with its inner bounds choose the row, with
     selects, and the bracket lb <= d < ub verifies it (a deflection outside
     the window, an infinite or a NaN one fails it: the caller redoes the step
-    with PPOLY_BISECT). The origin is the lower bound, the upper one for the
-    left extension (i = -1), as in the table's rows. The other codes ignore
+    with PPOLY_BISECT). Since the window's bounds w0 < w1 < w2 < w3
+    increase, that bracket holds exactly when w0 <= d < w3, the form
+    computed (the chosen row's bounds and interval are then needed only
+    for what the lane keeps after its last stage). The origin is the lower
+    bound, the upper one for the left extension (i = -1, only as the
+    window's first interval), as in the table's rows. The other codes ignore
     ``win`` (the kernels pass zeros of the same type).
     PPOLY_BISECT: ``ppoly_eval``, with a branchless bisection (the same
     interval: the bracket is unique).
