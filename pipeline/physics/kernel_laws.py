@@ -135,6 +135,13 @@ def law_args(law) -> tuple[int, float, float, np.ndarray]:
     lp = np.ascontiguousarray(params, dtype=np.float64)
     if lp.size == 0 or not np.all(np.isfinite(lp)):
         raise ValueError("law: kernel parameters must be finite and non-empty")
+    if code == PPOLY:  # [n, x_0..x_n, 4 n coefficients]; the lane engine's window needs increasing breaks
+        n = int(lp[0]) if lp[0] == int(lp[0]) else 0
+        if n < 1 or lp.size != 5 * n + 2:
+            raise ValueError(f"law: piecewise-cubic kernel parameters must be [n, n + 1 breaks, 4 n coefficients] "
+                             f"with n >= 1 (got n = {lp[0]!r} and {lp.size} values)")
+        if not np.all(np.diff(lp[1:n + 2]) > 0.0):
+            raise ValueError("law: piecewise-cubic breaks must be strictly increasing")
     return code, float(lp[0]), float(lp[1]) if lp.size > 1 else 0.0, lp
 
 
