@@ -311,12 +311,11 @@ def lane_window(tab, pc, lo, rate):
 def lane_table(code, lp):
     """The rows of 8 of a piecewise-cubic kernel law (see ``lane_force``) and its
     constants (n, x_first, x_last, f_left, s_left, f_right, s_right, bisection
-    steps), computed as the scalar ``ppoly_eval`` computes them."""
+    steps), computed as the scalar ``ppoly_eval`` computes them. ``lp`` as
+    ``law_args`` returns it, which checked its size and increasing breaks."""
     if code != PPOLY:
         return np.zeros(8), (1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0)
     n = int(lp[0])
-    if n < 1 or lp.size < 5 * n + 2:
-        raise ValueError("law: malformed piecewise-cubic kernel parameters")
     x = lp[1:n + 2]
     c = lp[n + 2:n + 2 + 4 * n].reshape(n, 4)
     t = float(x[n]) - float(x[n - 1])
