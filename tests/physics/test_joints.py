@@ -123,19 +123,17 @@ class _Kernel:
     ([1.5, 0.0, 1.0, *[0.0] * 4], r"\[n, n \+ 1 breaks"),          # n not an integer
     ([0, 0.0], r"\[n, n \+ 1 breaks"),                             # no piece
 ])
-def test_piecewise_cubic_kernel_parameters_are_checked_for_both_engines(params, message):
+def test_piecewise_cubic_kernel_parameters_are_checked_for_both_engines(slide, params, message):
     """law_args (the one door of both time-domain engines) refuses a piecewise
     cubic whose breaks do not increase or whose size is not 5 n + 2, before
     any work: the lane engine's window of three intervals needs increasing
     bounds, and a misread table must not give a plausible number."""
     from pipeline.physics.cut import simulate_cuts
     from pipeline.physics.kernel_laws import PPOLY, law_args
-    from pipeline.physics.structure import Slide
 
     law = _Kernel(PPOLY, params)
     with pytest.raises(ValueError, match=message):
         law_args(law)
-    slide = Slide(mass=85.0, inertia=6.0, l1=0.21, l2=0.02, l3=0.14, b1=6e3, b2=6e3)
     for engine in ("scalar", "lanes"):
         with pytest.raises(ValueError, match=message):
             simulate_cuts(slide, law, speeds_rpm=[3000.0], chip_widths=[1e-3], ks=3500e6, direction=0.5,
