@@ -157,7 +157,7 @@ def _leave(run) -> None:
     """Run ``run()`` and end the process with its exit status, without Python's
     teardown of the modules, which only frees memory the system frees anyway:
     0.25-0.3 s of a 3 s sweep process (0.08 s after importing zarr alone,
-    0.16 s after distributed; README, Speed). What a normal exit does that
+    0.16 s after distributed; docs/speed.md). What a normal exit does that
     matters is done first: the atexit handlers (logging's flush and close of
     its files among them) and the flush of stdout and stderr. A run that
     leaves a thread other than daemons running, or ends with an exception

@@ -297,7 +297,7 @@ def build_lanes(prob: dict, chip_width_mm, spindle_speed_rpm) -> Path:
     from numba.core import codegen as numba_codegen
     from numba.core.errors import NumbaPendingDeprecationWarning
 
-    with warnings.catch_warnings():  # numba.pycc is pending deprecation, with no replacement yet (README, Speed)
+    with warnings.catch_warnings():  # numba.pycc is pending deprecation, with no replacement yet (docs/speed.md)
         warnings.simplefilter("ignore", NumbaPendingDeprecationWarning)
         import numba.pycc.compiler as pycc_compiler
         from numba.pycc import CC
@@ -400,7 +400,7 @@ def _compile(cc, build: Path) -> None:
     subprocesses, 1.2 s here, ``_unoptimized_wrappers``) while numba and
     LLVM make the kernel's object file (7-8 s), then both are linked. When
     the object file took 12.3 s and the wrappers 3.4 s, a first run's
-    compiling process finished the module 3.4 s sooner (README, Speed). The build folder
+    compiling process finished the module 3.4 s sooner (docs/speed.md). The build folder
     is inside ``build``, so a build that fails leaves nothing in the system's
     temporary folder (``cc.compile`` removes its own only when it succeeds).
     A numba whose ``CC`` lacks these steps gets ``cc.compile()`` itself."""

@@ -92,7 +92,7 @@ def run(cfg: DictConfig, echo=print, *, own_defaults: bool = False) -> dict:
                         why = compile_kernels.build_failure(jobs["sweep"][0])
                         if why:
                             echo(f"[{name:>10}] note: the sweep's kernel could not be compiled ahead of time here "
-                                 f"({why}); the sweep uses numba's JIT of it (slower to start; README, Speed)")
+                                 f"({why}); the sweep uses numba's JIT of it (slower to start; docs/speed.md)")
                     try:
                         res = decl[name].run(ctx)
                     except (ModelError, SolverError) as exc:

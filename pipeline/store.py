@@ -262,8 +262,8 @@ def encode(ds, encoding: dict | None = None, *, consolidated: bool = True) -> di
     creates and fills the arrays, all at once on its event loop
     (``_encode_concurrently``), where ``to_zarr`` does them one after another,
     each a round trip to that loop and its codec threads: 13 ms instead of 27 ms
-    for a SLOP map, most of what a new feed on a warm cache costs (README,
-    Speed). A dataset that function does not cover (a variable that is not
+    for a SLOP map, most of what a new feed on a warm cache costs
+    (docs/speed.md). A dataset that function does not cover (a variable that is not
     numeric or boolean), or an xarray whose encoding functions moved, is
     written by ``to_zarr`` itself (the test then fails: it checks which
     path a numeric dataset takes)."""

@@ -68,7 +68,7 @@ def template_files(variables: dict, chip_width, spindle_speed, chunk: int, *, at
     their variables and, unless None, the scalar coordinate ``feed``
     (``Context.stamp``); tests/test_integrity.py compares the two. A sweep
     starts on this: xarray's import, with the ``dask.array`` it brings, is
-    about a quarter of a warm sweep's whole process (README, Speed)."""
+    about a quarter of a warm sweep's whole process (docs/speed.md)."""
     from .context import FEED
     from .store import Array, checksummed_codecs, encode_arrays
 

@@ -609,7 +609,7 @@ def test_a_whole_sweep_process_imports_no_xarray_pandas_dask_array_or_scipy(tmp_
     """``python -m pipeline stage=timedomain`` into a fresh store, from its start
     to its exit (the template, the tasks, the writes, the consolidation, the
     report and the index): none of xarray, pandas, dask.array or scipy is
-    imported, and the store reads back whole (README, Speed: their imports
+    imported, and the store reads back whole (docs/speed.md: their imports
     were most of a warm sweep's start). The names are taken at exit, by an
     atexit handler, as the run's own ``_leave`` runs them. (Where the sweep's
     kernel cannot be compiled ahead of time, no C compiler, numba's JIT is

@@ -96,7 +96,7 @@ evaluations of a step waited for an index extraction and a load; and it
 decided for the whole group of 16. Window and blocks together made the
 tabulated law's kernel 1.2x faster from the step start and 1.08x from the
 static start, in one process alternating with the old kernel
-(``benchmarks/bench_ab.py``; README, Speed); a window of four intervals
+(``benchmarks/bench_ab.py``; docs/speed.md); a window of four intervals
 (fewer scalar redos) was slower, its registers spill. The window is
 three consecutive table rows, one index per lane and joint (a second
 change of 2026-12-21): the form before it read the two rows ahead by
@@ -138,7 +138,7 @@ deep-copies the callee's IR, and LLVM inlines the helpers anyway
 (``simd.always_inline``). The inner functions have no Python or C entry
 points (``_INNER``). A cold JIT build of the Hertz kernel, old and new
 code alternating: 14.3-15.7 s before these changes, 8.7-8.8 s after them
-(README, Speed).
+(docs/speed.md).
 
 Early decisions
 ---------------

@@ -16,8 +16,8 @@ def vector_hints(typingctx):
     is 256 bits), and ``prefer-no-gather``: the lanes' loads from the joint
     table become scalar loads and inserts instead of ``vgatherqpd``. That
     gives the same values (a load is a load) and made the tabulated law's
-    kernel about 1.6x faster on AMD Zen 4 (20.6 -> 33.8 M steps/s; README,
-    Speed), whose gathers are microcoded and slow, as they are on Intel cores
+    kernel about 1.6x faster on AMD Zen 4 (20.6 -> 33.8 M steps/s;
+    docs/speed.md), whose gathers are microcoded and slow, as they are on Intel cores
     since the Gather Data Sampling mitigation (why LLVM has this flag)."""
     import llvmlite.binding as llvm
     from llvmlite import ir
