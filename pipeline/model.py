@@ -23,6 +23,7 @@ from .config import ConfigError
 from .physics import ParameterError
 from .physics.cutting import Cutting
 from .physics.joints import LAWS, JointLaw
+from .physics.lobes import band_problems
 from .physics.structure import Slide, integrable, modes
 
 
@@ -99,9 +100,30 @@ def cutting(cfg) -> Cutting:
         raise _group_error("cutting", exc) from None
 
 
-def build(cfg, *, integrator: bool = False) -> Model:
+def frequency_band_error(problems, where) -> str:
+    """The message of ``physics.lobes.band_problems``'s problems, naming the
+    keys; ``where(index)``: where the mode of that flat index is (its load)."""
+    parts = []
+    for key, given, limit, f, z, i in problems:
+        mode = f"the mode at {f:.4g} Hz (damping ratio {z:.3g}) {where(i)}"
+        if key == "f_min":
+            parts.append(f"lobes.f_min={given:g} Hz: must be <= {limit:.4g} Hz to reach {mode} (a band "
+                         "without a mode's resonance misses its lobes: a map that is wrongly stable)")
+        elif key == "f_max":
+            parts.append(f"lobes.f_max={given:g} Hz: must be >= {limit:.4g} Hz to reach past {mode} (a band "
+                         "without a mode's resonance misses its lobes: a map that is wrongly stable)")
+        else:
+            parts.append(f"structure.b1, structure.b2: {mode} is undamped (damping ratio below {limit:g}); "
+                         "the lobes of an undamped mode are singular, not the limit of a small damping: "
+                         "give the guideways' dampers (N s/m)")
+    return "; ".join(parts) + " (docs/model.md section 5)"
+
+
+def build(cfg, *, integrator: bool = False, lobes: bool = False) -> Model:
     """The model of ``cfg``; ``integrator``: it will be integrated in time (the
-    compiled integrators' limits are checked now, not in a worker)."""
+    compiled integrators' limits are checked now, not in a worker); ``lobes``:
+    lobes will be computed (the chatter-frequency band must hold the
+    unloaded slide's modes; ``surface.lobe_diagrams`` checks every load)."""
     model = Model(structure=structure(cfg), law=law(cfg), cutting=cutting(cfg))
     k0 = model.law.stiffness(np.zeros(len(model.structure.joint_labels)))
     fn, zeta = modes(model.structure, k0)
@@ -110,6 +132,10 @@ def build(cfg, *, integrator: bool = False) -> Model:
             f"structure and joint: the unloaded slide has natural frequencies {np.round(fn, 6).tolist()} Hz and "
             f"damping ratios {np.round(zeta, 6).tolist()}; a machine slide's lie between 0.1 Hz and 1 MHz "
             "(check structure.mass, structure.inertia, the dampers and the joint law)")
+    if lobes:
+        problems = band_problems(fn, zeta, float(cfg.lobes.f_min), float(cfg.lobes.f_max))
+        if problems:
+            raise ConfigError(frequency_band_error(problems, lambda i: "of the unloaded slide"))
     if integrator:
         why = integrable(model.structure)
         if why:

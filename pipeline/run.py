@@ -40,7 +40,8 @@ def prepare(cfg: DictConfig, echo=print) -> tuple[list[str], object]:
     check_keys(cfg)
     check_values(cfg, stages)
     decl = registry()
-    model = build(cfg, integrator=any(decl[s].integrates for s in stages))
+    model = build(cfg, integrator=any(decl[s].integrates for s in stages),
+                  lobes=any("lobes.df" in decl[s].params for s in stages))
     cost.check(cfg, stages, model, echo=echo)
     if any(decl[s].integrates and decl[s].per_feed for s in stages):  # a sweep on the cluster
         from .cluster import probe

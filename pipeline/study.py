@@ -401,7 +401,7 @@ def _value_check(cfg, p: Param, value: float, what: str) -> None:
     try:
         c = _with(cfg, {p.key: value})
         check_values(c, [])
-        build(c)
+        build(c, lobes=True)
     except ConfigError as exc:
         u = f" {p.units}" if p.units != "1" else ""
         raise _err(f"{p.where}: {p.key}={value:g}{u} ({what}) is refused: {exc}") from None

@@ -29,9 +29,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .model import Model, ModelError, cut_loads, to_mm
+from .model import Model, ModelError, cut_loads, frequency_band_error, to_mm
 from .physics import SolverError
-from .physics.lobes import lobe_envelope, unconditional_limit
+from .physics.lobes import band_problems, lobe_envelope, resolving_grid, unconditional_limit
 from .physics.slop import stability_map, surface_at_loads
 from .physics.static import solve_static
 from .physics.structure import modes, receptance
@@ -109,7 +109,14 @@ def lobe_diagrams(model: Model, lin: xr.Dataset, frequencies: np.ndarray, speeds
     import xarray as xr
 
     lin = with_branch(lin)
-    omega = 2 * np.pi * frequencies
+    frequencies = np.asarray(frequencies, dtype=float)
+    fn = lin.natural_frequency.transpose("branch", "load", "mode").values
+    zeta = lin.damping_ratio.transpose("branch", "load", "mode").values
+    problems = band_problems(fn, zeta, float(frequencies[0]), float(frequencies[-1]))
+    if problems:
+        loads = lin["load"].values
+        raise ModelError(frequency_band_error(
+            problems, lambda i: f"at the load {loads[np.unravel_index(i, fn.shape)[1]]:g} N"))
     u, ks = model.cutting.direction, model.cutting.ks
     k = np.asarray(lin.stiffness.transpose("branch", "load", "joint").values)
     n_b, n_l = k.shape[:2]
@@ -118,11 +125,20 @@ def lobe_diagrams(model: Model, lin: xr.Dataset, frequencies: np.ndarray, speeds
     lobe = np.full(b_lim.shape, -1, dtype=np.int64)
     b_min = np.full((n_b, n_l), np.nan)
     flat_k = k.reshape(-1, k.shape[-1])
+    flat_fn, flat_zeta = fn.reshape(-1, fn.shape[-1]), zeta.reshape(-1, zeta.shape[-1])
     present = np.flatnonzero(~np.isnan(flat_k).any(axis=-1))
-    for start in range(0, present.size, BLOCK):
-        rows = present[start:start + BLOCK]
-        G = u * receptance(model.structure, flat_k[rows], omega)
-        b, f, n = lobe_envelope(G, frequencies, ks, speeds)
+    # each linearization on the grid refined around its own modes where the step is too coarse for them
+    # (the grid itself where it is not: then rows share it, in blocks)
+    try:
+        grids = {r: resolving_grid(frequencies, flat_fn[r], flat_zeta[r]) for r in present}
+    except ValueError as exc:
+        raise ModelError(f"lobes: {exc}") from None
+    shared = [r for r in present if grids[r] is frequencies]
+    batches = [(np.asarray(shared[i:i + BLOCK], dtype=np.int64), frequencies) for i in range(0, len(shared), BLOCK)]
+    batches += [(np.array([r]), grids[r]) for r in present if grids[r] is not frequencies]
+    for rows, grid in batches:
+        G = u * receptance(model.structure, flat_k[rows], 2 * np.pi * grid)
+        b, f, n = lobe_envelope(G, grid, ks, speeds)
         bi, li = np.unravel_index(rows, (n_b, n_l))
         b_lim[bi, li], f_ch[bi, li], lobe[bi, li] = to_mm(b), f, n
         b_min[bi, li] = to_mm(unconditional_limit(G, ks))

@@ -33,6 +33,8 @@ REPO = CONF.parent
     ("figures.fig5_load=-5", "figures.fig5_load"),
     ("figures.dpi=0", "figures.dpi"),
     ("lobes.df=1000", "lobes.df"),                      # one-point frequency grid
+    ("lobes.f_max=60", "lobes.f_max"),                  # below both modes (76 and 203 Hz): no lobe at all
+    ("lobes.f_min=100", "lobes.f_min"),                 # above the first mode
     ("grid.chip_width.stop=100000", "grid.chip_width"),  # 2 million chip widths
     ("lobes.load_step=0.001", "lobes.load_step"),        # 350000 cached loads
     ("grid.spindle_speed.step=0.001", "grid.spindle_speed"),  # 3 million speeds x 91 widths
@@ -43,6 +45,25 @@ def test_bad_value_names_the_key_and_writes_nothing(tmp_path, override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         run(cfg, echo=lambda *_: None)
     assert not root.exists()
+
+
+def test_an_undamped_slide_has_no_lobes_to_compute(tmp_path):
+    """Without dampers the modes are undamped: their lobes are singular (not the limit of a
+    small damping), so a run that computes lobes is refused before any work."""
+    root = tmp_path / "data"
+    cfg = make_cfg(f"store.root={root}", "structure.b1=0", "structure.b2=0", "stage=slop")
+    with pytest.raises(ConfigError, match=r"structure\.b1, structure\.b2: the mode at .* is undamped"):
+        run(cfg, echo=lambda *_: None)
+    assert not root.exists()
+
+
+def test_a_band_that_misses_a_loaded_mode_is_refused_naming_the_load(tmp_path):
+    """lobes.f_min=70 Hz holds the unloaded slide's first mode (76.2 Hz) but not the same mode
+    under load (67.3 Hz at 260.5 N): the lobes stage refuses, naming the key and the load."""
+    cfg = make_cfg(f"store.root={tmp_path / 'data'}", "lobes.f_min=70", "stage=slop")
+    with pytest.raises(ConfigError, match=r"stage lobes: lobes\.f_min=70 Hz: must be <= 63\.\d+ Hz .* at the "
+                                          r"load 260\.5 N"):
+        run(cfg, echo=lambda *_: None)
 
 
 @pytest.mark.parametrize("text,message", [

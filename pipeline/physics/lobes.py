@@ -21,6 +21,109 @@ import numpy as np
 from .jit import njit
 
 
+#: how far the chatter-frequency grid must reach around a mode of natural
+#: frequency fn and damping ratio zeta: down to fn / (1 + BAND_BELOW zeta) and
+#: up to fn (1 + BAND_ABOVE zeta). A mode's Re G < 0 lies above fn, deepest at
+#: about fn (1 + zeta) and half as deep at about fn (1 + 2.4 zeta).
+BAND_BELOW = 2.0
+BAND_ABOVE = 4.0
+#: the longest frequency step near a mode, per zeta fn sqrt(1 + x^2) with
+#: x = (f - fn) / (zeta fn): G varies near a mode as 1 / (x - i), on the
+#: scale sqrt(1 + x^2) in x, so linear interpolation between samples
+#: DF_PER_BANDWIDTH of that scale apart errs by about DF_PER_BANDWIDTH^2 / 4
+#: in G, and the phase turns by at most 0.07 rad per step. Measured on a
+#: mode with zeta = 0.002 (tests/physics/test_lobes.py): the stability map
+#: on a grid 10 zeta fn coarse differs from a grid 100x finer than zeta fn in
+#: 36 % of its cells; refined with 0.1, 0.07, 0.05 in 0.8, 0.4, 0.17 %. The
+#: paper slide's default grid, 0.125 Hz, is 0.068 zeta fn at its least
+#: damped mode (zeta fn = 1.83 Hz), so it needs no refinement
+#: (``resolving_grid``; docs/model.md section 5)
+DF_PER_BANDWIDTH = 0.07
+#: the least damping ratio of a mode whose lobes are computed
+#: (``band_problems``; ``resolving_grid`` counts smaller ones as this)
+ZETA_FLOOR = 1e-6
+#: the most frequency points ``resolving_grid`` gives one linearization
+MAX_POINTS = 10_000_000
+
+
+def _modes(fn, zeta):
+    fn = np.asarray(fn, dtype=float).ravel()
+    zeta = np.asarray(zeta, dtype=float).ravel()
+    ok = np.isfinite(fn) & np.isfinite(zeta) & (fn > 0) & (zeta >= 0)
+    return fn, zeta, ok
+
+
+def band_limits(fn, zeta) -> dict:
+    """The chatter-frequency band a grid must cover to hold the modes ``fn``
+    (Hz) and ``zeta`` (1), arrays of one shape (any), NaN entries ignored:
+    for ``f_min`` the highest allowed lower end, for ``f_max`` the lowest
+    allowed upper end (Hz), each as (limit, fn, zeta, index) of the mode
+    that sets it, ``index`` its flat index in ``fn``. Empty when no mode is
+    finite."""
+    fn, zeta, ok = _modes(fn, zeta)
+    if not ok.any():
+        return {}
+    where = np.flatnonzero(ok)
+    fn, zeta = fn[ok], zeta[ok]
+    out = {}
+    for key, values, pick in (("f_min", fn / (1.0 + BAND_BELOW * zeta), np.argmin),
+                              ("f_max", fn * (1.0 + BAND_ABOVE * zeta), np.argmax)):
+        i = int(pick(values))
+        out[key] = (float(values[i]), float(fn[i]), float(zeta[i]), int(where[i]))
+    return out
+
+
+def band_problems(fn, zeta, f_min: float, f_max: float) -> list:
+    """The ends of ``band_limits`` that the band f_min..f_max (Hz) misses, and
+    the least damped mode if its damping ratio is below ZETA_FLOOR (the lobes
+    of an undamped mode are singular: the Tlusty lobes of a vanishing damping
+    have bottoms near b = 0 over speed bands that the undamped ones lack), as
+    (name, given, limit, fn, zeta, index) with name ``f_min``, ``f_max`` or
+    ``zeta``; empty when the band holds every mode."""
+    given = {"f_min": f_min, "f_max": f_max}
+    out = []
+    for key, (limit, f, z, i) in band_limits(fn, zeta).items():
+        if (given[key] < limit) if key == "f_max" else (given[key] > limit):
+            out.append((key, float(given[key]), limit, f, z, i))
+    fn_, zeta_, ok = _modes(fn, zeta)
+    if ok.any():
+        i = int(np.flatnonzero(ok)[np.argmin(zeta_[ok])])
+        if zeta_[i] < ZETA_FLOOR:
+            out.append(("zeta", float(zeta_[i]), ZETA_FLOOR, float(fn_[i]), float(zeta_[i]), i))
+    return out
+
+
+def resolving_grid(freq, fn, zeta) -> np.ndarray:
+    """The increasing grid ``freq`` (Hz) with each interval cut into equal
+    parts where a mode of one linearization (``fn`` Hz, ``zeta``, 1-D) varies
+    faster than the interval is long: parts no longer than DF_PER_BANDWIDTH
+    zeta fn sqrt(1 + x^2), x taken at the interval's point nearest fn. Every
+    point of ``freq`` stays; ``freq`` itself (the same array) when no interval
+    needs it, as on the default grid of the paper's slide. A lightly damped
+    mode adds a few hundred points at most, so a coarse grid
+    stays cheap and still resolves its resonances."""
+    f = np.asarray(freq, dtype=float)
+    fn, zeta, ok = _modes(fn, zeta)
+    if f.size < 2 or not ok.any():
+        return f
+    fn = fn[ok][:, None]
+    width = np.maximum(zeta[ok], ZETA_FLOOR)[:, None] * fn
+    lo, hi = f[:-1], f[1:]
+    x = (np.clip(fn, lo, hi) - fn) / width
+    longest = (DF_PER_BANDWIDTH * width * np.sqrt(1.0 + x * x)).min(axis=0)
+    parts = np.maximum(np.ceil((hi - lo) / longest), 1.0)
+    if parts.max() == 1.0:
+        return f
+    if parts.sum() > MAX_POINTS:
+        raise ValueError(f"the chatter-frequency grid would need {parts.sum():.3g} points to resolve the modes "
+                         f"{np.round(fn.ravel(), 3).tolist()} Hz; at most {MAX_POINTS:.0e}")
+    parts = parts.astype(np.int64)
+    start = np.cumsum(parts) - parts
+    idx = np.repeat(np.arange(lo.size), parts)
+    j = np.arange(int(parts.sum())) - np.repeat(start, parts)
+    return np.append(lo[idx] + (hi - lo)[idx] * (j / parts[idx]), f[-1])
+
+
 def lobe_envelope(G: np.ndarray, freq_hz: np.ndarray, ks: float, speeds_rpm: np.ndarray):
     """Lower envelope of the lobes on a uniform speed grid.
 

@@ -11,8 +11,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..model import load_per_chip_width, mm
-from ..physics.lobes import individual_lobes
-from ..physics.structure import receptance
+from ..physics.lobes import individual_lobes, resolving_grid
+from ..physics.structure import modes, receptance
 from . import (STABLE_C, STRIPE_STABLE, STRIPE_UNSTABLE, UNSTABLE_C, cell_edges, chip_ylim, feed_text, figure,
                map_legend_handles, mpl, shade_map)
 
@@ -66,7 +66,7 @@ def fig05(inp: PaperInputs) -> Figure:
     chip_eq = load / load_per_chip_width(inp.model, float(mm(inp.feed)))  # mm of chip width at this load
     k = _stiffness_at(inp, load)
     f = inp.surf.frequencies
-    fine = np.linspace(f[0], f[-1], (f.size - 1) * 4 + 1)
+    fine = resolving_grid(np.linspace(f[0], f[-1], (f.size - 1) * 4 + 1), *modes(inp.model.structure, k))
     G = cut.direction * receptance(inp.model.structure, k[None], 2 * np.pi * fine)[0]
 
     fig = mpl().Figure(figsize=(9, 5.2), layout="constrained")

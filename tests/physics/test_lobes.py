@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from pipeline.physics.lobes import lobe_envelope, unconditional_limit
+from pipeline.physics.lobes import (DF_PER_BANDWIDTH, ZETA_FLOOR, band_limits, band_problems, lobe_envelope,
+                                   resolving_grid, unconditional_limit)
 from pipeline.physics.structure import receptance
 
 KS = 3500e6  # N/m^2
@@ -112,3 +113,64 @@ def test_nonuniform_speed_grid_refused():
     f = np.linspace(10, 100, 10)
     with pytest.raises(ValueError, match="uniform"):
         lobe_envelope(np.ones(10, complex), f, KS, np.array([1000.0, 1100.0, 1300.0]))
+
+
+def test_band_limits_closed_form():
+    """The band a grid must cover: down to fn / (1 + 2 zeta) and up to fn (1 + 4 zeta),
+    set by the lowest and the highest mode of any load; NaN entries ignored."""
+    fn = np.array([[70.0, 200.0], [76.0, np.nan]])
+    zeta = np.array([[0.02, 0.06], [0.03, 0.05]])
+    lim = band_limits(fn, zeta)
+    assert lim["f_min"] == (pytest.approx(70.0 / 1.04), 70.0, 0.02, 0)
+    assert lim["f_max"] == (pytest.approx(200.0 * 1.24), 200.0, 0.06, 1)
+    assert band_problems(fn, zeta, 60.0, 600.0) == []
+    names = [p[0] for p in band_problems(fn, zeta, 68.0, 240.0)]
+    assert names == ["f_min", "f_max"]
+    # an undamped mode is refused (its lobes are singular), a lightly damped one is not
+    assert [p[0] for p in band_problems(np.array([70.0]), np.array([0.0]), 20.0, 600.0)] == ["zeta"]
+    assert band_problems(np.array([70.0]), np.array([2 * ZETA_FLOOR]), 20.0, 600.0) == []
+
+
+def test_resolving_grid_refines_only_where_a_mode_needs_it():
+    # a grid fine enough for the mode (0.125 Hz <= 0.07 zeta fn = 0.16 Hz) is returned as it is,
+    # the same array: the default grid's case
+    default = np.arange(20.0, 600.0 + 1e-9, 0.125)
+    assert resolving_grid(default, np.array([76.0]), np.array([0.03])) is default
+    base = np.arange(20.0, 600.0 + 1e-9, 2.0)
+    fn, zeta = 76.0, 0.002
+    g = resolving_grid(base, np.array([fn]), np.array([zeta]))
+    assert np.all(np.diff(g) > 0) and g[0] == base[0] and g[-1] == base[-1]
+    assert np.isin(base, g).all()  # every point of the grid stays, bit for bit
+    # every step within the bound at its point nearest the mode
+    lo, hi = g[:-1], g[1:]
+    x = (np.clip(fn, lo, hi) - fn) / (zeta * fn)
+    assert np.all(hi - lo <= DF_PER_BANDWIDTH * zeta * fn * np.sqrt(1 + x * x) * (1 + 1e-9))
+    # cheap: a few hundred points for a resonance 0.15 Hz wide (zeta fn) on a 2 Hz grid
+    assert g.size - base.size < 600
+
+
+def test_a_coarse_grid_resolves_a_lightly_damped_resonance():
+    """A lightly damped single mode on a grid 10x coarser than its resonance is wide
+    (zeta fn): on the grid itself the stability map is wrong in a third of its cells
+    (segments where the phase turns by half a revolution are dropped, and the samples miss
+    the resonance's depth); on ``resolving_grid`` of it the unconditional limit is the closed
+    form 2 k zeta (1 + zeta) / (Ks u) and the map differs from a uniform grid 100x finer than
+    the resonance in under 0.5 % of its cells (at the lobes' nearly vertical walls)."""
+    g, k, zeta, wn = sdof(zeta=0.002)
+    fn = wn / (2 * np.pi)
+    coarse = np.arange(0.5 * fn, 3 * fn, 10 * zeta * fn)
+    speeds = np.linspace(600.0, 6000.0, 541)
+    widths = np.linspace(0.02e-3, 1e-3, 50)
+    f_ref = np.arange(0.5 * fn, 3 * fn, 0.01 * zeta * fn)
+    ref = lobe_envelope(g(2 * np.pi * f_ref), f_ref, KS, speeds)[0]
+
+    def wrong_cells(f):
+        b = lobe_envelope(g(2 * np.pi * f), f, KS, speeds)[0]
+        return np.mean((widths[:, None] < b) != (widths[:, None] < ref))
+
+    assert wrong_cells(coarse) > 0.3  # the defect
+    fine = resolving_grid(coarse, np.array([fn]), np.array([zeta]))
+    assert fine.size - coarse.size < 500  # a few hundred points more
+    assert wrong_cells(fine) < 5e-3
+    assert unconditional_limit(g(2 * np.pi * fine), KS) == pytest.approx(2 * k * zeta * (1 + zeta) / (KS * U),
+                                                                         rel=3e-3)

@@ -5,9 +5,9 @@ import xarray as xr
 
 from pipeline import model
 from pipeline.config import grid_values
-from pipeline.physics.lobes import lobe_envelope
+from pipeline.physics.lobes import lobe_envelope, resolving_grid
 from pipeline.physics.slop import surface_at_loads
-from pipeline.physics.structure import receptance
+from pipeline.physics.structure import modes, receptance
 from pipeline.surface import linearize, lobe_diagrams
 
 from ..conftest import open_store, run_stages
@@ -26,6 +26,7 @@ def test_linear_joint_gives_the_linear_lobes_at_every_feed(cfg_factory, feed):
     structure = model.structure(cfg)
     k = np.full(2, float(cfg.joint.stiffness))
     f = np.arange(float(cfg.lobes.f_min), float(cfg.lobes.f_max) + 1e-9, float(cfg.lobes.df))
+    f = resolving_grid(f, *modes(structure, k))  # the grid refined at the modes, as every lobe computation is
     speeds = grid_values(cfg.grid.spindle_speed)
     G = np.sin(np.radians(float(cfg.cutting.angle))) * receptance(structure, k, 2 * np.pi * f)
     b_ref = lobe_envelope(G, f, float(cfg.cutting.ks) * 1e6, speeds)[0] * 1e3
@@ -34,6 +35,19 @@ def test_linear_joint_gives_the_linear_lobes_at_every_feed(cfg_factory, feed):
     np.testing.assert_allclose(ds.linear_b_lim.values, b_ref, rtol=1e-12)
     expected_crit = np.array([chip[np.argmax(chip >= b)] if (chip >= b).any() else np.nan for b in b_ref])
     np.testing.assert_array_equal(ds.b_crit.values, expected_crit)
+
+
+
+@pytest.mark.parametrize("damping", [6e3, 600.0])
+def test_a_coarse_frequency_grid_gives_the_fine_grids_map(cfg_factory, damping):
+    """The lobes are refined at each linearization's modes (physics.lobes.resolving_grid): a
+    frequency step 16x the default (and, for dampers 10x lighter, 100x the resonance's
+    width zeta fn) gives the default step's map in all but 0.5 % of its cells. Before, the
+    coarse step dropped lobe segments: 35.6 % instead of 54.4 % of the paper grid unstable."""
+    damp = [f"structure.b1={damping}", f"structure.b2={damping}"]
+    maps = {df: run_slop(cfg_factory(*damp, f"lobes.df={df}")).stable.values for df in (2.0, 0.0125)}
+    assert np.mean(maps[2.0] != maps[0.0125]) < 5e-3
+    assert 0.3 < 1 - np.mean(maps[0.0125]) < 0.95  # a map with both verdicts
 
 
 def exact_map(cfg, feed):
