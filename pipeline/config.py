@@ -328,6 +328,12 @@ def _range(cfg, key, unit, minimum=0.0):
     if (stop - start) / step > 1e7:
         raise ConfigError(f"{key}: {(stop - start) / step:.3g} points from {start:g} to {stop:g} in steps of "
                           f"{step:g} {unit}; at most 1e7 (a coarser step or a smaller range)")
+    n = (stop - start) / step
+    if abs(n - round(n)) > 1e-6 * max(1.0, n):  # the grid would end short of the stop asked for
+        below, above = start + math.floor(n) * step, start + math.ceil(n) * step
+        raise ConfigError(f"{key}: step={step:g} {unit} does not divide stop - start = {stop - start:g} {unit} "
+                          f"({n:.4g} steps), so the grid would end at {below:g}, not at stop={stop:g}; give a stop "
+                          f"on the grid ({below:g} or {above:g}) or a step that divides {stop - start:g}")
 
 
 def _within(key, value, lo, hi, unit, why) -> float:

@@ -169,7 +169,7 @@ def test_symlink_at_a_lock_is_refused_and_its_target_untouched(tmp_path, kind, r
 
 def test_symlink_at_the_sweep_lock_is_refused_on_the_command_line(tmp_path):
     root = tmp_path / "data"
-    overrides = ["stage=timedomain", "timedomain.spindle_speed.step=1500", "timedomain.chip_width.step=2.5",
+    overrides = ["stage=timedomain", "timedomain.spindle_speed.step=1500", "timedomain.chip_width.step=2.25",
                  "timedomain.chunk=2", "timedomain.dt=2e-4"]
     lock = Path(f"{store_path(cfg_at(root, *overrides), 'timedomain')}.lock")
     lock.parent.mkdir(parents=True, exist_ok=True)

@@ -21,6 +21,9 @@ REPO = CONF.parent
     ("grid.spindle_speed.stop=2000", "grid.spindle_speed"),      # reversed range
     ("grid.spindle_speed.stop=3000", "grid.spindle_speed"),      # empty range
     ("grid.chip_width.step=0", "grid.chip_width.step"),
+    ("grid.spindle_speed.step=7", "grid.spindle_speed: step=7 rpm does not divide stop - start = 3000 rpm"),
+    ("grid.spindle_speed.step=5000", "grid.spindle_speed: step=5000 rpm does not divide"),  # one speed, 3000
+    ("timedomain.chip_width.step=0.2", "timedomain.chip_width: step=0.2 mm does not divide"),
     ("grid.chip_width.step=-0.05", "grid.chip_width.step"),
     ("cutting.ks=0", "cutting.ks"),
     ("cutting.angle=95", "cutting.angle"),
