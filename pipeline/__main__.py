@@ -66,6 +66,8 @@ def cmd_list(argv) -> int:
     print(f"store {df.attrs['root']}: {df['experiment'].nunique() if len(df) else 0} experiments, "
           f"{df.attrs['total_bytes'] / 1e6:.1f} MB" + (" (catalogue rebuilt from the stores)" if df.attrs["rebuilt"]
                                                       else ""))
+    for folder, problem in df.attrs["damaged"].items():  # left out of the table: neither opened nor written to
+        print(f"not listed: {folder}: {problem}")
     if len(df):
         cols = ["experiment", "feed", "differs", "complete", "incomplete", "unstable_share", "min_b_crit_mm",
                 "agreement", "size_mb", "path"]

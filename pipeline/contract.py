@@ -12,7 +12,9 @@ format; the catalogue is readable and names every experiment folder; every
 JSON file of the root the contract names (``JSON_FILES``: the catalogue,
 each experiment's ``experiment.json``, each feed's ``stages.json``, the
 figures' records, ``rates.json``, ``dvc/*.json``) is readable JSON of its
-shape, each problem naming the file. Nothing is changed (a damaged sweep
+shape, each problem naming the file; every experiment's record has the
+parameters that give its id and that its stores were computed with (their
+``config``), and so has every entry of the catalogue. Nothing is changed (a damaged sweep
 block is only reported).
 """
 from __future__ import annotations
@@ -149,9 +151,13 @@ JSON_FILES = {
 
 def check_json(root: Path) -> list[str]:
     """The JSON files of ``JSON_FILES`` under ``root``: readable JSON of their
-    shape (one problem per file, naming it), and every experiment folder with
-    an ``experiment.json`` listed in a readable catalogue."""
-    from .experiment_store import CATALOG, EXPERIMENT
+    shape (one problem per file, naming it); every ``experiment.json`` one
+    that can be trusted (``experiment_store.record_problem``: its parameters
+    give its id, its folder's stores were computed with them), every entry of
+    a readable catalogue too (its parameters give its id), and every
+    experiment folder with an ``experiment.json`` listed in it."""
+    from . import store
+    from .experiment_store import CATALOG, EXPERIMENT, experiment_id, experiment_stores, record_problem
 
     root = Path(root)
     problems, seen, parsed = [], set(), {}
@@ -171,9 +177,21 @@ def check_json(root: Path) -> list[str]:
                     problems.append(f"{path}: {reason}; {cost}")
                     continue
                 parsed[path] = data
+    for path, info in parsed.items():  # an experiment's record: its parameters give its id, its stores agree
+        if path.name == EXPERIMENT:
+            folder = path.parent
+            stores = [(z.relative_to(folder).as_posix(), store.root_attrs(z)) for z in experiment_stores(folder)]
+            reason = record_problem(info, stores)
+            if reason is not None:
+                problems.append(f"{path}: experiment folder {folder}: {reason}")
     cat = parsed.get(root / CATALOG)
     if cat is not None:
-        dirs = {e["dir"] for e in cat["experiments"].values()}
+        for eid, entry in cat["experiments"].items():
+            if experiment_id(entry["params"]) != eid:
+                problems.append(f"{root / CATALOG}: experiment {eid} ({entry['dir']}): its parameters give the id "
+                                f"{experiment_id(entry['params'])}: the entry was changed; the next run rebuilds "
+                                "the catalogue from the experiments' records")
+        dirs = {e["dir"] for e in cat["experiments"].values()} | set(cat.get("damaged") or {})
         for exp in [root / EXPERIMENT, *sorted((root / "experiments").glob(f"*/{EXPERIMENT}"))]:
             if exp.is_file():
                 rel = exp.parent.relative_to(root).as_posix() or "."

@@ -34,7 +34,10 @@ Catalogue
 feed which stages are complete with their headline numbers and sizes. It is
 written atomically under its lock after each stage; listing reads only it.
 If it is missing or damaged it is rebuilt from the experiments' own
-``experiment.json`` and their stores' attributes.
+``experiment.json`` and their stores' attributes. A record is trusted only
+when its parameters give its id and its stores were computed with them
+(``record_problem``); one that is not is kept under ``damaged``, and nothing
+opens it or writes into it.
 """
 from __future__ import annotations
 
@@ -86,6 +89,63 @@ def experiment_id(params: dict) -> str:
     from .context import digest
 
     return digest(params)[:12]
+
+
+def experiment_stores(folder: Path) -> list[Path]:
+    """The stores of an experiment's own folder (not the shared caches, not its studies)."""
+    folder = Path(folder)
+    return sorted(folder.glob("*.zarr")) + sorted(folder.glob("feed-*/*.zarr"))
+
+
+def config_mismatch(params: dict, attrs: dict) -> list[tuple[str, object, object]]:
+    """(key, value in ``params``, value in the store) of every identity key on
+    which a store's ``config`` attribute (the resolved configuration it was
+    computed with, YAML) disagrees with an experiment's parameters; keys the
+    configuration does not hold as such (a table's content hash) are not
+    compared."""
+    import yaml
+
+    from .context import flat
+
+    text = attrs.get("config")
+    if not isinstance(text, str) or not isinstance(params, dict):
+        return []
+    try:
+        tree = yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+    except yaml.YAMLError:
+        return []
+    if not isinstance(tree, dict):
+        return []
+    config = flat(tree)
+    return [(k, v, config[k]) for k, v in params.items() if k in config and not _same(v, config[k])]
+
+
+def record_problem(info, stores=()) -> str | None:
+    """Why an experiment's record (``experiment.json``, ``{"id", "params"}``)
+    cannot be trusted, or None: its id is the hash of its parameters
+    (``experiment_id``), so parameters that do not give it were changed after
+    the experiment was made; and every store of its folder (``stores``: (path
+    relative to the folder, root attributes)) was computed with those
+    parameters (its ``config``). The keys that disagree are named."""
+    if not isinstance(info, dict) or not isinstance(info.get("params"), dict) or not isinstance(info.get("id"), str):
+        return "not an experiment's record ({\"id\", \"params\", \"created\"})"
+    params, problems = info["params"], []
+    derived = experiment_id(params)
+    if derived != info["id"]:
+        problems.append(f"its parameters give the id {derived}, not its recorded id {info['id']}")
+    for rel, attrs in stores:
+        for key, mine, theirs in config_mismatch(params, attrs):
+            problems.append(f"{key} is {_text(mine)} in it, {_text(theirs)} in the configuration {rel} was "
+                            "computed with")
+    if not problems:
+        return None
+    return ("; ".join(problems) + ": the record was changed or copied from another experiment, so this "
+            "experiment's results are neither opened nor written to; restore its experiment.json (or remove "
+            "the folder)")
+
+
+def _damaged_error(root: Path, rel: str, damaged: dict) -> "store.DamagedStore":
+    return store.DamagedStore(Path(root) / rel, EXPERIMENT, damaged["problem"])
 
 
 _DEFAULTS: dict = {}
@@ -240,7 +300,8 @@ class Catalog:
         is then set in it)."""
         try:
             cat = store.read_json(self.path)
-            if cat is not None and (cat.get("format") != FORMAT or not isinstance(cat.get("experiments"), dict)):
+            if cat is not None and (cat.get("format") != FORMAT or not isinstance(cat.get("experiments"), dict)
+                                    or not self._holds(cat)):
                 cat = None
         except store.DamagedStore:
             cat = None
@@ -249,9 +310,37 @@ class Catalog:
             cat["rebuilt"] = True
         return cat
 
+    def _holds(self, cat: dict) -> bool:
+        """Every entry's parameters give its id (an entry edited by hand does
+        not), and every record found damaged is as it was then (one restored
+        since makes the catalogue be rebuilt, and it is listed again)."""
+        from .context import digest
+
+        for eid, entry in cat["experiments"].items():
+            if not isinstance(entry, dict) or experiment_id(entry.get("params")) != eid:
+                return False
+        damaged = cat.get("damaged", {})
+        if not isinstance(damaged, dict):
+            return False
+        for rel, d in damaged.items():
+            try:
+                info = store.read_json(self.root / rel / EXPERIMENT)
+            except store.DamagedStore:
+                info = "unreadable"
+            if not isinstance(d, dict) or digest(info) != d.get("record"):
+                return False
+        return True
+
     def rebuild(self) -> dict:
-        """The catalogue from the experiments' ``experiment.json`` and their stores' attributes."""
-        exps = {}
+        """The catalogue from the experiments' ``experiment.json`` and their stores'
+        attributes. A record that cannot be trusted (``record_problem``: its
+        parameters do not give its id, or its stores were computed with other
+        values) is not an experiment of the catalogue: it is kept under
+        ``damaged`` by its folder, so that no run writes into it and no lookup
+        opens it (``_refuse_damaged``)."""
+        from .context import digest
+
+        exps, damaged = {}, {}
         candidates = [self.root / EXPERIMENT, *sorted((self.root / "experiments").glob(f"*/{EXPERIMENT}"))]
         for path in candidates:
             try:
@@ -261,11 +350,18 @@ class Catalog:
             if not info or "id" not in info:
                 continue
             folder = path.parent
-            entry = {"dir": folder.relative_to(self.root).as_posix() or ".", "params": info["params"],
+            rel = folder.relative_to(self.root).as_posix() or "."
+            stores = [(zarr_dir, store.root_attrs(zarr_dir)) for zarr_dir in experiment_stores(folder)]
+            problem = record_problem(info, [(z.relative_to(folder).as_posix(), a) for z, a in stores])
+            if problem is not None:
+                params = info.get("params") if isinstance(info.get("params"), dict) else {}
+                damaged[rel] = {"id": str(info.get("id")), "derived": experiment_id(params), "params": params,
+                                "problem": problem, "record": digest(info)}
+                continue
+            entry = {"dir": rel, "params": info["params"],
                      "created": info.get("created", ""), "updated": info.get("created", ""),
                      "feeds": {}, "stages": {}, "caches": {}}
-            for zarr_dir in sorted(folder.glob("*.zarr")) + sorted(folder.glob("feed-*/*.zarr")):
-                attrs = store.root_attrs(zarr_dir)
+            for zarr_dir, attrs in stores:
                 if not attrs or "stage" not in attrs:
                     continue
                 record = {"key": attrs.get("input_key"), "complete": bool(attrs.get("complete", True)),
@@ -278,7 +374,7 @@ class Catalog:
                     entry["stages"][attrs["stage"]] = record
             exps[info["id"]] = entry
         caches = {p.relative_to(self.root).as_posix(): _size(p) for p in sorted(self.root.glob("cache/*/*.zarr"))}
-        return {"format": FORMAT, "experiments": exps, "caches": caches}
+        return {"format": FORMAT, "experiments": exps, "caches": caches, **({"damaged": damaged} if damaged else {})}
 
     def write(self, cat: dict) -> None:
         cat = {k: v for k, v in cat.items() if k != "rebuilt"}
@@ -311,13 +407,14 @@ class Catalog:
                 if cat.get("rebuilt"):
                     self.write(cat)
                 return eid, self.root / exps[eid]["dir"], exps[eid]
+            _refuse_damaged(self.root, cat, eid)
             defaults = default_params(cat, run_params=params if own_defaults else None)
             adopted = self._adopt(exps, eid, params, defaults)
             if adopted is not None:
                 self.write(cat)
                 return eid, adopted, exps[eid]
             diff = differing(params, defaults)
-            taken = {e["dir"] for e in exps.values()}
+            taken = {e["dir"] for e in exps.values()} | set(cat.get("damaged", {}))
             if not diff and "." not in taken and not (self.root / EXPERIMENT).exists():
                 rel = "."
             else:
@@ -376,6 +473,18 @@ class Catalog:
             entry["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S")
 
 
+def _refuse_damaged(root: Path, cat: dict, eid: str | None = None, params: dict | None = None) -> None:
+    """Refuse (``store.DamagedStore`` naming the folder and what is wrong) when
+    a record the catalogue found damaged may be the experiment ``eid`` (its
+    recorded id or the one its parameters give) or match ``params``."""
+    for rel, d in sorted(cat.get("damaged", {}).items()):
+        recorded = d.get("params") or {}
+        if eid is not None and eid in (d.get("id"), d.get("derived")):
+            raise _damaged_error(root, rel, d)
+        if params is not None and all(_same(recorded.get(k), v) for k, v in params.items()):
+            raise _damaged_error(root, rel, d)
+
+
 def _size(path: Path) -> int:
     try:
         man = store.read_manifest(path)
@@ -421,7 +530,8 @@ def table(root=None):
 
 def listing(root=None) -> tuple[list[dict], dict]:
     """The rows of ``table`` (dicts) and its attributes (``root``, ``rebuilt``,
-    ``total_bytes``), without pandas (the index a run writes at its end)."""
+    ``total_bytes``, ``damaged``: {folder: problem} of the records that cannot
+    be trusted, ``record_problem``), without pandas (the index a run writes at its end)."""
     root = find_root(root)
     cat = Catalog(root).read()
     defaults = default_params(cat)
@@ -447,7 +557,9 @@ def listing(root=None) -> tuple[list[dict], dict]:
                 "size_mb": sum(r.get("bytes", 0) for r in stages.values()) / 1e6,
                 "updated": e.get("updated", ""),
             })
-    return rows, {"root": str(root), "rebuilt": bool(cat.get("rebuilt")), "total_bytes": total_size(root, cat)}
+    damaged = {str(root / rel): d["problem"] for rel, d in sorted(cat.get("damaged", {}).items())}
+    return rows, {"root": str(root), "rebuilt": bool(cat.get("rebuilt")), "total_bytes": total_size(root, cat),
+                  "damaged": damaged}
 
 
 def total_size(root: Path, cat: dict) -> int:
@@ -463,10 +575,12 @@ def select(root, params: dict) -> tuple[str, dict]:
     """(id, entry) of the one experiment matching ``params`` ({dotted key:
     value}): the experiment of the defaults with those values if it exists,
     else the only one whose parameters match them; refuses naming the
-    parameters that tell several matches apart, or listing what exists."""
+    parameters that tell several matches apart, or listing what exists; refuses
+    naming the folder when a record that cannot be trusted may be the one
+    (``_refuse_damaged``)."""
     cat = Catalog(root).read()
     exps = cat["experiments"]
-    if not exps:
+    if not exps and not cat.get("damaged"):
         raise FileNotFoundError(f"no experiment in the store {root}: run `python -m pipeline` first")
     defaults = default_params(cat)
     unknown = [k for k in params if k not in defaults]
@@ -477,6 +591,7 @@ def select(root, params: dict) -> tuple[str, dict]:
     eid = experiment_id(target)
     if eid in exps:
         return eid, exps[eid]
+    _refuse_damaged(root, cat, eid, params)
     matches = {i: e for i, e in exps.items() if all(_same(e["params"].get(k), v) for k, v in params.items())}
     if len(matches) == 1:  # no experiment has the defaults for the keys not given: the only one that matches
         import warnings
@@ -540,15 +655,30 @@ def path_in(root: Path, entry: dict, name: str, feed: float | None, study: str |
 def load(dataset: str, /, feed: float | None = None, root=None, name: str | None = None, **params):
     """Open one dataset of one experiment (lazily, after checking the store is whole);
     ``load("study", name=...)``: a study of the experiment."""
-    import xarray as xr
-
     root = find_root(root)
     _, entry = select(root, params)
     path = path_in(root, entry, dataset, feed, study=name)
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist: run `python -m pipeline` first")
+    return _open(root, entry, path)
+
+
+def _open(root: Path, entry: dict, path: Path):
+    """A store of an experiment, verified whole; one of its own folder
+    (``experiment_stores``: not a shared cache) also computed with the
+    experiment's parameters (its ``config``), else ``store.DamagedStore``
+    naming the keys."""
+    import xarray as xr
+
     store.verify(path)
-    return xr.open_zarr(path, consolidated=None)
+    ds = xr.open_zarr(path, consolidated=None)
+    if Path(path) in experiment_stores(root / entry["dir"]):
+        wrong = config_mismatch(entry["params"], ds.attrs)
+        if wrong:
+            raise store.DamagedStore(path, "zarr.json", "computed with " + ", ".join(
+                f"{k}={_text(theirs)}" for k, _, theirs in wrong) + f", but its experiment ({root / entry['dir']}) "
+                "records " + ", ".join(f"{k}={_text(mine)}" for k, mine, _ in wrong) + "; not opened")
+    return ds
 
 
 def stack(name: str, along: str, feed: float | None = None, root=None, variables=None, **params):
@@ -564,6 +694,7 @@ def stack(name: str, along: str, feed: float | None = None, root=None, variables
         raise ValueError(f"along={along!r}: not a parameter of the experiments (e.g. cutting.ks, joint.preload)")
     members = [(e["params"][along], e) for e in cat["experiments"].values()
                if all(_same(e["params"].get(k), v) for k, v in params.items())]
+    _refuse_damaged(root, cat, params=params)
     if not members:
         raise FileNotFoundError(f"no experiments with {describe(params)} in {root}")
     varying = sorted({k for _, e in members for k, v in e["params"].items() if k != along
@@ -576,9 +707,7 @@ def stack(name: str, along: str, feed: float | None = None, root=None, variables
         raise ValueError(f"several experiments have the same {along}; fix the parameters that tell them apart")
     parts = []
     for value, entry in sorted(members, key=lambda m: m[0]):
-        path = path_in(root, entry, name, feed)
-        store.verify(path)
-        ds = xr.open_zarr(path, consolidated=None)
+        ds = _open(root, entry, path_in(root, entry, name, feed))
         if variables is not None:
             ds = ds[list(variables)]
         parts.append(ds.expand_dims({along.split(".")[-1]: [value]}))

@@ -5,6 +5,8 @@ as URLs."""
 from __future__ import annotations
 
 import json
+import re
+import shutil
 import subprocess
 import sys
 
@@ -349,6 +351,72 @@ def test_records_are_written_under_the_in_use_lock_and_a_gc_keeps_the_caches_a_r
     assert not other_lobes.exists()  # the removed experiment's own cache went with it
     log = json.loads((root / entry["dir"] / "feed-0.04" / "stages.json").read_text())
     assert set(log) == {"linearize", "lobes"}
+
+
+def test_a_record_whose_parameters_do_not_give_its_id_is_never_trusted(tmp_path):
+    """experiment.json edited by hand (cutting.ks 3500 -> 2000) and the catalogue
+    deleted: the rebuilt catalogue leaves it out, `check` names the folder and
+    the key, `load` and a run refuse naming the folder (never the ks = 3500
+    data under ks = 2000), and it is listed again once restored. An edited
+    catalogue entry is rebuilt from the records."""
+    from pipeline.experiment_store import CATALOG, EXPERIMENT
+    from pipeline.store import DamagedStore
+
+    root = tmp_path / "data"
+    base = [f"store.root={root}", *QUICK, "stage=slop"]
+    quiet(make_cfg(*base))
+    folder = context(make_cfg(*base)).experiment_dir
+    record = folder / EXPERIMENT
+    original = record.read_text()
+    info = json.loads(original)
+    assert info["params"]["cutting.ks"] == 3500.0
+    record.write_text(json.dumps({**info, "params": {**info["params"], "cutting.ks": 2000.0}}))
+    (root / CATALOG).unlink()
+    got = pipeline.experiments(root=root)
+    assert len(got) == 0 and list(got.attrs["damaged"]) == [str(folder)]
+    checked = cli("check", str(root))
+    assert checked.returncode == 1, checked.stdout
+    assert f"experiment folder {folder}: its parameters give the id" in checked.stdout
+    assert "cutting.ks is 2000 in it, 3500 in the configuration feed-0.04/slop.zarr" in checked.stdout
+    grids = {"grid.spindle_speed.step": 60, "grid.chip_width.step": 0.25, "lobes.df": 1}
+    for params in ({"cutting.ks": 2000}, {**grids, "cutting.ks": 2000}, grids):
+        with pytest.raises(DamagedStore, match=rf"{re.escape(str(folder))} is damaged: experiment.json: .*cutting.ks is 2000"):
+            pipeline.load("slop", feed=0.04, root=root, **params)
+    with pytest.raises(DamagedStore, match=re.escape(str(folder))):
+        pipeline.stack("slop", along="cutting.ks", feed=0.04, root=root)
+    files = sorted(p for p in root.rglob("*") if ".lock" not in p.name)
+    for ks in ("3500", "2000"):  # the record's own id, and the id its parameters give
+        with pytest.raises(DamagedStore, match=re.escape(str(folder))):
+            quiet(make_cfg(*base, f"cutting.ks={ks}"))
+    assert sorted(p for p in root.rglob("*") if ".lock" not in p.name) == files
+    assert record.read_text() != original
+    listing = cli("list", "--root", str(root))
+    assert listing.returncode == 0 and f"not listed: {folder}: its parameters give the id" in listing.stdout
+    # another experiment writes the catalogue (with the damaged record in it); restored, it is found again
+    quiet(make_cfg(*base, "cutting.ks=3000"))
+    assert "damaged" in json.loads((root / CATALOG).read_text())
+    record.write_text(original)
+    assert sorted(pipeline.experiments(root=root)["cutting.ks"].fillna(3500.0)) == [3000.0, 3500.0]
+    assert "ks: 3500.0" in pipeline.load("slop", feed=0.04, root=root, **grids, **{"cutting.ks": 3500}).attrs["config"]
+    assert cli("check", str(root)).returncode == 0
+    # an edited catalogue entry is not believed: the catalogue is rebuilt from the records
+    quiet(make_cfg(*base))
+    cat = json.loads((root / CATALOG).read_text())
+    eid = info["id"]
+    cat["experiments"][eid]["params"]["cutting.ks"] = 2000.0
+    (root / CATALOG).write_text(json.dumps(cat))
+    checked = cli("check", str(root))
+    assert checked.returncode == 1 and f"experiment {eid} ({cat['experiments'][eid]['dir']}): its parameters" \
+        in checked.stdout
+    got = pipeline.experiments(root=root)
+    assert got.attrs["rebuilt"] and sorted(got["cutting.ks"].fillna(3500.0)) == [3000.0, 3500.0]
+    # a dataset computed with other parameters than its experiment's is refused by load
+    other = context(make_cfg(*base, "cutting.ks=3000")).experiment_dir
+    shutil.rmtree(other / "feed-0.04" / "slop.zarr")
+    shutil.copytree(folder / "feed-0.04" / "slop.zarr", other / "feed-0.04" / "slop.zarr")
+    with pytest.raises(DamagedStore, match=r"computed with cutting.ks=3500, but its experiment .* records "
+                                           r"cutting.ks=3000"):
+        pipeline.load("slop", feed=0.04, root=root, **grids, **{"cutting.ks": 3000})
 
 
 def test_a_catalogue_of_another_shape_is_rebuilt_when_an_experiment_is_found(tmp_path):
