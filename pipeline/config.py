@@ -1,8 +1,10 @@
 """Configuration schema and the checks of its values.
 
 The schema (dataclasses registered with Hydra's ConfigStore) gives every key
-its type, so Hydra refuses a value of the wrong type (``feed=abc``) before
-anything runs; ``check_keys`` refuses keys outside the schema, also those
+its type; ``wrong_override_types`` refuses a command-line value of the wrong
+type (``feed=abc``, every value of a multirun's sweep) before Hydra composes,
+with OmegaConf's own check and a ``ConfigError`` naming the key, the value and
+the type (Hydra's refusal would exit 1, with several lines); ``check_keys`` refuses keys outside the schema, also those
 added with ``+key=value``. The values themselves live in the YAML files under
 ``conf/``. ``check_values`` checks ranges (every element of a list like a
 scalar) and raises ``ConfigError`` naming the key and what is allowed.
@@ -19,7 +21,7 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import MISSING as _NO_DEFAULT, dataclass, field, fields, is_dataclass
+from dataclasses import MISSING as _NO_DEFAULT, dataclass, field, fields, is_dataclass, make_dataclass
 from pathlib import Path
 from typing import Any, Optional
 
@@ -250,19 +252,11 @@ def unknown_override_keys(overrides: list[str]) -> list[tuple[str, str]]:
     has it."""
     import difflib
 
-    import yaml
-
     from .physics.joints import LAWS
 
     allowed = _schema_of(OmegaConf.create({}))
     groups = {p.name for p in CONF_DIR.iterdir() if p.is_dir()}
-    law = None
-    for item in overrides:  # the joint law of this run: joint=NAME, else the default of config.yaml
-        if item.split("=", 1)[0].lstrip("+~") == "joint" and "=" in item:
-            law = item.split("=", 1)[1].strip()
-    if law is None:
-        defaults = yaml.safe_load((CONF_DIR / "config.yaml").read_text()).get("defaults", [])
-        law = next((d["joint"] for d in defaults if isinstance(d, dict) and "joint" in d), "hertz")
+    law = _law_of(overrides)
     out = []
     for item in overrides:
         key = item.lstrip("+~").split("=", 1)[0].strip()
@@ -290,6 +284,110 @@ def unknown_override_keys(overrides: list[str]) -> list[tuple[str, str]]:
             near = difflib.get_close_matches(key, _flat_keys(allowed) + sorted(groups), n=1)
             out.append((key, f"did you mean {near[0]}?" if near else ""))
     return out
+
+
+def _law_of(overrides: list[str]) -> str:
+    """The joint law of a command line: ``joint=NAME``, else the default of config.yaml."""
+    import yaml
+
+    law = None
+    for item in overrides:
+        if item.split("=", 1)[0].lstrip("+~") == "joint" and "=" in item:
+            law = item.split("=", 1)[1].strip()
+    if law is None:
+        defaults = yaml.safe_load((CONF_DIR / "config.yaml").read_text()).get("defaults", [])
+        law = next((d["joint"] for d in defaults if isinstance(d, dict) and "joint" in d), "hertz")
+    return law
+
+
+def wrong_override_types(overrides: list[str]) -> list[str]:
+    """A refusal (one line each) for every command-line value of the wrong type
+    (``feed=abc``, ``feed=[0.04,0.08]``, ``timedomain.chunk=1.5``), read
+    before Hydra composes: each override is parsed by Hydra's parser and every
+    value it stands for (each of a multirun's sweep ``feed=0.04,abc``) is set
+    into the typed schema (the run's joint law's for ``joint.*``) as Hydra
+    sets it (``OmegaConf.update(..., merge=True)``); OmegaConf's
+    ``ValidationError`` becomes ``key=value: expected TYPE (OmegaConf's
+    message)``. Anything else (a syntax error, an unknown key, a group's
+    option) is left to the other checks and to Hydra."""
+    import typing
+
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException, ValidationError
+
+    from .physics.joints import LAWS
+
+    law = _law_of(overrides)
+    groups = {p.name for p in CONF_DIR.iterdir() if p.is_dir()}
+    parser = OverridesParser.create()
+    hints, typed, out = typing.get_type_hints(Config), {}, []
+    for item in overrides:
+        try:
+            override, = parser.parse_overrides([item])
+        except HydraException:
+            continue
+        key = override.key_or_group
+        if (override.is_delete() or override.package is not None or key in groups or key.startswith("hydra")
+                or key.split(".")[:2] == ["study", "parameters"]):
+            continue
+        try:
+            values = list(override.sweep_iterator()) if override.is_sweep_override() else [override.value()]
+        except HydraException:  # a sweep that is not a list of values (an interval): the sweeper's
+            continue
+        top = key.split(".")[0]
+        if top not in typed:  # the schema of this top-level key alone (all of Config's: 20 ms a command line)
+            kind = (LAWS[law].Config if law in LAWS else Any) if top == "joint" else hints.get(top)
+            if kind is None:
+                continue
+            typed[top] = OmegaConf.structured(make_dataclass("Schema", [(top, kind, field(
+                default_factory=kind) if is_dataclass(kind) else field(default=MISSING))]))
+        for value in values:
+            try:
+                OmegaConf.update(typed[top], key, value, merge=True,
+                                 force_add=override.is_add() or override.is_force_add())
+            except ValidationError as exc:
+                given = override.get_value_element_as_str() if not override.is_sweep_override() else value
+                expected = _expected_type(key, law)
+                sweep = f" (a value of the multirun {item})" if override.is_sweep_override() else ""
+                out.append(f"{key}={given}{sweep}: {'expected ' + expected if expected else 'wrong type'} "
+                           f"({exc.msg.splitlines()[0].rstrip('.')}; README: command-line keys)")
+                break
+            except OmegaConfBaseException:  # not a type error (a key not in the schema): Hydra reports it
+                break
+    return out
+
+
+def _expected_type(key: str, law: str) -> str | None:
+    """The schema's type of a dotted key, in words (None when not in the schema)."""
+    import typing
+
+    from .physics.joints import LAWS
+
+    def words(t) -> str:
+        args = [a for a in typing.get_args(t) if a is not type(None)]
+        if typing.get_origin(t) is typing.Union:
+            return " or ".join(words(a) for a in args) + " or null"
+        if typing.get_origin(t) in (list, typing.List):
+            return "a list of " + ({float: "floats", int: "integers", bool: "booleans", str: "strings"}.get(
+                args[0], "values") if args else "values")
+        if is_dataclass(t):
+            return f"a group of {', '.join(f.name for f in fields(t))}"
+        return {float: "a float", int: "an integer", bool: "true or false", str: "a string"}.get(t, "any value")
+
+    hint, dc = None, Config
+    for part in key.split("."):
+        if dc is None:
+            return None
+        if dc is Config and part == "joint":
+            hint = LAWS[law].Config if law in LAWS else Any
+        else:
+            hints = typing.get_type_hints(dc)
+            if part not in hints:
+                return None
+            hint = hints[part]
+        dc = hint if is_dataclass(hint) else None
+    return words(hint)
 
 
 def _flat_keys(tree: dict, prefix="") -> list[str]:

@@ -186,6 +186,39 @@ def test_keys_of_another_law_or_outside_the_schema_are_refused_on_the_command_li
     assert not root.exists()
 
 
+@pytest.mark.parametrize("args,needle", [
+    (["feed=abc"], "feed=abc: expected a float (Value 'abc' of type 'str' could not be converted to Float"),
+    (["feed=[0.04,0.08]"], "feed=[0.04,0.08]: expected a float (Value '[0.04, 0.08]' of type 'list' could not"),
+    (["timedomain.chunk=1.5"], "timedomain.chunk=1.5: expected an integer (Value '1.5' of type 'float'"),
+    (["figures.feeds=abc"], "figures.feeds=abc: expected a list of floats (Invalid value assigned"),
+    (["alone=maybe"], "alone=maybe: expected true or false"),
+    (["joint.preload=x"], "joint.preload=x: expected a float"),  # the law's own schema
+    (["robust.revolutions=abc"], "robust.revolutions=abc: expected a float or null"),
+    (["-m", "feed=0.04,abc"], "feed=abc (a value of the multirun feed=0.04,abc): expected a float"),
+    (["-m", "cutting.ks=2000,3000", "structure.mass=choice(85,x)"], "structure.mass=x (a value of the multirun"),
+])
+def test_a_value_of_the_wrong_type_is_refused_with_exit_2_naming_key_value_and_type(tmp_path, args, needle):
+    """README: a value of the wrong type exits 2, in one line (Hydra's own refusal
+    exits 1); in a multirun before any job runs (the 0.04 job is not run)."""
+    proc, root = cli(tmp_path, "stage=linearize", *args)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.startswith("error: ") and proc.stderr.count("\n") == 1, proc.stderr
+    assert needle in proc.stderr
+    assert not root.exists()
+
+
+def test_values_of_the_right_type_pass_the_type_check():
+    from pipeline.config import wrong_override_types
+
+    for args in (["feed=1"], ["feed=0.04,0.08"], ["feed=range(0.02,0.1,0.02)"], ["feed=${oc.env:NOPE,0.04}"],
+                 ["figures.feeds=[0.02,1]"], ["figures.feeds=[]"], ["robust.revolutions=null"],
+                 ["grid.spindle_speed={start:1,stop:2,step:1}"], ["structure.mass='85'"], ["joint=linear"],
+                 ["joint=tabulated", "joint.table=x.csv", "joint.mirror=true"], ["cutting=grooving"],
+                 ["study=preload", "study.parameters.foo=[1,2]"], ["~figures.feeds"], ["feed=interval(0.01,0.1)"],
+                 ["hydra.job.chdir=true"], ["fed=0.1"], ["feed=[0.04"]):
+        assert wrong_override_types(args) == [], args
+
+
 def test_a_solver_failure_names_the_model_not_a_traceback(tmp_path):
     """A table whose force saturates has no equilibrium above its top force: a clear error."""
     table = tmp_path / "flat.csv"
