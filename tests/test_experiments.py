@@ -378,7 +378,8 @@ def test_a_record_whose_parameters_do_not_give_its_id_is_never_trusted(tmp_path)
     assert checked.returncode == 1, checked.stdout
     assert f"experiment folder {folder}: its parameters give the id" in checked.stdout
     assert "cutting.ks is 2000 in it, 3500 in the configuration feed-0.04/slop.zarr" in checked.stdout
-    grids = {"grid.spindle_speed.step": 60, "grid.chip_width.step": 0.25, "lobes.df": 1}
+    grids = {"grid.spindle_speed.step": 60.0, "grid.chip_width.step": 0.25, "lobes.df": 1.0, "impact.length": 0.5,
+             "timedomain.spindle_speed.step": 750.0, "timedomain.chip_width.step": 1.5, "timedomain.dt": 2e-4}
     for params in ({"cutting.ks": 2000}, {**grids, "cutting.ks": 2000}, grids):
         with pytest.raises(DamagedStore, match=rf"{re.escape(str(folder))} is damaged: experiment.json: .*cutting.ks is 2000"):
             pipeline.load("slop", feed=0.04, root=root, **params)
@@ -397,7 +398,7 @@ def test_a_record_whose_parameters_do_not_give_its_id_is_never_trusted(tmp_path)
     assert "damaged" in json.loads((root / CATALOG).read_text())
     record.write_text(original)
     assert sorted(pipeline.experiments(root=root)["cutting.ks"].fillna(3500.0)) == [3000.0, 3500.0]
-    assert "ks: 3500.0" in pipeline.load("slop", feed=0.04, root=root, **grids, **{"cutting.ks": 3500}).attrs["config"]
+    assert "ks: 3500.0" in pipeline.load("slop", feed=0.04, root=root, **grids, **{"cutting.ks": 3500.0}).attrs["config"]
     assert cli("check", str(root)).returncode == 0
     # an edited catalogue entry is not believed: the catalogue is rebuilt from the records
     quiet(make_cfg(*base))
@@ -416,7 +417,7 @@ def test_a_record_whose_parameters_do_not_give_its_id_is_never_trusted(tmp_path)
     shutil.copytree(folder / "feed-0.04" / "slop.zarr", other / "feed-0.04" / "slop.zarr")
     with pytest.raises(DamagedStore, match=r"computed with cutting.ks=3500, but its experiment .* records "
                                            r"cutting.ks=3000"):
-        pipeline.load("slop", feed=0.04, root=root, **grids, **{"cutting.ks": 3000})
+        pipeline.load("slop", feed=0.04, root=root, **grids, **{"cutting.ks": 3000.0})
 
 
 def test_a_catalogue_of_another_shape_is_rebuilt_when_an_experiment_is_found(tmp_path):
