@@ -51,7 +51,10 @@ def compute(ctx: Context, td: xr.Dataset) -> xr.Dataset:
     frac = cmp.fractions(codes)
     b_slop = s.b_crit.values
     b_td = smallest_unstable(chip, td_stable)
-    distance = b_slop - b_td
+    # a boundary at the grid's first chip width is unstable already there: it lies at or below it, so its
+    # distance to the other is not measured (two of them would read as a perfect 0 mm)
+    below = (b_slop == chip[0]) | (b_td == chip[0])
+    distance = np.where(below, np.nan, b_slop - b_td)
     both = codes == cmp.BOTH_UNSTABLE
     f_err = np.where(both, s.chatter_frequency.values - td.chatter_frequency.values, np.nan)
     g = ("chip_width", "spindle_speed")
@@ -69,12 +72,13 @@ def compute(ctx: Context, td: xr.Dataset) -> xr.Dataset:
                                           "time-domain boundary: smallest unstable chip width"),
             "boundary_distance": variable(("spindle_speed",), distance, "mm",
                                           "SLOP boundary minus time-domain boundary (negative: SLOP conservative; "
-                                          "NaN where either has no unstable width in range)"),
+                                          "NaN where either has no unstable width in range or is unstable "
+                                          "already at the first chip width, its boundary below the grid)"),
         },
         coords={"chip_width": td.chip_width.variable, "spindle_speed": td.spindle_speed.variable},
     )
     ok = np.isfinite(distance)
-    one_sided = int(np.sum(np.isfinite(b_slop) != np.isfinite(b_td)))  # a boundary in range for one only
+    one_sided = int(np.sum((np.isfinite(b_slop) != np.isfinite(b_td)) & ~below))  # in range for one only
     ds.attrs.update({f"fraction_{k}": v_ for k, v_ in frac.items()})
     ds.attrs.update({
         "agreement_fraction": frac["both_stable"] + frac["both_unstable"],
@@ -82,6 +86,7 @@ def compute(ctx: Context, td: xr.Dataset) -> xr.Dataset:
         "mean_boundary_distance_mm": float(np.mean(distance[ok])) if ok.any() else float("nan"),
         "speeds_with_both_boundaries": int(ok.sum()),
         "speeds_with_one_boundary": one_sided,
+        "speeds_with_a_boundary_below_the_grid": int(below.sum()),
         "median_abs_frequency_error_hz": float(np.nanmedian(np.abs(f_err))) if both.any() else float("nan"),
         "mean_abs_frequency_error_hz": float(np.nanmean(np.abs(f_err))) if both.any() else float("nan"),
     })
@@ -113,8 +118,11 @@ def summary(ds) -> str:
             f"SLOP-only unstable {a['fraction_slop_only_unstable']:.1%}, "
             f"time-domain-only unstable {a['fraction_timedomain_only_unstable']:.1%}; "
             f"mean |boundary distance| {a['mean_abs_boundary_distance_mm']:.3f} mm over "
-            f"{a['speeds_with_both_boundaries']} speeds ({a['speeds_with_one_boundary']} with one boundary only), "
-            f"median |frequency error| {a['median_abs_frequency_error_hz']:.1f} Hz")
+            f"{a['speeds_with_both_boundaries']} speeds ({a['speeds_with_one_boundary']} with one boundary only"
+            + (f", {a['speeds_with_a_boundary_below_the_grid']} with one at the first chip width "
+               f"{float(ds.chip_width[0]):g} mm, below the grid: not measured"
+               if a.get("speeds_with_a_boundary_below_the_grid") else "")
+            + f"), median |frequency error| {a['median_abs_frequency_error_hz']:.1f} Hz")
 
 
 def run(ctx: Context) -> StageResult:

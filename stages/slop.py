@@ -24,16 +24,32 @@ def headline(ds) -> dict:
             "min_b_crit_mm": float(np.nanmin(b)) if np.isfinite(b).any() else float("nan")}
 
 
+def below_grid(ds) -> int:
+    """Speeds unstable already at the map's first chip width: b_crit there is
+    that width, an upper bound of the limit, which lies below the grid."""
+    return int(np.sum(ds.b_crit.values == float(ds.chip_width.values[0])))
+
+
 def summary(ctx: Context, ds, note="") -> str:
     h = headline(ds)
+    chip = ds.chip_width.values
+    limit = (f"min b_crit {h['min_b_crit_mm']:.3g} mm" if np.isfinite(h["min_b_crit_mm"])
+             else f"no unstable cut up to {float(chip[-1]):g} mm")
+    n_below = below_grid(ds)
+    if n_below:
+        limit += (f" (unstable already at the first chip width {float(chip[0]):g} mm at {n_below} of "
+                  f"{ds.sizes['spindle_speed']} speeds: there the limit lies below the grid; lower "
+                  "grid.chip_width.start to find it)")
     return (f"feed {ctx.feed:g} mm/rev: {ds.sizes['chip_width']} x {ds.sizes['spindle_speed']} cuts, "
-            f"{h['unstable_share']:.1%} unstable, min b_crit {h['min_b_crit_mm']:.3g} mm{note}")
+            f"{h['unstable_share']:.1%} unstable, {limit}{note}")
 
 
 def export_csv(ds, path):
     """b_crit and linear_b_lim per speed as CSV (mm, rpm), for spreadsheets."""
-    lines = ["# SLOP limits at feed %g mm/rev; b_crit: smallest unstable chip width (empty: none in range)"
-             % float(ds.attrs["feed"]), "spindle_speed_rpm,b_crit_mm,linear_b_lim_mm"]
+    first = float(ds.chip_width.values[0])
+    lines = ["# SLOP limits at feed %g mm/rev; b_crit: smallest unstable chip width (empty: none in range; "
+             "%g, the first chip width of the map: unstable already there, the limit lies below the grid)"
+             % (float(ds.attrs["feed"]), first), "spindle_speed_rpm,b_crit_mm,linear_b_lim_mm"]
     for n, b, lin in zip(ds.spindle_speed.values, ds.b_crit.values, ds.linear_b_lim.values):
         lines.append(f"{n:g},{'' if np.isnan(b) else f'{b:g}'},{'' if not np.isfinite(lin) else f'{lin:.6g}'}")
     return store.write_text(path, "\n".join(lines) + "\n")

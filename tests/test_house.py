@@ -327,13 +327,20 @@ def test_a_three_dof_structure_linearizes_and_has_lobes_but_the_integrator_refus
 BASELINE = [*SMALL, *SWEEP_GRID, "timedomain.dt=1e-4"]
 
 
-def test_results_are_bit_identical_to_the_code_before(tmp_path):
+def test_results_are_bit_identical_to_the_code_before(tmp_path, monkeypatch):
     """Every value of every store of a small default-like run at feeds 0.04 and 0.16 equals the
     hashes recorded by the code before the restructuring, except ``cut_load``: it is now
     computed in SI (u Ks b h in Pa m m instead of MPa mm mm) and differs in its last bit in
-    about half the chip widths; no other stored value changes."""
+    about half the chip widths; no other stored value changes. The lobes' refinement at the
+    modes (physics.lobes.resolving_grid, 2026-12-21) is switched off here: this run's
+    ``lobes.df`` (0.5 Hz) is coarser than it allows at the slide's least damped mode (0.128 Hz),
+    so the lobes and what follows from them differ with it, on purpose (tests/physics/test_lobes.py,
+    tests/stages/test_slop_stage.py); at the default step nothing is refined."""
+    from pipeline import surface
     from pipeline.run import run
     from store_hashes import store_hashes
+
+    monkeypatch.setattr(surface, "resolving_grid", lambda freq, fn, zeta: freq)
 
     root = tmp_path / "data"
     for feed in (0.04, 0.16):

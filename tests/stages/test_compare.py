@@ -96,6 +96,26 @@ def test_compare_stage_counts_the_flipped_cuts(cfg_factory):
         assert (store_path(cfg, "comparison").parent / "figures" / f"{fig}.png").is_file()
 
 
+
+def test_a_boundary_below_the_grid_has_no_distance(cfg_factory):
+    """Where either map is unstable already at the first chip width, its boundary lies at or
+    below the grid: the distance there is NaN and counted apart, never a perfect 0 mm (both
+    maps here are SLOP's own, so every other speed's distance is 0)."""
+    cfg = cfg_factory("stage=slop", "timedomain.spindle_speed.step=150", "timedomain.chip_width.start=2",
+                      "timedomain.chip_width.step=0.5")
+    run(cfg, echo=lambda *_: None)
+    s, _ = fake_timedomain(cfg, flip=[])
+    res = run_stages(cfg, "compare")["compare"]
+    ds = open_store(cfg, "comparison")
+    below = ds.slop_b_crit.values == 2.0
+    assert 0 < below.sum() < below.size
+    assert np.all(np.isnan(ds.boundary_distance.values[below]))
+    assert np.all(ds.boundary_distance.values[~below & np.isfinite(ds.slop_b_crit.values)] == 0.0)
+    assert ds.attrs["speeds_with_a_boundary_below_the_grid"] == int(below.sum())
+    assert ds.attrs["speeds_with_both_boundaries"] == int(np.sum(~below & np.isfinite(ds.slop_b_crit.values)))
+    assert f"{int(below.sum())} with one at the first chip width 2 mm, below the grid: not measured" in res.summary
+
+
 class _Images(HTMLParser):
     def __init__(self):
         super().__init__()

@@ -167,3 +167,24 @@ def test_slop_csv_holds_the_stores_limits_with_units_in_its_header(cfg_factory):
     # b_crit is a chip width of the grid: exact in the CSV
     chip = ds.chip_width.values
     assert all(np.isclose(chip, b, rtol=0, atol=1e-12).any() for b in df.b_crit_mm.dropna())
+
+
+def test_a_limit_below_the_grid_is_said_to_be_below_it(cfg_factory):
+    """A map whose first chip width (3 mm) is unstable already at some speeds has b_crit =
+    3 mm there: an upper bound, not the limit (the linear lobes at those speeds lie near
+    1 mm). The summary counts those speeds, the same count as the map's first row of
+    unstable cuts, and the CSV's header says what that value means."""
+    from stages import slop as slop_stage
+
+    from ..conftest import store_path
+
+    cfg = cfg_factory("grid.chip_width.start=3")
+    res = run_stages(cfg, "linearize", "lobes", "slop")["slop"]
+    ds = open_store(cfg, "slop")
+    n_below = int(np.sum(~ds.stable.values[0]))
+    assert 0 < n_below < ds.sizes["spindle_speed"]
+    assert slop_stage.below_grid(ds) == n_below
+    assert (f"unstable already at the first chip width 3 mm at {n_below} of {ds.sizes['spindle_speed']} speeds"
+            in res.summary)
+    header = store_path(cfg, "slop").with_suffix(".csv").read_text(encoding="utf-8").splitlines()[0]
+    assert "3, the first chip width of the map: unstable already there, the limit lies below the grid" in header
