@@ -191,6 +191,7 @@ stages:
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lanes.py
+      - pipeline/physics/lobes.py
       - pipeline/physics/robust.py
       - pipeline/physics/simd.py
       - pipeline/physics/static.py
@@ -296,6 +297,7 @@ stages:
       - pipeline/physics/jit.py
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
+      - pipeline/physics/lobes.py
       - pipeline/physics/simd.py
       - pipeline/physics/static.py
       - pipeline/physics/structure.py

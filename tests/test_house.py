@@ -231,7 +231,7 @@ def test_a_new_joint_law_runs_through_every_stage_without_touching_another_file(
     calm = a.stable.values
     np.testing.assert_allclose(a.max_deflection.values[calm], b.max_deflection.values[calm], rtol=1e-9)
     # and a stiffening law changes the answer (the test can fail)
-    stiff = cfg_factory("joint=cubic", "joint.k3=1e20", *sweep)
+    stiff = cfg_factory("joint=cubic", "joint.k3=1e20", "lobes.f_max=1000", *sweep)  # a mode at 626 Hz at 350 N
     run_stages(stiff, "linearize", "lobes", "slop")
     assert not np.array_equal(open_store(stiff, "slop").b_crit.values, open_store(linear, "slop").b_crit.values)
 
@@ -311,7 +311,7 @@ def test_a_three_dof_structure_linearizes_and_has_lobes_but_the_integrator_refus
     m = Model(structure=Chain3(), law=LinearJoint(k=4e7), cutting=Cutting(ks=3.5e9, direction=0.5))
     lin = linearize(m, np.array([0.0, 200.0, 400.0]))
     assert lin.sizes["mode"] == 3 and lin.sizes["joint"] == 3
-    lob = lobe_diagrams(m, lin, np.linspace(20, 800, 3001), np.linspace(3000, 6000, 31))
+    lob = lobe_diagrams(m, lin, np.linspace(20, 1200, 4721), np.linspace(3000, 6000, 31))  # its modes up to 1121 Hz
     assert np.isfinite(lob.b_lim.values).any()
     slop = slop_map(m, lob, 0.04e-3, np.linspace(0.5, 5, 10), 0.0)
     assert slop.stable.dtype == bool
