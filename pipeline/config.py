@@ -645,6 +645,8 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
     for key in ("robust.width_margin", "robust.speed_margin"):
         if not 0 <= _num(cfg, key) < 1:
             raise ConfigError(f"{key}={_num(cfg, key):g}: must be in [0, 1) (relative)")
+    if "robust" in stages:
+        margins_resolved(cfg, "timedomain", "the robust stage's recommended cuts")
     if cfg.robust.revolutions is not None:
         _within("robust.revolutions", _num(cfg, "robust.revolutions"), *REVOLUTIONS_RANGE, "revolutions",
                 "at least the first revolution and two 5-revolution windows of the criterion; or null: "
@@ -657,6 +659,37 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
         import importlib  # name, so that only the study stage's code depends on it: dvc.yaml's deps)
 
         importlib.import_module("pipeline.study").check(cfg)
+
+
+
+def margins_resolved(cfg: DictConfig, grid: str, what: str) -> None:
+    """Refuse a grid (``grid``.chip_width, ``grid``.spindle_speed) on which no cut
+    could keep the margins (``physics.robust.safe_with_margins``): its range is
+    narrower than the margin box, or its step coarser than the margin at every
+    cut whose box fits. ``what`` the margins are for."""
+    from .physics.robust import margin_fits, margin_steps
+
+    w, s = _num(cfg, "robust.width_margin"), _num(cfg, "robust.speed_margin")
+    b, n = grid_values(cfg[grid].chip_width), grid_values(cfg[grid].spindle_speed)
+    fits_b, fits_n = margin_fits(b, n, w, s)
+    db, dn = margin_steps(b, n, w, s)
+    problems = []
+    for fits, key, vals, margin, step, unit, box in (
+            (fits_b, "chip_width", b, "robust.width_margin", db, "mm", f"b to {1 + w:g} b"),
+            (fits_n, "spindle_speed", n, "robust.speed_margin", dn, "rpm", f"n +- {s:.3g} n")):
+        if fits.any():
+            continue
+        m = w if key == "chip_width" else s
+        if vals.size < 2 or vals[-1] / vals[0] < ((1 + w) if key == "chip_width" else (1 + s) / (1 - s)):
+            problems.append(f"{grid}.{key} ({vals[0]:g}-{vals[-1]:g} {unit}) is narrower than the margin box of "
+                            f"{margin}={m:g} ({box}): widen the range")
+        else:
+            problems.append(f"{grid}.{key}.step={float(cfg[grid][key].step):g} {unit} is coarser than {margin}={m:g} "
+                            f"at every cut whose box ({box}) fits the grid: the box would hold no neighbour, "
+                            f"nothing of the drift it promises would be checked; allowed: {grid}.{key}.step <= "
+                            f"{step:.4g} {unit} (or a larger {margin}, or {margin}=0 for no margin)")
+    if problems:
+        raise ConfigError(f"no cut of the grid can keep the margins of {what}: " + "; ".join(problems))
 
 
 def grid_values(rng) -> np.ndarray:

@@ -84,7 +84,8 @@ def robust_section(ctx: Context, attrs: dict) -> dict:
         for k, rec in enumerate(pd.read_csv(csv, comment="#").itertuples()):
             rows.append((("best cut" if k == 0 else f"best in the pocket {rec.pocket_rpm} rpm"),
                          f"{rec.chip_width_mm:g} mm at {rec.spindle_speed_rpm:g} rpm, {rec.removal_rate_cm3_min:.0f} "
-                         f"cm3/min; SLOP alone: {rec.slop_promise_mm:g} mm ({zone[int(rec.slop_promise_zone)]}), "
+                         f"cm3/min (margins checked on {getattr(rec, 'checked_mm', '?')} mm x "
+                         f"{getattr(rec, 'checked_rpm', '?')} rpm); SLOP alone: {rec.slop_promise_mm:g} mm ({zone[int(rec.slop_promise_zone)]}), "
                          f"linear lobes: {rec.linear_promise_mm:g} mm ({zone[int(rec.linear_promise_zone)]})"))
     return {"title": "Robust stability (zones, recommended cuts with margins)", "rows": rows,
             "stale": "" if attrs.get("input_key") == ctx.key("robust") else "robust.zarr"}

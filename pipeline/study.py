@@ -422,6 +422,9 @@ def check(cfg) -> None:
                    "or define one (docs/studies.md)")
     if k not in KINDS:
         raise _err(f"study.kind={k!r}: allowed are none, {', '.join(KINDS)}")
+    from .config import margins_resolved
+
+    margins_resolved(cfg, "grid", "a study's most productive cuts")
     name = str(s.name)
     if not name or name == "none" or not all(c.isalnum() or c in "_-." for c in name) or name.startswith("."):
         raise _err(f"study.name={name!r}: the dataset's name (letters, digits, _ - .); not 'none'")

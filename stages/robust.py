@@ -10,7 +10,10 @@ feed's time-domain sweep when it exists complete with the same inputs
 
 The recommended cuts (``robust.width_margin``, ``robust.speed_margin``,
 ``cutting.workpiece_diameter``) are drawn from the stored map on every run:
-they shape no stored value, so changing them recomputes nothing.
+they shape no stored value, so changing them recomputes nothing. A cut keeps
+its margins only where the grid resolves them (``physics.robust.safe_with_margins``);
+a grid that resolves them at no cut is refused before any work
+(``pipeline.config``).
 """
 from __future__ import annotations
 
@@ -55,15 +58,17 @@ def recommendations(ctx, ds, slop_grid) -> list[dict]:
     chip = ds.chip_width.values
     speeds = ds.spindle_speed.values
     zone = ds.zone.values
-    safe = rb.safe_with_margins(zone == rb.ROBUST, chip, speeds, float(cfg.robust.width_margin),
-                                float(cfg.robust.speed_margin))
+    w, s = float(cfg.robust.width_margin), float(cfg.robust.speed_margin)
+    safe = rb.safe_with_margins(zone == rb.ROBUST, chip, speeds, w, s)
     rate = rb.removal_rate(mm(chip)[:, None], feed(cfg), cutting_speed(cfg, speeds)[None, :])
     out = []
     for rec in rb.recommend(safe, mm(chip), speeds, rate):
         i, j = rec["chip_width_index"], rec["spindle_speed_index"]
+        b0, b1, n0, n1 = rb.margin_box(chip, speeds, i, j, w, s)
         row = {"spindle_speed_rpm": float(speeds[j]), "chip_width_mm": float(chip[i]),
                "removal_rate_cm3_min": float(to_cm3_per_min(rec["rate"])), "pocket_rpm": f"{speeds[rec['pocket'][0]]:g}-"
-                                                                          f"{speeds[rec['pocket'][1]]:g}"}
+                                                                          f"{speeds[rec['pocket'][1]]:g}",
+               "checked_mm": f"{b0:g}-{b1:g}", "checked_rpm": f"{n0:g}-{n1:g}"}
         lin = slop_grid.linear_b_lim.values[j]
         for name, called_stable in (("slop", slop_grid.stable.values[:, j]),
                                     ("linear", chip < lin if np.isfinite(lin) else np.ones(chip.size, bool))):
@@ -75,13 +80,20 @@ def recommendations(ctx, ds, slop_grid) -> list[dict]:
     return out
 
 
-def write_csv(path, rows: list[dict], feed_mm: float) -> None:
+def margins_text(cfg) -> str:
+    """The margins a recommended cut keeps, as the stage checks them."""
+    return (f"chip width +{float(cfg.robust.width_margin):.3g}, spindle speed +-{float(cfg.robust.speed_margin):.3g} "
+            "(relative), checked on every grid cut of the box, which the grid resolves")
+
+
+def write_csv(path, rows: list[dict], feed_mm: float, margins: str) -> None:
     from pipeline import store
 
-    cols = ["spindle_speed_rpm", "chip_width_mm", "removal_rate_cm3_min", "pocket_rpm", "slop_promise_mm",
-            "slop_promise_zone", "linear_promise_mm", "linear_promise_zone"]
-    lines = [f"# recommended cuts at feed {feed_mm:g} mm/rev: robustly stable (zone 0) with the margins; first the "
-             "best, then the best of each stable pocket of speed; *_promise: the widest cut SLOP alone or the linear "
+    cols = ["spindle_speed_rpm", "chip_width_mm", "removal_rate_cm3_min", "pocket_rpm", "checked_mm", "checked_rpm",
+            "slop_promise_mm", "slop_promise_zone", "linear_promise_mm", "linear_promise_zone"]
+    lines = [f"# recommended cuts at feed {feed_mm:g} mm/rev: robustly stable (zone 0) with the margins {margins}; "
+             "first the best, then the best of each stable pocket of speed; checked_mm, checked_rpm: the grid cuts "
+             "of the margin box, all robustly stable; *_promise: the widest cut SLOP alone or the linear "
              "lobes call stable at that speed, and its zone (0 robust, 1 unsafe, 2 unstable; -1 none)",
              ",".join(cols)]
     for r in rows:
@@ -146,7 +158,7 @@ def run(ctx) -> StageResult:
     ds = xr.open_zarr(path, consolidated=True, chunks=None).load()
     recs = recommendations(ctx, ds, slop_grid)
     csv = ctx.feed_dir() / "robust.csv"
-    write_csv(csv, recs, ctx.feed)
+    write_csv(csv, recs, ctx.feed, margins_text(cfg))
     from pipeline.plotting import draw_recorded
     from pipeline.plotting.robust import RobustInputs
 
@@ -160,13 +172,18 @@ def run(ctx) -> StageResult:
             f"unstable {shares[2]:.1%} ({unsafe_of_slop:.1%} of SLOP's stable cuts are unsafe); local vs SLOP "
             f"agree {agree:.2%} ({int(differ.sum())} differ, {int((differ & ~near).sum())} of them off SLOP's boundary); "
             f"{r['computed']} cuts computed ({r['steps']:.3g} steps)")
+    w, s = float(cfg.robust.width_margin), float(cfg.robust.speed_margin)
     if best:
         text += (f"; best cut {best['chip_width_mm']:g} mm at {best['spindle_speed_rpm']:g} rpm, "
-                 f"{best['removal_rate_cm3_min']:.3g} cm3/min (SLOP alone: {best['slop_promise_mm']:g} mm, zone "
-                 f"{best['slop_promise_zone']}; linear lobes: {best['linear_promise_mm']:g} mm, zone "
-                 f"{best['linear_promise_zone']})")
+                 f"{best['removal_rate_cm3_min']:.3g} cm3/min, robustly stable with chip width +{w:.3g} and speed "
+                 f"+-{s:.3g} (grid cuts {best['checked_mm']} mm x {best['checked_rpm']} rpm checked) (SLOP alone: "
+                 f"{best['slop_promise_mm']:g} mm, zone {best['slop_promise_zone']}; linear lobes: "
+                 f"{best['linear_promise_mm']:g} mm, zone {best['linear_promise_zone']})")
+    else:
+        text += f"; no cut is robustly stable with chip width +{w:.3g} and speed +-{s:.3g} on this grid"
     numbers.update(headline)
     numbers["recommended"] = recs
+    numbers["margins"] = {"width_margin": w, "speed_margin": s, "checked": margins_text(cfg)}
     return StageResult(text + r["note"], [path, csv, *figs], numbers)
 
 

@@ -32,7 +32,10 @@ from .conftest import REPO, context, make_cfg, store_path
 #: 11 chip widths x 6 speeds over the unsafe wedge at 0.04 mm/rev, the paper's dt (2 x 2 blocks of 6)
 WEDGE = ["timedomain.spindle_speed.start=4500", "timedomain.spindle_speed.stop=5000",
          "timedomain.spindle_speed.step=100", "timedomain.chip_width.start=1.0", "timedomain.chip_width.stop=3.5",
-         "timedomain.chip_width.step=0.25", "timedomain.chunk=6", "figures.dpi=40"]
+         "timedomain.chip_width.step=0.25", "timedomain.chunk=6", "figures.dpi=40",
+         # margins this coarse grid resolves (a neighbour inside every box: 0.25 mm from 1 mm, 100 rpm from 4500);
+         # the defaults (10 %, 1 %) need steps of 0.1 mm and 45 rpm here and are refused
+         "robust.width_margin=0.25", "robust.speed_margin=0.025"]
 
 
 def quiet(cfg):
@@ -116,7 +119,10 @@ def test_margins_recommendations_and_pockets_against_brute_force():
             box_b = (b >= b[i] - 1e-12) & (b <= b[i] * 1.1 + 1e-12)
             box_n = (n >= n[j] * 0.99 - 1e-9) & (n <= n[j] * 1.01 + 1e-9)
             inside = b[i] * 1.1 <= b[-1] + 1e-12 and n[j] * 0.99 >= n[0] - 1e-9 and n[j] * 1.01 <= n[-1] + 1e-9
-            assert got[i, j] == (inside and bool(ok[np.ix_(box_b, box_n)].all())), (i, j)
+            # resolved: the next wider chip and both neighbouring speeds are in the box
+            resolved = box_b.sum() >= 2 and box_n[j - 1] and box_n[j + 1] if inside else False
+            assert got[i, j] == (inside and resolved and bool(ok[np.ix_(box_b, box_n)].all())), (i, j)
+    assert not got[b < 0.99].any() and got[b >= 1.0].any()  # 0.1 mm steps resolve 10 % from 1 mm on
     rate = rb.removal_rate(b[:, None] * 1e-3, 0.04e-3, n[None, :] * np.pi * 0.1 / 60)
     recs = rb.recommend(got, b, n, rate)
     # the best of every pocket is the best of its speeds, and the first is the best of all
@@ -128,6 +134,26 @@ def test_margins_recommendations_and_pockets_against_brute_force():
         lo, hi = rec["pocket"]
         assert rec["rate"] == np.max(np.where(got, rate, -1)[:, lo:hi + 1])
     assert [r["rate"] for r in recs] == sorted((r["rate"] for r in recs), reverse=True)
+
+
+def test_a_margin_the_grid_does_not_resolve_is_not_claimed():
+    """The reported case: 60 rpm steps at 4400-4700 rpm hold only the cut's own
+    speed in its +-1 % box (4415-4505 rpm at 4460 rpm), so the unsafe cuts a finer
+    grid finds at 4480-4500 rpm went unchecked. Such a box is not counted: the
+    grid must put a neighbour inside each edge the box covers."""
+    b = np.arange(1.0, 3.51, 0.25)
+    ok = np.ones((b.size, 6), bool)
+    assert not rb.safe_with_margins(ok, b, np.arange(4400.0, 4701.0, 60.0), 0.1, 0.01).any()
+    n = np.arange(4400.0, 4701.0, 40.0)
+    got = rb.safe_with_margins(np.ones((b.size, n.size), bool), b, n, 0.1, 0.01)
+    # widths: 0.25 mm steps resolve +10 % from 2.5 mm, and the box fits up to 3.5 / 1.1 mm
+    assert (got.any(axis=1) == ((b >= 2.5) & (b <= 3.5 / 1.1))).all()
+    # speeds: 40 rpm resolves +-1 % (44-47 rpm) at every speed whose box fits
+    assert (got.any(axis=0) == ((n * 0.99 >= 4400) & (n * 1.01 <= n[-1]))).all()  # (4400-4680 rpm)
+    assert rb.margin_box(b, n, 6, 2, 0.1, 0.01) == (2.5, 2.75, 4440.0, 4520.0)
+    # a margin of 0 needs no neighbour: every cut of the grid keeps it
+    assert rb.safe_with_margins(np.ones((b.size, 6), bool), b, np.arange(4400.0, 4701.0, 60.0), 0.0, 0.0).all()
+    assert rb.margin_steps(b, n, 0.1, 0.01) == pytest.approx((0.35 / 1.1, 46.8 / 1.01))
 
 
 def test_speed_pockets_are_split_at_the_lobes_tips():
@@ -237,6 +263,20 @@ def test_recommended_cuts_csv_and_figures(wedge):
     i = int(np.argmin(np.abs(ds.chip_width.values - best.chip_width_mm)))
     j = int(np.argmin(np.abs(ds.spindle_speed.values - best.spindle_speed_rpm)))
     assert ds.zone.values[i, j] == 0
+    # the margins verified: the box's grid cuts, all robustly stable, with a neighbour inside each edge
+    w, sm = float(cfg.robust.width_margin), float(cfg.robust.speed_margin)
+    b0, b1 = (float(x) for x in best.checked_mm.split("-"))
+    n0, n1 = (float(x) for x in best.checked_rpm.split("-"))
+    chip, speeds = ds.chip_width.values, ds.spindle_speed.values
+    assert b0 == best.chip_width_mm < b1 <= b0 * (1 + w) + 1e-9
+    assert (1 - sm) * best.spindle_speed_rpm - 1e-9 <= n0 < best.spindle_speed_rpm < n1
+    assert n1 <= (1 + sm) * best.spindle_speed_rpm + 1e-9
+    box = ds.zone.sel(chip_width=slice(b0, b1), spindle_speed=slice(n0, n1)).values
+    assert box.shape[0] >= 2 and box.shape[1] >= 3 and (box == 0).all()
+    assert chip[chip > b1].min() > b0 * (1 + w) and speeds[speeds < n0].max() < (1 - sm) * best.spindle_speed_rpm
+    assert f"+{w:g}" in res.summary and f"+-{sm:g}" in res.summary and best.checked_rpm in res.summary
+    header = (ctx.feed_dir() / "robust.csv").read_text().splitlines()[0]
+    assert f"chip width +{w:g}, spindle speed +-{sm:g}" in header
     # removal rate b h v_c with the workpiece diameter of the configuration
     v_c = np.pi * float(cfg.cutting.workpiece_diameter) * 1e-3 * best.spindle_speed_rpm / 60
     assert best.removal_rate_cm3_min == pytest.approx(best.chip_width_mm * 1e-3 * 0.04e-3 * v_c * 6e7, rel=1e-5)
@@ -280,6 +320,26 @@ def test_bad_input_is_refused_before_any_work(tmp_path, override, key):
     root = tmp_path / "data"
     with pytest.raises(ConfigError, match=re.escape(key)):
         quiet(cfg_at(root, override))
+    assert not root.exists()
+
+
+def test_a_grid_coarser_than_the_margins_is_refused_before_any_work(tmp_path):
+    """The reported grid (60 rpm, 0.25 mm from 1 mm) with the default margins
+    (10 %, 1 %): no cut's box would hold a neighbour in speed, so no cut can
+    keep its promise; refused naming the step, the margin and the largest step."""
+    root = tmp_path / "data"
+    coarse = ["timedomain.spindle_speed.start=4400", "timedomain.spindle_speed.stop=4700",
+              "timedomain.spindle_speed.step=60", "robust.width_margin=0.1", "robust.speed_margin=0.01"]
+    with pytest.raises(ConfigError) as err:
+        quiet(cfg_at(root, *coarse))
+    msg = str(err.value)
+    assert "timedomain.spindle_speed.step=60" in msg and "robust.speed_margin=0.01" in msg
+    assert "timedomain.spindle_speed.step <= 46.53 rpm" in msg and "timedomain.chip_width" not in msg
+    # a speed range narrower than the box, and the width margin on a grid too coarse for it
+    with pytest.raises(ConfigError, match=r"timedomain\.spindle_speed \(4400-4460 rpm\) is narrower"):
+        quiet(cfg_at(root, *coarse[:2], "timedomain.spindle_speed.stop=4460", "timedomain.spindle_speed.step=10"))
+    with pytest.raises(ConfigError, match=r"timedomain\.chip_width\.step=0\.25 mm .*robust\.width_margin=0\.05"):
+        quiet(cfg_at(root, "robust.width_margin=0.05"))
     assert not root.exists()
 
 
@@ -398,15 +458,19 @@ def test_a_grid_study_uses_the_robust_map_where_the_store_has_it(wedge):
     st = xr.open_zarr(study.store_path(ctx), consolidated=True).load()
     assert st.robust_map.sel(preload=140.0).item() and not st.robust_map.sel(preload=105.0).item()
     assert np.isnan(st.robust_best_chip_width.sel(preload=105.0).item())
-    # brute force on the robust map: the widest-rate cell whose margin window (b..1.1 b, n +- 1 %) is
-    # inside the grid and robustly stable (removal rate ~ b n at one feed and diameter)
+    # brute force on the robust map: the widest-rate cell whose margin window (b..(1 + w) b, n +- s n) is
+    # inside the grid, resolved by it (a neighbour inside each edge) and robustly stable (removal rate ~ b n
+    # at one feed and diameter)
     zone, chip, speeds = ds.zone.values, ds.chip_width.values, ds.spindle_speed.values
+    w, sm = float(cfg.robust.width_margin), float(cfg.robust.speed_margin)
     best, where = -1.0, None
     for i, b in enumerate(chip):
         for j, n in enumerate(speeds):
-            rows = (chip >= b - 1e-9) & (chip <= 1.1 * b + 1e-9)
-            cols = np.abs(speeds - n) <= 0.01 * n + 1e-9
-            inside = 1.1 * b <= chip[-1] + 1e-9 and 0.99 * n >= speeds[0] - 1e-9 and 1.01 * n <= speeds[-1] + 1e-9
+            rows = (chip >= b - 1e-9) & (chip <= (1 + w) * b + 1e-9)
+            cols = np.abs(speeds - n) <= sm * n + 1e-9
+            inside = ((1 + w) * b <= chip[-1] + 1e-9 and (1 - sm) * n >= speeds[0] - 1e-9
+                      and (1 + sm) * n <= speeds[-1] + 1e-9)
+            inside = inside and rows.sum() >= 2 and cols[j - 1] and cols[j + 1]
             if inside and (zone[np.ix_(rows, cols)] == 0).all() and b * n > best:
                 best, where = b * n, (b, n)
     got = (st.robust_best_chip_width.sel(preload=140.0).item(), st.robust_best_spindle_speed.sel(preload=140.0).item())

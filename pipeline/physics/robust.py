@@ -143,28 +143,65 @@ def removal_rate(chip_width_m, feed_m: float, cutting_speed_m_s) -> np.ndarray:
     return np.asarray(chip_width_m, float) * feed_m * np.asarray(cutting_speed_m_s, float)
 
 
+def _margin_boxes(chip_width, spindle_speed, width_margin: float, speed_margin: float):
+    """Per chip width and per speed, the grid indices of the margin box
+    ``[b, (1 + w) b] x [(1 - s) n, (1 + s) n]`` (rows ``i..r_hi - 1``, columns
+    ``c_lo..c_hi - 1``) and whether the grid holds it whole and resolves it
+    (``fits_b`` (W,), ``fits_n`` (S,); ``safe_with_margins``)."""
+    b = np.asarray(chip_width, dtype=float)
+    n = np.asarray(spindle_speed, dtype=float)
+    tb, tn = 1e-9 * max(abs(b).max(), 1.0), 1e-9 * max(abs(n).max(), 1.0)
+    i, j = np.arange(b.size), np.arange(n.size)
+    r_hi = np.searchsorted(b, b * (1 + width_margin) + tb, side="right")  # exclusive
+    c_lo = np.searchsorted(n, n * (1 - speed_margin) - tn, side="left")
+    c_hi = np.searchsorted(n, n * (1 + speed_margin) + tn, side="right")  # exclusive
+    inside_b = b[-1] >= b * (1 + width_margin) - tb
+    inside_n = (n[0] <= n * (1 - speed_margin) + tn) & (n[-1] >= n * (1 + speed_margin) - tn)
+    # resolved: the next grid point towards each edge the box must cover lies within the box
+    resolved_b = (r_hi >= i + 2) if width_margin > 0 else np.ones(b.size, bool)
+    resolved_n = (c_lo <= j - 1) & (c_hi >= j + 2) if speed_margin > 0 else np.ones(n.size, bool)
+    return r_hi, c_lo, c_hi, inside_b & resolved_b, inside_n & resolved_n
+
+
 def safe_with_margins(ok, chip_width, spindle_speed, width_margin: float, speed_margin: float) -> np.ndarray:
     """Cuts (chip_width, spindle_speed) that stay ``ok`` if the chip width grows
     by up to ``width_margin`` (relative) and the speed drifts by up to
     +-``speed_margin`` (relative): every grid cut with b' in [b, (1 + w) b] and
-    n' in [(1 - s) n, (1 + s) n] is ok, and that box lies inside the grid
-    (beyond the grid nothing is known). One 2-D prefix sum of the cuts not ok
+    n' in [(1 - s) n, (1 + s) n] is ok, that box lies inside the grid (beyond
+    the grid nothing is known), and the grid resolves it: the next grid
+    point towards each edge the box must cover (the next wider chip, the next
+    slower and the next faster speed) lies within the box. A grid coarser than
+    the margins holds only the cut itself in its box: nothing is known of the
+    drift the margin promises to survive, so such a cut is not counted (a
+    margin of 0 needs no neighbour). One 2-D prefix sum of the cuts not ok
     answers every box at once."""
     ok = np.asarray(ok, dtype=bool)
-    b = np.asarray(chip_width, dtype=float)
-    n = np.asarray(spindle_speed, dtype=float)
-    tb, tn = 1e-9 * max(abs(b).max(), 1.0), 1e-9 * max(abs(n).max(), 1.0)
-    r_hi = np.searchsorted(b, b * (1 + width_margin) + tb, side="right")  # exclusive
-    inside_b = b[-1] >= b * (1 + width_margin) - tb
-    c_lo = np.searchsorted(n, n * (1 - speed_margin) - tn, side="left")
-    c_hi = np.searchsorted(n, n * (1 + speed_margin) + tn, side="right")  # exclusive
-    inside_n = (n[0] <= n * (1 - speed_margin) + tn) & (n[-1] >= n * (1 + speed_margin) - tn)
+    r_hi, c_lo, c_hi, fits_b, fits_n = _margin_boxes(chip_width, spindle_speed, width_margin, speed_margin)
     bad = np.zeros((ok.shape[0] + 1, ok.shape[1] + 1))
     bad[1:, 1:] = np.cumsum(np.cumsum(~ok, axis=0), axis=1)
-    r0, r1 = np.arange(b.size)[:, None], r_hi[:, None]
+    r0, r1 = np.arange(ok.shape[0])[:, None], r_hi[:, None]
     c0, c1 = c_lo[None, :], c_hi[None, :]
     count = bad[r1, c1] - bad[r0, c1] - bad[r1, c0] + bad[r0, c0]
-    return (count == 0) & inside_b[:, None] & inside_n[None, :]
+    return (count == 0) & fits_b[:, None] & fits_n[None, :]
+
+
+def margin_box(chip_width, spindle_speed, i: int, j: int, width_margin: float, speed_margin: float) -> tuple:
+    """The grid cuts the margin rule checked for cut (i, j): (first, last chip
+    width, first, last speed) of its box, in the grid's units."""
+    b, n = np.asarray(chip_width, dtype=float), np.asarray(spindle_speed, dtype=float)
+    r_hi, c_lo, c_hi, _, _ = _margin_boxes(b, n, width_margin, speed_margin)
+    return float(b[i]), float(b[r_hi[i] - 1]), float(n[c_lo[j]]), float(n[c_hi[j] - 1])
+
+
+def margin_steps(chip_width, spindle_speed, width_margin: float, speed_margin: float) -> tuple[float, float]:
+    """The largest grid steps (chip width, speed; in the grid's units) with
+    which a uniform grid over the same range resolves the margins at some cut:
+    ``w b_max / (1 + w)`` and ``s n_max / (1 + s)`` (the widest chip and the
+    fastest speed whose box still fits the grid). inf for a margin of 0."""
+    b, n = np.asarray(chip_width, dtype=float), np.asarray(spindle_speed, dtype=float)
+    db = width_margin * b[-1] / (1 + width_margin) if width_margin > 0 else np.inf
+    dn = speed_margin * n[-1] / (1 + speed_margin) if speed_margin > 0 else np.inf
+    return float(db), float(dn)
 
 
 def pockets(ok_speeds) -> list[slice]:
@@ -210,3 +247,10 @@ def recommend(ok, chip_width_m, spindle_speed_rpm, rate, prominence: int = 2) ->
         out.append({"chip_width_index": int(i), "spindle_speed_index": int(pocket.start + j),
                     "rate": float(sub[i, j]), "pocket": (int(pocket.start), int(pocket.stop - 1))})
     return sorted(out, key=lambda d: -d["rate"])
+
+
+def margin_fits(chip_width, spindle_speed, width_margin: float, speed_margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per chip width (W,) and per speed (S,): the grid holds its margin box
+    whole and resolves it (``safe_with_margins``'s condition on the grid
+    alone, whatever the map)."""
+    return _margin_boxes(chip_width, spindle_speed, width_margin, speed_margin)[3:]
