@@ -776,12 +776,32 @@ def sobol_indices(Y, d: int, seed: int = 1):
     return tuple(o[:, 0] if one else o for o in out)
 
 
-def recommend(probability, chip_width, spindle_speed, feed_mm: float, cutting_speed_m_s, confidence: float,
+def recommend(probability_low, chip_width, spindle_speed, feed_mm: float, cutting_speed_m_s, confidence: float,
               margin: tuple[float, float]):
-    """The most productive cut SLOP-stable with probability >= ``confidence``, with
-    the ``margin``: (chip width mm, speed rpm, removal rate cm^3/min)."""
-    return best_cut(np.asarray(probability) >= confidence - 1e-12, np.asarray(chip_width), np.asarray(spindle_speed),
-                    feed_mm, cutting_speed_m_s, margin)
+    """The most productive cut SLOP-stable with probability >= ``confidence`` as
+    far as the samples show it: the lower end of its interval
+    (``probability_low``, ``interval``) >= ``confidence``, with the ``margin``:
+    (chip width mm, speed rpm, removal rate cm^3/min). The point estimate is
+    not enough: one stable sample gives P = 1 with an interval down to 0.21."""
+    return best_cut(np.asarray(probability_low) >= confidence - 1e-12, np.asarray(chip_width),
+                    np.asarray(spindle_speed), feed_mm, cutting_speed_m_s, margin)
+
+
+def min_samples(confidence: float, method: str = "wilson", level: float = 0.95) -> int:
+    """The fewest independent samples whose interval (``interval``) can reach
+    ``confidence`` at all: its lower end when every sample is stable. Fewer
+    samples can recommend no cut (``recommend``)."""
+    from scipy import stats
+
+    if method == "clopper-pearson":  # (alpha / 2)^(1/n) >= c
+        n = math.log((1 - level) / 2) / math.log(confidence)
+    else:  # n / (n + z^2) >= c
+        z = stats.norm.ppf(1 - (1 - level) / 2)
+        n = confidence * z * z / (1 - confidence)
+    n = max(int(math.floor(n)) - 1, 1)
+    while float(interval(n, n, method, level)[0]) < confidence - 1e-12:
+        n += 1
+    return n
 
 
 def statistics(ds, des: Design, cfg, base: dict) -> tuple:
@@ -803,7 +823,8 @@ def statistics(ds, des: Design, cfg, base: dict) -> tuple:
     q = b_crit_quantiles(ds.b_crit.values[rows])
     vc = cutting_speed(cfg, speeds)
     h = float(cfg.feed)
-    rb, rn, rq = recommend(p, chip, speeds, h, vc, float(s.confidence), margins(cfg))
+    rb, rn, rq = recommend(lo, chip, speeds, h, vc, float(s.confidence), margins(cfg))
+    need = min_samples(float(s.confidence), str(s.interval))
     cut = _cut(cfg) or (base["best_chip_width"], base["best_spindle_speed"])
     G, S = ("chip_width", "spindle_speed"), ("spindle_speed",)
     method = "Wilson score" if s.interval == "wilson" else "Clopper-Pearson"
@@ -817,13 +838,17 @@ def statistics(ds, des: Design, cfg, base: dict) -> tuple:
         "b_crit_quantile": variable(("quantile",) + S, q, "mm", "quantiles of b_crit over the samples (NaN: the "
                                                                  "quantile lies above the grid)"),
         "recommended_chip_width": variable((), rb, "mm", f"chip width of the most productive cut stable with "
-                                                         f"probability >= {float(s.confidence):g}, with margins"),
+                                                         f"probability >= {float(s.confidence):g} (the lower end of "
+                                                         "its 95 % interval, probability_stable_low), with margins "
+                                                         f"(NaN: none; fewer than {need} samples can show none)"),
         "recommended_spindle_speed": variable((), rn, "rpm", "spindle speed of the recommended cut"),
         "recommended_removal_rate": variable((), rq, "cm3/min", "removal rate b h v_c of the recommended cut"),
     }
     coords = {"quantile": variable(("quantile",), np.asarray(QUANTILES), "1", "quantile of the samples")}
     heads = {"samples": int(n), "recommended_chip_width_mm": rb, "recommended_spindle_speed_rpm": rn,
-             "recommended_removal_rate_cm3_min": rq}
+             "recommended_removal_rate_cm3_min": rq, "confidence": float(s.confidence), "interval": str(s.interval),
+             "min_samples_for_confidence": need,
+             "min_study_samples_for_confidence": -(-need // 2) if des.base_n else need}
     if all(math.isfinite(v) for v in cut):
         i = int(np.argmin(np.abs(chip - cut[0])))
         j = int(np.argmin(np.abs(speeds - cut[1])))
@@ -1319,9 +1344,16 @@ def headline_text(kind_: str, h: dict) -> str:
             text += (f"; of the {h['robust_points']} point(s) with a robust map, the most productive robustly "
                      f"stable cut {h['best_robust_removal_rate_cm3_min']:.4g} cm3/min at {prod}")
         return text
-    text = (f"recommended cut {h.get('recommended_chip_width_mm', float('nan')):g} mm at "
-            f"{h.get('recommended_spindle_speed_rpm', float('nan')):g} rpm "
-            f"({h.get('recommended_removal_rate_cm3_min', float('nan')):.4g} cm3/min)")
+    conf = h.get("confidence", 0.95)
+    if math.isfinite(h.get("recommended_chip_width_mm", float("nan"))):
+        text = (f"recommended cut {h['recommended_chip_width_mm']:g} mm at {h['recommended_spindle_speed_rpm']:g} rpm "
+                f"({h['recommended_removal_rate_cm3_min']:.4g} cm3/min; P(stable) >= {conf:g} at the lower end of "
+                "its 95 % interval)")
+    elif "min_samples_for_confidence" in h and h["samples"] < h["min_samples_for_confidence"]:
+        text = (f"no recommended cut: with {h['samples']} samples the 95 % interval of P(stable) cannot reach "
+                f"{conf:g} (it needs study.samples >= {h['min_study_samples_for_confidence']})")
+    else:
+        text = f"no recommended cut: no cut's 95 % interval of P(stable) reaches {conf:g} with the margins"
     if "probability_at_cut" in h:
         text += (f"; P(stable) of {h['cut_chip_width_mm']:g} mm at {h['cut_spindle_speed_rpm']:g} rpm = "
                  f"{h['probability_at_cut']:.3f} [{h['probability_at_cut_low']:.3f}, "

@@ -96,8 +96,10 @@ def test_a_grid_point_equals_the_slop_map_and_the_study_is_one_dataset(base):
 
 def test_zero_spread_gives_probabilities_of_0_or_1_equal_to_the_deterministic_map(base):
     root, slop = base
+    # 6 samples: the 95 % Wilson interval of 6 stable ones reaches down to 0.61, so a recommendation at
+    # confidence 0.6 (the interval's lower end must meet it)
     cfg = with_study(make_cfg(f"store.root={root}", *SMALL, "stage=study", "study=uncertainty"),
-                     name="zero", samples=6, parameters={
+                     name="zero", samples=6, confidence=0.6, parameters={
                          "cutting": {"ks": {"dist": "normal", "relative": True, "mean": 1.0, "sd": 0.0}},
                          "structure": {"b1": {"dist": "lognormal", "relative": True, "median": 1.0, "sigma": 0.0}},
                          "joint": {"preload": {"dist": "uniform", "relative": True, "low": 1.0, "high": 1.0}}})
@@ -111,6 +113,35 @@ def test_zero_spread_gives_probabilities_of_0_or_1_equal_to_the_deterministic_ma
     np.testing.assert_array_equal(ds.deterministic_stable.values, slop.stable.values)
     assert float(ds.recommended_chip_width) == float(ds.deterministic_best_chip_width)
     assert float(ds.probability_at_cut) == 1.0
+
+
+def test_the_recommendation_needs_the_intervals_lower_end_to_meet_the_confidence(base):
+    """One sample gives P = 1 with a Wilson interval of [0.21, 1]: no cut is
+    recommended as stable with probability >= 0.95, and the study says how many
+    samples can show it (73: n / (n + z^2) >= 0.95)."""
+    from pipeline import study
+
+    root, slop = base
+    zero = {"joint": {"preload": {"dist": "uniform", "relative": True, "low": 1.0, "high": 1.0}}}
+    cfg = with_study(make_cfg(f"store.root={root}", *SMALL, "stage=study", "study=uncertainty"),
+                     name="one", samples=1, parameters=zero)
+    res = quiet(cfg)["study"]
+    ds = load_study(root, "one")
+    assert float(ds.probability_at_cut) == 1.0 and np.isnan(float(ds.recommended_chip_width))
+    assert np.isnan(float(ds.recommended_spindle_speed)) and np.isnan(float(ds.recommended_removal_rate))
+    assert "no recommended cut" in res.summary and "study.samples >= 73" in res.summary
+    assert float(ds.probability_stable_low.values.max()) == pytest.approx(1 / (1 + 1.959964 ** 2), rel=1e-5)
+    # the rule itself: the lower end, not the point estimate
+    p = np.array([[1.0, 1.0], [0.97, 0.96]])
+    low = np.array([[0.96, 0.96], [0.93, 0.92]])
+    args = (np.array([1.0, 2.0]), np.array([3000.0, 3030.0]), 0.04, np.ones(2), 0.95, (0.0, 0.0))
+    assert study.recommend(low, *args)[:2] == (1.0, 3000.0)  # 2 mm has P >= 0.95 but a low end below it
+    assert study.best_cut(p >= 0.95, *args[:4], args[-1])[:2] == (2.0, 3000.0)  # (the point estimate's pick)
+    assert study.min_samples(0.95) == 73 and study.min_samples(0.95, "clopper-pearson") == 72
+    assert study.min_samples(0.9) == 35
+    for m in ("wilson", "clopper-pearson"):
+        n = study.min_samples(0.95, m)
+        assert study.interval(n, n, m)[0] >= 0.95 > study.interval(n - 1, n - 1, m)[0]
 
 
 # --------------------------------------------------------------------------- Sobol indices

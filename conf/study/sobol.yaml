@@ -6,7 +6,7 @@ samples: 256        # Saltelli's base N (a power of 2): N (D + 2) = 1792 configu
 seed: 2             # seed of the scrambled Sobol' sequence of the design
 sampling: sobol     # the design is Saltelli's extension of the Sobol' sequence
 sensitivity: true   # first-order and total Sobol indices of every key, for b_crit per speed and the stable share
-confidence: 0.95    # the recommended cut is SLOP-stable with at least this probability (from the 2N base samples)
+confidence: 0.95    # the recommended cut is SLOP-stable with at least this probability: the lower end of its 95 % interval (from the 2N base samples)
 interval: wilson    # the 95 % interval of probability_stable: wilson | clopper-pearson
 cut_chip_width: null      # mm, the cut whose probability is reported; null: the base configuration's ...
 cut_spindle_speed: null   # rpm, ... most productive stable cut (with its margins)

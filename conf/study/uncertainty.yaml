@@ -6,7 +6,7 @@ samples: 200        # sampled configurations
 seed: 1             # seed of the sampling (the same seed gives the same samples)
 sampling: lhs       # random | lhs (Latin hypercube) | sobol (scrambled Sobol' sequence, samples a power of 2)
 sensitivity: false  # true: Sobol indices with Saltelli's design instead (see sobol.yaml)
-confidence: 0.95    # the recommended cut is SLOP-stable with at least this probability
+confidence: 0.95    # the recommended cut is SLOP-stable with at least this probability: the lower end of its 95 % interval (needs >= 73 samples at 0.95 with wilson)
 interval: wilson    # the 95 % interval of probability_stable: wilson | clopper-pearson
 cut_chip_width: null      # mm, the cut whose probability is reported; null: the base configuration's ...
 cut_spindle_speed: null   # rpm, ... most productive stable cut (with its margins)

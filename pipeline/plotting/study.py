@@ -154,7 +154,7 @@ def fig_u1(ds) -> Figure:
         ax.plot(float(ds.recommended_spindle_speed), float(ds.recommended_chip_width), "*", ms=16, color="lime",
                 mec="k")
         handles.append(mpl().Line2D([], [], marker="*", ls="", ms=12, color="lime", mec="k",
-                              label=f"recommended cut (P >= {float(conf):g}, margins): "
+                              label=f"recommended cut (P >= {float(conf):g} at the 95 % lower bound, margins): "
                                     f"{float(ds.recommended_removal_rate):.4g} cm^3/min"))
     if "probability_at_cut" in ds:
         ax.plot(float(ds.cut_spindle_speed), float(ds.cut_chip_width), "D", ms=8, color="w", mec="k")
