@@ -22,6 +22,7 @@ stages:
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lobes.py
+      - pipeline/physics/robust.py
       - pipeline/physics/simd.py
       - pipeline/physics/slop.py
       - pipeline/physics/static.py
@@ -71,6 +72,7 @@ stages:
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lobes.py
+      - pipeline/physics/robust.py
       - pipeline/physics/simd.py
       - pipeline/physics/slop.py
       - pipeline/physics/static.py
@@ -113,6 +115,7 @@ stages:
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lobes.py
+      - pipeline/physics/robust.py
       - pipeline/physics/simd.py
       - pipeline/physics/slop.py
       - pipeline/physics/static.py
@@ -151,6 +154,7 @@ stages:
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lobes.py
+      - pipeline/physics/robust.py
       - pipeline/physics/simd.py
       - pipeline/physics/slop.py
       - pipeline/physics/static.py
@@ -298,6 +302,7 @@ stages:
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lobes.py
+      - pipeline/physics/robust.py
       - pipeline/physics/simd.py
       - pipeline/physics/static.py
       - pipeline/physics/structure.py

@@ -32,7 +32,12 @@ def test_dvc_repro(tmp_path):
     grid.write_text("spindle_speed: {start: 3000.0, stop: 6000.0, step: 60.0}\n"
                     "chip_width: {start: 0.5, stop: 5.0, step: 0.25}\n")
     figs = work / "conf" / "figures" / "paper.yaml"
-    figs.write_text(figs.read_text().replace("step: 12.0}", "step: 120.0}"))
+    figs.write_text(figs.read_text().replace("step: 11.0}", "step: 110.0}"))
+    assert "step: 110.0}" in figs.read_text()
+    rob = work / "conf" / "robust" / "default.yaml"  # margins this coarse sweep grid can check (300 rpm, 0.5 mm)
+    rob.write_text(rob.read_text().replace("width_margin: 0.10 ", "width_margin: 0.15 ")
+                   .replace("speed_margin: 0.01 ", "speed_margin: 0.06 "))
+    assert all(s in rob.read_text() for s in ("width_margin: 0.15 ", "speed_margin: 0.06 "))
     td = work / "conf" / "timedomain" / "paper.yaml"
     td.write_text(td.read_text().replace("step: 30.0}", "step: 300.0}").replace("step: 0.05}", "step: 0.5}")
                   .replace("dt: 5.0e-5", "dt: 2.0e-4").replace("chunk: 32", "chunk: 4"))

@@ -153,7 +153,16 @@ def test_a_margin_the_grid_does_not_resolve_is_not_claimed():
     assert rb.margin_box(b, n, 6, 2, 0.1, 0.01) == (2.5, 2.75, 4440.0, 4520.0)
     # a margin of 0 needs no neighbour: every cut of the grid keeps it
     assert rb.safe_with_margins(np.ones((b.size, 6), bool), b, np.arange(4400.0, 4701.0, 60.0), 0.0, 0.0).all()
-    assert rb.margin_steps(b, n, 0.1, 0.01) == pytest.approx((0.35 / 1.1, 46.8 / 1.01))
+    assert rb.margin_steps(b, n, 0.1, 0.01) == pytest.approx((0.35 / 1.21, 46.8 / 1.0201))
+    # the steps it names are enough: a uniform grid over the same range with them (or any finer
+    # one) resolves the margins at some cut, at the margins of the dvc test and the defaults
+    for w, s in ((0.1, 0.01), (0.15, 0.06), (0.12, 0.03), (0.25, 0.025)):
+        db, dn = rb.margin_steps(np.array([0.5, 5.0]), np.array([3000.0, 6000.0]), w, s)
+        for frac in (1.0, 0.93, 0.61):
+            bb = np.linspace(0.5, 5.0, int(np.ceil(4.5 / (db * frac))) + 1)  # steps <= db * frac, ends kept
+            nn = np.linspace(3000.0, 6000.0, int(np.ceil(3000.0 / (dn * frac))) + 1)
+            safe = rb.safe_with_margins(np.ones((bb.size, nn.size), bool), bb, nn, w, s)
+            assert safe.any(axis=1).any() and safe.any(axis=0).any(), (w, s, frac)
 
 
 def test_speed_pockets_are_split_at_the_lobes_tips():
@@ -334,7 +343,7 @@ def test_a_grid_coarser_than_the_margins_is_refused_before_any_work(tmp_path):
         quiet(cfg_at(root, *coarse))
     msg = str(err.value)
     assert "timedomain.spindle_speed.step=60" in msg and "robust.speed_margin=0.01" in msg
-    assert "timedomain.spindle_speed.step <= 46.53 rpm" in msg and "timedomain.chip_width" not in msg
+    assert "timedomain.spindle_speed.step <= 46.07 rpm" in msg and "timedomain.chip_width" not in msg
     # a speed range narrower than the box, and the width margin on a grid too coarse for it
     with pytest.raises(ConfigError, match=r"timedomain\.spindle_speed \(4400-4460 rpm\) is narrower"):
         quiet(cfg_at(root, *coarse[:2], "timedomain.spindle_speed.stop=4460", "timedomain.spindle_speed.step=10"))

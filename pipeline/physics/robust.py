@@ -194,13 +194,17 @@ def margin_box(chip_width, spindle_speed, i: int, j: int, width_margin: float, s
 
 
 def margin_steps(chip_width, spindle_speed, width_margin: float, speed_margin: float) -> tuple[float, float]:
-    """The largest grid steps (chip width, speed; in the grid's units) with
-    which a uniform grid over the same range resolves the margins at some cut:
-    ``w b_max / (1 + w)`` and ``s n_max / (1 + s)`` (the widest chip and the
-    fastest speed whose box still fits the grid). inf for a margin of 0."""
+    """Grid steps (chip width, speed; in the grid's units) with which a
+    uniform grid over the same range surely resolves the margins at some cut:
+    ``w b_max / (1 + w)^2`` and ``s n_max / (1 + s)^2``. A cut b resolves its
+    box when step <= w b and fits the grid when (1 + w) b <= b_max, so the
+    cuts in [step / w, b_max / (1 + w)] do; that interval holds a grid point
+    whenever it is at least a step long, which these steps make sure of
+    (likewise for the speeds, whose lowest cut must also keep (1 - s) n above
+    the grid's start). inf for a margin of 0."""
     b, n = np.asarray(chip_width, dtype=float), np.asarray(spindle_speed, dtype=float)
-    db = width_margin * b[-1] / (1 + width_margin) if width_margin > 0 else np.inf
-    dn = speed_margin * n[-1] / (1 + speed_margin) if speed_margin > 0 else np.inf
+    db = width_margin * b[-1] / (1 + width_margin) ** 2 if width_margin > 0 else np.inf
+    dn = speed_margin * n[-1] / (1 + speed_margin) ** 2 if speed_margin > 0 else np.inf
     return float(db), float(dn)
 
 
