@@ -4,7 +4,8 @@ The schema (dataclasses registered with Hydra's ConfigStore) gives every key
 its type; ``wrong_override_types`` refuses a command-line value of the wrong
 type (``feed=abc``, every value of a multirun's sweep) before Hydra composes,
 with OmegaConf's own check and a ``ConfigError`` naming the key, the value and
-the type (Hydra's refusal would exit 1, with several lines); ``check_keys`` refuses keys outside the schema, also those
+the type (Hydra's refusal would exit 1, with several lines); ``check_keys``
+refuses keys outside the schema, also those
 added with ``+key=value``. The values themselves live in the YAML files under
 ``conf/``. ``check_values`` checks ranges (every element of a list like a
 scalar) and raises ``ConfigError`` naming the key and what is allowed.
