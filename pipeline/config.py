@@ -469,6 +469,8 @@ def _list_within(cfg, key, lo, hi, unit, why, *, allow_empty=True) -> list[float
 #: and the cutting force is no longer Ks b h; above 2 mm/rev no grooving or turning insert cuts
 #: (grooving 0.02-0.5, heavy roughing up to about 1.5 mm/rev)
 FEED_RANGE = (1e-3, 2.0, "the orthogonal-cutting force Ks b h holds for chips from 1 um to 2 mm a revolution")
+KS_RANGE = (10.0, 2e4, "specific cutting forces lie between some 10 MPa (wood, foams) and 20000 MPa (hardened "
+                       "steel in thin chips); 3500 MPa is 3.5 GPa, 3.5e9 Pa")
 #: hammer pulses. Peak force, N: the largest instrumented impact hammers (sledges for foundations and
 #: bridges) measure some tens of kN; 1e5 N is above all of them. 0.1 N is below the resolution of a
 #: hammer's force sensor (a light tap is about 10 N); the simulated response of a smaller one sinks
@@ -520,6 +522,7 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
     ``stages``: the stages this run will execute (some checks apply to them only)."""
     _finite_leaves(cfg)
     _within("feed", OmegaConf.select(cfg, "feed"), *FEED_RANGE[:2], "mm/rev", FEED_RANGE[2])
+    _within("cutting.ks", _num(cfg, "cutting.ks"), *KS_RANGE[:2], "MPa", KS_RANGE[2])
     for key, what in [("structure.mass", "kg"), ("structure.inertia", "kg m^2"),
                       ("structure.l1", "mm"), ("structure.l2", "mm"), ("structure.l3", "mm"),
                       ("cutting.ks", "specific cutting force in MPa"),

@@ -37,7 +37,8 @@ ignored).
 
 Limits (to catch a wrong unit or a corrupted file): every |deflection| <= 1 mm
 (an elastic ball contact deflects some tens of micrometres) and the largest
-|deflection| >= 1 nm; every |force| <= 1e7 N (ten meganewtons, far above any
+|deflection| >= 0.1 um (a table spanning less is a spring its own linear
+ends extend; mm values under a um header read 1000x too small); every |force| <= 1e7 N (ten meganewtons, far above any
 guideway's load rating) and not every force 0. At least 3 data rows.
 
 Physics checks: F(0) = 0 (interpolated with the same shape-preserving cubic as
@@ -74,7 +75,7 @@ _QUANTITIES = {"deflection": "deflection", "d": "deflection", "force": "force", 
 
 #: limits (SI): plausibility, size of the table, F(0) tolerance
 MAX_DEFLECTION = 1e-3  # m, on every row
-MIN_DEFLECTION_RANGE = 1e-9  # m, on the largest |deflection|
+MIN_DEFLECTION_RANGE = 1e-7  # m, on the largest |deflection| (a preloaded ball contact deflects micrometres)
 MAX_FORCE = 1e7  # N, on every row
 MIN_ROWS = 3
 _LIMITS = f"|deflection| <= {MAX_DEFLECTION * 1e3:g} mm and |force| <= {MAX_FORCE:g} N"
@@ -261,7 +262,8 @@ def _check_law(path: Path, d: np.ndarray, f: np.ndarray, lines: np.ndarray, head
                       f"row is not above the row before (line {lines[row - 1]})")
     if np.max(np.abs(d)) < MIN_DEFLECTION_RANGE:
         raise _refuse(path, span, f"largest |deflection| is {np.max(np.abs(d)):.3g} m, below "
-                      f"{MIN_DEFLECTION_RANGE:g} m (is the unit in the header right?)")
+                      f"{MIN_DEFLECTION_RANGE:g} m: a preloaded ball contact deflects micrometres (is the "
+                      "unit in the header right? mm values under a um header read 1000x too small)")
     if not np.any(f != 0):
         raise _refuse(path, span, "the force is 0 on every row")
     if mirror:

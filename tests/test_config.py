@@ -26,6 +26,8 @@ REPO = CONF.parent
     ("timedomain.chip_width.step=0.2", "timedomain.chip_width: step=0.2 mm does not divide"),
     ("grid.chip_width.step=-0.05", "grid.chip_width.step"),
     ("cutting.ks=0", "cutting.ks"),
+    ("cutting.ks=3.5", "cutting.ks"),                   # GPa typed as MPa: every cut would be stable
+    ("cutting.ks=3.5e9", "cutting.ks"),                 # Pa typed as MPa
     ("cutting.angle=95", "cutting.angle"),
     ("lobes.load_step=0", "lobes.load_step"),
     ("figures.feeds=[0.04,-1]", "figures.feeds"),

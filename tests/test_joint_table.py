@@ -175,6 +175,13 @@ def test_tiny_deflection_refused(tmp_path):
     refused(write(tmp_path, table(rows=rows)), "largest \\|deflection\\| is 2e-12 m")
 
 
+def test_millimetres_under_a_micrometre_header_refused(tmp_path):
+    """+-0.02 mm typed under a um header spans 40 nm: far below a ball contact's micrometres
+    (a table that small is a spring its linear ends extend, and the map comes out stable)."""
+    rows = [(f"{d * 1e-2:g}", f"{f:g}") for d, f in zip(D_UM, F_N)]  # -0.02..0.02
+    refused(write(tmp_path, table(rows=rows)), "largest \\|deflection\\| is 2e-08 m, below 1e-07 m: a preloaded")
+
+
 def test_non_numeric_cell_names_row_and_column(tmp_path):
     rows = [("-2", "-110"), ("-1", "-60"), ("0", "zero"), ("1", "60"), ("2", "110")]
     refused(write(tmp_path, table(rows=rows)), "line 4: column 'force_N': 'zero' is not a number")
