@@ -56,12 +56,26 @@ def hydra_main(cfg: DictConfig) -> str:
     return " ".join(line.split("]", 1)[1].strip() for line in done)
 
 
+def _store_root_key(argv, *, positional=False) -> list:
+    """The subcommands' arguments with ``store.root=X``, the key a run takes,
+    as ``--root X`` (``positional``: as ``X``, for ``check``); a user writes
+    both, and ``check store.root=X`` read the whole argument as a path."""
+    out = []
+    for a in argv:
+        if a.startswith("store.root="):
+            out += [a.split("=", 1)[1]] if positional else ["--root", a.split("=", 1)[1]]
+        else:
+            out.append(a)
+    return out
+
+
 def cmd_list(argv) -> int:
     from pipeline.experiment_store import table
 
     ap = argparse.ArgumentParser(prog="python -m pipeline list", description="the experiments of the store")
-    ap.add_argument("--root", default=None, help="store root (default: $SLOP_STORE or the project's data/)")
-    args = ap.parse_args(argv)
+    ap.add_argument("--root", default=None, help="store root (default: $SLOP_STORE or the project's data/); "
+                                                 "store.root=X also works")
+    args = ap.parse_args(_store_root_key(argv))
     df = table(args.root)
     print(f"store {df.attrs['root']}: {df['experiment'].nunique() if len(df) else 0} experiments, "
           f"{df.attrs['total_bytes'] / 1e6:.1f} MB" + (" (catalogue rebuilt from the stores)" if df.attrs["rebuilt"]
@@ -86,7 +100,7 @@ def cmd_gc(argv) -> int:
     ap.add_argument("--older-than", type=float, default=None, metavar="DAYS",
                     help="remove experiments not updated for DAYS days")
     ap.add_argument("--dry-run", action="store_true")
-    args = ap.parse_args(argv)
+    args = ap.parse_args(_store_root_key(argv))
     if not args.remove and args.older_than is None:
         cmd_list(["--root", args.root] if args.root else [])
         print("name experiments with --remove ID ... or an age with --older-than DAYS")
@@ -98,7 +112,7 @@ def cmd_gc(argv) -> int:
 def cmd_check(argv) -> int:
     from pipeline.contract import main as contract_main
 
-    return contract_main(argv)
+    return contract_main(_store_root_key(argv, positional=True))
 
 
 def cmd_dvc(argv) -> int:

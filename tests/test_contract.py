@@ -26,6 +26,11 @@ def test_the_check_passes_a_fresh_store_and_fails_a_broken_one(cfg_factory):
     assert n == 3 and problems == []
     proc = subprocess.run([sys.executable, "-m", "pipeline", "check", root], capture_output=True, text=True, cwd=REPO)
     assert proc.returncode == 0 and "3 stores checked, 0 problems" in proc.stdout
+    # the subcommands also take the root as a run does, store.root=X
+    for cmd, said in (("check", "3 stores checked, 0 problems"), ("list", f"store {root}: 1 experiments")):
+        proc = subprocess.run([sys.executable, "-m", "pipeline", cmd, f"store.root={root}"], capture_output=True,
+                              text=True, cwd=REPO)
+        assert proc.returncode == 0 and said in proc.stdout, proc.stdout + proc.stderr
     # a variable without units is a problem (rewrite the store's metadata, keeping its manifest honest)
     import xarray as xr
 
