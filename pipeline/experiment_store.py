@@ -587,6 +587,10 @@ def select(root, params: dict) -> tuple[str, dict]:
     if unknown:
         raise ValueError(f"unknown parameter(s) {unknown}: an experiment is found by its configuration keys, "
                          f"e.g. {', '.join(list(defaults)[:4])}, ...")
+    # a whole number given for a float key (cutting.ks=2000) is that float, as the configuration reads it:
+    # the id hashes the values' JSON, in which 2000 and 2000.0 differ
+    params = {k: float(v) if isinstance(defaults[k], float) and isinstance(v, int) and not isinstance(v, bool)
+              else v for k, v in params.items()}
     target = {**defaults, **params}
     eid = experiment_id(target)
     if eid in exps:

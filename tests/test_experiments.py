@@ -505,3 +505,18 @@ def test_compose_gives_confs_configuration_inside_a_hydra_app_of_another_config_
         assert compose(["joint.preload=105"]).joint.preload == 105.0
         assert hydra_compose(config_name="config").joint.preload == 200.0  # the context is as it was
     assert compose().joint.preload == 140.0
+
+
+def test_a_whole_number_for_a_float_key_finds_its_experiment(tmp_path):
+    """``load(..., **{"cutting.ks": 2000})`` (README's form) names the experiment run with
+    cutting.ks=2000: the configuration reads it as 2000.0, and so does the lookup (the id
+    hashes the values' JSON, where 2000 and 2000.0 differ), so it opens that experiment
+    itself, not a fuzzy match with a warning."""
+    import warnings
+
+    root = tmp_path / "data"
+    quiet(make_cfg(f"store.root={root}", "stage=slop", "cutting.ks=2000"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ds = pipeline.load("slop", feed=0.04, root=root, **{"cutting.ks": 2000})
+    assert "ks: 2000.0" in ds.attrs["config"]
