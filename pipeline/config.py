@@ -533,8 +533,10 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
         if _num(cfg, key) < 0:
             raise ConfigError(f"{key}={_num(cfg, key):g}: must be >= 0 N s/m")
     angle = _num(cfg, "cutting.angle")
-    if not 0 < angle < 90:
-        raise ConfigError(f"cutting.angle={angle:g}: must be between 0 and 90 deg (exclusive)")
+    if not 1 <= angle <= 89:  # below 1 deg the cut hardly loads X (u = sin(beta) < 0.018): radians typed as degrees
+        hint = f"; {angle:g} rad would be {math.degrees(angle):.3g} deg" if 0 < angle < math.pi / 2 else ""
+        raise ConfigError(f"cutting.angle={angle:g}: must be from 1 to 89 deg (the cutting-force angle beta, in "
+                          f"degrees{hint})")
     if _num(cfg, "lobes.f_max") <= _num(cfg, "lobes.f_min"):
         raise ConfigError("lobes.f_max must be above lobes.f_min (Hz)")
     _range(cfg, "grid.spindle_speed", "rpm")

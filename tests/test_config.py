@@ -29,6 +29,7 @@ REPO = CONF.parent
     ("cutting.ks=3.5", "cutting.ks"),                   # GPa typed as MPa: every cut would be stable
     ("cutting.ks=3.5e9", "cutting.ks"),                 # Pa typed as MPa
     ("cutting.angle=95", "cutting.angle"),
+    ("cutting.angle=0.5236", "cutting.angle=0.5236: must be from 1 to 89 deg"),  # radians: 30 deg
     ("lobes.load_step=0", "lobes.load_step"),
     ("figures.feeds=[0.04,-1]", "figures.feeds"),
     ("impact.peak_forces=[50,500]", "impact.peak_forces"),   # two forces, four durations
