@@ -12,15 +12,17 @@ Notebook use::
 __version__ = "0.2.0"
 
 
-def load(dataset, /, feed=None, root=None, **params):
+def load(dataset, /, feed=None, root=None, incomplete=False, **params):
     """Open one dataset (``linearization``, ``lobes``, ``impact``, or per feed
     ``slop``, ``timedomain``, ``comparison``, ``robust``; ``study`` with
     ``name=...``) of the experiment with ``params`` ({dotted configuration key:
     value}; the defaults for the rest). The store root: ``root``, else
-    ``$SLOP_STORE``, else the project's ``data/``."""
+    ``$SLOP_STORE``, else the project's ``data/``. A sweep or study that was
+    interrupted is refused, unless ``incomplete=True``: then what is not done
+    is NaN."""
     from .experiment_store import load as _load
 
-    return _load(dataset, feed=feed, root=root, **params)
+    return _load(dataset, feed=feed, root=root, incomplete=incomplete, **params)
 
 
 def experiments(root=None):

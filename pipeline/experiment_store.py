@@ -656,22 +656,29 @@ def path_in(root: Path, entry: dict, name: str, feed: float | None, study: str |
     return path
 
 
-def load(dataset: str, /, feed: float | None = None, root=None, name: str | None = None, **params):
+def load(dataset: str, /, feed: float | None = None, root=None, name: str | None = None, incomplete: bool = False,
+         **params):
     """Open one dataset of one experiment (lazily, after checking the store is whole);
-    ``load("study", name=...)``: a study of the experiment."""
+    ``load("study", name=...)``: a study of the experiment. A store still being
+    filled (a sweep or a study interrupted, ``complete`` false) is refused,
+    unless ``incomplete``: then what is not done yet is NaN (``_open``)."""
     root = find_root(root)
     _, entry = select(root, params)
     path = path_in(root, entry, dataset, feed, study=name)
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist: run `python -m pipeline` first")
-    return _open(root, entry, path)
+    return _open(root, entry, path, incomplete=incomplete)
 
 
-def _open(root: Path, entry: dict, path: Path):
+def _open(root: Path, entry: dict, path: Path, *, incomplete: bool = False):
     """A store of an experiment, verified whole; one of its own folder
     (``experiment_stores``: not a shared cache) also computed with the
     experiment's parameters (its ``config``), else ``store.DamagedStore``
-    naming the keys."""
+    naming the keys. A store whose ``complete`` attribute is false (its
+    ``done`` says which cuts or points are) is refused, since what is not done
+    reads as a plausible value (a sweep's cut not yet run reads unstable);
+    ``incomplete``: opened with every variable that spans ``done``'s dims NaN
+    where it is not done."""
     import xarray as xr
 
     store.verify(path)
@@ -682,6 +689,18 @@ def _open(root: Path, entry: dict, path: Path):
             raise store.DamagedStore(path, "zarr.json", "computed with " + ", ".join(
                 f"{k}={_text(theirs)}" for k, _, theirs in wrong) + f", but its experiment ({root / entry['dir']}) "
                 "records " + ", ".join(f"{k}={_text(mine)}" for k, mine, _ in wrong) + "; not opened")
+    if ds.attrs.get("complete", True) is False:
+        done = ds["done"].astype(bool) if "done" in ds else None
+        count = f" ({int(done.sum())} of {done.size} done)" if done is not None else ""
+        if not incomplete:
+            raise store.IncompleteStore(
+                f"{path} is incomplete{count}: a run was interrupted or is still going; rerun it to finish "
+                "(the same command resumes), or load(..., incomplete=True) to open it with what is not done as NaN")
+        if done is not None:
+            for name in list(ds.data_vars):
+                var = ds[name]
+                if name != "done" and set(done.dims) <= set(var.dims):
+                    ds[name] = var.where(done).assign_attrs(var.attrs)
     return ds
 
 

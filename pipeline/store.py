@@ -69,6 +69,10 @@ class StoreBusy(RuntimeError):
     """Another run holds the lock of a store."""
 
 
+class IncompleteStore(RuntimeError):
+    """A store whose run has not finished (``complete`` false): opened only on request."""
+
+
 # ---------------------------------------------------------------------------
 # datasets
 # ---------------------------------------------------------------------------

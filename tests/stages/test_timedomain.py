@@ -176,6 +176,19 @@ def test_sigkill_then_rerun_computes_only_the_rest(tmp_path):
     # done is written per block after its data: every done cut has its data
     ds = xr.open_zarr(path, consolidated=False).load()
     assert np.isfinite(ds.max_deflection.values[ds.done.values]).all()
+    # a notebook's load refuses the interrupted sweep (its cuts not yet run read as unstable), and opens it on
+    # request with what is not done as NaN
+    import pipeline
+    from pipeline.store import IncompleteStore
+
+    params = {"timedomain.spindle_speed.step": 150.0, "timedomain.chip_width.step": 0.25,
+              "timedomain.groove_depth": 24.0}
+    with pytest.raises(IncompleteStore, match=rf"incomplete \({killed_at} of {total} done\).*incomplete=True"):
+        pipeline.load("timedomain", feed=0.04, root=root, **params)
+    part = pipeline.load("timedomain", feed=0.04, root=root, incomplete=True, **params).load()
+    assert np.isnan(part.stable.values[~ds.done.values]).all()
+    np.testing.assert_array_equal(part.stable.values[ds.done.values], ds.stable.values[ds.done.values])
+    assert part.stable.attrs["units"] == ds.stable.attrs["units"]
 
     rerun = subprocess.run(cli(root, *SLOW), cwd=REPO, capture_output=True, text=True, timeout=120)
     assert rerun.returncode == 0, rerun.stderr
