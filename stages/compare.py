@@ -87,6 +87,8 @@ def compute(ctx: Context, td: xr.Dataset) -> xr.Dataset:
         "speeds_with_both_boundaries": int(ok.sum()),
         "speeds_with_one_boundary": one_sided,
         "speeds_with_a_boundary_below_the_grid": int(below.sum()),
+        # over the cuts both call unstable that have a time-domain frequency (a cut stopped early has none)
+        "cuts_with_a_frequency_error": int(np.isfinite(f_err).sum()),
         "median_abs_frequency_error_hz": float(np.nanmedian(np.abs(f_err))) if both.any() else float("nan"),
         "mean_abs_frequency_error_hz": float(np.nanmean(np.abs(f_err))) if both.any() else float("nan"),
     })
@@ -113,6 +115,7 @@ def read_sweep(ctx: Context) -> xr.Dataset:
 
 def summary(ds) -> str:
     a = ds.attrs
+    n_both = int((ds.agreement.values == cmp.BOTH_UNSTABLE).sum())
     return (f"{ds.agreement.size} cuts: agree {a['agreement_fraction']:.1%} "
             f"(both stable {a['fraction_both_stable']:.1%}, both unstable {a['fraction_both_unstable']:.1%}), "
             f"SLOP-only unstable {a['fraction_slop_only_unstable']:.1%}, "
@@ -122,7 +125,9 @@ def summary(ds) -> str:
             + (f", {a['speeds_with_a_boundary_below_the_grid']} with one at the first chip width "
                f"{float(ds.chip_width[0]):g} mm, below the grid: not measured"
                if a.get("speeds_with_a_boundary_below_the_grid") else "")
-            + f"), median |frequency error| {a['median_abs_frequency_error_hz']:.1f} Hz")
+            + f"), median |frequency error| {a['median_abs_frequency_error_hz']:.1f} Hz"
+            + (f" over {a['cuts_with_a_frequency_error']} of {n_both} cuts both call unstable (the others stopped "
+               "early: no frequency)" if a.get("cuts_with_a_frequency_error", n_both) < n_both else ""))
 
 
 def run(ctx: Context) -> StageResult:

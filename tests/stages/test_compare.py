@@ -143,3 +143,31 @@ def test_report_is_one_file_with_its_figures_embedded(cfg_factory, tmp_path):
         assert src.startswith("data:image/png;base64,"), src[:40]  # embedded: no link to follow
         assert base64.b64decode(src.split(",", 1)[1])[:8] == b"\x89PNG\r\n\x1a\n"
     assert "feed: 0.04" in text and "loads computed" in text
+
+
+def test_the_frequency_error_says_over_how_many_cuts(cfg_factory):
+    """Cuts both call unstable without a time-domain frequency (stopped early by
+    timedomain.early_stop) are left out of the frequency error, and the summary says over
+    how many of them it is taken (the median moved from 6.8 to 3.8 Hz with early_stop,
+    over 908 instead of 2055 cuts, without a word)."""
+    cfg = cfg_factory("stage=slop", "timedomain.spindle_speed.step=150", "timedomain.chip_width.step=0.5")
+    run(cfg, echo=lambda *_: None)
+    fake_timedomain(cfg, flip=[])
+    path = store_path(cfg, "timedomain")
+    both = ~compare.slop_on_grid(context(cfg), grid_values(cfg.timedomain.chip_width),
+                                 grid_values(cfg.timedomain.spindle_speed)).stable.values
+    ds = xr.open_zarr(path).load()
+    freq = ds.chatter_frequency.values.copy()
+    unstable = np.argwhere(both)
+    for i, j in unstable[: len(unstable) // 2]:  # half of them without a frequency, as early_stop leaves them
+        freq[i, j] = np.nan
+    ds["chatter_frequency"] = ds.chatter_frequency.copy(data=freq)
+    with lock(path):
+        from pipeline.store import write_atomic
+
+        write_atomic(ds, path)
+    res = run_stages(cfg, "compare")["compare"]
+    out = open_store(cfg, "comparison")
+    n_both, n_freq = int(both.sum()), int(both.sum()) - len(unstable) // 2
+    assert out.attrs["cuts_with_a_frequency_error"] == n_freq
+    assert f"over {n_freq} of {n_both} cuts both call unstable" in res.summary
