@@ -632,6 +632,12 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
     _within("robust.max_perturbation", _num(cfg, "robust.max_perturbation"), *PERTURBATION_RANGE, "feeds",
             "the largest seeded waviness, in feeds per revolution: a mark an earlier pass could leave, "
             "larger than the local-stability kick")
+    a_max_um = _num(cfg, "robust.max_perturbation") * float(to_um(mm(_num(cfg, "feed"))))
+    if "robust" in stages and a_max_um <= _num(cfg, "timedomain.kick"):
+        raise ConfigError(f"robust.max_perturbation={_num(cfg, 'robust.max_perturbation'):g} feeds = {a_max_um:.3g} "
+                          f"um at feed {_num(cfg, 'feed'):g} mm/rev is not above timedomain.kick="
+                          f"{_num(cfg, 'timedomain.kick'):g} um: the largest disturbance the robust stage seeds must "
+                          "exceed the local-stability kick, or every locally stable cut is 'robust' by construction")
     _within("robust.precision", _num(cfg, "robust.precision"), *PRECISION_RANGE, "relative",
             "relative precision of the bisection for the critical perturbation: a factor 1.5 at the "
             "coarsest; finer than 1e-4 is below what the verdicts resolve")
