@@ -64,6 +64,16 @@ def sweep_steps(speeds_rpm, n_widths: int, revolutions: float, dt: float) -> flo
     return float(np.sum(revolutions * 60.0 / (np.asarray(speeds_rpm) * dt))) * n_widths
 
 
+def block_edge(cfg, n_chip: int, n_speed: int) -> tuple[int, bool]:
+    """The longer edge of the largest block the sweep makes (``pipeline.sweep.blocks``:
+    ``timedomain.chunk`` x ``timedomain.chunk`` cuts, cut off by the grid's
+    edges), and whether ``timedomain.chunk`` is what sets it (false: the grid,
+    smaller than a chunk, is one block along both axes)."""
+    chunk = int(cfg.timedomain.chunk)
+    edge = max(min(chunk, n_chip), min(chunk, n_speed))
+    return edge, edge == chunk
+
+
 def estimate(cfg, stages: list[str], model) -> list[Cost]:
     from .model import cut_loads, feed
 
@@ -109,11 +119,13 @@ def estimate(cfg, stages: list[str], model) -> list[Cost]:
         revs = float(cfg.timedomain.groove_depth) / float(cfg.feed)
         steps = sweep_steps(td_speeds, td_chip.size, revs, float(cfg.timedomain.dt))
         per_cut = revs * 60.0 / (float(td_speeds.min()) * float(cfg.timedomain.dt))
-        chunk = int(cfg.timedomain.chunk)
+        edge, by_chunk = block_edge(cfg, td_chip.size, td_speeds.size)
         out.append(Cost("timedomain", f"{td_chip.size * td_speeds.size} cuts, {steps:.3g} integration steps "
-                                      f"({per_cut:.3g} per cut at {td_speeds.min():g} rpm)",
+                                      f"({per_cut:.3g} per cut at {td_speeds.min():g} rpm, blocks of up to "
+                                      f"{edge} cuts a side)",
                         "timedomain.dt, timedomain.groove_depth / feed, timedomain.spindle_speed, "
-                        "timedomain.chip_width", per_cut * 8 * (chunk + 4), steps / (rate * workers)))
+                        "timedomain.chip_width" + (", timedomain.chunk" if by_chunk else ""),
+                        per_cut * 8 * (edge + 4), steps / (rate * workers)))
     if "robust" in stages:
         out.append(robust_cost(cfg, rate * workers))
     if "impact" in stages:
@@ -155,12 +167,13 @@ def robust_cost(cfg, rate: float) -> Cost:
     per_cut_revs = revs + starts * (revs + rerun)
     steps = sweep_steps(td_speeds, td_chip.size, per_cut_revs, dt)
     longest = max(revs, rerun) * 60.0 / (float(td_speeds.min()) * dt)
-    chunk = int(cfg.timedomain.chunk)
+    edge, by_chunk = block_edge(cfg, td_chip.size, td_speeds.size)
     return Cost("robust", f"{td_chip.size * td_speeds.size} cuts, at most {steps:.3g} integration steps (per cut "
                           f"the step start and {starts} more: local, seeded, the bisection's bottom and its "
                           f"{levels} levels, of {revs:g}" + (f" + {rerun:g}" if rerun else "") +
                           f" revolutions; {longest:.3g} steps for the longest at {td_speeds.min():g} rpm)",
-                ROBUST_KEYS, longest * 8 * (chunk + 4), steps / rate, bound=True)
+                ROBUST_KEYS + (", timedomain.chunk" if by_chunk else ""), longest * 8 * (edge + 4), steps / rate,
+                bound=True)
 
 
 def check(cfg, stages: list[str], model, echo=print) -> list[Cost]:

@@ -185,6 +185,34 @@ def test_a_long_run_says_what_it_expects_and_the_limit_can_be_raised(tmp_path):
     cost.check(raised, ["timedomain"], build(raised), echo=said.append)  # accepted with the limit raised
 
 
+def test_the_sweep_cost_uses_the_block_the_grid_allows_and_names_the_chunk_when_it_drives_it(tmp_path):
+    """A chunk beyond the grid's sizes makes one block of the grid (chunk=100000 on 10 x 11 cuts ran as
+    chunk=1000 does, but was refused at 4.47 GiB naming the grid keys, not timedomain.chunk)."""
+    from pipeline import cost
+    from pipeline.model import build
+
+    grid = [f"store.root={tmp_path}", "stage=timedomain", "timedomain.spindle_speed.step=300",
+            "timedomain.chip_width.step=0.5", "timedomain.dt=2e-4"]
+    by_chunk = {}
+    for chunk in (1000, 100000, 11, 20):
+        cfg = make_cfg(*grid, f"timedomain.chunk={chunk}")
+        for c in cost.estimate(cfg, ["timedomain", "robust"], build(cfg)):
+            by_chunk.setdefault(chunk, {})[c.stage] = c
+        cost.check(cfg, ["timedomain", "robust"], build(cfg), echo=lambda *_: None)  # not refused
+    for stage in ("timedomain", "robust"):
+        assert by_chunk[100000][stage].bytes == by_chunk[1000][stage].bytes == by_chunk[20][stage].bytes
+        assert by_chunk[100000][stage].bytes == by_chunk[11][stage].bytes  # 11: the grid's longer edge
+        assert "timedomain.chunk" not in by_chunk[100000][stage].keys
+        assert "timedomain.chunk" in by_chunk[11][stage].keys
+    small = make_cfg(*grid, "timedomain.chunk=4")
+    assert "timedomain.chunk" in cost.estimate(small, ["timedomain"], build(small))[0].keys
+    # a chunk that drives the memory past the limit is refused naming it
+    big = make_cfg(f"store.root={tmp_path}", "stage=timedomain", "timedomain.chunk=50",
+                   "timedomain.dt=2e-4", "limits.memory_gib=0.001")
+    with pytest.raises(ConfigError, match=r"timedomain\.chunk.*GiB"):
+        cost.check(big, ["timedomain"], build(big), echo=lambda *_: None)
+
+
 @pytest.mark.parametrize("args,needle", [
     (["joint.table=x.csv"], "a key of joint=tabulated; this run uses joint=hertz"),
     (["joint=linear", "joint.preload=100"], "a key of joint=hertz; this run uses joint=linear"),
