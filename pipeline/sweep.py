@@ -203,6 +203,10 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
     path = ctx.output(stage)
     key = ctx.key(stage)
     n_total = chip_width.size * spindle_speed.size
+    # a chunk beyond the grid is the grid (one block along that axis): the zarr chunks of a new store are
+    # cut to it, not chunk x chunk (written whole, 100000 x 100000 floats would be 75 GiB per variable)
+    edge = max(chip_width.size, spindle_speed.size)
+    chunk = min(int(chunk), edge)
     found = []  # the damage found: once repaired, the store reads clean the next time
 
     def read_state(chunk):
@@ -229,7 +233,7 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
                     f"{chip_width[rows.start]:g} mm, spindle_speed {spindle_speed[cols.start]:g} rpm: marked not "
                     "done and recomputed)")
             found.append(note)
-        if st.chunks[0] != chunk:
+        if min(st.chunks[0], edge) != chunk:
             note += f" (the store's chunk {st.chunks[0]} kept; its chunk setting shapes new stores only)"
         return st.done, st.chunks[0], note
 

@@ -229,6 +229,20 @@ def test_a_store_of_another_format_is_refused_and_untouched(reference, monkeypat
     assert tree(path) == before
 
 
+def test_a_chunk_beyond_the_grid_makes_one_block_of_the_grid(tmp_path, reference):
+    """timedomain.chunk=100000 on the 10 x 11 grid: one block, its zarr chunks cut to the grid (made
+    100000 x 100000 and written whole, they took 16 GiB before the first block was done)."""
+    cfg = cfg_at(tmp_path / "data", "timedomain.chunk=100000")
+    res = run_sweep(cfg)
+    assert res.numbers["chunks"] == res.numbers["chunks_run"] == 1
+    path = store_path(cfg, "timedomain")
+    for name in DATA_VARS:
+        assert zarr.open_array(str(path / name), mode="r").chunks == (11, 11)
+    assert_same_results(load(cfg), reference[2])
+    again = run_sweep(cfg_at(tmp_path / "data", "timedomain.chunk=1000"))  # the same block: no note of another
+    assert again.numbers["already_done"] == 110 and "chunk 11 kept" not in again.summary
+
+
 def test_unreachable_cluster_address_fails_fast_and_writes_nothing(tmp_path):
     root = tmp_path / "data"
     t0 = time.monotonic()
