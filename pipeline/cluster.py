@@ -17,8 +17,13 @@ class ClusterUnreachable(ConfigError):
     the runner prints it without a traceback)."""
 
 
+class ClusterHasNoWorkers(ConfigError):
+    """The scheduler at ``cluster.address`` answers but no worker joined it
+    within ``cluster.connect_timeout`` (its tasks would wait forever)."""
+
+
 @contextmanager
-def connect(cfg, preload=()):
+def connect(cfg, preload=(), echo=print):
     """Context manager yielding a ``distributed.Client``.
 
     ``cluster.address`` null: a ``LocalCluster`` closed when the block ends,
@@ -32,7 +37,9 @@ def connect(cfg, preload=()):
     start). ``cluster.address = tcp://HOST:PORT``: a Client of that scheduler
     (its workers must have this package installed); a scheduler that does not
     answer within ``cluster.connect_timeout`` seconds raises
-    ``ClusterUnreachable`` naming the address.
+    ``ClusterUnreachable`` naming the address; one with no worker is waited
+    for as long again for its first worker (``echo`` says so), then refused
+    with ``ClusterHasNoWorkers``.
     """
     from distributed import Client, LocalCluster
 
@@ -51,6 +58,7 @@ def connect(cfg, preload=()):
                 f"`dask worker {address}`), fix the address, or set cluster.address=null for a "
                 f"local cluster of cluster.n_workers processes") from None
         with client:
+            _wait_for_a_worker(client, address, timeout, echo)
             yield client
         return
     # the dashboard on any free port (never a clash with another run's); the workers' own logs
@@ -66,11 +74,28 @@ def connect(cfg, preload=()):
             yield client
 
 
-def probe(cfg) -> None:
+def _wait_for_a_worker(client, address, timeout: float, echo) -> None:
+    """Return once the scheduler has a worker; wait up to ``timeout`` s for the
+    first, saying so, then raise ``ClusterHasNoWorkers``."""
+    if client.scheduler_info().get("workers"):
+        return
+    echo(f"[   cluster] the scheduler at cluster.address={address!r} has no workers: waiting up to "
+         f"{timeout:g} s (cluster.connect_timeout) for one to join")
+    try:
+        client.wait_for_workers(1, timeout=timeout)
+    except TimeoutError:
+        raise ClusterHasNoWorkers(
+            f"cluster.address={address!r}: the dask scheduler there has no workers (none joined within "
+            f"cluster.connect_timeout={timeout:g} s), so no task could run. Start one (`dask worker {address} "
+            f"--nthreads 1`, on a machine with this package installed), raise cluster.connect_timeout to wait "
+            f"longer, or set cluster.address=null for a local cluster") from None
+
+
+def probe(cfg, echo=print) -> None:
     """Reach ``cluster.address`` (if set) once and let go: a scheduler that does
-    not answer is refused before anything is written."""
+    not answer, or has no worker, is refused before anything is written."""
     if cfg.cluster.address:
-        with connect(cfg):
+        with connect(cfg, echo=echo):
             pass
 
 

@@ -46,7 +46,7 @@ def prepare(cfg: DictConfig, echo=print) -> tuple[list[str], object]:
     if any(decl[s].integrates and decl[s].per_feed for s in stages):  # a sweep on the cluster
         from .cluster import probe
 
-        probe(cfg)
+        probe(cfg, echo=echo)
     return stages, model
 
 

@@ -261,7 +261,7 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
         # with the tasks for the cores (about 0.4 s of CPU, most of it xarray's import of dask.array)
         local = not ctx.cfg.cluster.address
         with contextlib.ExitStack() as running:
-            client = None if local else running.enter_context(connect(ctx.cfg, preload=list(preload)))
+            client = None if local else running.enter_context(connect(ctx.cfg, preload=list(preload), echo=ctx.echo))
             running.enter_context(store.lock(path, wait=0, what=f" ({what})"))
             done, chunk, note = read_state(chunk)
             pending = pending_of(done, chunk)
@@ -270,7 +270,7 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
                 fresh = done is None
                 background = Background(warm=warm)
                 if local:
-                    client = running.enter_context(connect(ctx.cfg, preload=list(preload)))
+                    client = running.enter_context(connect(ctx.cfg, preload=list(preload), echo=ctx.echo))
                 if fresh:
                     write_files(make_template(), path)
                 background.result()

@@ -257,6 +257,26 @@ def test_unreachable_cluster_address_fails_fast_and_writes_nothing(tmp_path):
     assert not list(root.rglob("*.lock"))
 
 
+def test_a_scheduler_without_workers_is_refused_after_the_connect_timeout_and_writes_nothing(tmp_path):
+    """A scheduler that answers but has no worker: the run said nothing and sat at 0/110 cut/s forever."""
+    from distributed import LocalCluster
+
+    root = tmp_path / "data"
+    with LocalCluster(n_workers=0, processes=False, protocol="tcp", host="127.0.0.1",
+                      dashboard_address=":0") as empty:
+        address = empty.scheduler_address
+        t0 = time.monotonic()
+        proc = subprocess.run(cli(root, *PLUMBING, f"cluster.address={address}", "cluster.connect_timeout=1"),
+                              cwd=REPO, capture_output=True, text=True, timeout=60)
+        elapsed = time.monotonic() - t0
+    assert proc.returncode == 2, (proc.stdout, proc.stderr)
+    assert f"cluster.address={address!r}" in proc.stderr and "has no workers" in proc.stderr
+    assert f"dask worker {address}" in proc.stderr and "Traceback" not in proc.stderr
+    assert "waiting up to 1 s" in proc.stdout + proc.stderr
+    assert elapsed < 20, elapsed
+    assert not list(root.rglob("timedomain.zarr*")) and not list(root.rglob("*.lock"))
+
+
 @pytest.mark.parametrize("override,key", [
     ("timedomain.dt=1e-3", "timedomain.dt"),                       # 10 steps per revolution at 6000 rpm
     ("timedomain.chunk=0", "timedomain.chunk"),
