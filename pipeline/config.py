@@ -427,12 +427,21 @@ def _range(cfg, key, unit, minimum=0.0):
     if (stop - start) / step > 1e7:
         raise ConfigError(f"{key}: {(stop - start) / step:.3g} points from {start:g} to {stop:g} in steps of "
                           f"{step:g} {unit}; at most 1e7 (a coarser step or a smaller range)")
+    range_steps(key, start, stop, step, unit)
+
+
+def range_steps(key, start, stop, step, unit) -> int:
+    """The number of steps of a range start..stop in ``step`` (start <= stop, step > 0);
+    refuses, naming ``key``, a step that does not divide stop - start (the range
+    would end short of its stop). The one check of the grid keys and of a study's ranges."""
     n = (stop - start) / step
     if abs(n - round(n)) > 1e-6 * max(1.0, n):  # the grid would end short of the stop asked for
         below, above = start + math.floor(n) * step, start + math.ceil(n) * step
-        raise ConfigError(f"{key}: step={step:g} {unit} does not divide stop - start = {stop - start:g} {unit} "
+        u = f" {unit}" if unit not in ("", "1") else ""
+        raise ConfigError(f"{key}: step={step:g}{u} does not divide stop - start = {stop - start:g}{u} "
                           f"({n:.4g} steps), so the grid would end at {below:g}, not at stop={stop:g}; give a stop "
                           f"on the grid ({below:g} or {above:g}) or a step that divides {stop - start:g}")
+    return int(round(n))
 
 
 def _within(key, value, lo, hi, unit, why) -> float:

@@ -263,10 +263,15 @@ def _grid_param(cfg, key, spec, name, units, base) -> Param:
                 raise _err(f"{where}.num={num!r}: the range is empty; need an integer >= 1")
             if num > 1 and stop == start:
                 raise _err(f"{where}: start = stop = {start:g} with num={num}: the values would repeat")
+            if num == 1 and stop != start:  # linspace would give start only and drop the stop asked for
+                raise _err(f"{where}.num=1: a range from start={start:g} to stop={stop:g} needs num >= 2 (its "
+                           f"ends and the values between); for one value give values: [{start:g}]")
             vals = list(np.linspace(start, stop, num)) if num > 1 else [start]
         else:
+            from .config import range_steps
+
             step = _number(f"{where}.step", spec["step"], positive=True)
-            n = int(math.floor((stop - start) / step + 1e-9)) + 1
+            n = range_steps(where, start, stop, step, units) + 1  # refuses a step that ends short of the stop
             if n > 100000:
                 raise _err(f"{where}: {n} values from {start:g} to {stop:g} in steps of {step:g}; at most 100000")
             vals = list(np.round(start + step * np.arange(n), 10))

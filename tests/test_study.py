@@ -258,6 +258,12 @@ def test_a_killed_study_resumes_to_an_identical_dataset(tmp_path):
     ({"parameters": {"joint": {"preload": {"start": 400.0, "stop": 50.0, "num": 8}}}},
      r"study\.parameters\.joint\.preload: start=400 > stop=50: the range is empty"),
     ({"parameters": {"joint": {"preload": {"values": []}}}}, r"joint\.preload\.values: empty"),
+    # a step that does not divide stop - start: refused as the grid keys refuse it, not ended short of 400
+    ({"parameters": {"joint": {"preload": {"start": 70.0, "stop": 400.0, "step": 70.0}}}},
+     r"study\.parameters\.joint\.preload: step=70 N does not divide stop - start = 330 N .*give a stop on the "
+     r"grid \(350 or 420\)"),
+    ({"parameters": {"joint": {"preload": {"start": 100.0, "stop": 200.0, "num": 1}}}},
+     r"study\.parameters\.joint\.preload\.num=1: a range from start=100 to stop=200 needs num >= 2"),
     ({"parameters": {"joint": {"preload": {"values": [-5.0, 140.0]}}}}, r"joint\.preload: -5 N is unphysical"),
     ({"kind": "montecarlo", "samples": 10, "parameters": {"joint": {"preload": {"dist": "normal", "sd": 20.0}}}},
      r"study\.parameters\.joint\.preload: this normal distribution without truncation can produce values <= 0 N"),
