@@ -170,18 +170,25 @@ def _definitions(cfg) -> list[tuple[str, object]]:
         raise _err(f"study.parameters={tree!r}: must map configuration keys (nested by group, as in conf/) "
                    "to their values or distributions")
     out = []
+    given = {}  # dotted key -> how the definition wrote it (nested and dotted forms flatten to one key)
 
-    def walk(node, prefix):
+    def walk(node, path):
         for k, v in node.items():
-            key = f"{prefix}{k}"
+            here = (*path, str(k))
+            key = ".".join(here)
             if isinstance(v, dict) and not (set(v) & (set(GRID_FIELDS) | {"dist"})):
                 if not v:
                     raise _err(f"study.parameters.{key}: empty; give values or a distribution")
-                walk(v, key + ".")
+                walk(v, here)
             else:
+                form = "".join(f"{p}: {{" for p in here[:-1]) + here[-1] + "}" * (len(here) - 1)
+                if key in given:
+                    raise _err(f"study.parameters.{key}: given twice (as {given[key]} and as {form}: nested "
+                               "and dotted forms name the same key); define each key once")
+                given[key] = form
                 out.append((key, v))
 
-    walk(tree, "")
+    walk(tree, ())
     return out
 
 

@@ -258,6 +258,9 @@ def test_a_killed_study_resumes_to_an_identical_dataset(tmp_path):
     ({"parameters": {"joint": {"preload": {"start": 400.0, "stop": 50.0, "num": 8}}}},
      r"study\.parameters\.joint\.preload: start=400 > stop=50: the range is empty"),
     ({"parameters": {"joint": {"preload": {"values": []}}}}, r"joint\.preload\.values: empty"),
+    # the same key nested and dotted: refused, not run with the dotted values under two dims of one name
+    ({"parameters": {"joint": {"preload": {"values": [100.0, 140.0]}}, "joint.preload": {"values": [200.0, 300.0]}}},
+     r"study\.parameters\.joint\.preload: given twice \(as joint: \{preload\} and as joint\.preload"),
     # a step that does not divide stop - start: refused as the grid keys refuse it, not ended short of 400
     ({"parameters": {"joint": {"preload": {"start": 70.0, "stop": 400.0, "step": 70.0}}}},
      r"study\.parameters\.joint\.preload: step=70 N does not divide stop - start = 330 N .*give a stop on the "
