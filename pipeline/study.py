@@ -221,6 +221,25 @@ def _key_value(cfg, key: str) -> float:
     return float(value)
 
 
+def depends_on() -> tuple[str, ...]:
+    """The keys a study's results depend on: the study stage's declared ``params``
+    (stages/study.py; a group stands for all its keys)."""
+    from stages import registry
+
+    return tuple(registry()["study"].params)
+
+
+def _depends_check(key: str) -> None:
+    """A grid study varies only keys its results depend on: over any other key every
+    point has the same map, and the headline's best design would be an arbitrary tie.
+    (A montecarlo study may carry one: its Sobol indices are 0, docs/studies.md (c).)"""
+    allowed = [a for a in depends_on() if a.split(".")[0] != "grid"]  # grid.*: the maps' axes, refused before
+    if not any(key == a or key.startswith(a + ".") for a in allowed):
+        raise _err(f"study.parameters.{key}: a grid study's results do not depend on {key} (every point would "
+                   f"give the same map, and the best design an arbitrary tie); vary a key the study stage "
+                   f"depends on: {', '.join(allowed)} (a group stands for its keys; stages/study.py params)")
+
+
 def _number(where: str, value, *, positive=False, nonnegative=False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise _err(f"{where}={value!r}: must be a finite number")
@@ -355,6 +374,8 @@ def parameters(cfg) -> list[Param]:
     out = []
     for key, spec in defs:
         base = _key_value(cfg, key)
+        if k == "grid":
+            _depends_check(key)
         units = UNITS.get(key, "1")
         make = _grid_param if k == "grid" else _distribution_param
         out.append(make(cfg, key, spec, names[key], units, base))

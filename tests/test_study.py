@@ -258,6 +258,11 @@ def test_a_killed_study_resumes_to_an_identical_dataset(tmp_path):
     ({"parameters": {"joint": {"preload": {"start": 400.0, "stop": 50.0, "num": 8}}}},
      r"study\.parameters\.joint\.preload: start=400 > stop=50: the range is empty"),
     ({"parameters": {"joint": {"preload": {"values": []}}}}, r"joint\.preload\.values: empty"),
+    # a grid over a key the study's results do not depend on: identical maps, an arbitrary "best" design
+    ({"parameters": {"lobes": {"load_step": [0.5, 5.0, 50.0]}}},
+     r"study\.parameters\.lobes\.load_step: a grid study's results do not depend on lobes\.load_step.*"
+     r"structure, joint, cutting\.ks, cutting\.angle, feed, lobes\.f_min"),
+    ({"parameters": {"timedomain": {"kick": [0.1, 1000.0]}}}, r"do not depend on timedomain\.kick"),
     # the same key nested and dotted: refused, not run with the dotted values under two dims of one name
     ({"parameters": {"joint": {"preload": {"values": [100.0, 140.0]}}, "joint.preload": {"values": [200.0, 300.0]}}},
      r"study\.parameters\.joint\.preload: given twice \(as joint: \{preload\} and as joint\.preload"),
