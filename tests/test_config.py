@@ -53,23 +53,18 @@ def test_bad_value_names_the_key_and_writes_nothing(tmp_path, override, key):
     assert not root.exists()
 
 
-def test_a_robust_disturbance_below_the_kick_is_refused(tmp_path):
-    """robust.max_perturbation=0.01 feeds (0.4 um at 0.04 mm/rev) under timedomain.kick=4 um:
-    the robust stage would call every locally stable cut robust by construction (it ran and
-    reported 'unsafe 0.0%'); refused before any work, naming both keys."""
+@pytest.mark.parametrize("overrides,match", [
+    # robust.max_perturbation=0.01 feeds (0.4 um at 0.04 mm/rev) under timedomain.kick=4 um: every locally stable
+    # cut robust by construction (it ran and reported 'unsafe 0.0%')
+    (["stage=robust", "robust.max_perturbation=0.01", "timedomain.kick=4"],
+     r"robust\.max_perturbation=0\.01 feeds = 0\.4 um .* timedomain\.kick=4 um"),
+    # without dampers the modes are undamped: their lobes are singular, not the limit of a small damping
+    (["stage=slop", "structure.b1=0", "structure.b2=0"], r"structure\.b1, structure\.b2: the mode at .* is undamped"),
+])
+def test_a_run_that_would_mean_nothing_is_refused_before_any_work(tmp_path, overrides, match):
     root = tmp_path / "data"
-    cfg = make_cfg(f"store.root={root}", "stage=robust", "robust.max_perturbation=0.01", "timedomain.kick=4")
-    with pytest.raises(ConfigError, match=r"robust\.max_perturbation=0\.01 feeds = 0\.4 um .* timedomain\.kick=4 um"):
-        run(cfg, echo=lambda *_: None)
-    assert not root.exists()
-
-def test_an_undamped_slide_has_no_lobes_to_compute(tmp_path):
-    """Without dampers the modes are undamped: their lobes are singular (not the limit of a
-    small damping), so a run that computes lobes is refused before any work."""
-    root = tmp_path / "data"
-    cfg = make_cfg(f"store.root={root}", "structure.b1=0", "structure.b2=0", "stage=slop")
-    with pytest.raises(ConfigError, match=r"structure\.b1, structure\.b2: the mode at .* is undamped"):
-        run(cfg, echo=lambda *_: None)
+    with pytest.raises(ConfigError, match=match):
+        run(make_cfg(f"store.root={root}", *overrides), echo=lambda *_: None)
     assert not root.exists()
 
 
