@@ -932,6 +932,7 @@ def statistics(ds, des: Design, cfg, base: dict) -> tuple:
         order = np.argsort(-np.nan_to_num(at, nan=-1))
         heads["sobol_ranking_stable_share"] = [keys[i] for i in order]
         heads["ST_stable_share"] = {keys[i]: float(at[i]) for i in range(d)}
+        heads["ST_stable_share_conf"] = {keys[i]: float(atc[i]) for i in range(d)}
         heads["ST_b_crit_mean"] = {keys[i]: float(v) for i, v in enumerate(wmean(st))}
     return xr.Dataset(data, coords=coords), heads
 
@@ -1392,8 +1393,14 @@ def headline_text(kind_: str, h: dict) -> str:
                  f"{h['probability_at_cut']:.3f} [{h['probability_at_cut_low']:.3f}, "
                  f"{h['probability_at_cut_high']:.3f}]")
     if "sobol_ranking_stable_share" in h:
+        conf = h.get("ST_stable_share_conf", {})
         text += "; total Sobol index of the stable share: " + ", ".join(
-            f"{k} {h['ST_stable_share'][k]:.2f}" for k in h["sobol_ranking_stable_share"])
+            f"{k} {h['ST_stable_share'][k]:.2f}" + (f" +- {conf[k]:.2f}" if k in conf else "")
+            for k in h["sobol_ranking_stable_share"])
+        top = max((v for v in h["ST_stable_share"].values() if np.isfinite(v)), default=np.nan)
+        if conf and np.isfinite(top) and max(conf.values()) >= top:
+            text += (" (the 95 % intervals are wider than the largest index: no ranking at this study.samples; "
+                     "more samples narrow them)")
     return text
 
 

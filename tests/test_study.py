@@ -349,3 +349,18 @@ def test_ctrl_c_in_a_study_prints_one_message_and_keeps_the_work(tmp_path):
     assert 0 < said <= done < 24
     said_again, done_again = interrupted_after(done)  # the resumed run counts the points done before too
     assert done < said_again <= done_again
+
+
+def test_sobol_indices_wider_than_their_intervals_are_not_called_a_ranking():
+    """study.samples=2 printed 'cutting.angle 0.37, structure.b2 0.19, ...' as a ranking while
+    the intervals' half widths reached 7.35: each index is given with its +- and, when the
+    widest interval exceeds the largest index, the headline says there is no ranking."""
+    from pipeline.study import headline_text
+
+    wide = {"samples": 2, "sobol_ranking_stable_share": ["cutting.angle", "structure.b2"],
+            "ST_stable_share": {"cutting.angle": 0.37, "structure.b2": 0.19},
+            "ST_stable_share_conf": {"cutting.angle": 0.67, "structure.b2": 7.35}}
+    text = headline_text("sobol", wide)
+    assert "cutting.angle 0.37 +- 0.67, structure.b2 0.19 +- 7.35" in text and "no ranking" in text
+    narrow = {**wide, "ST_stable_share_conf": {"cutting.angle": 0.05, "structure.b2": 0.04}}
+    assert "no ranking" not in headline_text("sobol", narrow)
