@@ -641,7 +641,7 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
     _within("robust.max_perturbation", _num(cfg, "robust.max_perturbation"), *PERTURBATION_RANGE, "feeds",
             "the largest seeded waviness, in feeds per revolution: a mark an earlier pass could leave, "
             "larger than the local-stability kick")
-    a_max_um = _num(cfg, "robust.max_perturbation") * float(to_um(mm(_num(cfg, "feed"))))
+    a_max_um = _num(cfg, "robust.max_perturbation") * h_um
     if "robust" in stages and a_max_um <= _num(cfg, "timedomain.kick"):
         raise ConfigError(f"robust.max_perturbation={_num(cfg, 'robust.max_perturbation'):g} feeds = {a_max_um:.3g} "
                           f"um at feed {_num(cfg, 'feed'):g} mm/rev is not above timedomain.kick="

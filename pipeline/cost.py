@@ -65,13 +65,13 @@ def sweep_steps(speeds_rpm, n_widths: int, revolutions: float, dt: float) -> flo
 
 
 def block_edge(cfg, n_chip: int, n_speed: int) -> tuple[int, bool]:
-    """The longer edge of the largest block the sweep makes (``pipeline.sweep.blocks``:
-    ``timedomain.chunk`` x ``timedomain.chunk`` cuts, cut off by the grid's
-    edges), and whether ``timedomain.chunk`` is what sets it (false: the grid,
-    smaller than a chunk, is one block along both axes)."""
-    chunk = int(cfg.timedomain.chunk)
-    edge = max(min(chunk, n_chip), min(chunk, n_speed))
-    return edge, edge == chunk
+    """The longer edge of the largest block the sweep makes (``pipeline.sweep.block_edge``),
+    and whether ``timedomain.chunk`` is what sets it (false: the grid, smaller
+    than a chunk, is one block along both axes)."""
+    from .sweep import block_edge as edge_of
+
+    edge = edge_of(cfg.timedomain.chunk, n_chip, n_speed)
+    return edge, edge == int(cfg.timedomain.chunk)
 
 
 def estimate(cfg, stages: list[str], model) -> list[Cost]:

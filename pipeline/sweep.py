@@ -31,6 +31,14 @@ DONE = ("bool", "1", "the cut is computed and its values are written (elsewhere 
                      "their fill values: NaN, False)")
 
 
+def block_edge(chunk: int, n_rows: int, n_cols: int) -> int:
+    """The edge of the blocks (and of a new store's zarr chunks) of a grid of
+    n_rows x n_cols cuts: ``chunk``, cut to the grid's longer side (a chunk
+    beyond the grid is the grid along that axis; written whole, 100000 x
+    100000 floats would be 75 GiB per variable)."""
+    return min(int(chunk), max(int(n_rows), int(n_cols)))
+
+
 def blocks(n_rows: int, n_cols: int, chunk: int) -> list[tuple[slice, slice]]:
     """(chip_width slice, spindle_speed slice) of every block, row-major."""
     return regions.regions((n_rows, n_cols), (chunk, chunk))
@@ -203,10 +211,8 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
     path = ctx.output(stage)
     key = ctx.key(stage)
     n_total = chip_width.size * spindle_speed.size
-    # a chunk beyond the grid is the grid (one block along that axis): the zarr chunks of a new store are
-    # cut to it, not chunk x chunk (written whole, 100000 x 100000 floats would be 75 GiB per variable)
     edge = max(chip_width.size, spindle_speed.size)
-    chunk = min(int(chunk), edge)
+    chunk = block_edge(chunk, chip_width.size, spindle_speed.size)
     found = []  # the damage found: once repaired, the store reads clean the next time
 
     def read_state(chunk):
