@@ -1393,12 +1393,12 @@ def headline_text(kind_: str, h: dict) -> str:
                  f"{h['probability_at_cut']:.3f} [{h['probability_at_cut_low']:.3f}, "
                  f"{h['probability_at_cut_high']:.3f}]")
     if "sobol_ranking_stable_share" in h:
-        conf = h.get("ST_stable_share_conf", {})
+        half = h.get("ST_stable_share_conf", {})  # the intervals' half widths
         text += "; total Sobol index of the stable share: " + ", ".join(
-            f"{k} {h['ST_stable_share'][k]:.2f}" + (f" +- {conf[k]:.2f}" if k in conf else "")
+            f"{k} {h['ST_stable_share'][k]:.2f}" + (f" +- {half[k]:.2f}" if k in half else "")
             for k in h["sobol_ranking_stable_share"])
         top = max((v for v in h["ST_stable_share"].values() if np.isfinite(v)), default=np.nan)
-        if conf and np.isfinite(top) and max(conf.values()) >= top:
+        if half and np.isfinite(top) and max(half.values()) >= top:
             text += (" (the 95 % intervals are wider than the largest index: no ranking at this study.samples; "
                      "more samples narrow them)")
     return text

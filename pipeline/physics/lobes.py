@@ -109,6 +109,8 @@ def resolving_grid(freq, fn, zeta) -> np.ndarray:
     fn = fn[ok][:, None]
     width = np.maximum(zeta[ok], ZETA_FLOOR)[:, None] * fn
     lo, hi = f[:-1], f[1:]
+    if (hi - lo).max() <= DF_PER_BANDWIDTH * width.min():  # no step is longer than the least it may be
+        return f
     x = (np.clip(fn, lo, hi) - fn) / width
     longest = (DF_PER_BANDWIDTH * width * np.sqrt(1.0 + x * x)).min(axis=0)
     parts = np.maximum(np.ceil((hi - lo) / longest), 1.0)
