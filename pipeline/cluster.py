@@ -56,7 +56,7 @@ def connect(cfg, preload=(), echo=print):
                 f"cluster.address={address!r}: no dask scheduler answered within {timeout:g} s "
                 f"({type(exc).__name__}: {exc}). Start one there (`dask scheduler`, then "
                 f"`dask worker {address}`), fix the address, or set cluster.address=null for a "
-                f"local cluster of cluster.n_workers processes") from None
+                f"local cluster (cluster.n_workers {'processes' if cfg.cluster.processes else 'threads of this process'})") from None
         with client:
             _wait_for_a_worker(client, address, timeout, echo)
             yield client

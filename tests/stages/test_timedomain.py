@@ -251,6 +251,8 @@ def test_unreachable_cluster_address_fails_fast_and_writes_nothing(tmp_path):
     elapsed = time.monotonic() - t0
     assert proc.returncode != 0
     assert "cluster.address='tcp://127.0.0.1:1'" in proc.stderr and "no dask scheduler answered" in proc.stderr
+    # the way out names the local cluster this run would get (threads by default, not processes)
+    assert "cluster.address=null for a local cluster (cluster.n_workers threads of this process)" in proc.stderr
     assert "Traceback" not in proc.stderr
     assert elapsed < 12, elapsed  # 5 s connect timeout + the interpreter's start-up
     assert not list(root.rglob("timedomain.zarr*"))  # no store, no lock file
