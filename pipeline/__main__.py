@@ -87,6 +87,9 @@ def cmd_list(argv) -> int:
                 "agreement", "size_mb", "path"]
         with __import__("pandas").option_context("display.width", 200, "display.max_colwidth", 60):
             print(df[cols].to_string(index=False, float_format=lambda x: f"{x:.4g}"))
+        if (df["incomplete"] != "").any():
+            print("incomplete: a stage not finished (its run was interrupted, or is running now); "
+                  "the same command resumes it")
     return 0
 
 

@@ -151,6 +151,21 @@ class Context:
             ds = ds.assign_coords(feed=variable((), feed, *FEED))
         return ds
 
+    def record_started(self, stage: str, path: Path) -> None:
+        """Note in the catalogue that ``stage``'s store at ``path`` exists and is
+        not complete: a sweep's template, written before its first task. A run
+        records its stages when they finish; one killed in between (SIGKILL, a
+        power cut) never does, and ``list`` showed its experiment with no stage
+        at all although its store holds the cuts done so far, which the same
+        command resumes."""
+        from stages import registry
+
+        from .experiment_store import Catalog, store_record
+
+        feed = self.feed if registry()[stage].per_feed else None
+        Catalog(self.root).record(self.experiment_id,
+                                  [(stage, feed, store_record(path, self.key(stage), {}, complete=False), None)])
+
     def stamp_attrs(self, stage: str, *, per_feed: bool | None = None, **attrs) -> tuple[dict, float | None]:
         """What ``stamp`` attaches: the attributes, and the feed (mm/rev) of the
         scalar coordinate ``feed`` (``FEED``), None for a store shared across

@@ -279,6 +279,7 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
                     client = running.enter_context(connect(ctx.cfg, preload=list(preload), echo=ctx.echo))
                 if fresh:
                     write_files(make_template(), path)
+                    ctx.record_started(stage, path)  # `list` shows it incomplete if this run is killed
                 background.result()
                 stats = run_blocks(client, task, problem, chip_width, spindle_speed, pending,
                                    regions.RegionWriter(path, variables), label=f"{stage} {feed_label(ctx.feed)}",

@@ -183,6 +183,12 @@ def test_sigkill_then_rerun_computes_only_the_rest(tmp_path):
 
     params = {"timedomain.spindle_speed.step": 150.0, "timedomain.chip_width.step": 0.25,
               "timedomain.groove_depth": 24.0}
+    # `list` shows the killed sweep as incomplete (the run never reached its own record of the stage)
+    row = pipeline.experiments(root).set_index("feed").loc[0.04]
+    assert row["incomplete"] == "timedomain" and "timedomain" not in row["complete"].split(), row
+    listed = subprocess.run([sys.executable, "-m", "pipeline", "list", f"store.root={root}"], cwd=REPO,
+                            capture_output=True, text=True, timeout=60)
+    assert listed.returncode == 0 and "same command resumes" in listed.stdout, listed.stdout
     with pytest.raises(IncompleteStore, match=rf"incomplete \({killed_at} of {total} done\).*incomplete=True"):
         pipeline.load("timedomain", feed=0.04, root=root, **params)
     part = pipeline.load("timedomain", feed=0.04, root=root, incomplete=True, **params).load()
