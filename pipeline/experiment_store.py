@@ -486,11 +486,16 @@ def _refuse_damaged(root: Path, cat: dict, eid: str | None = None, params: dict 
 
 
 def _size(path: Path) -> int:
+    """Bytes of a store: from its manifest's [size, hash] entries, or from the
+    files on disk when it has none or an entry lists the alternatives a study
+    template allows (a file still at its fill value or written)."""
     try:
-        man = store.read_manifest(path)
-        return int(sum(size for size, _ in man["files"].values()))
+        entries = list(store.read_manifest(path)["files"].values())
     except store.DamagedStore:
-        return int(sum(p.stat().st_size for p in path.rglob("*") if p.is_file()))
+        entries = None
+    if entries is not None and all(isinstance(e[0], int) for e in entries):
+        return int(sum(size for size, _ in entries))
+    return int(sum(p.stat().st_size for p in path.rglob("*") if p.is_file()))
 
 
 def store_record(path: Path, key: str, numbers: dict, complete: bool = True) -> dict:

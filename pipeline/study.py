@@ -1281,6 +1281,7 @@ def run(ctx):
                 background.result()
                 if done is None:
                     write_template(make_template(), path, batch)
+                    ctx.record_started("study", path)  # `list` shows it incomplete if this run is killed
                 already = 0 if done is None else int(done.sum())
                 if pending:
                     stats = run_regions(client, problem(cfg, des), des, pending, regions.RegionWriter(path, POINT_VARIABLES),

@@ -239,6 +239,7 @@ def test_a_killed_study_resumes_to_an_identical_dataset(tmp_path):
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
     assert not study.state(path, repair=False).done.all()
+    assert "study" in pipeline.experiments(killed)["incomplete"].str.split().sum()  # listed as not finished
     res = quiet(make_cfg(f"store.root={killed}", *args))["study"]
     assert 0 < res.numbers["already_done"] < 24 and res.numbers["complete"]
     quiet(make_cfg(f"store.root={fresh}", *args))
