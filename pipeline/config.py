@@ -359,6 +359,48 @@ def wrong_override_types(overrides: list[str]) -> list[str]:
     return out
 
 
+def unreadable_group_files(overrides: list[str]) -> list[str]:
+    """A refusal for every file of ``conf/`` that a command-line group choice
+    (``study=mine``, ``joint=tabulated``; each value of a multirun's
+    ``study=a,b``) selects and that is not valid YAML, read before Hydra
+    composes: a key given twice in one mapping (two ``preload:`` under
+    ``joint:`` of a study), a tab, a bad indent. Hydra's refusal is a
+    traceback of the YAML loader and exit status 1; this names the file, the
+    line and the problem (exit 2). The files of the defaults are the
+    repository's own, loaded by every test run."""
+    import yaml
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    groups = {p.name for p in CONF_DIR.iterdir() if p.is_dir()}
+    parser = OverridesParser.create()
+    out = []
+    for item in overrides:
+        try:
+            override, = parser.parse_overrides([item])
+            if override.key_or_group not in groups or override.is_delete():
+                continue
+            values = list(override.sweep_iterator()) if override.is_sweep_override() else [override.value()]
+        except HydraException:  # a syntax error: Hydra's own message
+            continue
+        for value in values:
+            path = CONF_DIR / override.key_or_group / f"{value}.yaml"
+            if not isinstance(value, str) or not path.is_file():
+                continue  # an option that is not there: Hydra names the options there are
+            try:
+                OmegaConf.load(path)
+            except yaml.YAMLError as exc:
+                mark = getattr(exc, "problem_mark", None)
+                where = f", line {mark.line + 1}" if mark is not None else ""
+                what = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+                first = getattr(exc, "context_mark", None)
+                also = (f" (the mapping starting at line {first.line + 1})"
+                        if first is not None and "duplicate key" in str(what) else "")
+                out.append(f"{override.key_or_group}={value}: conf/{override.key_or_group}/{value}.yaml{where}: "
+                           f"{what}{also}; it is not read")
+    return out
+
+
 def _expected_type(key: str, law: str) -> str | None:
     """The schema's type of a dotted key, in words (None when not in the schema)."""
     import typing

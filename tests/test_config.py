@@ -255,6 +255,46 @@ def test_values_of_the_right_type_pass_the_type_check():
         assert wrong_override_types(args) == [], args
 
 
+BROKEN_STUDIES = {  # conf/study/<name>.yaml a user wrote, and the line of the refusal
+    "twice": ("name: twice\nkind: grid\nparameters:\n  joint:\n    preload:\n      values: [100.0, 140.0]\n"
+              "    preload:\n      values: [200.0]\n",
+              "study=twice: conf/study/twice.yaml, line 7: found duplicate key preload (the mapping starting at "
+              "line 5); it is not read"),
+    "tabbed": ("name: tabbed\nkind: grid\nparameters:\n\tjoint: 1\n",
+               "study=tabbed: conf/study/tabbed.yaml, line 4: found character '\\t' that cannot start any token; it is not read"),
+}
+
+
+@pytest.mark.parametrize("args,name", [(["study=twice"], "twice"), (["study=tabbed"], "tabbed"),
+                                       (["-m", "study=preload,twice"], "twice")])
+def test_a_group_file_that_is_not_valid_yaml_is_refused_naming_file_and_line(tmp_path, args, name):
+    """A study file with a key given twice (or a tab) was Hydra's traceback of
+    the YAML loader, exit 1; now one line naming file and line, exit 2, before
+    any job (a multirun's preload job is not run either)."""
+    import shutil
+
+    conf = tmp_path / "conf"
+    shutil.copytree(CONF, conf)
+    for stem, (text, _) in BROKEN_STUDIES.items():
+        (conf / "study" / f"{stem}.yaml").write_text(text)
+    root = tmp_path / "data"
+    code = (f"import sys; from pathlib import Path; import pipeline.config as c; c.CONF_DIR = Path({str(conf)!r}); "
+            f"sys.argv = ['pipeline', 'store.root={root}', 'stage=study', *{args!r}]; "
+            "from pipeline.__main__ import main; main()")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr == f"error: {BROKEN_STUDIES[name][1]}\n", proc.stderr
+    assert not root.exists()
+
+
+def test_the_group_files_of_the_repository_pass_the_yaml_check():
+    from pipeline.config import CONF_DIR, unreadable_group_files
+
+    choices = [f"{d.name}={f.stem}" for d in sorted(CONF_DIR.iterdir()) if d.is_dir() for f in sorted(d.glob("*.yaml"))]
+    assert len(choices) > 15 and unreadable_group_files(choices) == []
+    assert unreadable_group_files(["study=nope", "joint.preload=3", "study=[x"]) == []  # left to Hydra
+
+
 def test_a_solver_failure_names_the_model_not_a_traceback(tmp_path):
     """A table whose force saturates has no equilibrium above its top force: a clear error."""
     table = tmp_path / "flat.csv"
