@@ -16,7 +16,12 @@ File format
 - The first line that is not a comment is the header. The separator is taken
   from it: ``;`` if it contains one, else a tab if it contains one, else ``,``.
   With ``;`` or tab, numbers may use a decimal comma (``-1,5``); with ``,``
-  they must use a decimal point.
+  they must use a decimal point. Numbers have no thousands separators: in a ``;`` or tab
+  file, cells with a ``,`` and cells with a ``.`` (or one cell with both: ``1.234,5``) are
+  refused, since one of the two marks then groups thousands; and a column that rises only
+  when its ``1.234`` (or ``1,234``) cells are read as 1234 is refused (German Excel writes
+  1014 with a 1000 separator as ``1.014``: read as 1.014 N beside 944 N, the force would
+  fall 1000x and pass as a snap-through).
 - Surrounding whitespace of names and cells is ignored.
 
 Header: exactly one deflection column and exactly one force column, in any
@@ -129,8 +134,12 @@ def read_joint_table(path: str | Path, *, mirror: bool = False) -> tuple[np.ndar
     used = body[[d_col, f_col]]
     keep = (used != "").any(axis=1).to_numpy()  # rows with no value at all are blank rows
     used, lines = used[keep], np.asarray(records[1:])[keep]
+    if sep != ",":
+        _one_decimal_mark(path, used, lines, header)
     d = _numbers(path, text, used[d_col], lines, header[d_col], d_factor, MAX_DEFLECTION, sep != ",")
     f = _numbers(path, text, used[f_col], lines, header[f_col], f_factor, MAX_FORCE, sep != ",")
+    for column, values, factor in ((d_col, d, d_factor), (f_col, f, f_factor)):
+        _no_thousands_separators(path, used[column], lines, header[column], values, factor)
     return _check_law(path, d, f, lines, header_line, mirror)
 
 
@@ -234,6 +243,59 @@ def _numbers(path: Path, text: list[str], column: pd.Series, lines: np.ndarray, 
             raise _refuse(path, where, f"{cell}: {_show(raw)} is an implausible magnitude; allowed "
                           f"are {_LIMITS} (is the unit in the header right?)")
     return values * factor
+
+
+def _one_decimal_mark(path: Path, cells: pd.DataFrame, lines: np.ndarray, header: pd.Series) -> None:
+    """A ``;`` or tab file writes its numbers with one decimal mark: cells with a ``,`` and
+    cells with a ``.`` in one file mean that one of them is a thousands separator (German
+    Excel writes 1234,5 with a 1000 separator as ``1.234,5`` and 1234 as ``1.234``), which
+    would read 1000x too small."""
+    first = {}
+    for column in cells.columns:
+        for raw, line in zip(cells[column], lines):
+            if "," in raw and "." in raw:
+                raise _refuse(path, f"line {line}", f"column {_show(header[column])}: {_show(raw)} has "
+                              "both ',' and '.': one of them is a thousands separator; save the table "
+                              "without thousands separators (in Excel: a number format without "
+                              "'Use 1000 Separator')")
+            for mark in ",.":
+                if mark in raw and mark not in first:
+                    first[mark] = (line, header[column], raw)
+    if len(first) == 2:
+        (lc, nc, rc), (lp, np_, rp) = first[","], first["."]
+        later, earlier = ((lp, np_, rp, "."), (lc, nc, ",")) if lp >= lc else ((lc, nc, rc, ","), (lp, np_, "."))
+        raise _refuse(path, f"line {later[0]}", f"column {_show(later[1])}: {_show(later[2])} has a "
+                      f"'{later[3]}', but line {earlier[0]} (column {_show(earlier[1])}) a '{earlier[2]}': "
+                      "a file with both ',' and '.' in its numbers has a thousands separator (1.234 or "
+                      "1,234 for 1234) or mixed decimal marks; save the table with one decimal mark and "
+                      "no thousands separators (in Excel: a number format without 'Use 1000 Separator')")
+
+
+#: a number written with thousands separators: 1.234, -12,345, 1.234.567 (one mark throughout)
+_GROUPED = re.compile(r"[+-]?[1-9]\d{0,2}(?:(?P<mark>[.,])\d{3})(?:(?P=mark)\d{3})*")
+
+
+def _no_thousands_separators(path: Path, column: pd.Series, lines: np.ndarray, name: str,
+                             values: np.ndarray, factor: float) -> None:
+    """Refuse a column that rises only when its ``1.234`` cells are read as thousands
+    (1234): integers with a 1000 separator (944, 1.014, 1.083 read as 944, 1.014, 1.083
+    N: a force falling 1000x, which would pass as a snap-through)."""
+    if np.all(np.diff(values) > 0):
+        return
+    grouped = np.array([bool(_GROUPED.fullmatch(raw)) for raw in column])
+    if not grouped.any():
+        return
+    thousands = values.copy()
+    for i in np.flatnonzero(grouped):
+        thousands[i] = float(column.iloc[i].replace(".", "").replace(",", "")) * factor
+    if np.all(np.diff(thousands) > 0):
+        i = int(np.flatnonzero(grouped)[0])
+        raw = column.iloc[i]
+        raise _refuse(path, f"line {lines[i]}", f"column {_show(name)}: {_show(raw)} reads as "
+                      f"{float(raw.replace(',', '.')):g}, but the column rises only if it is "
+                      f"{raw.replace('.', '').replace(',', '')} with a thousands separator; save the "
+                      "table without thousands separators (in Excel: a number format without "
+                      "'Use 1000 Separator')")
 
 
 def _odd_characters(field: str) -> str:

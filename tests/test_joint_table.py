@@ -302,3 +302,45 @@ def test_long_field_is_truncated(tmp_path):
     rows = [("-2", "-110"), ("-1", "x" * 500), ("0", "0"), ("1", "60"), ("2", "110")]
     message = refused(write(tmp_path, table(rows=rows)), "line 3: column 'force_N'")
     assert "x" * 41 not in message and "(500 characters)" in message
+
+
+def hertz_rows(thousands):
+    """The Hertz law over +-40 um (forces up to 2433 N), forces as integers with a thousands separator."""
+    from pipeline.physics.joints import HertzJoint
+
+    d = np.arange(-40, 41, 4.0)
+    f = HertzJoint(k=7.55e9, preload=140.0).force(d * 1e-6)
+    return d, f, [(f"{x:g}", f"{round(y):,d}".replace(",", thousands)) for x, y in zip(d, f)]
+
+
+@pytest.mark.parametrize("sep,thousands", [(";", "."), ("\t", ",")])
+def test_integers_with_thousands_separators_refused(tmp_path, sep, thousands):
+    """German Excel writes 1014 with a 1000 separator as '1.014' (English as '1,014'): read as
+    1.014 N beside 944 N, the force fell 1000x beyond 20 um, passed as a snap-through, and the
+    run computed a law that is not in the file."""
+    d, f, rows = hertz_rows(thousands)
+    assert any(thousands in row[1] for row in rows) and not any(
+        mark in row[0] for row in rows for mark in ",.")
+    path = write(tmp_path, table("deflection_um" + sep + "force_N", rows, sep=sep))
+    first = next(i for i, row in enumerate(rows) if thousands in row[1])
+    message = refused(path, f"line {first + 2}: column 'force_N': {re.escape(repr(rows[first][1]))} reads as "
+                      ".*rises only if it is .* with a thousands separator")
+    assert "Use 1000 Separator" in message
+
+
+def test_numbers_that_rise_keep_their_decimals(tmp_path):
+    """'1.125' beside '150' is 1.125 when the column rises so (no thousands separator to suspect)."""
+    rows = [("-3", "-150"), ("-1", "-1.125"), ("0", "0"), ("1", "1.125"), ("3", "150")]
+    d, f = read_joint_table(write(tmp_path, table("deflection_um;force_N", rows, sep=";")))
+    np.testing.assert_array_equal(f, [-150, -1.125, 0, 1.125, 150])
+
+
+def test_decimal_commas_beside_points_refused(tmp_path):
+    """A ';' file with decimal commas and a '1.014': the '.' groups thousands (or the marks are mixed)."""
+    rows = [("-2", "-1.014"), ("-1", "-60,5"), ("0", "0"), ("1", "60,5"), ("2", "1.014")]
+    message = refused(write(tmp_path, table("deflection_um;force_N", rows, sep=";")),
+                      "line 3: column 'force_N': '-60,5' has a ',', but line 2 \\(column 'force_N'\\) a '.'")
+    assert "-1.014" not in message  # the other row's value is not shown
+    rows = [("-2", "-110"), ("-1", "-60"), ("0", "0"), ("1", "60"), ("2", "1.014,5")]
+    refused(write(tmp_path, table("deflection_um;force_N", rows, sep=";"), "both.csv"),
+            "line 6: column 'force_N': '1.014,5' has both ',' and '.'")
