@@ -344,3 +344,63 @@ def test_decimal_commas_beside_points_refused(tmp_path):
     rows = [("-2", "-110"), ("-1", "-60"), ("0", "0"), ("1", "60"), ("2", "1.014,5")]
     refused(write(tmp_path, table("deflection_um;force_N", rows, sep=";"), "both.csv"),
             "line 6: column 'force_N': '1.014,5' has both ',' and '.'")
+
+
+def hertz_table(tmp_path, half_span_um, step_um=1.0, name="hertz.csv"):
+    """The paper's Hertz law tabulated over +-half_span_um, as a CSV."""
+    from pipeline.physics.joints import HertzJoint
+
+    d = np.arange(-half_span_um, half_span_um + step_um / 2, step_um)
+    f = HertzJoint(k=7.55e9, preload=140.0).force(d * 1e-6)
+    return write(tmp_path, table(rows=[(f"{x:g}", repr(float(y))) for x, y in zip(d, f)]), name)
+
+
+def test_static_equilibrium_beyond_the_table_refused(tmp_path, slide):
+    """The default loads (0..350 N) deflect guideway 2 by 9.3 um; a Hertz table over +-5 um
+    was continued linearly beyond 5 um and moved the SLOP boundary by up to 1.3 mm, silently."""
+    from pipeline.physics import SolverError
+    from pipeline.physics.static import solve_static
+
+    law = TabulatedJoint.from_csv(hertz_table(tmp_path, 5.0))
+    np.testing.assert_allclose(law.defined_span(), (-5e-6, 5e-6), rtol=1e-12)
+    with pytest.raises(SolverError, match=r"deflects joint 2 \(guideway 2 at \+l2\) by 5.\d+ um, beyond the "
+                       r"tabulated joint law \(hertz.csv, 11 points\), which is given from -5 to 5 um.*"
+                       r"extend the table up to 9.3\d um"):
+        solve_static(slide, law, np.arange(0.0, 351.0, 10.0))
+    solve_static(slide, law, np.arange(0.0, 151.0, 10.0))  # within the table: fine
+    solve_static(slide, TabulatedJoint.from_csv(hertz_table(tmp_path, 40.0, name="wide.csv")),
+                 np.arange(0.0, 351.0, 10.0))
+
+
+def test_run_beyond_the_table_refused_naming_the_table(tmp_path, cfg_factory):
+    """Through the runner: the linearization, and the time-domain sweep run alone (which has no
+    linearization to refuse first), end in a refusal naming the table, never a map."""
+    from pipeline.config import ConfigError
+    from pipeline.run import run
+
+    csv = hertz_table(tmp_path, 5.0, name="short.csv")
+    for stage in ("slop", "timedomain"):
+        cfg = cfg_factory("joint=tabulated", f"joint.table={csv}", f"stage={stage}",
+                          "timedomain.spindle_speed.step=300", "timedomain.chip_width.step=0.5")
+        with pytest.raises(ConfigError, match=f"stage {'linearize' if stage == 'slop' else stage}: .*"
+                           r"short.csv, 11 points\), which is given from -5 to 5 um"):
+            run(cfg, echo=lambda *_: None)
+    assert not list((tmp_path / "data").rglob("slop.zarr"))
+    assert not list((tmp_path / "data").rglob("timedomain.zarr"))
+
+
+def test_hertz_table_gives_the_hertz_map(tmp_path, cfg_factory):
+    """A table sampled from the Hertz law at 0.5 um over +-40 um gives the Hertz SLOP map but at
+    a few boundary cells (the Hertz stiffness has a square-root cusp where a ball row unloads,
+    d = x0 = 7 um, which a cubic through the samples rounds off)."""
+    from tests.conftest import open_store, run_stages
+
+    hertz = cfg_factory("stage=slop")
+    tab = cfg_factory("stage=slop", "joint=tabulated", f"joint.table={hertz_table(tmp_path, 40.0, 0.5)}")
+    run_stages(hertz, "linearize", "lobes", "slop")
+    run_stages(tab, "linearize", "lobes", "slop")
+    a, b = open_store(hertz, "slop"), open_store(tab, "slop")
+    assert int((a.stable != b.stable).sum()) <= 0.005 * a.stable.size
+    np.testing.assert_allclose(b.b_crit, a.b_crit, atol=0.11e-3 if float(a.b_crit.max()) < 1 else 0.11)
+    la, lb = open_store(hertz, "linearization"), open_store(tab, "linearization")
+    np.testing.assert_allclose(lb.natural_frequency, la.natural_frequency, rtol=0.02)  # 1.7 % at the cusp

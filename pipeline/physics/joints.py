@@ -99,6 +99,12 @@ class JointLaw:
     def table_points(self):
         return None
 
+    def defined_span(self) -> tuple[float, float] | None:
+        """(lowest, highest) deflection in m where the law is given, or None (everywhere).
+        Beyond it the law is continued by a guess (a table: linearly with its end slopes);
+        the static solver refuses an operating point there."""
+        return None
+
 
 def _positive(key, value, unit, lo=0.0, hi=np.inf):
     v = float(value)
@@ -331,6 +337,9 @@ class TabulatedJoint(JointLaw):
 
     def table_points(self):
         return np.asarray(self.deflection), np.asarray(self.force_table)
+
+    def defined_span(self):
+        return float(self.deflection[0]), float(self.deflection[-1])
 
 
 def _invert_monotonic(law, f: np.ndarray) -> np.ndarray:

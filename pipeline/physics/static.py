@@ -123,6 +123,34 @@ def _newton_fixed_load(structure, law, q, force, iters=50):
     return q
 
 
+def _within_the_law(law, structure, loads, d) -> None:
+    """Refuse a stable equilibrium whose joint deflection lies beyond where the law is given
+    (``law.defined_span()``: a table's first and last deflection): its stiffness, the
+    linearization SLOP rests on, would be the law's continuation, a guess (a table sampled
+    from the Hertz law over +-5 um moved the SLOP boundary by up to 1.3 mm at 9.3 um)."""
+    span = law.defined_span()
+    if span is None:
+        return
+    lo, hi = span
+    with np.errstate(invalid="ignore"):
+        beyond = (d < lo) | (d > hi)  # (branch, load, joint); NaN (no solution) is not beyond
+    if not beyond.any():
+        return
+    b, li, j = (int(i[0]) for i in np.nonzero(beyond))
+    need = []
+    if np.nanmin(d) < lo:
+        need.append(f"down to {np.nanmin(d) * 1e6:.3g} um")
+    if np.nanmax(d) > hi:
+        need.append(f"up to {np.nanmax(d) * 1e6:.3g} um")
+    raise SolverError(
+        f"the static equilibrium at a tool X-force of {loads[li]:g} N deflects joint {j + 1} "
+        f"({structure.joint_labels[j]}) by {d[b, li, j] * 1e6:.3g} um, beyond the {law.describe()}, "
+        f"which is given from {lo * 1e6:.3g} to {hi * 1e6:.3g} um; beyond its table the law is only "
+        "continued linearly with its end slopes, a guess the results would rest on: extend "
+        f"the table {' and '.join(need)} (the joints' range up to {np.max(loads):g} N), or lower "
+        "the loads (chip widths, feeds)")
+
+
 def solve_static(structure, law, loads) -> StaticSolution:
     """Every stable equilibrium of ``structure`` with joint law ``law`` at each
     tool X-force in ``loads`` (N, non-negative)."""
@@ -173,5 +201,6 @@ def solve_static(structure, law, loads) -> StaticSolution:
     missing = np.all(np.isnan(q[..., 0]), axis=0)
     if missing.any():
         raise SolverError(f"no stable static solution at loads {loads[missing][:5]} N")
+    _within_the_law(law, structure, loads, d)
     ids = branches if len(branches) else np.array([0])
     return StaticSolution(load=loads, q=q, deflection=d, joint_force=f, stiffness=k, branch=ids.astype(np.int64))
