@@ -119,7 +119,8 @@ def read_joint_table(path: str | Path, *, mirror: bool = False) -> tuple[np.ndar
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"joint table not found: {path}")
+        where = "" if path.is_absolute() else f" (a relative path is relative to the working directory, {Path.cwd()})"
+        raise FileNotFoundError(f"joint table not found: {path}{where}")
     text = _text_lines(path)
     records = [n for n, line in enumerate(text, 1) if line.split("#", 1)[0].strip()]
     if not records:

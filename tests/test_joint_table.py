@@ -281,6 +281,14 @@ def test_missing_file(tmp_path):
         read_joint_table(tmp_path / "nope.csv")
 
 
+
+def test_missing_relative_path_names_the_working_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(FileNotFoundError, match="not found: nope.csv .*relative to the working directory, "
+                       + re.escape(str(tmp_path))):
+        read_joint_table("nope.csv")
+
+
 SECRET = "987654.321"  # a distinctive value in rows that are not at fault
 
 
