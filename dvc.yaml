@@ -13,6 +13,7 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
+      - pipeline/dvc.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
@@ -63,6 +64,7 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
+      - pipeline/dvc.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
@@ -106,6 +108,7 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
+      - pipeline/dvc.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
@@ -145,6 +148,7 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
+      - pipeline/dvc.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
@@ -184,6 +188,7 @@ stages:
       - pipeline/config.py
       - pipeline/context.py
       - pipeline/cost.py
+      - pipeline/dvc.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
@@ -241,6 +246,7 @@ stages:
       - pipeline/config.py
       - pipeline/context.py
       - pipeline/cost.py
+      - pipeline/dvc.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
@@ -291,6 +297,7 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
+      - pipeline/dvc.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
@@ -334,6 +341,7 @@ stages:
       - pipeline/config.py
       - pipeline/context.py
       - pipeline/cost.py
+      - pipeline/dvc.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py
@@ -414,6 +422,7 @@ stages:
       - pipeline/config.py
       - pipeline/context.py
       - pipeline/cost.py
+      - pipeline/dvc.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
       - pipeline/model.py

@@ -572,6 +572,10 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
     """Check every value before any computation; raise ConfigError naming the key.
     ``stages``: the stages this run will execute (some checks apply to them only)."""
     _finite_leaves(cfg)
+    from .dvc import untracked_table
+
+    if (why := untracked_table(cfg)) is not None:  # DVC would keep the stage's old result
+        raise ConfigError(why)
     _within("feed", OmegaConf.select(cfg, "feed"), *FEED_RANGE[:2], "mm/rev", FEED_RANGE[2])
     _within("cutting.ks", _num(cfg, "cutting.ks"), *KS_RANGE[:2], "MPa", KS_RANGE[2])
     for key, what in [("structure.mass", "kg"), ("structure.inertia", "kg m^2"),

@@ -9,8 +9,11 @@ not copy. Params: the configuration keys the stage declares (its key, what
 decides a cache's coverage, its private keys), found in the files of
 ``conf/``; the defaults list of ``conf/config.yaml`` (which option of each
 group) for every stage. Code deps: the repository modules the stage imports,
-followed through the imports. A test checks the committed ``dvc.yaml``
-against ``render()``.
+followed through the imports; the joint table, when ``conf/joint/*.yaml``
+sets one outside ``conf/joint`` (a CSV in ``conf/joint`` is a dependency
+already), and a stage run by DVC refuses a table that is neither
+(``untracked_table``). A test checks the committed ``dvc.yaml`` against
+``render()``.
 """
 from __future__ import annotations
 
@@ -89,6 +92,57 @@ def _params(stage) -> dict[str, list[str] | None]:
     return out
 
 
+def _tables() -> list[str]:
+    """Joint tables set in ``conf/joint/*.yaml`` outside ``conf/joint`` (a CSV there is a
+    dependency already): dependencies of the stages that use the joint law, so that an
+    edited table reruns them (``table: ???``, the shipped value, adds none)."""
+    import yaml
+
+    out = []
+    for option in sorted((CONF / "joint").glob("*.yaml")):
+        table = (yaml.safe_load(option.read_text()) or {}).get("table")
+        if not isinstance(table, str) or table in ("???", ""):
+            continue
+        path = Path(table) if Path(table).is_absolute() else REPO / table
+        try:
+            path.resolve().relative_to((CONF / "joint").resolve())
+            continue
+        except ValueError:
+            out.append(table)
+    return out
+
+
+def untracked_table(cfg) -> str | None:
+    """Under ``dvc repro`` (DVC sets ``DVC_STAGE`` and ``DVC_ROOT`` for a stage's command):
+    why the stage's joint table is not one of its dependencies in ``dvc.yaml`` (DVC would
+    then not rerun the stage when the table changes, and keep its old result), or None."""
+    import os
+
+    import yaml
+
+    stage, root = os.environ.get("DVC_STAGE"), os.environ.get("DVC_ROOT")
+    table = cfg.joint.get("table") if "joint" in cfg else None
+    if not stage or not root or not isinstance(table, str):
+        return None
+    root = Path(root).resolve()
+    try:
+        deps = yaml.safe_load((root / "dvc.yaml").read_text())["stages"][stage.split("@")[0]].get("deps", [])
+    except (OSError, KeyError, TypeError, yaml.YAMLError):
+        return None  # not our dvc.yaml: nothing to compare with
+    if "conf/joint" not in deps:
+        return None  # the stage reads the law through the records of the stages it needs
+    path = Path(table).resolve()
+    for dep in deps:
+        dep_path = (root / str(dep)).resolve()
+        if path == dep_path or dep_path in path.parents:
+            return None
+    return (f"joint.table={table}: under dvc repro the table must be a dependency of stage {stage!r} in "
+            "dvc.yaml, or DVC keeps the stage's old result when the file changes; put the CSV in "
+            "conf/joint/ (a dependency of every stage that uses the joint law), or set "
+            "conf/joint/tabulated.yaml's table to it and regenerate dvc.yaml "
+            "(python -m pipeline dvc > dvc.yaml)")
+
+
 def render() -> str:
     from stages import registry
 
@@ -99,6 +153,7 @@ def render() -> str:
         deps = code_deps(REPO / "stages" / f"{name}.py") + [f"${{root}}/dvc/{dep}.json" for dep in st.needs]
         if "joint" in st.params:
             deps.append("conf/joint")  # a tabulated law's CSV may live beside its YAML
+            deps += _tables()  # or where conf/joint/tabulated.yaml says
         lines.append("    deps:")
         lines += [f"      - {d}" for d in deps]
         lines.append("    params:")

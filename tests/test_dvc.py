@@ -72,3 +72,106 @@ def test_dvc_repro(tmp_path):
     assert "agreement_fraction" in shown and "0.02" in shown
     plots = sh(f"{dvc} plots show --json", work, env)
     assert "boundaries.csv" in plots
+
+
+def copy_repo(tmp_path):
+    work = tmp_path / "repo"
+    shutil.copytree(REPO, work, ignore=shutil.ignore_patterns(
+        ".venv", "data", ".git", "outputs", "multirun", "__pycache__", "*.egg-info", ".pytest_cache", "dvc.lock"))
+    return work
+
+
+def hertz_csv(path, scale=1.0):
+    import numpy as np
+
+    from pipeline.physics.joints import HertzJoint
+
+    d = np.arange(-40.0, 40.5, 1.0)
+    f = scale * HertzJoint(k=7.55e9, preload=140.0).force(d * 1e-6)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("deflection_um,force_N\n" + "".join(f"{x:g},{float(y)!r}\n" for x, y in zip(d, f)))
+
+
+def test_a_table_set_outside_conf_joint_is_a_dependency(tmp_path, monkeypatch):
+    """conf/joint/tabulated.yaml naming tables/guideway.csv: the CSV is a dependency of every
+    stage that uses the joint law (it was not: an edited table left `dvc repro` up to date)."""
+    import yaml
+
+    from pipeline import dvc
+
+    work = copy_repo(tmp_path)
+    tab = work / "conf" / "joint" / "tabulated.yaml"
+    tab.write_text(tab.read_text().replace("table: ???", "table: tables/guideway.csv"))
+    monkeypatch.setattr(dvc, "REPO", work)
+    monkeypatch.setattr(dvc, "CONF", work / "conf")
+    stages = yaml.safe_load(dvc.render())["stages"]
+    for name, entry in stages.items():
+        assert ("tables/guideway.csv" in entry["deps"]) == ("conf/joint" in entry["deps"]), name
+    assert "tables/guideway.csv" in stages["linearize"]["deps"]
+    tab.write_text(tab.read_text().replace("table: tables/guideway.csv", "table: conf/joint/guideway.csv"))
+    assert "conf/joint/guideway.csv" not in dvc.render()  # under conf/joint: a dependency already
+
+
+def test_a_stage_run_by_dvc_refuses_an_untracked_table(tmp_path, monkeypatch):
+    from pipeline.config import ConfigError
+    from pipeline.dvc import untracked_table
+    from tests.conftest import make_cfg
+
+    root = tmp_path / "repo"
+    (root / "conf" / "joint").mkdir(parents=True)
+    (root / "dvc.yaml").write_text("stages:\n  linearize:\n    deps: [stages/linearize.py, conf/joint, tables/a.csv]\n"
+                                   "  lobes:\n    deps: [stages/lobes.py]\n")
+    for rel in ("tables/a.csv", "tables/b.csv", "conf/joint/c.csv"):
+        hertz_csv(root / rel)
+    monkeypatch.chdir(root)
+    monkeypatch.setenv("DVC_ROOT", str(root))
+
+    def why(stage, table):
+        monkeypatch.setenv("DVC_STAGE", stage)
+        return untracked_table(make_cfg("joint=tabulated", f"joint.table={table}"))
+
+    assert why("linearize", "tables/a.csv") is None  # listed
+    assert why("linearize", "conf/joint/c.csv") is None  # under conf/joint
+    assert why("lobes", "tables/b.csv") is None  # lobes reads the law through linearize's record
+    message = why("linearize", "tables/b.csv")
+    assert "joint.table=tables/b.csv" in message and "stage 'linearize'" in message
+    assert "python -m pipeline dvc > dvc.yaml" in message
+    monkeypatch.delenv("DVC_STAGE")
+    assert untracked_table(make_cfg("joint=tabulated", "joint.table=tables/b.csv")) is None  # not under DVC
+    # through the value checks: exit 2 before any work
+    from pipeline.config import check_values
+
+    monkeypatch.setenv("DVC_STAGE", "linearize")
+    with pytest.raises(ConfigError, match="joint.table=tables/b.csv: under dvc repro"):
+        check_values(make_cfg("joint=tabulated", "joint.table=tables/b.csv"), ["linearize"])
+
+
+@pytest.mark.slow
+def test_dvc_repro_reruns_after_the_table_changed(tmp_path):
+    """A tabulated law whose CSV lives in tables/ (set in conf/joint/tabulated.yaml, dvc.yaml
+    regenerated): editing the CSV reruns the stages that depend on it, and the map changes;
+    a second repro does nothing."""
+    work = copy_repo(tmp_path)
+    (work / "conf" / "grid" / "paper.yaml").write_text(
+        "spindle_speed: {start: 3000.0, stop: 6000.0, step: 60.0}\nchip_width: {start: 0.5, stop: 5.0, step: 0.25}\n")
+    config = work / "conf" / "config.yaml"
+    config.write_text(config.read_text().replace("  - joint: hertz ", "  - joint: tabulated "))
+    tab = work / "conf" / "joint" / "tabulated.yaml"
+    tab.write_text(tab.read_text().replace("table: ???", "table: tables/guideway.csv"))
+    assert "joint: tabulated" in config.read_text() and "tables/guideway.csv" in tab.read_text()
+    hertz_csv(work / "tables" / "guideway.csv")
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+    env.pop("PYTHONPATH", None)  # the copy's code runs (python -m from its root)
+    dvc = f"{Path(sys.executable).parent / 'dvc'}"
+    sh(f"{sys.executable} -m pipeline dvc > dvc.yaml", work, env)
+    sh("git init -q && git add -A && git -c user.email=t@t -c user.name=t commit -qm init", work, env)
+    first = sh(f"{dvc} repro slop", work, env)
+    assert ran(first) == {"linearize", "lobes", "slop"}, first
+    before = (work / "data" / "dvc" / "slop.json").read_text()
+    assert ran(sh(f"{dvc} repro slop", work, env)) == set()
+    hertz_csv(work / "tables" / "guideway.csv", scale=1.5)  # a stiffer guideway
+    again = sh(f"{dvc} repro slop", work, env)
+    assert ran(again) == {"linearize", "lobes", "slop"}, again
+    assert "701 loads computed" in again
+    assert (work / "data" / "dvc" / "slop.json").read_text() != before
+    assert ran(sh(f"{dvc} repro slop", work, env)) == set()
