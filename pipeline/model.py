@@ -135,7 +135,12 @@ def build(cfg, *, integrator: bool = False, lobes: bool = False) -> Model:
     if lobes:
         problems = band_problems(fn, zeta, float(cfg.lobes.f_min), float(cfg.lobes.f_max))
         if problems:
-            raise ConfigError(frequency_band_error(problems, lambda i: "of the unloaded slide"))
+            hint = ""
+            if model.law.table_points() is not None:  # the modes scale as sqrt(stiffness): units are the usual cause
+                hint = (f"; the modes follow from the joint table {cfg.joint.get('table')}: check its units "
+                        "first (forces in kN under an N header put every mode sqrt(1000) = 31.6x lower, "
+                        "forces in N under a kN header 31.6x higher; deflections likewise)")
+            raise ConfigError(frequency_band_error(problems, lambda i: "of the unloaded slide") + hint)
     if integrator:
         why = integrable(model.structure)
         if why:

@@ -412,3 +412,24 @@ def test_hertz_table_gives_the_hertz_map(tmp_path, cfg_factory):
     np.testing.assert_allclose(b.b_crit, a.b_crit, atol=0.11e-3 if float(a.b_crit.max()) < 1 else 0.11)
     la, lb = open_store(hertz, "linearization"), open_store(tab, "linearization")
     np.testing.assert_allclose(lb.natural_frequency, la.natural_frequency, rtol=0.02)  # 1.7 % at the cusp
+
+
+def test_a_table_in_the_wrong_force_unit_is_refused_with_a_hint_at_its_units(tmp_path):
+    """Hertz forces in kN under an N header: every mode 31.6x lower, refused by
+    the lobe band, whose message named lobes.f_min only; it now points at the
+    table's units (N under a kN header is refused by its magnitude already)."""
+    from pipeline.physics.joints import HertzJoint
+
+    d = np.linspace(-40e-6, 40e-6, 81)
+    f = HertzJoint(k=7.55e9, preload=140.0).force(d)
+    table = tmp_path / "wrong_unit.csv"
+    table.write_text("deflection_um,force_N\n" + "".join(f"{a * 1e6:.6g},{b * 1e-3:.9g}\n" for a, b in zip(d, f)))
+    from pipeline.config import ConfigError
+    from pipeline.run import run
+
+    from .conftest import make_cfg
+
+    cfg = make_cfg(f"store.root={tmp_path / 'data'}", "stage=slop", "joint=tabulated", f"joint.table={table}")
+    with pytest.raises(ConfigError, match=r"lobes\.f_m.*" + re.escape(f"the joint table {table}: check its units first")):
+        run(cfg, echo=lambda *_: None)
+    assert not (tmp_path / "data").exists()
