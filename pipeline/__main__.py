@@ -99,9 +99,12 @@ def cmd_gc(argv) -> int:
     ap = argparse.ArgumentParser(prog="python -m pipeline gc",
                                  description="remove experiments (never one being written)")
     ap.add_argument("--root", default=None)
-    ap.add_argument("--remove", nargs="*", default=[], help="experiment ids or folder names")
+    ap.add_argument("--remove", nargs="*", default=[],
+                    help="experiment ids or folders (names, or paths as `list` prints them); a record `list` "
+                         "does not list (damaged) by its folder only")
     ap.add_argument("--older-than", type=float, default=None, metavar="DAYS",
-                    help="remove experiments not updated for DAYS days")
+                    help="remove experiments not updated for DAYS days (never a damaged record: its dates "
+                         "cannot be trusted)")
     ap.add_argument("--dry-run", action="store_true")
     args = ap.parse_args(_store_root_key(argv))
     if not args.remove and args.older_than is None:

@@ -141,7 +141,7 @@ def record_problem(info, stores=()) -> str | None:
         return None
     return ("; ".join(problems) + ": the record was changed or copied from another experiment, so this "
             "experiment's results are neither opened nor written to; restore its experiment.json (or remove "
-            "the folder)")
+            "the folder: python -m pipeline gc --remove FOLDER)")
 
 
 def _damaged_error(root: Path, rel: str, damaged: dict) -> "store.DamagedStore":
@@ -750,29 +750,41 @@ def stack(name: str, along: str, feed: float | None = None, root=None, variables
 # ---------------------------------------------------------------------------
 def gc(root=None, *, remove=(), older_than_days: float | None = None, dry_run: bool = False,
        echo=print) -> list[str]:
-    """Remove the experiments named in ``remove`` (ids or folder names) and those
-    not updated for ``older_than_days``; never one being written (its in-use
-    lock is held). Caches no remaining experiment uses are removed with them."""
-    from filelock import ReadWriteLock, Timeout
+    """Remove the experiments named in ``remove`` (ids, folder names, or
+    folders as paths, as ``list`` prints them) and those not updated for
+    ``older_than_days``; never one being written (its in-use lock is held).
+    Caches no remaining experiment uses are removed with them. Returns the ids
+    removed, and the folders (relative to the root) of the damaged records
+    removed.
+
+    A damaged record (under ``damaged``: ``record_problem``) is removed only
+    when its folder is named: what cannot be trusted is its record, so neither
+    its id (it may be another experiment's, copied) nor its dates say which
+    experiment it is or how old; naming its id or an age says so, naming the
+    folder and what to type, and removes nothing of it. It is removed under
+    the in-use locks of its recorded id and of the id its parameters give
+    (a run that took one before the record was edited may still be writing it)."""
+    from filelock import Timeout
 
     root = find_root(root)
     catalog = Catalog(root)
-    removed = []
+    removed, names = [], list(remove)
     with catalog.editing() as cat:
         exps = cat["experiments"]
+        damaged = cat.get("damaged", {})
+        found = set()  # the names that meant something
         now = time.time()
         for eid, e in list(exps.items()):
-            named = eid in remove or e["dir"] in remove or Path(e["dir"]).name in remove
+            named = [n for n in names if n == eid or _names_folder(root, e["dir"], n)]
+            found.update(named)
             old = False
             if older_than_days is not None and e.get("updated"):
                 age = now - time.mktime(time.strptime(e["updated"], "%Y-%m-%dT%H:%M:%S"))
                 old = age > older_than_days * 86400
             if not (named or old):
                 continue
-            (root / ".locks").mkdir(parents=True, exist_ok=True)
-            rw = ReadWriteLock(root / ".locks" / f"{eid}.db", is_singleton=False)
             try:
-                with rw.write_lock(timeout=0, blocking=False):
+                with _held_alone(root, [eid]):
                     if not dry_run:
                         _remove_experiment(root, e)
                         del exps[eid]
@@ -781,6 +793,42 @@ def gc(root=None, *, remove=(), older_than_days: float | None = None, dry_run: b
                 continue
             removed.append(eid)
             echo(f"{'would remove' if dry_run else 'removed'} {eid} ({e['dir']})")
+        for rel, d in sorted(damaged.items()):
+            where, ids = root / rel, [i for i in (d.get("id"), d.get("derived")) if _an_id(i)]
+            named = [n for n in names if _names_folder(root, rel, n)]
+            found.update(named)
+            if not named:
+                for n in names:
+                    if n in (d.get("id"), d.get("derived")):
+                        found.add(n)
+                        echo(f"not removed by the id {n}: the damaged record {where} (whose record gives that id, "
+                             "recorded or derived from its parameters), since a damaged record's id cannot be "
+                             "trusted (it may be another experiment's, copied); to remove that folder, name it: "
+                             f"python -m pipeline gc --root {root} --remove {rel}")
+                if older_than_days is not None:
+                    echo(f"skipped the damaged record {where}: its dates are its record's, which cannot be trusted "
+                         f"({d['problem']}); to remove that folder, name it: python -m pipeline gc --root {root} "
+                         f"--remove {rel}")
+                continue
+            what = _what_is_removed(where, rel)
+            try:
+                with _held_alone(root, ids):
+                    if not dry_run:
+                        _remove_experiment(root, {"dir": rel})
+                        del damaged[rel]
+            except Timeout:
+                echo(f"skipped the damaged record {where}: a run is writing it (the in-use lock of "
+                     f"{' or '.join(ids)} is held)")
+                continue
+            removed.append(rel)
+            echo(f"{'would remove' if dry_run else 'removed'} the damaged record {where} (recorded id "
+                 f"{d.get('id')}): {what}")
+        if not damaged:
+            cat.pop("damaged", None)
+        for n in names:
+            if n not in found:
+                echo(f"nothing named {n} in {root}: name an experiment by its id or its folder (`python -m "
+                     "pipeline list` shows both, and the folders of the records it does not list)")
         used = {rel for e in exps.values() for rel in e.get("caches", {}).values()}
         for kind in ("linearization", "lobes"):
             for p in sorted((root / "cache" / kind).glob("*.zarr")):
@@ -791,6 +839,52 @@ def gc(root=None, *, remove=(), older_than_days: float | None = None, dry_run: b
                     cat.get("caches", {}).pop(rel, None)
                     echo(f"removed unused cache {rel}")
     return removed
+
+
+def _names_folder(root: Path, rel: str, name: str) -> bool:
+    """``name``, as a user gives it, is the experiment folder ``rel`` (relative
+    to ``root``, ``.`` for the root's own): as the catalogue records it
+    (``experiments/<name>``), by its last part, or as a path (absolute, or
+    relative to the current directory: what ``list`` prints). A plain word is
+    never taken for the root's experiment, which has no name of its own."""
+    if name == rel or (rel != "." and name == Path(rel).name):
+        return True
+    if not name or ("/" not in name and name != "."):
+        return False
+    return Path(name).resolve() == (Path(root) / rel).resolve()
+
+
+def _an_id(eid) -> bool:
+    """An id as ``experiment_id`` makes them (12 hex digits): the only ones a
+    run's in-use lock is named by; a damaged record's id may be anything, and
+    is never made into a lock's path."""
+    return isinstance(eid, str) and len(eid) == 12 and all(c in "0123456789abcdef" for c in eid)
+
+
+@contextmanager
+def _held_alone(root: Path, ids):
+    """The in-use locks of ``ids`` (``in_use``), each held exclusively for the
+    block; ``filelock.Timeout`` at once when a run holds one."""
+    from contextlib import ExitStack
+
+    from filelock import ReadWriteLock
+
+    (root / ".locks").mkdir(parents=True, exist_ok=True)
+    with ExitStack() as held:
+        for eid in dict.fromkeys(ids):
+            held.enter_context(ReadWriteLock(root / ".locks" / f"{eid}.db", is_singleton=False).write_lock(
+                timeout=0, blocking=False))
+        yield
+
+
+def _what_is_removed(folder: Path, rel: str) -> str:
+    """What removing an experiment's folder takes, in words: the folder, or
+    for the root's experiment its own files (the root holds the others)."""
+    stores = experiment_stores(folder)
+    what = f"{EXPERIMENT} and {len(stores)} store{'s' if len(stores) != 1 else ''}"
+    if (folder / "studies").is_dir():
+        what += " and its studies"
+    return f"its folder ({what})" if rel != "." else f"its {what} at the root"
 
 
 def _remove_experiment(root: Path, entry: dict) -> None:

@@ -420,6 +420,70 @@ def test_a_record_whose_parameters_do_not_give_its_id_is_never_trusted(tmp_path)
         pipeline.load("slop", feed=0.04, root=root, **grids, **{"cutting.ks": 3000.0})
 
 
+def damage_record(root, folder, **params):
+    """Edit the experiment.json of ``folder`` by hand (``params``: {key with ``__`` for ``.``: new value}) and
+    delete the catalogue, so the rebuilt catalogue finds the record damaged; the record's id."""
+    from pipeline.experiment_store import CATALOG, EXPERIMENT
+
+    info = json.loads((folder / EXPERIMENT).read_text())
+    info["params"].update({k.replace("__", "."): v for k, v in params.items()})
+    (folder / EXPERIMENT).write_text(json.dumps(info))
+    (root / CATALOG).unlink()
+    return info["id"]
+
+
+def test_gc_removes_a_damaged_record_only_by_its_folder_and_never_by_age(tmp_path):
+    """A damaged record is cleaned up by naming its folder (as `list` prints it, or its name), under the
+    in-use locks of its ids, and --dry-run removes nothing; its id does not remove it (it may be another
+    experiment's) and --older-than skips it (its dates are its record's), each saying which folder to name.
+    Without this gc said nothing and removed nothing."""
+    from pipeline.experiment_store import CATALOG
+
+    root = tmp_path / "data"
+    base = [f"store.root={root}", *QUICK, "stage=slop"]
+    old, bad = make_cfg(*base, "cutting.ks=3000"), make_cfg(*base, "cutting.ks=2000")
+    quiet(old)
+    quiet(bad)
+    old_id, folder, lobes = context(old).experiment_id, context(bad).experiment_dir, store_path(bad, "lobes")
+    eid = damage_record(root, folder, cutting__ks=2500.0)
+    assert list(pipeline.experiments(root=root).attrs["damaged"]) == [str(folder)]
+    said = []
+    assert gc(root, remove=[eid, "nosuch"], echo=said.append) == [] and folder.is_dir()
+    rel = folder.relative_to(root).as_posix()
+    assert any(f"not removed by the id {eid}: the damaged record {folder}" in s and f"--remove {rel}" in s
+               for s in said), said
+    assert any(s.startswith("nothing named nosuch") for s in said), said
+    said.clear()
+    assert gc(root, older_than_days=0, echo=said.append) == [old_id] and folder.is_dir()
+    assert any(f"skipped the damaged record {folder}: its dates are its record's, which cannot be trusted "
+               "(its parameters give the id" in s for s in said), said
+    said.clear()
+    assert gc(root, remove=[str(folder)], dry_run=True, echo=said.append) == [rel] and folder.is_dir()
+    assert said == [f"would remove the damaged record {folder} (recorded id {eid}): its folder "
+                    "(experiment.json and 1 store)"]
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import time; from pipeline.experiment_store import in_use\n"
+        f"with in_use({str(root)!r}, {eid!r}):\n    print('held', flush=True); time.sleep(30)")],
+        stdout=subprocess.PIPE, text=True, cwd=REPO)
+    try:  # a run of it that started before the record was edited
+        assert holder.stdout.readline().strip() == "held"
+        said.clear()
+        assert gc(root, remove=[str(folder)], echo=said.append) == [] and folder.is_dir()
+        assert len(said) == 1 and said[0].startswith(
+            f"skipped the damaged record {folder}: a run is writing it (the in-use lock of {eid} or "), said
+    finally:
+        holder.kill()
+        holder.wait()
+    done = cli("gc", "--root", str(root), "--remove", folder.name)
+    assert done.returncode == 0 and f"removed the damaged record {folder}" in done.stdout, done.stdout + done.stderr
+    assert not folder.exists() and not lobes.exists()  # its own lobe cache went with it
+    assert "damaged" not in json.loads((root / CATALOG).read_text())
+    got = pipeline.experiments(root=root)
+    assert got.attrs["damaged"] == {} and len(got) == 0
+    quiet(old)
+    assert cli("check", str(root)).returncode == 0
+
+
 def test_a_catalogue_of_another_shape_is_rebuilt_when_an_experiment_is_found(tmp_path):
     root = tmp_path / "data"
     cfg = make_cfg(f"store.root={root}", *QUICK, "stage=slop")
