@@ -17,7 +17,7 @@ Layout (see ``docs/contract.md``)
 ::
 
     <root>/catalog.json               the catalogue (rebuilt from the stores when missing or damaged)
-    <root>/index.html                 every experiment with its parameters and numbers
+    <root>/index.html                 every experiment with its parameters and numbers (and each damaged record)
     <root>/cache/linearization/<key>.zarr   shared by every experiment with that structure and joint law
     <root>/cache/lobes/<key>.zarr           ... and those cutting coefficients and grids
     <root>/experiment.json, feed-<h>/, impact.zarr    the experiment of the defaults in conf/

@@ -169,7 +169,10 @@ def write(ctx: Context, results: dict | None = None) -> Path:
 
 
 def write_index(root: Path) -> Path:
-    """The experiment index at the store root."""
+    """The experiment index at the store root. The records the catalogue cannot
+    trust (``listing``'s ``damaged``) are on it too, each with its folder, its
+    problem and the ways out: left off, a damaged experiment would just be
+    missing from the page, with nothing to say its folder is still there."""
     from .experiment_store import listing
 
     records, attrs = listing(root)
@@ -181,10 +184,12 @@ def write_index(root: Path) -> Path:
                      "unstable": _pct(r["unstable_share"]), "b_crit": _num(r["min_b_crit_mm"], ""),
                      "agreement": _pct(r["agreement"]),
                      "link": os.path.relpath(report, root) if report.is_file() else ""})
+    damaged = [{"folder": os.path.relpath(folder, root), "problem": problem}
+               for folder, problem in attrs.get("damaged", {}).items()]
     size = attrs.get("total_bytes", 0)
     page = _env().get_template("index.html.j2").render(
         root=str(root), rows=rows, size=f"{size / 1e6:.1f} MB", written=time.strftime("%Y-%m-%d %H:%M:%S"),
-        studies=_studies(Path(root)))
+        studies=_studies(Path(root)), damaged=damaged)
     return store.write_text(Path(root) / "index.html", page)
 
 

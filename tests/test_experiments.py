@@ -484,6 +484,29 @@ def test_gc_removes_a_damaged_record_only_by_its_folder_and_never_by_age(tmp_pat
     assert cli("check", str(root)).returncode == 0
 
 
+def test_the_index_names_a_damaged_record_with_its_folder_and_problem(tmp_path):
+    """The index a run writes lists what the catalogue cannot trust, with its folder, its problem and the
+    command that removes it; without this the damaged experiment just went missing from the page."""
+    import html
+
+    root = tmp_path / "data"
+    base = [f"store.root={root}", *QUICK, "stage=slop"]
+    bad = make_cfg(*base, "cutting.ks=2000")
+    quiet(make_cfg(*base))
+    quiet(bad)
+    folder = context(bad).experiment_dir
+    damage_record(root, folder, cutting__ks=2500.0)
+    quiet(make_cfg(*base))  # writes the index
+    page = html.unescape((root / "index.html").read_text())
+    rel = folder.relative_to(root).as_posix()
+    (problem,) = pipeline.experiments(root=root).attrs["damaged"].values()
+    assert "Not listed: 1 experiment folder" in page
+    assert f"<td><code>{rel}</code></td><td>{problem}</td>" in page
+    assert "cutting.ks is 2500 in it, 2000 in the configuration feed-0.04/slop.zarr" in problem
+    assert f"python -m pipeline gc --root {root} --remove {rel}" in page
+    assert page.count('">report</a>') == 1  # the trusted experiment's row, as before
+
+
 def test_a_catalogue_of_another_shape_is_rebuilt_when_an_experiment_is_found(tmp_path):
     root = tmp_path / "data"
     cfg = make_cfg(f"store.root={root}", *QUICK, "stage=slop")
