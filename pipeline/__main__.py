@@ -94,7 +94,7 @@ def cmd_list(argv) -> int:
 
 
 def cmd_gc(argv) -> int:
-    from pipeline.experiment_store import gc
+    from pipeline.experiment_store import find_root, gc
 
     ap = argparse.ArgumentParser(prog="python -m pipeline gc",
                                  description="remove experiments (never one being written)")
@@ -111,7 +111,12 @@ def cmd_gc(argv) -> int:
         cmd_list(["--root", args.root] if args.root else [])
         print("name experiments with --remove ID ... or an age with --older-than DAYS")
         return 0
-    gc(args.root, remove=args.remove, older_than_days=args.older_than, dry_run=args.dry_run)
+    removed = gc(args.root, remove=args.remove, older_than_days=args.older_than, dry_run=args.dry_run)
+    root = find_root(args.root)
+    if removed and not args.dry_run and (root / "index.html").is_file():  # else it links what is gone until a run
+        from pipeline.report import write_index  # here, not in gc: stages import the experiment store (dvc deps)
+
+        write_index(root)
     return 0
 
 

@@ -755,7 +755,7 @@ def gc(root=None, *, remove=(), older_than_days: float | None = None, dry_run: b
     ``older_than_days``; never one being written (its in-use lock is held).
     Caches no remaining experiment uses are removed with them. Returns the ids
     removed, and the folders (relative to the root) of the damaged records
-    removed.
+    removed (``python -m pipeline gc`` then writes the store's index anew).
 
     A damaged record (under ``damaged``: ``record_problem``) is removed only
     when its folder is named: what cannot be trusted is its record, so neither

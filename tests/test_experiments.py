@@ -478,6 +478,7 @@ def test_gc_removes_a_damaged_record_only_by_its_folder_and_never_by_age(tmp_pat
     assert done.returncode == 0 and f"removed the damaged record {folder}" in done.stdout, done.stdout + done.stderr
     assert not folder.exists() and not lobes.exists()  # its own lobe cache went with it
     assert "damaged" not in json.loads((root / CATALOG).read_text())
+    assert folder.name not in (root / "index.html").read_text()  # written anew: neither a row nor not listed
     got = pipeline.experiments(root=root)
     assert got.attrs["damaged"] == {} and len(got) == 0
     quiet(old)
