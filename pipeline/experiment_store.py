@@ -347,7 +347,7 @@ class Catalog:
                 info = store.read_json(path)
             except store.DamagedStore:
                 continue
-            if not info or "id" not in info:
+            if not isinstance(info, dict) or "id" not in info:  # not a record (check says so): 5, "idle", []
                 continue
             folder = path.parent
             rel = folder.relative_to(self.root).as_posix() or "."
@@ -827,8 +827,7 @@ def gc(root=None, *, remove=(), older_than_days: float | None = None, dry_run: b
             cat.pop("damaged", None)
         for n in names:
             if n not in found:
-                echo(f"nothing named {n} in {root}: name an experiment by its id or its folder (`python -m "
-                     "pipeline list` shows both, and the folders of the records it does not list)")
+                echo(_unknown_name(root, n))
         used = {rel for e in exps.values() for rel in e.get("caches", {}).values()}
         for kind in ("linearization", "lobes"):
             for p in sorted((root / "cache" / kind).glob("*.zarr")):
@@ -852,6 +851,21 @@ def _names_folder(root: Path, rel: str, name: str) -> bool:
     if not name or ("/" not in name and name != "."):
         return False
     return Path(name).resolve() == (Path(root) / rel).resolve()
+
+
+def _unknown_name(root: Path, name: str) -> str:
+    """What gc says of a name that is neither an experiment's id or folder nor
+    a damaged record's folder. A folder with an ``experiment.json`` that the
+    catalogue does not know (one that is no record at all, not a JSON object
+    with an id, is left out of it) is named as such, with where to see why,
+    rather than said not to be there."""
+    candidates = [root / "experiments" / name, root / name] + ([Path(name)] if "/" in name else [])
+    for folder in candidates if name else []:
+        if (folder / EXPERIMENT).is_file() and folder.resolve().is_relative_to(Path(root).resolve()):
+            return (f"{folder} holds an {EXPERIMENT} that the catalogue does not know (`python -m pipeline check "
+                    f"{root}` says why), so gc does not remove it; restore the record, or remove the folder by hand")
+    return (f"nothing named {name} in {root}: name an experiment by its id or its folder (`python -m pipeline "
+            "list` shows both, and the folders of the records it does not list)")
 
 
 def _an_id(eid) -> bool:

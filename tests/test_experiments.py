@@ -508,6 +508,31 @@ def test_the_index_names_a_damaged_record_with_its_folder_and_problem(tmp_path):
     assert page.count('">report</a>') == 1  # the trusted experiment's row, as before
 
 
+def test_an_experiment_json_that_is_not_an_object_is_left_out_without_a_crash(tmp_path):
+    """JSON that is not an object (a number, a string holding "id") is no record: the rebuilt catalogue
+    leaves it out, as check says, instead of every listing, run and gc failing with a TypeError; gc, named
+    its folder, says why it does not remove it."""
+    from pipeline.experiment_store import CATALOG, EXPERIMENT
+
+    root = tmp_path / "data"
+    base = [f"store.root={root}", *QUICK, "stage=slop"]
+    quiet(make_cfg(*base))
+    quiet(make_cfg(*base, "cutting.ks=2000"))
+    folder = context(make_cfg(*base, "cutting.ks=2000")).experiment_dir
+    for text in ("5", '"idle"'):
+        (folder / EXPERIMENT).write_text(text)
+        (root / CATALOG).unlink(missing_ok=True)
+        got = pipeline.experiments(root=root)
+        assert len(got) == 1 and got.attrs["damaged"] == {}
+        checked = cli("check", str(root))
+        assert checked.returncode == 1 and f"{folder / EXPERIMENT}: not an experiment's identity" in checked.stdout
+        said = []
+        assert gc(root, remove=[folder.name], echo=said.append) == [] and folder.is_dir()
+        assert said == [f"{folder} holds an experiment.json that the catalogue does not know (`python -m "
+                        f"pipeline check {root}` says why), so gc does not remove it; restore the record, or remove "
+                        "the folder by hand"]
+
+
 def test_a_catalogue_of_another_shape_is_rebuilt_when_an_experiment_is_found(tmp_path):
     root = tmp_path / "data"
     cfg = make_cfg(f"store.root={root}", *QUICK, "stage=slop")
