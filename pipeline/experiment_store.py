@@ -33,6 +33,9 @@ Catalogue
 ``catalog.json`` lists every experiment: identity, folder, parameters, and per
 feed which stages are complete with their headline numbers and sizes. It is
 written atomically under its lock after each stage; listing reads only it.
+An experiment a run created is removed again when that run fails before
+anything was written into it (``Catalog.discard``), so a refusal leaves no
+empty experiment listed.
 If it is missing or damaged it is rebuilt from the experiments' own
 ``experiment.json`` and their stores' attributes. A record is trusted only
 when its parameters give its id and its stores were computed with them
@@ -393,11 +396,14 @@ class Catalog:
             self.write(cat)
 
     # -- experiments --------------------------------------------------------------
-    def ensure(self, cfg, params: dict | None = None, *, own_defaults: bool = False) -> tuple[str, Path, dict]:
-        """(id, folder, catalogue entry) of the experiment of ``cfg``
+    def ensure(self, cfg, params: dict | None = None, *,
+               own_defaults: bool = False) -> tuple[str, Path, dict, bool]:
+        """(id, folder, catalogue entry, new) of the experiment of ``cfg``
         (``params``: its identity, when the caller has it), created if new
         (``own_defaults``: the caller knows ``cfg``'s identity to be the
-        defaults', see ``default_params``)."""
+        defaults', see ``default_params``). ``new``: this call created it, which
+        only the call itself can tell (under the catalogue's lock), so that a run
+        that then fails before writing into it can take it back (``discard``)."""
         params = identity_params(cfg) if params is None else params
         eid = experiment_id(params)
         with store.lock(self.path, wait=60):  # read-modify-write (waits for a gc), written only when it changes
@@ -406,13 +412,13 @@ class Catalog:
             if eid in exps:
                 if cat.get("rebuilt"):
                     self.write(cat)
-                return eid, self.root / exps[eid]["dir"], exps[eid]
+                return eid, self.root / exps[eid]["dir"], exps[eid], False
             _refuse_damaged(self.root, cat, eid)
             defaults = default_params(cat, run_params=params if own_defaults else None)
             adopted = self._adopt(exps, eid, params, defaults)
             if adopted is not None:
                 self.write(cat)
-                return eid, adopted, exps[eid]
+                return eid, adopted, exps[eid], False
             diff = differing(params, defaults)
             taken = {e["dir"] for e in exps.values()} | set(cat.get("damaged", {}))
             if not diff and "." not in taken and not (self.root / EXPERIMENT).exists():
@@ -429,7 +435,53 @@ class Catalog:
             exps[eid] = {"dir": rel, "params": params, "created": now, "updated": now,
                          "feeds": {}, "stages": {}, "caches": {}}
             self.write(cat)
-            return eid, folder, exps[eid]
+            return eid, folder, exps[eid], True
+
+    def discard(self, eid: str, made: dict) -> bool:
+        """Remove the experiment ``eid`` again, which a run created (``made``: its
+        catalogue entry as created) and which ended in an error before anything
+        was written into it: a refusal that can only come once the experiment is
+        placed (an unreachable cluster.address of a study, a stage run alone
+        without its inputs) otherwise left an empty experiment behind, listed with
+        nothing complete. Removed only when it is still the entry that run made
+        (the same folder and creation time: not one made again since), records no
+        stage and no cache, its folder holds nothing but its ``experiment.json``,
+        lock files and empty folders (never a store, nor any other file), and no
+        other run uses it: under the catalogue's lock and then the experiment's
+        in-use lock taken exclusively without waiting, in ``gc``'s order, so a run
+        of the same experiment that found it meanwhile either holds it (and it is
+        kept) or, on taking it, finds it gone and makes it again
+        (``run._still_there``). Returns whether it was removed."""
+        from filelock import ReadWriteLock, Timeout
+
+        with store.lock(self.path, wait=60):
+            cat = self.read()
+            entry = cat["experiments"].get(eid)
+            if (entry is None or entry.get("dir") != made.get("dir") or entry.get("created") != made.get("created")
+                    or entry.get("stages") or any(entry.get("feeds", {}).values()) or entry.get("caches")):
+                return False
+            locks = self.root / ".locks"
+            if locks.is_symlink() or (locks / f"{eid}.db").is_symlink():  # as in_use: never a lock through a link
+                return False
+            locks.mkdir(parents=True, exist_ok=True)
+            try:
+                with ReadWriteLock(locks / f"{eid}.db", is_singleton=False).write_lock(timeout=0, blocking=False):
+                    left = _unwritten(self.root, entry["dir"])
+                    if left is None:
+                        return False
+                    files, folders = left
+                    for path in files:
+                        path.unlink()
+                    for folder in folders:  # the deepest first; one that is not empty is kept
+                        try:
+                            folder.rmdir()
+                        except OSError:
+                            pass
+                    del cat["experiments"][eid]
+                    self.write(cat)
+            except Timeout:  # another run of this experiment holds it
+                return False
+        return True
 
     def _adopt(self, exps: dict, eid: str, params: dict, defaults: dict) -> Path | None:
         """An experiment recorded before some identity keys existed (a stage added
@@ -483,6 +535,43 @@ def _refuse_damaged(root: Path, cat: dict, eid: str | None = None, params: dict 
             raise _damaged_error(root, rel, d)
         if params is not None and all(_same(recorded.get(k), v) for k, v in params.items()):
             raise _damaged_error(root, rel, d)
+
+
+def _unwritten(root: Path, rel: str) -> tuple[list[Path], list[Path]] | None:
+    """What a run leaves in the experiment folder ``rel`` before any stage writes
+    into it: (its ``experiment.json`` and lock files, its folders deepest
+    first, ``experiments/`` last), or None when it holds anything else (a
+    store, a figure, a link) or no record. Of the root experiment, its own
+    paths only (record, ``feed-*``, ``studies``, stores and their locks),
+    never the rest of the store root."""
+    import os
+
+    folder = root / rel
+    tops = [folder] if rel != "." else [folder / EXPERIMENT, folder / "studies", *folder.glob("feed-*"),
+                                        *folder.glob("*.zarr"), *folder.glob("*.zarr.lock")]
+    paths = []
+    for top in tops:
+        if top.is_dir() and not top.is_symlink():
+            for here, dirs, names in os.walk(top):  # links are not followed: they are listed, and refused below
+                here = Path(here)
+                paths += [here, *(here / n for n in names), *(here / d for d in dirs if (here / d).is_symlink())]
+        elif top.exists() or top.is_symlink():
+            paths.append(top)
+    files, folders = [], []
+    for path in paths:
+        if path.is_symlink() or path.name.endswith(".zarr"):
+            return None
+        if path.is_dir():
+            folders.append(path)
+        elif path == folder / EXPERIMENT or path.name.endswith(".lock"):
+            files.append(path)
+        else:
+            return None
+    if folder / EXPERIMENT not in files:
+        return None
+    if rel != ".":
+        folders.append(folder.parent)  # experiments/, removed only when no other experiment is in it
+    return files, sorted(folders, key=lambda p: len(p.parts), reverse=True)
 
 
 def _size(path: Path) -> int:

@@ -58,8 +58,8 @@ def context(cfg: DictConfig, model=None, echo=print, *, own_defaults: bool = Fal
         model = build(cfg)
     root = find_root(str(cfg.store.root))
     unplaced = Context(cfg=cfg, model=model, root=root, experiment_dir=root, experiment_id="", echo=echo)
-    eid, folder, entry = Catalog(root).ensure(cfg, unplaced.identity,  # the identity, computed once per run
-                                              own_defaults=own_defaults)
+    eid, folder, entry, _ = Catalog(root).ensure(cfg, unplaced.identity,  # the identity, computed once per run
+                                                 own_defaults=own_defaults)
     return replace(unplaced, experiment_dir=folder, experiment_id=eid,
                    recorded_caches=set(entry.get("caches", {}).values()))
 
@@ -146,7 +146,7 @@ def _still_there(ctx: Context) -> Context:
 
     if (ctx.experiment_dir / EXPERIMENT).is_file():
         return ctx
-    eid, folder, entry = Catalog(ctx.root).ensure(ctx.cfg, ctx.identity)
+    eid, folder, entry, _ = Catalog(ctx.root).ensure(ctx.cfg, ctx.identity)
     return replace(ctx, experiment_dir=folder, experiment_id=eid,
                    recorded_caches=set(entry.get("caches", {}).values()))
 

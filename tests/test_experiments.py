@@ -633,3 +633,43 @@ def test_a_whole_number_for_a_float_key_finds_its_experiment(tmp_path):
         warnings.simplefilter("error")
         ds = pipeline.load("slop", feed=0.04, root=root, **{"cutting.ks": 2000})
     assert "ks: 2000.0" in ds.attrs["config"]
+
+
+def test_discard_removes_only_an_empty_experiment_as_created_and_not_in_use(tmp_path):
+    """``Catalog.discard``, what a failed run calls for the experiment it created: its record, entry,
+    lock files and empty folders go; an experiment held by another run, one that records a stage,
+    one whose folder holds a store or any other file, or one made again since, stays."""
+    from pipeline.experiment_store import Catalog, in_use
+
+    root = tmp_path / "data"
+    catalog = Catalog(root)
+
+    def made(*overrides):
+        eid, folder, entry, new = catalog.ensure(make_cfg(f"store.root={root}", *overrides))
+        assert new and not catalog.ensure(make_cfg(f"store.root={root}", *overrides))[3]
+        (folder / "feed-0.04").mkdir()
+        (folder / "feed-0.04" / "slop.zarr.lock").write_text("")  # a stage's lock, taken before it failed
+        return eid, folder, dict(entry)
+
+    def listed():
+        return set(json.loads((root / "catalog.json").read_text())["experiments"])
+
+    eid, folder, entry = made()  # the defaults, at the root
+    assert folder == root and catalog.discard(eid, entry)
+    assert sorted(p.name for p in root.iterdir()) == [".locks", "catalog.json", "catalog.json.lock"]
+    eid, folder, entry = made("cutting.ks=2000")
+    assert not catalog.discard(eid, {**entry, "created": "2000-01-01T00:00:00"})  # not the one it made
+    with in_use(root, eid):
+        assert not catalog.discard(eid, entry)
+    assert catalog.discard(eid, entry) and not (root / "experiments").exists() and listed() == set()
+    for name in ("feed-0.04/slop.zarr", "feed-0.04/figures/fig.png", "notes.txt"):
+        eid, folder, entry = made("cutting.ks=2000")
+        path = folder / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.mkdir() if name.endswith(".zarr") else path.write_text("x")
+        assert not catalog.discard(eid, entry) and listed() == {eid} and path.exists()
+        shutil.rmtree(folder)
+        gc(root, remove=[eid], echo=lambda *_: None)
+    eid, folder, entry = made("cutting.ks=2500")
+    catalog.record(eid, [("linearize", None, {"key": "k", "complete": True, "numbers": {}, "bytes": 0}, None)])
+    assert not catalog.discard(eid, entry) and (folder / "experiment.json").is_file()
