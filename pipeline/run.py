@@ -7,7 +7,9 @@ estimate the cost, find or create the experiment, then run the stages of
 made or first used a shared cache, so that no gc takes it as unused, and
 before a stage that integrates, so that a listing during a sweep shows what
 is done), and write the reports. Nothing is computed or written before
-all the checks have passed.
+all the checks have passed; a run that fails or is interrupted before
+anything was written into an experiment it created removes it again
+(``_take_back``), so a refusal leaves no empty experiment behind.
 """
 from __future__ import annotations
 
@@ -54,25 +56,65 @@ def context(cfg: DictConfig, model=None, echo=print, *, own_defaults: bool = Fal
     """The run context of ``cfg`` (its experiment found or created;
     ``own_defaults``: ``cfg``'s identity is known to be the defaults',
     ``experiment_store.overrides_keep_identity``)."""
+    return _placed(cfg, model, echo, own_defaults=own_defaults)[0]
+
+
+def _placed(cfg: DictConfig, model=None, echo=print, *, own_defaults: bool = False) -> tuple[Context, dict]:
+    """``context``, and {id: catalogue entry} of the experiment when this call
+    created it (else empty): what the run takes back if it fails before
+    writing into it (``_take_back``)."""
     if model is None:
         model = build(cfg)
     root = find_root(str(cfg.store.root))
     unplaced = Context(cfg=cfg, model=model, root=root, experiment_dir=root, experiment_id="", echo=echo)
-    eid, folder, entry, _ = Catalog(root).ensure(cfg, unplaced.identity,  # the identity, computed once per run
-                                                 own_defaults=own_defaults)
-    return replace(unplaced, experiment_dir=folder, experiment_id=eid,
-                   recorded_caches=set(entry.get("caches", {}).values()))
+    eid, folder, entry, new = Catalog(root).ensure(cfg, unplaced.identity,  # the identity, computed once per run
+                                                   own_defaults=own_defaults)
+    ctx = replace(unplaced, experiment_dir=folder, experiment_id=eid,
+                  recorded_caches=set(entry.get("caches", {}).values()))
+    return ctx, ({eid: dict(entry)} if new else {})
 
 
 def run(cfg: DictConfig, echo=print, *, own_defaults: bool = False) -> dict:
     """Validate ``cfg`` and run its stage with what it needs; returns the
     StageResult of every stage run, by name (``own_defaults``: see
     ``context``; the command line says so when its overrides keep the
-    defaults' identity)."""
+    defaults' identity). A run that fails or is interrupted before anything
+    was written into the experiment it created leaves no experiment behind
+    (``_take_back``)."""
+    stages, model = prepare(cfg, echo=echo)
+    ctx, made = _placed(cfg, model, echo=echo, own_defaults=own_defaults)
+    try:
+        return _run(cfg, ctx, stages, made, echo)
+    except BaseException:
+        _take_back(ctx.root, made, echo)
+        raise
+
+
+def _take_back(root: Path, made: dict, echo) -> None:
+    """Remove the experiment this run created (``made``) if the run failed before
+    anything was written into it: some refusals can only come once the
+    experiment is placed (a study's unreachable cluster.address, a stage run
+    alone without its inputs), and each left an empty experiment, listed with
+    nothing complete (``Catalog.discard`` says when it is kept). Never hides
+    the run's own error."""
+    for eid, entry in made.items():
+        try:
+            removed = Catalog(root).discard(eid, entry)
+        except Exception as exc:  # noqa: BLE001 - the run's error is what the user must see
+            echo(f"[     store] note: the experiment {eid} this run created ({entry['dir']}) could not be removed "
+                 f"again ({type(exc).__name__}: {exc}); `python -m pipeline gc --remove {eid}` removes it")
+            continue
+        if removed:
+            where = root if entry["dir"] == "." else root / entry["dir"]
+            echo(f"[     store] experiment {eid} ({where}) removed again: this run created it and failed before "
+                 "writing anything into it")
+
+
+def _run(cfg: DictConfig, ctx: Context, stages: list[str], made: dict, echo) -> dict:
+    """``run`` once the experiment is placed (``made``: see ``_placed``, kept up
+    to date when the experiment is made again)."""
     from stages import registry
 
-    stages, model = prepare(cfg, echo=echo)
-    ctx = context(cfg, model, echo=echo, own_defaults=own_defaults)
     _announce_compile(echo)
     decl = registry()
     catalog = Catalog(ctx.root)
@@ -83,7 +125,7 @@ def run(cfg: DictConfig, echo=print, *, own_defaults: bool = False) -> dict:
     compiling = compile_kernels.start(jobs)  # a first run: on the other core
     try:
         with in_use(ctx.root, ctx.experiment_id):
-            ctx = _still_there(ctx)
+            ctx = _still_there(ctx, made)
             try:
                 for name in stages:
                     if decl[name].integrates:  # long work ahead: the listing shows what is done meanwhile
@@ -138,15 +180,20 @@ def _new_cache(ctx: Context, stage, res) -> bool:
     return True
 
 
-def _still_there(ctx: Context) -> Context:
+def _still_there(ctx: Context, made: dict) -> Context:
     """The run's context once it holds the experiment's in-use lock (gc cannot
-    remove it from then on): the same, or, when a gc removed the experiment
-    between finding it and taking the lock, the experiment made again."""
+    remove it from then on): the same, or, when a gc (or a failed run taking
+    back what it created, ``_take_back``) removed the experiment between
+    finding it and taking the lock, the experiment made again (then in
+    ``made``: this run created it)."""
     from .experiment_store import EXPERIMENT
 
     if (ctx.experiment_dir / EXPERIMENT).is_file():
         return ctx
-    eid, folder, entry, _ = Catalog(ctx.root).ensure(ctx.cfg, ctx.identity)
+    eid, folder, entry, new = Catalog(ctx.root).ensure(ctx.cfg, ctx.identity)
+    made.clear()
+    if new:
+        made[eid] = dict(entry)
     return replace(ctx, experiment_dir=folder, experiment_id=eid,
                    recorded_caches=set(entry.get("caches", {}).values()))
 

@@ -673,3 +673,141 @@ def test_discard_removes_only_an_empty_experiment_as_created_and_not_in_use(tmp_
     eid, folder, entry = made("cutting.ks=2500")
     catalog.record(eid, [("linearize", None, {"key": "k", "complete": True, "numbers": {}, "bytes": 0}, None)])
     assert not catalog.discard(eid, entry) and (folder / "experiment.json").is_file()
+
+
+def _store_files(root):
+    """Every file and folder of a store root but the in-use locks and the shared caches' lock files."""
+    return sorted(p.relative_to(root).as_posix() for p in root.rglob("*")
+                  if ".locks" not in p.parts and "cache" not in p.parts)
+
+
+@pytest.mark.parametrize("overrides, interrupted", [([], False), (["cutting.ks=2000"], False), ([], True)],
+                         ids=["defaults at the root", "experiments/", "interrupted"])
+def test_a_run_refused_once_its_experiment_is_placed_leaves_no_experiment(tmp_path, monkeypatch, overrides,
+                                                                          interrupted):
+    """A refusal that comes after the run created its experiment (here a stage run alone without its
+    inputs) left the experiment behind, empty: listed with nothing complete, its experiment.json and
+    catalogue entry (and the folder's lock files) kept. The run takes back what it created; so does
+    a run interrupted (Ctrl-C) before anything was written."""
+    from dataclasses import replace
+
+    import stages.slop
+    from pipeline.context import MissingInput
+
+    def ctrl_c(ctx):
+        raise KeyboardInterrupt
+
+    if interrupted:
+        monkeypatch.setattr(stages.slop, "STAGE", replace(stages.slop.STAGE, run=ctrl_c))
+    root = tmp_path / "data"
+    said = []
+    with pytest.raises(KeyboardInterrupt if interrupted else MissingInput,
+                       match=None if interrupted else "lobes cache holds no loads"):  # at once: no grid to shrink
+        run(make_cfg(f"store.root={root}", "stage=slop", "alone=true", *overrides), echo=said.append)
+    assert json.loads((root / "catalog.json").read_text())["experiments"] == {}
+    assert _store_files(root) == ["catalog.json", "catalog.json.lock"]  # no experiment.json, feed-*/, experiments/
+    assert len(pipeline.experiments(root=root)) == 0
+    folder = root / "experiments" / "cutting.ks=2000" if overrides else root
+    assert f"({folder}) removed again: this run created it and failed before writing anything into it" in said[-1]
+
+
+def test_a_failed_run_keeps_an_experiment_it_did_not_create_another_run_uses_or_that_holds_anything(
+        tmp_path, monkeypatch):
+    """Taking an empty experiment back never removes one that existed before the run, one another
+    run of it holds (its in-use lock, as gc respects it), or one whose folder holds a store or any
+    file but its record and lock files."""
+    from dataclasses import replace
+
+    import stages.slop
+    from pipeline.config import ConfigError
+    from pipeline.context import MissingInput
+    from pipeline.experiment_store import Catalog, identity_params, in_use
+
+    root = tmp_path / "data"
+
+    def failing(*overrides):
+        cfg = make_cfg(f"store.root={root}", *QUICK, "stage=slop", "alone=true", *overrides)
+        with pytest.raises(ConfigError):
+            quiet(cfg)
+        return cfg
+
+    def listed():
+        return set(json.loads((root / "catalog.json").read_text())["experiments"])
+
+    before = make_cfg(f"store.root={root}", *QUICK, "cutting.ks=2000")
+    eid, folder, _, new = Catalog(root).ensure(before)  # an empty experiment from before this run
+    assert new and not Catalog(root).ensure(before)[3]
+    failing("cutting.ks=2000")
+    assert listed() == {eid} and (folder / "experiment.json").is_file()
+
+    used = make_cfg(f"store.root={root}", *QUICK, "cutting.ks=2500")
+    used_id = pipeline.experiment_store.experiment_id(identity_params(used))
+    with in_use(root, used_id):  # another run of that experiment, about to take it
+        failing("cutting.ks=2500")
+    assert listed() == {eid, used_id}
+
+    def writes(name):  # a stage that wrote something, then failed before it finished
+        def stage(ctx):
+            path = ctx.feed_dir() / name
+            path.mkdir(parents=True) if name.endswith(".zarr") else (path.parent.mkdir(parents=True),
+                                                                     path.write_text("x"))
+            raise MissingInput("failed after writing")
+        return stage
+
+    for ks, name in ((3000, "slop.zarr"), (3500, "figures/fig.png")):
+        monkeypatch.setattr(stages.slop, "STAGE", replace(stages.slop.STAGE, run=writes(name)))
+        cfg = failing(f"cutting.ks={ks}")
+        assert (context(cfg).feed_dir() / name).exists()
+        assert context(cfg).experiment_id in listed()
+    assert len(listed()) == 4
+
+
+def test_a_refused_command_line_run_and_failed_multirun_jobs_leave_no_experiment(tmp_path):
+    """`stage=study study=preload cluster.address=...` with no scheduler there exited 2 with a clear
+    message, yet `list` showed the experiment it had created, with nothing complete; every job of a
+    multirun that fails takes its own experiment back as well."""
+    root = tmp_path / "data"
+    left = ["catalog.json", "catalog.json.lock"]
+    proc = cli("stage=study", "study=preload", "cluster.address=tcp://127.0.0.1:1", "cluster.connect_timeout=1",
+               f"store.root={root}", timeout=120)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "cluster.address='tcp://127.0.0.1:1': no dask scheduler answered" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    from pipeline.experiment_store import experiment_id, identity_params
+
+    defaults = experiment_id(identity_params(make_cfg()))  # the experiment of the defaults, at the root
+    assert f"experiment {defaults} ({root}) removed again" in proc.stdout
+    assert _store_files(root) == left
+    assert len(pipeline.experiments(root=root)) == 0  # the table `python -m pipeline list` prints
+    multi = cli("-m", "stage=slop", "alone=true", "cutting.ks=2000,2500", f"store.root={root}",
+                f"hydra.sweep.dir={tmp_path / 'multirun'}")
+    assert multi.returncode == 2, multi.stderr[-2000:]
+    assert "[  multirun] 2 jobs, 2 failed" in multi.stdout and multi.stdout.count("removed again") == 2
+    assert _store_files(root) == left
+
+
+def test_an_experiment_a_run_made_again_after_a_gc_is_taken_back_when_the_run_fails(tmp_path, monkeypatch):
+    """The run found its experiment, a gc removed it before the run took its in-use lock, and the run
+    made it again (``_still_there``): that one is the run's own, and goes when the run fails."""
+    from contextlib import contextmanager
+
+    from pipeline import run as run_module
+    from pipeline.context import MissingInput
+    from pipeline.experiment_store import Catalog
+
+    root = tmp_path / "data"
+    cfg = make_cfg(f"store.root={root}", "stage=slop", "alone=true", "cutting.ks=2000")
+    eid = Catalog(root).ensure(cfg)[0]  # from before the run: not the run's to remove
+    real = run_module.in_use
+
+    @contextmanager
+    def gc_first(root_, eid_):
+        assert gc(root_, remove=[eid_], echo=lambda *_: None) == [eid_]
+        with real(root_, eid_):
+            yield
+
+    monkeypatch.setattr(run_module, "in_use", gc_first)
+    with pytest.raises(MissingInput):
+        quiet(cfg)
+    assert eid not in json.loads((root / "catalog.json").read_text())["experiments"]
+    assert not (root / "experiments").exists()
