@@ -1332,10 +1332,12 @@ def cluster_cfg(cfg):
     """The configuration the study's cluster is started from: a local cluster of
     worker processes. A point is mostly Python (the static solver, the datasets)
     and holds the GIL, so threads of one process would share one core (the
-    5-key Sobol study: 137 s on threads, 73 s on 2 processes)."""
+    5-key Sobol study: 137 s on threads, 73 s on 2 processes). Also with
+    ``cluster.address``, where it only makes the refusal of an address that
+    does not answer name the local cluster the study would get instead."""
     from omegaconf import OmegaConf
 
-    if cfg.cluster.address or OmegaConf.select(cfg, "cluster.processes", default=None) in (None, True):
+    if OmegaConf.select(cfg, "cluster.processes", default=None) in (None, True):
         return cfg
     return _with_value(cfg, "cluster.processes", True)
 

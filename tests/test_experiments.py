@@ -772,6 +772,7 @@ def test_a_refused_command_line_run_and_failed_multirun_jobs_leave_no_experiment
                f"store.root={root}", timeout=120)
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert "cluster.address='tcp://127.0.0.1:1': no dask scheduler answered" in proc.stderr
+    assert "a local cluster (cluster.n_workers processes)" in proc.stderr  # what a study's local cluster is
     assert "Traceback" not in proc.stderr
     from pipeline.experiment_store import experiment_id, identity_params
 
