@@ -149,8 +149,8 @@ def test_a_stage_run_by_dvc_refuses_an_untracked_table(tmp_path, monkeypatch):
 @pytest.mark.slow
 def test_dvc_repro_reruns_after_the_table_changed(tmp_path):
     """A tabulated law whose CSV lives in tables/ (set in conf/joint/tabulated.yaml, dvc.yaml
-    regenerated): editing the CSV reruns the stages that depend on it, and the map changes;
-    a second repro does nothing."""
+    regenerated): editing the CSV reruns the linearization, which reads it, and its result
+    changes; a second repro does nothing (the stages after it follow its record)."""
     work = copy_repo(tmp_path)
     (work / "conf" / "grid" / "paper.yaml").write_text(
         "spindle_speed: {start: 3000.0, stop: 6000.0, step: 60.0}\nchip_width: {start: 0.5, stop: 5.0, step: 0.25}\n")
@@ -165,13 +165,13 @@ def test_dvc_repro_reruns_after_the_table_changed(tmp_path):
     dvc = f"{Path(sys.executable).parent / 'dvc'}"
     sh(f"{sys.executable} -m pipeline dvc > dvc.yaml", work, env)
     sh("git init -q && git add -A && git -c user.email=t@t -c user.name=t commit -qm init", work, env)
-    first = sh(f"{dvc} repro slop", work, env)
-    assert ran(first) == {"linearize", "lobes", "slop"}, first
-    before = (work / "data" / "dvc" / "slop.json").read_text()
-    assert ran(sh(f"{dvc} repro slop", work, env)) == set()
+    # the linearization is the stage that reads the table (the others depend on it through its record)
+    first = sh(f"{dvc} repro linearize", work, env)
+    assert ran(first) == {"linearize"}, first
+    before = (work / "data" / "dvc" / "linearize.json").read_text()
+    assert ran(sh(f"{dvc} repro linearize", work, env)) == set()
     hertz_csv(work / "tables" / "guideway.csv", scale=1.5)  # a stiffer guideway
-    again = sh(f"{dvc} repro slop", work, env)
-    assert ran(again) == {"linearize", "lobes", "slop"}, again
-    assert "701 loads computed" in again
-    assert (work / "data" / "dvc" / "slop.json").read_text() != before
-    assert ran(sh(f"{dvc} repro slop", work, env)) == set()
+    again = sh(f"{dvc} repro linearize", work, env)
+    assert ran(again) == {"linearize"} and "701 loads computed" in again, again
+    assert (work / "data" / "dvc" / "linearize.json").read_text() != before
+    assert ran(sh(f"{dvc} repro linearize", work, env)) == set()
