@@ -111,12 +111,17 @@ def cmd_gc(argv) -> int:
         cmd_list(["--root", args.root] if args.root else [])
         print("name experiments with --remove ID ... or an age with --older-than DAYS")
         return 0
-    removed = gc(args.root, remove=args.remove, older_than_days=args.older_than, dry_run=args.dry_run)
+    missed = []
+    removed = gc(args.root, remove=args.remove, older_than_days=args.older_than, dry_run=args.dry_run,
+                 missed=missed)
     root = find_root(args.root)
     if removed and not args.dry_run and (root / "index.html").is_file():  # else it links what is gone until a run
         from pipeline.report import write_index  # here, not in gc: stages import the experiment store (dvc deps)
 
         write_index(root)
+    if missed:  # a script must not take a removal that did not happen for done
+        print(f"not removed: {', '.join(missed)} (see above)", file=sys.stderr)
+        return 1
     return 0
 
 

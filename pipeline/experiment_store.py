@@ -838,7 +838,7 @@ def stack(name: str, along: str, feed: float | None = None, root=None, variables
 # housekeeping
 # ---------------------------------------------------------------------------
 def gc(root=None, *, remove=(), older_than_days: float | None = None, dry_run: bool = False,
-       echo=print) -> list[str]:
+       echo=print, missed: list | None = None) -> list[str]:
     """Remove the experiments named in ``remove`` (ids, folder names, or
     folders as paths, as ``list`` prints them) and those not updated for
     ``older_than_days``; never one being written (its in-use lock is held).
@@ -852,7 +852,11 @@ def gc(root=None, *, remove=(), older_than_days: float | None = None, dry_run: b
     experiment it is or how old; naming its id or an age says so, naming the
     folder and what to type, and removes nothing of it. It is removed under
     the in-use locks of its recorded id and of the id its parameters give
-    (a run that took one before the record was edited may still be writing it)."""
+    (a run that took one before the record was edited may still be writing it).
+    ``missed``: a list to which each name of ``remove`` that removed nothing is
+    appended (matched nothing, a run held it, a damaged record's id), so that
+    the command line can exit 1 rather than 0 for a removal that did not
+    happen."""
     from filelock import Timeout
 
     root = find_root(root)
@@ -862,6 +866,7 @@ def gc(root=None, *, remove=(), older_than_days: float | None = None, dry_run: b
         exps = cat["experiments"]
         damaged = cat.get("damaged", {})
         found = set()  # the names that meant something
+        done = set()  # the names that removed something (or would, dry_run)
         now = time.time()
         for eid, e in list(exps.items()):
             named = [n for n in names if n == eid or _names_folder(root, e["dir"], n)]
@@ -881,6 +886,7 @@ def gc(root=None, *, remove=(), older_than_days: float | None = None, dry_run: b
                 echo(f"skipped {eid} ({e['dir']}): a run is writing it")
                 continue
             removed.append(eid)
+            done.update(named)
             echo(f"{'would remove' if dry_run else 'removed'} {eid} ({e['dir']})")
         for rel, d in sorted(damaged.items()):
             where, ids = root / rel, [i for i in (d.get("id"), d.get("derived")) if _an_id(i)]
@@ -910,6 +916,7 @@ def gc(root=None, *, remove=(), older_than_days: float | None = None, dry_run: b
                      f"{' or '.join(ids)} is held)")
                 continue
             removed.append(rel)
+            done.update(named)
             echo(f"{'would remove' if dry_run else 'removed'} the damaged record {where} (recorded id "
                  f"{d.get('id')}): {what}")
         if not damaged:
@@ -917,6 +924,8 @@ def gc(root=None, *, remove=(), older_than_days: float | None = None, dry_run: b
         for n in names:
             if n not in found:
                 echo(_unknown_name(root, n))
+        if missed is not None:
+            missed.extend(n for n in dict.fromkeys(names) if n not in done)
         used = {rel for e in exps.values() for rel in e.get("caches", {}).values()}
         for kind in ("linearization", "lobes"):
             for p in sorted((root / "cache" / kind).glob("*.zarr")):

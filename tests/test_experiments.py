@@ -447,8 +447,9 @@ def test_gc_removes_a_damaged_record_only_by_its_folder_and_never_by_age(tmp_pat
     old_id, folder, lobes = context(old).experiment_id, context(bad).experiment_dir, store_path(bad, "lobes")
     eid = damage_record(root, folder, cutting__ks=2500.0)
     assert list(pipeline.experiments(root=root).attrs["damaged"]) == [str(folder)]
-    said = []
-    assert gc(root, remove=[eid, "nosuch"], echo=said.append) == [] and folder.is_dir()
+    said, missed = [], []
+    assert gc(root, remove=[eid, "nosuch"], echo=said.append, missed=missed) == [] and folder.is_dir()
+    assert missed == [eid, "nosuch"]  # what removed nothing: the command line exits 1
     rel = folder.relative_to(root).as_posix()
     assert any(f"not removed by the id {eid}: the damaged record {folder}" in s and f"--remove {rel}" in s
                for s in said), said
@@ -468,12 +469,15 @@ def test_gc_removes_a_damaged_record_only_by_its_folder_and_never_by_age(tmp_pat
     try:  # a run of it that started before the record was edited
         assert holder.stdout.readline().strip() == "held"
         said.clear()
-        assert gc(root, remove=[str(folder)], echo=said.append) == [] and folder.is_dir()
+        assert gc(root, remove=[str(folder)], echo=said.append, missed=missed) == [] and folder.is_dir()
+        assert missed[2:] == [str(folder)]
         assert len(said) == 1 and said[0].startswith(
             f"skipped the damaged record {folder}: a run is writing it (the in-use lock of {eid} or "), said
     finally:
         holder.kill()
         holder.wait()
+    typo = cli("gc", "--root", str(root), "--remove", "nosuch")
+    assert typo.returncode == 1 and "not removed: nosuch (see above)" in typo.stderr, typo.stdout + typo.stderr
     done = cli("gc", "--root", str(root), "--remove", folder.name)
     assert done.returncode == 0 and f"removed the damaged record {folder}" in done.stdout, done.stdout + done.stderr
     assert not folder.exists() and not lobes.exists()  # its own lobe cache went with it
