@@ -881,7 +881,8 @@ def statistics(ds, des: Design, cfg, base: dict) -> tuple:
     heads = {"samples": int(n), "recommended_chip_width_mm": rb, "recommended_spindle_speed_rpm": rn,
              "recommended_removal_rate_cm3_min": rq, "confidence": float(s.confidence), "interval": str(s.interval),
              "min_samples_for_confidence": need,
-             "min_study_samples_for_confidence": -(-need // 2) if des.base_n else need}
+             # Saltelli: study.samples is the base N, a power of 2, whose A and B give 2 N independent draws
+             "min_study_samples_for_confidence": 1 << (-(-need // 2) - 1).bit_length() if des.base_n else need}
     if all(math.isfinite(v) for v in cut):
         i = int(np.argmin(np.abs(chip - cut[0])))
         j = int(np.argmin(np.abs(speeds - cut[1])))

@@ -174,6 +174,8 @@ def test_a_key_slop_does_not_depend_on_gets_sobol_indices_of_zero(base):
     assert abs(float(dt.S1_stable_share)) <= 0.03 and abs(float(dt.ST_stable_share)) <= 0.03
     assert float(ds.ST_stable_share.sel(parameter=0)) > 0.5  # Ks explains the variance
     assert (study.figures_dir(context(cfg)) / "figU2_sobol_indices.png").is_file()
+    # 2 x 16 independent draws cannot show P(stable) >= 0.95 (73 needed): the base N it needs, a power of 2
+    assert json.loads(ds.attrs["headline"])["min_study_samples_for_confidence"] == 64
 
 
 # --------------------------------------------------------------------------- probabilities
