@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.timedomain import VARIABLES, problem, simulate_block, warm_kernel
+from pipeline.timedomain import VARIABLES, check_loads, problem, simulate_block, warm_kernel
 
 from . import Stage, StageResult
 
@@ -35,18 +35,6 @@ def _cost(chip_width, spindle_speed, prob):
     return cost
 
 
-def _loads_within_the_law(ctx, chip_width, feed_m) -> None:
-    """A law given only over a span (a table) must hold every cut's static equilibrium
-    (``solve_static`` refuses one beyond it): the sweep alone (``stage=timedomain``, or
-    ``dvc repro``) computes no linearization that would have refused it first."""
-    if ctx.model.law.defined_span() is None:
-        return
-    from pipeline.model import cut_loads
-    from pipeline.physics.static import solve_static
-
-    solve_static(ctx.model.structure, ctx.model.law, np.unique(cut_loads(ctx.model, chip_width, feed_m)))
-
-
 def run(ctx) -> StageResult:
     from pipeline import sweep
     from pipeline.config import feed_label, grid_values
@@ -56,7 +44,7 @@ def run(ctx) -> StageResult:
     chip_width = grid_values(td.chip_width)
     spindle_speed = grid_values(td.spindle_speed)
     prob = problem(ctx)
-    _loads_within_the_law(ctx, chip_width, prob["feed"])
+    check_loads(ctx, chip_width)  # a static operating point beyond the joint table: refused before any work
     attrs = {"dt": float(td.dt), "dt_units": "s", "groove_depth": float(td.groove_depth), "groove_depth_units": "mm",
              "r1": float(td.r1), "r0": float(td.r0), "start": str(td.start),
              "criterion": "unstable when A_end > r1 A_first, or A_end > A_prev and A_end > r0 A_first (A: half "
