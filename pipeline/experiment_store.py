@@ -822,16 +822,66 @@ def stack(name: str, along: str, feed: float | None = None, root=None, variables
     values = [v for v, _ in members]
     if len(set(values)) != len(values):
         raise ValueError(f"several experiments have the same {along}; fix the parameters that tell them apart")
-    parts = []
+    parts, labels = [], []
     for value, entry in sorted(members, key=lambda m: m[0]):
         ds = _open(root, entry, path_in(root, entry, name, feed))
         if variables is not None:
             ds = ds[list(variables)]
-        parts.append(ds.expand_dims({along.split(".")[-1]: [value]}))
-    out = xr.concat(parts, dim=along.split(".")[-1], combine_attrs="drop_conflicts")
+        parts.append(ds)
+        labels.append(f"{along}={_text(value)} ({root / entry['dir']})")
+    parts = _same_grids(parts, labels, name, along)
     coord = along.split(".")[-1]
+    parts = [ds.expand_dims({coord: [value]}) for ds, (value, _) in zip(parts, sorted(members, key=lambda m: m[0]))]
+    out = xr.concat(parts, dim=coord, combine_attrs="drop_conflicts", join="exact")
     out[coord].attrs.update({"units": UNITS.get(along, "1"), "long_name": f"configuration key {along}"})
     return out
+
+
+def _same_grids(parts: list, labels: list[str], name: str, along: str) -> list:
+    """The datasets ``parts`` of ``stack``, on one grid: every dimension the
+    same coordinates in each, else ``ValueError`` naming the dimension and
+    each experiment's grid. Stacking them as they are would align the grids
+    (xarray's outer join) and fill the cells one lacks with NaN, which reads as
+    a result (``b_crit`` NaN: no unstable chip width in range; ``stable``
+    turned to floats). The one exception is ``load`` of the caches, which
+    reach the largest cut load of their experiment (a smaller ``cutting.ks``,
+    fewer loads) on the same load step: they are cut to the loads all of them
+    hold, with a ``UserWarning`` saying so."""
+    import warnings
+
+    from functools import reduce
+
+    dims = sorted({d for ds in parts for d in ds.dims})
+    for dim in dims:
+        idx = [ds.indexes.get(dim) if dim in ds.dims else None for ds in parts]
+        sizes = [ds.sizes.get(dim) for ds in parts]
+        if all(i is not None for i in idx) and all(i.equals(idx[0]) for i in idx):
+            continue
+        if all(i is None for i in idx) and all(s is not None and s == sizes[0] for s in sizes):
+            continue
+        if dim == "load" and all(i is not None for i in idx):
+            common = reduce(lambda a, b: a.intersection(b), idx)
+            if len(common):
+                parts = [ds.sel(load=common.sort_values()) for ds in parts]
+                warnings.warn(f"stack({name!r}, along={along!r}): the experiments' caches reach different loads; "
+                              f"stacked on the {len(common)} loads all of them hold, {common.min():g} to "
+                              f"{common.max():g} N", UserWarning, stacklevel=4)
+                continue
+
+        def grid(i, s):
+            if s is None:
+                return f"no {dim}"
+            if i is None or not len(i):
+                return f"{s} values"
+            step = f", step {i[1] - i[0]:g}" if len(i) > 1 and np.issubdtype(i.dtype, np.number) else ""
+            return f"{len(i)} values from {i[0]:g} to {i[-1]:g}{step}" if np.issubdtype(i.dtype, np.number) \
+                else f"{len(i)} values"
+        grids = "; ".join(f"{lab}: {grid(i, s)}" for lab, i, s in zip(labels, idx, sizes))
+        raise ValueError(f"stack({name!r}, along={along!r}): the experiments' {dim} grids differ ({grids}); "
+                         f"stacked, the cells one of them lacks would be NaN, which reads as a result (b_crit NaN: "
+                         f"no unstable chip width in range), so they are not stacked: compare experiments with "
+                         f"the same grid, or load them one by one (pipeline.load)")
+    return parts
 
 
 # ---------------------------------------------------------------------------

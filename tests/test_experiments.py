@@ -123,6 +123,30 @@ def test_found_by_parameters_listed_and_stacked(tmp_path):
     assert listing.returncode == 0 and "2 experiments" in listing.stdout and "cutting.ks=2000" in listing.stdout
 
 
+def test_stack_refuses_experiments_on_different_grids(tmp_path):
+    """Two spindle-speed steps are two grids: stacked as they were, xarray's outer join had filled the speeds
+    one lacks with NaN (b_crit NaN reads "no unstable chip width", ``stable`` became floats): refused, naming
+    the dimension and each grid. The caches' loads (a smaller ks reaches fewer) are cut to the common loads."""
+    import warnings
+
+    root = tmp_path / "data"
+    quick = [q for q in QUICK if not q.startswith("grid.spindle_speed")]
+    for extra in (["grid.spindle_speed.step=60"], ["grid.spindle_speed.step=100"],
+                  ["grid.spindle_speed.step=60", "cutting.ks=2000"]):
+        quiet(make_cfg(f"store.root={root}", *quick, "stage=slop", *extra))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no silent alignment (xarray's FutureWarning on join) either
+        with pytest.raises(ValueError, match=r"spindle_speed grids differ .*step 60.*step 100.*not stacked"):
+            pipeline.stack("slop", along="grid.spindle_speed.step", feed=0.04, root=root, **{"cutting.ks": 3500})
+    with pytest.warns(UserWarning, match="stacked on the .* loads all of them hold"):
+        lobes = pipeline.stack("lobes", along="cutting.ks", root=root, **{"grid.spindle_speed.step": 60})
+    soft = pipeline.load("lobes", root=root, **{"grid.spindle_speed.step": 60, "cutting.ks": 2000})
+    hard = pipeline.load("lobes", root=root, **{"grid.spindle_speed.step": 60, "cutting.ks": 3500})
+    assert soft.sizes["load"] < hard.sizes["load"] and lobes.sizes["load"] == soft.sizes["load"]
+    assert not lobes.b_lim.isnull().any()
+    np.testing.assert_array_equal(lobes.b_lim.sel(ks=3500).values, hard.b_lim.isel(load=slice(0, soft.sizes["load"])))
+
+
 def test_the_catalogue_is_rebuilt_from_the_stores_when_missing_or_damaged(tmp_path):
     root = tmp_path / "data"
     for ks in (2000, 3500):
