@@ -61,7 +61,11 @@ CONTRACT["study"] = {"dims": set(G), "vars": {
     "best_removal_rate": ((), "cm3/min"), "linear_b_lim_at_best": ((), "mm"),
     "linear_removal_rate": ((), "cm3/min"), "done": ((), "1")}}
 COORD_UNITS = {"load": "N", "spindle_speed": "rpm", "chip_width": "mm", "feed": "mm/rev"}
-ATTRS = ("config", "pipeline_version", "input", "input_key", "format", "stage")
+ATTRS = ("config", "pipeline_version", "input", "input_key", "format", "stage", "experiment")
+#: the stage that writes each kind of store (its ``stage`` attribute)
+STAGE_OF = {"linearization": "linearize", "comparison": "compare"}
+#: the stores of one feed (``feed-<h>/``): a scalar coordinate ``feed`` and the attributes ``feed``, ``feed_units``
+PER_FEED = {"slop", "timedomain", "comparison", "robust"}
 #: stores written block by block (a sweep): checked by their metadata and done blocks
 SWEEPS = {"timedomain", "robust"}
 
@@ -231,6 +235,13 @@ def check_store(path: Path, kind: str) -> list[str]:
         return [str(exc)]
     except Exception as exc:  # noqa: BLE001 - report any failure to open
         return [f"{path}: cannot be opened as a zarr dataset ({type(exc).__name__}: {exc})"]
+    problems += _metadata_agrees(path)
+    for name in ds.variables:  # every chunk's CRC-32C: a chunk changed with its manifest entry is still found
+        try:
+            ds[name].values
+        except Exception as exc:  # noqa: BLE001 - any failure to read is the problem
+            problems.append(f"{path}: {name} cannot be read ({type(exc).__name__}: {exc}); the next run of its "
+                            "stage computes the store again")
     missing = spec["dims"] - set(ds.dims)
     if missing:
         problems.append(f"{path}: missing dims {sorted(missing)}")
@@ -247,7 +258,7 @@ def check_store(path: Path, kind: str) -> list[str]:
             problems.append(f"{path}: {name} units {ds[name].attrs.get('units')!r}, expected {unit!r}")
     for name, var in ds.variables.items():
         for attr in ("units", "long_name"):
-            if attr not in var.attrs:
+            if not isinstance(var.attrs.get(attr), str) or not var.attrs[attr].strip():
                 problems.append(f"{path}: {name} has no {attr}")
         if "flag_values" in var.attrs and "flag_meanings" not in var.attrs:
             problems.append(f"{path}: {name} has flag_values but no flag_meanings")
@@ -258,6 +269,67 @@ def check_store(path: Path, kind: str) -> list[str]:
         json.loads(ds.attrs.get("input", "{}"))
     except ValueError:
         problems.append(f"{path}: attribute 'input' is not JSON")
+    stage = STAGE_OF.get(kind, kind)
+    if "stage" in ds.attrs and ds.attrs["stage"] != stage:
+        problems.append(f"{path}: attribute 'stage' is {ds.attrs['stage']!r}, expected {stage!r} (a {kind} store)")
+    if "format" in ds.attrs and (not isinstance(ds.attrs["format"], int) or isinstance(ds.attrs["format"], bool)):
+        problems.append(f"{path}: attribute 'format' is {ds.attrs['format']!r}, not a format number")
+    if kind in PER_FEED:
+        problems += _feed_agrees(path, ds)
+    return problems
+
+
+def _feed_agrees(path: Path, ds) -> list[str]:
+    """A per-feed store: its scalar coordinate ``feed`` and attributes ``feed``,
+    ``feed_units`` there, and its feed the one of its folder (``feed-<h>``; a
+    store copied into another feed's folder would be loaded as that feed)."""
+    problems = []
+    if "feed" not in ds.coords or ds["feed"].ndim != 0:
+        problems.append(f"{path}: no scalar coordinate feed")
+    for attr in ("feed", "feed_units"):
+        if attr not in ds.attrs:
+            problems.append(f"{path}: no {attr!r} attribute")
+    if ds.attrs.get("feed_units", "mm/rev") != "mm/rev":
+        problems.append(f"{path}: attribute 'feed_units' is {ds.attrs['feed_units']!r}, expected 'mm/rev'")
+    folder = path.parent.name
+    try:
+        expected = float(folder[len("feed-"):]) if folder.startswith("feed-") else None
+    except ValueError:
+        expected = None
+    if expected is None:
+        return problems + [f"{path}: a per-feed store outside a feed-<h> folder"]
+    values = [("attribute feed", ds.attrs.get("feed"))]
+    if "feed" in ds.coords and ds["feed"].ndim == 0:
+        values.append(("coordinate feed", ds["feed"].values.item()))
+    for what, value in values:
+        if value is not None and value != expected:
+            problems.append(f"{path}: {what} is {value!r}, but the store is in {folder}: it holds another "
+                            "feed's results (copied or moved); load would give them for this feed")
+    return problems
+
+
+def _metadata_agrees(path: Path) -> list[str]:
+    """Every array's own ``zarr.json`` against its entry in the root's
+    consolidated metadata, which is what xarray reads: an attribute (say
+    ``units``) changed in one of them only is a store that reads differently
+    by the way it is opened."""
+    try:
+        root = json.loads((path / "zarr.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return []  # reported when the store is opened
+    consolidated = ((root.get("consolidated_metadata") or {}).get("metadata") or {}) if isinstance(root, dict) else {}
+    problems = []
+    for rel, meta in sorted(consolidated.items()):
+        try:
+            own = json.loads((path / rel / "zarr.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            problems.append(f"{path}: {rel}/zarr.json cannot be read ({type(exc).__name__}) but the root's "
+                            "consolidated metadata lists it")
+            continue
+        differ = sorted(k for k in set(own) | set(meta) if own.get(k) != meta.get(k))
+        if differ:
+            problems.append(f"{path}: {rel}/zarr.json disagrees with the root's consolidated metadata in "
+                            f"{', '.join(differ)} (edited in one of them)")
     return problems
 
 

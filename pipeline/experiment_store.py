@@ -783,6 +783,15 @@ def _open(root: Path, entry: dict, path: Path, *, incomplete: bool = False):
             raise store.DamagedStore(path, "zarr.json", "computed with " + ", ".join(
                 f"{k}={_text(theirs)}" for k, _, theirs in wrong) + f", but its experiment ({root / entry['dir']}) "
                 "records " + ", ".join(f"{k}={_text(mine)}" for k, mine, _ in wrong) + "; not opened")
+    folder = Path(path).parent.name
+    if folder.startswith("feed-") and Path(path).parent.parent == root / entry["dir"]:
+        # a store copied or moved into another feed's folder: never its results as this feed's
+        held = {ds.attrs.get("feed"), ds["feed"].values.item() if "feed" in ds.coords and ds["feed"].ndim == 0
+                else None} - {None}
+        if held != {float(folder[len("feed-"):])}:
+            raise store.DamagedStore(path, "zarr.json", f"holds the results of feed {', '.join(map(repr, held)) or 'none'}"
+                                     f" mm/rev, but is in {folder}: copied or moved from another feed's folder; "
+                                     "not opened (remove it; a run of this feed computes it again)")
     if ds.attrs.get("complete", True) is False:
         done = ds["done"].astype(bool) if "done" in ds else None
         count = f" ({int(done.sum())} of {done.size} done)" if done is not None else ""

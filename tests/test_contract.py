@@ -99,3 +99,78 @@ def test_the_check_names_a_truncated_or_misshapen_json_file_of_the_root(cfg_fact
     cat["experiments"] = {}
     (root / "catalog.json").write_text(json.dumps(cat))
     assert any("experiment not in the catalogue" in p for p in check(root)[1])
+
+
+def test_the_check_is_not_fooled_by_an_edit_that_keeps_the_manifest_honest(cfg_factory, tmp_path):
+    """An edit whose manifest entry was written again (a tool that rewrites manifests, a copy "repaired" by
+    hand) passed the check: a chunk changed (its CRC-32C no longer matches), an array's own zarr.json changed
+    but not the root's consolidated copy xarray reads, a root attribute of the contract removed (`experiment`,
+    `feed`, `feed_units`) or wrong (`stage`, `format`), an empty `long_name`, and a store copied into another
+    feed's folder, which `pipeline.load` gave as that feed's results. Each is reported, naming the store and
+    the variable; load refuses the copied store."""
+    import json
+    import shutil
+
+    import pytest
+
+    import pipeline
+    from pipeline import store
+    from pipeline.run import run
+
+    cfg = cfg_factory("stage=slop")
+    run(cfg, echo=lambda *_: None)
+    base = Path(cfg.store.root)
+    slop = store_path(cfg, "slop")
+    rel = slop.relative_to(base)
+    assert check(base) == (3, [])
+
+    def meta(z, var, fn, consolidated=True):
+        files = [(z / var / "zarr.json", lambda m: m)]
+        if consolidated:
+            files.append((z / "zarr.json", lambda m: m["consolidated_metadata"]["metadata"][var]))
+        for path, part in files:
+            m = json.loads(path.read_text())
+            fn(part(m)["attributes"])
+            path.write_text(json.dumps(m))
+
+    def rootattr(z, fn):
+        m = json.loads((z / "zarr.json").read_text())
+        fn(m["attributes"])
+        (z / "zarr.json").write_text(json.dumps(m))
+
+    def flip(z):
+        chunk = next(p for p in (z / "b_crit").rglob("*") if p.is_file() and p.name != "zarr.json")
+        data = bytearray(chunk.read_bytes())
+        data[len(data) // 2] ^= 0x10
+        chunk.write_bytes(bytes(data))
+
+    cases = {
+        "b_crit cannot be read (ValueError: Stored and computed checksum": flip,
+        "b_crit/zarr.json disagrees with the root's consolidated metadata in attributes":
+            lambda z: meta(z, "b_crit", lambda a: a.pop("units"), consolidated=False),
+        "b_crit has no long_name": lambda z: meta(z, "b_crit", lambda a: a.update(long_name=" ")),
+        "no 'experiment' attribute": lambda z: rootattr(z, lambda a: a.pop("experiment")),
+        "no 'feed_units' attribute": lambda z: rootattr(z, lambda a: a.pop("feed_units")),
+        "attribute 'stage' is 'lobes', expected 'slop'": lambda z: rootattr(z, lambda a: a.update(stage="lobes")),
+        "attribute 'format' is 'x', not a format number": lambda z: rootattr(z, lambda a: a.update(format="x")),
+    }
+    for k, (said, damage) in enumerate(cases.items()):
+        root = shutil.copytree(base, tmp_path / f"case{k}")
+        damage(root / rel)
+        store.write_manifest(root / rel)
+        problems = check(root)[1]
+        assert [p for p in problems if p.startswith(f"{root / rel}: ") and said in p], (said, problems)
+    # another feed's store copied into a feed folder: reported by check, refused by load
+    root = shutil.copytree(base, tmp_path / "copied")
+    other = root / rel.parent.parent / "feed-0.16"
+    shutil.copytree(root / rel.parent, other)
+    problems = check(root)[1]
+    assert [p for p in problems if p.startswith(f"{other / 'slop.zarr'}: attribute feed is 0.04, but the store "
+                                                f"is in feed-0.16")], problems
+    proc = subprocess.run([sys.executable, "-m", "pipeline", "check", str(root)], capture_output=True, text=True,
+                          cwd=REPO)
+    assert proc.returncode == 1 and str(other / "slop.zarr") in proc.stdout, proc.stdout
+    params = {"grid.spindle_speed.step": 30, "grid.chip_width.step": 0.1, "lobes.df": 0.5, "lobes.load_step": 1.0}
+    assert float(pipeline.load("slop", feed=0.04, root=root, **params).feed) == 0.04
+    with pytest.raises(store.DamagedStore, match="holds the results of feed 0.04 mm/rev, but is in feed-0.16"):
+        pipeline.load("slop", feed=0.16, root=root, **params)
