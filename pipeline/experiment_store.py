@@ -793,6 +793,12 @@ def _open(root: Path, entry: dict, path: Path, *, incomplete: bool = False):
                                      f" mm/rev, but is in {folder}: copied or moved from another feed's folder; "
                                      "not opened (remove it; a run of this feed computes it again)")
     if ds.attrs.get("complete", True) is False:
+        # `done` read now, the data later: a block's chunks are written before its done chunk, so every cut
+        # done by now has its data by the time it is read; read lazily together, a still-running sweep could
+        # give a cut's data chunk from before its block was written (`stable` False: unstable) and its done
+        # chunk from after
+        if "done" in ds:
+            ds["done"] = ds["done"].load()  # the dataset's done is the one its data are masked by
         done = ds["done"].astype(bool) if "done" in ds else None
         count = f" ({int(done.sum())} of {done.size} done)" if done is not None else ""
         if not incomplete:

@@ -878,3 +878,49 @@ def test_an_atomically_written_text_reaches_the_disk_before_its_rename(tmp_path,
     monkeypatch.setattr(os, "replace", replace)
     store.write_text(tmp_path / "catalog.json", '{"experiments": {}}')
     assert events == [("fsync", len('{"experiments": {}}')), ("replace", "catalog.json")]
+
+
+def test_an_incomplete_sweep_opened_lazily_is_masked_by_what_was_done_when_opened(tmp_path, monkeypatch):
+    """``load(..., incomplete=True)`` on a sweep still running: its ``done`` is read when the store is opened,
+    the data when they are used. Read lazily together, a block finished in between could come with its data
+    chunk from before (the fill value: ``stable`` False, an unstable cut) and its done chunk from after; now a
+    block finished after the open is NaN, never a mix."""
+    import numpy as np
+
+    import pipeline
+    from pipeline import regions
+    from pipeline.run import run
+
+    from .test_experiments import QUICK
+
+    root = tmp_path / "data"
+    write = regions.RegionWriter.write
+    seen = []
+
+    def interrupted_after_one(self, res, region):
+        if seen:
+            raise KeyboardInterrupt
+        seen.append((res, region))
+        write(self, res, region)
+
+    monkeypatch.setattr(regions.RegionWriter, "write", interrupted_after_one)
+    cfg = make_cfg(f"store.root={root}", *QUICK, "stage=timedomain", "cluster.n_workers=1")
+    with pytest.raises(KeyboardInterrupt):
+        run(cfg, echo=lambda *_: None)
+    monkeypatch.setattr(regions.RegionWriter, "write", write)
+    params = {k: v for k, v in (q.split("=") for q in QUICK) if not k.startswith(("figures.", "timedomain.chunk"))}
+    params = {k: float(v) for k, v in params.items()}
+    ds = pipeline.load("timedomain", feed=0.04, root=root, incomplete=True, **params)
+    path = store_path(cfg, "timedomain")
+    (res, first), = seen
+    # another block finishes after the open: its data, then its done chunk
+    names = [n for n in res if n in ds.data_vars and n != "done"]
+    writer = regions.RegionWriter(path, names)
+    second = next(r for r in regions.regions(ds.done.shape, writer.chunks) if r != first)
+    shape = tuple(s.stop - s.start for s in second)
+    writer.write({n: np.ones(shape + np.shape(v)[len(shape):], dtype=np.asarray(v).dtype) for n, v in res.items()
+                  if n in names}, second)
+    got = ds.load()
+    assert got.stable.isel(chip_width=first[0], spindle_speed=first[1]).notnull().all()
+    assert got.stable.isel(chip_width=second[0], spindle_speed=second[1]).isnull().all()
+    assert int(got.done.sum()) == int(np.prod([s.stop - s.start for s in first]))
