@@ -191,6 +191,38 @@ def cut_loads(model: Model, chip_width_mm, feed_m: float) -> np.ndarray:
     return model.cutting.load(mm(chip_width_mm), feed_m)
 
 
+def within_the_law(cfg, model: Model, stages) -> None:
+    """Refuse, before any work, a run whose static operating points lie beyond
+    where its joint law is given (``JointLaw.defined_span``: a table's first
+    and last deflection; ``physics.static.solve_static`` refuses them), naming
+    the key that sets the largest load: the run's ``feed`` with the larger of
+    the SLOP and time-domain chip-width grids, or, when the figures are drawn,
+    ``figures.feeds`` on the SLOP grid (``surface.max_load``). The static
+    deflections grow with the load, so the path up to the largest load holds
+    every operating point of the run. Found by the stages themselves, this
+    came after the linearization, the lobes and the map were computed (the
+    figures' feeds) or, in a study, halfway through it."""
+    if model.law.defined_span() is None:
+        return
+    from .config import grid_values
+    from .physics import SolverError
+    from .physics.static import solve_static
+
+    b_grid = float(grid_values(cfg.grid.chip_width).max())
+    b_run = max(b_grid, float(grid_values(cfg.timedomain.chip_width).max()))
+    cases = [(float(cut_loads(model, b_run, feed(cfg))), f"feed={float(cfg.feed):g} mm/rev", b_run)]
+    if "figures" in stages:
+        cases += [(float(cut_loads(model, b_grid, feed(cfg, h))), f"figures.feeds (its {float(h):g} mm/rev)", b_grid)
+                  for h in cfg.figures.feeds]
+    top, by, b = max(cases, key=lambda c: c[0])
+    top = max(top, float(cfg.slop.baseline_load))
+    try:
+        solve_static(model.structure, model.law, np.linspace(0.0, top, 16))
+    except SolverError as exc:
+        raise ConfigError(f"joint: the largest load of this run, {top:g} N (set by {by} at the chip width {b:g} mm), "
+                          f"is refused: {exc}") from None
+
+
 def frequencies(cfg) -> np.ndarray:
     """Chatter-frequency grid of the lobes (Hz)."""
     f0, f1, df = float(cfg.lobes.f_min), float(cfg.lobes.f_max), float(cfg.lobes.df)

@@ -25,7 +25,7 @@ from . import compile as compile_kernels, store
 from .config import ConfigError, check_keys, check_values
 from .context import Context
 from .experiment_store import Catalog, find_root, in_use, store_record
-from .model import ModelError, build
+from .model import ModelError, build, within_the_law
 from .physics import SolverError
 
 #: numbers of a stage result that the catalogue keeps (the experiment listing's headline numbers)
@@ -45,6 +45,7 @@ def prepare(cfg: DictConfig, echo=print) -> tuple[list[str], object]:
     model = build(cfg, integrator=any(decl[s].integrates for s in stages),
                   lobes=any("lobes.df" in decl[s].params for s in stages))
     cost.check(cfg, stages, model, echo=echo)
+    within_the_law(cfg, model, stages)  # a static solve (tabulated laws only): after the cheap checks
     if any(decl[s].integrates and decl[s].per_feed for s in stages):  # a sweep on the cluster
         from .cluster import probe
 

@@ -98,18 +98,3 @@ def problem(ctx) -> dict:
 
     return {"structure": ctx.model.structure, "law": ctx.model.law, **sweep(ctx.cfg)}
 
-
-def check_loads(ctx, chip_width_mm) -> None:
-    """Refuse (``SolverError``) a sweep whose cuts' static equilibria lie beyond
-    where the joint law is given (a table: ``JointLaw.defined_span``), as
-    ``solve_static`` does for the linearizations: a sweep run alone
-    (``stage=timedomain``, or ``dvc repro``) computes no linearization that
-    would have refused it first, and from the step start no static state
-    either. Nothing to solve for a law given everywhere."""
-    if ctx.model.law.defined_span() is None:
-        return
-    from .model import cut_loads, feed
-    from .physics.static import solve_static
-
-    loads = np.unique(cut_loads(ctx.model, chip_width_mm, feed(ctx.cfg)))
-    solve_static(ctx.model.structure, ctx.model.law, loads)

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.timedomain import VARIABLES, check_loads, problem, simulate_block, warm_kernel
+from pipeline.timedomain import VARIABLES, problem, simulate_block, warm_kernel
 
 from . import Stage, StageResult
 
@@ -44,7 +44,6 @@ def run(ctx) -> StageResult:
     chip_width = grid_values(td.chip_width)
     spindle_speed = grid_values(td.spindle_speed)
     prob = problem(ctx)
-    check_loads(ctx, chip_width)  # a static operating point beyond the joint table: refused before any work
     attrs = {"dt": float(td.dt), "dt_units": "s", "groove_depth": float(td.groove_depth), "groove_depth_units": "mm",
              "r1": float(td.r1), "r0": float(td.r0), "start": str(td.start),
              "criterion": "unstable when A_end > r1 A_first, or A_end > A_prev and A_end > r0 A_first (A: half "

@@ -381,20 +381,28 @@ def test_static_equilibrium_beyond_the_table_refused(tmp_path, slide):
 
 
 def test_run_beyond_the_table_refused_naming_the_table(tmp_path, cfg_factory):
-    """Through the runner: the linearization, and the time-domain sweep run alone (which has no
-    linearization to refuse first), end in a refusal naming the table, never a map."""
+    """Through the runner, before any work: the run's feed (slop, and the time-domain sweep run
+    alone, which has no linearization to refuse first), or the figures' feeds (the default run
+    draws 0.02-0.16 mm/rev: it was refused at the figures, after the linearization, lobes and map
+    were computed, and told to extend the table to the first feed's top only) set the largest
+    load; the refusal names the key and the table, never a map."""
     from pipeline.config import ConfigError
-    from pipeline.run import run
+    from pipeline.run import prepare, run
 
     csv = hertz_table(tmp_path, 5.0, name="short.csv")
     for stage in ("slop", "timedomain"):
         cfg = cfg_factory("joint=tabulated", f"joint.table={csv}", f"stage={stage}",
                           "timedomain.spindle_speed.step=300", "timedomain.chip_width.step=0.5")
-        with pytest.raises(ConfigError, match=f"stage {'linearize' if stage == 'slop' else stage}: .*"
-                           r"short.csv, 11 points\), which is given from -5 to 5 um"):
+        with pytest.raises(ConfigError, match=r"joint: the largest load of this run, 350 N \(set by feed=0.04 "
+                           r"mm/rev at the chip width 5 mm\), is refused: .*short.csv, 11 points\), which is "
+                           r"given from -5 to 5 um"):
             run(cfg, echo=lambda *_: None)
-    assert not list((tmp_path / "data").rglob("slop.zarr"))
-    assert not list((tmp_path / "data").rglob("timedomain.zarr"))
+    wide = hertz_table(tmp_path, 20.0, name="twenty.csv")  # holds feed 0.04 (9.3 um), not 0.16
+    prepare(cfg_factory("joint=tabulated", f"joint.table={wide}", "stage=slop"), echo=lambda *_: None)
+    with pytest.raises(ConfigError, match=r"largest load of this run, 1400 N \(set by figures.feeds \(its 0.16 "
+                       r"mm/rev\) at the chip width 5 mm\).*extend the table up to 3\d.\d+ um"):
+        run(cfg_factory("joint=tabulated", f"joint.table={wide}", "stage=all"), echo=lambda *_: None)
+    assert not list((tmp_path / "data").rglob("*.zarr"))  # nothing computed, not even the linearization
 
 
 def test_hertz_table_gives_the_hertz_map(tmp_path, cfg_factory):
