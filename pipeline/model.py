@@ -219,8 +219,8 @@ def within_the_law(cfg, model: Model, stages) -> None:
     try:
         solve_static(model.structure, model.law, np.linspace(0.0, top, 16))
     except SolverError as exc:
-        raise ConfigError(f"joint: the largest load of this run, {top:g} N (set by {by} at the chip width {b:g} mm), "
-                          f"is refused: {exc}") from None
+        raise ConfigError(f"joint.table={OmegaConf.select(cfg, 'joint.table')}: the largest load of this run, "
+                          f"{top:g} N (set by {by} at the chip width {b:g} mm), is refused: {exc}") from None
 
 
 def frequencies(cfg) -> np.ndarray:

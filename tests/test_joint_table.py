@@ -393,7 +393,7 @@ def test_run_beyond_the_table_refused_naming_the_table(tmp_path, cfg_factory):
     for stage in ("slop", "timedomain"):
         cfg = cfg_factory("joint=tabulated", f"joint.table={csv}", f"stage={stage}",
                           "timedomain.spindle_speed.step=300", "timedomain.chip_width.step=0.5")
-        with pytest.raises(ConfigError, match=r"joint: the largest load of this run, 350 N \(set by feed=0.04 "
+        with pytest.raises(ConfigError, match=r"joint.table=.*short.csv: the largest load of this run, 350 N \(set by feed=0.04 "
                            r"mm/rev at the chip width 5 mm\), is refused: .*short.csv, 11 points\), which is "
                            r"given from -5 to 5 um"):
             run(cfg, echo=lambda *_: None)
