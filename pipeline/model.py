@@ -199,7 +199,10 @@ def within_the_law(cfg, model: Model, stages) -> None:
     the SLOP and time-domain chip-width grids, or, when the figures are drawn,
     ``figures.feeds`` on the SLOP grid (``surface.max_load``). The static
     deflections grow with the load, so the path up to the largest load holds
-    every operating point of the run. Found by the stages themselves, this
+    every operating point of the run; a statically determinate structure
+    (``load_split``) needs no solve when the joint forces at that load lie
+    within the table's end forces (beyond its end the law only grows, so no
+    equilibrium lies there). Found by the stages themselves, this
     came after the linearization, the lobes and the map were computed (the
     figures' feeds) or, in a study, halfway through it."""
     if model.law.defined_span() is None:
@@ -216,6 +219,13 @@ def within_the_law(cfg, model: Model, stages) -> None:
                   for h in cfg.figures.feeds]
     top, by, b = max(cases, key=lambda c: c[0])
     top = max(top, float(cfg.slop.baseline_load))
+    split = getattr(model.structure, "load_split", None)
+    if split is not None:  # statically determinate: the joint forces grow in proportion to the load
+        span = np.asarray(model.law.defined_span(), dtype=float)
+        f_lo, f_hi = model.law.force(span)
+        f = np.asarray(split(top), dtype=float)
+        if np.all((f >= f_lo) & (f <= f_hi)):  # every equilibrium up to top lies in the table (no solve)
+            return
     try:
         solve_static(model.structure, model.law, np.linspace(0.0, top, 16))
     except SolverError as exc:

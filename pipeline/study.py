@@ -499,6 +499,28 @@ def check(cfg) -> None:
         for p in params:
             for v in (p.values if len(p.values) <= 100 else ()):
                 _value_check(cfg, p, v, "a value of the study")
+    _points_within_the_law(cfg, des)
+
+
+def _points_within_the_law(cfg, des: Design) -> None:
+    """A tabulated law: every point's static operating points within the
+    table (``model.within_the_law``), before any work; found by the points
+    themselves, the study stopped at the first such point, after the points
+    before it, and a rerun stopped there again. Nothing to do for a law given
+    everywhere."""
+    from .config import ConfigError
+    from .model import build, within_the_law
+
+    if build(cfg).law.defined_span() is None:
+        return
+    keys = [p.key for p in des.params]
+    for row in np.unique(des.values, axis=0):
+        c = _with(cfg, dict(zip(keys, row)))
+        try:
+            within_the_law(c, build(c), [])
+        except ConfigError as exc:
+            point = ", ".join(f"{p.key}={v:g}" for p, v in zip(des.params, row))
+            raise _err(f"study point {point}: {exc}") from None
 
 
 def _cut(cfg) -> tuple[float, float] | None:

@@ -405,6 +405,26 @@ def test_run_beyond_the_table_refused_naming_the_table(tmp_path, cfg_factory):
     assert not list((tmp_path / "data").rglob("*.zarr"))  # nothing computed, not even the linearization
 
 
+def test_a_study_point_beyond_the_table_is_refused_before_any_work(tmp_path, cfg_factory):
+    """The base configuration (Ks 1500 MPa: 150 N, 4.4 um) lies within a +-8 um table, the study's
+    Ks 3500 MPa (350 N, 9.3 um) does not: refused before any point, naming it (the study had
+    stopped at that point after the others, and a rerun stopped there again)."""
+    from omegaconf import OmegaConf
+
+    from pipeline.config import ConfigError
+    from pipeline.run import run
+
+    csv = hertz_table(tmp_path, 8.0, name="eight.csv")
+    cfg = cfg_factory("joint=tabulated", f"joint.table={csv}", "cutting.ks=1500", "stage=study", "study=preload")
+    OmegaConf.set_struct(cfg, False)
+    cfg.study.name, cfg.study.parameters = "ks", {"cutting": {"ks": {"values": [1500.0, 3500.0]}}}
+    OmegaConf.set_struct(cfg, True)
+    with pytest.raises(ConfigError, match=r"study point cutting.ks=3500: joint.table=.*eight.csv: the largest load "
+                       r"of this run, 350 N .*given from -8 to 8 um"):
+        run(cfg, echo=lambda *_: None)
+    assert not list((tmp_path / "data").rglob("*.zarr"))
+
+
 def test_hertz_table_gives_the_hertz_map(tmp_path, cfg_factory):
     """A table sampled from the Hertz law at 0.5 um over +-40 um gives the Hertz SLOP map but at
     a few boundary cells (the Hertz stiffness has a square-root cusp where a ball row unloads,
