@@ -7,7 +7,7 @@ Workload: a slice of the paper's time-domain grid, every chip width (0.5-5 mm
 step 0.05 mm) at every ``--speed-step`` rpm of 3000-6000 rpm (default 150:
 21 speeds, 1911 cuts), feed 0.04 mm/rev, groove 2.4 mm, dt 5e-5 s, Slide of
 the paper. Rows: joint law (Hertz; the Hertz law tabulated at 41 points over
-+-20 um; linear with the Hertz stiffness at zero load; on request, with
++-20 um, wider by feed / 0.04 above 0.04 mm/rev; linear with the Hertz stiffness at zero load; on request, with
 ``--laws``, ``table_wide``, a table no deflection leaves) x start (step,
 static). One process, one thread: M steps/s per core. A step is one RK4
 step of one cut (padding lanes are not counted). Both engines are warmed up
@@ -58,15 +58,19 @@ SLIDE = Slide(**SLIDE_ARGS)
 HERTZ = HertzJoint(**HERTZ_ARGS)
 
 
-def make_laws(joints) -> dict:
+def make_laws(joints, feed_mm: float = 0.04) -> dict:
     """The rows' joint laws, from the module ``joints`` (pipeline.physics.joints
-    or another version's): Hertz, Hertz tabulated at 41 points over +-20 um,
-    linear with the Hertz stiffness at zero load; and ``table_wide``, not a
-    default row: a table of 5 points over +-1 m (the linear law plus a small
-    cubic term) that no deflection of the workload leaves, so that every
-    step of the lane engine is a fast step, its bound for a tabulated law."""
+    or another version's): Hertz, Hertz tabulated every 1 um over +-20 um (41
+    points; at feeds above 0.04 mm/rev over +-20 um x feed / 0.04, so that the
+    static start's equilibria lie within the table, which the static solver
+    requires: at 0.16 mm/rev guideway 2 deflects by 36 um), linear with the
+    Hertz stiffness at zero load; and ``table_wide``, not a default row: a
+    table of 5 points over +-1 m (the linear law plus a small cubic term)
+    that no deflection of the workload leaves, so that every step of the lane
+    engine is a fast step, its bound for a tabulated law."""
     hertz = joints.HertzJoint(**HERTZ_ARGS)
-    d = np.linspace(-20e-6, 20e-6, 41)
+    wider = max(1.0, feed_mm / 0.04)  # the same 1 um intervals
+    d = np.linspace(-20e-6 * wider, 20e-6 * wider, int(round(40 * wider)) + 1)
     k = 3.0 * hertz.k * math.sqrt(hertz.x0)
     wide = np.linspace(-1.0, 1.0, 5)
     return {"hertz": hertz, "table": joints.TabulatedJoint(d, hertz.force(d)), "linear": joints.LinearJoint(k),
@@ -132,7 +136,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     speeds, widths = grid_slice(args.speed_step)
-    laws = make_laws(joints)
+    laws = make_laws(joints, args.feed)
     cut = cut_args(args.feed)
     for key, given, known in (("--laws", args.laws, laws), ("--starts", args.starts, STARTS)):
         unknown = [v for v in given.split(",") if v not in known]
