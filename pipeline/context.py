@@ -151,6 +151,19 @@ class Context:
             ds = ds.assign_coords(feed=variable((), feed, *FEED))
         return ds
 
+    def catalog_entry(self, stage: str, path: Path | None, numbers: dict, *, complete: bool = True,
+                      caches: dict | None = None) -> tuple:
+        """What ``Catalog.record`` notes of ``stage``'s store at ``path`` (None:
+        a stage without one): (stage, this run's feed or None for a store
+        shared across feeds, the record, the caches it used)."""
+        from stages import registry
+
+        from .experiment_store import store_record
+
+        info = store_record(path, self.key(stage), numbers, complete=complete) if path is not None else \
+            {"key": self.key(stage), "complete": True, "numbers": numbers, "bytes": 0}
+        return stage, self.feed if registry()[stage].per_feed else None, info, caches
+
     def record_started(self, stage: str, path: Path) -> None:
         """Note in the catalogue that ``stage``'s store at ``path`` exists and is
         not complete: a sweep's template, written before its first task. A run
@@ -158,13 +171,9 @@ class Context:
         power cut) never does, and ``list`` showed its experiment with no stage
         at all although its store holds the cuts done so far, which the same
         command resumes."""
-        from stages import registry
+        from .experiment_store import Catalog
 
-        from .experiment_store import Catalog, store_record
-
-        feed = self.feed if registry()[stage].per_feed else None
-        Catalog(self.root).record(self.experiment_id,
-                                  [(stage, feed, store_record(path, self.key(stage), {}, complete=False), None)])
+        Catalog(self.root).record(self.experiment_id, [self.catalog_entry(stage, path, {}, complete=False)])
 
     def stamp_attrs(self, stage: str, *, per_feed: bool | None = None, **attrs) -> tuple[dict, float | None]:
         """What ``stamp`` attaches: the attributes, and the feed (mm/rev) of the

@@ -24,7 +24,7 @@ from omegaconf import DictConfig
 from . import compile as compile_kernels, store
 from .config import ConfigError, check_keys, check_values
 from .context import Context
-from .experiment_store import Catalog, find_root, in_use, store_record
+from .experiment_store import Catalog, find_root, in_use
 from .model import ModelError, build, within_the_law
 from .physics import SolverError
 
@@ -240,11 +240,9 @@ def _record(ctx: Context, catalog: Catalog, pending: list) -> None:
     for stage, res in pending:
         numbers = {k: float(res.numbers[k]) for k in HEADLINE if k in res.numbers}
         outputs = [p for p in res.outputs if str(p).endswith(".zarr")]
-        complete = bool(res.numbers.get("complete", True))
-        info = store_record(outputs[0], ctx.key(stage.name), numbers, complete=complete) if outputs else \
-            {"key": ctx.key(stage.name), "complete": True, "numbers": numbers, "bytes": 0}
         caches = {stage.store: outputs[0]} if stage.scope == "cache" and outputs else None
-        records.append((stage.name, ctx.feed if stage.per_feed else None, info, caches))
+        records.append(ctx.catalog_entry(stage.name, outputs[0] if outputs else None, numbers,
+                                         complete=bool(res.numbers.get("complete", True)), caches=caches))
     catalog.record(ctx.experiment_id, records)
     log_path = ctx.feed_dir() / "stages.json"
     with store.lock(log_path, wait=60):  # two runs of one feed never drop each other's line
