@@ -145,7 +145,9 @@ def read_manifest(path: Path) -> dict:
 def verify(path: Path, *, only: list[str] | None = None) -> dict:
     """Check every file of the manifest (or the files ``only``); raise
     ``DamagedStore`` naming the first file that is missing, of another size or
-    whose checksum differs. A sweep store (written block by block, its data
+    whose checksum differs, or, in a store written whole, a file the manifest
+    does not list (a chunk planted where the store had none, at its fill
+    value, would be read as data). A sweep store (written block by block, its data
     chunks not in the manifest: ``pipeline.regions``) is checked by its blocks
     marked done too (nothing is changed). Returns the manifest."""
     path = Path(path)
@@ -153,6 +155,12 @@ def verify(path: Path, *, only: list[str] | None = None) -> dict:
     for rel, entry in sorted(man["files"].items()):
         if only is None or rel in only:
             check_file(path, rel, entry)
+    if only is None and not _is_sweep(man):  # every file of a store written whole (or a study's) is listed
+        for p in _files(path):
+            rel = p.relative_to(path).as_posix()
+            if rel not in man["files"]:
+                raise DamagedStore(path, rel, "not in the manifest: a file this pipeline did not write there "
+                                              "(copied or planted into the store), whose data zarr would read")
     if only is None and _is_sweep(man):
         from . import regions
 

@@ -102,8 +102,19 @@ def garbage(store_dir: Path, rel: str) -> str:
     return rel
 
 
+def plant(store_dir: Path, rel: str) -> str:
+    """A chunk file where the store has none (copied from a neighbour): a chunk left at its fill
+    value is never written, and one planted there would be read as data."""
+    f = store_dir / rel
+    assert not f.exists()
+    source = next(p for p in sorted((store_dir / rel.split("/")[0] / "c").rglob("*")) if p.is_file())
+    f.parent.mkdir(parents=True, exist_ok=True)
+    f.write_bytes(source.read_bytes())
+    return rel
+
+
 DAMAGE = {"deleted chunk": delete, "flipped bit": flip_bit, "truncated zarr.json": truncate,
-          "garbage zarr.json": garbage}
+          "garbage zarr.json": garbage, "planted chunk": plant}
 
 
 def reported(root: Path, path: Path, rel: str, kind: str, capsys, **load_args):
@@ -142,6 +153,7 @@ CACHE_CASES = [
     ("lobes", "lobes", "flipped bit", "b_lim/c/0/0"),
     ("lobes", "lobes", "truncated zarr.json", "zarr.json"),
     ("lobes", "lobes", "garbage zarr.json", "b_lim/zarr.json"),
+    ("lobes", "lobes", "planted chunk", "b_lim/c/9/9/9"),
     ("linearization", "linearize", "deleted chunk", "stiffness/c/0/0"),
     ("linearization", "linearize", "flipped bit", "stiffness/c/0/0"),
     ("linearization", "linearize", "truncated zarr.json", "zarr.json"),
