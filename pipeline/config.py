@@ -301,6 +301,27 @@ def _law_of(overrides: list[str]) -> str:
     return law
 
 
+def _parsed_overrides(overrides: list[str]):
+    """(item, override, the values it stands for: each of a multirun's sweep, or
+    None for a sweep that is not a list of values, an interval) of every
+    command-line override Hydra's parser reads; one it cannot read is left to
+    Hydra's own message."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    parser = OverridesParser.create()
+    for item in overrides:
+        try:
+            override, = parser.parse_overrides([item])
+        except HydraException:
+            continue
+        try:
+            values = list(override.sweep_iterator()) if override.is_sweep_override() else [override.value()]
+        except HydraException:
+            values = None
+        yield item, override, values
+
+
 def wrong_override_types(overrides: list[str]) -> list[str]:
     """A refusal (one line each) for every command-line value of the wrong type
     (``feed=abc``, ``feed=[0.04,0.08]``, ``timedomain.chunk=1.5``), read
@@ -313,28 +334,19 @@ def wrong_override_types(overrides: list[str]) -> list[str]:
     option) is left to the other checks and to Hydra."""
     import typing
 
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-    from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException, ValidationError
 
     from .physics.joints import LAWS
 
     law = _law_of(overrides)
     groups = {p.name for p in CONF_DIR.iterdir() if p.is_dir()}
-    parser = OverridesParser.create()
     hints, typed, out = typing.get_type_hints(Config), {}, []
-    for item in overrides:
-        try:
-            override, = parser.parse_overrides([item])
-        except HydraException:
-            continue
+    for item, override, values in _parsed_overrides(overrides):
         key = override.key_or_group
         if (override.is_delete() or override.package is not None or key in groups or key.startswith("hydra")
                 or key.split(".")[:2] == ["study", "parameters"]):
             continue
-        try:
-            values = list(override.sweep_iterator()) if override.is_sweep_override() else [override.value()]
-        except HydraException:  # a sweep that is not a list of values (an interval): the sweeper's
+        if values is None:  # a sweep that is not a list of values (an interval): the sweeper's
             continue
         top = key.split(".")[0]
         if top not in typed:  # the schema of this top-level key alone (all of Config's: 20 ms a command line)
@@ -369,19 +381,11 @@ def unreadable_group_files(overrides: list[str]) -> list[str]:
     line and the problem (exit 2). The files of the defaults are the
     repository's own, loaded by every test run."""
     import yaml
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-    from hydra.errors import HydraException
 
     groups = {p.name for p in CONF_DIR.iterdir() if p.is_dir()}
-    parser = OverridesParser.create()
     out = []
-    for item in overrides:
-        try:
-            override, = parser.parse_overrides([item])
-            if override.key_or_group not in groups or override.is_delete():
-                continue
-            values = list(override.sweep_iterator()) if override.is_sweep_override() else [override.value()]
-        except HydraException:  # a syntax error: Hydra's own message
+    for _, override, values in _parsed_overrides(overrides):
+        if override.key_or_group not in groups or override.is_delete() or values is None:
             continue
         for value in values:
             path = CONF_DIR / override.key_or_group / f"{value}.yaml"
@@ -580,7 +584,6 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
     _within("cutting.ks", _num(cfg, "cutting.ks"), *KS_RANGE[:2], "MPa", KS_RANGE[2])
     for key, what in [("structure.mass", "kg"), ("structure.inertia", "kg m^2"),
                       ("structure.l1", "mm"), ("structure.l2", "mm"), ("structure.l3", "mm"),
-                      ("cutting.ks", "specific cutting force in MPa"),
                       ("lobes.f_min", "Hz"), ("lobes.f_max", "Hz"), ("lobes.df", "Hz"),
                       ("lobes.load_step", "N"), ("cutting.workpiece_diameter", "mm")]:
         _positive(cfg, key, what)
