@@ -452,7 +452,7 @@ class Catalog:
         of the same experiment that found it meanwhile either holds it (and it is
         kept) or, on taking it, finds it gone and makes it again
         (``run._still_there``). Returns whether it was removed."""
-        from filelock import ReadWriteLock, Timeout
+        from filelock import Timeout
 
         with store.lock(self.path, wait=60):
             cat = self.read()
@@ -463,9 +463,8 @@ class Catalog:
             locks = self.root / ".locks"
             if locks.is_symlink() or (locks / f"{eid}.db").is_symlink():  # as in_use: never a lock through a link
                 return False
-            locks.mkdir(parents=True, exist_ok=True)
             try:
-                with ReadWriteLock(locks / f"{eid}.db", is_singleton=False).write_lock(timeout=0, blocking=False):
+                with _held_alone(self.root, [eid]):
                     left = _unwritten(self.root, entry["dir"])
                     if left is None:
                         return False
@@ -837,8 +836,9 @@ def stack(name: str, along: str, feed: float | None = None, root=None, variables
     values = [v for v, _ in members]
     if len(set(values)) != len(values):
         raise ValueError(f"several experiments have the same {along}; fix the parameters that tell them apart")
+    members.sort(key=lambda m: m[0])
     parts, labels = [], []
-    for value, entry in sorted(members, key=lambda m: m[0]):
+    for value, entry in members:
         ds = _open(root, entry, path_in(root, entry, name, feed))
         if variables is not None:
             ds = ds[list(variables)]
@@ -846,7 +846,7 @@ def stack(name: str, along: str, feed: float | None = None, root=None, variables
         labels.append(f"{along}={_text(value)} ({root / entry['dir']})")
     parts = _same_grids(parts, labels, name, along)
     coord = along.split(".")[-1]
-    parts = [ds.expand_dims({coord: [value]}) for ds, (value, _) in zip(parts, sorted(members, key=lambda m: m[0]))]
+    parts = [ds.expand_dims({coord: [value]}) for ds, (value, _) in zip(parts, members)]
     out = xr.concat(parts, dim=coord, combine_attrs="drop_conflicts", join="exact")
     out[coord].attrs.update({"units": UNITS.get(along, "1"), "long_name": f"configuration key {along}"})
     return out

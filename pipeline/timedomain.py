@@ -97,4 +97,3 @@ def problem(ctx) -> dict:
     from .model import sweep
 
     return {"structure": ctx.model.structure, "law": ctx.model.law, **sweep(ctx.cfg)}
-
