@@ -61,6 +61,12 @@ def _tangent(structure, law, q):
     return assemble(structure, law.stiffness(q @ structure.joint_matrix.T))
 
 
+#: a path point whose residual (of the scaled load) Newton no longer halves is converged
+#: when it is below this: the floor of the law's arithmetic, above _trace_path's tol only
+#: where the law's terms dwarf the load
+_RESID_FLOOR = 1e-8
+
+
 def _trace_path(structure, law, f_max, *, ds_max=0.02, max_steps=20000, tol=1e-12):
     """Equilibrium path points (q, F) from the origin to F > f_max."""
     a, p = structure.joint_matrix, structure.tool_vector
@@ -90,11 +96,18 @@ def _trace_path(structure, law, f_max, *, ds_max=0.02, max_steps=20000, tol=1e-1
             y_pred = y + ds * t
             z = y_pred.copy()
             ok = False
+            r_prev = np.inf
             for it in range(12):
                 r = np.append(resid(z), t @ (z - y_pred))
-                if np.max(np.abs(r)) < tol:
+                r_max = np.max(np.abs(r))
+                # converged: below tol, or stalled at the residual's own floor (Newton no longer
+                # halves it) when that is small: eps times the law's terms, a table's value at its
+                # interval origin (3e7 N for an interval of 0.5 m), can lie above tol when those
+                # dwarf the load
+                if r_max < tol or (r_max < _RESID_FLOOR and r_max > 0.5 * r_prev):
                     ok = True
                     break
+                r_prev = r_max
                 z = z - np.linalg.solve(np.vstack([jac(z), t]), r)
             if ok:
                 break

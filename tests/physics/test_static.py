@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from pipeline.physics.joints import LinearJoint
+from pipeline.physics.joints import LinearJoint, TabulatedJoint
 from pipeline.physics.static import solve_static
 
 from .test_joints import nonmonotonic_table
@@ -39,6 +39,23 @@ def test_linear_law_gives_the_linear_solution(slide):
     k = slide.stiffness_matrix(np.array([6e7, 6e7]))
     expected = np.linalg.solve(k, np.outer(slide.tool_vector, loads)).T
     np.testing.assert_allclose(sol.q[0], expected, rtol=1e-12)
+
+
+def test_coarse_wide_table_gives_the_linear_solution(slide):
+    """A table whose values dwarf the load (a linear law sampled at 5 points over +-1 m:
+    3e7 N at the origin of the interval [-0.5 m, 0)): the residual's floor, eps times those
+    values, lies above the path's tolerance, where the continuation stalled and refused
+    ("did not reach the load"). It stops at that floor now, and the equilibria are the
+    linear law's, from the closed-form split."""
+    k = 6e7
+    d = np.linspace(-1.0, 1.0, 5)
+    law = TabulatedJoint(d, k * d)
+    loads = np.array([0.0, 10.0, 35.0])
+    sol = solve_static(slide, law, loads)
+    assert sol.n_branch == 1
+    split = slide.load_split(loads)
+    np.testing.assert_allclose(sol.joint_force[0], split, rtol=1e-9, atol=1e-7)
+    np.testing.assert_allclose(sol.deflection[0], split / k, rtol=1e-9, atol=1e-16)
 
 
 def test_nonmonotonic_law_yields_every_stable_branch(slide):
