@@ -714,9 +714,16 @@ def path_in(root: Path, entry: dict, name: str, feed: float | None, study: str |
     """Path of the dataset ``name`` of an experiment entry (``study``: the study's name)."""
     from stages import registry
 
-    stages = registry()
-    stage_of = {"comparison": "compare"}
-    stage = stage_of.get(name, name)
+    # the stage that writes the dataset: by its store's name (a study's stores are named by the study)
+    writers = {st.store: st for st in registry().values() if st.store} | {"study": registry()["study"]}
+    stage = writers.get(name)
+    if stage is None:
+        raise ValueError(f"unknown dataset {name!r}: allowed are {', '.join(writers)}")
+    if feed is not None and not stage.per_feed:
+        # the same dataset whatever the feed: a feed= that chose nothing would read as "at that feed"
+        raise ValueError(f"load({name!r}, feed={feed:g}): {name} does not depend on the feed (one dataset "
+                         f"{'shared by the experiments' if stage.scope == 'cache' else 'per experiment'}); "
+                         "call it without feed=")
     if name == "study":  # <experiment>/studies/<study>.zarr
         folder = root / entry["dir"] / "studies"
         have = sorted(p.name[:-len(".zarr")] for p in folder.glob("*.zarr")) if folder.is_dir() else []
@@ -725,16 +732,13 @@ def path_in(root: Path, entry: dict, name: str, feed: float | None, study: str |
                                     f"this experiment has {', '.join(have) or 'no studies yet'} (run `python -m "
                                     "pipeline stage=study study=NAME`)")
         return folder / f"{study}.zarr"
-    if name in ("linearization", "lobes"):
+    if stage.scope == "cache":
         rel = entry.get("caches", {}).get(name)
         if rel is None:
             raise FileNotFoundError(f"the experiment has no {name} cache yet: run its stages first")
         return root / rel
-    if stage not in stages:
-        raise ValueError(f"unknown dataset {name!r}: allowed are linearization, lobes, slop, timedomain, "
-                         "comparison, impact, study")
     folder = root / entry["dir"]
-    if not stages[stage].per_feed:
+    if not stage.per_feed:
         return folder / f"{name}.zarr"
     feeds = sorted(float(f) for f in entry.get("feeds", {}))
     if feed is None:

@@ -144,8 +144,12 @@ def test_notebook_loader_opens_each_dataset_by_name(cfg_factory):
         pipeline.load("slop", root=root)
     with pytest.raises(FileNotFoundError, match="run `python -m pipeline"):
         pipeline.load("slop", feed=0.5, root=root)
-    with pytest.raises(ValueError, match="unknown dataset"):
+    with pytest.raises(ValueError, match="unknown dataset 'slopp': allowed are .*robust"):
         pipeline.load("slopp", root=root)
+    # a feed given for a dataset that has none is refused, not ignored (it read as "the lobes at 0.16")
+    for name in ("lobes", "linearization", "impact", "study"):
+        with pytest.raises(ValueError, match=f"load\\('{name}', feed=0.16\\): {name} does not depend on the feed"):
+            pipeline.load(name, feed=0.16, root=root)
 
 
 @pytest.mark.slow
