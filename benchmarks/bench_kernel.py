@@ -8,7 +8,7 @@ step 0.05 mm) at every ``--speed-step`` rpm of 3000-6000 rpm (default 150:
 21 speeds, 1911 cuts), feed 0.04 mm/rev, groove 2.4 mm, dt 5e-5 s, Slide of
 the paper. Rows: joint law (Hertz; the Hertz law tabulated at 41 points over
 +-20 um, wider by feed / 0.04 above 0.04 mm/rev; linear with the Hertz stiffness at zero load; on request, with
-``--laws``, ``table_wide``, a table no deflection leaves) x start (step,
+``--laws``, ``table_wide``, a table of 0.5 m intervals) x start (step,
 static). One process, one thread: M steps/s per core. A step is one RK4
 step of one cut (padding lanes are not counted). Both engines are warmed up
 (compiled or loaded from the cache) before timing; the scalar engine runs
@@ -66,8 +66,10 @@ def make_laws(joints, feed_mm: float = 0.04) -> dict:
     requires: at 0.16 mm/rev guideway 2 deflects by 36 um), linear with the
     Hertz stiffness at zero load; and ``table_wide``, not a default row: a
     table of 5 points over +-1 m (the linear law plus a small cubic term)
-    that no deflection of the workload leaves, so that every step of the lane
-    engine is a fast step, its bound for a tabulated law."""
+    whose intervals the workload's deflections leave only where they cross
+    its break at 0 (7.1 % of the lane engine's block steps from the step
+    start, 2.7 % from the static start; the others are fast steps), near the
+    lane engine's bound for a tabulated law."""
     hertz = joints.HertzJoint(**HERTZ_ARGS)
     wider = max(1.0, feed_mm / 0.04)  # the same 1 um intervals
     d = np.linspace(-20e-6 * wider, 20e-6 * wider, int(round(40 * wider)) + 1)
@@ -128,7 +130,7 @@ def main(argv=None):
     ap.add_argument("--feed", type=float, default=0.04, help="mm/rev")
     ap.add_argument("--repeat", type=int, default=3, help="runs of the lane engine (best time)")
     ap.add_argument("--laws", default="hertz,table,linear",
-                    help="rows, comma-separated: hertz, table, linear, table_wide (a table no deflection leaves)")
+                    help="rows, comma-separated: hertz, table, linear, table_wide (a table of 0.5 m intervals: nearly only fast steps)")
     ap.add_argument("--starts", default=",".join(STARTS))
     ap.add_argument("--no-early", action="store_true", help="skip the early_stop row")
     ap.add_argument("--scalar-repeat", action="store_true",
