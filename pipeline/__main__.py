@@ -153,7 +153,8 @@ def main() -> None:
 
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
             sys.exit(0)
-    from pipeline.config import unknown_override_keys, unreadable_group_files, wrong_override_types
+    from pipeline.config import (unknown_group_options, unknown_override_keys, unreadable_group_files,
+                                 wrong_override_types)
 
     overrides = [a for a in argv if not a.startswith("-")]
     bad = unknown_override_keys(overrides)
@@ -161,7 +162,10 @@ def main() -> None:
         key, hint = bad[0]
         _exit_error(ConfigError(f"{key}: not a configuration key" + (f"; {hint}" if hint else "")
                                 + " (README: command-line keys; `+key=value` cannot add keys either)"))
-    wrong = wrong_override_types(overrides) or unreadable_group_files(overrides)
+    # a group option that is not there (joint=hertzz): unless another search path may hold it
+    elsewhere = any("searchpath" in a or a.startswith(("-c", "--config")) for a in argv)
+    wrong = (wrong_override_types(overrides) or (unknown_group_options(overrides) if not elsewhere else [])
+             or unreadable_group_files(overrides))
     if wrong:  # before Hydra, whose refusal exits 1; every value of a multirun, before any job runs
         _exit_error(ConfigError(wrong[0]))
     _mode_from_the_command_line(argv)

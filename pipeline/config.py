@@ -390,7 +390,7 @@ def unreadable_group_files(overrides: list[str]) -> list[str]:
         for value in values:
             path = CONF_DIR / override.key_or_group / f"{value}.yaml"
             if not isinstance(value, str) or not path.is_file():
-                continue  # an option that is not there: Hydra names the options there are
+                continue  # an option that is not there: unknown_group_options names the options there are
             try:
                 OmegaConf.load(path)
             except yaml.YAMLError as exc:
@@ -402,6 +402,47 @@ def unreadable_group_files(overrides: list[str]) -> list[str]:
                         if first is not None and "duplicate key" in str(what) else "")
                 out.append(f"{override.key_or_group}={value}: conf/{override.key_or_group}/{value}.yaml{where}: "
                            f"{what}{also}; it is not read")
+    return out
+
+
+def group_options(group: str) -> list[str]:
+    """The options a user chooses for a config group (``joint=NAME``): its
+    files under ``conf/<group>/`` and what the ConfigStore holds there (a
+    joint law defined without a file), without the ``schema_*`` entries the
+    law files name in their defaults."""
+    from hydra.core.config_store import ConfigStore
+
+    names = {p.stem for p in (CONF_DIR / group).glob("*.yaml")}
+    try:
+        names |= {n.rsplit(".yaml", 1)[0] for n in ConfigStore.instance().list(group)}
+    except OSError:  # the ConfigStore has no such group
+        pass
+    return sorted(n for n in names if not n.startswith("schema_"))
+
+
+def unknown_group_options(overrides: list[str]) -> list[str]:
+    """A refusal for every command-line group choice (``joint=hertzz``,
+    ``study=prelod``; each value of a multirun's ``joint=hertz,lineer``) that
+    names no option of its group, read before Hydra composes. Hydra's refusal
+    exits 1 after a listing of its search path, and offers the law schemas
+    (``schema_hertz``) among the options; this names the options (exit 2)."""
+    import difflib
+
+    groups = {p.name for p in CONF_DIR.iterdir() if p.is_dir()}
+    out = []
+    for _, override, values in _parsed_overrides(overrides):
+        group = override.key_or_group
+        if group not in groups or override.is_delete() or override.package is not None or values is None:
+            continue
+        options = group_options(group)
+        for value in values:
+            if not isinstance(value, str) or value in options or value.startswith("schema_"):
+                continue
+            near = difflib.get_close_matches(value, options, n=1)
+            sweep = f" (a value of the multirun {override.input_line})" if override.is_sweep_override() else ""
+            out.append(f"{group}={value}{sweep}: not an option of {group}; allowed are {', '.join(options)} "
+                       f"(conf/{group}/)" + (f"; did you mean {group}={near[0]}?" if near else ""))
+            break
     return out
 
 

@@ -295,6 +295,35 @@ def test_the_group_files_of_the_repository_pass_the_yaml_check():
     assert unreadable_group_files(["study=nope", "joint.preload=3", "study=[x"]) == []  # left to Hydra
 
 
+@pytest.mark.parametrize("args,needle", [
+    (["joint=hertzz"], "joint=hertzz: not an option of joint; allowed are hertz, linear, tabulated (conf/joint/); "
+                       "did you mean joint=hertz?"),
+    (["stage=study", "study=prelod"], "study=prelod: not an option of study; allowed are design, none, preload, "
+                                      "sobol, uncertainty (conf/study/); did you mean study=preload?"),
+    (["-m", "joint=hertz,lineer"], "joint=lineer (a value of the multirun joint=hertz,lineer): not an option of "
+                                   "joint"),
+])
+def test_a_group_option_that_is_not_there_is_refused_with_exit_2_naming_the_options(tmp_path, args, needle):
+    """A typo in a group choice was Hydra's refusal: exit 1, its search path
+    listed, and the law schemas (schema_hertz) offered as options; now one
+    line naming the options, exit 2, before any job (the hertz job is not run)."""
+    proc, root = cli(tmp_path, "stage=linearize", *args)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr == f"error: {needle}\n" or (proc.stderr.startswith(f"error: {needle}")
+                                                   and proc.stderr.count("\n") == 1), proc.stderr
+    assert "schema_" not in proc.stderr
+    assert not root.exists()
+
+
+def test_the_group_options_are_the_files_and_the_laws_without_their_schemas():
+    from pipeline.config import group_options, register, unknown_group_options
+
+    register()
+    assert group_options("joint") == ["hertz", "linear", "tabulated"]
+    assert unknown_group_options(["joint=linear", "study=preload", "cutting=grooving", "joint=[x",
+                                  "joint.preload=3", "~study"]) == []
+
+
 def test_a_solver_failure_names_the_model_not_a_traceback(tmp_path):
     """A table whose force saturates has no equilibrium above its top force: a clear error."""
     table = tmp_path / "flat.csv"
