@@ -53,7 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from . import store
-from .config import ConfigError, UNITS, feed_label
+from .config import FEED_RANGE, ConfigError, UNITS, feed_label
 
 CATALOG = "catalog.json"
 EXPERIMENT = "experiment.json"
@@ -745,6 +745,13 @@ def path_in(root: Path, entry: dict, name: str, feed: float | None, study: str |
         raise ValueError(f"load({name!r}) needs the feed, e.g. feed={feeds[0] if feeds else 0.04}"
                          + (f" (this experiment has feeds {', '.join(f'{f:g}' for f in feeds)} mm/rev)"
                             if feeds else ""))
+    low, high = FEED_RANGE[:2]
+    if not low <= float(feed) <= high:  # a feed no run makes: the run it would suggest is refused
+        h = float(feed)
+        in_mm = f"; {h:g} m/rev is feed={h * 1000:g} mm/rev" if low <= h * 1000 <= high else ""
+        raise ValueError(f"load({name!r}, feed={h:g}): the feed is in mm/rev, from {low:g} to {high:g} "
+                         f"(as the run's feed){in_mm}; this experiment has feeds "
+                         f"{', '.join(f'{f:g}' for f in feeds) or 'none yet'} mm/rev")
     path = folder / feed_label(feed) / f"{name}.zarr"
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist: the experiment has feeds "

@@ -113,6 +113,9 @@ def test_found_by_parameters_listed_and_stacked(tmp_path):
         pipeline.load("slop", feed=0.16, root=root, **{"cutting.ks": 2000})
     with pytest.raises(ValueError, match="unknown parameter"):
         pipeline.load("slop", feed=0.04, root=root, **{"cutting.kss": 2000})
+    # a feed in m/rev is refused as such: it said "run `python -m pipeline feed=0.00016`", which is refused
+    with pytest.raises(ValueError, match=r"the feed is in mm/rev, from 0.001 to 2 .*0.00016 m/rev is feed=0.16 mm/rev"):
+        pipeline.load("slop", feed=0.00016, root=root, **{"cutting.ks": 2000})
     stacked = pipeline.stack("slop", along="cutting.ks", feed=0.04, root=root)
     assert stacked.b_crit.dims == ("ks", "spindle_speed")
     assert stacked.ks.attrs["units"] == "MPa" and list(stacked.ks.values) == [2000.0, 3500.0]
