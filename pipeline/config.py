@@ -809,6 +809,19 @@ def grid_values(rng) -> np.ndarray:
     return np.round(float(rng.start) + float(rng.step) * np.arange(n), 10)
 
 
+def percent(fraction: float, digits: int = 1) -> str:
+    """A share as a percentage with ``digits`` decimals (``97.8%``), and more
+    where that would round it to 0 % or 100 % without its being so: 4 cuts of
+    9191 are ``0.04%``, their agreement ``99.96%``, never ``0.0%`` and
+    ``100.0%`` beside the cells a figure shows."""
+    x = float(fraction)
+    if x != x:
+        return "nan%"
+    while digits < 6 and 0 < x < 1 and round(100 * x, digits) in (0.0, 100.0):
+        digits += 1
+    return f"{100 * x:.{digits}f}%"
+
+
 def feed_label(feed: float) -> str:
     """Directory label of a feed: ``feed-0.04`` (shortest repr of the value)."""
     return f"feed-{float(feed)!r}"

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from pipeline import store, sweep
+from pipeline.config import percent
 from pipeline.context import Context, MissingInput, existing
 from pipeline.model import feed
 from pipeline.physics import compare as cmp
@@ -116,10 +117,10 @@ def read_sweep(ctx: Context) -> xr.Dataset:
 def summary(ds) -> str:
     a = ds.attrs
     n_both = int((ds.agreement.values == cmp.BOTH_UNSTABLE).sum())
-    return (f"{ds.agreement.size} cuts: agree {a['agreement_fraction']:.1%} "
-            f"(both stable {a['fraction_both_stable']:.1%}, both unstable {a['fraction_both_unstable']:.1%}), "
-            f"SLOP-only unstable {a['fraction_slop_only_unstable']:.1%}, "
-            f"time-domain-only unstable {a['fraction_timedomain_only_unstable']:.1%}; "
+    return (f"{ds.agreement.size} cuts: agree {percent(a['agreement_fraction'])} "
+            f"(both stable {percent(a['fraction_both_stable'])}, both unstable {percent(a['fraction_both_unstable'])}), "
+            f"SLOP-only unstable {percent(a['fraction_slop_only_unstable'])}, "
+            f"time-domain-only unstable {percent(a['fraction_timedomain_only_unstable'])}; "
             f"mean |boundary distance| {a['mean_abs_boundary_distance_mm']:.3f} mm over "
             f"{a['speeds_with_both_boundaries']} speeds ({a['speeds_with_one_boundary']} with one boundary only"
             + (f", {a['speeds_with_a_boundary_below_the_grid']} with one at the first chip width "

@@ -10,6 +10,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from pipeline.config import percent
+
 from . import cell_edges, figure, mpl
 
 if TYPE_CHECKING:
@@ -93,16 +95,19 @@ def fig14(inp: CompareInputs) -> Figure:
                                                              label="time-domain boundary"))):
         ax.stairs(values - half, ne, baseline=None, **style)
     a = ds.attrs
-    labels = [f"both stable ({a['fraction_both_stable']:.1%})", f"both unstable ({a['fraction_both_unstable']:.1%})",
-              f"SLOP-only unstable: conservative ({a['fraction_slop_only_unstable']:.1%})",
-              f"time-domain-only unstable: missed chatter ({a['fraction_timedomain_only_unstable']:.1%})"]
+    counts = [int((ds.agreement.values == k).sum()) for k in range(4)]  # the flag values, in the colours' order
+    labels = [f"both stable ({percent(a['fraction_both_stable'])})",
+              f"both unstable ({percent(a['fraction_both_unstable'])})",
+              f"SLOP-only unstable: conservative ({percent(a['fraction_slop_only_unstable'])}, {counts[2]} cuts)",
+              f"time-domain-only unstable: missed chatter ({percent(a['fraction_timedomain_only_unstable'])}, "
+              f"{counts[3]} cuts)"]
     handles = [Patch(color=c, label=l) for c, l in zip(colours, labels)]
     ax.legend(handles=handles + ax.get_legend_handles_labels()[0], fontsize=8, loc="upper right")
     ax.set_xlabel("spindle speed [rpm]")
     ax.set_ylabel("chip width [mm]")
     ax.set_title(f"Fig. 14: SLOP vs time domain, feed {float(a['feed']):g} mm/rev "
-                 f"(agree {a['agreement_fraction']:.1%}, mean |boundary distance| "
-                 f"{a['mean_abs_boundary_distance_mm']:.2f} mm)")
+                 f"(agree {percent(a['agreement_fraction'])}, mean |boundary distance| "
+                 f"{a['mean_abs_boundary_distance_mm']:.3f} mm)")
     fig.tight_layout()
     return fig
 

@@ -171,3 +171,28 @@ def test_the_frequency_error_says_over_how_many_cuts(cfg_factory):
     n_both, n_freq = int(both.sum()), int(both.sum()) - len(unstable) // 2
     assert out.attrs["cuts_with_a_frequency_error"] == n_freq
     assert f"over {n_freq} of {n_both} cuts both call unstable" in res.summary
+
+
+def test_a_share_of_a_few_cuts_is_never_printed_as_0_or_100_percent():
+    """From the static start 4 of 9191 cuts differ: the summary line and Fig. 14
+    said 'agree 100.0%' and 'time-domain-only unstable 0.0%' beside the blue
+    cells the figure shows; now 99.96% and 0.04% (and Fig. 14 counts the cuts)."""
+    import xarray as xr
+
+    from pipeline.config import percent
+    from stages.compare import summary
+
+    assert percent(4 / 9191) == "0.04%" and percent(1 - 4 / 9191) == "99.96%"
+    assert percent(0.978) == "97.8%" and percent(0.0) == "0.0%" and percent(1.0) == "100.0%"
+    agreement = np.zeros((91, 101), dtype=np.int8)
+    agreement[:50] = 1
+    agreement.flat[-4:] = 3
+    ds = xr.Dataset({"agreement": (("chip_width", "spindle_speed"), agreement)},
+                    coords={"chip_width": np.linspace(0.5, 5, 91), "spindle_speed": np.linspace(3000, 6000, 101)})
+    ds.attrs.update(agreement_fraction=1 - 4 / 9191, fraction_both_stable=(41 * 101 - 4) / 9191,
+                    fraction_both_unstable=50 * 101 / 9191, fraction_slop_only_unstable=0.0,
+                    fraction_timedomain_only_unstable=4 / 9191, mean_abs_boundary_distance_mm=0.001,
+                    speeds_with_both_boundaries=85, speeds_with_one_boundary=0, median_abs_frequency_error_hz=2.8)
+    text = summary(ds)
+    assert "agree 99.96%" in text and "SLOP-only unstable 0.0%," in text, text
+    assert "time-domain-only unstable 0.04%;" in text, text
