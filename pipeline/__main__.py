@@ -52,8 +52,15 @@ def hydra_main(cfg: DictConfig) -> str:
     except KeyboardInterrupt as exc:
         print(str(exc) or "interrupted: finished work is kept; rerun the same command to go on", file=sys.stderr)
         sys.exit(130)
+    return closing_line(lines)
+
+
+def closing_line(lines: list[str]) -> str:
+    """A job's closing line for the multirun's list: its summary and its done
+    line, as ``SLOP vs time domain ... 5.1 Hz; all in 8.67 s (experiment ...)``
+    (joined by a space they read ``5.1 Hz all in 8.67 s``)."""
     done = [line for line in lines if line.startswith(("[   summary]", "[      done]"))]
-    return " ".join(line.split("]", 1)[1].strip() for line in done)
+    return "; ".join(line.split("]", 1)[1].strip() for line in done)
 
 
 def _store_root_key(argv, *, positional=False) -> list:

@@ -531,3 +531,14 @@ def test_a_command_line_run_ends_without_the_module_teardown_and_loses_nothing(c
     assert ("thread done" in proc.stdout) == (case == "thread")
     assert ("a message" in proc.stderr) == (case == "message")
     assert ("RuntimeError: boom" in proc.stderr) == (case == "raise")
+
+
+def test_a_multirun_jobs_closing_line_separates_its_summary_from_its_timing():
+    """It read 'median |frequency error| 4.0 Hz all in 13.92 s': two lines run together."""
+    from pipeline.__main__ import closing_line
+
+    lines = ["[      slop] feed 0.04 mm/rev: ...", "[   summary] SLOP vs time domain at feed 0.04 mm/rev: agree 97.8%, "
+             "median |frequency error| 5.1 Hz", "[      done] all in 8.67 s (experiment 2162beb8993c, data)"]
+    assert closing_line(lines) == ("SLOP vs time domain at feed 0.04 mm/rev: agree 97.8%, median |frequency error| "
+                                   "5.1 Hz; all in 8.67 s (experiment 2162beb8993c, data)")
+    assert closing_line(lines[2:]) == "all in 8.67 s (experiment 2162beb8993c, data)"
