@@ -521,3 +521,21 @@ def test_a_grid_study_follows_the_robust_maps_as_the_store_has_them(tmp_path):
     run_pipeline(study_cfg, echo=lines.append)
     assert any("is damaged" in line and "stage=robust" in line for line in lines), lines
     assert not xr.open_zarr(path, consolidated=True).robust_map.values.any()
+
+
+def test_fig_r2s_title_lies_within_the_figure():
+    """Its title, one line, ran past the right edge ('... of a subcritical Hopf bifu')."""
+    import xarray as xr
+
+    from pipeline.plotting.robust import RobustInputs, fig_r2
+
+    b, n = np.linspace(1.5, 3.0, 31), np.array([4590.0, 4620.0])
+    zone = np.where(b[:, None] < 2.9, 1, 2) * np.ones((1, 2), dtype=int)
+    robust = xr.Dataset({"zone": (("chip_width", "spindle_speed"), zone),
+                         "critical_perturbation": (("chip_width", "spindle_speed"), np.full(zone.shape, 2e-5))},
+                        coords={"chip_width": b, "spindle_speed": n})
+    slop = xr.Dataset({"b_crit": ("spindle_speed", np.array([3.0, 2.85]))}, coords={"spindle_speed": n})
+    fig = fig_r2(RobustInputs(robust=robust, slop=slop, recommended=[], feed=0.04))
+    fig.canvas.draw()
+    box = fig.axes[0].title.get_window_extent()
+    assert box.x0 >= 0 and box.x1 <= fig.bbox.width, (box, fig.bbox.width)

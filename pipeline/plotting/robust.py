@@ -95,8 +95,8 @@ def fig_r2(inp: RobustInputs) -> Figure:
     feed_um = float(to_um(mm(inp.feed)))
     ax.axhline(feed_um, color="0.4", lw=0.8, ls="--", label=f"the feed h = {feed_um:g} um")
     ax.set(xlabel="chip width b [mm]", ylabel="critical perturbation a* [um]", yscale="log",
-           title=f"Fig. R2  Critical perturbation in the unsafe zone, feed {feed_text(inp.feed)}: it shrinks to "
-                 "zero at the boundary of a subcritical Hopf bifurcation")
+           title=f"Fig. R2  Critical perturbation in the unsafe zone, feed {feed_text(inp.feed)}:\nit shrinks to "
+                 "zero at the boundary of a subcritical Hopf bifurcation")  # one line ran past the figure's edge
     ax.title.set_fontsize(10)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
