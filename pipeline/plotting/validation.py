@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from pipeline.config import percent
+from pipeline.physics import compare as cmp
 
 from . import cell_edges, figure, mpl
 
@@ -95,12 +96,13 @@ def fig14(inp: CompareInputs) -> Figure:
                                                              label="time-domain boundary"))):
         ax.stairs(values - half, ne, baseline=None, **style)
     a = ds.attrs
-    counts = [int((ds.agreement.values == k).sum()) for k in range(4)]  # the flag values, in the colours' order
+    counts = {k: int((ds.agreement.values == k).sum()) for k in (cmp.SLOP_ONLY, cmp.TIMEDOMAIN_ONLY)}
     labels = [f"both stable ({percent(a['fraction_both_stable'])})",
               f"both unstable ({percent(a['fraction_both_unstable'])})",
-              f"SLOP-only unstable: conservative ({percent(a['fraction_slop_only_unstable'])}, {counts[2]} cuts)",
+              f"SLOP-only unstable: conservative ({percent(a['fraction_slop_only_unstable'])}, "
+              f"{counts[cmp.SLOP_ONLY]} cuts)",
               f"time-domain-only unstable: missed chatter ({percent(a['fraction_timedomain_only_unstable'])}, "
-              f"{counts[3]} cuts)"]
+              f"{counts[cmp.TIMEDOMAIN_ONLY]} cuts)"]
     handles = [Patch(color=c, label=l) for c, l in zip(colours, labels)]
     ax.legend(handles=handles + ax.get_legend_handles_labels()[0], fontsize=8, loc="upper right")
     ax.set_xlabel("spindle speed [rpm]")
