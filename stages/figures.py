@@ -50,8 +50,10 @@ def paper_inputs(ctx: Context):
         if h != ctx.feed:
             other = ctx.with_feed(h)
             path = other.output("slop")
-            with store.lock(path):
-                ds, _ = existing(other, "slop", path)
+            ds = None
+            if path.parent.is_dir():  # else no run has made (or is making) that feed: the lock would leave
+                with store.lock(path):  # a feed folder holding only its lock file, read as a feed run
+                    ds, _ = existing(other, "slop", path)
             maps[h] = (ds, "store") if ds is not None else (surf.slop(feed_m(cfg, h), chip, base), "memory")
     return PaperInputs(model=ctx.model, surf=surf, slop=slop_ds, feed=ctx.feed, f_max=max_load(ctx),
                        fig5_load=float(cfg.figures.fig5_load), fig10_chip_widths=list(cfg.figures.fig10_chip_widths),

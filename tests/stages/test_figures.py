@@ -88,6 +88,8 @@ def test_other_feeds_computed_in_memory(made):
     assert made["result"].numbers["in_memory_feeds"] == 3  # 0.02, 0.08, 0.16 (0.04 is in the store)
     assert made["result"].numbers["linearizations"] > 0  # 0.16 mm/rev needs loads above the cache
     assert [p.parent.name for p in context(cfg).experiment_dir.glob("feed-*/slop.zarr")] == ["feed-0.04"]
+    # ... and no folder of theirs: one holding only a lock file read as a feed that was run
+    assert [p.name for p in context(cfg).experiment_dir.glob("feed-*")] == ["feed-0.04"]
 
 
 def test_bracketing_loads_give_the_stage_map(made):
