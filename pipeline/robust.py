@@ -171,10 +171,11 @@ def simulate_block(prob: dict, chip_widths_mm, speeds_rpm, seed_frequency, step=
         # bisection in log space on the cuts whose largest seed chatters
         lo = np.full(hit.size, a_max * 1e-3)
         hi = np.full(hit.size, a_max)
-        first, _ = _seeded(prob, speeds[hit], widths[hit], qs[hit], freq[hit], lo) if hit.size else (None, None)
         if hit.size:
+            first, res_lo = _seeded(prob, speeds[hit], widths[hit], qs[hit], freq[hit], lo)
+            steps += int(res_lo["n_steps"].sum())
             hi = np.where(first, lo, hi)  # chatter already at the bottom: lo is an upper bound
-            for _ in range(rb.bisect_levels(lo, hi, prob["precision"]) if hit.size else 0):
+            for _ in range(rb.bisect_levels(lo, hi, prob["precision"])):
                 todo = hi / lo > 1 + prob["precision"]
                 if not todo.any():
                     break

@@ -539,3 +539,32 @@ def test_fig_r2s_title_lies_within_the_figure():
     fig.canvas.draw()
     box = fig.axes[0].title.get_window_extent()
     assert box.x0 >= 0 and box.x1 <= fig.bbox.width, (box, fig.bbox.width)
+
+
+def test_the_steps_counted_are_every_step_integrated(tmp_path, monkeypatch):
+    """The block's ``steps`` (the stage's "N steps", and the throughput it records
+    for the cost estimates) count every start it integrates: the bisection's
+    first start at a_max / 1000 was integrated but not counted."""
+    import pipeline.robust as pr
+    from pipeline.model import build, feed
+    from pipeline.run import context as make_context
+    from pipeline.surface import critical_lobe_frequency, of_run
+
+    cfg = make_cfg(f"store.root={tmp_path / 'data'}", "robust.revolutions=30")
+    ctx = make_context(cfg, build(cfg, integrator=True), echo=lambda *_: None)
+    prob = pr.problem(ctx)
+    surf = of_run(ctx, lobes=None)
+    b, n = [1.0, 2.75], [4600.0]  # robustly stable, and unsafe (bisected)
+    seed = critical_lobe_frequency(surf, feed(cfg), b, n)
+    integrated = []
+    real = pr.simulate_cuts
+
+    def counted(*args, **kw):
+        res = real(*args, **kw)
+        integrated.append(int(res["n_steps"].sum()))
+        return res
+
+    monkeypatch.setattr(pr, "simulate_cuts", counted)
+    out = pr.simulate_block(prob, b, n, seed, None)
+    assert out["zone"][:, 0].tolist() == [0, 1]
+    assert out["steps"] == sum(integrated)
