@@ -80,10 +80,15 @@ def recommendations(ctx, ds, slop_grid) -> list[dict]:
     return out
 
 
+def percent(x: float) -> str:
+    """A relative margin as a percentage (0.1 -> "10 %"): a bare "+0.1" next to a chip width reads as mm."""
+    return f"{100 * float(x):.3g} %"
+
+
 def margins_text(cfg) -> str:
     """The margins a recommended cut keeps, as the stage checks them."""
-    return (f"chip width +{float(cfg.robust.width_margin):.3g}, spindle speed +-{float(cfg.robust.speed_margin):.3g} "
-            "(relative), checked on every grid cut of the box, which the grid resolves")
+    return (f"chip width +{percent(cfg.robust.width_margin)}, spindle speed +-{percent(cfg.robust.speed_margin)}, "
+            "checked on every grid cut of the box, which the grid resolves")
 
 
 def write_csv(path, rows: list[dict], feed_mm: float, margins: str) -> None:
@@ -168,19 +173,21 @@ def run(ctx) -> StageResult:
     figs, _ = draw_recorded("robust", key, lambda: RobustInputs(ds, slop_grid, recs, ctx.feed),
                             ctx.feed_dir() / "figures", dpi)
     best = recs[0] if recs else None
+    of_slop = (f"{unsafe_of_slop:.1%} of SLOP's stable cuts are unsafe" if slop_stable.any()
+               else "SLOP calls no cut of the grid stable")
     text = (f"{feed_label(ctx.feed)}: {r['n_total']} cuts: robustly stable {shares[0]:.1%}, unsafe {shares[1]:.1%}, "
-            f"unstable {shares[2]:.1%} ({unsafe_of_slop:.1%} of SLOP's stable cuts are unsafe); local vs SLOP "
+            f"unstable {shares[2]:.1%} ({of_slop}); local vs SLOP "
             f"agree {agree:.2%} ({int(differ.sum())} differ, {int((differ & ~near).sum())} of them off SLOP's boundary); "
             f"{r['computed']} cuts computed ({r['steps']:.3g} steps)")
     w, s = float(cfg.robust.width_margin), float(cfg.robust.speed_margin)
     if best:
         text += (f"; best cut {best['chip_width_mm']:g} mm at {best['spindle_speed_rpm']:g} rpm, "
-                 f"{best['removal_rate_cm3_min']:.3g} cm3/min, robustly stable with chip width +{w:.3g} and speed "
-                 f"+-{s:.3g} (grid cuts {best['checked_mm']} mm x {best['checked_rpm']} rpm checked) (SLOP alone: "
+                 f"{best['removal_rate_cm3_min']:.3g} cm3/min, robustly stable with chip width +{percent(w)} and "
+                 f"speed +-{percent(s)} (grid cuts {best['checked_mm']} mm x {best['checked_rpm']} rpm checked) (SLOP alone: "
                  f"{best['slop_promise_mm']:g} mm, zone {best['slop_promise_zone']}; linear lobes: "
                  f"{best['linear_promise_mm']:g} mm, zone {best['linear_promise_zone']})")
     else:
-        text += f"; no cut is robustly stable with chip width +{w:.3g} and speed +-{s:.3g} on this grid"
+        text += f"; no cut is robustly stable with chip width +{percent(w)} and speed +-{percent(s)} on this grid"
     numbers.update(headline)
     numbers["recommended"] = recs
     numbers["margins"] = {"width_margin": w, "speed_margin": s, "checked": margins_text(cfg)}

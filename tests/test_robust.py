@@ -283,9 +283,10 @@ def test_recommended_cuts_csv_and_figures(wedge):
     box = ds.zone.sel(chip_width=slice(b0, b1), spindle_speed=slice(n0, n1)).values
     assert box.shape[0] >= 2 and box.shape[1] >= 3 and (box == 0).all()
     assert chip[chip > b1].min() > b0 * (1 + w) and speeds[speeds < n0].max() < (1 - sm) * best.spindle_speed_rpm
-    assert f"+{w:g}" in res.summary and f"+-{sm:g}" in res.summary and best.checked_rpm in res.summary
+    # the relative margins are printed as percentages, never as a bare "+0.25" beside a chip width in mm
+    assert f"chip width +{100 * w:g} % and speed +-{100 * sm:g} %" in res.summary and best.checked_rpm in res.summary
     header = (ctx.feed_dir() / "robust.csv").read_text().splitlines()[0]
-    assert f"chip width +{w:g}, spindle speed +-{sm:g}" in header
+    assert f"chip width +{100 * w:g} %, spindle speed +-{100 * sm:g} %" in header
     # removal rate b h v_c with the workpiece diameter of the configuration
     v_c = np.pi * float(cfg.cutting.workpiece_diameter) * 1e-3 * best.spindle_speed_rpm / 60
     assert best.removal_rate_cm3_min == pytest.approx(best.chip_width_mm * 1e-3 * 0.04e-3 * v_c * 6e7, rel=1e-5)
@@ -568,3 +569,19 @@ def test_the_steps_counted_are_every_step_integrated(tmp_path, monkeypatch):
     out = pr.simulate_block(prob, b, n, seed, None)
     assert out["zone"][:, 0].tolist() == [0, 1]
     assert out["steps"] == sum(integrated)
+
+
+def test_a_grid_where_every_cut_is_unstable_says_so(tmp_path):
+    """Every cut of the grid unstable: the summary said "nan% of SLOP's stable
+    cuts are unsafe"; it says SLOP calls no cut stable, and recommends none."""
+    cfg = make_cfg(f"store.root={tmp_path / 'data'}", "stage=robust", "figures.dpi=40", "timedomain.chunk=8",
+                   "timedomain.spindle_speed.start=4600", "timedomain.spindle_speed.stop=5000",
+                   "timedomain.spindle_speed.step=100", "timedomain.chip_width.start=3.5",
+                   "timedomain.chip_width.stop=5", "timedomain.chip_width.step=0.25",
+                   "robust.width_margin=0.1", "robust.speed_margin=0.025")
+    res = quiet(cfg)["robust"]
+    assert (load(cfg).zone.values == rb.UNSTABLE).all()
+    assert "nan" not in res.summary.lower(), res.summary
+    assert "SLOP calls no cut of the grid stable" in res.summary
+    assert "no cut is robustly stable with chip width +10 % and speed +-2.5 %" in res.summary
+    assert res.numbers["recommended"] == []
