@@ -55,7 +55,7 @@ def compute(ctx: Context) -> xr.Dataset:
         "peak_force": variable(p, peaks, "N", "peak force of the half-sine pulse"),
         "duration": variable(p, durations, "s", "duration of the half-sine pulse"),
         "peak_frequency": variable(p, [r["peak_frequency"] for r in rows], "Hz",
-                                   "frequency of the largest compliance peak"),
+                                   "frequency of the largest compliance peak (between the bins)"),
         "max_deflection": variable(p, [r["max_deflection"] for r in rows], "m", "largest tool deflection |x_P|"),
         "max_joint_deflection": variable(p + ("joint",), np.array(joint_max), "m", "largest joint deflection |d|"),
         "linear_compliance": variable(f, linear, "m/N", "linearized receptance |G_xx| at zero load"),
@@ -94,5 +94,6 @@ def run(ctx: Context) -> StageResult:
 
 STAGE = Stage(
     name="impact", run=run, store="impact", scope="experiment",
-    integrates=True, params=("structure", "joint", "impact"), format=2,
+    # format 3: peak_frequency read between the bins (physics.impact.peak_frequency), not the largest bin's
+    integrates=True, params=("structure", "joint", "impact"), format=3,
     covers=("feed",))  # Fig. 12 is drawn into the feed's figures folder

@@ -331,7 +331,9 @@ def test_results_are_bit_identical_to_the_code_before(tmp_path, monkeypatch):
     """Every value of every store of a small default-like run at feeds 0.04 and 0.16 equals the
     hashes recorded by the code before the restructuring, except ``cut_load``: it is now
     computed in SI (u Ks b h in Pa m m instead of MPa mm mm) and differs in its last bit in
-    about half the chip widths; no other stored value changes. The lobes' refinement at the
+    about half the chip widths, and the impact's ``peak_frequency``: read between the bins since
+    (physics.impact.peak_frequency), within half a bin of the largest bin of the unchanged
+    compliance; no other stored value changes. The lobes' refinement at the
     modes (physics.lobes.resolving_grid, 2026-12-21) is switched off here: this run's
     ``lobes.df`` (0.5 Hz) is coarser than it allows at the slide's least damped mode (0.128 Hz),
     so the lobes and what follows from them differ with it, on purpose (tests/physics/test_lobes.py,
@@ -355,7 +357,7 @@ def test_results_are_bit_identical_to_the_code_before(tmp_path, monkeypatch):
     for old, variables in want.items():
         new = where.get(old, f"{exp}/{old}")
         for name, h in variables.items():
-            if name == "cut_load":
+            if name == "cut_load" or (old, name) == ("impact.zarr", "peak_frequency"):
                 continue
             compared += 1
             if got.get(new, {}).get(name) != h:
@@ -365,6 +367,12 @@ def test_results_are_bit_identical_to_the_code_before(tmp_path, monkeypatch):
     slop = open_store(make_cfg(f"store.root={root}", *BASELINE), "slop")
     old_way = 0.5 * 3500.0 * slop.chip_width.values * 0.04  # u Ks[MPa] b[mm] h[mm] = N
     np.testing.assert_allclose(slop.cut_load.values, old_way, rtol=2.3e-16, atol=0)
+    # peak_frequency: read between the bins since (physics.impact.peak_frequency), within half a bin of the
+    # largest bin of the compliance, which is the code's before to the bit (the old peak_frequency)
+    imp = open_store(make_cfg(f"store.root={root}", *BASELINE), "impact")
+    f = imp.frequency.values
+    largest_bin = f[imp.compliance.values.argmax(axis=1)]
+    assert (np.abs(imp.peak_frequency.values - largest_bin) <= 0.5 * (f[1] - f[0])).all()
 
 
 def test_a_rerun_with_the_same_inputs_computes_and_writes_nothing(cfg_factory):

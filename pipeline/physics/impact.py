@@ -59,5 +59,22 @@ def impact_compliance(structure, law, *, peak: float, duration: float, dt: float
         raise SolverError(f"{what}: the compliance |X/F| is not finite on the bins up to {f_max:g} Hz "
                           "(the force spectrum vanishes there, or the response overflowed)")
     return {"frequency": freqs, "compliance": compliance, "max_deflection": float(np.abs(x).max()),
-            "max_joint_deflection": joints, "peak_frequency": float(freqs[np.argmax(compliance)]),
+            "max_joint_deflection": joints, "peak_frequency": peak_frequency(freqs, compliance),
             "residual": float(tail)}
+
+
+def peak_frequency(freqs, compliance) -> float:
+    """Frequency (Hz) of the largest peak of ``compliance`` on the uniform bins
+    ``freqs``, between the bins: the vertex of the parabola through the log
+    magnitudes of the largest bin and its two neighbours (a resonance's peak is
+    that parabola to second order). The largest bin alone is off by up to half
+    a bin, 1 / (2 pad length): 0.09 Hz on a 0.5 s record, as large as the
+    shift a harder blow makes."""
+    freqs, c = np.asarray(freqs, dtype=float), np.asarray(compliance, dtype=float)
+    k = int(np.argmax(c))
+    if k == 0 or k == c.size - 1 or not np.all(c[k - 1:k + 2] > 0):
+        return float(freqs[k])  # at the band's edge: no neighbour on one side
+    lm, l0, lp = np.log(c[k - 1:k + 2])
+    curv = lm - 2 * l0 + lp
+    shift = 0.5 * (lm - lp) / curv if curv < 0 else 0.0
+    return float(freqs[k] + shift * (freqs[k + 1] - freqs[k]))

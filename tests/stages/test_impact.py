@@ -26,3 +26,24 @@ def test_resonance_falls_as_the_pulse_grows_past_preload_loss(cfg_factory):
     # a second run with the same configuration reuses the store
     assert run_stages(cfg, "impact")["impact"].summary.startswith("up to date")
     assert f"{fpk[-1]:.2f} Hz" in res.summary
+
+
+def test_the_resonance_is_read_between_the_bins(slide, hertz):
+    """A light tap's compliance peak is the receptance's peak (independent: the
+    linearized |G_xx| on a 1e-4 Hz grid) to 0.01 Hz, on a 0.5 s record whose
+    bins are 0.25 Hz apart: the largest bin alone was 0.09 Hz off, as large as
+    the shift a 500 N blow makes."""
+    from scipy.signal import find_peaks
+
+    from pipeline.physics.impact import impact_compliance
+    from pipeline.physics.structure import receptance
+
+    k0 = hertz.stiffness(np.zeros(2))
+    f = np.arange(60.0, 100.0, 1e-4)
+    g = np.abs(receptance(slide, k0, 2 * np.pi * f))
+    peaks, _ = find_peaks(g)
+    f_peak = f[peaks[np.argmax(g[peaks])]]
+    for length in (0.5, 1.0):
+        r = impact_compliance(slide, hertz, peak=1.0, duration=2e-3, dt=5e-5, length=length, f_max=400.0)
+        assert r["residual"] < 1e-2
+        assert abs(r["peak_frequency"] - f_peak) < 0.01, (length, r["peak_frequency"], f_peak)
