@@ -6,7 +6,8 @@ the code left the results bit-identical.
     python benchmarks/store_hashes.py --run --check benchmarks/baseline_full_hashes.json
         # run the default pipeline and feed=0.16 into a temporary root and compare with the hashes
         # recorded by the code before the restructuring (git 7b55618^: stores at the root, caches as
-        # linearization.zarr / lobes.zarr); cut_load is expected to differ in its last bit (SI)
+        # linearization.zarr / lobes.zarr); cut_load is expected to differ in its last bit (SI), and
+        # impact.zarr:peak_frequency since 2026-12-21 (read between the bins, impact format 3)
 
 Every zarr store under ROOT is opened with xarray; every variable (data and
 coordinates) is hashed from its values (dtype, shape and bytes; NaNs made

@@ -472,12 +472,20 @@ def peak_frequency(rows: np.ndarray, fs: float, flat: np.ndarray) -> np.ndarray:
     mag[:, 0] = 0.0  # DC (already detrended)
     k = np.argmax(mag[:, 1:-1], axis=1) + 1
     idx = np.arange(rows.shape[0])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lm = np.log(mag[idx, k - 1])
-        l0 = np.log(mag[idx, k])
-        lq = np.log(mag[idx, k + 1])
-        den = lm - 2.0 * l0 + lq
-        delta = np.where(np.isfinite(den) & (den < 0), 0.5 * (lm - lq) / den, 0.0)
-    delta = np.clip(np.nan_to_num(delta), -0.5, 0.5)
+    delta = bin_offset(mag[idx, k - 1], mag[idx, k], mag[idx, k + 1])
     f = (k + delta) * fs / rows.shape[1]
     return np.where(flat, np.nan, f)
+
+
+def bin_offset(m_left, m_peak, m_right):
+    """Where a peak lies between the bins, in bins from the largest one (-0.5 ..
+    0.5): the vertex of the parabola through the log magnitudes of that bin and
+    its two neighbours (a resonance's peak is that parabola to second order);
+    0 where they do not curve down (a zero magnitude, a flat top)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lm = np.log(m_left)
+        l0 = np.log(m_peak)
+        lq = np.log(m_right)
+        den = lm - 2.0 * l0 + lq
+        delta = np.where(np.isfinite(den) & (den < 0), 0.5 * (lm - lq) / den, 0.0)
+    return np.clip(np.nan_to_num(delta), -0.5, 0.5)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import SolverError
+from .cut import bin_offset
 from .integrator import free_response
 
 
@@ -65,16 +66,12 @@ def impact_compliance(structure, law, *, peak: float, duration: float, dt: float
 
 def peak_frequency(freqs, compliance) -> float:
     """Frequency (Hz) of the largest peak of ``compliance`` on the uniform bins
-    ``freqs``, between the bins: the vertex of the parabola through the log
-    magnitudes of the largest bin and its two neighbours (a resonance's peak is
-    that parabola to second order). The largest bin alone is off by up to half
-    a bin, 1 / (2 pad length): 0.09 Hz on a 0.5 s record, as large as the
-    shift a harder blow makes."""
+    ``freqs``, between the bins (``cut.bin_offset``, as the chatter frequency
+    is read). The largest bin alone is off by up to half a bin, 1 / (2 pad
+    length): 0.09 Hz on a 0.5 s record, as large as the shift a harder blow
+    makes."""
     freqs, c = np.asarray(freqs, dtype=float), np.asarray(compliance, dtype=float)
     k = int(np.argmax(c))
-    if k == 0 or k == c.size - 1 or not np.all(c[k - 1:k + 2] > 0):
+    if k == 0 or k == c.size - 1:
         return float(freqs[k])  # at the band's edge: no neighbour on one side
-    lm, l0, lp = np.log(c[k - 1:k + 2])
-    curv = lm - 2 * l0 + lp
-    shift = 0.5 * (lm - lp) / curv if curv < 0 else 0.0
-    return float(freqs[k] + shift * (freqs[k + 1] - freqs[k]))
+    return float(freqs[k] + float(bin_offset(c[k - 1], c[k], c[k + 1])) * (freqs[k + 1] - freqs[k]))
