@@ -80,14 +80,14 @@ def recommendations(ctx, ds, slop_grid) -> list[dict]:
     return out
 
 
-def percent(x: float) -> str:
+def as_percent(x: float) -> str:
     """A relative margin as a percentage (0.1 -> "10 %"): a bare "+0.1" next to a chip width reads as mm."""
     return f"{100 * float(x):.3g} %"
 
 
 def margins_text(cfg) -> str:
     """The margins a recommended cut keeps, as the stage checks them."""
-    return (f"chip width +{percent(cfg.robust.width_margin)}, spindle speed +-{percent(cfg.robust.speed_margin)}, "
+    return (f"chip width +{as_percent(cfg.robust.width_margin)}, spindle speed +-{as_percent(cfg.robust.speed_margin)}, "
             "checked on every grid cut of the box, which the grid resolves")
 
 
@@ -182,12 +182,12 @@ def run(ctx) -> StageResult:
     w, s = float(cfg.robust.width_margin), float(cfg.robust.speed_margin)
     if best:
         text += (f"; best cut {best['chip_width_mm']:g} mm at {best['spindle_speed_rpm']:g} rpm, "
-                 f"{best['removal_rate_cm3_min']:.3g} cm3/min, robustly stable with chip width +{percent(w)} and "
-                 f"speed +-{percent(s)} (grid cuts {best['checked_mm']} mm x {best['checked_rpm']} rpm checked) (SLOP alone: "
+                 f"{best['removal_rate_cm3_min']:.3g} cm3/min, robustly stable with chip width +{as_percent(w)} and "
+                 f"speed +-{as_percent(s)} (grid cuts {best['checked_mm']} mm x {best['checked_rpm']} rpm checked) (SLOP alone: "
                  f"{best['slop_promise_mm']:g} mm, zone {best['slop_promise_zone']}; linear lobes: "
                  f"{best['linear_promise_mm']:g} mm, zone {best['linear_promise_zone']})")
     else:
-        text += f"; no cut is robustly stable with chip width +{percent(w)} and speed +-{percent(s)} on this grid"
+        text += f"; no cut is robustly stable with chip width +{as_percent(w)} and speed +-{as_percent(s)} on this grid"
     numbers.update(headline)
     numbers["recommended"] = recs
     numbers["margins"] = {"width_margin": w, "speed_margin": s, "checked": margins_text(cfg)}
