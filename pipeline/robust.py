@@ -47,6 +47,9 @@ VARIABLES = {
     "chatter_frequency": ("f8", "Hz", "dominant frequency of the chatter orbit reached"),
     "critical_waviness": ("f8", "m", "smallest amplitude of the seeded waviness that ends in chatter "
                                      "(NaN: none up to the family's maximum, or not locally stable)"),
+    "critical_is_bound": ("bool", "1", "the bisection's smallest seed (a_max / 1000) already ends in chatter: "
+                                       "critical_waviness, and critical_perturbation where it is that waviness, "
+                                       "is an upper bound"),
     "step_chatters": ("bool", "1", "the paper's step entry ends in chatter"),
     "seeded_chatters": ("bool", "1", "the largest seeded waviness ends in chatter"),
     "seed_frequency": ("f8", "Hz", "frequency of the seeded waviness: the critical lobe's at the cut's load"),
@@ -160,6 +163,7 @@ def simulate_block(prob: dict, chip_widths_mm, speeds_rpm, seed_frequency, step=
     step_f = np.asarray(step["chatter_frequency"], dtype=float).ravel()
     seeded = np.zeros(speeds.size, dtype=bool)
     a_star = np.full(speeds.size, np.nan)
+    bound = np.zeros(speeds.size, dtype=bool)  # a_star is the bisection's floor, an upper bound
     live = np.flatnonzero(ok & np.isfinite(freq))
     a_max = prob["a_max"]
     if live.size:
@@ -175,6 +179,7 @@ def simulate_block(prob: dict, chip_widths_mm, speeds_rpm, seed_frequency, step=
             first, res_lo = _seeded(prob, speeds[hit], widths[hit], qs[hit], freq[hit], lo)
             steps += int(res_lo["n_steps"].sum())
             hi = np.where(first, lo, hi)  # chatter already at the bottom: lo is an upper bound
+            bound[hit] = first
             for _ in range(rb.bisect_levels(lo, hi, prob["precision"])):
                 todo = hi / lo > 1 + prob["precision"]
                 if not todo.any():
@@ -196,7 +201,7 @@ def simulate_block(prob: dict, chip_widths_mm, speeds_rpm, seed_frequency, step=
     zone = rb.zones(ok, coexists)
     out = {"local_stable": ok, "chatter_coexists": coexists, "zone": zone, "critical_perturbation": crit,
            "chatter_amplitude": amp, "chatter_frequency": f_ch, "critical_waviness": a_star,
-           "step_chatters": step_chat,
+           "critical_is_bound": bound, "step_chatters": step_chat,
            "seeded_chatters": seeded, "seed_frequency": freq}
     out = {k: np.asarray(v).reshape(shape).astype(VARIABLES[k][0]) for k, v in out.items()}
     out["steps"] = steps

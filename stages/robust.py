@@ -205,4 +205,4 @@ STAGE = Stage(
             "robust.refine_revolutions"),
     view_params=("robust.width_margin", "robust.speed_margin", "cutting.workpiece_diameter", "slop.baseline_load",
                  "figures.dpi"),
-    format=1)
+    format=2)

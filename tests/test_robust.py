@@ -585,3 +585,38 @@ def test_a_grid_where_every_cut_is_unstable_says_so(tmp_path):
     assert "SLOP calls no cut of the grid stable" in res.summary
     assert "no cut is robustly stable with chip width +10 % and speed +-2.5 %" in res.summary
     assert res.numbers["recommended"] == []
+
+
+def test_a_critical_waviness_at_the_bisections_floor_is_flagged_as_a_bound(tmp_path, monkeypatch):
+    """Where even the bisection's smallest seed (a_max / 1000) ends in chatter, the stored
+    critical_waviness is that floor, an upper bound, not the critical amplitude: it was stored
+    as a plain number. Seeded runs stood in for by thresholds (chatter iff the amplitude reaches
+    the cut's threshold), so the bookkeeping is checked exactly; the other runs are real."""
+    import pipeline.robust as pr
+    from pipeline.model import build, feed
+    from pipeline.run import context as make_context
+    from pipeline.surface import critical_lobe_frequency, of_run
+
+    cfg = make_cfg(f"store.root={tmp_path / 'data'}", "robust.revolutions=30")
+    ctx = make_context(cfg, build(cfg, integrator=True), echo=lambda *_: None)
+    prob = pr.problem(ctx)
+    a_max = prob["a_max"]
+    b, n = [1.0, 1.25], [4600.0]  # both locally stable
+    threshold = {1.0: 1e-4 * a_max, 1.25: 0.1 * a_max}  # below the floor; inside the bisection's range
+
+    def seeded(prob, speeds, widths, q_static, freq, amplitude):
+        thr = np.array([threshold[round(w * 1e3, 6)] for w in widths])
+        chat = np.asarray(amplitude) >= thr
+        nan = np.full(len(widths), np.nan)
+        return chat, {"n_steps": np.zeros(len(widths), dtype=np.int64), "amplitude": np.where(chat, 1e-5, nan),
+                      "chatter_frequency": np.where(chat, 80.0, nan)}
+
+    monkeypatch.setattr(pr, "_seeded", seeded)
+    surf = of_run(ctx, lobes=None)
+    out = pr.simulate_block(prob, b, n, critical_lobe_frequency(surf, feed(cfg), b, n), None)
+    assert out["local_stable"][:, 0].all()
+    a, bound = out["critical_waviness"][:, 0], out["critical_is_bound"][:, 0]
+    assert bound.tolist() == [True, False]
+    assert a[0] == pytest.approx(1e-3 * a_max)  # the floor, flagged
+    assert threshold[1.25] <= a[1] <= threshold[1.25] * (1 + prob["precision"])  # bisected to the precision
+    assert out["critical_is_bound"].dtype == bool
