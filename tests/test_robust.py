@@ -532,14 +532,20 @@ def test_fig_r2s_title_lies_within_the_figure():
 
     b, n = np.linspace(1.5, 3.0, 31), np.array([4590.0, 4620.0])
     zone = np.where(b[:, None] < 2.9, 1, 2) * np.ones((1, 2), dtype=int)
-    robust = xr.Dataset({"zone": (("chip_width", "spindle_speed"), zone),
-                         "critical_perturbation": (("chip_width", "spindle_speed"), np.full(zone.shape, 2e-5))},
+    g = ("chip_width", "spindle_speed")
+    bound = np.zeros(zone.shape, dtype=bool)
+    bound[5, 0] = True  # a zone-1 cut (1.75 mm) whose a* is the bisection's floor
+    robust = xr.Dataset({"zone": (g, zone), "critical_perturbation": (g, np.full(zone.shape, 2e-5)),
+                         "critical_waviness": (g, np.full(zone.shape, 2e-5)), "critical_is_bound": (g, bound)},
                         coords={"chip_width": b, "spindle_speed": n})
     slop = xr.Dataset({"b_crit": ("spindle_speed", np.array([3.0, 2.85]))}, coords={"spindle_speed": n})
     fig = fig_r2(RobustInputs(robust=robust, slop=slop, recommended=[], feed=0.04))
     fig.canvas.draw()
     box = fig.axes[0].title.get_window_extent()
     assert box.x0 >= 0 and box.x1 <= fig.bbox.width, (box, fig.bbox.width)
+    # a* at the bisection's floor is marked as an upper bound, with its legend entry
+    labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert any("upper bound" in t for t in labels), labels
 
 
 def test_the_steps_counted_are_every_step_integrated(tmp_path, monkeypatch):

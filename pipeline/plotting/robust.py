@@ -85,13 +85,20 @@ def fig_r2(inp: RobustInputs) -> Figure:
     picks = [j for j in np.argsort(-counts, kind="stable")[:4] if counts[j] > 0]
     fig = mpl().Figure(figsize=(9, 5.5), layout="constrained")
     ax = fig.add_subplot()
+    # an upper bound where even the smallest seed chatters and a* is that seed's (critical_is_bound)
+    bound = ds.critical_is_bound.values & (ds.critical_perturbation.values == ds.critical_waviness.values)
     for j in sorted(picks):
         m = zone[:, j] == 1
         ax.plot(b[m], crit[m, j], "o-", ms=4, label=f"{n[j]:g} rpm (SLOP boundary {slop.b_crit.values[j]:g} mm)")
+        if (m & bound[:, j]).any():
+            ax.plot(b[m & bound[:, j]], crit[m & bound[:, j], j], "v", ms=8, color=ax.lines[-1].get_color(),
+                    mfc="none")
         if np.isfinite(slop.b_crit.values[j]):
             ax.axvline(slop.b_crit.values[j], color=ax.lines[-1].get_color(), lw=0.8, ls=":")
     if not picks:
         ax.text(0.5, 0.5, "no unsafe zone on this grid", transform=ax.transAxes, ha="center")
+    if any(((zone[:, j] == 1) & bound[:, j]).any() for j in picks):
+        ax.plot([], [], "v", ms=8, color="0.3", mfc="none", label="an upper bound: the smallest seed tried chatters")
     feed_um = float(to_um(mm(inp.feed)))
     ax.axhline(feed_um, color="0.4", lw=0.8, ls="--", label=f"the feed h = {feed_um:g} um")
     ax.set(xlabel="chip width b [mm]", ylabel="critical perturbation a* [um]", yscale="log",
