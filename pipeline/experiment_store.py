@@ -918,7 +918,10 @@ def gc(root=None, *, remove=(), older_than_days: float | None = None, dry_run: b
     """Remove the experiments named in ``remove`` (ids, folder names, or
     folders as paths, as ``list`` prints them) and those not updated for
     ``older_than_days``; never one being written (its in-use lock is held).
-    Caches no remaining experiment uses are removed with them. Returns the ids
+    Caches no remaining experiment uses are removed with them, but for one a
+    run holds (its lock: a run whose entry does not record it yet), which is
+    kept: refused there, gc had removed the folders and then failed with a
+    traceback before writing the catalogue, which kept listing them. Returns the ids
     removed, and the folders (relative to the root) of the damaged records
     removed (``python -m pipeline gc`` then writes the store's index anew).
 
@@ -1007,8 +1010,13 @@ def gc(root=None, *, remove=(), older_than_days: float | None = None, dry_run: b
             for p in sorted((root / "cache" / kind).glob("*.zarr")):
                 rel = p.relative_to(root).as_posix()
                 if removed and rel not in used and not dry_run:
-                    with store.lock(p, wait=0):
-                        shutil.rmtree(p)
+                    try:  # a run that holds it (it found the cache before its entry records it) keeps it
+                        with store.lock(p, wait=0):
+                            shutil.rmtree(p)
+                    except store.StoreBusy:
+                        echo(f"kept the cache {rel}: a run is using it (a later gc removes it if no experiment "
+                             "records it by then)")
+                        continue
                     cat.get("caches", {}).pop(rel, None)
                     echo(f"removed unused cache {rel}")
     return removed

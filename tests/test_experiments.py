@@ -843,3 +843,31 @@ def test_an_experiment_a_run_made_again_after_a_gc_is_taken_back_when_the_run_fa
         quiet(cfg)
     assert eid not in json.loads((root / "catalog.json").read_text())["experiments"]
     assert not (root / "experiments").exists()
+
+
+def test_gc_keeps_a_cache_a_run_holds_and_still_forgets_what_it_removed(tmp_path):
+    """A run of a new experiment holds a shared cache (its linearize stage) before its catalogue entry
+    records it; a gc of the only experiment that recorded it then found the cache unused, failed to lock
+    it and raised StoreBusy (a traceback on the command line) after removing the experiment's folder and
+    before writing the catalogue: `list` went on listing an experiment whose results were gone."""
+    from filelock import FileLock
+
+    root = tmp_path / "data"
+    cfg = make_cfg(f"store.root={root}", *QUICK, "stage=slop", "cutting.ks=2000")
+    quiet(cfg)
+    eid, folder = context(cfg).experiment_id, context(cfg).experiment_dir
+    lin, lobes = store_path(cfg, "linearization"), store_path(cfg, "lobes")
+    held = FileLock(f"{lin}.lock", thread_local=False)  # what another run's linearize stage holds
+    held.acquire(timeout=0)
+    said = []
+    try:
+        removed = gc(root, remove=[eid], echo=said.append)
+    finally:
+        held.release()
+    assert removed == [eid]
+    assert not folder.exists()
+    assert json.loads((root / "catalog.json").read_text())["experiments"] == {}  # what gc did, recorded
+    assert lin.exists() and any("kept the cache" in s and "a run is using it" in s for s in said), said
+    assert not lobes.exists()  # the unused cache no run held went
+    proc = cli("list", f"store.root={root}")
+    assert proc.returncode == 0 and "0 experiments" in proc.stdout, proc.stdout + proc.stderr
