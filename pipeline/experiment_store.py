@@ -287,6 +287,32 @@ def _local(root) -> Path:
     return Path(text)
 
 
+def check_writable(root: Path) -> None:
+    """Refuse (``ConfigError`` naming ``store.root``) a store root a run cannot
+    write into: on a read-only file system, or a folder this user may not
+    write (the root, or the nearest folder above it that exists, where the
+    run would make it). A run writes its catalogue, locks and results there,
+    and failed at the first lock with a traceback; a read-only store is read
+    with ``pipeline.load``, ``list`` and ``check``."""
+    import os
+
+    root = Path(root)
+    here = root
+    while not here.exists() and here != here.parent:
+        here = here.parent
+    if not here.is_dir():
+        raise ConfigError(f"store.root={root}: {here} is not a folder")
+    try:
+        read_only = bool(os.statvfs(here).f_flag & os.ST_RDONLY)
+    except (OSError, AttributeError):  # no statvfs (Windows): the access check below
+        read_only = False
+    if read_only or not os.access(here, os.W_OK | os.X_OK):
+        why = "is on a read-only file system" if read_only else "is not writable by this user"
+        raise ConfigError(f"store.root={root}: {here} {why}, and a run writes its results, catalogue and locks "
+                          "into the store root; use another store.root (a store there is read with "
+                          "pipeline.load(..., root=...), `python -m pipeline list --root` and `check`)")
+
+
 # ---------------------------------------------------------------------------
 # the catalogue
 # ---------------------------------------------------------------------------

@@ -24,7 +24,7 @@ from omegaconf import DictConfig
 from . import compile as compile_kernels, store
 from .config import ConfigError, check_keys, check_values
 from .context import Context
-from .experiment_store import Catalog, find_root, in_use
+from .experiment_store import Catalog, check_writable, find_root, in_use
 from .model import ModelError, build, within_the_law
 from .physics import SolverError
 
@@ -46,6 +46,7 @@ def prepare(cfg: DictConfig, echo=print) -> tuple[list[str], object]:
                   lobes=any("lobes.df" in decl[s].params for s in stages))
     cost.check(cfg, stages, model, echo=echo)
     within_the_law(cfg, model, stages)  # a static solve (tabulated laws only): after the cheap checks
+    check_writable(find_root(str(cfg.store.root)))
     if any(decl[s].integrates and decl[s].per_feed for s in stages):  # a sweep on the cluster
         from .cluster import probe
 

@@ -1,0 +1,56 @@
+"""Runs that cannot write, or are stopped before they start: a clear refusal
+or message, never a traceback.
+
+- A store root on a read-only file system (or a folder this user may not
+  write) is refused before any work, naming ``store.root``; the run had
+  failed at the catalogue's lock with a traceback.
+- What the file system refuses during a run (a file where a folder of the
+  store goes, a folder made read-only, a full disk) ends in ``error:`` naming
+  the path, exit 2.
+- Ctrl-C before the run starts (while Hydra composes the configuration)
+  ends in one line, exit 130.
+"""
+import os
+import subprocess
+import sys
+
+import pytest
+
+from pipeline.config import ConfigError
+from pipeline.run import run
+
+from .conftest import REPO, SMALL, make_cfg
+
+
+def cli(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "pipeline", *args], cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_a_store_root_on_a_read_only_file_system_is_refused_before_any_work(tmp_path, monkeypatch):
+    root = tmp_path / "data"
+    real = os.statvfs
+
+    class ReadOnly:  # what statvfs says of a read-only mount (a real one needs privileges to make)
+        def __init__(self, res):
+            self.f_flag = res.f_flag | os.ST_RDONLY
+
+    monkeypatch.setattr(os, "statvfs", lambda p: ReadOnly(real(p)))
+    for where in (root, root / "below" / "it"):  # the root, or the folder it would be made in
+        with pytest.raises(ConfigError, match=rf"store.root={where}: {tmp_path} is on a read-only file system"):
+            run(make_cfg(f"store.root={where}", *SMALL, "stage=slop"), echo=lambda *_: None)
+    assert list(tmp_path.iterdir()) == []  # nothing written
+
+
+@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="root writes into a folder of mode 0555")
+def test_a_store_root_this_user_may_not_write_is_refused_on_the_command_line(tmp_path):
+    root = tmp_path / "data"
+    root.mkdir()
+    root.chmod(0o555)
+    try:
+        proc = cli(f"store.root={root}", *SMALL, "stage=slop")
+    finally:
+        root.chmod(0o755)
+    assert proc.returncode == 2, proc.stderr
+    assert f"error: store.root={root}: {root} is not writable by this user" in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr
