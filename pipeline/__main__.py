@@ -44,7 +44,9 @@ def hydra_main(cfg: DictConfig) -> str:
     try:
         run(cfg, echo=lambda line: (print(line, flush=True), lines.append(line)),
             own_defaults=overrides_keep_identity(HydraConfig.get()))
-    except (ConfigError, FileNotFoundError, MissingMandatoryValue, DamagedStore, StoreBusy) as exc:
+    except (ConfigError, OSError, MissingMandatoryValue, DamagedStore, StoreBusy) as exc:
+        # OSError: FileNotFoundError, and what the store root's file system refuses (a folder made read-only or
+        # another user's, a full disk, a file where a folder goes): said, naming the path, not a traceback
         if HydraConfig.get().mode == RunMode.MULTIRUN:
             print(f"error: {exc}", file=sys.stderr)
             return f"FAILED: {exc}"

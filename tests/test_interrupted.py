@@ -54,3 +54,15 @@ def test_a_store_root_this_user_may_not_write_is_refused_on_the_command_line(tmp
     assert proc.returncode == 2, proc.stderr
     assert f"error: store.root={root}: {root} is not writable by this user" in proc.stderr, proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_what_the_file_system_refuses_during_a_run_is_said_without_a_traceback(tmp_path):
+    root = tmp_path / "data"
+    root.mkdir()
+    (root / "cache").write_text("not a folder\n")  # where the shared caches go
+    proc = cli(f"store.root={root}", *SMALL, "stage=slop")
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stderr, proc.stderr
+    assert f"error: [Errno 20] Not a directory: '{root / 'cache' / 'linearization'}'" in proc.stderr, proc.stderr
+    listed = cli("list", f"store.root={root}")
+    assert "0 experiments" in listed.stdout, listed.stdout  # the experiment it made was taken back
