@@ -220,6 +220,9 @@ def _leave(run) -> None:
         code = 0
     except SystemExit as exc:
         code = exc.code
+    except KeyboardInterrupt:  # Ctrl-C before a run started (Hydra composing): what a run's Ctrl-C says
+        print("interrupted before anything was computed", file=sys.stderr)
+        code = 130
     if code is not None and not isinstance(code, int):  # SystemExit("message"): printed, status 1
         print(code, file=sys.stderr)
         code = 1

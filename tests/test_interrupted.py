@@ -66,3 +66,11 @@ def test_what_the_file_system_refuses_during_a_run_is_said_without_a_traceback(t
     assert f"error: [Errno 20] Not a directory: '{root / 'cache' / 'linearization'}'" in proc.stderr, proc.stderr
     listed = cli("list", f"store.root={root}")
     assert "0 experiments" in listed.stdout, listed.stdout  # the experiment it made was taken back
+
+
+def test_ctrl_c_before_the_run_starts_says_so_in_one_line():
+    proc = subprocess.run([sys.executable, "-c", "from pipeline.__main__ import _leave\n"
+                                                 "def run():\n    raise KeyboardInterrupt\n_leave(run)"],
+                          cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 130
+    assert proc.stderr == "interrupted before anything was computed\n", proc.stderr
