@@ -155,13 +155,13 @@ def main() -> None:
     if argv and argv[0] in SUBCOMMANDS:
         try:
             sys.exit(SUBCOMMANDS[argv[0]](argv[1:]))
-        except (ConfigError, FileNotFoundError, ValueError) as exc:
-            _exit_error(exc)
         except BrokenPipeError:  # `python -m pipeline list | head`: the reader has what it wanted
             import os
 
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
             sys.exit(0)
+        except (ConfigError, OSError, ValueError) as exc:  # OSError: a gc on a read-only store root, say
+            _exit_error(exc)
     from pipeline.config import (unknown_group_options, unknown_override_keys, unreadable_group_files,
                                  wrong_override_types)
 

@@ -74,3 +74,12 @@ def test_ctrl_c_before_the_run_starts_says_so_in_one_line():
                           cwd=REPO, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 130
     assert proc.stderr == "interrupted before anything was computed\n", proc.stderr
+
+
+def test_gc_on_a_store_it_cannot_write_says_so_without_a_traceback(tmp_path):
+    root = tmp_path / "data"
+    root.mkdir()
+    (root / "catalog.json.lock").mkdir()  # what a lock cannot be opened as (as a read-only root refuses it)
+    proc = cli("gc", f"store.root={root}", "--remove", "0123456789ab")
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stderr and proc.stderr.startswith("error: [Errno 21] Is a directory"), proc.stderr
