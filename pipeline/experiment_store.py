@@ -1004,11 +1004,10 @@ def gc(root=None, *, remove=(), older_than_days: float | None = None, dry_run: b
                         echo(f"not removed by the id {n}: the damaged record {where} (whose record gives that id, "
                              "recorded or derived from its parameters), since a damaged record's id cannot be "
                              "trusted (it may be another experiment's, copied); to remove that folder, name it: "
-                             f"python -m pipeline gc --root {root} --remove {rel}")
+                             f"{gc_command(root, rel)}")
                 if older_than_days is not None:
                     echo(f"skipped the damaged record {where}: its dates are its record's, which cannot be trusted "
-                         f"({d['problem']}); to remove that folder, name it: python -m pipeline gc --root {root} "
-                         f"--remove {rel}")
+                         f"({d['problem']}); to remove that folder, name it: {gc_command(root, rel)}")
                 continue
             what = _what_is_removed(where, rel)
             try:
@@ -1046,6 +1045,15 @@ def gc(root=None, *, remove=(), older_than_days: float | None = None, dry_run: b
                     cat.get("caches", {}).pop(rel, None)
                     echo(f"removed unused cache {rel}")
     return removed
+
+
+def gc_command(root: Path, name: str) -> str:
+    """The command that removes ``name`` (an id or a folder) from the store
+    ``root``, ready to paste into a shell: a root or folder with a space (or
+    another character a shell splits or expands at) is quoted."""
+    import shlex
+
+    return f"python -m pipeline gc --root {shlex.quote(str(root))} --remove {shlex.quote(str(name))}"
 
 
 def _names_folder(root: Path, rel: str, name: str) -> bool:

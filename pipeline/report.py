@@ -173,7 +173,7 @@ def write_index(root: Path) -> Path:
     trust (``listing``'s ``damaged``) are on it too, each with its folder, its
     problem and the ways out: left off, a damaged experiment would just be
     missing from the page, with nothing to say its folder is still there."""
-    from .experiment_store import listing
+    from .experiment_store import gc_command, listing
 
     records, attrs = listing(root)
     rows = []
@@ -184,7 +184,8 @@ def write_index(root: Path) -> Path:
                      "unstable": _pct(r["unstable_share"]), "b_crit": _num(r["min_b_crit_mm"], ""),
                      "agreement": _pct(r["agreement"]),
                      "link": os.path.relpath(report, root) if report.is_file() else ""})
-    damaged = [{"folder": os.path.relpath(folder, root), "problem": problem}
+    damaged = [{"folder": os.path.relpath(folder, root), "problem": problem,
+                "command": gc_command(root, os.path.relpath(folder, root))}
                for folder, problem in attrs.get("damaged", {}).items()]
     size = attrs.get("total_bytes", 0)
     page = _env().get_template("index.html.j2").render(

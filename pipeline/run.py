@@ -24,7 +24,7 @@ from omegaconf import DictConfig
 from . import compile as compile_kernels, store
 from .config import ConfigError, check_keys, check_values
 from .context import Context
-from .experiment_store import Catalog, check_writable, find_root, in_use
+from .experiment_store import Catalog, check_writable, find_root, gc_command, in_use
 from .model import ModelError, build, within_the_law
 from .physics import SolverError
 
@@ -104,7 +104,7 @@ def _take_back(root: Path, made: dict, echo) -> None:
             removed = Catalog(root).discard(eid, entry)
         except Exception as exc:  # noqa: BLE001 - the run's error is what the user must see
             echo(f"[     store] note: the experiment {eid} this run created ({entry['dir']}) could not be removed "
-                 f"again ({type(exc).__name__}: {exc}); `python -m pipeline gc --remove {eid}` removes it")
+                 f"again ({type(exc).__name__}: {exc}); `{gc_command(root, eid)}` removes it")
             continue
         if removed:
             where = root if entry["dir"] == "." else root / entry["dir"]

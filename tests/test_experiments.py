@@ -871,3 +871,31 @@ def test_gc_keeps_a_cache_a_run_holds_and_still_forgets_what_it_removed(tmp_path
     assert not lobes.exists()  # the unused cache no run held went
     proc = cli("list", f"store.root={root}")
     assert proc.returncode == 0 and "0 experiments" in proc.stdout, proc.stdout + proc.stderr
+
+
+def test_the_gc_command_given_for_a_store_root_with_a_space_works_when_pasted(tmp_path):
+    """The index and gc's own messages give the command that removes a damaged record; on a store root with
+    a space the root was pasted unquoted, and the shell split it into two arguments."""
+    import html
+    import shlex
+
+    root = tmp_path / "my data"
+    base = [f"store.root={root}", *QUICK, "stage=slop"]
+    bad = make_cfg(*base, "cutting.ks=2000")
+    quiet(make_cfg(*base))
+    quiet(bad)
+    folder = context(bad).experiment_dir
+    eid = context(bad).experiment_id
+    damage_record(root, folder, cutting__ks=2500.0)
+    quiet(make_cfg(*base))  # writes the index
+    page = html.unescape((root / "index.html").read_text())
+    rel = folder.relative_to(root).as_posix()
+    command = f"python -m pipeline gc --root {shlex.quote(str(root))} --remove {rel}"
+    assert command in page
+    said = []
+    gc(root, remove=[eid], echo=said.append)  # by its id: refused, naming the command to give
+    assert any(command in s for s in said), said
+    proc = subprocess.run([sys.executable, *shlex.split(command)[1:]], cwd=REPO, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert not folder.exists()
