@@ -251,7 +251,7 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
     old = store.root_attrs(path)
     pending = None
     if old.get("complete") is True and old.get("input_key") == key:  # finished before: no cluster needed
-        with store.lock(path, wait=0, what=f" ({what})"):
+        with store.lock(path, what=f" ({what})"):  # another run holds it only to check it: waited for
             done, chunk, note = read_state(chunk)
             pending = pending_of(done, chunk)
             already = int(done.sum())
@@ -268,7 +268,7 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
         local = not ctx.cfg.cluster.address
         with contextlib.ExitStack() as running:
             client = None if local else running.enter_context(connect(ctx.cfg, preload=list(preload), echo=ctx.echo))
-            running.enter_context(store.lock(path, wait=0, what=f" ({what})"))
+            enter_lock(running, path, what=f" ({what})")
             done, chunk, note = read_state(chunk)
             pending = pending_of(done, chunk)
             already = 0 if done is None else int(done.sum())
@@ -285,7 +285,7 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
                                    regions.RegionWriter(path, variables), label=f"{stage} {feed_label(ctx.feed)}",
                                    n_total=n_total, already=already, cost=cost, args_of=args_of)
                 costs.record_rate(ctx.root, stats["steps"], stats["sweep_s"], stats["n_workers"])
-    with store.lock(path, wait=0, what=f" ({what})"):
+    with store.lock(path, what=f" ({what})"):  # another run of it holds it now only to check the finished blocks
         # the blocks were checked when this run read the store, or written by it since: the done flags suffice
         done_now = state(path, variables, data=False).done
         n_done = int(done_now.sum())
@@ -295,10 +295,37 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
             "n_blocks": len(blocks(chip_width.size, spindle_speed.size, chunk)), **stats}
 
 
+def enter_lock(stack, path: Path, *, what: str = "") -> None:
+    """Take the lock of the sweep store ``path`` into ``stack`` to compute its
+    blocks: refused at once (``StoreBusy``) while another run holds it and
+    cuts are still to do (it is computing them: one sweep per store at a
+    time), but waited for when every cut is done (``every_cut_done``): the
+    other run then holds it only for a moment, to check the blocks or to
+    consolidate the store, and this run finds nothing left to compute."""
+    from . import store
+
+    try:
+        stack.enter_context(store.lock(path, wait=0, what=what))
+    except store.StoreBusy:
+        if not every_cut_done(path):
+            raise
+        stack.enter_context(store.lock(path, what=what))
+
+
+def every_cut_done(path: Path) -> bool:
+    """Every ``done`` flag of the sweep store ``path`` is set, read without its
+    lock (each chunk file is replaced whole by a rename, so each reads as it
+    was before or after its block's write; False when it cannot be read)."""
+    try:
+        return bool(np.all(read(Path(path), "done")))
+    except Exception:  # noqa: BLE001 - missing, being made, damaged: not known to be done
+        return False
+
+
 def finish_stage(path, headline: dict) -> None:
     """Consolidate a complete sweep store once, with its headline numbers."""
     from . import store
 
-    with store.lock(path, wait=0):
+    with store.lock(path):  # another run holds it only to check or consolidate the finished store: waited for
         if not store.root_attrs(path).get("complete"):
             finish(path, complete=True, headline=json.dumps(headline))

@@ -103,7 +103,9 @@ def read_sweep(ctx: Context) -> xr.Dataset:
     path = ctx.output("timedomain")
     if not path.exists():
         raise MissingInput("no time-domain sweep for this feed: run stage=timedomain")
-    with store.lock(path, wait=0, what=" (a time-domain sweep is running)"):
+    # waited for: the sweep stage of this run found the sweep finished, so another run holds its lock only
+    # for a moment (to check its blocks or to consolidate it)
+    with store.lock(path, what=" (a time-domain sweep is running)"):
         st = sweep.state(path, VARIABLES)
         if st.attrs.get("input_key") != ctx.key("timedomain"):
             raise MissingInput(f"{path} was made from other inputs: run stage=timedomain")

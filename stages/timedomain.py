@@ -13,7 +13,9 @@ of a store before resuming, the cluster loop) is ``pipeline.sweep``.
   naming the file.
 - One sweep per store at a time: the store's lock is taken once the cluster
   answers (an unreachable ``cluster.address`` leaves nothing behind) and a
-  second concurrent sweep of the same store is refused.
+  second concurrent sweep of the same store is refused while cuts are left
+  to compute (once all are done, the other run holds the lock only for a
+  moment: waited for, ``sweep.enter_lock``).
 - Ctrl-C stops the sweep after saying how many cuts are done; the same
   command resumes it.
 

@@ -233,3 +233,75 @@ def test_a_killed_holder_leaves_no_stale_lock(tmp_path):
     with store.lock(path, wait=0):  # the kernel dropped the dead holder's lock
         pass
     assert not Path(f"{path}.lock").is_symlink()
+
+
+# ---------------------------------------------------------------------------
+# a finished sweep whose lock another run holds for a moment
+# ---------------------------------------------------------------------------
+SWEEP = ["timedomain.spindle_speed.step=1500", "timedomain.chip_width.step=2.25", "timedomain.chunk=2",
+         "timedomain.dt=2e-4"]
+
+
+def hold_briefly(path: Path, seconds: float) -> subprocess.Popen:
+    """Another process holding the lock of ``path`` for ``seconds``, as a second run of the same
+    configuration does while it checks the finished sweep's blocks, or while it consolidates it."""
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import time; from pipeline import store\n"
+                               f"with store.lock({str(path)!r}):\n"
+                               f"    print('held', flush=True); time.sleep({seconds})"],
+        cwd=REPO, stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    return holder
+
+
+def test_a_run_waits_for_another_that_only_checks_a_finished_sweep(tmp_path):
+    """Two runs of one configuration: once the sweep is finished, the other run holds its lock only to check
+    its blocks or to consolidate it, for a moment. The stages that read the finished sweep (the sweep stage
+    itself, which finds nothing to compute, and the comparison) took its lock without waiting and refused
+    "being written by another run (a time-domain sweep)", so a run whose results were all there failed."""
+    root = tmp_path / "data"
+    cfg = cfg_at(root, "stage=compare", *SWEEP)
+    first, _ = quiet(cfg)
+    sweep_path = store_path(cfg, "timedomain")
+    before = data_of(store_path(cfg, "comparison"))
+    for stage in ("timedomain", "compare"):
+        holder = hold_briefly(sweep_path, 1.5)
+        try:
+            t0 = time.monotonic()
+            results, lines = quiet(cfg_at(root, f"stage={stage}", *SWEEP))
+            waited = time.monotonic() - t0
+        finally:
+            holder.kill()
+            holder.wait()
+        assert waited >= 1.0, f"{stage}: did not wait for the lock ({waited:.2f} s)"
+        assert "0 cuts computed" in results["timedomain"].summary
+    assert identical(data_of(store_path(cfg, "comparison")), before)
+    # every cut done, the store not yet consolidated (the other run is about to): waited for too, and
+    # this run finishes it
+    from pipeline import regions
+
+    regions.consolidate(sweep_path, complete=False)
+    holder = hold_briefly(sweep_path, 1.5)
+    try:
+        t0 = time.monotonic()
+        results, _ = quiet(cfg_at(root, "stage=timedomain", *SWEEP))
+        waited = time.monotonic() - t0
+    finally:
+        holder.kill()
+        holder.wait()
+    assert waited >= 1.0 and "0 cuts computed" in results["timedomain"].summary
+    assert store.root_attrs(sweep_path)["complete"] is True
+    # cuts still to do: the other run is computing them, and a second sweep of the store is refused at once
+    import zarr
+
+    regions.consolidate(sweep_path, complete=False)
+    zarr.open_group(str(sweep_path), mode="r+", zarr_format=3)["done"][0:2, 0:2] = False
+    holder = hold_briefly(sweep_path, 30)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(StoreBusy, match=r"being written by another run \(a time-domain sweep\)"):
+            quiet(cfg_at(root, "stage=timedomain", *SWEEP))
+        assert time.monotonic() - t0 < 10
+    finally:
+        holder.kill()
+        holder.wait()
