@@ -447,12 +447,17 @@ class Catalog:
                 return eid, adopted, exps[eid], False
             diff = differing(params, defaults)
             taken = {e["dir"] for e in exps.values()} | set(cat.get("damaged", {}))
-            if not diff and "." not in taken and not (self.root / EXPERIMENT).exists():
+
+            def free(rel: str) -> bool:  # no record there, or this experiment's own that a killed run left
+                return rel not in taken and (not (self.root / rel / EXPERIMENT).exists()
+                                             or self._left_by_a_killed_run(rel, eid))
+
+            if not diff and free("."):
                 rel = "."
             else:
                 name, whole = _folder_name(diff)
                 rel = f"experiments/{name}"
-                if not whole or rel in taken or (self.root / rel / EXPERIMENT).exists():
+                if not whole or not free(rel):
                     rel = f"{rel}-{eid}"
             folder = self.root / rel
             now = time.strftime("%Y-%m-%dT%H:%M:%S")
@@ -462,6 +467,22 @@ class Catalog:
                          "feeds": {}, "stages": {}, "caches": {}}
             self.write(cat)
             return eid, folder, exps[eid], True
+
+    def _left_by_a_killed_run(self, rel: str, eid: str) -> bool:
+        """The folder ``rel`` holds this experiment's own record (``eid``, its
+        parameters giving it) that the catalogue does not list, and no store:
+        a run killed (or interrupted) between writing the record and the
+        catalogue left it. ``ensure`` takes it as the experiment's folder again;
+        it made another, ``<name>-<id>`` (the defaults' experiment left the
+        root for ``experiments/defaults``), and the first stayed behind,
+        unlisted, with the same id."""
+        folder = self.root / rel
+        try:
+            info = store.read_json(folder / EXPERIMENT)
+        except store.DamagedStore:
+            return False
+        return (isinstance(info, dict) and info.get("id") == eid and isinstance(info.get("params"), dict)
+                and experiment_id(info["params"]) == eid and not experiment_stores(folder))
 
     def discard(self, eid: str, made: dict) -> bool:
         """Remove the experiment ``eid`` again, which a run created (``made``: its

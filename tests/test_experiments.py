@@ -899,3 +899,28 @@ def test_the_gc_command_given_for_a_store_root_with_a_space_works_when_pasted(tm
                           timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert not folder.exists()
+
+
+@pytest.mark.parametrize("overrides,rel", [(["cutting.ks=2000"], "experiments/cutting.ks=2000"), ([], ".")])
+def test_a_run_killed_between_the_record_and_the_catalogue_keeps_its_folder(tmp_path, monkeypatch, overrides, rel):
+    """A run killed after writing its new experiment's experiment.json and before the catalogue: the next
+    run found the folder taken and made another, `<name>-<id>` (the defaults' experiment left the root for
+    experiments/defaults), and the first stayed behind, unlisted, holding a record of the same id."""
+    from pipeline.experiment_store import Catalog
+
+    root = tmp_path / "data"
+    Catalog(root).ensure(make_cfg(f"store.root={root}", "cutting.ks=2500"))  # a catalogue exists
+    cfg = make_cfg(f"store.root={root}", *overrides)
+
+    def killed(self, cat):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(Catalog, "write", killed)
+        with pytest.raises(KeyboardInterrupt):
+            Catalog(root).ensure(cfg)
+    assert (root / rel / "experiment.json").is_file()
+    eid, folder, _, new = Catalog(root).ensure(cfg)
+    assert new and folder == root / rel
+    records = [p for p in root.rglob("experiment.json") if json.loads(p.read_text())["id"] == eid]
+    assert records == [root / rel / "experiment.json"]
