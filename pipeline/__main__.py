@@ -228,6 +228,13 @@ def _leave(run) -> None:
         code = 1
     if any(t is not threading.main_thread() and t.is_alive() and not t.daemon for t in threading.enumerate()):
         sys.exit(code)
+    zarr_sync = sys.modules.get("zarr.core.sync")
+    if zarr_sync is not None and hasattr(zarr_sync, "cleanup_resources"):
+        # zarr's handler stops its IO loop's daemon thread, which os._exit ends anyway; it waits 0.2 s for it,
+        # then closes the loop regardless, and on a busy machine (two runs at once) that raised "Cannot close
+        # a running event loop", printed as a traceback after the run's last line. Every write is synchronous:
+        # nothing of zarr's is pending by now
+        atexit.unregister(zarr_sync.cleanup_resources)
     atexit._run_exitfuncs()
     for stream in (sys.stdout, sys.stderr):
         try:

@@ -83,3 +83,19 @@ def test_gc_on_a_store_it_cannot_write_says_so_without_a_traceback(tmp_path):
     proc = cli("gc", f"store.root={root}", "--remove", "0123456789ab")
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert "Traceback" not in proc.stderr and proc.stderr.startswith("error: [Errno 21] Is a directory"), proc.stderr
+
+
+def test_a_run_ends_without_zarrs_exit_handler_failing_on_a_busy_machine():
+    """zarr's exit handler waits 0.2 s for its IO loop's thread and then closes the loop regardless: on a
+    machine busy with two runs at once that raised "Cannot close a running event loop", printed as a
+    traceback after a run's last line (tests/test_concurrency.py's two feeds at once failed on it)."""
+    proc = subprocess.run([sys.executable, "-c", (
+        "import time\nfrom pipeline.__main__ import _leave\n"
+        "def run():\n"
+        "    from zarr.core.sync import _get_loop\n"
+        "    _get_loop().call_soon_threadsafe(time.sleep, 2)  # its loop thread still busy at the exit\n"
+        "    time.sleep(0.05)\n"
+        "    print('done', flush=True)\n"
+        "_leave(run)")], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and proc.stdout == "done\n"
+    assert proc.stderr == "", proc.stderr
