@@ -201,6 +201,7 @@ stages:
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lanes.py
       - pipeline/physics/lobes.py
+      - pipeline/physics/peaks.py
       - pipeline/physics/robust.py
       - pipeline/physics/simd.py
       - pipeline/physics/static.py
@@ -260,6 +261,7 @@ stages:
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lanes.py
       - pipeline/physics/lobes.py
+      - pipeline/physics/peaks.py
       - pipeline/physics/robust.py
       - pipeline/physics/simd.py
       - pipeline/physics/slop.py
@@ -309,6 +311,7 @@ stages:
       - pipeline/physics/joints.py
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lobes.py
+      - pipeline/physics/peaks.py
       - pipeline/physics/robust.py
       - pipeline/physics/simd.py
       - pipeline/physics/static.py
@@ -354,6 +357,7 @@ stages:
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lanes.py
       - pipeline/physics/lobes.py
+      - pipeline/physics/peaks.py
       - pipeline/physics/robust.py
       - pipeline/physics/simd.py
       - pipeline/physics/slop.py
@@ -435,6 +439,7 @@ stages:
       - pipeline/physics/kernel_laws.py
       - pipeline/physics/lanes.py
       - pipeline/physics/lobes.py
+      - pipeline/physics/peaks.py
       - pipeline/physics/robust.py
       - pipeline/physics/simd.py
       - pipeline/physics/slop.py

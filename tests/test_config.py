@@ -319,7 +319,9 @@ def test_the_group_options_are_the_files_and_the_laws_without_their_schemas():
     from pipeline.config import group_options, register, unknown_group_options
 
     register()
-    assert group_options("joint") == ["hertz", "linear", "tabulated"]
+    options = group_options("joint")  # a law a test registered in this process (test_house's cubic) may be there too
+    assert {"hertz", "linear", "tabulated"} <= set(options) and not any(o.startswith("schema_") for o in options)
+    assert options == sorted(options)
     assert unknown_group_options(["joint=linear", "study=preload", "cutting=grooving", "joint=[x",
                                   "joint.preload=3", "~study"]) == []
 

@@ -64,6 +64,7 @@ import numpy as np
 from .integrator import lagrange4, positive, rk4_step, static_state, structure_tuple
 from .jit import njit
 from .kernel_laws import law_args
+from .peaks import bin_offset
 from .simd import always_inline
 
 #: names, units and meaning of the arrays ``simulate_cuts`` returns
@@ -476,16 +477,3 @@ def peak_frequency(rows: np.ndarray, fs: float, flat: np.ndarray) -> np.ndarray:
     f = (k + delta) * fs / rows.shape[1]
     return np.where(flat, np.nan, f)
 
-
-def bin_offset(m_left, m_peak, m_right):
-    """Where a peak lies between the bins, in bins from the largest one (-0.5 ..
-    0.5): the vertex of the parabola through the log magnitudes of that bin and
-    its two neighbours (a resonance's peak is that parabola to second order);
-    0 where they do not curve down (a zero magnitude, a flat top)."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lm = np.log(m_left)
-        l0 = np.log(m_peak)
-        lq = np.log(m_right)
-        den = lm - 2.0 * l0 + lq
-        delta = np.where(np.isfinite(den) & (den < 0), 0.5 * (lm - lq) / den, 0.0)
-    return np.clip(np.nan_to_num(delta), -0.5, 0.5)

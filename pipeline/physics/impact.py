@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import SolverError
-from .cut import bin_offset
+from .peaks import bin_offset
 from .integrator import free_response
 
 
@@ -66,7 +66,7 @@ def impact_compliance(structure, law, *, peak: float, duration: float, dt: float
 
 def peak_frequency(freqs, compliance) -> float:
     """Frequency (Hz) of the largest peak of ``compliance`` on the uniform bins
-    ``freqs``, between the bins (``cut.bin_offset``, as the chatter frequency
+    ``freqs``, between the bins (``peaks.bin_offset``, as the chatter frequency
     is read). The largest bin alone is off by up to half a bin, 1 / (2 pad
     length): 0.09 Hz on a 0.5 s record, as large as the shift a harder blow
     makes."""
