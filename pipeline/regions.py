@@ -297,6 +297,36 @@ class RegionWriter:
         raise ValueError(f"{name}: a result of shape {v.shape} for a region of shape {shape}")
 
 
+def enter_lock(stack, path: Path, *, what: str = "") -> None:
+    """Take the lock of the region store ``path`` (a sweep, a study) into
+    ``stack`` to compute its regions: refused at once (``StoreBusy``) while
+    another run holds it and regions are still to do (it is computing them:
+    one computation per store at a time), but waited for when every region is
+    done (``all_done``): the other run then holds it only for a moment, to
+    check the regions or to consolidate the store, and this run finds nothing
+    left to compute."""
+    from . import store
+
+    try:
+        stack.enter_context(store.lock(path, wait=0, what=what))
+    except store.StoreBusy:
+        if not all_done(path):
+            raise
+        stack.enter_context(store.lock(path, what=what))
+
+
+def all_done(path: Path) -> bool:
+    """Every ``done`` flag of the region store ``path`` is set, read without its
+    lock (each chunk file is replaced whole by a rename, so each reads as it
+    was before or after its region's write; False when it cannot be read)."""
+    import zarr
+
+    try:
+        return bool(np.all(np.asarray(zarr.open_array(str(Path(path) / "done"), mode="r", zarr_format=3)[...])))
+    except Exception:  # noqa: BLE001 - missing, being made, damaged: not known to be done
+        return False
+
+
 def consolidate(path: Path, **attrs) -> None:
     """Set root attributes and consolidate the metadata, without a moment where
     the root ``zarr.json`` disagrees with the manifest: the new root file is

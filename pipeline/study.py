@@ -24,6 +24,7 @@ store and how it resumes: ``template``, ``write_template``, ``state`` and
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -1282,7 +1283,8 @@ def run(ctx):
     batch = batch_size(cfg, des)
     pending, already, whole = None, 0, False
     if path.exists():  # finished, resumable or made from another definition: look before starting a cluster
-        with store.lock(path, wait=0, what=" (a study)"):
+        with contextlib.ExitStack() as held:  # refused while another run computes it, waited for once all is done
+            regions.enter_lock(held, path, what=" (a study)")
             done, batch, whole = read_state(batch)
             pending = pending_of(done, batch)
             already = 0 if done is None else int(done.sum())
@@ -1297,19 +1299,19 @@ def run(ctx):
             return ctx.stamp(ds, "study", per_feed=False)
 
         background = Background(warm=warm)
-        with connect(cluster_cfg(cfg), preload=["pipeline.study"]) as client:
-            with store.lock(path, wait=0, what=" (a study)"):
-                done, batch, whole = read_state(batch)
-                pending = pending_of(done, batch)
-                background.result()
-                if done is None:
-                    write_template(make_template(), path, batch)
-                    ctx.record_started("study", path)  # `list` shows it incomplete if this run is killed
-                already = 0 if done is None else int(done.sum())
-                if pending:
-                    stats = run_regions(client, problem(cfg, des), des, pending, regions.RegionWriter(path, POINT_VARIABLES),
-                                        label=label, already=already)
-    with store.lock(path, wait=0, what=" (a study)"):
+        with connect(cluster_cfg(cfg), preload=["pipeline.study"]) as client, contextlib.ExitStack() as held:
+            regions.enter_lock(held, path, what=" (a study)")
+            done, batch, whole = read_state(batch)
+            pending = pending_of(done, batch)
+            background.result()
+            if done is None:
+                write_template(make_template(), path, batch)
+                ctx.record_started("study", path)  # `list` shows it incomplete if this run is killed
+            already = 0 if done is None else int(done.sum())
+            if pending:
+                stats = run_regions(client, problem(cfg, des), des, pending, regions.RegionWriter(path, POINT_VARIABLES),
+                                    label=label, already=already)
+    with store.lock(path, what=" (a study)"):  # another run holds it now only to check or finish it: waited for
         # the regions were checked when this run read the store, or written by it since: the done flags suffice
         st = state(path, data=False)
         n_done = int(st.done.sum())

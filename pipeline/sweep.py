@@ -268,7 +268,7 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
         local = not ctx.cfg.cluster.address
         with contextlib.ExitStack() as running:
             client = None if local else running.enter_context(connect(ctx.cfg, preload=list(preload), echo=ctx.echo))
-            enter_lock(running, path, what=f" ({what})")
+            regions.enter_lock(running, path, what=f" ({what})")
             done, chunk, note = read_state(chunk)
             pending = pending_of(done, chunk)
             already = 0 if done is None else int(done.sum())
@@ -293,33 +293,6 @@ def run_stage(ctx, stage: str, *, variables: dict, task, problem, chip_width, sp
     return {"path": path, "done": done_now, "already": already, "pending": len(pending), "note": note,
             "chunk": chunk, "complete": complete, "n_done": n_done, "n_total": n_total,
             "n_blocks": len(blocks(chip_width.size, spindle_speed.size, chunk)), **stats}
-
-
-def enter_lock(stack, path: Path, *, what: str = "") -> None:
-    """Take the lock of the sweep store ``path`` into ``stack`` to compute its
-    blocks: refused at once (``StoreBusy``) while another run holds it and
-    cuts are still to do (it is computing them: one sweep per store at a
-    time), but waited for when every cut is done (``every_cut_done``): the
-    other run then holds it only for a moment, to check the blocks or to
-    consolidate the store, and this run finds nothing left to compute."""
-    from . import store
-
-    try:
-        stack.enter_context(store.lock(path, wait=0, what=what))
-    except store.StoreBusy:
-        if not every_cut_done(path):
-            raise
-        stack.enter_context(store.lock(path, what=what))
-
-
-def every_cut_done(path: Path) -> bool:
-    """Every ``done`` flag of the sweep store ``path`` is set, read without its
-    lock (each chunk file is replaced whole by a rename, so each reads as it
-    was before or after its block's write; False when it cannot be read)."""
-    try:
-        return bool(np.all(read(Path(path), "done")))
-    except Exception:  # noqa: BLE001 - missing, being made, damaged: not known to be done
-        return False
 
 
 def finish_stage(path, headline: dict) -> None:

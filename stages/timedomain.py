@@ -15,7 +15,7 @@ of a store before resuming, the cluster loop) is ``pipeline.sweep``.
   answers (an unreachable ``cluster.address`` leaves nothing behind) and a
   second concurrent sweep of the same store is refused while cuts are left
   to compute (once all are done, the other run holds the lock only for a
-  moment: waited for, ``sweep.enter_lock``).
+  moment: waited for, ``regions.enter_lock``).
 - Ctrl-C stops the sweep after saying how many cuts are done; the same
   command resumes it.
 

@@ -305,3 +305,42 @@ def test_a_run_waits_for_another_that_only_checks_a_finished_sweep(tmp_path):
     finally:
         holder.kill()
         holder.wait()
+
+
+def test_a_study_run_waits_for_another_that_only_checks_the_finished_study(tmp_path):
+    """The same for a study (the red-team's leftover): its store's locks were taken without waiting, so a
+    rerun of a finished study failed while another run held the lock to check or finish it; a study with
+    points still to do is refused at once, as a sweep is."""
+    from pipeline import regions
+    from pipeline.study import store_path as study_path
+
+    root = tmp_path / "data"
+    args = ["stage=study", "study=preload", "study.parameters.joint.preload.values=[80.0,140.0]",
+            "robust.width_margin=0", "robust.speed_margin=0"]  # the coarse GRID resolves no margin
+    first, _ = quiet(cfg_at(root, *args))
+    assert first["study"].numbers["computed"] == 2
+    path = study_path(context(cfg_at(root, *args)))
+    holder = hold_briefly(path, 1.5)
+    try:
+        t0 = time.monotonic()
+        again, _ = quiet(cfg_at(root, *args))
+        waited = time.monotonic() - t0
+    finally:
+        holder.kill()
+        holder.wait()
+    assert waited >= 1.0, f"did not wait for the lock ({waited:.2f} s)"
+    assert again["study"].numbers["computed"] == 0 and again["study"].numbers["complete"]
+    # a point still to do: the other run is computing it, and a second computation is refused at once
+    import zarr
+
+    regions.consolidate(path, complete=False)
+    zarr.open_group(str(path), mode="r+", zarr_format=3)["done"][0] = False
+    holder = hold_briefly(path, 30)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(StoreBusy, match=r"being written by another run \(a study\)"):
+            quiet(cfg_at(root, *args))
+        assert time.monotonic() - t0 < 10
+    finally:
+        holder.kill()
+        holder.wait()
