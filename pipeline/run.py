@@ -45,8 +45,8 @@ def prepare(cfg: DictConfig, echo=print) -> tuple[list[str], object]:
     model = build(cfg, integrator=any(decl[s].integrates for s in stages),
                   lobes=any("lobes.df" in decl[s].params for s in stages))
     cost.check(cfg, stages, model, echo=echo)
-    within_the_law(cfg, model, stages)  # a static solve (tabulated laws only): after the cheap checks
     check_writable(find_root(str(cfg.store.root)))
+    within_the_law(cfg, model, stages)  # a static solve (tabulated laws only): after the cheap checks
     if any(decl[s].integrates and decl[s].per_feed for s in stages):  # a sweep on the cluster
         from .cluster import probe
 
