@@ -14,6 +14,22 @@ from __future__ import annotations
 import argparse
 import sys
 
+
+def _interrupted_at_start(signum, frame) -> None:
+    """Ctrl-C while this module imports (hydra, omegaconf, the configuration:
+    about a second): the line a run's early Ctrl-C gives, not a traceback
+    through the import machinery."""
+    import os
+
+    print("interrupted before anything was computed", file=sys.stderr)
+    os._exit(130)
+
+
+if __name__ == "__main__":  # the command line only: dask's worker processes import this module too
+    import signal
+
+    signal.signal(signal.SIGINT, _interrupted_at_start)
+
 import hydra
 from omegaconf import DictConfig
 from omegaconf.errors import MissingMandatoryValue
@@ -245,4 +261,7 @@ def _leave(run) -> None:
 
 
 if __name__ == "__main__":
+    import signal
+
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # from here on a run's Ctrl-C (_leave, run)
     _leave(main)

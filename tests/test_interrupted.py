@@ -99,3 +99,28 @@ def test_a_run_ends_without_zarrs_exit_handler_failing_on_a_busy_machine():
         "_leave(run)")], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0 and proc.stdout == "done\n"
     assert proc.stderr == "", proc.stderr
+
+
+def test_ctrl_c_while_the_command_line_imports_says_so_in_one_line():
+    """SIGINT during the command line's imports (its first second) gave a traceback through the import
+    machinery; a delay inserted into the import of hydra stands in for a slow one."""
+    import signal
+    import time
+
+    code = ("import sys, time, runpy, builtins\n"
+            "real = builtins.__import__\n"
+            "def slow(name, *a, **k):\n"
+            "    if name == 'hydra':\n"
+            "        print('importing', flush=True); time.sleep(30)\n"
+            "    return real(name, *a, **k)\n"
+            "builtins.__import__ = slow\n"
+            "sys.argv = ['pipeline', '--help']\n"
+            "runpy.run_module('pipeline', run_name='__main__', alter_sys=True)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    assert proc.stdout.readline().strip() == "importing"
+    time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert err == "interrupted before anything was computed\n", err
