@@ -801,9 +801,11 @@ def path_in(root: Path, entry: dict, name: str, feed: float | None, study: str |
                          f"{', '.join(f'{f:g}' for f in feeds) or 'none yet'} mm/rev")
     path = folder / feed_label(feed) / f"{name}.zarr"
     if not path.exists():
+        # the feeds as their folders name them (shortest repr): with %g, feed=0.040000001 read
+        # "the experiment has feeds 0.04; run feed=0.04"
         raise FileNotFoundError(f"{path} does not exist: the experiment has feeds "
-                                f"{', '.join(f'{f:g}' for f in feeds) or 'none yet'} mm/rev; run "
-                                f"`python -m pipeline feed={feed:g}` with its parameters")
+                                f"{', '.join(repr(f) for f in feeds) or 'none yet'} mm/rev; run "
+                                f"`python -m pipeline feed={float(feed)!r}` with its parameters")
     return path
 
 

@@ -144,6 +144,9 @@ def test_notebook_loader_opens_each_dataset_by_name(cfg_factory):
         pipeline.load("slop", root=root)
     with pytest.raises(FileNotFoundError, match="run `python -m pipeline"):
         pipeline.load("slop", feed=0.5, root=root)
+    # a feed a hair off the one run: both as their folders name them (with %g both read 0.08)
+    with pytest.raises(FileNotFoundError, match=r"has feeds 0\.08 mm/rev; run `python -m pipeline feed=0\.080000001`"):
+        pipeline.load("slop", feed=0.080000001, root=root)
     with pytest.raises(ValueError, match="unknown dataset 'slopp': allowed are .*robust"):
         pipeline.load("slopp", root=root)
     # a feed given for a dataset that has none is refused, not ignored (it read as "the lobes at 0.16")
