@@ -7,7 +7,9 @@ the code left the results bit-identical.
         # run the default pipeline and feed=0.16 into a temporary root and compare with the hashes
         # recorded by the code before the restructuring (git 7b55618^: stores at the root, caches as
         # linearization.zarr / lobes.zarr); cut_load is expected to differ in its last bit (SI), and
-        # impact.zarr:peak_frequency since 2026-12-21 (read between the bins, impact format 3)
+        # impact.zarr:peak_frequency since 2026-12-21 (read between the bins, impact format 3), and
+        # lobes.zarr:b_lim, chatter_frequency, lobe_number since the lobe edges at a sign change of
+        # Re G are kept (879 of 175951 points, 8-13 mm before; the slop maps are unchanged)
 
 Every zarr store under ROOT is opened with xarray; every variable (data and
 coordinates) is hashed from its values (dtype, shape and bytes; NaNs made

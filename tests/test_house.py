@@ -337,7 +337,12 @@ def test_results_are_bit_identical_to_the_code_before(tmp_path, monkeypatch):
     modes (physics.lobes.resolving_grid, 2026-12-21) is switched off here: this run's
     ``lobes.df`` (0.5 Hz) is coarser than it allows at the slide's least damped mode (0.128 Hz),
     so the lobes and what follows from them differ with it, on purpose (tests/physics/test_lobes.py,
-    tests/stages/test_slop_stage.py); at the default step nothing is refined."""
+    tests/stages/test_slop_stage.py); at the default step nothing is refined. The lobes and what
+    follows from them (the SLOP maps, the comparison) are compared with
+    tests/fixtures/lobe_edges_small_hashes.json instead, recorded when the envelope began to keep
+    a lobe's edge where Re G changes sign between two samples (physics.lobes, docs/model.md
+    section 5): on this run's unrefined 0.5 Hz grid 92 of 4646 cells of the map at 0.04 mm/rev
+    (59 at 0.16) turned unstable, 52.1 % -> 54.1 % (54.4 % converged)."""
     from pipeline import surface
     from pipeline.run import run
     from store_hashes import store_hashes
@@ -348,6 +353,10 @@ def test_results_are_bit_identical_to_the_code_before(tmp_path, monkeypatch):
     for feed in (0.04, 0.16):
         run(make_cfg(f"store.root={root}", *BASELINE, f"feed={feed}"), echo=lambda *_: None)
     want = json.loads((REPO / "tests" / "fixtures" / "baseline_small_hashes.json").read_text())
+    edges = json.loads((REPO / "tests" / "fixtures" / "lobe_edges_small_hashes.json").read_text())
+    for old, variables in edges.items():
+        assert set(variables) <= set(want[old])
+        want[old].update(variables)
     got = store_hashes(root)
     ctx = context(make_cfg(f"store.root={root}", *BASELINE))
     exp = ctx.experiment_dir.relative_to(root).as_posix()

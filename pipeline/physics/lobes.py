@@ -34,7 +34,7 @@ BAND_ABOVE = 4.0
 #: in G, and the phase turns by at most 0.07 rad per step. Measured on a
 #: mode with zeta = 0.002 (tests/physics/test_lobes.py): the stability map
 #: on a grid 10 zeta fn coarse differs from a grid 100x finer than zeta fn in
-#: 36 % of its cells; refined with 0.1, 0.07, 0.05 in 0.8, 0.4, 0.17 %. The
+#: 19 % of its cells; refined with 0.1, 0.07, 0.05 in 0.026, 0.011, 0.007 %. The
 #: paper slide's default grid, 0.125 Hz, is 0.068 zeta fn at its least
 #: damped mode (zeta fn = 1.83 Hz), so it needs no refinement
 #: (``resolving_grid``; docs/model.md section 5)
@@ -182,7 +182,8 @@ def _envelope_kernel(G, freq, ks, n0, dn, best, best_f, best_n):
 
     1/b_lim = -2 Ks Re G; the phase is eps = 2 arg(G) - pi (mod 2 pi): the same
     as docs/model.md section 5 writes 2 pi - 2 arctan(Re G / Im G) for Im G < 0, written with arctan2
-    so that every quadrant and Im G = 0 are handled."""
+    so that every quadrant and Im G = 0 are handled. A segment across which Re G changes sign
+    is its part where Re G < 0, from the crossing (b_lim = inf, a whole revolution of phase)."""
     n_rows, n_freq = G.shape
     n_speed = best.shape[1]
     n_last = n0 + dn * (n_speed - 1)
@@ -195,18 +196,35 @@ def _envelope_kernel(G, freq, ks, n0, dn, best, best_f, best_n):
             g = G[r, i + 1]
             a1 = -2.0 * ks * g.real
             e1 = ((2.0 * np.arctan2(g.imag, g.real) - np.pi) % two_pi) / two_pi
-            if a0 <= 0.0 or a1 <= 0.0:
-                continue
-            if abs(e1 - e0) > 0.5:  # phase wrapped between samples: no valid segment
+            if a0 <= 0.0 and a1 <= 0.0:
                 continue
             f0 = freq[i]
             f1 = freq[i + 1]
+            ea, eb, aa, ab = e0, e1, a0, a1
+            # Re G changes sign in the segment: clipped at the crossing (Re G linear between the
+            # samples), where b_lim is inf and the phase is at its limit from the side where
+            # Re G < 0, a whole revolution (1 for Im G < 0): the lobe's nearly vertical edge,
+            # just above 60 f / (N + 1). Dropped, a resonance on a grid point lost b_lim up to
+            # 1 / (2 x1) times its lowest (x1 = the next sample's (f - fn) / (zeta fn)), and those
+            # speeds took a far lobe's value (docs/model.md section 5)
+            if aa <= 0.0:
+                f0 = f0 + (f1 - f0) * (aa / (aa - ab))
+                aa = 0.0
+                ea = 1.0 if eb >= 0.5 else 0.0
+            elif ab <= 0.0:
+                f1 = f0 + (f1 - f0) * (aa / (aa - ab))
+                ab = 0.0
+                eb = 1.0 if ea >= 0.5 else 0.0
+            if abs(eb - ea) > 0.5:  # phase wrapped between samples: no valid segment
+                continue
             # lobes whose speeds 60 f / (N + e) can fall inside the grid
             n_lo = max(int(60.0 * f0 / n_last - 1.0), 0)
             n_hi = int(60.0 * f1 / n0) + 1
             for lobe in range(n_lo, n_hi + 1):
-                s0 = 60.0 * f0 / (lobe + e0)
-                s1 = 60.0 * f1 / (lobe + e1)
+                if lobe + ea <= 0.0 or lobe + eb <= 0.0:  # the lobe N = 0 at phase 0: infinite speed
+                    continue
+                s0 = 60.0 * f0 / (lobe + ea)
+                s1 = 60.0 * f1 / (lobe + eb)
                 lo = min(s0, s1)
                 hi = max(s0, s1)
                 if hi < n0 or lo > n_last:
@@ -217,7 +235,7 @@ def _envelope_kernel(G, freq, ks, n0, dn, best, best_f, best_n):
                 for j in range(j_lo, j_hi + 1):
                     t = 0.5 if span == 0.0 else (n0 + j * dn - s0) / span
                     t = min(max(t, 0.0), 1.0)
-                    v = a0 + t * (a1 - a0)
+                    v = aa + t * (ab - aa)
                     if v > best[r, j]:
                         best[r, j] = v
                         best_f[r, j] = f0 + t * (f1 - f0)

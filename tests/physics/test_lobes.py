@@ -151,7 +151,7 @@ def test_resolving_grid_refines_only_where_a_mode_needs_it():
 
 def test_a_coarse_grid_resolves_a_lightly_damped_resonance():
     """A lightly damped single mode on a grid 10x coarser than its resonance is wide
-    (zeta fn): on the grid itself the stability map is wrong in a third of its cells
+    (zeta fn): on the grid itself the stability map is wrong in a sixth of its cells
     (segments where the phase turns by half a revolution are dropped, and the samples miss
     the resonance's depth); on ``resolving_grid`` of it the unconditional limit is the closed
     form 2 k zeta (1 + zeta) / (Ks u) and the map differs from a uniform grid 100x finer than
@@ -168,9 +168,32 @@ def test_a_coarse_grid_resolves_a_lightly_damped_resonance():
         b = lobe_envelope(g(2 * np.pi * f), f, KS, speeds)[0]
         return np.mean((widths[:, None] < b) != (widths[:, None] < ref))
 
-    assert wrong_cells(coarse) > 0.3  # the defect
+    assert wrong_cells(coarse) > 0.15  # the defect
     fine = resolving_grid(coarse, np.array([fn]), np.array([zeta]))
     assert fine.size - coarse.size < 500  # a few hundred points more
     assert wrong_cells(fine) < 5e-3
     assert unconditional_limit(g(2 * np.pi * fine), KS) == pytest.approx(2 * k * zeta * (1 + zeta) / (KS * U),
                                                                          rel=3e-3)
+
+
+def test_the_lobe_edge_at_a_resonance_on_the_grid_is_kept():
+    """Re G changes sign at a mode; the segment from the sample where Re G >= 0 to the first
+    where it is negative holds the lobe's nearly vertical edge, b_lim from that sample's value
+    up to inf, over speeds just above 60 fn / (N + 1). It is clipped at the crossing, not
+    dropped: dropped, a resonance that falls on a grid point (here just below fn; a step of 0.07
+    zeta fn, as ``resolving_grid`` makes it) lost the edge up to 1 / (2 * 0.07) = 7 times the
+    lowest b_lim, and those speeds took a far lobe's value, 20x too stable. Against the
+    brute force on a grid that starts just above fn."""
+    zeta = 0.002
+    g, k, _, wn = sdof(zeta=zeta)
+    fn = wn / (2 * np.pi)
+    on = fn * (1 - 1e-6 * zeta)  # a grid point at the resonance, where Re G >= 0
+    grid = resolving_grid(on + 0.125 * np.arange(-400, 1600), np.array([fn]), np.array([zeta]))
+    assert np.isin(on, grid) and g(2 * np.pi * on).real > 0
+    speeds = np.linspace(60 * fn * 1.001, 60 * fn * 1.1, 34)  # the N = 0 lobe's edge
+    b = lobe_envelope(g(2 * np.pi * grid), grid, KS, speeds)[0]
+    f_ref = fn * (1 + zeta * np.geomspace(1e-5, 100, 40001))
+    ref = np.array([brute_force_b_lim(g, s, f_ref) for s in speeds])
+    b_min = 2 * k * zeta * (1 + zeta) / (KS * U)
+    assert ref.min() < 5 * b_min < 30 * b_min < ref.max()  # the edge, from near the bottom to far above it
+    np.testing.assert_allclose(b, ref, rtol=0.03)

@@ -43,7 +43,7 @@ def test_a_coarse_frequency_grid_gives_the_fine_grids_map(cfg_factory, damping):
     """The lobes are refined at each linearization's modes (physics.lobes.resolving_grid): a
     frequency step 16x the default (and, for dampers 10x lighter, 100x the resonance's
     width zeta fn) gives the default step's map in all but 0.5 % of its cells. Before, the
-    coarse step dropped lobe segments: 35.6 % instead of 54.4 % of the paper grid unstable."""
+    coarse step dropped lobe segments: 50.0 % instead of 54.4 % of the paper grid unstable."""
     damp = [f"structure.b1={damping}", f"structure.b2={damping}"]
     maps = {df: run_slop(cfg_factory(*damp, f"lobes.df={df}")).stable.values for df in (2.0, 0.0125)}
     assert np.mean(maps[2.0] != maps[0.0125]) < 5e-3
