@@ -72,7 +72,13 @@ def _trace_path(structure, law, f_max, *, ds_max=0.02, max_steps=20000, tol=1e-1
     a, p = structure.joint_matrix, structure.tool_vector
     n = a.shape[1]
     k0 = _tangent(structure, law, np.zeros(n))
-    q_scale = np.abs(np.linalg.solve(k0, p * f_max)) + 1e-30  # linear response at f_max
+    # the linear response at f_max, each DOF at least 1e-3 of the most it can be (Cauchy-Schwarz:
+    # |q_i| <= f_max sqrt(K0^-1_ii p^T K0^-1 p)): a DOF the tool force leaves at rest (the tool at
+    # the centre of stiffness for x) gave a scale of 1e-30, a singular Jacobian and a path that
+    # never got anywhere ('did not reach the load')
+    k0_inv = np.linalg.inv(k0)
+    bound = f_max * np.sqrt(np.abs(np.diag(k0_inv)) * abs(p @ k0_inv @ p))
+    q_scale = np.maximum(np.abs(np.linalg.solve(k0, p * f_max)), 1e-3 * bound)
     scale = np.append(q_scale, f_max)  # y = (q, F) / scale
 
     def resid(y):

@@ -87,3 +87,18 @@ def test_bad_loads(slide, hertz):
         solve_static(slide, hertz, [-1.0])
     with pytest.raises(ValueError, match="non-empty"):
         solve_static(slide, hertz, [])
+
+
+def test_a_tool_at_the_centre_of_stiffness_is_solved(hertz):
+    """With the tool where its force leaves x at rest in the linear response (l3 = (l1^2 + l2^2) /
+    (l2 - l1) for equal joints: guideway 2 far from the centre of gravity, the tool beyond it),
+    the continuation scaled x by 1e-30 and never reached the load ('did not reach the load in
+    20000 steps'), down to within 1 um of that tool position; it agrees with the closed form."""
+    from pipeline.physics.structure import Slide
+
+    l1, l2 = 0.02, 0.21
+    for l3 in ((l1**2 + l2**2) / (l2 - l1), (l1**2 + l2**2) / (l2 - l1) + 1e-6):
+        slide = Slide(mass=85.0, inertia=6.0, l1=l1, l2=l2, l3=l3, b1=6e3, b2=6e3)
+        loads = np.linspace(0.0, 400.0, 41)
+        sol = solve_static(slide, hertz, loads)
+        np.testing.assert_allclose(sol.joint_force[0], slide.load_split(loads), rtol=1e-9, atol=1e-7)
