@@ -54,3 +54,21 @@ def test_receptance_vectorizes_over_loads(slide):
         dyn = slide.stiffness_matrix(k[i]) - w[1] ** 2 * slide.mass_matrix + 1j * w[1] * slide.damping_matrix
         p = slide.tool_vector
         assert g[i, 1] == pytest.approx(p @ np.linalg.solve(dyn, p), rel=1e-12)
+
+
+def test_loaded_modes_match_spec(slide, hertz):
+    """docs/model.md section 3: the first mode is lowest at guideway 2's preload loss (67.33 Hz,
+    2.78 %, at 2^1.5 Fp (l1 + l2) / (l1 + l3) = 260.2 N), 67.90 Hz at 260 N just below it, 69.7 Hz
+    at 350 N; section 5: the unconditional limit 0.588 mm at 260.5 N."""
+    from pipeline.physics.lobes import unconditional_limit
+    from pipeline.physics.static import solve_static
+
+    loss = hertz.preload_loss_force * (slide.l1 + slide.l2) / (slide.l1 + slide.l3)
+    sol = solve_static(slide, hertz, np.array([loss, 260.0, 350.0, 260.5]))
+    fn, zeta = modes(slide, sol.stiffness[0])
+    np.testing.assert_allclose(sol.deflection[0, 0, 1], hertz.x0, rtol=1e-9)
+    np.testing.assert_allclose(fn[:3, 0], [67.33, 67.90, 69.70], atol=0.005)
+    np.testing.assert_allclose(zeta[:2, 0], [0.0278, 0.0275], atol=5e-5)
+    f = 20 + 0.125 * np.arange(4641)
+    b_min = unconditional_limit(0.5 * receptance(slide, sol.stiffness[0, 3], 2 * np.pi * f), 3500e6)
+    assert b_min * 1e3 == pytest.approx(0.588, abs=5e-4)
