@@ -44,4 +44,6 @@ def run(ctx: Context) -> StageResult:
 STAGE = Stage(
     name="lobes", run=run, store="lobes", scope="cache", needs=("linearize",),
     params=("cutting.ks", "cutting.angle", "lobes.f_min", "lobes.f_max", "lobes.df", "grid.spindle_speed"),
-    format=2)
+    # format 3: a frequency segment across which Re G changes sign is clipped, not dropped (the lobe's
+    # edge at a resonance): a cache of format 2 would mix the old edges with the new loads' own
+    format=3)
