@@ -1047,7 +1047,10 @@ def grid_headline(ds, des: Design) -> dict:
     share = np.asarray(ds.stable_share.values, dtype=float)
     i = np.unravel_index(int(np.nanargmax(share)), share.shape)
     best = {p.name: float(p.values[i[j]]) for j, p in enumerate(des.params)}
-    out = {"points": des.n_points, "best_design": best, "best_stable_share": float(share[i])}
+    # a tie (e.g. slop.baseline_load moves only the linear lobes: every SLOP map is the same) names
+    # the first point of the tie; how many share it is said, so that it is not read as the best
+    out = {"points": des.n_points, "best_design": best, "best_stable_share": float(share[i]),
+           "best_stable_share_points": int(np.sum(share == share[i]))}
     # the SLOP maps' cuts rank every point alike; the robust maps' cuts (another grid, another check)
     # rank only the points that have one, named apart
     for prefix, name in (("", "best_removal_rate"), ("robust_", "robust_best_removal_rate")):
@@ -1059,6 +1062,7 @@ def grid_headline(ds, des: Design) -> dict:
         iq = np.unravel_index(int(np.nanargmax(np.nan_to_num(q, nan=-1))), q.shape)
         out[f"most_productive_{prefix}design"] = {p.name: float(p.values[iq[j]]) for j, p in enumerate(des.params)}
         out[f"best_{prefix}removal_rate_cm3_min"] = float(q[iq])
+        out[f"best_{prefix}removal_rate_points"] = int(np.sum(q == q[iq]))
     if "robust_map" in ds:
         out["robust_points"] = int(np.asarray(ds.robust_map.values).sum())
     return out
@@ -1396,15 +1400,25 @@ def _describe(cfg, des: Design, batch: int) -> dict:
 
 def headline_text(kind_: str, h: dict) -> str:
     if kind_ == "grid":
+        def tie(n, what, among):  # a maximum several points share: the first is named, not a best design
+            if n <= 1:
+                return ""
+            return (f" (a tie: {'all' if n == among else f'{n} of {among}'} points have the same {what}: the "
+                    "first is named, none is the best)")
+
         best = ", ".join(f"{k}={v:g}" for k, v in h.get("best_design", {}).items())
         text = f"largest stable share {h.get('best_stable_share', float('nan')):.1%} at {best}"
+        text += tie(h.get("best_stable_share_points", 1), "stable share", h.get("points"))
         if "most_productive_design" in h:
             prod = ", ".join(f"{k}={v:g}" for k, v in h["most_productive_design"].items())
             text += f", most productive cut {h['best_removal_rate_cm3_min']:.4g} cm3/min at {prod}"
+            text += tie(h.get("best_removal_rate_points", 1), "removal rate", h.get("points"))
         if "most_productive_robust_design" in h:
             prod = ", ".join(f"{k}={v:g}" for k, v in h["most_productive_robust_design"].items())
             text += (f"; of the {h['robust_points']} point(s) with a robust map, the most productive robustly "
                      f"stable cut {h['best_robust_removal_rate_cm3_min']:.4g} cm3/min at {prod}")
+            text += tie(h.get("best_robust_removal_rate_points", 1), "robustly stable removal rate",
+                        h.get("robust_points"))
         return text
     conf = h.get("confidence", 0.95)
     if math.isfinite(h.get("recommended_chip_width_mm", float("nan"))):

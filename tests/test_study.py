@@ -367,3 +367,23 @@ def test_sobol_indices_wider_than_their_intervals_are_not_called_a_ranking():
     assert "cutting.angle 0.37 +- 0.67, structure.b2 0.19 +- 7.35" in text and "no ranking" in text
     narrow = {**wide, "ST_stable_share_conf": {"cutting.angle": 0.05, "structure.b2": 0.04}}
     assert "no ranking" not in headline_text("sobol", narrow)
+
+
+def test_a_grid_whose_points_tie_says_so_instead_of_naming_a_best_design():
+    """A grid over slop.baseline_load (it moves only the linear lobes) gave three identical SLOP
+    maps and the headline 'largest stable share 45.5% at baseline_load=0, most productive cut
+    235.8 cm3/min at baseline_load=0': the first point of a tie, read as the best design."""
+    p = study.Param(key="slop.baseline_load", name="baseline_load", units="N", base=0.0, values=(0.0, 50.0, 100.0))
+    des = study.Design("grid", [p], ("baseline_load",), (3,), np.array([[0.0], [50.0], [100.0]]))
+    ds = xr.Dataset({"stable_share": (("baseline_load",), [0.455, 0.455, 0.455]),
+                     "best_removal_rate": (("baseline_load",), [235.8, 235.8, 235.8])})
+    h = study.grid_headline(ds, des)
+    assert h["best_stable_share_points"] == 3 and h["best_removal_rate_points"] == 3
+    text = study.headline_text("grid", h)
+    assert text.count("a tie: all points have the same") == 2 and "none is the best" in text, text
+    ds2 = ds.assign(stable_share=(("baseline_load",), [0.3, 0.455, 0.455]),
+                    best_removal_rate=(("baseline_load",), [200.0, 210.0, 235.8]))
+    h2 = study.grid_headline(ds2, des)
+    text2 = study.headline_text("grid", h2)
+    assert "a tie: 2 of 3 points have the same stable share" in text2 and text2.count("a tie") == 1, text2
+    assert h2["best_design"] == {"baseline_load": 50.0} and h2["most_productive_design"] == {"baseline_load": 100.0}
