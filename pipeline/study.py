@@ -293,7 +293,9 @@ def _grid_param(cfg, key, spec, name, units, base) -> Param:
             if num == 1 and stop != start:  # linspace would give start only and drop the stop asked for
                 raise _err(f"{where}.num=1: a range from start={start:g} to stop={stop:g} needs num >= 2 (its "
                            f"ends and the values between); for one value give values: [{start:g}]")
-            vals = list(np.linspace(start, stop, num)) if num > 1 else [start]
+            # rounded as a step's range below: linspace(0.01, 0.1, 10) gives feed 0.04000000000000001, a
+            # point no experiment, robust map or .sel(feed=0.04) of the same value finds
+            vals = list(np.round(np.linspace(start, stop, num), 10)) if num > 1 else [start]
         else:
             from .config import range_steps
 

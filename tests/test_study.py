@@ -387,3 +387,16 @@ def test_a_grid_whose_points_tie_says_so_instead_of_naming_a_best_design():
     text2 = study.headline_text("grid", h2)
     assert "a tie: 2 of 3 points have the same stable share" in text2 and text2.count("a tie") == 1, text2
     assert h2["best_design"] == {"baseline_load": 50.0} and h2["most_productive_design"] == {"baseline_load": 100.0}
+
+
+def test_a_range_by_num_has_the_values_a_range_by_step_has():
+    """feed: {start: 0.01, stop: 0.1, num: 10} gave the point feed=0.04000000000000001 (linspace),
+    whose robust map is looked for in feed-0.04000000000000001/ under another key and never found,
+    and ds.sel(feed=0.04) failed; the same range by step gave 0.04."""
+    def values(spec):
+        cfg = with_study(make_cfg("stage=study", "study=preload"), parameters={"feed": spec})
+        return [float(v) for v in study.parameters(cfg)[0].values]
+
+    by_num = values({"start": 0.01, "stop": 0.1, "num": 10})
+    assert by_num == values({"start": 0.01, "stop": 0.1, "step": 0.01})
+    assert 0.04 in by_num and 0.07 in by_num and by_num[-1] == 0.1
