@@ -903,7 +903,7 @@ def statistics(ds, des: Design, cfg, base: dict) -> tuple:
         "recommended_removal_rate": variable((), rq, "cm3/min", "removal rate b h v_c of the recommended cut"),
     }
     coords = {"quantile": variable(("quantile",), np.asarray(QUANTILES), "1", "quantile of the samples")}
-    heads = {"samples": int(n), "recommended_chip_width_mm": rb, "recommended_spindle_speed_rpm": rn,
+    heads = {"samples": int(n), "study_samples": int(s.samples), "recommended_chip_width_mm": rb, "recommended_spindle_speed_rpm": rn,
              "recommended_removal_rate_cm3_min": rq, "confidence": float(s.confidence), "interval": str(s.interval),
              "min_samples_for_confidence": need,
              # Saltelli: study.samples is the base N, a power of 2, whose A and B give 2 N independent draws
@@ -1428,7 +1428,11 @@ def headline_text(kind_: str, h: dict) -> str:
                 f"({h['recommended_removal_rate_cm3_min']:.4g} cm3/min; P(stable) >= {conf:g} at the lower end of "
                 "its 95 % interval)")
     elif "min_samples_for_confidence" in h and h["samples"] < h["min_samples_for_confidence"]:
-        text = (f"no recommended cut: with {h['samples']} samples the 95 % interval of P(stable) cannot reach "
+        # Saltelli's design: study.samples is the base N, whose rows A and B are the 2 N draws counted here
+        rows = h.get("study_samples", h["samples"])
+        drawn = (f"{h['samples']} independent samples (rows A and B of Saltelli's design, study.samples={rows})"
+                 if rows != h["samples"] else f"{h['samples']} samples")
+        text = (f"no recommended cut: with {drawn} the 95 % interval of P(stable) cannot reach "
                 f"{conf:g} (it needs study.samples >= {h['min_study_samples_for_confidence']})")
     else:
         text = f"no recommended cut: no cut's 95 % interval of P(stable) reaches {conf:g} with the margins"

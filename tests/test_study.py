@@ -400,3 +400,16 @@ def test_a_range_by_num_has_the_values_a_range_by_step_has():
     by_num = values({"start": 0.01, "stop": 0.1, "num": 10})
     assert by_num == values({"start": 0.01, "stop": 0.1, "step": 0.01})
     assert 0.04 in by_num and 0.07 in by_num and by_num[-1] == 0.1
+
+
+def test_a_sobol_study_too_small_to_recommend_says_which_samples_it_counted():
+    """study=sobol study.samples=32 said 'with 64 samples the 95 % interval of P(stable) cannot
+    reach 0.95 (it needs study.samples >= 64)': 64 were the rows A and B of the base N = 32."""
+    h = {"samples": 64, "study_samples": 32, "min_samples_for_confidence": 73,
+         "min_study_samples_for_confidence": 64, "confidence": 0.95, "recommended_chip_width_mm": math.nan}
+    text = study.headline_text("montecarlo", h)
+    assert "with 64 independent samples (rows A and B of Saltelli's design, study.samples=32)" in text, text
+    assert "it needs study.samples >= 64" in text
+    plain = study.headline_text("montecarlo", {**h, "samples": 40, "study_samples": 40,
+                                               "min_study_samples_for_confidence": 73})
+    assert "with 40 samples the 95 % interval" in plain and "Saltelli" not in plain, plain
