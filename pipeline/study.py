@@ -808,11 +808,19 @@ def censored(b_crit, chip_width) -> np.ndarray:
     return np.where(np.isnan(b_crit), top, b_crit)
 
 
-def sobol_indices(Y, d: int, seed: int = 1):
+#: bootstrap resamples of the Sobol indices' intervals (SALib's default)
+SOBOL_RESAMPLES = 100
+
+
+def sobol_indices(Y, d: int, seed: int = 1, resamples: bool = False):
     """First-order and total Sobol indices (SALib, Saltelli's design without second
     order) of every column of ``Y`` (rows, m) or of ``Y`` (rows,): (S1, S1_conf, ST,
     ST_conf), each (d, m) or (d,); NaN for a column that does not vary (no variance
-    to share). The bootstrap of the confidence intervals is seeded (``seed`` >= 1)."""
+    to share). The bootstrap of the confidence intervals is seeded (``seed`` >= 1),
+    so every column is resampled with the same rows; ``resamples``: also the
+    bootstrap's estimates of S1 and ST, each (SOBOL_RESAMPLES, d, m) or
+    (SOBOL_RESAMPLES, d), from which an interval of any combination of the columns
+    follows (``weighted_index``)."""
     import warnings
 
     from SALib.analyze import sobol as analyze
@@ -821,6 +829,7 @@ def sobol_indices(Y, d: int, seed: int = 1):
     one = Y.ndim == 1
     Y2 = Y[:, None] if one else Y
     out = np.full((4, d, Y2.shape[1]), np.nan)
+    boot = np.full((2, SOBOL_RESAMPLES, d, Y2.shape[1]), np.nan)
     problem = {"num_vars": d, "names": [f"x{i}" for i in range(d)], "bounds": [[0.0, 1.0]] * d}
     for c in range(Y2.shape[1]):
         y = Y2[:, c]
@@ -828,10 +837,34 @@ def sobol_indices(Y, d: int, seed: int = 1):
             continue
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            s = analyze.analyze(problem, y, calc_second_order=False, num_resamples=100, conf_level=0.95,
-                                seed=max(int(seed), 1))
+            s = analyze.analyze(problem, y, calc_second_order=False, num_resamples=SOBOL_RESAMPLES,
+                                conf_level=0.95, seed=max(int(seed), 1), keep_resamples=resamples)
         out[:, :, c] = [s["S1"], s["S1_conf"], s["ST"], s["ST_conf"]]
-    return tuple(o[:, 0] if one else o for o in out)
+        if resamples:
+            boot[:, :, :, c] = [s["S1_conf_all"], s["ST_conf_all"]]
+    res = tuple(o[:, 0] if one else o for o in out)
+    return res + tuple(b[..., 0] if one else b for b in boot) if resamples else res
+
+
+def weighted_index(index, boot, weights):
+    """The mean of Sobol indices (d, m) over the columns, weighted by ``weights``
+    (m,; 0: left out), and the half width of its 95 % bootstrap interval from the
+    bootstrap's estimates ``boot`` (R, d, m), every column resampled with the same
+    rows (``sobol_indices``), the weights held at their values: (mean (d,),
+    half width (d,)); NaN without weight."""
+    from scipy import stats
+
+    w = np.asarray(weights, dtype=float)
+    total = w.sum()
+    d = np.asarray(index).shape[0]
+    if not total > 0:
+        return np.full(d, np.nan), np.full(d, np.nan)
+
+    def mean(x):
+        return np.nansum(np.where(w > 0, x, 0.0) * w, axis=-1) / total
+
+    draws = mean(np.asarray(boot))  # (R, d)
+    return mean(np.asarray(index)), stats.norm.ppf(0.975) * np.std(draws, axis=0, ddof=1)
 
 
 def recommend(probability_low, chip_width, spindle_speed, feed_mm: float, cutting_speed_m_s, confidence: float,
@@ -925,14 +958,12 @@ def statistics(ds, des: Design, cfg, base: dict) -> tuple:
         yb = censored(ds.b_crit.values, chip)
         ys = np.asarray(ds.stable_share.values, dtype=float)
         seed = int(s.seed) + 1
-        s1, s1c, st, stc = sobol_indices(yb, d, seed)
+        s1, s1c, st, stc, s1_boot, st_boot = sobol_indices(yb, d, seed, resamples=True)
         a1, a1c, at, atc = sobol_indices(ys, d, seed)
         var = np.var(yb[rows], axis=0)
         w = np.where(np.isfinite(st).all(axis=0), var, 0.0)
-        wsum = w.sum()
-
-        def wmean(x):
-            return np.nansum(np.where(w > 0, x, 0.0) * w, axis=1) / wsum if wsum > 0 else np.full(d, np.nan)
+        s1m, s1mc = weighted_index(s1, s1_boot, w)
+        stm, stmc = weighted_index(st, st_boot, w)
 
         P = ("parameter",)
         what = "of b_crit at each speed (NaN b_crit: one step above the grid; NaN index: b_crit does not vary)"
@@ -941,10 +972,14 @@ def statistics(ds, des: Design, cfg, base: dict) -> tuple:
             "S1_b_crit_conf": variable(P + S, s1c, "1", "half width of the 95 % bootstrap interval of S1_b_crit"),
             "ST_b_crit": variable(P + S, st, "1", f"total Sobol index {what}"),
             "ST_b_crit_conf": variable(P + S, stc, "1", "half width of the 95 % bootstrap interval of ST_b_crit"),
-            "S1_b_crit_mean": variable(P, wmean(s1), "1", "S1_b_crit averaged over the speeds, weighted by the "
-                                                          "variance of b_crit there"),
-            "ST_b_crit_mean": variable(P, wmean(st), "1", "ST_b_crit averaged over the speeds, weighted by the "
-                                                          "variance of b_crit there"),
+            "S1_b_crit_mean": variable(P, s1m, "1", "S1_b_crit averaged over the speeds, weighted by the "
+                                                    "variance of b_crit there"),
+            "S1_b_crit_mean_conf": variable(P, s1mc, "1", "half width of the 95 % bootstrap interval of "
+                                                          "S1_b_crit_mean (the speeds resampled together)"),
+            "ST_b_crit_mean": variable(P, stm, "1", "ST_b_crit averaged over the speeds, weighted by the "
+                                                    "variance of b_crit there"),
+            "ST_b_crit_mean_conf": variable(P, stmc, "1", "half width of the 95 % bootstrap interval of "
+                                                          "ST_b_crit_mean (the speeds resampled together)"),
             "S1_stable_share": variable(P, a1, "1", "first-order Sobol index of the stable share"),
             "S1_stable_share_conf": variable(P, a1c, "1", "half width of the 95 % bootstrap interval of "
                                                           "S1_stable_share"),
@@ -959,7 +994,8 @@ def statistics(ds, des: Design, cfg, base: dict) -> tuple:
         heads["sobol_ranking_stable_share"] = [keys[i] for i in order]
         heads["ST_stable_share"] = {keys[i]: float(at[i]) for i in range(d)}
         heads["ST_stable_share_conf"] = {keys[i]: float(atc[i]) for i in range(d)}
-        heads["ST_b_crit_mean"] = {keys[i]: float(v) for i, v in enumerate(wmean(st))}
+        heads["ST_b_crit_mean"] = {keys[i]: float(v) for i, v in enumerate(stm)}
+        heads["ST_b_crit_mean_conf"] = {keys[i]: float(v) for i, v in enumerate(stmc)}
     return xr.Dataset(data, coords=coords), heads
 
 

@@ -173,6 +173,9 @@ def test_a_key_slop_does_not_depend_on_gets_sobol_indices_of_zero(base):
         assert np.isfinite(v).any()
     assert abs(float(dt.S1_stable_share)) <= 0.03 and abs(float(dt.ST_stable_share)) <= 0.03
     assert float(ds.ST_stable_share.sel(parameter=0)) > 0.5  # Ks explains the variance
+    for name in ("S1_b_crit_mean_conf", "ST_b_crit_mean_conf"):  # the speeds' mean has its interval too
+        assert ds[name].dims == ("parameter",) and ds[name].attrs["units"] == "1" and "95 %" in ds[name].long_name
+        assert np.all(np.asarray(ds[name].values)[np.isfinite(ds[name].values)] >= 0)
     assert (study.figures_dir(context(cfg)) / "figU2_sobol_indices.png").is_file()
     # 2 x 16 independent draws cannot show P(stable) >= 0.95 (73 needed): the base N it needs, a power of 2
     assert json.loads(ds.attrs["headline"])["min_study_samples_for_confidence"] == 64
@@ -413,3 +416,27 @@ def test_a_sobol_study_too_small_to_recommend_says_which_samples_it_counted():
     plain = study.headline_text("montecarlo", {**h, "samples": 40, "study_samples": 40,
                                                "min_study_samples_for_confidence": 73})
     assert "with 40 samples the 95 % interval" in plain and "Saltelli" not in plain, plain
+
+
+def test_the_variance_weighted_mean_of_the_sobol_indices_has_its_bootstrap_interval():
+    """S1_b_crit_mean and ST_b_crit_mean (the indices over the speeds, Fig. U2's b_crit panel, the
+    README's table) were stored and headlined without an interval, though the figure's caption
+    promised bootstrap intervals. Every speed is resampled with the same rows, so the mean's own
+    bootstrap follows: of columns y and 2 y + 1 (the same indices) it is the column's interval,
+    and of two different columns at most the weighted mean of theirs."""
+    params = [study.Param(key=f"x{i}", name=f"x{i}", units="1", base=0.0, dist="uniform", loc=-math.pi,
+                          scale=2 * math.pi) for i in range(3)]
+    x = study.sample_values(params, 256, seed=3, sampling="sobol", sensitivity=True)
+    y = np.sin(x[:, 0]) + 7 * np.sin(x[:, 1]) ** 2 + 0.1 * x[:, 2] ** 4 * np.sin(x[:, 0])
+    Y = np.column_stack([y, 2 * y + 1, x[:, 0] + 0.3 * x[:, 2]])
+    s1, s1c, st, stc, s1_boot, st_boot = study.sobol_indices(Y, 3, seed=1, resamples=True)
+    assert s1_boot.shape == st_boot.shape == (study.SOBOL_RESAMPLES, 3, 3)
+    np.testing.assert_allclose(study.sobol_indices(Y, 3, seed=1)[3], stc)  # the same numbers as before
+    mean, half = study.weighted_index(st, st_boot, np.array([1.0, 3.0, 0.0]))
+    np.testing.assert_allclose(mean, st[:, 0], rtol=1e-12)
+    np.testing.assert_allclose(half, stc[:, 0], rtol=1e-9)
+    w = np.array([1.0, 0.0, 2.0])
+    mean, half = study.weighted_index(s1, s1_boot, w)
+    np.testing.assert_allclose(mean, (s1[:, 0] + 2 * s1[:, 2]) / 3, rtol=1e-12)
+    assert np.all(half > 0) and np.all(half <= (s1c[:, 0] + 2 * s1c[:, 2]) / 3 + 1e-12)
+    assert np.isnan(study.weighted_index(s1, s1_boot, np.zeros(3))[1]).all()
