@@ -815,8 +815,8 @@ SOBOL_RESAMPLES = 100
 def sobol_indices(Y, d: int, seed: int = 1, resamples: bool = False):
     """First-order and total Sobol indices (SALib, Saltelli's design without second
     order) of every column of ``Y`` (rows, m) or of ``Y`` (rows,): (S1, S1_conf, ST,
-    ST_conf), each (d, m) or (d,); NaN for a column that does not vary (no variance
-    to share). The bootstrap of the confidence intervals is seeded (``seed`` >= 1),
+    ST_conf), each (d, m) or (d,); NaN for a column that does not vary in the rows A
+    and B (no variance to share). The bootstrap of the confidence intervals is seeded (``seed`` >= 1),
     so every column is resampled with the same rows; ``resamples``: also the
     bootstrap's estimates of S1 and ST, each (SOBOL_RESAMPLES, d, m) or
     (SOBOL_RESAMPLES, d), from which an interval of any combination of the columns
@@ -831,9 +831,13 @@ def sobol_indices(Y, d: int, seed: int = 1, resamples: bool = False):
     out = np.full((4, d, Y2.shape[1]), np.nan)
     boot = np.full((2, SOBOL_RESAMPLES, d, Y2.shape[1]), np.nan)
     problem = {"num_vars": d, "names": [f"x{i}" for i in range(d)], "bounds": [[0.0, 1.0]] * d}
+    # the variance the indices share is that of the rows A and B (SALib's estimators): where only
+    # the mixed rows AB_i vary there is none, and SALib would give 0 +- 0 (with a warning), not NaN
+    step = d + 2
+    ab = np.flatnonzero((np.arange(Y2.shape[0]) % step == 0) | (np.arange(Y2.shape[0]) % step == d + 1))
     for c in range(Y2.shape[1]):
         y = Y2[:, c]
-        if not np.all(np.isfinite(y)) or np.ptp(y) <= 1e-12 * max(1.0, float(np.abs(y).max())):
+        if not np.all(np.isfinite(y)) or np.ptp(y[ab]) <= 1e-12 * max(1.0, float(np.abs(y).max())):
             continue
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

@@ -440,3 +440,16 @@ def test_the_variance_weighted_mean_of_the_sobol_indices_has_its_bootstrap_inter
     np.testing.assert_allclose(mean, (s1[:, 0] + 2 * s1[:, 2]) / 3, rtol=1e-12)
     assert np.all(half > 0) and np.all(half <= (s1c[:, 0] + 2 * s1c[:, 2]) / 3 + 1e-12)
     assert np.isnan(study.weighted_index(s1, s1_boot, np.zeros(3))[1]).all()
+
+
+def test_an_output_constant_in_the_independent_rows_has_no_sobol_indices_not_zero():
+    """A speed whose b_crit is the same in every row A and B of Saltelli's design but differs in a
+    mixed row AB_i has no variance to share; SALib's estimators gave S1 = ST = 0 with half widths 0
+    (its warning silenced), a certain 'no influence', where the docs promise NaN."""
+    d, n = 2, 16
+    y = np.zeros(n * (d + 2))
+    y[1] = 1.0  # row AB_1 of the first base sample
+    for v in study.sobol_indices(y, d):
+        assert np.isnan(v).all(), v
+    y[0] = 1.0  # row A of it: now the independent rows vary
+    assert np.isfinite(study.sobol_indices(y, d)[2]).all()
