@@ -28,4 +28,4 @@ STAGE = Stage(
     outputs=lambda ctx: [study.store_path(ctx)] if study.kind(ctx.cfg) != "none" else [],
     params=("structure", "joint", "cutting.ks", "cutting.angle", "feed", "grid.chip_width", "grid.spindle_speed",
             "lobes.f_min", "lobes.f_max", "lobes.df", "slop.baseline_load"),
-    private=("study", "cutting.workpiece_diameter", "robust.width_margin", "robust.speed_margin"), inputs=study.inputs, format=1)
+    private=("study", "cutting.workpiece_diameter", "robust.width_margin", "robust.speed_margin"), inputs=study.inputs, format=2)

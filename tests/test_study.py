@@ -453,3 +453,13 @@ def test_an_output_constant_in_the_independent_rows_has_no_sobol_indices_not_zer
         assert np.isnan(v).all(), v
     y[0] = 1.0  # row A of it: now the independent rows vary
     assert np.isfinite(study.sobol_indices(y, d)[2]).all()
+
+
+def test_a_study_store_made_before_the_statistics_changed_is_refused_not_reported():
+    """The statistics of a finished study are made once (its store is whole afterwards), so a study
+    finished by format 1 (no S1/ST_b_crit_mean_conf; 0 +- 0 indices where only a mixed row AB_i
+    varied) was reported complete with them on every rerun; format 2 makes its key another, and a
+    rerun refuses it naming 'format: 1 in the store, 2 now'."""
+    from stages import registry
+
+    assert registry()["study"].format == 2
