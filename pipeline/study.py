@@ -816,8 +816,9 @@ def sobol_indices(Y, d: int, seed: int = 1, resamples: bool = False):
     """First-order and total Sobol indices (SALib, Saltelli's design without second
     order) of every column of ``Y`` (rows, m) or of ``Y`` (rows,): (S1, S1_conf, ST,
     ST_conf), each (d, m) or (d,); NaN for a column that does not vary in the rows A
-    and B (no variance to share). The bootstrap of the confidence intervals is seeded (``seed`` >= 1),
-    so every column is resampled with the same rows; ``resamples``: also the
+    and B (no variance to share). The bootstrap of the confidence intervals is
+    seeded (``seed`` >= 1), so every column is resampled with the same rows;
+    ``resamples``: also the
     bootstrap's estimates of S1 and ST, each (SOBOL_RESAMPLES, d, m) or
     (SOBOL_RESAMPLES, d), from which an interval of any combination of the columns
     follows (``weighted_index``)."""
@@ -940,7 +941,8 @@ def statistics(ds, des: Design, cfg, base: dict) -> tuple:
         "recommended_removal_rate": variable((), rq, "cm3/min", "removal rate b h v_c of the recommended cut"),
     }
     coords = {"quantile": variable(("quantile",), np.asarray(QUANTILES), "1", "quantile of the samples")}
-    heads = {"samples": int(n), "study_samples": int(s.samples), "recommended_chip_width_mm": rb, "recommended_spindle_speed_rpm": rn,
+    heads = {"samples": int(n), "study_samples": int(s.samples), "recommended_chip_width_mm": rb,
+             "recommended_spindle_speed_rpm": rn,
              "recommended_removal_rate_cm3_min": rq, "confidence": float(s.confidence), "interval": str(s.interval),
              "min_samples_for_confidence": need,
              # Saltelli: study.samples is the base N, a power of 2, whose A and B give 2 N independent draws
@@ -970,7 +972,8 @@ def statistics(ds, des: Design, cfg, base: dict) -> tuple:
         stm, stmc = weighted_index(st, st_boot, w)
 
         P = ("parameter",)
-        what = "of b_crit at each speed (NaN b_crit: one step above the grid; NaN index: b_crit does not vary)"
+        what = ("of b_crit at each speed (NaN b_crit: one step above the grid; NaN index: b_crit does not vary in "
+                "the rows A and B)")
         data.update({
             "S1_b_crit": variable(P + S, s1, "1", f"first-order Sobol index {what}"),
             "S1_b_crit_conf": variable(P + S, s1c, "1", "half width of the 95 % bootstrap interval of S1_b_crit"),
