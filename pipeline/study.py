@@ -900,6 +900,18 @@ def min_samples(confidence: float, method: str = "wilson", level: float = 0.95) 
     return n
 
 
+def min_study_samples(need: int, sampling: str, sensitivity: bool) -> int:
+    """The smallest ``study.samples`` that gives ``need`` independent samples
+    (``min_samples``) and that the study accepts: Saltelli's base N, a power of 2
+    whose rows A and B are 2 N draws; a Sobol' sequence's count, a power of 2;
+    else ``need`` itself."""
+    if sensitivity:
+        return 1 << (-(-need // 2) - 1).bit_length()
+    if sampling == "sobol":
+        return 1 << (need - 1).bit_length()
+    return need
+
+
 def statistics(ds, des: Design, cfg, base: dict) -> tuple:
     """The statistics of a finished montecarlo study: (dataset of the new
     variables, headline numbers). ``ds``: the study's dataset (points loaded)."""
@@ -945,8 +957,7 @@ def statistics(ds, des: Design, cfg, base: dict) -> tuple:
              "recommended_spindle_speed_rpm": rn,
              "recommended_removal_rate_cm3_min": rq, "confidence": float(s.confidence), "interval": str(s.interval),
              "min_samples_for_confidence": need,
-             # Saltelli: study.samples is the base N, a power of 2, whose A and B give 2 N independent draws
-             "min_study_samples_for_confidence": 1 << (-(-need // 2) - 1).bit_length() if des.base_n else need}
+             "min_study_samples_for_confidence": min_study_samples(need, str(s.sampling), bool(des.base_n))}
     if all(math.isfinite(v) for v in cut):
         i = int(np.argmin(np.abs(chip - cut[0])))
         j = int(np.argmin(np.abs(speeds - cut[1])))

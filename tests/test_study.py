@@ -463,3 +463,17 @@ def test_a_study_store_made_before_the_statistics_changed_is_refused_not_reporte
     from stages import registry
 
     assert registry()["study"].format == 2
+
+
+def test_the_samples_a_study_is_told_it_needs_are_a_count_it_accepts():
+    """sampling=sobol (a power of 2) with too few samples said 'it needs study.samples >= 73';
+    study.samples=73 is refused ('needs a power of 2 (e.g. 64)') and 64 cannot reach 0.95 either:
+    the advice went round in a circle. It is the next power of 2, 128."""
+    need = study.min_samples(0.95)
+    assert need == 73
+    assert study.min_study_samples(need, "sobol", False) == 128
+    assert study.min_study_samples(need, "lhs", False) == study.min_study_samples(need, "random", False) == 73
+    assert study.min_study_samples(need, "lhs", True) == 64  # Saltelli: 2 x 64 rows A and B
+    assert study.min_study_samples(64, "sobol", False) == 64 and study.min_study_samples(64, "x", True) == 32
+    cfg = with_study(make_cfg("stage=study", "study=uncertainty"), sampling="sobol", samples=128)
+    study.check(cfg)  # accepted
