@@ -516,20 +516,26 @@ def test_gc_removes_a_damaged_record_only_by_its_folder_and_never_by_age(tmp_pat
     assert cli("check", str(root)).returncode == 0
 
 
-def test_the_index_names_a_damaged_record_with_its_folder_and_problem(tmp_path):
-    """The index a run writes lists what the catalogue cannot trust, with its folder, its problem and the
-    command that removes it; without this the damaged experiment just went missing from the page."""
+def index_with_a_damaged_record(root):
+    """A store at ``root`` with the defaults' experiment and one (cutting.ks=2000) whose record says
+    2500, and the index a third run writes: (that experiment's folder, its id, the page's text)."""
     import html
 
-    root = tmp_path / "data"
     base = [f"store.root={root}", *QUICK, "stage=slop"]
     bad = make_cfg(*base, "cutting.ks=2000")
     quiet(make_cfg(*base))
     quiet(bad)
-    folder = context(bad).experiment_dir
+    folder, eid = context(bad).experiment_dir, context(bad).experiment_id
     damage_record(root, folder, cutting__ks=2500.0)
     quiet(make_cfg(*base))  # writes the index
-    page = html.unescape((root / "index.html").read_text())
+    return folder, eid, html.unescape((root / "index.html").read_text())
+
+
+def test_the_index_names_a_damaged_record_with_its_folder_and_problem(tmp_path):
+    """The index a run writes lists what the catalogue cannot trust, with its folder, its problem and the
+    command that removes it; without this the damaged experiment just went missing from the page."""
+    root = tmp_path / "data"
+    folder, _, page = index_with_a_damaged_record(root)
     rel = folder.relative_to(root).as_posix()
     (problem,) = pipeline.experiments(root=root).attrs["damaged"].values()
     assert "Not listed: 1 experiment folder" in page
@@ -876,19 +882,10 @@ def test_gc_keeps_a_cache_a_run_holds_and_still_forgets_what_it_removed(tmp_path
 def test_the_gc_command_given_for_a_store_root_with_a_space_works_when_pasted(tmp_path):
     """The index and gc's own messages give the command that removes a damaged record; on a store root with
     a space the root was pasted unquoted, and the shell split it into two arguments."""
-    import html
     import shlex
 
     root = tmp_path / "my data"
-    base = [f"store.root={root}", *QUICK, "stage=slop"]
-    bad = make_cfg(*base, "cutting.ks=2000")
-    quiet(make_cfg(*base))
-    quiet(bad)
-    folder = context(bad).experiment_dir
-    eid = context(bad).experiment_id
-    damage_record(root, folder, cutting__ks=2500.0)
-    quiet(make_cfg(*base))  # writes the index
-    page = html.unescape((root / "index.html").read_text())
+    folder, eid, page = index_with_a_damaged_record(root)
     rel = folder.relative_to(root).as_posix()
     command = f"python -m pipeline gc --root {shlex.quote(str(root))} --remove {rel}"
     assert command in page
