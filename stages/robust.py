@@ -108,7 +108,7 @@ def write_csv(path, rows: list[dict], feed_mm: float, margins: str) -> None:
 
 def run(ctx) -> StageResult:
     from pipeline import sweep
-    from pipeline.config import feed_label, grid_values
+    from pipeline.config import feed_label, grid_values, percent
     from pipeline.model import feed
     from pipeline.physics import robust as rb
     from pipeline.surface import critical_lobe_frequency, of_run
@@ -173,11 +173,12 @@ def run(ctx) -> StageResult:
     figs, _ = draw_recorded("robust", key, lambda: RobustInputs(ds, slop_grid, recs, ctx.feed),
                             ctx.feed_dir() / "figures", dpi)
     best = recs[0] if recs else None
-    of_slop = (f"{unsafe_of_slop:.1%} of SLOP's stable cuts are unsafe" if slop_stable.any()
+    of_slop = (f"{percent(unsafe_of_slop)} of SLOP's stable cuts are unsafe" if slop_stable.any()
                else "SLOP calls no cut of the grid stable")
-    text = (f"{feed_label(ctx.feed)}: {r['n_total']} cuts: robustly stable {shares[0]:.1%}, unsafe {shares[1]:.1%}, "
-            f"unstable {shares[2]:.1%} ({of_slop}); local vs SLOP "
-            f"agree {agree:.2%} ({int(differ.sum())} differ, {int((differ & ~near).sum())} of them off SLOP's boundary); "
+    # shares with the digits that show them (config.percent): a zone of a few cuts never reads 0.0%
+    text = (f"{feed_label(ctx.feed)}: {r['n_total']} cuts: robustly stable {percent(shares[0])}, unsafe "
+            f"{percent(shares[1])}, unstable {percent(shares[2])} ({of_slop}); local vs SLOP "
+            f"agree {percent(agree, 2)} ({int(differ.sum())} differ, {int((differ & ~near).sum())} of them off SLOP's boundary); "
             f"{r['computed']} cuts computed ({r['steps']:.3g} steps)")
     w, s = float(cfg.robust.width_margin), float(cfg.robust.speed_margin)
     if best:
