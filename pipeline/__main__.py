@@ -14,6 +14,9 @@ from __future__ import annotations
 import argparse
 import sys
 
+#: what a Ctrl-C says before a run has started (imports, Hydra composing)
+EARLY_INTERRUPT = "interrupted before anything was computed"
+
 
 def _interrupted_at_start(signum, frame) -> None:
     """Ctrl-C while this module imports (hydra, omegaconf, the configuration:
@@ -21,7 +24,7 @@ def _interrupted_at_start(signum, frame) -> None:
     through the import machinery."""
     import os
 
-    print("interrupted before anything was computed", file=sys.stderr)
+    print(EARLY_INTERRUPT, file=sys.stderr)
     os._exit(130)
 
 
@@ -237,7 +240,7 @@ def _leave(run) -> None:
     except SystemExit as exc:
         code = exc.code
     except KeyboardInterrupt:  # Ctrl-C before a run started (Hydra composing): what a run's Ctrl-C says
-        print("interrupted before anything was computed", file=sys.stderr)
+        print(EARLY_INTERRUPT, file=sys.stderr)
         code = 130
     if code is not None and not isinstance(code, int):  # SystemExit("message"): printed, status 1
         print(code, file=sys.stderr)

@@ -256,7 +256,7 @@ def unknown_override_keys(overrides: list[str]) -> list[tuple[str, str]]:
     from .physics.joints import LAWS
 
     allowed = _schema_of(OmegaConf.create({}))
-    groups = {p.name for p in CONF_DIR.iterdir() if p.is_dir()}
+    groups = config_groups()
     law = _law_of(overrides)
     out = []
     for item in overrides:
@@ -285,6 +285,11 @@ def unknown_override_keys(overrides: list[str]) -> list[tuple[str, str]]:
             near = difflib.get_close_matches(key, _flat_keys(allowed) + sorted(groups), n=1)
             out.append((key, f"did you mean {near[0]}?" if near else ""))
     return out
+
+
+def config_groups() -> set[str]:
+    """The configuration groups: the folders of ``conf/`` (``joint``, ``study``, ...)."""
+    return {p.name for p in CONF_DIR.iterdir() if p.is_dir()}
 
 
 def _law_of(overrides: list[str]) -> str:
@@ -339,7 +344,7 @@ def wrong_override_types(overrides: list[str]) -> list[str]:
     from .physics.joints import LAWS
 
     law = _law_of(overrides)
-    groups = {p.name for p in CONF_DIR.iterdir() if p.is_dir()}
+    groups = config_groups()
     hints, typed, out = typing.get_type_hints(Config), {}, []
     for item, override, values in _parsed_overrides(overrides):
         key = override.key_or_group
@@ -382,7 +387,7 @@ def unreadable_group_files(overrides: list[str]) -> list[str]:
     repository's own, loaded by every test run."""
     import yaml
 
-    groups = {p.name for p in CONF_DIR.iterdir() if p.is_dir()}
+    groups = config_groups()
     out = []
     for _, override, values in _parsed_overrides(overrides):
         if override.key_or_group not in groups or override.is_delete() or values is None:
@@ -428,7 +433,7 @@ def unknown_group_options(overrides: list[str]) -> list[str]:
     (``schema_hertz``) among the options; this names the options (exit 2)."""
     import difflib
 
-    groups = {p.name for p in CONF_DIR.iterdir() if p.is_dir()}
+    groups = config_groups()
     out = []
     for _, override, values in _parsed_overrides(overrides):
         group = override.key_or_group

@@ -69,11 +69,17 @@ def _placed(cfg: DictConfig, model=None, echo=print, *, own_defaults: bool = Fal
         model = build(cfg)
     root = find_root(str(cfg.store.root))
     unplaced = Context(cfg=cfg, model=model, root=root, experiment_dir=root, experiment_id="", echo=echo)
-    eid, folder, entry, new = Catalog(root).ensure(cfg, unplaced.identity,  # the identity, computed once per run
-                                                   own_defaults=own_defaults)
-    ctx = replace(unplaced, experiment_dir=folder, experiment_id=eid,
-                  recorded_caches=set(entry.get("caches", {}).values()))
-    return ctx, ({eid: dict(entry)} if new else {})
+    return _at(unplaced, Catalog(root).ensure(cfg, unplaced.identity,  # the identity, computed once per run
+                                               own_defaults=own_defaults))
+
+
+def _at(ctx: Context, placed: tuple) -> tuple[Context, dict]:
+    """``ctx`` in the experiment ``Catalog.ensure`` gave (``placed``: id, folder,
+    entry, new), and {id: entry} when that call created it (else empty)."""
+    eid, folder, entry, new = placed
+    return (replace(ctx, experiment_dir=folder, experiment_id=eid,
+                    recorded_caches=set(entry.get("caches", {}).values())),
+            {eid: dict(entry)} if new else {})
 
 
 def run(cfg: DictConfig, echo=print, *, own_defaults: bool = False) -> dict:
@@ -192,12 +198,10 @@ def _still_there(ctx: Context, made: dict) -> Context:
 
     if (ctx.experiment_dir / EXPERIMENT).is_file():
         return ctx
-    eid, folder, entry, new = Catalog(ctx.root).ensure(ctx.cfg, ctx.identity)
+    ctx, now = _at(ctx, Catalog(ctx.root).ensure(ctx.cfg, ctx.identity))
     made.clear()
-    if new:
-        made[eid] = dict(entry)
-    return replace(ctx, experiment_dir=folder, experiment_id=eid,
-                   recorded_caches=set(entry.get("caches", {}).values()))
+    made.update(now)
+    return ctx
 
 
 #: the kernel each integrating stage waits for, of those a first run compiles ahead (``pipeline.compile``)
