@@ -170,9 +170,20 @@ def _receptance_kernel(kk, m, bb, p, omega, out):
 
 
 def modes(structure, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Undamped natural frequencies |lambda|/2pi (Hz) and damping ratios (1) of the
+    """Undamped natural frequencies (Hz) and damping ratios (1) of the
     linearization with joint stiffnesses ``k`` (..., J), sorted by frequency,
-    from the state-space eigenproblem."""
+    from the state-space eigenproblem.
+
+    A mode is a pair of eigenvalues (la, lb) of the state matrix, with
+    la lb = wn^2 and la + lb = -2 zeta wn: a conjugate pair for an
+    underdamped mode (wn = |la|), two real ones for an overdamped mode (wn =
+    sqrt(la lb), zeta > 1). Real eigenvalues are paired by their mode shapes
+    (the configuration part of the eigenvectors, most nearly parallel first:
+    under proportional damping the two eigenvalues of a mode share its shape
+    exactly); taking one of them alone gave an overdamped mode zeta = 1 and
+    wn = |la|, which could be far below the band the lobes check. Whatever
+    the pairing, the product of the wn^2 is det(M^-1 K) and the sum of the
+    2 zeta wn is trace(M^-1 B)."""
     k = np.asarray(k, dtype=float)
     kk = assemble(structure, k)
     m_inv = np.linalg.inv(np.asarray(structure.mass_matrix, dtype=float))
@@ -183,12 +194,43 @@ def modes(structure, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     state[..., :n, n:] = np.eye(n)
     state[..., n:, :n] = -m_inv @ kk
     state[..., n:, n:] = -m_inv @ bb
+    state = state.reshape((-1, 2 * n, 2 * n))
     lam = np.linalg.eigvals(state)
+    real = np.flatnonzero((lam.imag == 0.0).any(axis=-1))  # an overdamped mode: those rows one by one (rare)
     lam = np.where(lam.imag >= 0, lam, np.conj(lam))
     lam = np.sort_complex(lam)[..., ::2]  # each conjugate pair once
     wn = np.abs(lam)
     zeta = -lam.real / wn
+    if real.size:
+        lam_r, vec = np.linalg.eig(state[real])
+        for r, row in enumerate(real):
+            wn[row], zeta[row] = _paired(lam_r[r], vec[r, :n])
     order = np.argsort(wn, axis=-1)
-    wn = np.take_along_axis(wn, order, -1)
-    zeta = np.take_along_axis(zeta, order, -1)
+    wn = np.take_along_axis(wn, order, -1).reshape(shape + (n,))
+    zeta = np.take_along_axis(zeta, order, -1).reshape(shape + (n,))
     return wn / (2 * np.pi), zeta
+
+
+def _paired(lam: np.ndarray, shapes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(wn rad/s, zeta) of the modes of one state matrix's eigenvalues ``lam``
+    (2n,) with the configuration parts ``shapes`` (n, 2n) of its eigenvectors:
+    each conjugate pair once (wn = |la|, as for the rows without real
+    eigenvalues), the real eigenvalues paired by their shapes."""
+    real = np.flatnonzero(lam.imag == 0.0)
+    upper = np.flatnonzero(lam.imag > 0.0)
+    wn = [abs(lam[i]) for i in upper]
+    zeta = [-lam[i].real / abs(lam[i]) for i in upper]
+    if real.size:
+        v = shapes[:, real].real
+        v = v / np.linalg.norm(v, axis=0)
+        left = list(range(real.size))
+        cos = np.abs(v.T @ v)
+        while len(left) >= 2:  # the most nearly parallel shapes of the eigenvalues left
+            sub = cos[np.ix_(left, left)] - 2.0 * np.eye(len(left))
+            a, b = np.unravel_index(np.argmax(sub), sub.shape)
+            ia, ib = left[a], left[b]
+            la, lb = lam[real[ia]].real, lam[real[ib]].real
+            wn.append(np.sqrt(la * lb))
+            zeta.append(-(la + lb) / (2.0 * wn[-1]))
+            left = [i for i in left if i not in (ia, ib)]
+    return np.array(wn), np.array(zeta)

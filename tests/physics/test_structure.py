@@ -72,3 +72,35 @@ def test_loaded_modes_match_spec(slide, hertz):
     f = 20 + 0.125 * np.arange(4641)
     b_min = unconditional_limit(0.5 * receptance(slide, sol.stiffness[0, 3], 2 * np.pi * f), 3500e6)
     assert b_min * 1e3 == pytest.approx(0.588, abs=5e-4)
+
+
+@pytest.mark.parametrize("alpha", [0.004, 0.012])
+def test_overdamped_modes_against_proportional_damping(slide, alpha):
+    """Joint dampers b = alpha k make B = alpha K (proportional damping): the
+    modes keep the undamped shapes and frequencies w_i, and zeta_i = alpha w_i / 2
+    exactly. alpha = 0.004 s leaves mode 1 underdamped and makes mode 2
+    overdamped (one conjugate pair and two real eigenvalues); 0.012 s makes
+    both overdamped (four real eigenvalues, paired by their shapes). Before,
+    one real eigenvalue alone stood for an overdamped mode (zeta = 1)."""
+    k = np.array([5.1e7, 4.4e7])
+    damped = Slide(slide.mass, slide.inertia, slide.l1, slide.l2, slide.l3, alpha * k[0], alpha * k[1])
+    w = np.sqrt(eigh(damped.stiffness_matrix(k), damped.mass_matrix, eigvals_only=True))
+    fn, zeta = modes(damped, k)
+    np.testing.assert_allclose(fn, w / (2 * np.pi), rtol=1e-9)
+    np.testing.assert_allclose(zeta, alpha * w / 2, rtol=1e-9)
+    assert (zeta > 1).sum() == (1 if alpha < 0.01 else 2)
+
+
+def test_mode_invariants_with_nonproportional_overdamping(slide):
+    """Whatever the pairing: prod wn^2 = det(M^-1 K), sum 2 zeta wn = trace(M^-1 B)."""
+    k = np.array([[5.1e7, 4.4e7], [3e7, 6e7]])
+    heavy = Slide(slide.mass, slide.inertia, slide.l1, slide.l2, slide.l3, 9e5, 2e5)
+    fn, zeta = modes(heavy, k)
+    assert fn.shape == zeta.shape == (2, 2)
+    wn = 2 * np.pi * fn
+    m_inv = np.linalg.inv(heavy.mass_matrix)
+    for r in range(2):
+        np.testing.assert_allclose(np.prod(wn[r] ** 2), np.linalg.det(m_inv @ heavy.stiffness_matrix(k[r])),
+                                   rtol=1e-9)
+        np.testing.assert_allclose(np.sum(2 * zeta[r] * wn[r]), np.trace(m_inv @ heavy.damping_matrix), rtol=1e-9)
+    assert (zeta > 1).any()
