@@ -36,26 +36,38 @@ class ConfigError(ValueError):
     """A configuration value outside what is allowed (names the key)."""
 
 
+def with_units(units: str, default: Any = MISSING, *, factory=None):
+    """A schema field with the units of its key: the one place they are declared
+    (``key_units`` and ``schema_units`` read them; listings, stacked datasets and
+    studies label their coordinates with them). A group's field (a range's
+    ``start``, ``stop``, ``step``) gives its units to the group's keys. A
+    dimensionless number says ``"1"``."""
+    meta = {"units": units}
+    return field(default_factory=factory, metadata=meta) if factory is not None else field(default=default,
+                                                                                           metadata=meta)
+
+
 @dataclass
 class StructureConf:
-    mass: float = MISSING  # kg
-    inertia: float = MISSING  # kg m^2
-    l1: float = MISSING  # mm, guideway 1 at -l1
-    l2: float = MISSING  # mm, guideway 2 at +l2
-    l3: float = MISSING  # mm, tool at +l3
-    b1: float = MISSING  # N s/m
-    b2: float = MISSING  # N s/m
+    mass: float = with_units("kg")
+    inertia: float = with_units("kg m^2")
+    l1: float = with_units("mm")  # guideway 1 at -l1
+    l2: float = with_units("mm")  # guideway 2 at +l2
+    l3: float = with_units("mm")  # tool at +l3
+    b1: float = with_units("N s/m")
+    b2: float = with_units("N s/m")
 
 
 @dataclass
 class CuttingConf:
-    ks: float = MISSING  # MPa
-    angle: float = MISSING  # deg
-    workpiece_diameter: float = MISSING  # mm, for the cutting speed v_c = pi D n of the removal rate
+    ks: float = with_units("MPa")
+    angle: float = with_units("deg")
+    workpiece_diameter: float = with_units("mm")  # for the cutting speed v_c = pi D n of the removal rate
 
 
 @dataclass
 class RangeConf:
+    """start..stop in steps of step, in the units of the field that holds the range."""
     start: float = MISSING
     stop: float = MISSING
     step: float = MISSING
@@ -63,76 +75,76 @@ class RangeConf:
 
 @dataclass
 class GridConf:
-    spindle_speed: RangeConf = field(default_factory=RangeConf)  # rpm
-    chip_width: RangeConf = field(default_factory=RangeConf)  # mm
+    spindle_speed: RangeConf = with_units("rpm", factory=RangeConf)
+    chip_width: RangeConf = with_units("mm", factory=RangeConf)
 
 
 @dataclass
 class LobesConf:
-    f_min: float = MISSING  # Hz
-    f_max: float = MISSING  # Hz
-    df: float = MISSING  # Hz
-    load_step: float = MISSING  # N
+    f_min: float = with_units("Hz")
+    f_max: float = with_units("Hz")
+    df: float = with_units("Hz")
+    load_step: float = with_units("N")
 
 
 @dataclass
 class SlopConf:
-    baseline_load: float = MISSING  # N
+    baseline_load: float = with_units("N")
 
 
 @dataclass
 class FiguresConf:
-    feeds: list[float] = field(default_factory=list)  # mm/rev, Fig. 17
-    fig5_load: float = MISSING  # N
-    fig10_chip_widths: list[float] = field(default_factory=list)  # mm
-    wide_speed: RangeConf = field(default_factory=RangeConf)  # rpm, Fig. 18
-    dpi: int = MISSING
+    feeds: list[float] = with_units("mm/rev", factory=list)  # Fig. 17
+    fig5_load: float = with_units("N")
+    fig10_chip_widths: list[float] = with_units("mm", factory=list)
+    wide_speed: RangeConf = with_units("rpm", factory=RangeConf)  # Fig. 18
+    dpi: int = with_units("1/in")  # dots per inch of the PNG files
 
 
 @dataclass
 class TimeDomainConf:
-    dt: float = MISSING  # s
-    groove_depth: float = MISSING  # mm
-    spindle_speed: RangeConf = field(default_factory=RangeConf)  # rpm
-    chip_width: RangeConf = field(default_factory=RangeConf)  # mm
-    chunk: int = MISSING  # cuts per task along chip_width x spindle_speed block edge
-    r1: float = MISSING
-    r0: float = MISSING
+    dt: float = with_units("s")
+    groove_depth: float = with_units("mm")
+    spindle_speed: RangeConf = with_units("rpm", factory=RangeConf)
+    chip_width: RangeConf = with_units("mm", factory=RangeConf)
+    chunk: int = with_units("1")  # cuts per task along chip_width x spindle_speed block edge
+    r1: float = with_units("1")  # unstable when A_end > r1 A_first ...
+    r0: float = with_units("1")  # ... or when A_end > A_prev and A_end > r0 A_first
     start: str = MISSING  # step | static
-    kick: float = MISSING  # um, tool displacement added to the static start
+    kick: float = with_units("um")  # tool displacement added to the static start
     early_stop: bool = False  # stop a cut once its verdict can no longer change
 
 
 @dataclass
 class RobustConf:
-    revolutions: Optional[float] = None  # per start; null: groove_depth / feed, as the sweep
-    max_perturbation: float = MISSING  # largest waviness amplitude, in feeds per revolution
-    precision: float = MISSING  # relative precision of the critical perturbation
-    rho: float = MISSING  # sustained chatter: A_end >= rho A_0 ...
-    delta: float = MISSING  # ... and A_end >= (1 - delta) A_prev
-    refine_band: float = MISSING  # a growth verdict within this factor of its threshold is rerun ...
-    refine_band_sustained: float = MISSING  # ... a sustained-chatter verdict within this factor ...
-    refine_revolutions: float = MISSING  # ... with this many revolutions (when the start had fewer)
-    width_margin: float = MISSING  # a recommended cut keeps zone 0 with this much more chip width
-    speed_margin: float = MISSING  # ... and this drift of the spindle speed (relative, +-)
+    revolutions: Optional[float] = with_units("1", None)  # per start; null: groove_depth / feed, as the sweep
+    max_perturbation: float = with_units("1")  # largest waviness amplitude, in feeds per revolution (a / h)
+    precision: float = with_units("1")  # relative precision of the critical perturbation
+    rho: float = with_units("1")  # sustained chatter: A_end >= rho A_0 ...
+    delta: float = with_units("1")  # ... and A_end >= (1 - delta) A_prev
+    refine_band: float = with_units("1")  # a growth verdict within this factor of its threshold is rerun ...
+    refine_band_sustained: float = with_units("1")  # ... a sustained-chatter verdict within this factor ...
+    refine_revolutions: float = with_units("1")  # ... with this many revolutions (when the start had fewer)
+    width_margin: float = with_units("1")  # a recommended cut keeps zone 0 with this much more chip width
+    speed_margin: float = with_units("1")  # ... and this drift of the spindle speed (relative, +-)
     reuse_sweep: bool = True  # the step start's verdict from the sweep store where it exists
 
 
 @dataclass
 class ImpactConf:
-    peak_forces: list[float] = field(default_factory=list)  # N, one per pulse
-    durations: list[float] = field(default_factory=list)  # ms, one per pulse
-    dt: float = MISSING  # s
-    length: float = MISSING  # s, record length (the response must decay within it)
-    f_max: float = MISSING  # Hz, highest frequency stored
+    peak_forces: list[float] = with_units("N", factory=list)  # one per pulse
+    durations: list[float] = with_units("ms", factory=list)  # one per pulse
+    dt: float = with_units("s")
+    length: float = with_units("s")  # record length (the response must decay within it)
+    f_max: float = with_units("Hz")  # highest frequency stored
 
 
 @dataclass
 class ClusterConf:
-    n_workers: int = MISSING
+    n_workers: int = with_units("1")
     processes: bool = False  # local workers as processes (else threads of this process)
     address: Optional[str] = None
-    connect_timeout: float = 5.0  # s, to reach cluster.address before giving up
+    connect_timeout: float = with_units("s", 5.0)  # to reach cluster.address before giving up
 
 
 @dataclass
@@ -142,9 +154,9 @@ class StoreConf:
 
 @dataclass
 class LimitsConf:
-    memory_gib: float = MISSING  # largest array a stage may allocate
-    hours: float = MISSING  # estimated wall time of the run
-    announce_s: float = MISSING  # say what a run expects when it will take longer than this
+    memory_gib: float = with_units("GiB")  # largest array a stage may allocate
+    hours: float = with_units("h")  # estimated wall time of the run
+    announce_s: float = with_units("s")  # say what a run expects when it will take longer than this
 
 
 @dataclass
@@ -153,19 +165,19 @@ class StudyConf:
     name: str = "none"  # the dataset: <experiment>/studies/<name>.zarr
     kind: str = "none"  # none | grid | montecarlo
     parameters: Any = field(default_factory=dict)  # {group: {key: definition}}: the varied configuration keys
-    samples: int = 0  # montecarlo: samples (with sensitivity: the base N of Saltelli's design)
-    seed: int = 0  # montecarlo: seed of the sampling
+    samples: int = with_units("1", 0)  # montecarlo: samples (with sensitivity: the base N of Saltelli's design)
+    seed: int = with_units("1", 0)  # montecarlo: seed of the sampling
     sampling: str = "lhs"  # montecarlo: random | lhs | sobol
     sensitivity: bool = False  # montecarlo: Sobol indices (SALib, Saltelli's design)
-    confidence: float = 0.95  # montecarlo: the recommended cut is stable with at least this probability
+    confidence: float = with_units("1", 0.95)  # montecarlo: the recommended cut is stable with this probability
     interval: str = "wilson"  # montecarlo: wilson | clopper-pearson, the 95 % interval of probability_stable
-    cut_chip_width: Optional[float] = None  # mm, montecarlo: the cut whose probability is reported (None: ...
-    cut_spindle_speed: Optional[float] = None  # rpm, ... the base configuration's most productive stable cut)
+    cut_chip_width: Optional[float] = with_units("mm", None)  # montecarlo: the cut whose probability is ...
+    cut_spindle_speed: Optional[float] = with_units("rpm", None)  # ... reported (None: the base's best stable cut)
 
 
 @dataclass
 class Config:
-    feed: float = MISSING  # mm/rev
+    feed: float = with_units("mm/rev")
     stage: str = "all"
     alone: bool = False  # run only `stage` (as DVC does); refuse when its inputs are missing
     store: StoreConf = field(default_factory=StoreConf)
@@ -182,6 +194,13 @@ class Config:
     cluster: ClusterConf = field(default_factory=ClusterConf)
     limits: LimitsConf = field(default_factory=LimitsConf)
     study: StudyConf = field(default_factory=StudyConf)
+
+
+#: units of the keys of the joint laws shipped in ``pipeline.physics.joints``: their ``Config``
+#: schemas live there and carry the units only as comments, so they are declared here, once. A law's
+#: own field metadata comes first (``with_units`` on its Config's fields: a law defined elsewhere, as
+#: tests/test_house.py's cubic spring, declares its keys' units there)
+JOINT_LAW_UNITS = {"hertz": {"k": "N/m^1.5", "preload": "N"}, "linear": {"stiffness": "N/m"}}
 
 
 def register() -> None:
@@ -481,6 +500,103 @@ def _expected_type(key: str, law: str) -> str | None:
             hint = hints[part]
         dc = hint if is_dataclass(hint) else None
     return words(hint)
+
+
+def _is_numeric(hint) -> bool:
+    """A number, an optional number or a list of numbers (not a flag: bool is no number here)."""
+    import typing
+
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    if typing.get_origin(hint) is typing.Union:
+        return len(args) == 1 and _is_numeric(args[0])
+    if typing.get_origin(hint) in (list, typing.List):
+        return bool(args) and _is_numeric(args[0])
+    return hint in (int, float)
+
+
+def _law_units(law: str) -> dict[str, str]:
+    """{key: units} of the numeric keys of joint law ``law`` (without ``joint.``): its Config's
+    field metadata first, then ``JOINT_LAW_UNITS``; a numeric key declared in neither is absent."""
+    import typing
+
+    from .physics.joints import LAWS
+
+    cls = LAWS[law].Config
+    hints, shipped = typing.get_type_hints(cls), JOINT_LAW_UNITS.get(law, {})
+    return {f.name: f.metadata.get("units", shipped.get(f.name)) for f in fields(cls)
+            if _is_numeric(hints[f.name]) and f.metadata.get("units", shipped.get(f.name)) is not None}
+
+
+def schema_units(law: str | None = None) -> dict[str, str]:
+    """{dotted key: units} of every numeric key of the schema, derived from its fields
+    (``with_units``): the one registry of units, read by listings, stacked datasets and
+    studies. ``joint.*``: the keys of ``law`` (None: of every registered law)."""
+    import typing
+
+    from .physics.joints import LAWS
+
+    out = {}
+
+    def walk(dc, prefix, inherited):
+        hints = typing.get_type_hints(dc)
+        for f in fields(dc):
+            units = f.metadata.get("units", inherited)
+            if is_dataclass(hints[f.name]):
+                walk(hints[f.name], f"{prefix}{f.name}.", units)
+            elif _is_numeric(hints[f.name]) and units is not None:
+                out[f"{prefix}{f.name}"] = units
+
+    walk(Config, "", None)
+    for name in ([law] if law is not None else sorted(LAWS)):
+        if name in LAWS:
+            out.update({f"joint.{k}": u for k, u in _law_units(name).items()})
+    return out
+
+
+def key_units(key: str, law: str | None = None) -> str:
+    """The units of configuration key ``key`` (dotted) as the schema declares them
+    (``schema_units``); ``joint.*`` those of ``law`` (None: every registered law
+    having the key, which must agree). A flag or a name (bool, text) is ``"1"``.
+    A key that is not in the schema, or a numeric one whose units are not declared,
+    is refused (``ConfigError`` naming it), never labelled "1" by default."""
+    import typing
+
+    from .physics.joints import LAWS
+
+    parts = key.split(".")
+    if parts[0] == "joint" and len(parts) == 2:
+        laws = [n for n in ([law] if law is not None else sorted(LAWS)) if n in LAWS]
+        held = {n: typing.get_type_hints(LAWS[n].Config)[parts[1]] for n in laws
+                if parts[1] in {f.name for f in fields(LAWS[n].Config)}}
+        if not held:
+            raise ConfigError(f"{key}: not a key of joint={law or '|'.join(sorted(LAWS))}")
+        if not any(_is_numeric(h) for h in held.values()):
+            return "1"
+        declared = {n: _law_units(n).get(parts[1]) for n, h in held.items() if _is_numeric(h)}
+        if None in declared.values():
+            raise ConfigError(f"{key}: a numeric key of joint={'|'.join(n for n, u in declared.items() if u is None)} "
+                              "whose units are not declared (with_units on the law's Config field, or "
+                              "pipeline.config.JOINT_LAW_UNITS)")
+        if len(set(declared.values())) > 1:
+            raise ConfigError(f"{key}: its units differ between the joint laws ("
+                              + ", ".join(f"{n}: {u}" for n, u in declared.items()) + "); name the law")
+        return next(iter(declared.values()))
+    units = schema_units(law)
+    if key in units:
+        return units[key]
+    dc, hint = Config, None
+    for part in parts:
+        hints = typing.get_type_hints(dc) if dc is not None else {}
+        if part not in hints:
+            raise ConfigError(f"{key}: not a configuration key")
+        hint = hints[part]
+        dc = hint if is_dataclass(hint) else None
+    if dc is not None:
+        raise ConfigError(f"{key}: a group, not a key (its keys: {', '.join(f.name for f in fields(dc))})")
+    if _is_numeric(hint):
+        raise ConfigError(f"{key}: a numeric key whose units the schema does not declare (with_units, "
+                          "pipeline/config.py)")
+    return "1"
 
 
 def _flat_keys(tree: dict, prefix="") -> list[str]:
@@ -911,15 +1027,3 @@ def compose(overrides=()) -> DictConfig:
     finally:
         GlobalHydra.instance().clear()
         GlobalHydra.instance().initialize(app)
-
-
-#: units of the configuration keys users vary (listings, stacked datasets, studies)
-UNITS = {
-    "feed": "mm/rev", "structure.mass": "kg", "structure.inertia": "kg m^2", "structure.l1": "mm",
-    "structure.l2": "mm", "structure.l3": "mm", "structure.b1": "N s/m", "structure.b2": "N s/m",
-    "joint.k": "N/m^1.5", "joint.preload": "N", "joint.stiffness": "N/m", "cutting.ks": "MPa",
-    "cutting.angle": "deg", "cutting.workpiece_diameter": "mm", "lobes.f_min": "Hz", "lobes.f_max": "Hz",
-    "lobes.df": "Hz", "lobes.load_step": "N", "slop.baseline_load": "N", "timedomain.dt": "s",
-    "timedomain.groove_depth": "mm", "timedomain.r1": "1", "timedomain.r0": "1", "timedomain.kick": "um",
-    "impact.dt": "s", "impact.length": "s", "impact.f_max": "Hz",
-}

@@ -53,7 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from . import store
-from .config import FEED_RANGE, ConfigError, UNITS, feed_label
+from .config import FEED_RANGE, ConfigError, feed_label, key_units
 
 CATALOG = "catalog.json"
 EXPERIMENT = "experiment.json"
@@ -908,7 +908,9 @@ def stack(name: str, along: str, feed: float | None = None, root=None, variables
     coord = along.split(".")[-1]
     parts = [ds.expand_dims({coord: [value]}) for ds, (value, _) in zip(parts, members)]
     out = xr.concat(parts, dim=coord, combine_attrs="drop_conflicts", join="exact")
-    out[coord].attrs.update({"units": UNITS.get(along, "1"), "long_name": f"configuration key {along}"})
+    law = members[0][1]["params"].get("joint.law")  # one law: experiments that differ in it are refused above
+    out[coord].attrs.update({"units": key_units(along, law=law if along.startswith("joint.") else None),
+                             "long_name": f"configuration key {along}"})
     return out
 
 

@@ -365,7 +365,7 @@ def _distribution_param(cfg, key, spec, name, units, base) -> Param:
 def parameters(cfg) -> list[Param]:
     """The varied keys of ``cfg.study`` with their values or distributions (checked,
     in the units of conf/); refuses naming the key."""
-    from .config import UNITS
+    from .config import key_units
 
     defs = _definitions(cfg)
     k = kind(cfg)
@@ -379,7 +379,7 @@ def parameters(cfg) -> list[Param]:
         base = _key_value(cfg, key)
         if k == "grid":
             _depends_check(key)
-        units = UNITS.get(key, "1")
+        units = key_units(key, law=str(cfg.joint.law))  # the schema's (refused when it declares none)
         make = _grid_param if k == "grid" else _distribution_param
         out.append(make(cfg, key, spec, names[key], units, base))
     if k == "grid" and len(out) > 2:

@@ -544,3 +544,79 @@ def test_a_multirun_jobs_closing_line_separates_its_summary_from_its_timing():
     assert closing_line(lines) == ("SLOP vs time domain at feed 0.04 mm/rev: agree 97.8%, median |frequency error| "
                                    "5.1 Hz; all in 8.67 s (experiment 2162beb8993c, data)")
     assert closing_line(lines[2:]) == "all in 8.67 s (experiment 2162beb8993c, data)"
+
+
+# --------------------------------------------------------------------------- units of the keys
+def _numeric_leaves(dc, prefix="", group_units=None):
+    """(dotted key, units its field or its group's field declares, or None) of every numeric
+    leaf of a schema dataclass, walked here from the fields themselves (not by pipeline.config)."""
+    import dataclasses
+    import typing
+
+    def numeric(h):
+        args = [a for a in typing.get_args(h) if a is not type(None)]
+        if typing.get_origin(h) in (typing.Union, list):
+            return len(args) == 1 and numeric(args[0])
+        return h in (int, float)
+
+    hints = typing.get_type_hints(dc)
+    for f in dataclasses.fields(dc):
+        units = f.metadata.get("units", group_units)
+        if dataclasses.is_dataclass(hints[f.name]):
+            yield from _numeric_leaves(hints[f.name], f"{prefix}{f.name}.", units)
+        elif numeric(hints[f.name]):
+            yield f"{prefix}{f.name}", units
+
+
+def test_every_numeric_key_of_the_schema_declares_its_units():
+    """The units of a key live on its schema field, once: a numeric key without them was labelled "1"
+    wherever it was shown (UNITS.get(key, "1"): a study over timedomain.spindle_speed.step, a stack over
+    robust.max_perturbation or grid.spindle_speed.step); every one declares them, "1" when dimensionless,
+    and the lookup everything uses gives exactly the field's."""
+    from pipeline.config import Config, key_units, schema_units
+    from pipeline.physics.joints import LAWS
+
+    leaves = dict(_numeric_leaves(Config))
+    assert {"feed", "grid.spindle_speed.step", "timedomain.chip_width.start", "robust.max_perturbation",
+            "impact.peak_forces", "cluster.n_workers", "limits.hours", "study.cut_spindle_speed"} <= set(leaves)
+    undeclared = sorted(k for k, u in leaves.items() if not u)
+    assert not undeclared, f"numeric keys without units on their schema field (with_units): {undeclared}"
+    assert {k: key_units(k) for k in leaves} == leaves
+    assert {k: u for k, u in schema_units().items() if not k.startswith("joint.")} == leaves
+    for law, cls in LAWS.items():  # each law's numeric keys too (the laws of pipeline.physics.joints, a test's)
+        for name, _ in _numeric_leaves(cls.Config):
+            assert key_units(f"joint.{name}", law), f"joint={law}: joint.{name} has no units"
+    assert key_units("joint.preload", "hertz") == "N" and key_units("joint.stiffness", "linear") == "N/m"
+    assert key_units("grid.spindle_speed.step") == "rpm" and key_units("timedomain.chip_width.stop") == "mm"
+    assert key_units("timedomain.start") == "1" and key_units("joint.mirror", "tabulated") == "1"  # a name, a flag
+
+
+def test_a_key_without_units_is_refused_not_labelled_dimensionless():
+    """A numeric key whose units nobody declared is named, not given "1"."""
+    from dataclasses import dataclass
+
+    from pipeline import config
+    from pipeline.physics.joints import LAWS, LinearJoint
+
+    with pytest.raises(ConfigError, match=r"grid\.spindle_speed: a group, not a key"):
+        config.key_units("grid.spindle_speed")
+    with pytest.raises(ConfigError, match=r"cutting\.kss: not a configuration key"):
+        config.key_units("cutting.kss")
+
+    @dataclass(frozen=True)
+    class Undeclared(LinearJoint):
+        name = "undeclared_units_test"
+
+        @dataclass
+        class Config:
+            law: str = "undeclared_units_test"
+            stiffness: float = 1e7  # N/m, as a comment only
+
+    try:
+        with pytest.raises(ConfigError, match=r"joint\.stiffness: a numeric key of joint=undeclared_units_test "
+                                              r"whose units are not declared"):
+            config.key_units("joint.stiffness", "undeclared_units_test")
+        with pytest.raises(ConfigError, match="joint=undeclared_units_test"):  # any law's: refused, not a guess
+            config.key_units("joint.stiffness")
+    finally:
+        LAWS.pop("undeclared_units_test", None)

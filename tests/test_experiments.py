@@ -126,6 +126,20 @@ def test_found_by_parameters_listed_and_stacked(tmp_path):
     assert listing.returncode == 0 and "2 experiments" in listing.stdout and "cutting.ks=2000" in listing.stdout
 
 
+def test_a_stack_over_a_key_of_another_stage_has_that_keys_units(tmp_path):
+    """The units of the stacked coordinate are its key's, from the schema: timedomain.spindle_speed.step
+    (an identity key the SLOP maps do not depend on) was labelled "1" (UNITS.get(key, "1")), as were
+    grid.*, robust.* and impact.*; it is in rpm."""
+    root = tmp_path / "data"
+    quick = [q for q in QUICK if not q.startswith("timedomain.spindle_speed")]
+    for step in (750, 1000):
+        quiet(make_cfg(f"store.root={root}", *quick, "stage=slop", f"timedomain.spindle_speed.step={step}"))
+    stacked = pipeline.stack("slop", along="timedomain.spindle_speed.step", feed=0.04, root=root)
+    assert list(stacked.step.values) == [750.0, 1000.0]
+    assert stacked.step.attrs == {"units": "rpm", "long_name": "configuration key timedomain.spindle_speed.step"}
+    np.testing.assert_array_equal(stacked.b_crit.sel(step=750).values, stacked.b_crit.sel(step=1000).values)
+
+
 def test_stack_refuses_experiments_on_different_grids(tmp_path):
     """Two spindle-speed steps are two grids: stacked as they were, xarray's outer join had filled the speeds
     one lacks with NaN (b_crit NaN reads "no unstable chip width", ``stable`` became floats): refused, naming

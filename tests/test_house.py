@@ -14,6 +14,7 @@ from typing import ClassVar
 import numpy as np
 import pytest
 
+from pipeline.config import with_units
 from pipeline.physics.joints import JointLaw, LinearJoint
 from pipeline.physics.kernel_laws import PPOLY
 from pipeline.physics.structure import Slide, integrable, receptance
@@ -180,8 +181,8 @@ class CubicJoint(JointLaw):
     @dataclass
     class Config:
         law: str = "cubic"
-        k1: float = 5.995083e7  # N/m
-        k3: float = 0.0  # N/m^3
+        k1: float = with_units("N/m", 5.995083e7)  # a law's keys declare their units (studies, stacks)
+        k3: float = with_units("N/m^3", 0.0)
 
     k1: float
     k3: float

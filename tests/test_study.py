@@ -296,6 +296,18 @@ def test_bad_study_input_is_refused_before_any_work_naming_the_key(tmp_path, fie
     assert not root.exists()
 
 
+def test_a_study_coordinate_has_the_units_its_key_declares():
+    """A varied key's coordinate takes its units from the schema: timedomain.spindle_speed.step was stored
+    with units "1" (UNITS.get(key, "1")); it is in rpm."""
+    cfg = with_study(make_cfg("stage=study", "study=uncertainty"), parameters={
+        "timedomain.spindle_speed.step": {"dist": "uniform", "low": 20.0, "high": 40.0},
+        "joint": {"preload": {"dist": "uniform", "relative": True, "low": 0.8, "high": 1.2}}})
+    step, preload = study.parameters(cfg)
+    assert (step.units, preload.units) == ("rpm", "N")
+    ds = study.template(study.design(cfg, [step, preload]), np.array([1.0, 2.0]), np.array([3000.0, 4000.0]), 0.04)
+    assert ds["step"].attrs["units"] == "rpm" and ds["preload"].attrs["units"] == "N"
+
+
 def test_a_study_needs_a_definition_and_other_runs_are_unaffected(tmp_path):
     root = tmp_path / "data"
     with pytest.raises(ConfigError, match="stage=study: choose a study with study=NAME"):
