@@ -67,6 +67,10 @@ DOMAIN = {
 #: names a parameter's coordinate may not take
 RESERVED = {"chip_width", "spindle_speed", "sample", "quantile", "parameter", "feed"}
 QUANTILES = (0.05, 0.5, 0.95)
+#: a truncation (normal, lognormal) more than this many standard deviations of the sampled normal
+#: variable (x for a normal, ln x for a lognormal) from its centre keeps (almost) no probability
+#: (P(Z > 30) = 5e-198): every sample would sit at the truncation's edge, or be inf or NaN
+TRUNCATION_SD = 30.0
 #: seconds of work a task should hold (points are batched up to it)
 TASK_S = 4.0
 #: TEST-ONLY hook: seconds each task sleeps (to test a study killed while it runs). Never set it outside tests.
@@ -124,10 +128,19 @@ class Param:
             return np.clip(stats.truncnorm.ppf(u, a, b, self.loc, self.scale), self.low, self.high)
         # lognormal: ln X = ln(median) + sigma Z, truncated in Z
         mu = math.log(self.loc)
-        a = (math.log(self.low) - mu) / self.scale if self.low > 0 else -math.inf
-        b = (math.log(self.high) - mu) / self.scale if math.isfinite(self.high) else math.inf
+        a, b = self.z_bounds()
         z = stats.norm.ppf(u) if math.isinf(a) and math.isinf(b) else stats.truncnorm.ppf(u, a, b)
         return np.clip(np.exp(mu + self.scale * z), self.low, self.high)
+
+    def z_bounds(self) -> tuple[float, float]:
+        """The truncation low..high in standard deviations of the sampled normal variable Z from
+        its centre (normal: x = mean + sd Z; lognormal: ln x = ln(median) + sigma Z): where the
+        samples are drawn (``ppf``, truncated in Z). For scale > 0."""
+        if self.dist == "lognormal":
+            mu = math.log(self.loc)
+            return ((math.log(self.low) - mu) / self.scale if self.low > 0 else -math.inf,
+                    (math.log(self.high) - mu) / self.scale if math.isfinite(self.high) else math.inf)
+        return (self.low - self.loc) / self.scale, (self.high - self.loc) / self.scale
 
     def record(self) -> dict:
         """The resolved definition (absolute numbers) as it enters the study's key."""
@@ -347,9 +360,10 @@ def _distribution_param(cfg, key, spec, name, units, base) -> Param:
         sd = num("sd", nonnegative=True)
         if sd == 0 and not low <= mean <= high:
             raise _err(f"{where}: sd=0 puts every sample at the mean {mean:g}, outside low/high")
-        if sd > 0 and (low - mean > 30 * sd or mean - high > 30 * sd):
-            raise _err(f"{where}: low..high lies more than 30 sd from the mean: (almost) no probability is left")
-        return Param(key=key, name=name, units=units, base=base, dist=dist, loc=mean, scale=sd, low=low, high=high)
+        p = Param(key=key, name=name, units=units, base=base, dist=dist, loc=mean, scale=sd, low=low, high=high)
+        if sd > 0:
+            _truncation_check(p)
+        return p
     median = num("median", positive=True) if "median" in spec else base
     if median <= 0:
         raise _err(f"{where}: a lognormal distribution needs a median > 0 (the base value is {base:g})")
@@ -358,8 +372,42 @@ def _distribution_param(cfg, key, spec, name, units, base) -> Param:
         raise _err(f"{where}: high={high:g}: a lognormal distribution has only values > 0")
     if sigma == 0 and not low <= median <= high:
         raise _err(f"{where}: sigma=0 puts every sample at the median {median:g}, outside low/high")
-    return Param(key=key, name=name, units=units, base=base, dist=dist, loc=median, scale=sigma, low=low,
-                 high=high)
+    p = Param(key=key, name=name, units=units, base=base, dist=dist, loc=median, scale=sigma, low=low, high=high)
+    if sigma > 0:
+        _truncation_check(p)
+    return p
+
+
+def _truncation_check(p: Param) -> None:
+    """Refuse a truncation that keeps (almost) no probability: low..high more than
+    ``TRUNCATION_SD`` standard deviations of Z from the centre, where the samples are
+    drawn (``Param.z_bounds``; for a lognormal in ln space, not in x). Its samples
+    would all sit at the edge (a plausible value of a distribution not asked for),
+    or be inf or NaN."""
+    from scipy import stats
+
+    a, b = p.z_bounds()
+    if not (a > TRUNCATION_SD or b < -TRUNCATION_SD):
+        return
+    u = f" {p.units}" if p.units not in ("1", "") else ""
+    kept = float(stats.norm.sf(a) if a > TRUNCATION_SD else stats.norm.cdf(b))
+    side, edge, z = ("low", p.low, a) if a > TRUNCATION_SD else ("high", p.high, b)
+    if p.dist == "lognormal":
+        where = (f"ln({side}) lies {abs(z):.3g} sigma from ln(median) (median {p.loc:g}{u}, {side} {edge:g}{u}, "
+                 f"sigma {p.scale:g} of ln x)")
+        allowed = (f"low <= median exp({TRUNCATION_SD:g} sigma) = {p.loc * math.exp(min(TRUNCATION_SD * p.scale, 700)):.4g}"
+                   f"{u} and high >= median exp(-{TRUNCATION_SD:g} sigma) = "
+                   f"{p.loc * math.exp(-min(TRUNCATION_SD * p.scale, 700)):.4g}{u}")
+    else:
+        where = f"{side} {edge:g}{u} lies {abs(z):.3g} sd from the mean {p.loc:g}{u} (sd {p.scale:g}{u})"
+        allowed = (f"low <= mean + {TRUNCATION_SD:g} sd = {p.loc + TRUNCATION_SD * p.scale:.4g}{u} and "
+                   f"high >= mean - {TRUNCATION_SD:g} sd = {p.loc - TRUNCATION_SD * p.scale:.4g}{u}")
+    raise _err(f"{p.where}: {where}: the truncation keeps a probability of "
+               + (f"{kept:.2g}" if kept > 0 else "below 1e-300")
+               + f" of this {p.dist} distribution, so every sample would sit at its {side} edge (or be inf or NaN); "
+               f"allowed: low..high within {TRUNCATION_SD:g} "
+               + ("sigma of ln x from ln(median)" if p.dist == "lognormal" else "sd from the mean")
+               + f", {allowed} (or a larger {'sigma' if p.dist == 'lognormal' else 'sd'})")
 
 
 def parameters(cfg) -> list[Param]:

@@ -287,6 +287,21 @@ def test_a_killed_study_resumes_to_an_identical_dataset(tmp_path):
       "parameters": {"joint": {"preload": {"dist": "lognormal", "sigma": 0.2}}}}, r"study\.samples=10000000.*limits\."),
     ({"kind": "montecarlo", "samples": 10, "parameters": {"joint": {"preload": {"dist": "lognormal", "sigma": 9.0}}}},
      r"joint\.preload=.*is refused"),
+    # a truncation with (almost) no probability left, in ln space where the samples are drawn: every sample had
+    # sat at 200 N (a plausible preload of another distribution than the one given), or been inf
+    ({"kind": "montecarlo", "samples": 10,
+      "parameters": {"joint": {"preload": {"dist": "lognormal", "sigma": 0.01, "low": 200.0}}}},
+     r"study\.parameters\.joint\.preload: ln\(low\) lies 35\.7 sigma from ln\(median\) \(median 140 N, low 200 N, "
+     r"sigma 0\.01 of ln x\): the truncation keeps a probability of 6\.3e-279 .*allowed: low\.\.high within 30 sigma "
+     r"of ln x from ln\(median\), low <= median exp\(30 sigma\) = 189 N and high >= median exp\(-30 sigma\) = 103\.7 N"),
+    ({"kind": "montecarlo", "samples": 10, "parameters": {"joint": {"preload": {
+        "dist": "lognormal", "relative": True, "median": 1.0, "sigma": 0.01, "high": 0.7}}}},
+     r"joint\.preload: ln\(high\) lies 35\.7 sigma from ln\(median\) \(median 140 N, high 98 N"),
+    ({"kind": "montecarlo", "samples": 10,
+      "parameters": {"joint": {"preload": {"dist": "lognormal", "sigma": 1e-300, "low": 150.0}}}},
+     r"joint\.preload: ln\(low\) lies 6\.9e\+298 sigma .*keeps a probability of below 1e-300"),
+    ({"kind": "montecarlo", "samples": 10, "parameters": {"joint": {"preload": {"dist": "normal", "sd": 1.0, "low": 200.0}}}},
+     r"joint\.preload: low 200 N lies 60 sd from the mean 140 N .*low <= mean \+ 30 sd = 170 N"),
 ])
 def test_bad_study_input_is_refused_before_any_work_naming_the_key(tmp_path, fields, needle):
     root = tmp_path / "data"
@@ -306,6 +321,25 @@ def test_a_study_coordinate_has_the_units_its_key_declares():
     assert (step.units, preload.units) == ("rpm", "N")
     ds = study.template(study.design(cfg, [step, preload]), np.array([1.0, 2.0]), np.array([3000.0, 4000.0]), 0.04)
     assert ds["step"].attrs["units"] == "rpm" and ds["preload"].attrs["units"] == "N"
+
+
+def test_a_lognormal_truncation_is_judged_in_ln_space_where_it_is_drawn():
+    """The samples are ln x = ln(median) + sigma Z with Z truncated: 29 sigma of ln x is kept (every sample
+    finite, at or above low), and so is a heavy tail's low 31 standard deviations of x above the median
+    (5.9 sigma of ln x: P = 1.6e-9, a real truncation); 31 sigma of ln x is refused."""
+    def param(**spec):
+        cfg = with_study(make_cfg("stage=study", "study=uncertainty"),
+                         parameters={"joint": {"preload": {"dist": "lognormal", **spec}}})
+        return study.parameters(cfg)[0]
+
+    low = 140.0 * math.exp(0.29)
+    v = study.sample_values([param(sigma=0.01, low=low)], 64, 1, "lhs", False)
+    assert np.isfinite(v).all() and low <= v.min() and v.max() < 1.01 * low
+    low = 140.0 + 31 * 140.0 * math.sqrt(math.exp(0.25) * (math.exp(0.25) - 1))  # 2761 N
+    v = study.sample_values([param(sigma=0.5, low=low)], 64, 1, "lhs", False)
+    assert np.isfinite(v).all() and low <= v.min() and v.max() > 1.3 * low  # a tail, not a pile at its edge
+    with pytest.raises(ConfigError, match=r"ln\(low\) lies 31 sigma from ln\(median\)"):
+        param(sigma=0.01, low=140.0 * math.exp(0.31))
 
 
 def test_a_study_needs_a_definition_and_other_runs_are_unaffected(tmp_path):
