@@ -190,7 +190,11 @@ def _definitions(cfg) -> list[tuple[str, object]]:
         for k, v in node.items():
             here = (*path, str(k))
             key = ".".join(here)
-            if isinstance(v, dict) and not (set(v) & (set(GRID_FIELDS) | {"dist"})):
+            # a group of keys, or one key's definition: a definition's fields are numbers or lists, so a mapping
+            # under a field's name is a key of that name (timedomain: {spindle_speed: {step: {dist: ...}}} is
+            # timedomain.spindle_speed.step's distribution, not a range of timedomain.spindle_speed)
+            if isinstance(v, dict) and (not (set(v) & (set(GRID_FIELDS) | {"dist"}))
+                                        or any(isinstance(x, dict) for x in v.values())):
                 if not v:
                     raise _err(f"study.parameters.{key}: empty; give values or a distribution")
                 walk(v, here)

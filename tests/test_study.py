@@ -319,6 +319,10 @@ def test_a_study_coordinate_has_the_units_its_key_declares():
         "joint": {"preload": {"dist": "uniform", "relative": True, "low": 0.8, "high": 1.2}}})
     step, preload = study.parameters(cfg)
     assert (step.units, preload.units) == ("rpm", "N")
+    # nested by group as in conf/, a key named like a range's field (step) is that key, not a range of its group
+    nested = with_study(make_cfg("stage=study", "study=uncertainty"), parameters={
+        "timedomain": {"spindle_speed": {"step": {"dist": "uniform", "low": 20.0, "high": 40.0}}}})
+    assert study.parameters(nested) == [step]
     ds = study.template(study.design(cfg, [step, preload]), np.array([1.0, 2.0]), np.array([3000.0, 4000.0]), 0.04)
     assert ds["step"].attrs["units"] == "rpm" and ds["preload"].attrs["units"] == "N"
 
