@@ -196,13 +196,6 @@ class Config:
     study: StudyConf = field(default_factory=StudyConf)
 
 
-#: units of the keys of the joint laws shipped in ``pipeline.physics.joints``: their ``Config``
-#: schemas live there and carry the units only as comments, so they are declared here, once. A law's
-#: own field metadata comes first (``with_units`` on its Config's fields: a law defined elsewhere, as
-#: tests/test_house.py's cubic spring, declares its keys' units there)
-JOINT_LAW_UNITS = {"hertz": {"k": "N/m^1.5", "preload": "N"}, "linear": {"stiffness": "N/m"}}
-
-
 def register() -> None:
     """Register the schema with Hydra's ConfigStore: the whole configuration as
     ``config_schema``, each joint law's as ``joint/schema_<law>`` (its YAML file
@@ -515,16 +508,15 @@ def _is_numeric(hint) -> bool:
 
 
 def _law_units(law: str) -> dict[str, str]:
-    """{key: units} of the numeric keys of joint law ``law`` (without ``joint.``): its Config's
-    field metadata first, then ``JOINT_LAW_UNITS``; a numeric key declared in neither is absent."""
+    """{key: units} of the numeric keys of joint law ``law`` (without ``joint.``), from its
+    Config's field metadata (``field(metadata={"units": ...})``); a numeric key without is absent."""
     import typing
 
     from .physics.joints import LAWS
 
     cls = LAWS[law].Config
-    hints, shipped = typing.get_type_hints(cls), JOINT_LAW_UNITS.get(law, {})
-    return {f.name: f.metadata.get("units", shipped.get(f.name)) for f in fields(cls)
-            if _is_numeric(hints[f.name]) and f.metadata.get("units", shipped.get(f.name)) is not None}
+    hints = typing.get_type_hints(cls)
+    return {f.name: f.metadata["units"] for f in fields(cls) if _is_numeric(hints[f.name]) and "units" in f.metadata}
 
 
 def schema_units(law: str | None = None) -> dict[str, str]:
@@ -575,8 +567,8 @@ def key_units(key: str, law: str | None = None) -> str:
         declared = {n: _law_units(n).get(parts[1]) for n, h in held.items() if _is_numeric(h)}
         if None in declared.values():
             raise ConfigError(f"{key}: a numeric key of joint={'|'.join(n for n, u in declared.items() if u is None)} "
-                              "whose units are not declared (with_units on the law's Config field, or "
-                              "pipeline.config.JOINT_LAW_UNITS)")
+                              "whose units are not declared (field(metadata={'units': ...}) on the law's "
+                              "Config field)")
         if len(set(declared.values())) > 1:
             raise ConfigError(f"{key}: its units differ between the joint laws ("
                               + ", ".join(f"{n}: {u}" for n, u in declared.items()) + "); name the law")

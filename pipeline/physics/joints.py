@@ -124,7 +124,7 @@ class LinearJoint(JointLaw):
     @dataclass
     class Config:
         law: str = "linear"
-        stiffness: float = 5.995083e7  # N/m
+        stiffness: float = field(default=5.995083e7, metadata={"units": "N/m"})
 
     k: float  # N/m
     monotonic: bool = True
@@ -166,8 +166,8 @@ class HertzJoint(JointLaw):
     @dataclass
     class Config:
         law: str = "hertz"
-        k: float = 7.55e9  # N/m^1.5
-        preload: float = 140.0  # N
+        k: float = field(default=7.55e9, metadata={"units": "N/m^1.5"})
+        preload: float = field(default=140.0, metadata={"units": "N"})
 
     k: float  # N/m^1.5
     preload: float  # N
