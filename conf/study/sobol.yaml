@@ -15,7 +15,7 @@ parameters:         # the uncertain keys, as in uncertainty.yaml, with the cutti
     ks: {dist: normal, relative: true, mean: 1.0, sd: 0.05, low: 0.8, high: 1.2}   # Ks +-10 % (2 sd)
     angle: {dist: normal, mean: 30.0, sd: 1.5, low: 24.0, high: 36.0}   # deg, beta +-3 deg (2 sd)
   structure:        # the slide
-    b1: {dist: lognormal, relative: true, median: 1.0, sigma: 0.15}   # N s/m, damper 1 +-30 % (2 sd of ln)
-    b2: {dist: lognormal, relative: true, median: 1.0, sigma: 0.15}   # N s/m, damper 2 +-30 %
+    b1: {dist: lognormal, relative: true, median: 1.0, sigma: 0.15}   # N s/m, damper 1 within -26 % to +35 % (2 sd of ln, a factor exp(+-0.3))
+    b2: {dist: lognormal, relative: true, median: 1.0, sigma: 0.15}   # N s/m, damper 2 the same
   joint:            # the guideways
     preload: {dist: uniform, relative: true, low: 0.8, high: 1.2}   # N, preload +-20 %

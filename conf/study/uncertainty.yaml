@@ -13,7 +13,7 @@ cut_spindle_speed: null   # rpm, ... most productive stable cut (with its margin
 parameters:         # the uncertain keys, nested by group; relative: numbers are multiples of the base value
   cutting:          # the process (conf/cutting/grooving.yaml)
     ks: {dist: normal, relative: true, mean: 1.0, sd: 0.05, low: 0.8, high: 1.2}   # Ks known to +-10 % (2 sd), cut at +-20 %
-  structure:        # the slide: each damper known to about +-30 % (2 sd of ln), positive by construction
+  structure:        # the slide: each damper known to a factor exp(+-0.3) (2 sd of ln: -26 % to +35 %), positive by construction
     b1: {dist: lognormal, relative: true, median: 1.0, sigma: 0.15}   # N s/m, damper at guideway 1
     b2: {dist: lognormal, relative: true, median: 1.0, sigma: 0.15}   # N s/m, damper at guideway 2
   joint:            # the guideways
