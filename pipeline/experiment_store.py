@@ -894,6 +894,15 @@ def stack(name: str, along: str, feed: float | None = None, root=None, variables
         raise ValueError(f"the experiments with {describe(params) if params else 'any parameters'} also differ in "
                          f"{', '.join(varying)}: fix those too (e.g. **{{{varying[0]!r}: ...}})")
     values = [v for v, _ in members]
+    kinds = {"list" if isinstance(v, (list, tuple, dict)) else "null" if v is None else
+             "text" if isinstance(v, str) else "number" for v in values}
+    if "list" in kinds:
+        raise ValueError(f"along={along!r}: a list-valued key ({_text(values[0])}); a stack's coordinate holds one "
+                         f"number or name per experiment: stack along a scalar key, or load(...) each experiment")
+    if len(kinds) > 1:
+        raise ValueError(f"along={along!r}: the experiments hold {' and '.join(sorted(kinds))} values of it "
+                         f"({', '.join(sorted(map(_text, values)))}): a coordinate of one kind only; "
+                         "select them with the other parameters")
     if len(set(values)) != len(values):
         raise ValueError(f"several experiments have the same {along}; fix the parameters that tell them apart")
     members.sort(key=lambda m: m[0])

@@ -935,3 +935,14 @@ def test_a_run_killed_between_the_record_and_the_catalogue_keeps_its_folder(tmp_
     assert new and folder == root / rel
     records = [p for p in root.rglob("experiment.json") if json.loads(p.read_text())["id"] == eid]
     assert records == [root / rel / "experiment.json"]
+
+
+def test_stack_along_a_list_key_is_refused_naming_it(tmp_path):
+    """impact.peak_forces is a list per experiment: the stack failed with a TypeError (unhashable list);
+    refused naming the key."""
+    root = tmp_path / "data"
+    for peaks in ("[50,500]", "[100,1000]"):
+        quiet(make_cfg(f"store.root={root}", *QUICK, "stage=slop", f"impact.peak_forces={peaks}",
+                       "impact.durations=[2,2]"))
+    with pytest.raises(ValueError, match=r"along='impact.peak_forces': a list-valued key"):
+        pipeline.stack("slop", along="impact.peak_forces", feed=0.04, root=root)
