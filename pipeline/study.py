@@ -593,6 +593,12 @@ def _cut(cfg) -> tuple[float, float] | None:
         v = _number(key, v)
         if not grid[0] <= v <= grid[-1]:
             raise _err(f"{key}={v:g} {unit}: outside the map ({grid[0]:g} to {grid[-1]:g} {unit}, grid.*)")
+        near = grid[np.argsort(np.abs(grid - v), kind="stable")[:2]]
+        step = float(np.min(np.diff(grid))) if grid.size > 1 else 1.0
+        if abs(near[0] - v) > 1e-6 * step:  # the probability is a cell's: the nearest one's, silently, before
+            raise _err(f"{key}={v:g} {unit}: not a cell of the map (grid.{key.split('_', 1)[1]}: {grid[0]:g} to "
+                       f"{grid[-1]:g} step {step:g} {unit}); the nearest: {' or '.join(f'{x:g}' for x in sorted(near))}"
+                       f" {unit}")
     return float(b), float(n)
 
 

@@ -302,6 +302,15 @@ def test_a_killed_study_resumes_to_an_identical_dataset(tmp_path):
      r"joint\.preload: ln\(low\) lies 6\.9e\+298 sigma .*keeps a probability of below 1e-300"),
     ({"kind": "montecarlo", "samples": 10, "parameters": {"joint": {"preload": {"dist": "normal", "sd": 1.0, "low": 200.0}}}},
      r"joint\.preload: low 200 N lies 60 sd from the mean 140 N .*low <= mean \+ 30 sd = 170 N"),
+    # a cut between the map's cells: its probability had been the nearest cell's, silently
+    ({"kind": "montecarlo", "samples": 10, "cut_chip_width": 3.33, "cut_spindle_speed": 5000.0,
+      "parameters": {"joint": {"preload": {"dist": "uniform", "relative": True, "low": 0.8, "high": 1.2}}}},
+     r"study\.cut_chip_width=3\.33 mm: not a cell of the map \(grid\.chip_width: 0\.5 to 5 step 0\.05 mm\); "
+     r"the nearest: 3\.3 or 3\.35 mm"),
+    ({"kind": "montecarlo", "samples": 10, "cut_chip_width": 3.3, "cut_spindle_speed": 5001.0,
+      "parameters": {"joint": {"preload": {"dist": "uniform", "relative": True, "low": 0.8, "high": 1.2}}}},
+     r"study\.cut_spindle_speed=5001 rpm: not a cell of the map \(grid\.spindle_speed: 3000 to 6000 step 12 rpm\); "
+     r"the nearest: 4992 or 5004 rpm"),
 ])
 def test_bad_study_input_is_refused_before_any_work_naming_the_key(tmp_path, fields, needle):
     root = tmp_path / "data"
