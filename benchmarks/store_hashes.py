@@ -11,6 +11,11 @@ the code left the results bit-identical.
         # lobes.zarr:b_lim, chatter_frequency, lobe_number since the lobe edges at a sign change of
         # Re G are kept (879 of 175951 points, 8-13 mm before; the slop maps are unchanged)
 
+Bit for bit means the same BLAS kernels as the recorded run: numpy's OpenBLAS picks
+them by CPU (SkylakeX on the AMD Zen 4 that recorded baseline_full_hashes.json, Haswell
+on a Zen 5), and they round differently (the static equilibria by up to 4e-14 relative),
+so on another CPU run it with ``OPENBLAS_CORETYPE=SkylakeX`` (an AVX-512 machine).
+
 Every zarr store under ROOT is opened with xarray; every variable (data and
 coordinates) is hashed from its values (dtype, shape and bytes; NaNs made
 canonical, so a NaN fill value and a computed NaN hash alike). Attributes are
@@ -41,7 +46,9 @@ def array_hash(values) -> str:
     return h.hexdigest()[:20]
 
 
-def store_hashes(root: str | Path) -> dict[str, dict[str, str]]:
+def store_values(root: str | Path) -> dict[str, dict[str, np.ndarray]]:
+    """{store path relative to ROOT: {variable: its values}} of every zarr store under ROOT (text
+    variables as arrays of str)."""
     import xarray as xr
 
     root = Path(root)
@@ -50,8 +57,15 @@ def store_hashes(root: str | Path) -> dict[str, dict[str, str]]:
         if not (path / "zarr.json").is_file() or ".tmp-" in path.name or ".old-" in path.name:
             continue
         ds = xr.open_zarr(path, consolidated=None, chunks=None).load()
-        out[str(path.relative_to(root))] = {name: array_hash(ds[name].values) for name in sorted(ds.variables)}
+        out[path.relative_to(root).as_posix()] = {
+            name: (np.asarray([str(x) for x in ds[name].values.ravel()]).reshape(ds[name].shape)
+                   if ds[name].dtype.kind == "O" else np.asarray(ds[name].values)) for name in sorted(ds.variables)}
     return out
+
+
+def store_hashes(root: str | Path) -> dict[str, dict[str, str]]:
+    return {store: {name: array_hash(v) for name, v in variables.items()}
+            for store, variables in store_values(root).items()}
 
 
 def main(argv=None) -> int:

@@ -324,55 +324,79 @@ def test_a_three_dof_structure_linearizes_and_has_lobes_but_the_integrator_refus
 
 
 # --------------------------------------------------------------------------- behaviour kept
-#: the run of tests/fixtures/baseline_small_hashes.json (made by the code before the restructuring)
+#: the run of tests/fixtures/baseline_small_values.npz
 BASELINE = [*SMALL, *SWEEP_GRID, "timedomain.dt=1e-4"]
+#: the recorded values' file, and the variable that makes the test write it instead (a path)
+BASELINE_VALUES = REPO / "tests" / "fixtures" / "baseline_small_values.npz"
+RECORD_ENV = "SLOP_RECORD_BASELINE"
+#: how far a stored float may move from its recorded value: linear algebra runs in the BLAS of
+#: numpy's wheel, whose kernels OpenBLAS picks by CPU (SkylakeX kernels on the AMD Zen 4 that
+#: recorded the values, Haswell ones on a Zen 5), and they round differently: the static
+#: equilibria and what follows differ there by up to 4e-14 relative (the comparison's
+#: frequency_error, a difference of two frequencies, by 1.3e-11); the verdicts not at all
+FLOAT_RTOL = 1e-10
 
 
-def test_results_are_bit_identical_to_the_code_before(tmp_path, monkeypatch):
+def test_results_are_the_recorded_ones(tmp_path, monkeypatch):
     """Every value of every store of a small default-like run at feeds 0.04 and 0.16 equals the
-    hashes recorded by the code before the restructuring, except ``cut_load``: it is now
-    computed in SI (u Ks b h in Pa m m instead of MPa mm mm) and differs in its last bit in
-    about half the chip widths, and the impact's ``peak_frequency``: read between the bins since
-    (physics.impact.peak_frequency), within half a bin of the largest bin of the unchanged
-    compliance; no other stored value changes. The lobes' refinement at the
-    modes (physics.lobes.resolving_grid, 2026-12-21) is switched off here: this run's
-    ``lobes.df`` (0.5 Hz) is coarser than it allows at the slide's least damped mode (0.128 Hz),
-    so the lobes and what follows from them differ with it, on purpose (tests/physics/test_lobes.py,
-    tests/stages/test_slop_stage.py); at the default step nothing is refined. The lobes and what
-    follows from them (the SLOP maps, the comparison) are compared with
-    tests/fixtures/lobe_edges_small_hashes.json instead, recorded when the envelope began to keep
-    a lobe's edge where Re G changes sign between two samples (physics.lobes, docs/model.md
-    section 5): on this run's unrefined 0.5 Hz grid 92 of 4646 cells of the map at 0.04 mm/rev
-    (59 at 0.16) turned unstable, 52.1 % -> 54.1 % (54.4 % converged)."""
+    one recorded in tests/fixtures/baseline_small_values.npz: booleans, integers and the places of
+    NaN and inf exactly, the other floats to FLOAT_RTOL, since the machine's BLAS kernels change
+    their last bits (with ``OPENBLAS_CORETYPE=SkylakeX`` the run on an AMD Zen 5 gives the recorded
+    values bit for bit). The values were recorded by the code before the restructuring (the
+    hashes of 7b55618, which they reproduce exactly), with the changes made on purpose since:
+    ``cut_load`` in SI (u Ks b h in Pa m m instead of MPa mm mm: its last bit in about half the chip
+    widths), the impact's ``peak_frequency`` read between the bins (physics.impact.peak_frequency),
+    and the lobe edges where Re G changes sign between two samples (physics.lobes, docs/model.md
+    section 5: on this run's unrefined 0.5 Hz grid 92 of 4646 cells of the map at 0.04 mm/rev, 59
+    at 0.16, turned unstable, 52.1 % -> 54.1 %, 54.4 % converged). The lobes' refinement at the
+    modes (physics.lobes.resolving_grid) is switched off here: this run's ``lobes.df`` (0.5 Hz) is
+    coarser than it allows at the slide's least damped mode, and at the default step nothing is
+    refined. ``SLOP_RECORD_BASELINE=<file>`` writes the values instead (a change of results made
+    on purpose: record with ``OPENBLAS_CORETYPE=SkylakeX`` on an AVX-512 machine and say why)."""
+    import os
+
     from pipeline import surface
     from pipeline.run import run
-    from store_hashes import store_hashes
+    from store_hashes import store_values
 
     monkeypatch.setattr(surface, "resolving_grid", lambda freq, fn, zeta: freq)
 
     root = tmp_path / "data"
     for feed in (0.04, 0.16):
         run(make_cfg(f"store.root={root}", *BASELINE, f"feed={feed}"), echo=lambda *_: None)
-    want = json.loads((REPO / "tests" / "fixtures" / "baseline_small_hashes.json").read_text())
-    edges = json.loads((REPO / "tests" / "fixtures" / "lobe_edges_small_hashes.json").read_text())
-    for old, variables in edges.items():
-        assert set(variables) <= set(want[old])
-        want[old].update(variables)
-    got = store_hashes(root)
     ctx = context(make_cfg(f"store.root={root}", *BASELINE))
-    exp = ctx.experiment_dir.relative_to(root).as_posix()
-    where = {"linearization.zarr": ctx.output("linearize").relative_to(root).as_posix(),
-             "lobes.zarr": ctx.output("lobes").relative_to(root).as_posix()}
-    compared, differ = 0, []
-    for old, variables in want.items():
-        new = where.get(old, f"{exp}/{old}")
-        for name, h in variables.items():
-            if name == "cut_load" or (old, name) == ("impact.zarr", "peak_frequency"):
-                continue
-            compared += 1
-            if got.get(new, {}).get(name) != h:
-                differ.append(f"{old}:{name}")
-    assert compared > 60 and not differ, differ
+    named = {ctx.output("linearize").relative_to(root).as_posix(): "linearization.zarr",
+             ctx.output("lobes").relative_to(root).as_posix(): "lobes.zarr"}
+    exp = ctx.experiment_dir.relative_to(root).as_posix() + "/"
+    got = {}
+    for store, variables in store_values(root).items():
+        name = named.get(store, store[len(exp):] if store.startswith(exp) else None)
+        assert name is not None, f"a store outside the experiment and its caches: {store}"
+        got.update({f"{name}:{v}": a for v, a in variables.items()})
+    if os.environ.get(RECORD_ENV):
+        np.savez_compressed(os.environ[RECORD_ENV], **got)
+        pytest.skip(f"recorded {len(got)} values' arrays in {os.environ[RECORD_ENV]}")
+    with np.load(BASELINE_VALUES) as recorded:
+        want = {k: recorded[k] for k in recorded.files}
+    assert sorted(got) == sorted(want)
+    assert len(want) > 80
+    differ = []
+    for key, w in want.items():
+        g = got[key]
+        if g.shape != w.shape or g.dtype != w.dtype:
+            differ.append(f"{key}: {g.dtype}{g.shape}, recorded {w.dtype}{w.shape}")
+        elif w.dtype.kind != "f":
+            if not np.array_equal(g, w):
+                differ.append(f"{key}: {int((g != w).sum())} of {w.size} values")
+        else:
+            finite = np.isfinite(w)
+            if not (np.array_equal(np.isnan(g), np.isnan(w)) and np.array_equal(g[~finite & ~np.isnan(w)],
+                                                                                   w[~finite & ~np.isnan(w)])):
+                differ.append(f"{key}: NaN or inf elsewhere")
+            elif not np.all(np.abs(g[finite] - w[finite]) <= FLOAT_RTOL * np.abs(w[finite])):
+                rel = np.abs(g[finite] - w[finite]) / np.maximum(np.abs(w[finite]), 1e-300)
+                differ.append(f"{key}: up to {rel.max():.2g} relative")
+    assert not differ, differ
     # cut_load: the same loads to the last bit or one unit in the last place
     slop = open_store(make_cfg(f"store.root={root}", *BASELINE), "slop")
     old_way = 0.5 * 3500.0 * slop.chip_width.values * 0.04  # u Ks[MPa] b[mm] h[mm] = N
