@@ -260,3 +260,65 @@ def individual_lobes(G: np.ndarray, freq_hz: np.ndarray, ks: float, speed_range)
         if ((n >= lo) & (n <= hi) & np.isfinite(b)).any():
             out.append((lobe, n, b))
     return out
+
+
+
+def lobe_crossings(G: np.ndarray, freq_hz: np.ndarray, ks: float, speeds_rpm) -> tuple[np.ndarray, np.ndarray]:
+    """Every lobe of one linearization at each speed, not only the envelope's:
+    for each chatter band (a maximal run of frequency samples with Re G < 0: one
+    mode's band on the paper's slide) and each lobe number N, the chatter
+    frequency at which lobe N of that band passes the speed, and its b_lim. The
+    formulas and the interpolation are the envelope's (``_envelope_kernel``):
+    1/b_lim and the frequency linear between samples along the lobe's speed
+    n(f) = 60 f / (N + eps / 2 pi), a band clipped at its crossings of Re G = 0.
+
+    ``G`` (n_freq,) complex m/N; returns ``b_lim`` (S, B, L) m (inf where lobe N
+    of band B does not reach the speed) and ``frequency`` (S, B, L) Hz (NaN
+    there), L = the lobe numbers whose speeds can meet the grid. Where a lobe
+    passes a speed twice within a band, the smaller b_lim is kept. The minimum
+    over (B, L) is the envelope's critical lobe."""
+    G = np.asarray(G).ravel()
+    freq = np.asarray(freq_hz, dtype=float)
+    speeds = np.atleast_1d(np.asarray(speeds_rpm, dtype=float))
+    a = -2.0 * ks * G.real  # 1 / b_lim, > 0 in a band
+    frac = np.mod(2.0 * np.arctan2(G.imag, G.real) - np.pi, 2 * np.pi) / (2 * np.pi)
+    inside = a > 0
+    starts = np.flatnonzero(inside & ~np.r_[False, inside[:-1]])
+    stops = np.flatnonzero(inside & ~np.r_[inside[1:], False])  # inclusive
+    n_lobe = int(60.0 * freq[-1] / max(speeds.min(), 1e-9)) + 2
+    b_out = np.full((speeds.size, starts.size, n_lobe), np.inf)
+    f_out = np.full(b_out.shape, np.nan)
+    for bi, (i0, i1) in enumerate(zip(starts, stops)):
+        ff, aa, ee = freq[i0:i1 + 1], a[i0:i1 + 1], frac[i0:i1 + 1]
+        # the band's ends at the crossings of Re G = 0 (b_lim = inf, the phase at its limit), as the envelope
+        if i0 > 0:
+            fc = freq[i0 - 1] + (freq[i0] - freq[i0 - 1]) * (a[i0 - 1] / (a[i0 - 1] - a[i0]))
+            ff, aa, ee = np.r_[fc, ff], np.r_[0.0, aa], np.r_[1.0 if ee[0] >= 0.5 else 0.0, ee]
+        if i1 < freq.size - 1:
+            fc = freq[i1] + (freq[i1 + 1] - freq[i1]) * (a[i1] / (a[i1] - a[i1 + 1]))
+            ff, aa, ee = np.r_[ff, fc], np.r_[aa, 0.0], np.r_[ee, 1.0 if ee[-1] >= 0.5 else 0.0]
+        seg = np.abs(np.diff(ee)) <= 0.5  # no phase wrap between the samples
+        for lobe in range(n_lobe):
+            denom = lobe + ee
+            ok_pt = denom > 0
+            n = 60.0 * ff / np.where(ok_pt, denom, 1.0)
+            ok = seg & ok_pt[:-1] & ok_pt[1:]
+            up = np.diff(n) > 0
+            # runs of valid segments along which n(f) is monotonic: each passes a speed at most once
+            brk = np.flatnonzero(np.diff(np.r_[0, ok.astype(np.int8), 0]) != 0)
+            for s0, s1 in zip(brk[::2], brk[1::2]):  # segments s0..s1-1, samples s0..s1
+                turns = np.flatnonzero(np.diff(up[s0:s1].astype(np.int8)) != 0) + s0 + 1
+                for r0, r1 in zip(np.r_[s0, turns], np.r_[turns, s1]):
+                    nn, fr, ar = n[r0:r1 + 1], ff[r0:r1 + 1], aa[r0:r1 + 1]
+                    if nn[-1] < nn[0]:
+                        nn, fr, ar = nn[::-1], fr[::-1], ar[::-1]
+                    hit = np.flatnonzero((speeds >= nn[0]) & (speeds <= nn[-1]))
+                    if not hit.size:
+                        continue
+                    inv = np.interp(speeds[hit], nn, ar)
+                    with np.errstate(divide="ignore"):
+                        bl = np.where(inv > 0, 1.0 / np.where(inv > 0, inv, 1.0), np.inf)
+                    better = bl < b_out[hit, bi, lobe]
+                    b_out[hit[better], bi, lobe] = bl[better]
+                    f_out[hit[better], bi, lobe] = np.interp(speeds[hit[better]], nn, fr)
+    return b_out, f_out
