@@ -48,7 +48,8 @@ CONTRACT = {
         "local_stable": (G, "1"), "chatter_coexists": (G, "1"), "zone": (G, "1"),
         "critical_perturbation": (G, "m"), "chatter_amplitude": (G, "m"), "chatter_frequency": (G, "Hz"),
         "critical_waviness": (G, "m"), "critical_is_bound": (G, "1"),
-        "step_chatters": (G, "1"), "seeded_chatters": (G, "1"), "seed_frequency": (G, "Hz"), "done": (G, "1")}},
+        "step_chatters": (G, "1"), "seeded_chatters": (G, "1"), "seed_frequency": (G, "Hz"),
+        "critical_seed_frequency": (G, "Hz"), "done": (G, "1")}},
     "impact": {"dims": {"pulse", "frequency"}, "vars": {
         "compliance": (("pulse", "frequency"), "m/N"), "peak_force": (("pulse",), "N"),
         "duration": (("pulse",), "s"), "peak_frequency": (("pulse",), "Hz"), "max_deflection": (("pulse",), "m"),

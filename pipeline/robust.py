@@ -13,13 +13,15 @@ it can still matter:
    when it exists with the same inputs, else simulated): chatter when its
    criterion says unstable;
 3. **seeded**, locally stable cuts only: the equilibrium on a surface waved at
-   the cut's critical-lobe frequency with the largest amplitude ``a_max``:
-   chatter when the response does not return to the equilibrium
-   (``physics.robust.sustained``; undecided verdicts run again longer, as
-   in 1);
-4. **bisection**, where the seeded start at ``a_max`` chatters: the smallest
-   amplitude that still does, in log space from ``a_max / 1000`` to the
-   precision asked.
+   each seed frequency of the cut (the critical lobe's, and each other
+   chatter band's own lobe: ``surface.seed_frequencies``) with the largest
+   amplitude ``a_max``: chatter when the response does not return to the
+   equilibrium (``physics.robust.sustained``; undecided verdicts run again
+   longer, as in 1);
+4. **bisection**, for each seed frequency whose start at ``a_max`` chatters:
+   the smallest amplitude that still does, in log space from ``a_max / 1000``
+   to the precision asked; ``critical_waviness`` is the smallest over the
+   frequencies, ``critical_seed_frequency`` its frequency.
 
 ``critical_perturbation`` is the smallest disturbance of the family that
 ends in chatter: the bisection's amplitude, or the step's own size (the
@@ -51,8 +53,11 @@ VARIABLES = {
                                        "critical_waviness, and critical_perturbation where it is that waviness, "
                                        "is an upper bound"),
     "step_chatters": ("bool", "1", "the paper's step entry ends in chatter"),
-    "seeded_chatters": ("bool", "1", "the largest seeded waviness ends in chatter"),
-    "seed_frequency": ("f8", "Hz", "frequency of the seeded waviness: the critical lobe's at the cut's load"),
+    "seeded_chatters": ("bool", "1", "the largest seeded waviness ends in chatter at some seed frequency"),
+    "seed_frequency": ("f8", "Hz", "the critical lobe's chatter frequency at the cut's load: the first seed frequency "
+                                   "(the others: each other chatter band's own lobe)"),
+    "critical_seed_frequency": ("f8", "Hz", "the seed frequency of critical_waviness (NaN: no seed ends in chatter, "
+                                            "or not locally stable)"),
 }
 FLAGS = {"zone": (list(range(3)), " ".join(rb.MEANINGS))}
 
@@ -136,7 +141,9 @@ def static_states(prob: dict, chip_widths_mm) -> np.ndarray:
 
 def simulate_block(prob: dict, chip_widths_mm, speeds_rpm, seed_frequency, step=None, q_static=None) -> dict:
     """The robust map of a block (chip widths x speeds): 2-D arrays of the store's
-    variables, plus ``steps``. ``seed_frequency`` (W, S) Hz; ``step``: the
+    variables, plus ``steps``. ``seed_frequency`` (W, S, n_seeds) Hz, the
+    critical lobe's first, NaN where a seed is missing (``surface.seed_frequencies``;
+    (W, S): the critical lobe's alone); ``step``: the
     sweep's results of the step entry on the block, {"stable", "amplitude",
     "chatter_frequency"} (W, S) each, or None (then simulated); ``q_static``
     (W, n_dof) the widths' static states (``static_states``; None: solved here)."""
@@ -144,7 +151,8 @@ def simulate_block(prob: dict, chip_widths_mm, speeds_rpm, seed_frequency, step=
     ss, bb = np.meshgrid(np.asarray(speeds_rpm, dtype=float), widths_mm)
     shape = ss.shape
     speeds, widths = ss.ravel(), mm(bb.ravel())
-    freq = np.asarray(seed_frequency, dtype=float).ravel()
+    freq = np.asarray(seed_frequency, dtype=float)
+    freq = freq.reshape(speeds.size, -1)  # (cut, seed): (W, S) or (W, S, n_seeds) given
     q_w = static_states(prob, widths_mm) if q_static is None else np.asarray(q_static, dtype=float)
     qs = np.repeat(q_w, shape[1], axis=0)  # per cut, in the meshgrid's row-major order
     steps = 0
@@ -164,34 +172,42 @@ def simulate_block(prob: dict, chip_widths_mm, speeds_rpm, seed_frequency, step=
     seeded = np.zeros(speeds.size, dtype=bool)
     a_star = np.full(speeds.size, np.nan)
     bound = np.zeros(speeds.size, dtype=bool)  # a_star is the bisection's floor, an upper bound
-    live = np.flatnonzero(ok & np.isfinite(freq))
+    f_star = np.full(speeds.size, np.nan)  # the seed frequency of a_star
+    # every (locally stable cut, seed frequency) pair: the largest seed, then a bisection where it chatters
+    cut, col = np.nonzero(ok[:, None] & np.isfinite(freq))
     a_max = prob["a_max"]
-    if live.size:
-        chat, res = _seeded(prob, speeds[live], widths[live], qs[live], freq[live], np.full(live.size, a_max))
+    if cut.size:
+        fq = freq[cut, col]
+        chat, res = _seeded(prob, speeds[cut], widths[cut], qs[cut], fq, np.full(cut.size, a_max))
         steps += int(res["n_steps"].sum())
-        seeded[live] = chat
-        hit = live[chat]
-        amp[hit], f_ch[hit] = res["amplitude"][chat], res["chatter_frequency"][chat]
-        # bisection in log space on the cuts whose largest seed chatters
+        seeded[cut[chat]] = True
+        hit = np.flatnonzero(chat)  # the pairs
+        # bisection in log space on the pairs whose largest seed chatters
         lo = np.full(hit.size, a_max * 1e-3)
         hi = np.full(hit.size, a_max)
         if hit.size:
-            first, res_lo = _seeded(prob, speeds[hit], widths[hit], qs[hit], freq[hit], lo)
+            c_h, f_h = cut[hit], fq[hit]
+            first, res_lo = _seeded(prob, speeds[c_h], widths[c_h], qs[c_h], f_h, lo)
             steps += int(res_lo["n_steps"].sum())
             hi = np.where(first, lo, hi)  # chatter already at the bottom: lo is an upper bound
-            bound[hit] = first
             for _ in range(rb.bisect_levels(lo, hi, prob["precision"])):
                 todo = hi / lo > 1 + prob["precision"]
                 if not todo.any():
                     break
                 mid = np.sqrt(lo[todo] * hi[todo])
-                sel = hit[todo]
-                chat_mid, res_mid = _seeded(prob, speeds[sel], widths[sel], qs[sel], freq[sel], mid)
+                sel = c_h[todo]
+                chat_mid, res_mid = _seeded(prob, speeds[sel], widths[sel], qs[sel], f_h[todo], mid)
                 steps += int(res_mid["n_steps"].sum())
                 hi_t, lo_t = hi[todo], lo[todo]
                 hi[todo] = np.where(chat_mid, mid, hi_t)
                 lo[todo] = np.where(chat_mid, lo_t, mid)
-            a_star[hit] = hi
+            # per cut, the pair with the smallest a* (the first seed frequency on a tie): its a*, frequency,
+            # bound, and the orbit its largest seed reached
+            order = np.lexsort((col[hit], hi, c_h))
+            best = order[np.r_[True, c_h[order][1:] != c_h[order][:-1]]]
+            c_b = c_h[best]
+            a_star[c_b], f_star[c_b], bound[c_b] = hi[best], f_h[best], first[best]
+            amp[c_b], f_ch[c_b] = res["amplitude"][hit[best]], res["chatter_frequency"][hit[best]]
     step_size = np.abs(x_p0)
     coexists = ok & (seeded | step_chat)
     crit = np.where(~ok, 0.0, np.where(seeded & step_chat, np.minimum(a_star, step_size),
@@ -202,7 +218,7 @@ def simulate_block(prob: dict, chip_widths_mm, speeds_rpm, seed_frequency, step=
     out = {"local_stable": ok, "chatter_coexists": coexists, "zone": zone, "critical_perturbation": crit,
            "chatter_amplitude": amp, "chatter_frequency": f_ch, "critical_waviness": a_star,
            "critical_is_bound": bound, "step_chatters": step_chat,
-           "seeded_chatters": seeded, "seed_frequency": freq}
+           "seeded_chatters": seeded, "seed_frequency": freq[:, 0], "critical_seed_frequency": f_star}
     out = {k: np.asarray(v).reshape(shape).astype(VARIABLES[k][0]) for k, v in out.items()}
     out["steps"] = steps
     return out

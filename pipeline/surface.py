@@ -410,3 +410,49 @@ def critical_lobe_frequency(surf: LobeSurface, feed: float, chip_width, speeds) 
                                   lob["load"].values, loads)
     crit = np.nanargmin(np.where(np.isnan(b_at), np.inf, b_at), axis=0)
     return np.take_along_axis(f_at, crit[None], 0)[0]
+
+
+def seed_frequencies(surf: LobeSurface, feed: float, chip_width, speeds) -> np.ndarray:
+    """(chip_width, spindle_speed, seed) Hz: the seed frequencies of the robust
+    family at each cut's load (``physics.robust.band_seeds``): first the
+    critical lobe's (``critical_lobe_frequency``), then the own lobe of every
+    other chatter band of the cut's linearization (the nearest load of the
+    cache grid, its most critical branch, the frequency grid refined as the
+    lobes refine it), by b_lim; NaN where a band has no lobe at the speed."""
+    from .physics.lobes import lobe_crossings
+    from .physics.robust import band_seeds
+
+    chip = np.asarray(chip_width, dtype=float)
+    speeds = np.asarray(speeds, dtype=float)
+    first = critical_lobe_frequency(surf, feed, chip, speeds)
+    loads = cut_loads(surf.model, chip, feed)
+    near = np.round(loads / surf.load_step) * surf.load_step  # the nearest load of the cache grid
+    lin = surf.linearization(float(near.max()))
+    at = np.round(lin["load"].values, 9)
+    per_width = []
+    for load in near:
+        one = lin.isel(load=int(np.argmin(np.abs(at - load))))
+        best = None
+        for k, fn, zeta in zip(one.stiffness.transpose("branch", "joint").values,
+                               one.natural_frequency.transpose("branch", "mode").values,
+                               one.damping_ratio.transpose("branch", "mode").values):
+            if np.isnan(k).any():
+                continue
+            f_grid = resolving_grid(surf.frequencies, fn, zeta)
+            G = surf.model.cutting.direction * receptance(surf.model.structure, k[None], 2 * np.pi * f_grid)[0]
+            f, b = band_seeds(*lobe_crossings(G, f_grid, surf.model.cutting.ks, speeds))
+            if best is None:
+                best = (f, b)
+            else:  # per speed, the branch whose critical lobe is lower
+                lower = b[:, :1] < best[1][:, :1]
+                width = max(f.shape[1], best[0].shape[1])
+                pad = lambda x, v: np.pad(x, ((0, 0), (0, width - x.shape[1])), constant_values=v)  # noqa: E731
+                best = (np.where(lower, pad(f, np.nan), pad(best[0], np.nan)),
+                        np.where(lower, pad(b, np.inf), pad(best[1], np.inf)))
+        per_width.append(best[0][:, 1:] if best is not None else np.empty((speeds.size, 0)))
+    others = max(x.shape[1] for x in per_width)
+    out = np.full((chip.size, speeds.size, 1 + others), np.nan)
+    out[:, :, 0] = first
+    for i, x in enumerate(per_width):
+        out[i, :, 1:1 + x.shape[1]] = x
+    return out

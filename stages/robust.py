@@ -111,7 +111,7 @@ def run(ctx) -> StageResult:
     from pipeline.config import feed_label, grid_values, percent
     from pipeline.model import feed
     from pipeline.physics import robust as rb
-    from pipeline.surface import critical_lobe_frequency, of_run
+    from pipeline.surface import of_run, seed_frequencies
 
     cfg = ctx.cfg
     td = cfg.timedomain
@@ -120,15 +120,17 @@ def run(ctx) -> StageResult:
     prob = problem(ctx)
     surf = of_run(ctx, lobes=None, reads=("linearize",))
     slop_grid = surf.slop(feed(cfg), chip_width, float(cfg.slop.baseline_load), speeds=spindle_speed)
-    seed_f = critical_lobe_frequency(surf, feed(cfg), chip_width, spindle_speed)
+    seed_f = seed_frequencies(surf, feed(cfg), chip_width, spindle_speed)  # (W, S, n_seeds) Hz
     step = _step_verdicts(ctx, chip_width, spindle_speed, prob)
     q_static = static_states(prob, chip_width)
     attrs = {"revolutions": prob["revolutions"], "max_perturbation_m": prob["a_max"],
              "precision": prob["precision"], "rho": prob["rho"], "delta": prob["delta"],
              "refine_band": prob["refine_band"], "refine_band_sustained": prob["refine_band_sustained"],
              "refine_revolutions": prob["refine_revolutions"],
-             "family": "the step entry (size |x_P0|) and the static equilibrium on a surface waved at the cut's "
-                       "critical-lobe frequency, amplitude up to max_perturbation_m",
+             "family": "the step entry (size |x_P0|) and the static equilibrium on a surface waved at each seed "
+                       "frequency of the cut (the critical lobe's chatter frequency and each other chatter band's own "
+                       "lobe's at the cut's load), amplitude up to max_perturbation_m",
+             "seed_frequencies": int(seed_f.shape[2]),
              "sustained_chatter": "A_end >= rho A_first and A_end >= (1 - delta) A_prev"}
 
     def args_of(rows, cols):
@@ -206,4 +208,6 @@ STAGE = Stage(
             "robust.refine_revolutions"),
     view_params=("robust.width_margin", "robust.speed_margin", "cutting.workpiece_diameter", "slop.baseline_load",
                  "figures.dpi"),
-    format=2)
+    # 3: the family seeds every chatter band's own lobe, not only the critical lobe (critical_seed_frequency
+    # added; a format-2 map may call a cut robust that another mode's seed throws into chatter)
+    format=3)

@@ -626,3 +626,63 @@ def test_a_critical_waviness_at_the_bisections_floor_is_flagged_as_a_bound(tmp_p
     assert a[0] == pytest.approx(1e-3 * a_max)  # the floor, flagged
     assert threshold[1.25] <= a[1] <= threshold[1.25] * (1 + prob["precision"])  # bisected to the precision
     assert out["critical_is_bound"].dtype == bool
+
+
+def test_every_lobe_at_a_speed_has_the_envelopes_critical_lobe_as_its_lowest():
+    """physics.lobes.lobe_crossings (each chatter band's lobes at each speed) against the
+    envelope: its lowest lobe is the envelope's b_lim, frequency and lobe number; and
+    physics.robust.band_seeds puts that lobe first, one frequency per band."""
+    from pipeline.model import build, frequencies
+    from pipeline.physics.lobes import lobe_crossings, lobe_envelope
+    from pipeline.physics.structure import receptance
+    from pipeline.surface import linearize, with_branch
+
+    cfg = make_cfg()
+    model = build(cfg)
+    f = frequencies(cfg)
+    speeds = np.arange(3000.0, 6000.1, 30.0)
+    lin = with_branch(linearize(model, np.array([35.0, 280.0])))
+    for k in lin.stiffness.isel(branch=0).transpose("load", "joint").values:
+        G = model.cutting.direction * receptance(model.structure, k[None], 2 * np.pi * f)[0]
+        b, fr = lobe_crossings(G, f, model.cutting.ks, speeds)
+        be, fe, ne = lobe_envelope(G[None], f, model.cutting.ks, speeds)
+        assert b.shape[1] == 2  # the slide's two modes: two chatter bands
+        flat = b.reshape(speeds.size, -1)
+        low = np.argmin(flat, axis=1)
+        np.testing.assert_allclose(flat[np.arange(speeds.size), low], be[0], rtol=1e-12)
+        np.testing.assert_allclose(fr.reshape(speeds.size, -1)[np.arange(speeds.size), low], fe[0], rtol=1e-12)
+        assert (low % b.shape[2] == ne[0]).all()
+        seeds, b_seeds = rb.band_seeds(b, fr)
+        np.testing.assert_allclose(seeds[:, 0], fe[0], rtol=1e-12)
+        assert (np.diff(b_seeds, axis=1) >= 0).all()
+        assert ((seeds[:, 1] > 185) & (seeds[:, 1] < 600)).all()  # the second mode's band (about 200 Hz up)
+
+
+def test_a_seed_at_another_modes_frequency_is_in_the_family(tmp_path):
+    """The family seeded only the critical lobe's frequency: on a slide whose tool sits near
+    its centre of gravity (l3 = 5 mm) with a third of the damping, the 203 Hz mode's lobe is
+    the critical one at 4620 rpm, and at 3.25 mm there a seed at the 75 Hz mode's frequency
+    ends on sustained chatter while the critical lobe's seed returns at every amplitude
+    (also in runs 4x longer, benchmarks/robust_seed_frequencies.py); at 3120 rpm, 4 mm the
+    other way round. Both were called robustly stable (zone 0, exit 0). The stage seeds each
+    chatter band's own lobe, and stores the frequency of the smallest chattering waviness."""
+    cfg = make_cfg(f"store.root={tmp_path / 'data'}", "stage=robust", "figures.dpi=40",
+                   "structure.l3=5", "structure.b1=2000", "structure.b2=2000",
+                   "timedomain.spindle_speed.start=3120", "timedomain.spindle_speed.stop=4620",
+                   "timedomain.spindle_speed.step=1500", "timedomain.chip_width.start=3.25",
+                   "timedomain.chip_width.stop=4", "timedomain.chip_width.step=0.75",
+                   "robust.width_margin=0", "robust.speed_margin=0")
+    quiet(cfg)
+    ds = load(cfg)
+    cut = ds.sel(chip_width=[3.25, 4.0], spindle_speed=[4620.0, 3120.0])
+    zone = np.diag(cut.zone.values)
+    assert np.diag(cut.local_stable.values).all()
+    assert zone.tolist() == [1, 1], zone
+    seed = np.diag(cut.seed_frequency.values)
+    crit = np.diag(cut.critical_seed_frequency.values)
+    assert 200 < seed[0] < 215 and 70 < seed[1] < 85, seed  # the critical lobes: the 203 Hz and the 75 Hz mode's
+    assert 70 < crit[0] < 85 and 195 < crit[1] < 215, crit  # chatter from the other mode's seed
+    assert not np.diag(cut.step_chatters.values).any()
+    assert ds.critical_seed_frequency.attrs["units"] == "Hz" and ds.critical_seed_frequency.attrs["long_name"]
+    assert ds.attrs["seed_frequencies"] == 2
+    assert contract.check(cfg.store.root)[1] == []

@@ -15,8 +15,14 @@ The disturbance family (docs/model.md, "Robust stability"):
   size is the tool's distance from the static equilibrium, |x_P0|;
 - seeded chatter: the static equilibrium, with the surface left by the
   previous revolution waved, ``r(t) = -x_P0 + a sin(2 pi f t)`` for
-  ``-T <= t < 0``, at the chatter frequency f of the critical lobe of the
-  cut's own linearization, with amplitude ``0 < a <= a_max``.
+  ``-T <= t < 0``, with amplitude ``0 < a <= a_max``, at each of the seed
+  frequencies of the cut's own linearization: the chatter frequency of the
+  critical lobe, and of every other chatter band's own lobe at the cut's
+  speed (``band_seeds``: each mode's lobe on the paper's slide, 76 and
+  203 Hz). A seed at another mode's frequency can end on the critical mode's
+  orbit where the critical lobe's own seed returns (the tool leaves the cut
+  and the orbit is reached from another side); the critical waviness is the
+  smallest over the frequencies.
 
 Sustained chatter from a large start: the response does not return to the
 equilibrium. With A the half peak-to-peak of x_P over a window (A_0 over the
@@ -86,6 +92,22 @@ def waviness(x_p0, amplitude, frequency, period, dt: float, n_hist: int) -> np.n
                           for v in (x_p0, amplitude, frequency, period))
     wave = np.where(t >= -period, a * np.sin(2 * np.pi * f * t), 0.0)
     return -x_p0 + wave
+
+
+def band_seeds(b_lim, frequency) -> tuple[np.ndarray, np.ndarray]:
+    """Each chatter band's own lobe at each speed: of the lobes of a band (one
+    mode's on the paper's slide) passing the speed, the one with the smallest
+    b_lim. ``b_lim`` (S, B, L) m and ``frequency`` (S, B, L) Hz as
+    ``physics.lobes.lobe_crossings`` gives them; returns (S, B) frequencies Hz
+    and b_lim m, the bands ordered by that b_lim per speed (the critical lobe
+    first; NaN and inf where a band has no lobe at the speed)."""
+    b_lim = np.asarray(b_lim, dtype=float)
+    frequency = np.asarray(frequency, dtype=float)
+    head = np.argmin(b_lim, axis=2)[..., None]
+    b = np.take_along_axis(b_lim, head, 2)[..., 0]
+    f = np.where(np.isfinite(b), np.take_along_axis(frequency, head, 2)[..., 0], np.nan)
+    order = np.argsort(b, axis=1, kind="stable")
+    return np.take_along_axis(f, order, 1), np.take_along_axis(b, order, 1)
 
 
 def zones(local_stable, coexists) -> np.ndarray:
