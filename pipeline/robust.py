@@ -130,6 +130,28 @@ def _seeded(prob, speeds, widths, q_static, freq, amplitude):
     return rb.sustained(res["a_first"], res["a_prev"], res["amplitude"], **crit), res
 
 
+def _bisect(prob, speeds, widths, q_static, freq, hi):
+    """The smallest seeded amplitude in (a_max / 1000, hi] that ends in chatter, per cut whose seed at
+    ``hi`` does (log space, to ``prob["precision"]``): (a*, a* is the floor a_max / 1000 (an upper bound),
+    the steps integrated)."""
+    lo = np.full(hi.size, prob["a_max"] * 1e-3)
+    hi = np.asarray(hi, dtype=float).copy()
+    first, res = _seeded(prob, speeds, widths, q_static, freq, lo)
+    steps = int(res["n_steps"].sum())
+    hi = np.where(first, lo, hi)  # chatter already at the bottom: lo is an upper bound
+    for _ in range(rb.bisect_levels(lo, hi, prob["precision"])):
+        todo = hi / lo > 1 + prob["precision"]
+        if not todo.any():
+            break
+        mid = np.sqrt(lo[todo] * hi[todo])
+        chat_mid, res_mid = _seeded(prob, speeds[todo], widths[todo], q_static[todo], freq[todo], mid)
+        steps += int(res_mid["n_steps"].sum())
+        hi_t, lo_t = hi[todo], lo[todo]
+        hi[todo] = np.where(chat_mid, mid, hi_t)
+        lo[todo] = np.where(chat_mid, lo_t, mid)
+    return hi, first, steps
+
+
 def static_states(prob: dict, chip_widths_mm) -> np.ndarray:
     """(W, n_dof) static equilibria of the chip widths (they depend on the width
     only): solved once for a whole grid, so that a cut's result does not depend
@@ -173,7 +195,10 @@ def simulate_block(prob: dict, chip_widths_mm, speeds_rpm, seed_frequency, step=
     a_star = np.full(speeds.size, np.nan)
     bound = np.zeros(speeds.size, dtype=bool)  # a_star is the bisection's floor, an upper bound
     f_star = np.full(speeds.size, np.nan)  # the seed frequency of a_star
-    # every (locally stable cut, seed frequency) pair: the largest seed, then a bisection where it chatters
+    # every (locally stable cut, seed frequency) pair: the largest seed; then, frequency by frequency (the
+    # critical lobe's first), a bisection where it chatters, below the a* an earlier frequency found: under the
+    # bisection's own assumption (a seed chatters above its a* and not below), a frequency whose seed does not
+    # chatter at that a* cannot make it smaller (one run instead of a bisection)
     cut, col = np.nonzero(ok[:, None] & np.isfinite(freq))
     a_max = prob["a_max"]
     if cut.size:
@@ -181,33 +206,26 @@ def simulate_block(prob: dict, chip_widths_mm, speeds_rpm, seed_frequency, step=
         chat, res = _seeded(prob, speeds[cut], widths[cut], qs[cut], fq, np.full(cut.size, a_max))
         steps += int(res["n_steps"].sum())
         seeded[cut[chat]] = True
-        hit = np.flatnonzero(chat)  # the pairs
-        # bisection in log space on the pairs whose largest seed chatters
-        lo = np.full(hit.size, a_max * 1e-3)
-        hi = np.full(hit.size, a_max)
-        if hit.size:
-            c_h, f_h = cut[hit], fq[hit]
-            first, res_lo = _seeded(prob, speeds[c_h], widths[c_h], qs[c_h], f_h, lo)
-            steps += int(res_lo["n_steps"].sum())
-            hi = np.where(first, lo, hi)  # chatter already at the bottom: lo is an upper bound
-            for _ in range(rb.bisect_levels(lo, hi, prob["precision"])):
-                todo = hi / lo > 1 + prob["precision"]
-                if not todo.any():
-                    break
-                mid = np.sqrt(lo[todo] * hi[todo])
-                sel = c_h[todo]
-                chat_mid, res_mid = _seeded(prob, speeds[sel], widths[sel], qs[sel], f_h[todo], mid)
-                steps += int(res_mid["n_steps"].sum())
-                hi_t, lo_t = hi[todo], lo[todo]
-                hi[todo] = np.where(chat_mid, mid, hi_t)
-                lo[todo] = np.where(chat_mid, lo_t, mid)
-            # per cut, the pair with the smallest a* (the first seed frequency on a tie): its a*, frequency,
-            # bound, and the orbit its largest seed reached
-            order = np.lexsort((col[hit], hi, c_h))
-            best = order[np.r_[True, c_h[order][1:] != c_h[order][:-1]]]
-            c_b = c_h[best]
-            a_star[c_b], f_star[c_b], bound[c_b] = hi[best], f_h[best], first[best]
-            amp[c_b], f_ch[c_b] = res["amplitude"][hit[best]], res["chatter_frequency"][hit[best]]
+        for m in range(freq.shape[1]):
+            pairs = np.flatnonzero(chat & (col == m))
+            c_m = cut[pairs]
+            prev = a_star[c_m]
+            again = np.isfinite(prev)  # an earlier frequency's a*: does this one chatter there too?
+            below = np.ones(pairs.size, dtype=bool)
+            if again.any():
+                chat_prev, res_prev = _seeded(prob, speeds[c_m[again]], widths[c_m[again]], qs[c_m[again]],
+                                              fq[pairs[again]], prev[again])
+                steps += int(res_prev["n_steps"].sum())
+                below[again] = chat_prev
+            pairs, c_m, hi0 = pairs[below], c_m[below], np.where(again, prev, a_max)[below]
+            if not pairs.size:
+                continue
+            hi, first, n = _bisect(prob, speeds[c_m], widths[c_m], qs[c_m], fq[pairs], hi0)
+            steps += n
+            better = ~np.isfinite(a_star[c_m]) | (hi < a_star[c_m])
+            c_b, p_b = c_m[better], pairs[better]
+            a_star[c_b], f_star[c_b], bound[c_b] = hi[better], fq[p_b], first[better]
+            amp[c_b], f_ch[c_b] = res["amplitude"][p_b], res["chatter_frequency"][p_b]
     step_size = np.abs(x_p0)
     coexists = ok & (seeded | step_chat)
     crit = np.where(~ok, 0.0, np.where(seeded & step_chat, np.minimum(a_star, step_size),
