@@ -127,7 +127,7 @@ def estimate(cfg, stages: list[str], model) -> list[Cost]:
                         "timedomain.chip_width" + (", timedomain.chunk" if by_chunk else ""),
                         per_cut * 8 * (edge + 4), steps / (rate * workers)))
     if "robust" in stages:
-        out.append(robust_cost(cfg, rate * workers))
+        out.append(robust_cost(cfg, rate * workers, seeds=int(model.structure.n_dof)))
     if "impact" in stages:
         n = float(cfg.impact.length) / float(cfg.impact.dt)
         pulses = len(cfg.impact.peak_forces)
@@ -141,16 +141,18 @@ ROBUST_KEYS = ("robust.revolutions (null: timedomain.groove_depth / feed), robus
                "robust.precision, timedomain.dt, timedomain.spindle_speed, timedomain.chip_width")
 
 
-def robust_cost(cfg, rate: float) -> Cost:
+def robust_cost(cfg, rate: float, seeds: int = 1) -> Cost:
     """The robust stage (``pipeline.robust.simulate_block``) on the time-domain
     grid, at most. Per cut: the step start of ``R`` revolutions
     (``robust.revolutions``, or the sweep's groove_depth / feed), then the
-    local start, the seeded start at ``a_max``, the bisection's bottom at
-    ``a_max / 1000`` and one start per bisection level (``robust.precision``),
-    each of ``R`` revolutions plus its rerun of ``robust.refine_revolutions``
-    when that is longer. That is every cut bisected and rerun; a real map
+    local start and, for each of ``seeds`` seed frequencies (one per chatter
+    band: at most one per mode, so the caller passes the structure's DOFs),
+    the seeded start at ``a_max``, the bisection's bottom at ``a_max / 1000``
+    and one start per bisection level (``robust.precision``), and for each but
+    the first the start at the a* found before it; each of ``R`` revolutions
+    plus its rerun of ``robust.refine_revolutions`` when that is longer. That is every cut bisected and rerun; a real map
     bisects only its unsafe cuts and may reuse the sweep's step starts
-    (README: 1.7-3.6x the sweep's steps), hence ``bound``. Memory: the longest
+    (README: 2.3-4.4x the sweep's steps), hence ``bound``. Memory: the longest
     start's signal, as the sweep's."""
     from .physics.robust import bisect_levels
 
@@ -163,14 +165,15 @@ def robust_cost(cfg, rate: float) -> Cost:
     rerun = refine if refine > revs else 0.0
     # the bisection runs in log space from a_max / 1000 to a_max, whatever robust.max_perturbation is
     levels = bisect_levels(1e-3, 1.0, float(cfg.robust.precision))
-    starts = 3 + levels  # local, seeded at a_max, the bottom a_max / 1000, one per level
+    # local; per seed frequency: seeded at a_max, the bottom a_max / 1000, one per level; the later ones' check
+    starts = 1 + seeds * (2 + levels) + (seeds - 1)
     per_cut_revs = revs + starts * (revs + rerun)
     steps = sweep_steps(td_speeds, td_chip.size, per_cut_revs, dt)
     longest = max(revs, rerun) * 60.0 / (float(td_speeds.min()) * dt)
     edge, by_chunk = block_edge(cfg, td_chip.size, td_speeds.size)
     return Cost("robust", f"{td_chip.size * td_speeds.size} cuts, at most {steps:.3g} integration steps (per cut "
-                          f"the step start and {starts} more: local, seeded, the bisection's bottom and its "
-                          f"{levels} levels, of {revs:g}" + (f" + {rerun:g}" if rerun else "") +
+                          f"the step start and {starts} more: local, and for each of {seeds} seed frequencies seeded, "
+                          f"the bisection's bottom and its {levels} levels, of {revs:g}" + (f" + {rerun:g}" if rerun else "") +
                           f" revolutions; {longest:.3g} steps for the longest at {td_speeds.min():g} rpm)",
                 ROBUST_KEYS + (", timedomain.chunk" if by_chunk else ""), longest * 8 * (edge + 4), steps / rate,
                 bound=True)

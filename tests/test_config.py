@@ -384,12 +384,16 @@ def test_the_bounds_admit_the_shipped_defaults_and_their_edges(cfg_factory):
 
 
 @pytest.mark.parametrize("feed,ratio,finer_ratio", [
-    (0.04, 12, 21),  # 60 revolutions a start, no rerun (30 < 60), 8 levels: 60 + (3 + 8) 60 = 12 x 60; 17: 21 x 60
-    (0.16, 34, 61),  # 15 revolutions, rerun with 30: 15 + (3 + 8) (15 + 30) = 34 x 15; 17 levels: 61 x 15
+    # 60 revolutions a start, no rerun (30 < 60), 2 seed frequencies (the slide's 2 DOFs), 8 levels:
+    # 60 + (1 + 2 (2 + 8) + 1) 60 = 23 x 60; 17 levels: 60 + 40 x 60 = 41 x 60
+    (0.04, 23, 41),
+    (0.16, 67, 121),  # 15 revolutions, rerun with 30: 15 + 22 (15 + 30) = 67 x 15; 17 levels: 15 + 40 x 45 = 121 x 15
 ])
 def test_the_robust_stage_is_in_the_cost_estimate(cfg_factory, feed, ratio, finer_ratio):
-    """Its bound: per cut the step start and (3 + bisection levels) starts of its revolutions (plus the
-    rerun when refine_revolutions is longer), on the time-domain grid: a multiple of the sweep's steps."""
+    """Its bound: per cut the step start, the local start and, per seed frequency (one per DOF), the
+    seeded start, the bisection's bottom and its levels (and for the second the start at the first's a*),
+    each of its revolutions (plus the rerun when refine_revolutions is longer), on the time-domain grid:
+    a multiple of the sweep's steps."""
     from pipeline import cost
     from pipeline.model import build
 
@@ -408,11 +412,11 @@ def test_a_robust_run_beyond_the_limits_is_refused_naming_its_keys_and_the_limit
 
     huge = cfg_factory("stage=robust", "robust.revolutions=10000", "robust.precision=1e-4", small=False)
     with pytest.raises(ConfigError, match=r"robust\.revolutions.*robust\.precision.*stage robust would take up to "
-                                          r"5\.0 h.*limits\.hours=4 h"):
+                                          r"9\.7 h.*limits\.hours=4 h"):
         run(huge, echo=lambda *_: None)
     assert not (tmp_path / "data").exists()
     said = []
-    raised = cfg_factory("stage=robust", "robust.revolutions=10000", "robust.precision=1e-4", "limits.hours=6",
+    raised = cfg_factory("stage=robust", "robust.revolutions=10000", "robust.precision=1e-4", "limits.hours=12",
                          small=False)
     cost.check(raised, ["linearize", "robust"], build(raised), echo=said.append)  # accepted with the limit raised
     assert said and "this run will take up to" in said[0] and "robust" in said[0]
