@@ -58,7 +58,7 @@ def measure(h_mm, speed_step, width_step, cap_mm, ladder, root, show, long_facto
     from pipeline.model import build, feed
     from pipeline.robust import _seeded, problem, simulate_block, static_states
     from pipeline.run import context as make_context
-    from pipeline.surface import critical_lobe_frequency, of_run
+    from pipeline.surface import critical_lobe_frequency, of_run, seed_frequencies
 
     cfg = compose([f"store.root={root}", f"feed={h_mm}", "timedomain.spindle_speed.start=3000",
                    "timedomain.spindle_speed.stop=6000", f"timedomain.spindle_speed.step={speed_step}",
@@ -72,8 +72,11 @@ def measure(h_mm, speed_step, width_step, cap_mm, ladder, root, show, long_facto
     widths = np.round(np.arange(0.5, 5 + 1e-9, width_step), 6)
     seed = critical_lobe_frequency(surf, h, widths, speeds)
     t0 = time.perf_counter()
-    out = simulate_block(prob, widths, speeds, seed, None)
+    out = simulate_block(prob, widths, speeds, seed, None)  # the family of format 2: the critical lobe's seed alone
     t_block = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    now = simulate_block(prob, widths, speeds, seed_frequencies(surf, h, widths, speeds), None)  # the stage's family
+    t_now = time.perf_counter() - t0
     cand = candidates(surf, h, widths, speeds, cap_mm * 1e-3)
     qw = static_states(prob, widths)
     zone0 = out["zone"] == 0
@@ -141,6 +144,11 @@ def measure(h_mm, speed_step, width_step, cap_mm, ladder, root, show, long_facto
         print(f"  ground truth, {long_factor:g}x the revolutions ({time.perf_counter() - t0:.1f} s, "
               f"{int(res2['n_steps'].sum()):.3g} steps): zone-0 cuts that some start of these ends in chatter "
               f"{int(truth.sum())} (the critical seed at a_max alone: {int(crit_max_long.sum())})")
+        print(f"  the stage's family now (each chatter band's own lobe, {t_now:.1f} s, {now['steps']:.3g} steps, "
+              f"{now['steps'] / out['steps']:.2f}x the critical lobe's alone): zone 0 {int((now['zone'] == 0).sum())}, "
+              f"zone 1 {int((now['zone'] == 1).sum())}; of the cuts unsafe in the long runs still zone 0: "
+              f"{int((truth & (now['zone'] == 0)).sum())}; zone 1 now that no start is unsafe in the long runs: "
+              f"{int((zone0 & (now['zone'] == 1) & ~truth).sum())}")
         for name, got in (("other lobes at a_max", other_max), ("each mode's lobe at a_max", modes_max),
                           ("critical lobe, ladder", crit_small), ("other lobes, ladder", other_any),
                           ("all", other_any | crit_small)):

@@ -198,7 +198,7 @@ def run(ctx) -> StageResult:
 
 
 STAGE = Stage(
-    # not in stage=all: it costs about two sweeps (README "Robust stability"); the default run stays fast
+    # not in stage=all: it costs two to four sweeps (README "Robust stability"); the default run stays fast
     name="robust", run=run, store="robust", needs=("linearize",), integrates=True, in_all=False,
     outputs=lambda ctx: [ctx.feed_dir() / "robust.zarr", ctx.feed_dir() / "robust.csv"],
     params=("structure", "joint", "cutting.ks", "cutting.angle", "feed", "lobes.f_min", "lobes.f_max", "lobes.df",
