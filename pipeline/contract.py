@@ -216,12 +216,10 @@ def _kind(path: Path) -> str | None:
 
 
 def check_store(path: Path, kind: str) -> list[str]:
-    import xarray as xr
-
     from . import store, sweep
 
     spec = CONTRACT[kind]
-    problems = []
+    problems, man = [], None
     try:
         if kind in SWEEPS:
             variables = [v for v in spec["vars"] if v != "done"]
@@ -231,8 +229,8 @@ def check_store(path: Path, kind: str) -> list[str]:
                                 f"[{cols.start}:{cols.stop}] is marked done but damaged ({', '.join(names)}); "
                                 "the next run of its stage recomputes it")
         else:
-            store.verify(path)
-        ds = xr.open_zarr(path, consolidated=None, chunks=None)
+            man = store.verify(path)
+        ds = store.open_zarr(path, man, chunks=None)
     except store.DamagedStore as exc:
         return [str(exc)]
     except Exception as exc:  # noqa: BLE001 - report any failure to open
@@ -241,6 +239,8 @@ def check_store(path: Path, kind: str) -> list[str]:
     for name in ds.variables:  # every chunk's CRC-32C: a chunk changed with its manifest entry is still found
         try:
             ds[name].values
+        except store.DamagedStore as exc:  # a chunk's CRC-32C (store.open_zarr): names the chunk and the remedy
+            problems.append(f"{path}: {name} cannot be read: {exc.file}: {exc.reason}")
         except Exception as exc:  # noqa: BLE001 - any failure to read is the problem
             problems.append(f"{path}: {name} cannot be read ({type(exc).__name__}: {exc}); the next run of its "
                             "stage computes the store again")

@@ -832,10 +832,8 @@ def _open(root: Path, entry: dict, path: Path, *, incomplete: bool = False):
     reads as a plausible value (a sweep's cut not yet run reads unstable);
     ``incomplete``: opened with every variable that spans ``done``'s dims NaN
     where it is not done."""
-    import xarray as xr
-
-    store.verify(path)
-    ds = xr.open_zarr(path, consolidated=None)
+    man = store.verify(path)
+    ds = store.open_zarr(path, man)  # every chunk checked as it is read, also at a later .load()
     if Path(path) in experiment_stores(root / entry["dir"]):
         wrong = config_mismatch(entry["params"], ds.attrs)
         if wrong:

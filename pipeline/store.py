@@ -13,7 +13,11 @@ flipped bit anywhere are each reported as ``DamagedStore`` naming the store
 and the file. The time-domain sweep, written region by region, keeps a
 manifest of its metadata and coordinates and writes every chunk of a
 finished block (``write_empty_chunks``), so that its stage (and ``verify``)
-can check the blocks it marked done (``pipeline/sweep.py``).
+can check the blocks it marked done (``pipeline/sweep.py``). Every dataset is
+opened through ``open_zarr`` (``CheckedStore``), which checks each chunk's
+CRC-32C as zarr reads it: a chunk damaged after the store was verified (read
+at a later ``.load()`` of a lazy dataset) raises ``DamagedStore`` naming the
+store, the chunk and the variable, not zarr's bare checksum error.
 
 Atomic writes
 -------------
@@ -63,6 +67,9 @@ class DamagedStore(RuntimeError):
     def __init__(self, path, file: str, reason: str):
         self.path, self.file, self.reason = Path(path), file, reason
         super().__init__(f"{path} is damaged: {file}: {reason}")
+
+    def __reduce__(self):  # raised in a dask worker (a lazy dataset computed on a cluster): pickled whole
+        return type(self), (self.path, self.file, self.reason)
 
 
 class StoreBusy(RuntimeError):
@@ -455,6 +462,110 @@ def recover(path: Path) -> list[str]:
     return done
 
 
+def checksummed_arrays(path: Path) -> frozenset[str]:
+    """The arrays of a store whose chunks end with a CRC-32C (their codecs end
+    with ``crc32c``: ``checksummed_codecs``), read from their ``zarr.json``."""
+    names = set()
+    for meta in Path(path).rglob("zarr.json"):
+        try:
+            node = json.loads(meta.read_text(encoding="utf-8"))
+        except (OSError, ValueError, UnicodeDecodeError):
+            continue  # reported by verify, or by zarr when the array is opened
+        codecs = node.get("codecs") if isinstance(node, dict) and node.get("node_type") == "array" else None
+        if isinstance(codecs, list) and codecs and isinstance(codecs[-1], dict) and codecs[-1].get("name") == "crc32c":
+            names.add(meta.parent.relative_to(path).as_posix())
+    return frozenset(names)
+
+
+def _checked_store_class():
+    """``CheckedStore``, made on first use (zarr is imported only when a store is opened)."""
+    global CheckedStore
+    if CheckedStore is not None:
+        return CheckedStore
+    from zarr.storage import LocalStore
+
+    class _CheckedStore(LocalStore):
+        """A local zarr store, read-only, that checks every chunk as zarr reads it:
+        a chunk of a checksummed array (``checked``) whose CRC-32C does not match
+        its bytes, or a chunk the store's manifest lists (``expected``) that is
+        gone, raises ``DamagedStore`` naming the store, the chunk file, the
+        variable and what to do, whenever it is read: also at a later
+        ``.load()``, ``.values`` or ``compute()`` of a dataset opened lazily (a
+        notebook's ``pipeline.load``, a stage's input), where zarr's own codec
+        said only "Stored and computed checksum do not match" and a deleted
+        chunk read as the fill value. ``stage``: the stage that writes the store
+        (its attributes), named in the remedy."""
+
+        def __init__(self, root, *, read_only: bool = True, checked=None, expected=(), stage=None):
+            super().__init__(root, read_only=read_only)
+            self.checked = checksummed_arrays(self.root) if checked is None else frozenset(checked)
+            self.expected = frozenset(expected)
+            self.stage = stage if stage is not None else root_attrs(self.root).get("stage")
+
+        def with_read_only(self, read_only: bool = False):
+            return type(self)(self.root, read_only=read_only, checked=self.checked, expected=self.expected,
+                              stage=self.stage)
+
+        def __reduce__(self):  # a lazy dataset's tasks on a dask cluster carry it
+            return _checked_store, (str(self.root), self.read_only, self.checked, self.expected, self.stage)
+
+        def _array_of(self, key: str) -> tuple[str, str] | None:
+            parts = key.split("/")
+            for i, part in enumerate(parts):
+                if part == "c" and "/".join(parts[:i]) in self.checked:
+                    return "/".join(parts[:i]), ", ".join(parts[i + 1:]) or "0"
+            return None
+
+        def _damaged(self, key: str, array: str, chunk: str, what: str) -> DamagedStore:
+            stage = f" ({self.stage})" if isinstance(self.stage, str) and self.stage else ""
+            return DamagedStore(self.root, key, f"chunk ({chunk}) of the variable {array!r} {what}, so its values are "
+                                                f"not read; the next run of its stage{stage} computes the store "
+                                                "again (`python -m pipeline check` names every damaged store)")
+
+        async def get(self, key, prototype=None, byte_range=None):
+            buf = await super().get(key, prototype, byte_range)
+            where = self._array_of(key)
+            if where is None:
+                return buf
+            if buf is None:
+                if key in self.expected:
+                    raise self._damaged(key, *where, "is missing (deleted since the store was written; zarr would "
+                                                      "read it as the fill value)")
+                return buf
+            if byte_range is None:
+                import google_crc32c
+
+                data = buf.to_bytes()
+                if len(data) < 4 or google_crc32c.value(data[:-4]) != int.from_bytes(data[-4:], "little"):
+                    raise self._damaged(key, *where, "does not match its CRC-32C checksum (the file was changed "
+                                                      "after it was written: a flipped bit, a partial copy)")
+            return buf
+
+    CheckedStore = _CheckedStore
+    return CheckedStore
+
+
+CheckedStore = None
+
+
+def _checked_store(root, read_only, checked, expected, stage):
+    return _checked_store_class()(root, read_only=read_only, checked=checked, expected=expected, stage=stage)
+
+
+def open_zarr(path: Path, manifest: dict | None = None, **kwargs):
+    """``xr.open_zarr`` of a local store of this pipeline (``consolidated=None``
+    unless given), through ``CheckedStore``: every chunk read, now or at a later
+    ``.load()`` of the lazy dataset, is checked against its CRC-32C, and a
+    chunk ``manifest`` (the store's, when it is written whole) lists but that is
+    gone is refused, each naming the store, the variable and the chunk. Every
+    dataset the pipeline opens goes through here."""
+    import xarray as xr
+
+    expected = () if manifest is None or _is_sweep(manifest) else manifest.get("files", {}).keys()
+    kwargs.setdefault("consolidated", None)
+    return xr.open_zarr(_checked_store_class()(Path(path), expected=expected), **kwargs)
+
+
 #: stores this process has verified and loaded: path -> (what its files looked like, dataset)
 _LOADED: dict[str, tuple[tuple, object]] = {}
 _LOADED_MAX = 6
@@ -481,8 +592,6 @@ def open_dataset(path: Path, *, eager: bool = True, check: bool = True):
     A store written whole that this process verified and loaded before, and
     whose files have not changed since (size and modification time of each),
     is not read again (a second feed in one process, a multirun)."""
-    import xarray as xr
-
     path = Path(path)
     if not path.exists():
         return None
@@ -493,9 +602,9 @@ def open_dataset(path: Path, *, eager: bool = True, check: bool = True):
         hit = _LOADED.get(str(path))
         if state and hit is not None and hit[0] == state:  # verified and loaded before, unchanged since
             return hit[1].copy(deep=False)
-        verify(path)
+        man = verify(path)
     try:
-        ds = xr.open_zarr(path, consolidated=None, chunks=None)
+        ds = open_zarr(path, man if check else None, chunks=None)
         if not eager:
             return ds
         ds = ds.load()

@@ -98,8 +98,6 @@ def compute(ctx: Context, td: xr.Dataset) -> xr.Dataset:
 
 def read_sweep(ctx: Context) -> xr.Dataset:
     """The feed's time-domain store in memory, checked and complete."""
-    import xarray as xr
-
     path = ctx.output("timedomain")
     if not path.exists():
         raise MissingInput("no time-domain sweep for this feed: run stage=timedomain")
@@ -113,7 +111,7 @@ def read_sweep(ctx: Context) -> xr.Dataset:
             raise MissingInput(f"the time-domain sweep is incomplete ({int(st.done.sum())}/{st.done.size} cuts "
                                "done" + (f", {len(st.damaged)} damaged blocks" if st.damaged else "")
                                + "): rerun stage=timedomain to finish it")
-        return xr.open_zarr(path, consolidated=None, chunks=None).load()
+        return store.open_zarr(path, chunks=None).load()
 
 
 def summary(ds) -> str:

@@ -145,7 +145,7 @@ def test_the_check_is_not_fooled_by_an_edit_that_keeps_the_manifest_honest(cfg_f
         chunk.write_bytes(bytes(data))
 
     cases = {
-        "b_crit cannot be read (ValueError: Stored and computed checksum": flip,
+        "b_crit cannot be read: b_crit/c/0: chunk (0) of the variable 'b_crit' does not match its CRC-32C": flip,
         "b_crit/zarr.json disagrees with the root's consolidated metadata in attributes":
             lambda z: meta(z, "b_crit", lambda a: a.pop("units"), consolidated=False),
         "b_crit has no long_name": lambda z: meta(z, "b_crit", lambda a: a.update(long_name=" ")),

@@ -208,6 +208,70 @@ def test_damaged_manifest_of_a_cache_is_rebuilt(caches, tmp_path):
                                                                           "slop")))
 
 
+def with_its_manifest_entry(damage):
+    """``damage``, then the store's manifest entry of the file made to match it (a chunk changed together with
+    its entry, or after the store was checked): only the chunk's own CRC-32C can tell."""
+    def done(store_dir: Path, rel: str) -> str:
+        damage(store_dir, rel)
+        man = json.loads((store_dir / "manifest.json").read_text())
+        man["files"][rel] = store.manifest_entry((store_dir / rel).read_bytes())
+        (store_dir / "manifest.json").write_text(json.dumps(man))
+        return rel
+    return done
+
+
+#: (dataset, its load() arguments, chunk file, the stage that writes it)
+LAZY_CASES = [("lobes", {}, "b_lim/c/0/0", "lobes"), ("slop", {"feed": 0.04}, "b_crit/c/0", "slop")]
+
+
+@pytest.mark.parametrize("damage", ["flipped bit", "deleted chunk"])
+@pytest.mark.parametrize("name,args,rel,stage", LAZY_CASES, ids=[c[0] for c in LAZY_CASES])
+def test_a_chunk_damaged_after_a_lazy_load_is_refused_at_its_compute_naming_the_store_and_the_variable(
+        caches, tmp_path, name, args, rel, stage, damage):
+    """``pipeline.load`` opens lazily, after checking the store; a chunk damaged after that (a flipped bit, a
+    deleted file) was found only when the notebook computed it, and zarr's codec said "Stored and computed
+    checksum do not match" without naming the store (a deleted chunk read as NaN). The error at the later
+    ``.load()`` names the store, the chunk file, the variable and what to do."""
+    import warnings
+
+    root = copy_root(caches["base"], tmp_path / "data")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # the only experiment, not the defaults': said, and meant
+        ds = pipeline.load(name, root=root, **args)
+    path = store_path(cfg_at(root, f"feed={args.get('feed', 0.04)}"), name)
+    DAMAGE[damage](path, rel)
+    with pytest.raises(DamagedStore) as info:
+        ds.load()
+    assert info.value.path == path and info.value.file == rel, info.value
+    text = str(info.value)
+    assert str(path) in text and repr(rel.split("/")[0]) in text, text
+    assert f"the next run of its stage ({stage}) computes the store again" in text, text
+
+
+def test_a_chunk_changed_with_its_manifest_entry_is_named_when_a_stage_reads_it_and_rebuilt(caches, tmp_path):
+    """The manifest cannot see a chunk changed together with its entry; its CRC-32C can. A stage reading
+    it named ``zarr.json`` ("cannot be opened as a zarr dataset") instead of the chunk; it now names the
+    chunk and the variable, and the cache is rebuilt to the right answer. ``pipeline.load`` refuses it
+    likewise at the compute."""
+    root = copy_root(caches["base"], tmp_path / "data")
+    cfg = cfg_at(root, "stage=slop", "feed=0.03")
+    path = store_path(cfg, "lobes")
+    with_its_manifest_entry(flip_bit)(path, "b_lim/c/0/0")
+    store.verify(path)  # the manifest holds
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        lazy = pipeline.load("lobes", root=root)
+    with pytest.raises(DamagedStore, match="b_lim/c/0/0: chunk .* of the variable 'b_lim'"):
+        lazy.b_lim.values
+    res, lines = quiet(cfg)
+    line = next(ln for ln in lines if ln.startswith(f"[{'lobes':>10}]"))
+    assert f"{path} is damaged: b_lim/c/0/0" in line and "'b_lim'" in line and "rebuilt" in line, line
+    assert_same_data(data_of(store_path(cfg, "slop")), data_of(store_path(cfg_at(caches["ref"], "feed=0.03"),
+                                                                          "slop")))
+
+
 def test_truncated_stages_log_of_a_cache_run_is_started_afresh(caches, tmp_path):
     """A truncated ``feed-<h>/stages.json`` no longer fails every later run of that feed."""
     root = copy_root(caches["base"], tmp_path / "data")
