@@ -69,14 +69,18 @@ def _placed(cfg: DictConfig, model=None, echo=print, *, own_defaults: bool = Fal
         model = build(cfg)
     root = find_root(str(cfg.store.root))
     unplaced = Context(cfg=cfg, model=model, root=root, experiment_dir=root, experiment_id="", echo=echo)
-    return _at(unplaced, Catalog(root).ensure(cfg, unplaced.identity,  # the identity, computed once per run
-                                               own_defaults=own_defaults))
+    return _place(unplaced, own_defaults=own_defaults)
 
 
-def _at(ctx: Context, placed: tuple) -> tuple[Context, dict]:
-    """``ctx`` in the experiment ``Catalog.ensure`` gave (``placed``: id, folder,
-    entry, new), and {id: entry} when that call created it (else empty)."""
-    eid, folder, entry, new = placed
+def _place(ctx: Context, *, own_defaults: bool) -> tuple[Context, dict]:
+    """``ctx`` in its experiment, found or created by ``Catalog.ensure`` (the
+    identity computed once per run), and {id: entry} when this call created it
+    (else empty). The one placement of a run: its first (``_placed``) and the
+    one that makes the experiment again after a gc removed it (``_still_there``)
+    are the same call with the same ``own_defaults``, so the experiment made
+    again lands where the first was (the defaults' at the root, not under
+    ``experiments/``)."""
+    eid, folder, entry, new = Catalog(ctx.root).ensure(ctx.cfg, ctx.identity, own_defaults=own_defaults)
     return (replace(ctx, experiment_dir=folder, experiment_id=eid,
                     recorded_caches=set(entry.get("caches", {}).values())),
             {eid: dict(entry)} if new else {})
@@ -92,7 +96,7 @@ def run(cfg: DictConfig, echo=print, *, own_defaults: bool = False) -> dict:
     stages, model = prepare(cfg, echo=echo)
     ctx, made = _placed(cfg, model, echo=echo, own_defaults=own_defaults)
     try:
-        return _run(cfg, ctx, stages, made, echo)
+        return _run(cfg, ctx, stages, made, echo, own_defaults=own_defaults)
     except BaseException:
         _take_back(ctx.root, made, echo)
         raise
@@ -118,9 +122,10 @@ def _take_back(root: Path, made: dict, echo) -> None:
                  "writing anything into it")
 
 
-def _run(cfg: DictConfig, ctx: Context, stages: list[str], made: dict, echo) -> dict:
+def _run(cfg: DictConfig, ctx: Context, stages: list[str], made: dict, echo, *, own_defaults: bool) -> dict:
     """``run`` once the experiment is placed (``made``: see ``_placed``, kept up
-    to date when the experiment is made again)."""
+    to date when the experiment is made again, as the run placed it:
+    ``own_defaults``)."""
     from stages import registry
 
     _announce_compile(echo)
@@ -133,7 +138,7 @@ def _run(cfg: DictConfig, ctx: Context, stages: list[str], made: dict, echo) -> 
     compiling = compile_kernels.start(jobs)  # a first run: on the other core
     try:
         with in_use(ctx.root, ctx.experiment_id):
-            ctx = _still_there(ctx, made)
+            ctx = _still_there(ctx, made, own_defaults=own_defaults)
             try:
                 for name in stages:
                     if decl[name].integrates:  # long work ahead: the listing shows what is done meanwhile
@@ -188,17 +193,19 @@ def _new_cache(ctx: Context, stage, res) -> bool:
     return True
 
 
-def _still_there(ctx: Context, made: dict) -> Context:
+def _still_there(ctx: Context, made: dict, *, own_defaults: bool) -> Context:
     """The run's context once it holds the experiment's in-use lock (gc cannot
     remove it from then on): the same, or, when a gc (or a failed run taking
     back what it created, ``_take_back``) removed the experiment between
-    finding it and taking the lock, the experiment made again (then in
-    ``made``: this run created it)."""
+    finding it and taking the lock, the experiment made again by the run's
+    own placement (``_place``, with its ``own_defaults``: made again without
+    it, the defaults' experiment could come back under ``experiments/``), then
+    in ``made``: this run created it."""
     from .experiment_store import EXPERIMENT
 
     if (ctx.experiment_dir / EXPERIMENT).is_file():
         return ctx
-    ctx, now = _at(ctx, Catalog(ctx.root).ensure(ctx.cfg, ctx.identity))
+    ctx, now = _place(ctx, own_defaults=own_defaults)
     made.clear()
     made.update(now)
     return ctx

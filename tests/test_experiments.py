@@ -865,6 +865,42 @@ def test_an_experiment_a_run_made_again_after_a_gc_is_taken_back_when_the_run_fa
     assert not (root / "experiments").exists()
 
 
+def test_the_defaults_experiment_a_gc_removed_before_the_run_took_it_is_made_again_at_the_root(tmp_path,
+                                                                                                monkeypatch):
+    """A run of the defaults (the command line's ``own_defaults``: its overrides name no identity key)
+    placed its experiment at the root; a gc removed it before the run took its in-use lock, and by then
+    this process's and the catalogue's defaults were for another conf/ (conf/ edited while the run
+    waited: its digest changed). The run made the experiment again without ``own_defaults``: the
+    defaults composed from conf/ anew, not the run's, so it came back under ``experiments/`` and the
+    root's place stayed empty. Made again by the run's own placement, it is where the first one was.
+    The race is played in order, in one process: gc runs inside the run's ``in_use``."""
+    from contextlib import contextmanager
+
+    from pipeline import experiment_store as es, run as run_module
+
+    root = tmp_path / "data"
+    cfg = make_cfg(f"store.root={root}", *QUICK, "stage=linearize")
+    monkeypatch.setattr(es, "_DEFAULTS", {})  # this process has not composed the defaults yet
+    real = run_module.in_use
+    first = {}
+
+    @contextmanager
+    def gc_first(root_, eid_):
+        cat = json.loads((root / "catalog.json").read_text())
+        first.update(cat["experiments"][eid_])
+        assert gc(root_, remove=[eid_], echo=lambda *_: None) == [eid_]
+        monkeypatch.setattr(es, "conf_digest", lambda: "conf/ edited since")
+        with real(root_, eid_):
+            yield
+
+    monkeypatch.setattr(run_module, "in_use", gc_first)
+    run(cfg, echo=lambda *_: None, own_defaults=True)
+    assert first["dir"] == "."
+    (entry,) = json.loads((root / "catalog.json").read_text())["experiments"].values()
+    assert entry["dir"] == ".", entry["dir"]
+    assert (root / "experiment.json").is_file() and not (root / "experiments").exists()
+
+
 def test_gc_keeps_a_cache_a_run_holds_and_still_forgets_what_it_removed(tmp_path):
     """A run of a new experiment holds a shared cache (its linearize stage) before its catalogue entry
     records it; a gc of the only experiment that recorded it then found the cache unused, failed to lock
