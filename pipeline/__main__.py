@@ -122,7 +122,7 @@ def cmd_list(argv) -> int:
 
 
 def cmd_gc(argv) -> int:
-    from pipeline.experiment_store import find_root, gc
+    from pipeline.experiment_store import find_root, gc, sweep_leftovers
 
     ap = argparse.ArgumentParser(prog="python -m pipeline gc",
                                  description="remove experiments (never one being written)")
@@ -137,6 +137,7 @@ def cmd_gc(argv) -> int:
     args = ap.parse_args(_store_root_key(argv))
     if not args.remove and args.older_than is None:
         cmd_list(["--root", args.root] if args.root else [])
+        sweep_leftovers(args.root, dry_run=args.dry_run)  # garbage whatever is named
         print("name experiments with --remove ID ... or an age with --older-than DAYS")
         return 0
     missed = []

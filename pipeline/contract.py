@@ -366,6 +366,10 @@ def main(argv=None) -> int:
         return 2
     for line in problems:
         print(line)
+    from .store import leftover_note, leftovers_under
+
+    for path in leftovers_under(root, remove=False):  # harmless: said, not counted
+        print(f"note: {leftover_note(path)}")
     print(f"check: {n} stores checked, {len(problems)} problems")
     return 1 if problems else 0
 

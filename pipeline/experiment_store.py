@@ -982,6 +982,9 @@ def gc(root=None, *, remove=(), older_than_days: float | None = None, dry_run: b
     traceback before writing the catalogue, which kept listing them. Returns the ids
     removed, and the folders (relative to the root) of the damaged records
     removed (``python -m pipeline gc`` then writes the store's index anew).
+    It also removes, anywhere under the root, the temporary files of writes
+    killed before their rename (``store.leftovers_under``; a write in progress
+    keeps its own), and says so.
 
     A damaged record (under ``damaged``: ``record_problem``) is removed only
     when its folder is named: what cannot be trusted is its record, so neither
@@ -1076,7 +1079,19 @@ def gc(root=None, *, remove=(), older_than_days: float | None = None, dry_run: b
                         continue
                     cat.get("caches", {}).pop(rel, None)
                     echo(f"removed unused cache {rel}")
+    sweep_leftovers(root, dry_run=dry_run, echo=echo)
     return removed
+
+
+def sweep_leftovers(root, *, dry_run: bool = False, echo=print) -> list[Path]:
+    """Remove (``dry_run``: only name) the temporary files of writes killed
+    before their rename anywhere under the store root (``store.leftovers_under``;
+    a write in progress keeps its own), saying so for each."""
+    found = store.leftovers_under(find_root(root), remove=not dry_run)
+    for path in found:
+        echo(f"{'would remove' if dry_run else 'removed'} {path}: the temporary file of a write killed before its "
+             "rename (never read as data)")
+    return found
 
 
 def gc_command(root: Path, name: str) -> str:

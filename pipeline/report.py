@@ -109,7 +109,8 @@ def study_sections(ctx: Context, embed: bool = True) -> list[dict]:
         rows += [(key, text) for key, text in defs.items()]
         figures = []
         specs = registry()
-        for png in sorted((folder / f"{a.get('study')}-figures").glob("*.png")):
+        for png in sorted(p for p in (folder / f"{a.get('study')}-figures").glob("*.png")
+                          if not store.is_temporary(p.name)):  # a killed write's leftover is no figure
             caption = specs[png.stem].caption if png.stem in specs else png.stem
             figures.append({"name": png.stem, "caption": caption,
                             "data": base64.b64encode(png.read_bytes()).decode() if embed else ""})

@@ -116,7 +116,10 @@ def manifest_entry(data: bytes) -> list:
 
 
 def _files(path: Path) -> list[Path]:
-    return sorted(p for p in path.rglob("*") if p.is_file() and p.name != MANIFEST)
+    """The files of a store: all but its manifest and the temporary files of
+    killed writes (``is_temporary``: zarr never reads one, and a manifest that
+    listed one would call the store damaged once it is cleaned up)."""
+    return sorted(p for p in path.rglob("*") if p.is_file() and p.name != MANIFEST and not is_temporary(p.name))
 
 
 def manifest_entries(path: Path, files=None) -> dict:
@@ -622,26 +625,147 @@ def open_dataset(path: Path, *, eager: bool = True, check: bool = True):
 # ---------------------------------------------------------------------------
 # small files
 # ---------------------------------------------------------------------------
+#: the mark of ``write_text``'s temporary files: ``.<name>.tmp-<random>``
+TEMPORARY = ".tmp-"
+
+
+def is_temporary(name: str) -> bool:
+    """``name`` is a temporary file of an atomic write (``write_text``'s
+    ``.<name>.tmp-<random>``, or a figure's ``.<stem>.tmp-<pid>.png`` of
+    earlier versions): never data, never part of a store, never a record."""
+    return name.startswith(".") and TEMPORARY in name
+
+
+def leftover_note(path: Path) -> str:
+    """What ``check`` and ``gc`` say of a killed write's temporary file."""
+    name = Path(path).name
+    target = name[1:name.rindex(TEMPORARY)] if TEMPORARY in name else name
+    return (f"{path}: the temporary file of a write of {target} killed before its rename (never read as data; "
+            f"the next write of {target} or `python -m pipeline gc` removes it)")
+
+
 def write_text(path: Path, text: str | bytes) -> Path:
     """Write a file atomically (temporary file ``.<name>.tmp-<random>`` beside
     it, flushed to the disk, then renamed over the old one: after a crash or
     a power cut the name holds the old text or the whole new one, never a
     part), with the mode a plain ``open()`` gives a new file (``0o666`` less
     the umask: 0644 under umask 022). The text files (catalogue, CSVs,
-    reports, stage logs) carry no checksum, unlike the stores."""
+    reports, stage logs) carry no checksum, unlike the stores.
+
+    A writer killed (SIGKILL, a power cut) before its rename leaves its
+    temporary file. The writer holds a ``flock`` on it from its creation to
+    its rename (POSIX), which the kernel releases when the process dies, so a
+    leftover is told from a live write by trying that lock
+    (``remove_leftovers``): each write first removes the leftovers of its own
+    file, ``gc`` those of the whole store root, and nothing reads one
+    (``is_temporary``: not a store's file, not in a manifest, not a figure)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp, fd = _create_new(path.parent, f".{path.name}.tmp-", directory=False)
+    data = text if isinstance(text, bytes) else text.encode("utf-8")
+    remove_leftovers(path.parent, f".{path.name}{TEMPORARY}")
+    while True:
+        tmp, fd = _create_new(path.parent, f".{path.name}{TEMPORARY}", directory=False)
+        try:
+            if _flock is None:  # Windows: an open file cannot be removed; nothing is cleaned there
+                with os.fdopen(fd, "wb") as fh:
+                    fh.write(data)
+                    fh.flush()
+                    os.fsync(fh.fileno())
+                os.replace(tmp, path)
+                return path
+            with os.fdopen(fd, "wb") as fh:
+                _flock(fh.fileno(), blocking=True)
+                if os.fstat(fh.fileno()).st_nlink == 0:  # a cleaner took it for a leftover before the lock
+                    continue
+                fh.write(data)
+                fh.flush()
+                os.fsync(fh.fileno())
+                os.replace(tmp, path)  # still locked: no cleaner takes it for a leftover until it is renamed
+            return path
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+
+def _flock_posix(fd: int, *, blocking: bool) -> bool:
+    """Lock ``fd`` exclusively (``flock``); False when another holds it (``blocking`` false)."""
+    import fcntl
+
     try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(text if isinstance(text, bytes) else text.encode("utf-8"))
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+        fcntl.flock(fd, fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
+    except BlockingIOError:
+        return False
+    return True
+
+
+try:
+    import fcntl as _fcntl  # noqa: F401 - only whether it exists
+    _flock = _flock_posix
+except ImportError:  # pragma: no cover - Windows
+    _flock = None
+
+
+def remove_leftovers(folder: Path, prefix: str = ".") -> list[Path]:
+    """Remove the temporary files (``is_temporary``) in ``folder`` whose names
+    start with ``prefix`` and whose writer is gone: its lock on the file
+    (``write_text``) is free, so the process that created it died before its
+    rename. A live write's file is left alone; so is every file on a system
+    without ``flock`` (Windows). Returns the files removed."""
+    removed = []
+    if _flock is None:
+        return removed
+    try:
+        entries = list(os.scandir(folder))
+    except (FileNotFoundError, NotADirectoryError):
+        return removed
+    for entry in entries:
+        if not (entry.name.startswith(prefix) and is_temporary(entry.name)) or not entry.is_file(follow_symlinks=False):
+            continue
+        try:
+            fd = os.open(entry.path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0))
+        except OSError:
+            continue
+        try:
+            if not _flock(fd, blocking=False):
+                continue  # a write in progress
+            try:
+                same = os.stat(entry.path, follow_symlinks=False).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                continue  # renamed into place meanwhile: not a leftover
+            if same:
+                os.unlink(entry.path)
+                removed.append(Path(entry.path))
+        except OSError:
+            continue
+        finally:
+            os.close(fd)
+    return removed
+
+
+def leftovers_under(root: Path, *, remove: bool) -> list[Path]:
+    """Every temporary file of a killed write under ``root`` (``remove_leftovers``
+    in each folder; ``remove`` false: only found, by the same test of its lock,
+    which is then released)."""
+    found = []
+    for here, dirs, names in os.walk(root):
+        dirs[:] = [d for d in dirs if d != ".locks"]
+        if not any(is_temporary(n) for n in names):
+            continue
+        if remove:
+            found += remove_leftovers(Path(here))
+            continue
+        for name in names:
+            if is_temporary(name) and _flock is not None:
+                try:
+                    fd = os.open(Path(here) / name, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+                except OSError:
+                    continue
+                try:
+                    if _flock(fd, blocking=False):
+                        found.append(Path(here) / name)
+                finally:
+                    os.close(fd)
+    return sorted(found)
 
 
 def root_attrs(path: Path) -> dict:

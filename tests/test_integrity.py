@@ -31,6 +31,7 @@ import xarray as xr
 
 import pipeline
 from pipeline import contract, store
+from pipeline.experiment_store import gc
 from pipeline.run import run
 from pipeline.store import DamagedStore
 from pipeline.timedomain import VARIABLES
@@ -954,6 +955,89 @@ def test_an_atomically_written_text_reaches_the_disk_before_its_rename(tmp_path,
     monkeypatch.setattr(os, "replace", replace)
     store.write_text(tmp_path / "catalog.json", '{"experiments": {}}')
     assert events == [("fsync", len('{"experiments": {}}')), ("replace", "catalog.json")]
+
+
+#: a process killed (SIGKILL) in store.write_text between writing its temporary file and renaming it
+KILLED_WRITE = """
+import os, signal, sys
+from pathlib import Path
+from pipeline import store
+os.replace = lambda *a: os.kill(os.getpid(), signal.SIGKILL)
+store.write_text(Path(sys.argv[1]), "the new text")
+"""
+
+
+def killed_write(path: Path) -> Path:
+    """The leftover of a write of ``path`` killed before its rename."""
+    before = set(path.parent.glob(f".{path.name}.tmp-*")) if path.parent.is_dir() else set()
+    proc = subprocess.run([sys.executable, "-c", KILLED_WRITE, str(path)], cwd=REPO, capture_output=True, text=True)
+    assert proc.returncode == -9, proc.stderr
+    (left,) = set(path.parent.glob(f".{path.name}.tmp-*")) - before
+    return left
+
+
+def test_a_text_write_killed_before_its_rename_leaves_a_leftover_that_is_said_and_removed(tmp_path, capsys):
+    """SIGKILL between write_text's temporary file and its rename left ``.<name>.tmp-<random>`` files that
+    nothing removed or explained. The next write of the file removes its leftovers; ``check`` names them
+    as harmless (not a problem: exit 0), ``gc`` removes those anywhere under the root and says so."""
+    root = tmp_path / "data"
+    stores = root / "feed-0.04" / "slop.zarr"
+    store.write_atomic(xr.Dataset({"b_crit": (("spindle_speed",), np.arange(4.0))}), stores)
+    catalog = root / "catalog.json"
+    store.write_text(catalog, "old")
+    left = killed_write(catalog)
+    assert catalog.read_text() == "old" and left.read_text() == "the new text"
+    store.write_text(catalog, "newer")
+    assert catalog.read_text() == "newer" and not left.exists()
+    # one of a file that is not written again (a report of an experiment gc'd since), and one in a store
+    report, meta = killed_write(root / "feed-0.04" / "report.html"), killed_write(stores / "zarr.json")
+    store.verify(stores)  # not "a file this pipeline did not write there": never part of the store
+    assert float(store.open_dataset(stores).b_crit.sum()) == 6.0
+    contract.main([str(root)])
+    out = capsys.readouterr().out
+    assert f"check: 1 stores checked, {len(contract.check(root)[1])} problems" in out, out  # notes, not problems
+    for leftover, target in ((report, "report.html"), (meta, "zarr.json")):
+        assert f"note: {leftover}: the temporary file of a write of {target} killed before its rename" in out, out
+    said = []
+    gc(root, remove=[], echo=said.append)
+    assert not report.exists() and not meta.exists()
+    assert sorted(said) == sorted(f"removed {p}: the temporary file of a write killed before its rename (never "
+                                  "read as data)" for p in (report, meta)), said
+    assert not list(root.rglob("*.tmp-*"))
+
+
+def test_no_cleanup_removes_the_temporary_file_of_a_write_in_progress(tmp_path, monkeypatch):
+    """The cleaners tell a leftover from a live write by its writer's lock on it: a gc (or another write of
+    the file) while a write is between its temporary file and its rename leaves it alone; one that came
+    between its creation and its lock makes the writer start again with a new one. Each write ends with
+    its text under the name and nothing left beside it."""
+    target = tmp_path / "catalog.json"
+    real_replace, real_flock = os.replace, store._flock
+    seen = []
+
+    def gc_before_the_rename(src, dst):
+        seen.append(store.leftovers_under(tmp_path, remove=True))
+        seen.append(store.remove_leftovers(tmp_path))
+        assert Path(src).exists()
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", gc_before_the_rename)
+    store.write_text(target, "first")
+    assert target.read_text() == "first" and seen == [[], []]
+
+    monkeypatch.setattr(os, "replace", real_replace)
+    calls = []
+
+    def gc_before_the_lock(fd, *, blocking):
+        if blocking and not calls:  # the writer's first lock: a cleaner got there first
+            calls.append(store.remove_leftovers(tmp_path))
+        return real_flock(fd, blocking=blocking)
+
+    monkeypatch.setattr(store, "_flock", gc_before_the_lock)
+    store.write_text(target, "second")
+    assert len(calls[0]) == 1  # it took the unlocked file for a leftover...
+    assert target.read_text() == "second"  # ... and the writer started again
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["catalog.json"]
 
 
 def test_an_incomplete_sweep_opened_lazily_is_masked_by_what_was_done_when_opened(tmp_path, monkeypatch):

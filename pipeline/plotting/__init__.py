@@ -10,7 +10,6 @@ and ``dvc.yaml`` read this registry (``figures_of``).
 from __future__ import annotations
 
 import importlib
-import os
 import pkgutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,12 +50,16 @@ def figures_of(stage: str) -> list[FigureSpec]:
 
 
 def save_figure(fig, path: Path, dpi: int) -> Path:
-    """Write a PNG atomically (temporary file, then rename) and free the figure."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.png")
-    fig.savefig(tmp, dpi=dpi, format="png")
-    os.replace(tmp, path)
+    """Write a PNG atomically (``store.write_text``: a temporary file, then a
+    rename, and no leftover a killed run's next write or ``gc`` does not
+    remove) and free the figure."""
+    import io
+
+    from ..store import write_text
+
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=dpi, format="png")
+    write_text(Path(path), buf.getvalue())
     fig.clf()
     return path
 
