@@ -637,11 +637,11 @@ def is_temporary(name: str) -> bool:
 
 
 def leftover_note(path: Path) -> str:
-    """What ``check`` and ``gc`` say of a killed write's temporary file."""
+    """What ``check`` says of a temporary file of an atomic write."""
     name = Path(path).name
     target = name[1:name.rindex(TEMPORARY)] if TEMPORARY in name else name
-    return (f"{path}: the temporary file of a write of {target} killed before its rename (never read as data; "
-            f"the next write of {target} or `python -m pipeline gc` removes it)")
+    return (f"{path}: the temporary file of a write of {target} killed before its rename, unless a run is writing "
+            f"it now (never read as data; the next write of {target} or `python -m pipeline gc` removes it)")
 
 
 def write_text(path: Path, text: str | bytes) -> Path:
@@ -653,29 +653,45 @@ def write_text(path: Path, text: str | bytes) -> Path:
     reports, stage logs) carry no checksum, unlike the stores.
 
     A writer killed (SIGKILL, a power cut) before its rename leaves its
-    temporary file. The writer holds a ``flock`` on it from its creation to
-    its rename (POSIX), which the kernel releases when the process dies, so a
-    leftover is told from a live write by trying that lock
-    (``remove_leftovers``): each write first removes the leftovers of its own
-    file, ``gc`` those of the whole store root, and nothing reads one
-    (``is_temporary``: not a store's file, not in a manifest, not a figure)."""
+    temporary file. The writer holds the temporary file's own lock
+    (``filelock``, on the file itself: it neither truncates nor removes it)
+    from its creation to its rename, which the system releases when the
+    process dies, so a leftover is told from a write in progress by trying
+    that lock (``remove_leftovers``): each write first removes the leftovers
+    of its own file, ``gc`` those of the whole store root, and nothing reads
+    one (``is_temporary``: not a store's file, not in a manifest, not a
+    figure). On Windows (an open file cannot be renamed there) the file is
+    closed before its rename and no leftover is removed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     data = text if isinstance(text, bytes) else text.encode("utf-8")
     remove_leftovers(path.parent, f".{path.name}{TEMPORARY}")
     while True:
         tmp, fd = _create_new(path.parent, f".{path.name}{TEMPORARY}", directory=False)
-        try:
-            if _flock is None:  # Windows: an open file cannot be removed; nothing is cleaned there
+        if os.name == "nt":  # pragma: no cover - Windows
+            try:
                 with os.fdopen(fd, "wb") as fh:
                     fh.write(data)
                     fh.flush()
                     os.fsync(fh.fileno())
                 os.replace(tmp, path)
-                return path
+            except BaseException:
+                Path(tmp).unlink(missing_ok=True)
+                raise
+            return path
+        held = _temporary_lock(tmp)
+        try:
             with os.fdopen(fd, "wb") as fh:
-                _flock(fh.fileno(), blocking=True)
-                if os.fstat(fh.fileno()).st_nlink == 0:  # a cleaner took it for a leftover before the lock
+                held.acquire()  # (a cleaner holds it for a moment at most)
+                mine = os.fstat(fh.fileno())
+                try:
+                    there = os.stat(tmp, follow_symlinks=False)
+                except FileNotFoundError:
+                    there = None
+                if mine.st_nlink == 0 or there is None or there.st_ino != mine.st_ino:
+                    # a cleaner took it for a leftover between its creation and the lock (the lock then made an
+                    # empty file there, which goes too): start again with another
+                    Path(tmp).unlink(missing_ok=True)
                     continue
                 fh.write(data)
                 fh.flush()
@@ -685,34 +701,28 @@ def write_text(path: Path, text: str | bytes) -> Path:
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise
+        finally:
+            if held.is_locked:
+                held.release()
 
 
-def _flock_posix(fd: int, *, blocking: bool) -> bool:
-    """Lock ``fd`` exclusively (``flock``); False when another holds it (``blocking`` false)."""
-    import fcntl
+def _temporary_lock(path: Path):
+    """The lock of a temporary file of ``write_text``: the file itself."""
+    from filelock import FileLock
 
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
-    except BlockingIOError:
-        return False
-    return True
-
-
-try:
-    import fcntl as _fcntl  # noqa: F401 - only whether it exists
-    _flock = _flock_posix
-except ImportError:  # pragma: no cover - Windows
-    _flock = None
+    return FileLock(str(path), thread_local=False)
 
 
 def remove_leftovers(folder: Path, prefix: str = ".") -> list[Path]:
     """Remove the temporary files (``is_temporary``) in ``folder`` whose names
-    start with ``prefix`` and whose writer is gone: its lock on the file
-    (``write_text``) is free, so the process that created it died before its
-    rename. A live write's file is left alone; so is every file on a system
-    without ``flock`` (Windows). Returns the files removed."""
+    start with ``prefix`` and whose writer is gone: their lock (``write_text``)
+    is free, so the process that made them died before its rename. A write
+    in progress keeps its own; on Windows nothing is removed. Returns the
+    files removed."""
+    from filelock import Timeout
+
     removed = []
-    if _flock is None:
+    if os.name == "nt":  # pragma: no cover - Windows
         return removed
     try:
         entries = list(os.scandir(folder))
@@ -721,31 +731,28 @@ def remove_leftovers(folder: Path, prefix: str = ".") -> list[Path]:
     for entry in entries:
         if not (entry.name.startswith(prefix) and is_temporary(entry.name)) or not entry.is_file(follow_symlinks=False):
             continue
+        lock = _temporary_lock(Path(entry.path))
         try:
-            fd = os.open(entry.path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0))
-        except OSError:
-            continue
+            lock.acquire(timeout=0)
+        except (Timeout, OSError):
+            continue  # a write in progress (or not ours to remove)
         try:
-            if not _flock(fd, blocking=False):
-                continue  # a write in progress
-            try:
-                same = os.stat(entry.path, follow_symlinks=False).st_ino == os.fstat(fd).st_ino
-            except FileNotFoundError:
-                continue  # renamed into place meanwhile: not a leftover
-            if same:
-                os.unlink(entry.path)
+            leftover = os.stat(entry.path, follow_symlinks=False).st_ino == entry.inode()
+            os.unlink(entry.path)  # the leftover, or (renamed into place meanwhile) the empty file the lock made
+            if leftover:
                 removed.append(Path(entry.path))
         except OSError:
-            continue
+            pass
         finally:
-            os.close(fd)
+            lock.release()
     return removed
 
 
 def leftovers_under(root: Path, *, remove: bool) -> list[Path]:
-    """Every temporary file of a killed write under ``root`` (``remove_leftovers``
-    in each folder; ``remove`` false: only found, by the same test of its lock,
-    which is then released)."""
+    """The temporary files of atomic writes under ``root`` (``is_temporary``);
+    ``remove``: remove those whose writer is gone (``remove_leftovers``) and
+    return them; else only find them, changing nothing (``check``, which may
+    read a store it cannot write)."""
     found = []
     for here, dirs, names in os.walk(root):
         dirs[:] = [d for d in dirs if d != ".locks"]
@@ -753,18 +760,8 @@ def leftovers_under(root: Path, *, remove: bool) -> list[Path]:
             continue
         if remove:
             found += remove_leftovers(Path(here))
-            continue
-        for name in names:
-            if is_temporary(name) and _flock is not None:
-                try:
-                    fd = os.open(Path(here) / name, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
-                except OSError:
-                    continue
-                try:
-                    if _flock(fd, blocking=False):
-                        found.append(Path(here) / name)
-                finally:
-                    os.close(fd)
+        else:
+            found += [Path(here) / n for n in names if is_temporary(n) and (Path(here) / n).is_file()]
     return sorted(found)
 
 

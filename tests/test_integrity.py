@@ -1012,7 +1012,7 @@ def test_no_cleanup_removes_the_temporary_file_of_a_write_in_progress(tmp_path, 
     between its creation and its lock makes the writer start again with a new one. Each write ends with
     its text under the name and nothing left beside it."""
     target = tmp_path / "catalog.json"
-    real_replace, real_flock = os.replace, store._flock
+    real_replace, real_lock = os.replace, store._temporary_lock
     seen = []
 
     def gc_before_the_rename(src, dst):
@@ -1028,12 +1028,21 @@ def test_no_cleanup_removes_the_temporary_file_of_a_write_in_progress(tmp_path, 
     monkeypatch.setattr(os, "replace", real_replace)
     calls = []
 
-    def gc_before_the_lock(fd, *, blocking):
-        if blocking and not calls:  # the writer's first lock: a cleaner got there first
-            calls.append(store.remove_leftovers(tmp_path))
-        return real_flock(fd, blocking=blocking)
+    class CleanerFirst:  # the writer's first lock: a cleaner got there first
+        def __init__(self, path):
+            self.lock = real_lock(path)
 
-    monkeypatch.setattr(store, "_flock", gc_before_the_lock)
+        def acquire(self):
+            if not calls:
+                with monkeypatch.context() as m:
+                    m.setattr(store, "_temporary_lock", real_lock)
+                    calls.append(store.remove_leftovers(tmp_path))
+            self.lock.acquire()
+
+        def __getattr__(self, name):
+            return getattr(self.lock, name)
+
+    monkeypatch.setattr(store, "_temporary_lock", CleanerFirst)
     store.write_text(target, "second")
     assert len(calls[0]) == 1  # it took the unlocked file for a leftover...
     assert target.read_text() == "second"  # ... and the writer started again
