@@ -467,17 +467,27 @@ def recover(path: Path) -> list[str]:
 
 def checksummed_arrays(path: Path) -> frozenset[str]:
     """The arrays of a store whose chunks end with a CRC-32C (their codecs end
-    with ``crc32c``: ``checksummed_codecs``), read from their ``zarr.json``."""
-    names = set()
-    for meta in Path(path).rglob("zarr.json"):
-        try:
-            node = json.loads(meta.read_text(encoding="utf-8"))
-        except (OSError, ValueError, UnicodeDecodeError):
-            continue  # reported by verify, or by zarr when the array is opened
+    with ``crc32c``: ``checksummed_codecs``), read from the root's consolidated
+    metadata (what xarray reads), else from each array's ``zarr.json``."""
+    path = Path(path)
+
+    def crc_last(node) -> bool:
         codecs = node.get("codecs") if isinstance(node, dict) and node.get("node_type") == "array" else None
-        if isinstance(codecs, list) and codecs and isinstance(codecs[-1], dict) and codecs[-1].get("name") == "crc32c":
-            names.add(meta.parent.relative_to(path).as_posix())
-    return frozenset(names)
+        return (isinstance(codecs, list) and bool(codecs) and isinstance(codecs[-1], dict)
+                and codecs[-1].get("name") == "crc32c")
+
+    try:
+        root = json.loads((path / "zarr.json").read_text(encoding="utf-8"))
+        nodes = ((root.get("consolidated_metadata") or {}).get("metadata") or {}) if isinstance(root, dict) else {}
+    except (OSError, ValueError, UnicodeDecodeError):
+        nodes = {}  # reported by verify, or by zarr when the store is opened
+    if not nodes:
+        for meta in path.glob("*/zarr.json"):  # the pipeline's stores are flat groups
+            try:
+                nodes[meta.parent.name] = json.loads(meta.read_text(encoding="utf-8"))
+            except (OSError, ValueError, UnicodeDecodeError):
+                continue
+    return frozenset(name for name, node in nodes.items() if crc_last(node))
 
 
 def _checked_store_class():
