@@ -574,9 +574,31 @@ def open_zarr(path: Path, manifest: dict | None = None, **kwargs):
     dataset the pipeline opens goes through here."""
     import xarray as xr
 
-    expected = () if manifest is None or _is_sweep(manifest) else manifest.get("files", {}).keys()
+    if manifest is None:
+        expected = ()
+    elif _is_sweep(manifest):
+        expected = _done_chunks(Path(path))
+    else:
+        expected = manifest.get("files", {}).keys()
     kwargs.setdefault("consolidated", None)
     return xr.open_zarr(_checked_store_class()(Path(path), expected=expected), **kwargs)
+
+
+def _done_chunks(path: Path) -> frozenset[str]:
+    """The chunk files a sweep store (written block by block, its data chunks
+    not in its manifest) must hold: every chunk, of ``done`` and of each
+    variable written by regions, of the blocks marked done (a finished block
+    writes all of them: ``write_empty_chunks``). One that is gone when it is
+    read lost its data; zarr would read it as the fill value (``stable``
+    False: unstable)."""
+    from . import regions
+
+    st = regions.state(path, None, repair=False, data=False)
+    out = set()
+    for region in regions.regions(st.done.shape, st.chunks):
+        if st.done[region].all():
+            out.update(regions.chunk_file(name, region, st.chunks, ndim) for name, ndim in st.ndims.items())
+    return frozenset(out)
 
 
 #: stores this process has verified and loaded: path -> (what its files looked like, dataset)

@@ -387,6 +387,28 @@ def test_deleted_stable_chunk_no_longer_changes_the_agreement(sweeps, tmp_path):
     assert_same_data(data_of(cmp_path), data_of(store_path(cfg_at(sweeps["ref"]), "comparison")))
 
 
+@pytest.mark.parametrize("damage,rel", [("deleted chunk", "stable/c/1/1"), ("deleted chunk", "done/c/0/0"),
+                                        ("flipped bit", "amplitude/c/2/2")])
+def test_a_sweep_chunk_damaged_after_a_lazy_load_is_refused_at_its_compute(sweeps, tmp_path, damage, rel):
+    """A sweep store's manifest lists no data chunk, so ``store.open_zarr`` expected none: a chunk of a
+    finished block deleted after ``pipeline.load`` (lazy) read as the fill value at the later ``.load()``
+    (``stable`` False: 16 cuts turned unstable, silently), against README's "a chunk deleted meanwhile is
+    never read as the fill value". The chunks of the blocks marked done are expected, as the sweep's own
+    check expects them."""
+    import warnings
+
+    root = copy_root(sweeps["base"], tmp_path / "data")
+    path = sweep_of(root)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # the only experiment, not the defaults'
+        ds = pipeline.load("timedomain", root=root, feed=0.04)
+    DAMAGE[damage](path, rel)
+    with pytest.raises(DamagedStore) as info:
+        ds.load()
+    assert info.value.path == path and info.value.file == rel, info.value
+    assert f"the variable {rel.split('/')[0]!r}" in str(info.value)
+
+
 #: metadata and coordinates of the sweep: not recomputable block by block, so refused
 META_CASES = [
     ("truncated zarr.json", "zarr.json"),
