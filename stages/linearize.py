@@ -38,5 +38,8 @@ def run(ctx: Context) -> StageResult:
 
 STAGE = Stage(
     name="linearize", run=run, store="linearization", scope="cache",
-    params=("structure", "joint", "lobes.load_step"), format=2,
+    params=("structure", "joint", "lobes.load_step"),
+    # format 3: an overdamped mode paired from its two real eigenvalues (physics.structure.modes; zeta > 1,
+    # before zeta = 1 and wn = |la|): a cache of format 2 grown with new loads would mix the two answers
+    format=3,
     covers=("feed", "grid.chip_width", "timedomain.chip_width", "slop.baseline_load", "cutting.ks", "cutting.angle"))

@@ -982,3 +982,34 @@ def test_stack_along_a_list_key_is_refused_naming_it(tmp_path):
                        "impact.durations=[2,2]"))
     with pytest.raises(ValueError, match=r"along='impact.peak_forces': a list-valued key"):
         pipeline.stack("slop", along="impact.peak_forces", feed=0.04, root=root)
+
+
+def test_a_linearization_cache_of_the_modes_before_overdamped_pairing_is_not_grown(tmp_path, monkeypatch):
+    """modes() pairs an overdamped mode's two real eigenvalues since f027d8e (before: one of them alone,
+    zeta = 1); the linearization cache stores natural_frequency and damping_ratio, and a run needing higher
+    loads grows it, keeping the rows it holds. A cache of the code before (format 2) was grown with
+    the new rows beside its old ones: one cache, two answers for one mode (zeta 1 up to 175 N, 8.3 above),
+    read by the lobes' band check and refinement. Its format makes such a cache another one."""
+    import dataclasses
+
+    import stages.linearize
+    from pipeline import surface
+    from pipeline.physics.structure import modes
+    from pipeline.run import run
+
+    heavy = [f"store.root={tmp_path / 'data'}", "stage=linearize", "structure.b1=9e5", "structure.b2=2e5"]
+
+    def modes_before(structure, k):  # an overdamped mode was zeta = 1
+        fn, zeta = modes(structure, k)
+        return fn, np.minimum(zeta, 1.0)
+
+    with monkeypatch.context() as m:  # the cache as the code before made it, at feed 0.02
+        m.setattr(surface, "modes", modes_before)
+        m.setattr(stages.linearize, "STAGE", dataclasses.replace(stages.linearize.STAGE, format=2))
+        run(make_cfg(*heavy, "feed=0.02"), echo=lambda *_: None)
+    cfg = make_cfg(*heavy, "feed=0.04")  # higher loads: the cache grows
+    run(cfg, echo=lambda *_: None)
+    lin = open_store(cfg, "linearize")
+    fn, zeta = modes(context(cfg).model.structure, lin.stiffness.transpose("load", "joint").values)
+    np.testing.assert_array_equal(lin.damping_ratio.transpose("load", "mode").values, zeta)
+    assert (zeta > 1).all(axis=0).any()  # the overdamped mode, at every load
