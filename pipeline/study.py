@@ -1082,8 +1082,6 @@ def robust_zone_map(root: Path, cfg, notes: list | None = None, experiments: dic
     store's lock; a damaged one is not used, and ``notes`` gets a line saying
     how to repair it. ``experiments``: the catalogue's, when the caller has read
     it already. Nothing is created."""
-    import xarray as xr
-
     from . import store
     from .context import Context
     from .experiment_store import Catalog, experiment_id, identity_params
@@ -1103,8 +1101,8 @@ def robust_zone_map(root: Path, cfg, notes: list | None = None, experiments: dic
         if attrs.get("complete") is not True or attrs.get("input_key") != ctx.key("robust"):
             return None
         try:
-            store.verify(path)
-            with xr.open_zarr(path, consolidated=None, chunks=None) as ds:
+            man = store.verify(path)
+            with store.open_zarr(path, man, chunks=None) as ds:  # a chunk gone since the check: DamagedStore
                 return ds.zone.values, ds.chip_width.values, ds.spindle_speed.values
         except store.DamagedStore as exc:
             if notes is not None:

@@ -686,3 +686,36 @@ def test_a_seed_at_another_modes_frequency_is_in_the_family(tmp_path):
     assert ds.critical_seed_frequency.attrs["units"] == "Hz" and ds.critical_seed_frequency.attrs["long_name"]
     assert ds.attrs["seed_frequencies"] == 2
     assert contract.check(cfg.store.root)[1] == []
+
+
+def test_a_robust_map_damaged_after_its_check_is_not_read_by_a_study(tmp_path, monkeypatch):
+    """A study reads each point's robust map (``study.robust_zone_map``) after checking it, through a plain
+    ``xr.open_zarr``: a chunk of ``zone`` gone between the check and the read was read as its fill value, -1
+    (no zone) at every cut of the chunk, so none of them counted robustly stable. Read through ``store.open_zarr`` (as docs/contract.md says
+    every dataset is), the chunks of the blocks marked done are expected: the map is not used, and the
+    note says why."""
+    from pathlib import Path
+
+    from pipeline import store, study
+
+    cfg = make_cfg(f"store.root={tmp_path / 'data'}", "stage=robust", "figures.dpi=40",
+                   "timedomain.spindle_speed.start=4500", "timedomain.spindle_speed.stop=4600",
+                   "timedomain.spindle_speed.step=100", "timedomain.chip_width.start=3",
+                   "timedomain.chip_width.stop=3.5", "timedomain.chip_width.step=0.5",
+                   "robust.width_margin=0", "robust.speed_margin=0")
+    quiet(cfg)
+    path = store_path(cfg, "robust")
+    zone, _, _ = study.robust_zone_map(Path(cfg.store.root), cfg)
+    assert (zone >= 0).all()
+    real = store.verify
+
+    def checked_then_damaged(p, **kw):
+        man = real(p, **kw)
+        if Path(p) == path:
+            (path / "zone" / "c" / "0" / "0").unlink()
+        return man
+
+    monkeypatch.setattr(store, "verify", checked_then_damaged)
+    notes = []
+    assert study.robust_zone_map(Path(cfg.store.root), cfg, notes) is None
+    assert len(notes) == 1 and "zone/c/0/0" in notes[0], notes
