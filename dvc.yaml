@@ -13,6 +13,7 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
+      - pipeline/declared.py
       - pipeline/dvc.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
@@ -64,6 +65,7 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
+      - pipeline/declared.py
       - pipeline/dvc.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
@@ -108,6 +110,7 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
+      - pipeline/declared.py
       - pipeline/dvc.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
@@ -148,6 +151,7 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
+      - pipeline/declared.py
       - pipeline/dvc.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
@@ -188,6 +192,7 @@ stages:
       - pipeline/config.py
       - pipeline/context.py
       - pipeline/cost.py
+      - pipeline/declared.py
       - pipeline/dvc.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
@@ -247,6 +252,7 @@ stages:
       - pipeline/config.py
       - pipeline/context.py
       - pipeline/cost.py
+      - pipeline/declared.py
       - pipeline/dvc.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
@@ -299,6 +305,7 @@ stages:
       - pipeline/cluster.py
       - pipeline/config.py
       - pipeline/context.py
+      - pipeline/declared.py
       - pipeline/dvc.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
@@ -344,6 +351,7 @@ stages:
       - pipeline/config.py
       - pipeline/context.py
       - pipeline/cost.py
+      - pipeline/declared.py
       - pipeline/dvc.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py
@@ -426,6 +434,7 @@ stages:
       - pipeline/config.py
       - pipeline/context.py
       - pipeline/cost.py
+      - pipeline/declared.py
       - pipeline/dvc.py
       - pipeline/experiment_store.py
       - pipeline/joint_table.py

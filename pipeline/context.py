@@ -21,6 +21,7 @@ from typing import Callable
 from omegaconf import DictConfig, OmegaConf
 
 from .config import ConfigError, feed_label, plain, resolved, select
+from .declared import COORDS
 from .model import Model, law_identity
 
 
@@ -199,8 +200,8 @@ class Context:
         return out, self.feed
 
 
-#: the scalar coordinate ``feed`` of a per-feed store: (units, long_name)
-FEED = ("mm/rev", "feed per revolution")
+#: the scalar coordinate ``feed`` of a per-feed store: (units, long_name) (``declared.COORDS``)
+FEED = COORDS["feed"]
 
 
 def existing(ctx: Context, stage: str, path: Path):

@@ -782,6 +782,18 @@ POINT_VARIABLES = {
                                              "robust.width_margin) (inf: unbounded)",
                             ()),
 }
+#: per point: the point is computed (written last; a study's template has it false throughout)
+POINT_DONE = ("bool", "1", "the point is computed and its values are written (elsewhere: fill values NaN, False)", ())
+
+
+def table() -> dict:
+    """The table of a study store's variables its stage declares and the
+    contract checks (``declared.Var`` by name, the dims after the point dims):
+    ``POINT_VARIABLES`` and ``done``, what ``template`` writes; a grid or a
+    montecarlo study adds variables of its own (docs/contract.md)."""
+    from .declared import of_dtypes
+
+    return of_dtypes({**POINT_VARIABLES, "done": POINT_DONE})
 
 
 def _test_sleep():
@@ -1206,11 +1218,11 @@ def template(des: Design, chip_width, spindle_speed, feed: float | None, base: d
     montecarlo study also has the base configuration's map (``deterministic_*``)."""
     import xarray as xr
 
+    from .declared import coord
     from .store import variable
 
     pdims, pshape = des.dims, des.shape
-    coords = {"chip_width": variable(("chip_width",), chip_width, "mm", "chip width"),
-              "spindle_speed": variable(("spindle_speed",), spindle_speed, "rpm", "spindle speed")}
+    coords = {"chip_width": coord("chip_width", chip_width), "spindle_speed": coord("spindle_speed", spindle_speed)}
     if des.kind == "grid":
         for p in des.params:
             coords[p.name] = variable((p.name,), np.asarray(p.values), p.units, f"configuration key {p.key}")
@@ -1230,8 +1242,7 @@ def template(des: Design, chip_width, spindle_speed, feed: float | None, base: d
         shape = pshape + tuple(sizes[d] for d in trail)
         fill = np.nan if dtype == "f8" else False
         data[name] = variable(pdims + trail, np.full(shape, fill, dtype=dtype), units, long_name)
-    data["done"] = variable(pdims, np.zeros(pshape, dtype=bool), "1", "the point is computed and its values are "
-                                                                       "written (elsewhere: fill values NaN, False)")
+    data["done"] = variable(pdims, np.zeros(pshape, dtype=bool), *POINT_DONE[1:3])
     if base is not None and des.kind == "montecarlo":
         G, S = ("chip_width", "spindle_speed"), ("spindle_speed",)
         data["deterministic_stable"] = variable(G, base["stable"], "1", "SLOP map of the base configuration")

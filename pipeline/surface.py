@@ -35,6 +35,7 @@ from .physics.lobes import band_problems, lobe_envelope, resolving_grid, uncondi
 from .physics.slop import stability_map, surface_at_loads
 from .physics.static import solve_static
 from .physics.structure import modes, receptance
+from .declared import Var, coord, data_vars
 from .store import variable
 
 if TYPE_CHECKING:
@@ -42,6 +43,30 @@ if TYPE_CHECKING:
 
 #: loads per vectorized block of the lobe computation (bounds the receptance grid's memory)
 BLOCK = 256
+
+#: the stores' variables (``pipeline.declared``): what ``linearize``, ``lobe_diagrams`` and ``slop_map`` write,
+#: and what the contract checks. The caches' variables lead with ``branch`` (left out with one branch).
+LINEARIZATION = {
+    "joint_force": Var(("load", "joint"), "N", "joint restoring force at the static equilibrium"),
+    "deflection": Var(("load", "joint"), "m", "joint deflection at the static equilibrium"),
+    "stiffness": Var(("load", "joint"), "N/m", "joint tangent stiffness dF/dd (the linearization)"),
+    "natural_frequency": Var(("load", "mode"), "Hz", "undamped natural frequency of the linearized structure"),
+    "damping_ratio": Var(("load", "mode"), "1", "modal damping ratio of the linearized structure"),
+    "tool_deflection": Var(("load",), "m", "static tool-point deflection x_P"),
+}
+LOBES = {
+    "b_lim": Var(("load", "spindle_speed"), "mm", "limiting chip width of the linearization (lower lobe envelope)"),
+    "chatter_frequency": Var(("load", "spindle_speed"), "Hz", "chatter frequency of the critical lobe"),
+    "lobe_number": Var(("load", "spindle_speed"), "1", "critical lobe number N (-1: none)"),
+    "unconditional_b_lim": Var(("load",), "mm", "unconditional stability limit (minimum of b_lim over frequency)"),
+}
+SLOP = {
+    "stable": Var(("chip_width", "spindle_speed"), "1", "SLOP verdict: stable on every static branch"),
+    "chatter_frequency": Var(("chip_width", "spindle_speed"), "Hz", "SLOP chatter frequency (NaN where stable)"),
+    "b_crit": Var(("spindle_speed",), "mm", "smallest unstable chip width (NaN: none in range)"),
+    "linear_b_lim": Var(("spindle_speed",), "mm", "linear lobes at the baseline load {baseline_load:g} N"),
+    "cut_load": Var(("chip_width",), "N", "static tool X-force of the cut, Ks b h sin(beta)"),
+}
 
 
 def load_grid(step: float, f_max: float) -> np.ndarray:
@@ -81,21 +106,14 @@ def linearize(model: Model, loads: np.ndarray) -> xr.Dataset:
     fn = np.full(k.shape[:-1] + (n_modes,), np.nan)
     zeta = np.full_like(fn, np.nan)
     fn[good], zeta[good] = modes(structure, k[good])
-    dims_j, dims_m = ("branch", "load", "joint"), ("branch", "load", "mode")
     return xr.Dataset(
-        {
-            "joint_force": variable(dims_j, sol.joint_force, "N", "joint restoring force at the static equilibrium"),
-            "deflection": variable(dims_j, sol.deflection, "m", "joint deflection at the static equilibrium"),
-            "stiffness": variable(dims_j, k, "N/m", "joint tangent stiffness dF/dd (the linearization)"),
-            "natural_frequency": variable(dims_m, fn, "Hz", "undamped natural frequency of the linearized structure"),
-            "damping_ratio": variable(dims_m, zeta, "1", "modal damping ratio of the linearized structure"),
-            "tool_deflection": variable(("branch", "load"), sol.q @ structure.tool_vector, "m",
-                                        "static tool-point deflection x_P"),
-        },
+        data_vars(LINEARIZATION, {"joint_force": sol.joint_force, "deflection": sol.deflection, "stiffness": k,
+                                  "natural_frequency": fn, "damping_ratio": zeta,
+                                  "tool_deflection": sol.q @ structure.tool_vector}, lead=("branch",)),
         coords={
             "branch": variable("branch", sol.branch, "1", "stable static solution branch (stable stretch of "
                                                           "the equilibrium path, from the unloaded state)"),
-            "load": variable("load", loads, "N", "tool X-force (static operating point)"),
+            "load": coord("load", loads),
             "joint": variable("joint", np.arange(1, len(structure.joint_labels) + 1), "1",
                               "joint: " + "; ".join(f"{i} {lab}" for i, lab in
                                                     enumerate(structure.joint_labels, 1))),
@@ -142,19 +160,13 @@ def lobe_diagrams(model: Model, lin: xr.Dataset, frequencies: np.ndarray, speeds
         bi, li = np.unravel_index(rows, (n_b, n_l))
         b_lim[bi, li], f_ch[bi, li], lobe[bi, li] = to_mm(b), f, n
         b_min[bi, li] = to_mm(unconditional_limit(G, ks))
-    dims = ("branch", "load", "spindle_speed")
     return xr.Dataset(
-        {
-            "b_lim": variable(dims, b_lim, "mm", "limiting chip width of the linearization (lower lobe envelope)"),
-            "chatter_frequency": variable(dims, f_ch, "Hz", "chatter frequency of the critical lobe"),
-            "lobe_number": variable(dims, lobe, "1", "critical lobe number N (-1: none)"),
-            "unconditional_b_lim": variable(("branch", "load"), b_min, "mm",
-                                            "unconditional stability limit (minimum of b_lim over frequency)"),
-        },
+        data_vars(LOBES, {"b_lim": b_lim, "chatter_frequency": f_ch, "lobe_number": lobe,
+                          "unconditional_b_lim": b_min}, lead=("branch",)),
         coords={
             "branch": lin.branch.variable,
             "load": lin["load"].variable,
-            "spindle_speed": variable("spindle_speed", speeds, "rpm", "spindle speed"),
+            "spindle_speed": coord("spindle_speed", speeds),
         },
     )
 
@@ -173,17 +185,10 @@ def slop_map(model: Model, lob: xr.Dataset, feed: float, chip_width: np.ndarray,
     b_at, f_at = surface_at_loads(b_lim, f_ch, loads, cut)
     stable, freq, b_crit = stability_map(chip_width, b_at, f_at)
     base_b, _ = surface_at_loads(b_lim, f_ch, loads, [float(baseline_load)])
-    w, s = ("chip_width",), ("spindle_speed",)
     return xr.Dataset(
-        {
-            "stable": variable(w + s, stable, "1", "SLOP verdict: stable on every static branch"),
-            "chatter_frequency": variable(w + s, freq, "Hz", "SLOP chatter frequency (NaN where stable)"),
-            "b_crit": variable(s, b_crit, "mm", "smallest unstable chip width (NaN: none in range)"),
-            "linear_b_lim": variable(s, base_b[0, 0], "mm",
-                                     f"linear lobes at the baseline load {float(baseline_load):g} N"),
-            "cut_load": variable(w, cut, "N", "static tool X-force of the cut, Ks b h sin(beta)"),
-        },
-        coords={"chip_width": variable(w, chip_width, "mm", "chip width"),
+        data_vars(SLOP, {"stable": stable, "chatter_frequency": freq, "b_crit": b_crit, "linear_b_lim": base_b[0, 0],
+                         "cut_load": cut}, baseline_load=float(baseline_load)),
+        coords={"chip_width": coord("chip_width", chip_width),
                 "spindle_speed": lob.spindle_speed.variable},
     )
 

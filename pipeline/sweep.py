@@ -23,12 +23,20 @@ from pathlib import Path
 import numpy as np
 
 from . import regions
+from .declared import COORDS as _COORDS, of_dtypes
 
 DIMS = ("chip_width", "spindle_speed")
-#: the coordinates of a sweep store: name -> (units, long_name)
-COORDS = {"chip_width": ("mm", "chip width"), "spindle_speed": ("rpm", "spindle speed")}
+#: the coordinates of a sweep store: name -> (units, long_name) (``declared.COORDS``)
+COORDS = {name: _COORDS[name] for name in DIMS}
 DONE = ("bool", "1", "the cut is computed and its values are written (elsewhere the variables hold "
                      "their fill values: NaN, False)")
+
+
+def table(variables: dict) -> dict:
+    """The table of a sweep store's variables (``declared.Var`` by name) that its
+    stage declares and the contract checks: ``variables`` (name -> (dtype,
+    units, long_name), what ``template`` writes) on ``DIMS``, and ``done``."""
+    return of_dtypes({**variables, "done": DONE}, DIMS)
 
 
 def block_edge(chunk: int, n_rows: int, n_cols: int) -> int:

@@ -2,12 +2,15 @@
 
 A stage module defines ``STAGE = Stage(...)``: its name, the stages it needs,
 the configuration keys its result depends on (``params``), the format number
-of what it writes, where it writes (``outputs``) and its ``run`` function.
+of what it writes, where it writes (``outputs``), the table of its store's
+variables (``variables``, the one its writer reads) and its ``run`` function.
 Everything else is derived from these declarations: the runner's order and
 the ``stage=`` choices (``plan``), every store's input key (``key``: the
 stage's params, format and the keys of the stages it needs), the experiment
-identity (the union of the params), ``dvc.yaml`` (``python -m pipeline dvc``;
-a test checks the committed file against it), the report's sections.
+identity (the union of the params), the dataset contract
+(``pipeline.contract``: each store's variables, dims and units), ``dvc.yaml``
+(``python -m pipeline dvc``; a test checks the committed file against it),
+the report's sections.
 
 ``MODULES`` is the one list of stage modules, in the order ``stage=all`` runs
 them (a stage's needs always run first).
@@ -36,6 +39,9 @@ class Stage:
     run: Callable  # (Context) -> StageResult
     #: the dataset it writes ("slop" -> slop.zarr), by which notebooks load it; None: files only
     store: str | None = None
+    #: the data variables of its store, name -> ``pipeline.declared.Var``: the table its writer reads, from
+    #: which the dataset contract is derived (``pipeline.contract``, docs/contract.md)
+    variables: dict = field(default_factory=dict, hash=False, compare=False)
     #: where: "feed" (the experiment's feed-<h>/), "experiment" (the experiment's folder) or
     #: "cache" (cache/<store>/<key>.zarr, shared by every experiment with the same key)
     scope: str = "feed"

@@ -16,21 +16,35 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pipeline import store, sweep
+from pipeline import store, sweep, timedomain
 from pipeline.config import percent
 from pipeline.context import Context, MissingInput, existing
 from pipeline.model import feed
+from pipeline.declared import Var, data_vars
 from pipeline.physics import compare as cmp
 from pipeline.physics.slop import smallest_unstable
-from pipeline.store import variable
 
 from pipeline.surface import of_run
-from pipeline.timedomain import VARIABLES
 
 from . import Stage, StageResult
 
 if TYPE_CHECKING:
     import xarray as xr
+
+
+G, S = ("chip_width", "spindle_speed"), ("spindle_speed",)
+#: the variables of comparison.zarr (``pipeline.declared``): what ``compute`` writes and the contract checks
+VARIABLES = {
+    "agreement": Var(G, "1", "SLOP vs time domain per cut"),
+    "slop_stable": Var(G, "1", "SLOP verdict on the time-domain grid"),
+    "slop_chatter_frequency": Var(G, "Hz", "SLOP chatter frequency on the time-domain grid (NaN where stable)"),
+    "frequency_error": Var(G, "Hz", "SLOP minus time-domain chatter frequency where both are unstable"),
+    "slop_b_crit": Var(S, "mm", "SLOP boundary: smallest unstable chip width"),
+    "timedomain_b_crit": Var(S, "mm", "time-domain boundary: smallest unstable chip width"),
+    "boundary_distance": Var(S, "mm", "SLOP boundary minus time-domain boundary (negative: SLOP conservative; "
+                                      "NaN where either has no unstable width in range or is unstable "
+                                      "already at the first chip width, its boundary below the grid)"),
+}
 
 
 def slop_on_grid(ctx: Context, chip_width: np.ndarray, spindle_speed: np.ndarray) -> xr.Dataset:
@@ -58,24 +72,11 @@ def compute(ctx: Context, td: xr.Dataset) -> xr.Dataset:
     distance = np.where(below, np.nan, b_slop - b_td)
     both = codes == cmp.BOTH_UNSTABLE
     f_err = np.where(both, s.chatter_frequency.values - td.chatter_frequency.values, np.nan)
-    g = ("chip_width", "spindle_speed")
     ds = xr.Dataset(
-        {
-            "agreement": variable(g, codes, "1", "SLOP vs time domain per cut",
-                                  flag_values=list(range(4)), flag_meanings=" ".join(cmp.MEANINGS)),
-            "slop_stable": variable(g, s.stable.values, "1", "SLOP verdict on the time-domain grid"),
-            "slop_chatter_frequency": variable(g, s.chatter_frequency.values, "Hz",
-                                               "SLOP chatter frequency on the time-domain grid (NaN where stable)"),
-            "frequency_error": variable(g, f_err, "Hz", "SLOP minus time-domain chatter frequency where both "
-                                                        "are unstable"),
-            "slop_b_crit": variable(("spindle_speed",), b_slop, "mm", "SLOP boundary: smallest unstable chip width"),
-            "timedomain_b_crit": variable(("spindle_speed",), b_td, "mm",
-                                          "time-domain boundary: smallest unstable chip width"),
-            "boundary_distance": variable(("spindle_speed",), distance, "mm",
-                                          "SLOP boundary minus time-domain boundary (negative: SLOP conservative; "
-                                          "NaN where either has no unstable width in range or is unstable "
-                                          "already at the first chip width, its boundary below the grid)"),
-        },
+        data_vars(VARIABLES, {"agreement": codes, "slop_stable": s.stable.values,
+                              "slop_chatter_frequency": s.chatter_frequency.values, "frequency_error": f_err,
+                              "slop_b_crit": b_slop, "timedomain_b_crit": b_td, "boundary_distance": distance},
+                  attrs={"agreement": {"flag_values": list(range(4)), "flag_meanings": " ".join(cmp.MEANINGS)}}),
         coords={"chip_width": td.chip_width.variable, "spindle_speed": td.spindle_speed.variable},
     )
     ok = np.isfinite(distance)
@@ -104,7 +105,7 @@ def read_sweep(ctx: Context) -> xr.Dataset:
     # waited for: the sweep stage of this run found the sweep finished, so another run holds its lock only
     # for a moment (to check its blocks or to consolidate it)
     with store.lock(path, what=" (a time-domain sweep is running)"):
-        st = sweep.state(path, VARIABLES)
+        st = sweep.state(path, timedomain.VARIABLES)
         if st.attrs.get("input_key") != ctx.key("timedomain"):
             raise MissingInput(f"{path} was made from other inputs: run stage=timedomain")
         if not bool(st.done.all()):
@@ -168,5 +169,5 @@ def dvc_files(ctx: Context) -> dict:
 
 
 STAGE = Stage(
-    name="compare", run=run, store="comparison", needs=("slop", "timedomain"), format=3,
+    name="compare", run=run, store="comparison", variables=VARIABLES, needs=("slop", "timedomain"), format=3,
     dvc_metrics=("dvc/metrics.json",), dvc_plots=("dvc/boundaries.csv",), dvc_files=dvc_files)

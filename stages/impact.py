@@ -13,6 +13,7 @@ import numpy as np
 
 from pipeline import store
 from pipeline.context import Context, existing
+from pipeline.declared import Var, coord, data_vars
 from pipeline.model import pulses, to_um
 from pipeline.physics import SolverError
 from pipeline.physics.impact import impact_compliance
@@ -23,6 +24,21 @@ from . import Stage, StageResult
 
 if TYPE_CHECKING:
     import xarray as xr
+
+
+P, F = ("pulse",), ("frequency",)
+#: the variables of impact.zarr (``pipeline.declared``): what ``compute`` writes and the contract checks
+VARIABLES = {
+    "compliance": Var(P + F, "m/N", "tool-point compliance |X/F| from the simulated impact"),
+    "peak_force": Var(P, "N", "peak force of the half-sine pulse"),
+    "duration": Var(P, "s", "duration of the half-sine pulse"),
+    "peak_frequency": Var(P, "Hz", "frequency of the largest compliance peak (between the bins)"),
+    "max_deflection": Var(P, "m", "largest tool deflection |x_P|"),
+    "max_joint_deflection": Var(P + ("joint",), "m", "largest joint deflection |d|"),
+    "linear_compliance": Var(F, "m/N", "linearized receptance |G_xx| at zero load"),
+    "preload_lost": Var(P, "1", "a joint passed {landmark_um:.3g} um during the response ({landmark})",
+                        when="a joint law with a landmark deflection (Hertz: the preload lost)"),
+}
 
 
 def compute(ctx: Context) -> xr.Dataset:
@@ -48,26 +64,18 @@ def compute(ctx: Context) -> xr.Dataset:
     k0 = law.stiffness(np.zeros(len(structure.joint_labels)))
     linear = np.abs(receptance(structure, k0, 2 * np.pi * freq))
     fn0 = modes(structure, k0)[0]
-    p, f = ("pulse",), ("frequency",)
-    data = {
-        "compliance": variable(p + f, np.stack([r["compliance"] for r in rows]), "m/N",
-                               "tool-point compliance |X/F| from the simulated impact"),
-        "peak_force": variable(p, peaks, "N", "peak force of the half-sine pulse"),
-        "duration": variable(p, durations, "s", "duration of the half-sine pulse"),
-        "peak_frequency": variable(p, [r["peak_frequency"] for r in rows], "Hz",
-                                   "frequency of the largest compliance peak (between the bins)"),
-        "max_deflection": variable(p, [r["max_deflection"] for r in rows], "m", "largest tool deflection |x_P|"),
-        "max_joint_deflection": variable(p + ("joint",), np.array(joint_max), "m", "largest joint deflection |d|"),
-        "linear_compliance": variable(f, linear, "m/N", "linearized receptance |G_xx| at zero load"),
-    }
+    data = {"compliance": np.stack([r["compliance"] for r in rows]), "peak_force": peaks, "duration": durations,
+            "peak_frequency": [r["peak_frequency"] for r in rows],
+            "max_deflection": [r["max_deflection"] for r in rows], "max_joint_deflection": np.array(joint_max),
+            "linear_compliance": linear}
     marks = [abs(x) for x, _ in law.landmarks() if x > 0]
+    fields = {}
     if marks:  # the law has a deflection where it changes character (Hertz: preload lost at x0)
-        data["preload_lost"] = variable(p, (np.array(joint_max) > min(marks)).any(axis=1), "1",
-                                        f"a joint passed {to_um(min(marks)):.3g} um during the response "
-                                        f"({law.landmarks()[-1][1]})")
-    return xr.Dataset(data, coords={
-        "pulse": variable(p, np.arange(peaks.size), "1", "pulse number"),
-        "frequency": variable(f, freq, "Hz", "frequency"),
+        data["preload_lost"] = (np.array(joint_max) > min(marks)).any(axis=1)
+        fields = {"landmark_um": to_um(min(marks)), "landmark": law.landmarks()[-1][1]}
+    return xr.Dataset(data_vars(VARIABLES, data, **fields), coords={
+        "pulse": variable(P, np.arange(peaks.size), "1", "pulse number"),
+        "frequency": coord("frequency", freq),
         "joint": variable("joint", np.arange(1, len(structure.joint_labels) + 1), "1",
                           "joint: " + "; ".join(f"{i} {lab}" for i, lab in enumerate(structure.joint_labels, 1))),
     }, attrs={"linear_natural_frequency_hz": [float(x) for x in fn0]})
@@ -93,7 +101,7 @@ def run(ctx: Context) -> StageResult:
 
 
 STAGE = Stage(
-    name="impact", run=run, store="impact", scope="experiment",
+    name="impact", run=run, store="impact", variables=VARIABLES, scope="experiment",
     # format 3: peak_frequency read between the bins (physics.impact.peak_frequency), not the largest bin's
     integrates=True, params=("structure", "joint", "impact"), format=3,
     covers=("feed",))  # Fig. 12 is drawn into the feed's figures folder

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pipeline import store
 from pipeline.context import Context, existing, nearest
-from pipeline.surface import max_load, of_run, without_single_branch
+from pipeline.surface import LINEARIZATION, max_load, of_run, without_single_branch
 
 from . import Stage, StageResult
 
@@ -37,7 +37,7 @@ def run(ctx: Context) -> StageResult:
 
 
 STAGE = Stage(
-    name="linearize", run=run, store="linearization", scope="cache",
+    name="linearize", run=run, store="linearization", variables=LINEARIZATION, scope="cache",
     params=("structure", "joint", "lobes.load_step"),
     # format 3: an overdamped mode paired from its two real eigenvalues (physics.structure.modes; zeta > 1,
     # before zeta = 1 and wn = |la|): a cache of format 2 grown with new loads would mix the two answers

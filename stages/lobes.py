@@ -10,7 +10,7 @@ import numpy as np
 
 from pipeline import store
 from pipeline.context import Context, MissingInput, existing, nearest
-from pipeline.surface import cached, load_grid, max_load, of_run, without_single_branch
+from pipeline.surface import LOBES, cached, load_grid, max_load, of_run, without_single_branch
 
 from . import Stage, StageResult
 
@@ -42,7 +42,7 @@ def run(ctx: Context) -> StageResult:
 
 
 STAGE = Stage(
-    name="lobes", run=run, store="lobes", scope="cache", needs=("linearize",),
+    name="lobes", run=run, store="lobes", variables=LOBES, scope="cache", needs=("linearize",),
     params=("cutting.ks", "cutting.angle", "lobes.f_min", "lobes.f_max", "lobes.df", "grid.spindle_speed"),
     # format 3: a frequency segment across which Re G changes sign is clipped, not dropped (the lobe's
     # edge at a resonance): a cache of format 2 would mix the old edges with the new loads' own

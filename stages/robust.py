@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.robust import FLAGS, VARIABLES, problem, simulate_block, static_states, warm_kernel
+from pipeline.sweep import table
 
 from . import Stage, StageResult
 
@@ -199,7 +200,8 @@ def run(ctx) -> StageResult:
 
 STAGE = Stage(
     # not in stage=all: it costs two to four sweeps (README "Robust stability"); the default run stays fast
-    name="robust", run=run, store="robust", needs=("linearize",), integrates=True, in_all=False,
+    name="robust", run=run, store="robust", variables=table(VARIABLES), needs=("linearize",), integrates=True,
+    in_all=False,
     outputs=lambda ctx: [ctx.feed_dir() / "robust.zarr", ctx.feed_dir() / "robust.csv"],
     params=("structure", "joint", "cutting.ks", "cutting.angle", "feed", "lobes.f_min", "lobes.f_max", "lobes.df",
             "timedomain.dt", "timedomain.groove_depth", "timedomain.spindle_speed", "timedomain.chip_width",

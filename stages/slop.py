@@ -13,7 +13,7 @@ from pipeline.config import grid_values
 from pipeline.context import Context, existing
 from pipeline.model import feed
 
-from pipeline.surface import of_run
+from pipeline.surface import SLOP, of_run
 
 from . import Stage, StageResult
 
@@ -78,6 +78,6 @@ def run(ctx: Context) -> StageResult:
 
 
 STAGE = Stage(
-    name="slop", run=run, store="slop", needs=("lobes",),
+    name="slop", run=run, store="slop", variables=SLOP, needs=("lobes",),
     outputs=lambda ctx: [ctx.feed_dir() / "slop.zarr", ctx.feed_dir() / "slop.csv"],
     params=("feed", "grid.chip_width", "slop.baseline_load"), format=2)

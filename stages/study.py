@@ -24,7 +24,7 @@ def run(ctx: Context) -> StageResult:
 
 
 STAGE = Stage(
-    name="study", run=run, scope="experiment", in_all=False,
+    name="study", run=run, variables=study.table(), scope="experiment", in_all=False,
     outputs=lambda ctx: [study.store_path(ctx)] if study.kind(ctx.cfg) != "none" else [],
     params=("structure", "joint", "cutting.ks", "cutting.angle", "feed", "grid.chip_width", "grid.spindle_speed",
             "lobes.f_min", "lobes.f_max", "lobes.df", "slop.baseline_load"),

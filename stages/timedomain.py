@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.sweep import table
 from pipeline.timedomain import VARIABLES, problem, simulate_block, warm_kernel
 
 from . import Stage, StageResult
@@ -72,7 +73,7 @@ def run(ctx) -> StageResult:
 
 
 STAGE = Stage(
-    name="timedomain", run=run, store="timedomain", integrates=True,
+    name="timedomain", run=run, store="timedomain", variables=table(VARIABLES), integrates=True,
     params=("structure", "joint", "cutting.ks", "cutting.angle", "feed", "timedomain.dt",
             "timedomain.groove_depth", "timedomain.spindle_speed", "timedomain.chip_width", "timedomain.r1",
             "timedomain.r0", "timedomain.start", "timedomain.kick", "timedomain.early_stop"),
