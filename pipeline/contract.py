@@ -6,7 +6,9 @@ One line per problem and a closing summary line (``N stores checked, M
 problems``); exit 1 when any point fails, 0 when all hold, 2 when there is
 nothing to check. Checked: every store can prove it is whole (its manifest;
 for a sweep, its metadata and every block marked done), the dimensions,
-variables and units of its kind, ``units`` and ``long_name`` on every
+variables and units of its kind as its stage declares them (``stores``: derived
+from ``Stage.variables``, the tables the writers read; no variable is listed
+here), the units of the shared coordinates, ``units`` and ``long_name`` on every
 variable and coordinate, the recorded configuration, version, inputs, key and
 format; the catalogue is readable and names every experiment folder; every
 JSON file of the root the contract names (``JSON_FILES``: the catalogue,
@@ -19,57 +21,37 @@ block is only reported).
 """
 from __future__ import annotations
 
+import functools
 import json
 import sys
 from pathlib import Path
 
-G = ("chip_width", "spindle_speed")
+from .declared import COORDS
 
-#: the contract, by store name: required dims and variables (dims, units; None: any unit)
-CONTRACT = {
-    "linearization": {"dims": {"load", "joint", "mode"}, "vars": {
-        "joint_force": (("load", "joint"), "N"), "deflection": (("load", "joint"), "m"),
-        "stiffness": (("load", "joint"), "N/m"), "natural_frequency": (("load", "mode"), "Hz"),
-        "damping_ratio": (("load", "mode"), "1"), "tool_deflection": (("load",), "m")}},
-    "lobes": {"dims": {"load", "spindle_speed"}, "vars": {
-        "b_lim": (("load", "spindle_speed"), "mm"), "chatter_frequency": (("load", "spindle_speed"), "Hz"),
-        "lobe_number": (("load", "spindle_speed"), "1"), "unconditional_b_lim": (("load",), "mm")}},
-    "slop": {"dims": set(G), "vars": {
-        "stable": (G, "1"), "chatter_frequency": (G, "Hz"), "b_crit": (("spindle_speed",), "mm"),
-        "linear_b_lim": (("spindle_speed",), "mm"), "cut_load": (("chip_width",), "N")}},
-    "timedomain": {"dims": set(G), "vars": {
-        "max_deflection": (G, "m"), "amplitude": (G, "m"), "chatter_frequency": (G, "Hz"),
-        "lost_contact": (G, "1"), "stable": (G, "1"), "a_first": (G, "m"), "a_prev": (G, "m"), "done": (G, "1")}},
-    "comparison": {"dims": set(G), "vars": {
-        "agreement": (G, "1"), "slop_stable": (G, "1"), "slop_chatter_frequency": (G, "Hz"),
-        "frequency_error": (G, "Hz"), "slop_b_crit": (("spindle_speed",), "mm"),
-        "timedomain_b_crit": (("spindle_speed",), "mm"), "boundary_distance": (("spindle_speed",), "mm")}},
-    "robust": {"dims": set(G), "vars": {
-        "local_stable": (G, "1"), "chatter_coexists": (G, "1"), "zone": (G, "1"),
-        "critical_perturbation": (G, "m"), "chatter_amplitude": (G, "m"), "chatter_frequency": (G, "Hz"),
-        "critical_waviness": (G, "m"), "critical_is_bound": (G, "1"),
-        "step_chatters": (G, "1"), "seeded_chatters": (G, "1"), "seed_frequency": (G, "Hz"),
-        "critical_seed_frequency": (G, "Hz"), "done": (G, "1")}},
-    "impact": {"dims": {"pulse", "frequency"}, "vars": {
-        "compliance": (("pulse", "frequency"), "m/N"), "peak_force": (("pulse",), "N"),
-        "duration": (("pulse",), "s"), "peak_frequency": (("pulse",), "Hz"), "max_deflection": (("pulse",), "m"),
-        "linear_compliance": (("frequency",), "m/N")}},
-}
-#: a study's dataset (<experiment>/studies/<name>.zarr): P = its point dims (the varied keys of a grid
-#: study, ``sample`` of a montecarlo study), checked as a subset of each variable's dims
-CONTRACT["study"] = {"dims": set(G), "vars": {
-    "stable": (G, "1"), "b_crit": (("spindle_speed",), "mm"), "linear_b_lim": (("spindle_speed",), "mm"),
-    "stable_share": ((), "1"), "best_chip_width": ((), "mm"), "best_spindle_speed": ((), "rpm"),
-    "best_removal_rate": ((), "cm3/min"), "linear_b_lim_at_best": ((), "mm"),
-    "linear_removal_rate": ((), "cm3/min"), "done": ((), "1")}}
-COORD_UNITS = {"load": "N", "spindle_speed": "rpm", "chip_width": "mm", "feed": "mm/rev"}
 ATTRS = ("config", "pipeline_version", "input", "input_key", "format", "stage", "experiment")
-#: the stage that writes each kind of store (its ``stage`` attribute)
-STAGE_OF = {"linearization": "linearize", "comparison": "compare"}
-#: the stores of one feed (``feed-<h>/``): a scalar coordinate ``feed`` and the attributes ``feed``, ``feed_units``
-PER_FEED = {"slop", "timedomain", "comparison", "robust"}
 #: stores written block by block (a sweep): checked by their metadata and done blocks
 SWEEPS = {"timedomain", "robust"}
+
+
+@functools.cache
+def stores() -> dict[str, dict]:
+    """The contract, by kind of store, derived from the stage declarations
+    (``stages/*.py``; nothing of it is kept here): each stage's store (a study's:
+    ``study``), its table of variables (``Stage.variables``: the table its
+    writer reads, ``pipeline.declared``), the dims they use, the stage that
+    writes it and where (its ``scope``)."""
+    from stages import registry
+
+    out = {}
+    for st in registry().values():
+        if st.variables:
+            out[st.store or st.name] = {"stage": st.name, "scope": st.scope, "vars": dict(st.variables),
+                                        "dims": set().union(*(v.dims for v in st.variables.values()))}
+    return out
+
+
+#: the units of the shared coordinates, checked wherever a store has one (``declared.COORDS``)
+COORD_UNITS = {name: units for name, (units, _) in COORDS.items()}
 
 
 def _number(x) -> bool:
@@ -208,17 +190,19 @@ def check_json(root: Path) -> list[str]:
 
 def _kind(path: Path) -> str | None:
     name = path.name[:-len(".zarr")]
+    kinds = stores()
     if path.parent.name == "studies":
         return "study"
     if path.parent.parent.name == "cache":
-        return {"linearization": "linearization", "lobes": "lobes"}.get(path.parent.name)
-    return name if name in CONTRACT else None
+        kind = path.parent.name
+        return kind if kinds.get(kind, {}).get("scope") == "cache" else None
+    return name if name in kinds and kinds[name]["scope"] != "cache" else None
 
 
 def check_store(path: Path, kind: str) -> list[str]:
     from . import store, sweep
 
-    spec = CONTRACT[kind]
+    spec = stores()[kind]
     problems, man = [], None
     try:
         if kind in SWEEPS:
@@ -250,14 +234,26 @@ def check_store(path: Path, kind: str) -> list[str]:
     for name, unit in COORD_UNITS.items():
         if name in ds.coords and ds[name].attrs.get("units") != unit:
             problems.append(f"{path}: coordinate {name} units {ds[name].attrs.get('units')!r}, expected {unit!r}")
-    for name, (dims, unit) in spec["vars"].items():
+    # each variable's dims: its declared dims, after the point dims (a study's, the dims of its done) or, in a
+    # cache, the branch dim (a joint law with several stable static branches); units as declared
+    lead = set(ds["done"].dims) if kind == "study" and "done" in ds.variables else \
+        {"branch"} if spec["scope"] == "cache" else set()
+    for name, var in spec["vars"].items():
         if name not in ds.variables:
-            problems.append(f"{path}: missing variable {name}")
+            if var.when is None:
+                problems.append(f"{path}: missing variable {name}")
             continue
-        if not set(dims) <= set(ds[name].dims):
-            problems.append(f"{path}: {name} has dims {ds[name].dims}, expected to include {list(dims)}")
-        if unit is not None and ds[name].attrs.get("units") != unit:
-            problems.append(f"{path}: {name} units {ds[name].attrs.get('units')!r}, expected {unit!r}")
+        got = ds[name].dims
+        own, before = got[len(got) - len(var.dims):], got[:len(got) - len(var.dims)]
+        if own != tuple(var.dims) or not set(before) <= lead:
+            problems.append(f"{path}: {name} has dims {got}, expected {tuple(var.dims)}"
+                            + (f" after any of {sorted(lead)}" if lead else ""))
+        if ds[name].attrs.get("units") != var.units:
+            problems.append(f"{path}: {name} units {ds[name].attrs.get('units')!r}, expected {var.units!r}")
+    if kind != "study":  # a study's kind (grid, montecarlo) adds variables of its own (docs/contract.md)
+        for name in ds.data_vars:
+            if name not in spec["vars"]:
+                problems.append(f"{path}: variable {name} is not one of a {kind} store's (docs/contract.md)")
     for name, var in ds.variables.items():
         for attr in ("units", "long_name"):
             if not isinstance(var.attrs.get(attr), str) or not var.attrs[attr].strip():
@@ -271,12 +267,12 @@ def check_store(path: Path, kind: str) -> list[str]:
         json.loads(ds.attrs.get("input", "{}"))
     except ValueError:
         problems.append(f"{path}: attribute 'input' is not JSON")
-    stage = STAGE_OF.get(kind, kind)
+    stage = spec["stage"]
     if "stage" in ds.attrs and ds.attrs["stage"] != stage:
         problems.append(f"{path}: attribute 'stage' is {ds.attrs['stage']!r}, expected {stage!r} (a {kind} store)")
     if "format" in ds.attrs and (not isinstance(ds.attrs["format"], int) or isinstance(ds.attrs["format"], bool)):
         problems.append(f"{path}: attribute 'format' is {ds.attrs['format']!r}, not a format number")
-    if kind in PER_FEED:
+    if spec["scope"] == "feed":
         problems += _feed_agrees(path, ds)
     return problems
 

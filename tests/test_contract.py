@@ -5,17 +5,100 @@ import subprocess
 import sys
 from pathlib import Path
 
-from pipeline.contract import CONTRACT, check
+import pytest
+
+from pipeline import contract
+from pipeline.contract import check, stores
 
 from .conftest import REPO, run_stages, store_path
 
 
 def test_the_documented_contract_is_the_checked_one():
     doc = (REPO / "docs" / "contract.md").read_text()
-    for kind, spec in CONTRACT.items():
+    for kind, spec in stores().items():
         assert f"{kind}" in doc, kind
-        for name, (_, unit) in spec["vars"].items():
+        for name in spec["vars"]:
             assert re.search(rf"`{name}(\(|`)", doc), f"{kind}.{name} is not in docs/contract.md"
+
+
+def test_the_contract_is_the_writers_table(monkeypatch, cfg_factory):
+    """The contract is derived from the table the writer reads (here the SLOP
+    map's, ``surface.SLOP``), so they cannot disagree: a variable added to the
+    table is required by the writer (it refuses to write without it) and by the
+    check (a store without it is refused); a variable the table does not
+    declare is refused by the writer."""
+    import numpy as np
+
+    from pipeline import surface
+    from pipeline.declared import Var, data_vars
+
+    cfg = cfg_factory("stage=slop")
+    run_stages(cfg, "linearize", "lobes", "slop")
+    assert stores()["slop"]["vars"] == surface.SLOP
+    assert check(cfg.store.root)[1] == []
+    monkeypatch.setitem(surface.SLOP, "margin", Var(("spindle_speed",), "mm", "a new variable of the map"))
+    contract.stores.cache_clear()
+    try:
+        problems = check(cfg.store.root)[1]
+        assert [p for p in problems if p.endswith("slop.zarr: missing variable margin")], problems
+        with pytest.raises(ValueError, match=r"missing \['margin'\]"):
+            run_stages(cfg_factory("stage=slop", "slop.baseline_load=60"), "slop")
+    finally:
+        contract.stores.cache_clear()
+    with pytest.raises(ValueError, match=r"undeclared \['extra'\]"):
+        data_vars(surface.LOBES, {"extra": np.zeros(1)})
+
+
+def _rewritten(root, tmp_path, rel, name, change):
+    """A copy of the store root with the store ``rel`` rewritten by ``change(ds)``
+    (its manifest honest: only the contract can tell)."""
+    import shutil
+
+    import xarray as xr
+
+    from pipeline.store import lock, write_atomic
+
+    copy = Path(shutil.copytree(root, tmp_path / name))
+    path = copy / rel
+    ds = change(xr.open_zarr(path, chunks=None).load())
+    with lock(path):
+        write_atomic(ds, path)
+    return copy, path
+
+
+def test_the_check_refuses_wrong_units_dims_and_variables(cfg_factory, tmp_path):
+    """A store whose variable has other units or dims than its stage declares,
+    lacks a declared variable or holds one its kind does not declare is
+    refused, naming the store and the variable; so is an impact store without
+    max_joint_deflection, which the hand-kept contract had left out, and a
+    coordinate in other units."""
+    cfg = cfg_factory("stage=impact")
+    run_stages(cfg, "linearize", "lobes", "slop", "impact")
+    root = Path(cfg.store.root)
+    assert check(root) == (4, [])
+    slop, impact = (store_path(cfg, k).relative_to(root) for k in ("slop", "impact"))
+
+    def units(ds, name, u):
+        ds[name].attrs["units"] = u
+        return ds
+
+    cases = {
+        "b_crit units 'm', expected 'mm'": (slop, lambda ds: units(ds, "b_crit", "m")),
+        "missing variable cut_load": (slop, lambda ds: ds.drop_vars("cut_load")),
+        "stable has dims ('spindle_speed', 'chip_width'), expected ('chip_width', 'spindle_speed')":
+            (slop, lambda ds: ds.transpose("spindle_speed", "chip_width")),
+        "variable margin is not one of a slop store's": (slop, lambda ds: ds.assign(margin=ds.b_crit)),
+        "coordinate chip_width units 'm', expected 'mm'": (slop, lambda ds: units(ds, "chip_width", "m")),
+        "missing variable max_joint_deflection": (impact, lambda ds: ds.drop_vars("max_joint_deflection")),
+        "compliance units 'm', expected 'm/N'": (impact, lambda ds: units(ds, "compliance", "m")),
+    }
+    for k, (said, (rel, change)) in enumerate(cases.items()):
+        copy, path = _rewritten(root, tmp_path, rel, f"case{k}", change)
+        problems = check(copy)[1]
+        assert [p for p in problems if p.startswith(f"{path}: ") and said in p], (said, problems)
+    # a variable declared for some laws only (preload_lost: a law with a preload) may be missing
+    copy, _ = _rewritten(root, tmp_path, impact, "optional", lambda ds: ds.drop_vars("preload_lost"))
+    assert check(copy)[1] == []
 
 
 def test_the_check_passes_a_fresh_store_and_fails_a_broken_one(cfg_factory):
