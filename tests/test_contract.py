@@ -8,17 +8,60 @@ from pathlib import Path
 import pytest
 
 from pipeline import contract
-from pipeline.contract import check, stores
+from pipeline.contract import COORD_UNITS, check, stores
 
 from .conftest import REPO, run_stages, store_path
 
 
-def test_the_documented_contract_is_the_checked_one():
+def _documented_stores() -> dict:
+    """docs/contract.md's table of the stores: kind -> (its dims cell, its variables cell)."""
     doc = (REPO / "docs" / "contract.md").read_text()
-    for kind, spec in stores().items():
-        assert f"{kind}" in doc, kind
-        for name in spec["vars"]:
-            assert re.search(rf"`{name}(\(|`)", doc), f"{kind}.{name} is not in docs/contract.md"
+    section = doc.split("\n## The stores\n", 1)[1].split("\n## ", 1)[0]
+    rows = {}
+    for line in section.splitlines():
+        if not line.startswith("| `"):
+            continue
+        assert line.count("|") == 4, f"a row of the stores' table with a '|' in a cell: {line[:80]}"
+        path, dims, variables = (c.strip() for c in line.strip().strip("|").split("|"))
+        path = path.strip("`")
+        kind = "study" if path.startswith("studies/") else path.split("/")[1] if path.startswith("cache/") \
+            else path.rsplit("/", 1)[-1][:-len(".zarr")]
+        assert kind not in rows, f"two rows for {kind}"
+        rows[kind] = (dims, variables)
+    return rows
+
+
+def test_the_documented_stores_are_the_declared_ones():
+    """docs/contract.md's table of the stores says what the contract checks,
+    which is what the stages declare and write: a row per kind of store; each
+    declared variable as `name(dims)` unit with its declared dims (G for
+    chip_width, spindle_speed; a study's point dims P before them) and units,
+    and (but in a study's row, whose kinds add variables) no other; the dims
+    of each store, and the shared coordinates' units where the row gives them."""
+    rows = _documented_stores()
+    kinds = stores()
+    assert sorted(rows) == sorted(kinds)
+    expand = {"G": ("chip_width", "spindle_speed"), "P": ()}
+    for kind, (dims_cell, vars_cell) in rows.items():
+        spec = kinds[kind]
+        documented = {}
+        for name, dims, unit in re.findall(r"`(\w+)\(([^)`]*)\)`(?:\s+([^\s,;()`]+))?", vars_cell):
+            documented.setdefault(name, []).append(
+                (tuple(d for part in dims.split(",") if part.strip()
+                       for d in expand.get(part.strip(), (part.strip(),))), unit))
+        for name, var in spec["vars"].items():
+            assert documented.get(name) == [(tuple(var.dims), var.units)], \
+                f"{kind}: {name}({', '.join(var.dims)}) {var.units} is documented as {documented.get(name)}"
+        if kind != "study":
+            assert set(documented) <= set(spec["vars"]), \
+                f"{kind}: documented but not declared: {sorted(set(documented) - set(spec['vars']))}"
+        named = dict(re.findall(r"`(\w+)`(?:\s*\(([^,;)\s]+))?", dims_cell))
+        assert spec["dims"] <= set(named), f"{kind}: dims {sorted(spec['dims'] - set(named))} not documented"
+        if kind != "study":
+            assert set(named) <= spec["dims"] | ({"branch"} if spec["scope"] == "cache" else set()), (kind, named)
+        for name, unit in named.items():
+            if unit and name in COORD_UNITS:
+                assert unit == COORD_UNITS[name], f"{kind}: coordinate {name} documented in {unit}"
 
 
 def test_the_contract_is_the_writers_table(monkeypatch, cfg_factory):
