@@ -36,41 +36,146 @@ class ConfigError(ValueError):
     """A configuration value outside what is allowed (names the key)."""
 
 
-def with_units(units: str, default: Any = MISSING, *, factory=None):
+# ---------------------------------------------------------------------------
+# the bounds of the keys (declared on the schema's fields below, as their domain)
+# ---------------------------------------------------------------------------
+#: feed per revolution, mm/rev: ``feed`` and every element of ``figures.feeds``. Below 1 um/rev the
+#: chip is far thinner than any cutting edge's radius (5-50 um): the edge ploughs, no chip forms
+#: and the cutting force is no longer Ks b h; above 2 mm/rev no grooving or turning insert cuts
+#: (grooving 0.02-0.5, heavy roughing up to about 1.5 mm/rev)
+FEED_RANGE = (1e-3, 2.0, "the orthogonal-cutting force Ks b h holds for chips from 1 um to 2 mm a revolution")
+KS_RANGE = (10.0, 2e4, "specific cutting forces lie between some 10 MPa (wood, foams) and 20000 MPa (hardened "
+                       "steel in thin chips); 3500 MPa is 3.5 GPa, 3.5e9 Pa")
+#: hammer pulses. Peak force, N: the largest instrumented impact hammers (sledges for foundations and
+#: bridges) measure some tens of kN; 1e5 N is above all of them. 0.1 N is below the resolution of a
+#: hammer's force sensor (a light tap is about 10 N); the simulated response of a smaller one sinks
+#: into round-off (1e-300 N gives a "resonance" at 0.1 Hz).
+PEAK_FORCE_RANGE = (0.1, 1e5, "a modal-hammer blow: from below a force sensor's resolution to above the "
+                              "largest impact hammer's range")
+#: pulse duration, ms: from 10 us (10x shorter than a steel tip on steel, about 0.1 ms) up to what
+#: excites every frequency stored: a half-sine of duration T has its force spectrum at 10 % (-20 dB)
+#: of its static value at f T = 1.30 and a zero at f T = 1.5, where the compliance |X/F| divides by
+#: nothing and its "peak" is that zero (a 10 ms pulse puts the resonance at 250 Hz), so
+#: T <= 1.30 / impact.f_max (3.25 ms at 400 Hz)
+PULSE_MIN_MS, PULSE_FT_MAX = 1e-2, 1.30
+#: robust.precision, the bisection's relative precision of a*: coarser than 0.5 (a* known to within
+#: a factor 1.5) measures nothing; finer than 1e-4 is far below what the verdicts resolve (halving
+#: dt changes 0.2 % of the zones; the criterion's delta is 1 %) and only costs levels (17 at 1e-4,
+#: 8 at the default 0.05, from a_max / 1000)
+PRECISION_RANGE = (1e-4, 0.5)
+#: robust.max_perturbation, in feeds: the largest seeded waviness. Above 10 feeds (0.4 mm at
+#: 0.04 mm/rev, 1.6 mm at 0.16) it is no mark an earlier pass could leave (the chatter orbits
+#: here are below one feed) and the tool is out of the cut for most of each wave; below 0.01 feed
+#: the family is no larger than the local-stability kick and "robust" would mean nothing
+PERTURBATION_RANGE = (1e-2, 10.0)
+#: revolutions of a start (robust.revolutions, robust.refine_revolutions): the criterion's 11
+#: (first revolution and two 5-revolution windows) up to 10000 (166x the paper's 60)
+REVOLUTIONS_RANGE = (11.0, 10000.0)
+#: timedomain.kick, um: a *small* disturbance of the static equilibrium (the local, linear
+#: stability of the operating point, what SLOP predicts). At most a tenth of the feed h: the
+#: chip thickness, hence the cutting force, varies by at most 10 % and the tool stays in the
+#: cut (it leaves it at a kick of h); larger disturbances are the robust stage's
+#: (robust.max_perturbation). At least 1e-6 um (1 pm): the criterion counts window amplitudes
+#: below 1e-13 of max_deflection (round-off) as zero, and a kick of 0 leaves every cut at rest,
+#: i.e. "stable"
+KICK_MIN_UM, KICK_MAX_FEEDS = 1e-6, 0.1
+
+
+@dataclass(frozen=True)
+class Domain:
+    """The values a numeric key may take (each element of a list key): from ``lo`` to ``hi``,
+    each end included or excluded, and why. Declared once, on the key's schema field
+    (``with_units(..., domain=...)``; a joint law's as ``field(metadata={"domain": "(0, inf)"})``,
+    an interval in text), and read by ``check_values`` and by a study's check that its
+    distribution stays inside (``key_domain``). A bound that depends on other keys (the kick's
+    upper one on the feed) is checked by its own code, on top of it."""
+    lo: float
+    hi: float = math.inf
+    lo_open: bool = False
+    hi_open: bool = False
+    why: str = ""
+    unit: str = ""  # the word of the refusal where the units are "1" ("feeds", "revolutions")
+
+    @classmethod
+    def of(cls, spec) -> "Domain":
+        """A Domain from a declaration: a Domain, or an interval ``"(0, inf)"``, ``"[1, 89]"``."""
+        if isinstance(spec, Domain):
+            return spec
+        m = re.fullmatch(r"\s*([\[(])\s*([^,\s]+)\s*,\s*([^\])\s]+)\s*([\])])\s*", str(spec))
+        if m is None:
+            raise ValueError(f"{spec!r}: not an interval such as '(0, inf)' or '[1, 89]'")
+        lo, hi = float(m[2]), float(m[3])  # an infinite end is no value: "(0, inf)" is (0, inf] of the checks
+        return cls(lo, hi, m[1] == "(" and math.isfinite(lo), m[4] == ")" and math.isfinite(hi))
+
+    def contains(self, x: float) -> bool:
+        return (self.lo < x if self.lo_open else self.lo <= x) and (x < self.hi if self.hi_open else x <= self.hi)
+
+    def text(self, units: str = "") -> str:
+        """What is allowed, in words: ``> 0 kg``, ``>= 1``, ``from 1 to 89 deg``, ``in [0, 1)``."""
+        u = f" {units}" if units not in ("", "1") else f" {self.unit}" if self.unit else ""
+        if math.isinf(self.hi) and math.isinf(self.lo):
+            return f"any finite number{u}"
+        if math.isinf(self.hi):
+            return f"{'>' if self.lo_open else '>='} {self.lo:g}{u}"
+        if math.isinf(self.lo):
+            return f"{'<' if self.hi_open else '<='} {self.hi:g}{u}"
+        if not (self.lo_open or self.hi_open):
+            return f"from {self.lo:g} to {self.hi:g}{u}"
+        return f"in {'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}{')' if self.hi_open else ']'}{u}"
+
+
+POSITIVE, NONNEGATIVE = Domain(0.0, lo_open=True), Domain(0.0)
+FEED = Domain(*FEED_RANGE[:2], why=FEED_RANGE[2])
+ANGLE_WHY = "the cutting-force angle beta, in degrees"
+KICK_WHY = ("a small disturbance of the static equilibrium: at least 1 pm (the criterion counts smaller "
+            "amplitudes as round-off, and a kick of 0 leaves every cut at rest); at most "
+            f"{KICK_MAX_FEEDS:g} of the feed, larger disturbances are the robust stage's, robust.max_perturbation")
+REVOLUTIONS_WHY = ("at least the first revolution and two 5-revolution windows of the criterion; or null: "
+                   "timedomain.groove_depth / feed, as the sweep")
+PERTURBATION_WHY = ("the largest seeded waviness, in feeds per revolution: a mark an earlier pass could leave, "
+                    "larger than the local-stability kick")
+PRECISION_WHY = ("relative precision of the bisection for the critical perturbation: a factor 1.5 at the "
+                 "coarsest; finer than 1e-4 is below what the verdicts resolve")
+
+
+def with_units(units: str, default: Any = MISSING, *, factory=None, domain=None):
     """A schema field with the units of its key: the one place they are declared
     (``key_units`` and ``schema_units`` read them; listings, stacked datasets and
     studies label their coordinates with them). A group's field (a range's
     ``start``, ``stop``, ``step``) gives its units to the group's keys. A
-    dimensionless number says ``"1"``."""
-    meta = {"units": units}
+    dimensionless number says ``"1"``. ``domain``: the values the key may take
+    (a ``Domain`` or an interval ``"(0, inf)"``), the one place they are declared:
+    ``check_values`` and a study's check read them (``key_domain``); every numeric key
+    declares one (a range's keys on ``RangeConf``'s fields)."""
+    meta = {"units": units} if domain is None else {"units": units, "domain": Domain.of(domain)}
     return field(default_factory=factory, metadata=meta) if factory is not None else field(default=default,
                                                                                            metadata=meta)
 
 
 @dataclass
 class StructureConf:
-    mass: float = with_units("kg")
-    inertia: float = with_units("kg m^2")
-    l1: float = with_units("mm")  # guideway 1 at -l1
-    l2: float = with_units("mm")  # guideway 2 at +l2
-    l3: float = with_units("mm")  # tool at +l3
-    b1: float = with_units("N s/m")
-    b2: float = with_units("N s/m")
+    mass: float = with_units("kg", domain=POSITIVE)
+    inertia: float = with_units("kg m^2", domain=POSITIVE)
+    l1: float = with_units("mm", domain=POSITIVE)  # guideway 1 at -l1
+    l2: float = with_units("mm", domain=POSITIVE)  # guideway 2 at +l2
+    l3: float = with_units("mm", domain=POSITIVE)  # tool at +l3
+    b1: float = with_units("N s/m", domain=NONNEGATIVE)
+    b2: float = with_units("N s/m", domain=NONNEGATIVE)
 
 
 @dataclass
 class CuttingConf:
-    ks: float = with_units("MPa")
-    angle: float = with_units("deg")
-    workpiece_diameter: float = with_units("mm")  # for the cutting speed v_c = pi D n of the removal rate
+    ks: float = with_units("MPa", domain=Domain(*KS_RANGE[:2], why=KS_RANGE[2]))
+    angle: float = with_units("deg", domain=Domain(1.0, 89.0, why=ANGLE_WHY))
+    workpiece_diameter: float = with_units("mm", domain=POSITIVE)  # for the cutting speed v_c = pi D n of the removal rate
 
 
 @dataclass
 class RangeConf:
     """start..stop in steps of step, in the units of the field that holds the range."""
-    start: float = MISSING
-    stop: float = MISSING
-    step: float = MISSING
+    start: float = field(default=MISSING, metadata={"domain": POSITIVE})
+    stop: float = field(default=MISSING, metadata={"domain": POSITIVE})  # and above start (check_values)
+    step: float = field(default=MISSING, metadata={"domain": POSITIVE})
 
 
 @dataclass
@@ -81,70 +186,70 @@ class GridConf:
 
 @dataclass
 class LobesConf:
-    f_min: float = with_units("Hz")
-    f_max: float = with_units("Hz")
-    df: float = with_units("Hz")
-    load_step: float = with_units("N")
+    f_min: float = with_units("Hz", domain=POSITIVE)
+    f_max: float = with_units("Hz", domain=POSITIVE)  # and above f_min (check_values)
+    df: float = with_units("Hz", domain=POSITIVE)
+    load_step: float = with_units("N", domain=POSITIVE)
 
 
 @dataclass
 class SlopConf:
-    baseline_load: float = with_units("N")
+    baseline_load: float = with_units("N", domain=NONNEGATIVE)
 
 
 @dataclass
 class FiguresConf:
-    feeds: list[float] = with_units("mm/rev", factory=list)  # Fig. 17
-    fig5_load: float = with_units("N")
-    fig10_chip_widths: list[float] = with_units("mm", factory=list)
+    feeds: list[float] = with_units("mm/rev", factory=list, domain=FEED)  # Fig. 17, each like `feed`
+    fig5_load: float = with_units("N", domain=NONNEGATIVE)
+    fig10_chip_widths: list[float] = with_units("mm", factory=list, domain=POSITIVE)  # figures: in grid.chip_width
     wide_speed: RangeConf = with_units("rpm", factory=RangeConf)  # Fig. 18
-    dpi: int = with_units("1/in")  # dots per inch of the PNG files
+    dpi: int = with_units("1/in", domain=Domain(20, 1200))  # dots per inch of the PNG files
 
 
 @dataclass
 class TimeDomainConf:
-    dt: float = with_units("s")
-    groove_depth: float = with_units("mm")
+    dt: float = with_units("s", domain=Domain(0.0, lo_open=True, why="integration step"))  # and 20 steps a revolution
+    groove_depth: float = with_units("mm", domain=POSITIVE)
     spindle_speed: RangeConf = with_units("rpm", factory=RangeConf)
     chip_width: RangeConf = with_units("mm", factory=RangeConf)
-    chunk: int = with_units("1")  # cuts per task along chip_width x spindle_speed block edge
-    r1: float = with_units("1")  # unstable when A_end > r1 A_first ...
-    r0: float = with_units("1")  # ... or when A_end > A_prev and A_end > r0 A_first
+    chunk: int = with_units("1", domain=Domain(1, why="cuts per block edge"))  # cuts per task along chip_width x spindle_speed block edge
+    r1: float = with_units("1", domain=Domain(0.0, lo_open=True, why="ratio A_end / A_first of the stability criterion"))  # unstable when A_end > r1 A_first ...
+    r0: float = with_units("1", domain=NONNEGATIVE)  # ... or when A_end > A_prev and A_end > r0 A_first
     start: str = MISSING  # step | static
-    kick: float = with_units("um")  # tool displacement added to the static start
+    kick: float = with_units("um", domain=Domain(KICK_MIN_UM, why=KICK_WHY))  # tool displacement added to the static start
     early_stop: bool = False  # stop a cut once its verdict can no longer change
 
 
 @dataclass
 class RobustConf:
-    revolutions: Optional[float] = with_units("1", None)  # per start; null: groove_depth / feed, as the sweep
-    max_perturbation: float = with_units("1")  # largest waviness amplitude, in feeds per revolution (a / h)
-    precision: float = with_units("1")  # relative precision of the critical perturbation
-    rho: float = with_units("1")  # sustained chatter: A_end >= rho A_0 ...
-    delta: float = with_units("1")  # ... and A_end >= (1 - delta) A_prev
-    refine_band: float = with_units("1")  # a growth verdict within this factor of its threshold is rerun ...
-    refine_band_sustained: float = with_units("1")  # ... a sustained-chatter verdict within this factor ...
-    refine_revolutions: float = with_units("1")  # ... with this many revolutions (when the start had fewer)
-    width_margin: float = with_units("1")  # a recommended cut keeps zone 0 with this much more chip width
-    speed_margin: float = with_units("1")  # ... and this drift of the spindle speed (relative, +-)
+    revolutions: Optional[float] = with_units("1", None, domain=Domain(*REVOLUTIONS_RANGE, why=REVOLUTIONS_WHY, unit="revolutions"))  # per start; null: groove_depth / feed, as the sweep
+    max_perturbation: float = with_units("1", domain=Domain(*PERTURBATION_RANGE, why=PERTURBATION_WHY, unit="feeds"))  # largest waviness amplitude, in feeds per revolution (a / h)
+    precision: float = with_units("1", domain=Domain(*PRECISION_RANGE, why=PRECISION_WHY, unit="relative"))  # relative precision of the critical perturbation
+    rho: float = with_units("1", domain=Domain(0.0, 1.0, True, True, "fraction of the start's amplitude"))  # sustained chatter: A_end >= rho A_0 ...
+    delta: float = with_units("1", domain=Domain(0.0, 1.0, hi_open=True, why="relative decay per window"))  # ... and A_end >= (1 - delta) A_prev
+    refine_band: float = with_units("1", domain=Domain(0.0, 1.0, hi_open=True, why="relative; 0: no cut is rerun"))  # a growth verdict within this factor of its threshold is rerun ...
+    refine_band_sustained: float = with_units("1", domain=Domain(0.0, 10.0, why="relative; 0: no cut is rerun"))  # ... a sustained-chatter verdict within this factor ...
+    refine_revolutions: float = with_units("1", domain=Domain(*REVOLUTIONS_RANGE, why="the revolutions of the undecided cuts' rerun", unit="revolutions"))  # ... with this many revolutions (when the start had fewer)
+    width_margin: float = with_units("1", domain=Domain(0.0, 1.0, hi_open=True, why="relative"))  # a recommended cut keeps zone 0 with this much more chip width
+    speed_margin: float = with_units("1", domain=Domain(0.0, 1.0, hi_open=True, why="relative"))  # ... and this drift of the spindle speed (relative, +-)
     reuse_sweep: bool = True  # the step start's verdict from the sweep store where it exists
 
 
 @dataclass
 class ImpactConf:
-    peak_forces: list[float] = with_units("N", factory=list)  # one per pulse
-    durations: list[float] = with_units("ms", factory=list)  # one per pulse
-    dt: float = with_units("s")
-    length: float = with_units("s")  # record length (the response must decay within it)
-    f_max: float = with_units("Hz")  # highest frequency stored
+    peak_forces: list[float] = with_units("N", factory=list, domain=Domain(*PEAK_FORCE_RANGE[:2], why=PEAK_FORCE_RANGE[2]))  # one per pulse
+    durations: list[float] = with_units("ms", factory=list, domain=Domain(PULSE_MIN_MS, why="10x shorter than a steel tip on steel"))  # at most (check_values) 1.3 / impact.f_max  # one per pulse
+    dt: float = with_units("s", domain=POSITIVE)  # and 20 steps a pulse, a period of f_max
+    length: float = with_units("s", domain=POSITIVE)  # record length (the response must decay within it)
+    f_max: float = with_units("Hz", domain=POSITIVE)  # highest frequency stored
 
 
 @dataclass
 class ClusterConf:
-    n_workers: int = with_units("1")
+    n_workers: int = with_units("1", domain=Domain(1))
     processes: bool = False  # local workers as processes (else threads of this process)
     address: Optional[str] = None
-    connect_timeout: float = with_units("s", 5.0)  # to reach cluster.address before giving up
+    connect_timeout: float = with_units("s", 5.0, domain=Domain(0.0, lo_open=True, why="seconds to reach cluster.address"))  # to reach cluster.address before giving up
 
 
 @dataclass
@@ -154,9 +259,9 @@ class StoreConf:
 
 @dataclass
 class LimitsConf:
-    memory_gib: float = with_units("GiB")  # largest array a stage may allocate
-    hours: float = with_units("h")  # estimated wall time of the run
-    announce_s: float = with_units("s")  # say what a run expects when it will take longer than this
+    memory_gib: float = with_units("GiB", domain=POSITIVE)  # largest array a stage may allocate
+    hours: float = with_units("h", domain=POSITIVE)  # estimated wall time of the run
+    announce_s: float = with_units("s", domain=POSITIVE)  # say what a run expects when it will take longer than this
 
 
 @dataclass
@@ -165,19 +270,19 @@ class StudyConf:
     name: str = "none"  # the dataset: <experiment>/studies/<name>.zarr
     kind: str = "none"  # none | grid | montecarlo
     parameters: Any = field(default_factory=dict)  # {group: {key: definition}}: the varied configuration keys
-    samples: int = with_units("1", 0)  # montecarlo: samples (with sensitivity: the base N of Saltelli's design)
-    seed: int = with_units("1", 0)  # montecarlo: seed of the sampling
+    samples: int = with_units("1", 0, domain=Domain(1))  # montecarlo: samples (with sensitivity: the base N of Saltelli's design)
+    seed: int = with_units("1", 0, domain=Domain(0))  # montecarlo: seed of the sampling
     sampling: str = "lhs"  # montecarlo: random | lhs | sobol
     sensitivity: bool = False  # montecarlo: Sobol indices (SALib, Saltelli's design)
-    confidence: float = with_units("1", 0.95)  # montecarlo: the recommended cut is stable with this probability
+    confidence: float = with_units("1", 0.95, domain=Domain(0.0, 1.0, True, True))  # montecarlo: the recommended cut is stable with this probability
     interval: str = "wilson"  # montecarlo: wilson | clopper-pearson, the 95 % interval of probability_stable
-    cut_chip_width: Optional[float] = with_units("mm", None)  # montecarlo: the cut whose probability is ...
-    cut_spindle_speed: Optional[float] = with_units("rpm", None)  # ... reported (None: the base's best stable cut)
+    cut_chip_width: Optional[float] = with_units("mm", None, domain=POSITIVE)  # montecarlo: the cut whose probability is ...
+    cut_spindle_speed: Optional[float] = with_units("rpm", None, domain=POSITIVE)  # ... reported (None: the base's best stable cut)
 
 
 @dataclass
 class Config:
-    feed: float = with_units("mm/rev")
+    feed: float = with_units("mm/rev", domain=FEED)
     stage: str = "all"
     alone: bool = False  # run only `stage` (as DVC does); refuse when its inputs are missing
     store: StoreConf = field(default_factory=StoreConf)
@@ -591,6 +696,102 @@ def key_units(key: str, law: str | None = None) -> str:
     return "1"
 
 
+def _law_domains(law: str) -> dict[str, Domain]:
+    """{key: Domain} of the numeric keys of joint law ``law`` (without ``joint.``), from its Config's
+    field metadata (``field(metadata={"domain": "(0, inf)"})``); a numeric key without is absent."""
+    import typing
+
+    from .physics.joints import LAWS
+
+    cls = LAWS[law].Config
+    hints = typing.get_type_hints(cls)
+    return {f.name: Domain.of(f.metadata["domain"]) for f in fields(cls)
+            if _is_numeric(hints[f.name]) and "domain" in f.metadata}
+
+
+def schema_domains(law: str | None = None) -> dict[str, Domain]:
+    """{dotted key: Domain} of every numeric key of the schema that declares one (``with_units(...,
+    domain=...)``; a range's keys on ``RangeConf``'s fields): the one registry of the keys' bounds,
+    read by ``check_values`` and by a study (``key_domain``). ``joint.*``: the keys of ``law``
+    (None: of every registered law, the first law's where they differ)."""
+    import typing
+
+    from .physics.joints import LAWS
+
+    out = {}
+
+    def walk(dc, prefix, inherited):
+        hints = typing.get_type_hints(dc)
+        for f in fields(dc):
+            dom = f.metadata.get("domain", inherited)
+            if is_dataclass(hints[f.name]):
+                walk(hints[f.name], f"{prefix}{f.name}.", dom)
+            elif _is_numeric(hints[f.name]) and dom is not None:
+                out[f"{prefix}{f.name}"] = Domain.of(dom)
+
+    walk(Config, "", None)
+    for name in ([law] if law is not None else sorted(LAWS)):
+        if name in LAWS:
+            for k, d in _law_domains(name).items():
+                out.setdefault(f"joint.{k}", d)
+    return out
+
+
+def key_domain(key: str, law: str | None = None) -> Domain:
+    """The values numeric key ``key`` (dotted) may take, as its schema field declares them;
+    ``joint.*`` those of ``law`` (None: every registered law having the key, which must agree).
+    A numeric key whose field declares none is refused (``ConfigError`` naming it), never
+    taken as unbounded."""
+    from .physics.joints import LAWS
+
+    parts = key.split(".")
+    if parts[0] == "joint" and len(parts) == 2:
+        key_units(key, law)  # refuses a key of no law, and a numeric key without units
+        laws = [n for n in ([law] if law is not None else sorted(LAWS)) if n in LAWS
+                and parts[1] in {f.name for f in fields(LAWS[n].Config)}]
+        declared = {n: _law_domains(n).get(parts[1]) for n in laws}
+        if None in declared.values():
+            raise ConfigError(f"{key}: a numeric key of joint={'|'.join(n for n, d in declared.items() if d is None)} "
+                              "whose domain is not declared (field(metadata={'domain': '(0, inf)'}) on the law's "
+                              "Config field)")
+        if len({(d.lo, d.hi, d.lo_open, d.hi_open) for d in declared.values()}) > 1:
+            raise ConfigError(f"{key}: its domain differs between the joint laws ("
+                              + ", ".join(f"{n}: {d.text()}" for n, d in declared.items()) + "); name the law")
+        return next(iter(declared.values()))
+    domains = schema_domains(law)
+    if key in domains:
+        return domains[key]
+    units = key_units(key, law)  # refuses a key not in the schema, a group
+    if key not in schema_units(law):
+        raise ConfigError(f"{key}: not a numeric key ({units!r}); it has no domain")
+    raise ConfigError(f"{key}: a numeric key whose domain the schema does not declare (with_units(..., "
+                      "domain=...), pipeline/config.py)")
+
+
+def check_domain(cfg, key: str, law: str | None = None) -> None:
+    """Refuse, naming it, a value of ``key`` outside its declared domain (``key_domain``; each
+    element of a list key as ``key[i]``; null passes: an optional key's "not given")."""
+    value = OmegaConf.select(cfg, key)
+    if value is None:
+        return
+    dom, units = key_domain(key, law), key_units(key, law)
+    items = ([(f"{key}[{i}]", v) for i, v in enumerate(value)] if isinstance(value, (list, tuple, ListConfig))
+             else [(key, value)])
+    for where, v in items:
+        _in_domain(where, v, dom, units)
+
+
+def _in_domain(where: str, value, dom: Domain, units: str) -> float:
+    why = f" ({dom.why})" if dom.why else ""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"{where}={value!r}: must be a finite number {dom.text(units)}{why}")
+    if dom.lo > 0 and value <= 0:
+        raise ConfigError(f"{where}={value!r}: must be > 0; allowed {dom.text(units)}{why}")
+    if not dom.contains(value):
+        raise ConfigError(f"{where}={value!r}: must be {dom.text(units)}{why}")
+    return float(value)
+
+
 def _flat_keys(tree: dict, prefix="") -> list[str]:
     out = []
     for k, v in tree.items():
@@ -610,20 +811,14 @@ def _num(cfg: DictConfig, key: str) -> float:
     return float(value)
 
 
-def _positive(cfg, key, what):
-    if _num(cfg, key) <= 0:
-        raise ConfigError(f"{key}={OmegaConf.select(cfg, key)!r}: must be > 0 ({what})")
-
-
-def _range(cfg, key, unit, minimum=0.0):
+def _range(cfg, key, unit):
+    """A start/stop/step range: each key's own bounds are RangeConf's declared domain
+    (checked with every key's); here what ties them: start < stop, the points' number,
+    a step that divides stop - start."""
     start, stop, step = (_num(cfg, f"{key}.{p}") for p in ("start", "stop", "step"))
-    if step <= 0:
-        raise ConfigError(f"{key}.step={step:g}: must be > 0 {unit}")
     if stop <= start:
         raise ConfigError(f"{key}: stop={stop:g} is not above start={start:g}; the range must "
                           f"have start < stop ({unit})")
-    if start <= minimum:
-        raise ConfigError(f"{key}.start={start:g}: must be > {minimum:g} {unit}")
     if (stop - start) / step > 1e7:
         raise ConfigError(f"{key}: {(stop - start) / step:.3g} points from {start:g} to {stop:g} in steps of "
                           f"{step:g} {unit}; at most 1e7 (a coarser step or a smaller range)")
@@ -673,46 +868,6 @@ def _list_within(cfg, key, lo, hi, unit, why, *, allow_empty=True) -> list[float
             for i, x in enumerate(_list(cfg, key, unit, allow_empty=allow_empty))]
 
 
-#: feed per revolution, mm/rev: ``feed`` and every element of ``figures.feeds``. Below 1 um/rev the
-#: chip is far thinner than any cutting edge's radius (5-50 um): the edge ploughs, no chip forms
-#: and the cutting force is no longer Ks b h; above 2 mm/rev no grooving or turning insert cuts
-#: (grooving 0.02-0.5, heavy roughing up to about 1.5 mm/rev)
-FEED_RANGE = (1e-3, 2.0, "the orthogonal-cutting force Ks b h holds for chips from 1 um to 2 mm a revolution")
-KS_RANGE = (10.0, 2e4, "specific cutting forces lie between some 10 MPa (wood, foams) and 20000 MPa (hardened "
-                       "steel in thin chips); 3500 MPa is 3.5 GPa, 3.5e9 Pa")
-#: hammer pulses. Peak force, N: the largest instrumented impact hammers (sledges for foundations and
-#: bridges) measure some tens of kN; 1e5 N is above all of them. 0.1 N is below the resolution of a
-#: hammer's force sensor (a light tap is about 10 N); the simulated response of a smaller one sinks
-#: into round-off (1e-300 N gives a "resonance" at 0.1 Hz).
-PEAK_FORCE_RANGE = (0.1, 1e5, "a modal-hammer blow: from below a force sensor's resolution to above the "
-                              "largest impact hammer's range")
-#: pulse duration, ms: from 10 us (10x shorter than a steel tip on steel, about 0.1 ms) up to what
-#: excites every frequency stored: a half-sine of duration T has its force spectrum at 10 % (-20 dB)
-#: of its static value at f T = 1.30 and a zero at f T = 1.5, where the compliance |X/F| divides by
-#: nothing and its "peak" is that zero (a 10 ms pulse puts the resonance at 250 Hz), so
-#: T <= 1.30 / impact.f_max (3.25 ms at 400 Hz)
-PULSE_MIN_MS, PULSE_FT_MAX = 1e-2, 1.30
-#: robust.precision, the bisection's relative precision of a*: coarser than 0.5 (a* known to within
-#: a factor 1.5) measures nothing; finer than 1e-4 is far below what the verdicts resolve (halving
-#: dt changes 0.2 % of the zones; the criterion's delta is 1 %) and only costs levels (17 at 1e-4,
-#: 8 at the default 0.05, from a_max / 1000)
-PRECISION_RANGE = (1e-4, 0.5)
-#: robust.max_perturbation, in feeds: the largest seeded waviness. Above 10 feeds (0.4 mm at
-#: 0.04 mm/rev, 1.6 mm at 0.16) it is no mark an earlier pass could leave (the chatter orbits
-#: here are below one feed) and the tool is out of the cut for most of each wave; below 0.01 feed
-#: the family is no larger than the local-stability kick and "robust" would mean nothing
-PERTURBATION_RANGE = (1e-2, 10.0)
-#: revolutions of a start (robust.revolutions, robust.refine_revolutions): the criterion's 11
-#: (first revolution and two 5-revolution windows) up to 10000 (166x the paper's 60)
-REVOLUTIONS_RANGE = (11.0, 10000.0)
-#: timedomain.kick, um: a *small* disturbance of the static equilibrium (the local, linear
-#: stability of the operating point, what SLOP predicts). At most a tenth of the feed h: the
-#: chip thickness, hence the cutting force, varies by at most 10 % and the tool stays in the
-#: cut (it leaves it at a kick of h); larger disturbances are the robust stage's
-#: (robust.max_perturbation). At least 1e-6 um (1 pm): the criterion counts window amplitudes
-#: below 1e-13 of max_deflection (round-off) as zero, and a kick of 0 leaves every cut at rest,
-#: i.e. "stable"
-KICK_MIN_UM, KICK_MAX_FEEDS = 1e-6, 0.1
 
 
 def _finite_leaves(node, prefix=""):
@@ -728,33 +883,31 @@ def _finite_leaves(node, prefix=""):
 
 def check_values(cfg: DictConfig, stages: list[str]) -> None:
     """Check every value before any computation; raise ConfigError naming the key.
-    ``stages``: the stages this run will execute (some checks apply to them only)."""
+    ``stages``: the stages this run will execute (some checks apply to them only).
+    Each key's own bounds are its schema field's declared domain (``schema_domains``;
+    study.* the study's check, when one runs, joint.* the law's when the model is built);
+    the bounds that tie a key to others are checked below."""
     _finite_leaves(cfg)
     from .dvc import untracked_table
 
     if (why := untracked_table(cfg)) is not None:  # DVC would keep the stage's old result
         raise ConfigError(why)
-    _within("feed", OmegaConf.select(cfg, "feed"), *FEED_RANGE[:2], "mm/rev", FEED_RANGE[2])
-    _within("cutting.ks", _num(cfg, "cutting.ks"), *KS_RANGE[:2], "MPa", KS_RANGE[2])
-    for key, what in [("structure.mass", "kg"), ("structure.inertia", "kg m^2"),
-                      ("structure.l1", "mm"), ("structure.l2", "mm"), ("structure.l3", "mm"),
-                      ("lobes.f_min", "Hz"), ("lobes.f_max", "Hz"), ("lobes.df", "Hz"),
-                      ("lobes.load_step", "N"), ("cutting.workpiece_diameter", "mm")]:
-        _positive(cfg, key, what)
-    for key in ("structure.b1", "structure.b2"):
-        if _num(cfg, key) < 0:
-            raise ConfigError(f"{key}={_num(cfg, key):g}: must be >= 0 N s/m")
-    angle = _num(cfg, "cutting.angle")
-    if not 1 <= angle <= 89:  # below 1 deg the cut hardly loads X (u = sin(beta) < 0.018): radians typed as degrees
+    for key in ("cluster.n_workers", "timedomain.chunk", "figures.dpi"):
+        if isinstance(OmegaConf.select(cfg, key), bool) or not isinstance(OmegaConf.select(cfg, key), int):
+            raise ConfigError(f"{key}={OmegaConf.select(cfg, key)!r}: must be an integer "
+                              f"{key_domain(key).text(key_units(key))}")
+    angle, beta = _num(cfg, "cutting.angle"), key_domain("cutting.angle")
+    if not beta.contains(angle):  # below 1 deg the cut hardly loads X (u = sin(beta) < 0.018): radians typed as degrees
         hint = f"; {angle:g} rad would be {math.degrees(angle):.3g} deg" if 0 < angle < math.pi / 2 else ""
-        raise ConfigError(f"cutting.angle={angle:g}: must be from 1 to 89 deg (the cutting-force angle beta, in "
-                          f"degrees{hint})")
+        raise ConfigError(f"cutting.angle={angle:g}: must be {beta.text('deg')} ({beta.why}{hint})")
+    for key in schema_domains(law=""):  # every key's declared bounds (law "": no joint.* key)
+        if key.split(".")[0] != "study":
+            check_domain(cfg, key)
     if _num(cfg, "lobes.f_max") <= _num(cfg, "lobes.f_min"):
         raise ConfigError("lobes.f_max must be above lobes.f_min (Hz)")
     _range(cfg, "grid.spindle_speed", "rpm")
     _range(cfg, "grid.chip_width", "mm")
     _range(cfg, "figures.wide_speed", "rpm")
-    _list_within(cfg, "figures.feeds", *FEED_RANGE[:2], "mm/rev", FEED_RANGE[2])  # each one like `feed`
     # the bounds that tie a key to another (a grid, the feed, impact.f_max) apply where the stage that
     # uses the key runs: `stage=slop grid.chip_width.stop=3` need not move Fig. 10's widths
     b0, b1 = _num(cfg, "grid.chip_width.start"), _num(cfg, "grid.chip_width.stop")
@@ -762,13 +915,6 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
         _list_within(cfg, "figures.fig10_chip_widths", b0, b1, "mm",
                      "Fig. 10 draws each width's lobe diagram on the SLOP map: within its chip widths, "
                      "grid.chip_width.start..stop")
-    else:
-        _list_within(cfg, "figures.fig10_chip_widths", 1e-9, math.inf, "mm", "chip widths of Fig. 10")
-    if _num(cfg, "slop.baseline_load") < 0:
-        raise ConfigError("slop.baseline_load: must be >= 0 N")
-    if not isinstance(cfg.cluster.n_workers, int) or cfg.cluster.n_workers < 1:
-        raise ConfigError(f"cluster.n_workers={cfg.cluster.n_workers}: must be an integer >= 1")
-    _positive(cfg, "cluster.connect_timeout", "seconds to reach cluster.address")
     if cfg.cluster.address is not None and not re.fullmatch(
             r"([a-z]+://)?(\[[0-9a-fA-F:.]+\]|[^\s/:\[\]]+):\d+", str(cfg.cluster.address)):
         raise ConfigError(f"cluster.address={cfg.cluster.address!r}: must be tcp://HOST:PORT of a "
@@ -776,42 +922,33 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
     # time-domain sweep
     _range(cfg, "timedomain.spindle_speed", "rpm")
     _range(cfg, "timedomain.chip_width", "mm")
-    _positive(cfg, "timedomain.dt", "integration step in s")
     n_max = float(grid_values(cfg.timedomain.spindle_speed).max())
     if 60.0 / n_max / _num(cfg, "timedomain.dt") < 20:
         raise ConfigError(f"timedomain.dt={_num(cfg, 'timedomain.dt'):g}: gives "
                           f"{60.0 / n_max / _num(cfg, 'timedomain.dt'):.1f} steps per revolution at "
                           f"{n_max:g} rpm, need at least 20 (dt <= {3.0 / n_max:.3g} s)")
-    _positive(cfg, "timedomain.groove_depth", "groove depth in mm")
     if "timedomain" in stages and _num(cfg, "timedomain.groove_depth") / _num(cfg, "feed") < 11:
         raise ConfigError(f"timedomain.groove_depth={_num(cfg, 'timedomain.groove_depth'):g} mm at feed="
                           f"{_num(cfg, 'feed'):g} mm/rev gives fewer than the 11 revolutions the "
                           "stability criterion needs")
-    if not isinstance(cfg.timedomain.chunk, int) or cfg.timedomain.chunk < 1:
-        raise ConfigError(f"timedomain.chunk={cfg.timedomain.chunk!r}: must be >= 1 (cuts per block edge)")
-    _positive(cfg, "timedomain.r1", "ratio A_end / A_first of the stability criterion")
-    if _num(cfg, "timedomain.r0") < 0:
-        raise ConfigError(f"timedomain.r0={_num(cfg, 'timedomain.r0'):g}: must be >= 0")
     if cfg.timedomain.start not in ("step", "static"):
         raise ConfigError(f"timedomain.start={cfg.timedomain.start!r}: allowed are 'step', 'static'")
     from .model import mm, to_um  # units at the one door
 
     h_um = float(to_um(mm(_num(cfg, "feed"))))
-    kick_max = KICK_MAX_FEEDS * h_um if {"timedomain", "robust"} & set(stages) else math.inf
-    _within("timedomain.kick", _num(cfg, "timedomain.kick"), KICK_MIN_UM, kick_max, "um",
-            f"a small disturbance of the static equilibrium: at most {KICK_MAX_FEEDS:g} of the feed h = "
-            f"{h_um:g} um, so that the tool stays in the cut; larger disturbances are the robust stage's, "
-            "robust.max_perturbation")
+    if {"timedomain", "robust"} & set(stages):  # the upper bound the feed sets
+        _within("timedomain.kick", _num(cfg, "timedomain.kick"), key_domain("timedomain.kick").lo,
+                KICK_MAX_FEEDS * h_um, "um",
+                f"a small disturbance of the static equilibrium: at most {KICK_MAX_FEEDS:g} of the feed h = "
+                f"{h_um:g} um, so that the tool stays in the cut; larger disturbances are the robust stage's, "
+                "robust.max_perturbation")
     if not str(cfg.store.root):
         raise ConfigError("store.root: must be a directory path")
     # impact (hammer) pulses
-    for key, what in (("impact.dt", "s"), ("impact.length", "s"), ("impact.f_max", "Hz")):
-        _positive(cfg, key, what)
-    peaks = _list_within(cfg, "impact.peak_forces", *PEAK_FORCE_RANGE[:2], "N", PEAK_FORCE_RANGE[2],
-                         allow_empty=False)
+    peaks = _list(cfg, "impact.peak_forces", "N", allow_empty=False)
     f_max = _num(cfg, "impact.f_max")
     pulse_max = PULSE_FT_MAX / f_max * 1e3 if "impact" in stages else math.inf
-    durations = _list_within(cfg, "impact.durations", PULSE_MIN_MS, pulse_max, "ms",
+    durations = _list_within(cfg, "impact.durations", key_domain("impact.durations").lo, pulse_max, "ms",
                              f"a half-sine pulse excites up to about {PULSE_FT_MAX:g} / duration: its force "
                              f"spectrum is -20 dB there and zero at 1.5 / duration, so a longer pulse does not "
                              f"measure the compliance up to impact.f_max={f_max:g} Hz")
@@ -827,55 +964,23 @@ def check_values(cfg: DictConfig, stages: list[str]) -> None:
     if _num(cfg, "impact.dt") > dt_max:
         raise ConfigError(f"impact.dt={_num(cfg, 'impact.dt'):g}: must be <= {dt_max:.3g} s (20 steps per "
                           "shortest pulse and per period of impact.f_max)")
-    # figures
-    if _num(cfg, "figures.fig5_load") < 0:
-        raise ConfigError(f"figures.fig5_load={_num(cfg, 'figures.fig5_load'):g}: must be >= 0 N")
-    if not isinstance(cfg.figures.dpi, int) or not 20 <= cfg.figures.dpi <= 1200:
-        raise ConfigError(f"figures.dpi={cfg.figures.dpi!r}: must be an integer from 20 to 1200")
     # frequency grid: enough points for the lobes to mean anything
     n_freq = (_num(cfg, "lobes.f_max") - _num(cfg, "lobes.f_min")) / _num(cfg, "lobes.df")
     if n_freq < 100:
         raise ConfigError(f"lobes.df={_num(cfg, 'lobes.df'):g}: gives {n_freq:.0f} frequency steps between "
                           "lobes.f_min and lobes.f_max; need at least 100 (df <= "
                           f"{(_num(cfg, 'lobes.f_max') - _num(cfg, 'lobes.f_min')) / 100:g} Hz)")
-    for key, what in (("limits.memory_gib", "GiB"), ("limits.hours", "h"), ("limits.announce_s", "s")):
-        _positive(cfg, key, what)
     # robust stability
-    _within("robust.max_perturbation", _num(cfg, "robust.max_perturbation"), *PERTURBATION_RANGE, "feeds",
-            "the largest seeded waviness, in feeds per revolution: a mark an earlier pass could leave, "
-            "larger than the local-stability kick")
     a_max_um = _num(cfg, "robust.max_perturbation") * h_um
     if "robust" in stages and a_max_um <= _num(cfg, "timedomain.kick"):
         raise ConfigError(f"robust.max_perturbation={_num(cfg, 'robust.max_perturbation'):g} feeds = {a_max_um:.3g} "
                           f"um at feed {_num(cfg, 'feed'):g} mm/rev is not above timedomain.kick="
                           f"{_num(cfg, 'timedomain.kick'):g} um: the largest disturbance the robust stage seeds must "
                           "exceed the local-stability kick, or every locally stable cut is 'robust' by construction")
-    _within("robust.precision", _num(cfg, "robust.precision"), *PRECISION_RANGE, "relative",
-            "relative precision of the bisection for the critical perturbation: a factor 1.5 at the "
-            "coarsest; finer than 1e-4 is below what the verdicts resolve")
-    for key, lo, hi, what in (("robust.rho", 0.0, 1.0, "fraction of the start's amplitude"),
-                              ("robust.delta", -1e-300, 1.0, "relative decay per window")):
-        if not lo < _num(cfg, key) < hi:
-            raise ConfigError(f"{key}={_num(cfg, key):g}: must be in ({max(lo, 0):g}, {hi:g}) ({what})")
-    if not 0 <= _num(cfg, "robust.refine_band") < 1:
-        raise ConfigError(f"robust.refine_band={_num(cfg, 'robust.refine_band'):g}: must be in [0, 1) (relative; "
-                          "0: no cut is rerun)")
-    if not 0 <= _num(cfg, "robust.refine_band_sustained") <= 10:
-        raise ConfigError(f"robust.refine_band_sustained={_num(cfg, 'robust.refine_band_sustained'):g}: must be in "
-                          "[0, 10] (relative; 0: no cut is rerun)")
-    if not REVOLUTIONS_RANGE[0] <= _num(cfg, "robust.refine_revolutions") <= REVOLUTIONS_RANGE[1]:
-        raise ConfigError(f"robust.refine_revolutions={_num(cfg, 'robust.refine_revolutions'):g}: must be in "
-                          "[11, 10000] (the revolutions of the undecided cuts' rerun)")
-    for key in ("robust.width_margin", "robust.speed_margin"):
-        if not 0 <= _num(cfg, key) < 1:
-            raise ConfigError(f"{key}={_num(cfg, key):g}: must be in [0, 1) (relative)")
     if "robust" in stages:
         margins_resolved(cfg, "timedomain", "the robust stage's recommended cuts")
-    if cfg.robust.revolutions is not None:
-        _within("robust.revolutions", _num(cfg, "robust.revolutions"), *REVOLUTIONS_RANGE, "revolutions",
-                "at least the first revolution and two 5-revolution windows of the criterion; or null: "
-                "timedomain.groove_depth / feed, as the sweep")
-    elif "robust" in stages and _num(cfg, "timedomain.groove_depth") / _num(cfg, "feed") < 11:
+    if cfg.robust.revolutions is None and "robust" in stages and \
+            _num(cfg, "timedomain.groove_depth") / _num(cfg, "feed") < 11:
         raise ConfigError(f"robust.revolutions=null: timedomain.groove_depth={_num(cfg, 'timedomain.groove_depth'):g} "
                           f"mm at feed={_num(cfg, 'feed'):g} mm/rev gives fewer than the 11 revolutions the "
                           "stability criterion needs (set robust.revolutions)")

@@ -53,7 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from . import store
-from .config import FEED_RANGE, ConfigError, feed_label, key_units
+from .config import ConfigError, feed_label, key_domain, key_units
 
 CATALOG = "catalog.json"
 EXPERIMENT = "experiment.json"
@@ -792,7 +792,7 @@ def path_in(root: Path, entry: dict, name: str, feed: float | None, study: str |
         raise ValueError(f"load({name!r}) needs the feed, e.g. feed={feeds[0] if feeds else 0.04}"
                          + (f" (this experiment has feeds {', '.join(f'{f:g}' for f in feeds)} mm/rev)"
                             if feeds else ""))
-    low, high = FEED_RANGE[:2]
+    low, high = key_domain("feed").lo, key_domain("feed").hi
     if not low <= float(feed) <= high:  # a feed no run makes: the run it would suggest is refused
         h = float(feed)
         in_mm = f"; {h:g} m/rev is feed={h * 1000:g} mm/rev" if low <= h * 1000 <= high else ""

@@ -37,7 +37,6 @@ from pathlib import Path
 import numpy as np
 
 from . import regions
-from .config import FEED_RANGE, KICK_MIN_UM
 
 # ---------------------------------------------------------------------------
 # what a study may vary
@@ -51,19 +50,6 @@ SAMPLINGS = ("random", "lhs", "sobol")
 INTERVALS = ("wilson", "clopper-pearson")
 #: groups whose numbers a study may vary (grid.*: the map's own axes; the rest: how runs run)
 GROUPS = ("feed", "structure", "joint", "cutting", "lobes", "slop", "timedomain", "impact")
-#: physical domain of the keys: (lower, lower excluded, upper, upper excluded); the feed's and the
-#: kick's are the configuration checks' own (pipeline.config)
-POSITIVE, NONNEGATIVE = (0.0, True, math.inf, False), (0.0, False, math.inf, False)
-DOMAIN = {
-    "feed": (FEED_RANGE[0], False, FEED_RANGE[1], False), "structure.mass": POSITIVE, "structure.inertia": POSITIVE, "structure.l1": POSITIVE,
-    "structure.l2": POSITIVE, "structure.l3": POSITIVE, "structure.b1": NONNEGATIVE,
-    "structure.b2": NONNEGATIVE, "joint.k": POSITIVE, "joint.preload": POSITIVE, "joint.stiffness": POSITIVE,
-    "cutting.ks": POSITIVE, "cutting.angle": (0.0, True, 90.0, True), "cutting.workpiece_diameter": POSITIVE,
-    "lobes.f_min": POSITIVE, "lobes.f_max": POSITIVE, "lobes.df": POSITIVE, "lobes.load_step": POSITIVE,
-    "slop.baseline_load": NONNEGATIVE, "timedomain.dt": POSITIVE, "timedomain.groove_depth": POSITIVE,
-    "timedomain.r1": POSITIVE, "timedomain.r0": NONNEGATIVE, "timedomain.kick": (KICK_MIN_UM, False, math.inf, False),
-    "impact.dt": POSITIVE, "impact.length": POSITIVE, "impact.f_max": POSITIVE,
-}
 #: names a parameter's coordinate may not take
 RESERVED = {"chip_width", "spindle_speed", "sample", "quantile", "parameter", "feed"}
 QUANTILES = (0.05, 0.5, 0.95)
@@ -440,12 +426,14 @@ def parameters(cfg) -> list[Param]:
     return out
 
 
-def _domain_check(p: Param) -> None:
-    """A distribution (or grid value) that can leave the key's physical domain is refused."""
-    dom = DOMAIN.get(p.key)
-    if dom is None:
-        return
-    lo, lo_open, hi, hi_open = dom
+def _domain_check(p: Param, law: str) -> None:
+    """A distribution (or grid value) that can leave the key's domain is refused: the
+    domain its schema field declares (``config.key_domain``: the bounds ``check_values``
+    applies too; a key without one is refused by name, never left unchecked)."""
+    from .config import key_domain
+
+    dom = key_domain(p.key, law)
+    lo, lo_open, hi, hi_open = dom.lo, dom.lo_open, dom.hi, dom.hi_open
     u = f" {p.units}" if p.units != "1" else ""
     if p.values:
         for v in p.values:
@@ -521,23 +509,25 @@ def check(cfg) -> None:
         if bool(s.sensitivity):
             raise _err("study.sensitivity: Sobol indices need kind=montecarlo")
     else:
+        from .config import check_domain, key_domain
+
         n = s.samples
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise _err(f"study.samples={n!r}: must be an integer >= 1")
-        if isinstance(s.seed, bool) or not isinstance(s.seed, int) or s.seed < 0:
-            raise _err(f"study.seed={s.seed!r}: must be an integer >= 0")
+        for key, v in (("study.samples", n), ("study.seed", s.seed)):
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise _err(f"{key}={v!r}: must be an integer {key_domain(key).text()}")
+        for key in ("study.samples", "study.seed", "study.confidence", "study.cut_chip_width",
+                    "study.cut_spindle_speed"):  # their declared domains (the schema's fields)
+            check_domain(cfg, key)
         if s.sampling not in SAMPLINGS:
             raise _err(f"study.sampling={s.sampling!r}: allowed are {', '.join(SAMPLINGS)}")
         if (s.sampling == "sobol" or s.sensitivity) and (n < 2 or n & (n - 1)):
             raise _err(f"study.samples={n}: the Sobol' sequence" + (" of Saltelli's design" if s.sensitivity else "")
                        + f" needs a power of 2 (e.g. {2 ** max(1, round(math.log2(max(n, 2))))})")
-        if not 0 < float(s.confidence) < 1:
-            raise _err(f"study.confidence={s.confidence!r}: must be between 0 and 1 (exclusive)")
         if s.interval not in INTERVALS:
             raise _err(f"study.interval={s.interval!r}: allowed are {', '.join(INTERVALS)}")
         _cut(cfg)
     for p in params:
-        _domain_check(p)
+        _domain_check(p, str(cfg.joint.law))
     if k == "grid":
         n_points = int(np.prod([len(p.values) for p in params]))
     else:

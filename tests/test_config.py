@@ -624,3 +624,69 @@ def test_a_key_without_units_is_refused_not_labelled_dimensionless():
             config.key_units("joint.stiffness")
     finally:
         LAWS.pop("undeclared_units_test", None)
+
+
+# --------------------------------------------------------------------------- domains of the keys
+def _numeric_domains(dc, prefix="", group_domain=None):
+    """(dotted key, the domain its field or its group's field declares, or None) of every numeric
+    leaf of a schema dataclass, walked from the fields themselves (as _numeric_leaves)."""
+    import dataclasses
+    import typing
+
+    hints = typing.get_type_hints(dc)
+    for f in dataclasses.fields(dc):
+        dom = f.metadata.get("domain", group_domain)
+        if dataclasses.is_dataclass(hints[f.name]):
+            yield from _numeric_domains(hints[f.name], f"{prefix}{f.name}.", dom)
+        elif f"{prefix}{f.name}" in dict(_numeric_leaves(dc, prefix)):
+            yield f"{prefix}{f.name}", dom
+
+
+def test_every_numeric_key_of_the_schema_declares_its_domain():
+    """A key's bounds live on its schema field, once: pipeline/study.py kept its own table (DOMAIN) beside
+    config.py's checks, and a key missing from it (the time-domain ranges, a law's keys defined elsewhere)
+    got no check that a study's distribution stays inside. Every numeric key declares one, the laws' too,
+    and the lookup everything uses gives exactly the field's."""
+    from pipeline.config import Config, Domain, key_domain
+    from pipeline.physics.joints import LAWS
+
+    leaves = dict(_numeric_domains(Config))
+    assert {"feed", "grid.spindle_speed.step", "timedomain.chip_width.start", "robust.max_perturbation",
+            "impact.peak_forces", "cluster.n_workers", "study.confidence"} <= set(leaves)
+    undeclared = sorted(k for k, d in leaves.items() if d is None)
+    assert not undeclared, f"numeric keys without a domain on their schema field (with_units(domain=...)): {undeclared}"
+    assert {k: key_domain(k) for k in leaves} == {k: Domain.of(d) for k, d in leaves.items()}
+    for law, cls in LAWS.items():
+        for name, dom in _numeric_domains(cls.Config):
+            assert dom is not None, f"joint={law}: joint.{name} declares no domain (field metadata)"
+            assert key_domain(f"joint.{name}", law) == Domain.of(dom)
+    assert key_domain("timedomain.chip_width.step").text("mm") == "> 0 mm"
+    assert key_domain("cutting.angle").text("deg") == "from 1 to 89 deg"
+    assert key_domain("joint.preload", "hertz") == key_domain("structure.mass")  # "(0, inf)" as POSITIVE
+
+
+def test_check_values_refuses_a_value_just_outside_each_declared_domain(tmp_path):
+    """The bounds check_values applies are the declared ones (not a second copy in its code): for every
+    key, a value just outside its domain is refused naming the key."""
+    import copy
+    import math
+    import re
+
+    from omegaconf import ListConfig, OmegaConf
+
+    from pipeline.config import check_values, schema_domains
+
+    base = make_cfg(f"store.root={tmp_path}")
+    for key, dom in schema_domains(law="").items():
+        if key.startswith("study."):
+            continue  # the study's check reads them when a study runs
+        value = OmegaConf.select(base, key)
+        if value is None:
+            continue
+        outside = dom.lo - (1 if dom.lo >= 1 else max(abs(dom.lo), 1e-3)) if not dom.lo_open else dom.lo
+        if isinstance(value, int):
+            outside = int(math.floor(outside)) if not dom.lo_open else int(dom.lo)
+        cfg = copy.deepcopy(base)
+        OmegaConf.update(cfg, key, [outside] * len(value) if isinstance(value, ListConfig) else outside)
+        with pytest.raises(ConfigError, match=re.escape(key)):
+            check_values(cfg, [])

@@ -181,8 +181,8 @@ class CubicJoint(JointLaw):
     @dataclass
     class Config:
         law: str = "cubic"
-        k1: float = with_units("N/m", 5.995083e7)  # a law's keys declare their units (studies, stacks)
-        k3: float = with_units("N/m^3", 0.0)
+        k1: float = with_units("N/m", 5.995083e7, domain="(0, inf)")  # a law's keys declare their units and domain
+        k3: float = with_units("N/m^3", 0.0, domain="(-inf, inf)")  # (studies, stacks): softening too
 
     k1: float
     k3: float

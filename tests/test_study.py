@@ -320,6 +320,48 @@ def test_bad_study_input_is_refused_before_any_work_naming_the_key(tmp_path, fie
     assert not root.exists()
 
 
+def test_a_distribution_leaving_the_domain_of_a_key_the_old_table_missed_is_refused(tmp_path):
+    """The domain a study's distribution must stay inside is the key's schema field's: study.py's own table
+    (DOMAIN) knew joint.k, joint.preload, joint.stiffness and no other law's key, so a normal without
+    truncation over a law's positive stiffness (here a law defined outside conf/, as a user's would be)
+    passed the check, and was left to the samples the check happened to see; now it is refused before any
+    work, naming the key and what is allowed, as for the shipped laws' keys."""
+    from dataclasses import dataclass, field
+
+    from pipeline.physics.joints import LAWS, LinearJoint
+
+    @dataclass(frozen=True)
+    class RateJoint(LinearJoint):
+        name = "rate_domain_test"
+
+        @dataclass
+        class Config:
+            law: str = "rate_domain_test"
+            rate: float = field(default=5.995083e7, metadata={"units": "N/m", "domain": "(0, inf)"})
+
+        @classmethod
+        def from_config(cls, values):
+            return cls(k=float(values["rate"]))
+
+    try:
+        cfg = make_cfg(f"store.root={tmp_path}", *SMALL, "joint=rate_domain_test", "stage=study",
+                       "study=uncertainty", "study.samples=8")
+        with_study(cfg, parameters={"joint": {"rate": {"dist": "normal", "sd": 1e6}}})
+        with pytest.raises(ConfigError, match=r"study\.parameters\.joint\.rate: this normal distribution without "
+                                              r"truncation can produce values <= 0 N/m, which is unphysical "
+                                              r"\(joint\.rate must be > 0 N/m\); truncate it"):
+            study.check(cfg)
+        with_study(cfg, parameters={"joint": {"rate": {"dist": "normal", "sd": 1e6, "low": 5e7}}})
+        study.check(cfg)  # truncated inside the domain: accepted
+        # the time-domain ranges were missing from the table too
+        with_study(cfg, parameters={"timedomain.spindle_speed.step": {"dist": "normal", "mean": 60.0, "sd": 5.0}})
+        with pytest.raises(ConfigError, match=r"timedomain\.spindle_speed\.step: this normal distribution without "
+                                              r"truncation can produce values <= 0 rpm"):
+            study.check(cfg)
+    finally:
+        LAWS.pop("rate_domain_test", None)
+
+
 def test_a_study_coordinate_has_the_units_its_key_declares():
     """A varied key's coordinate takes its units from the schema: timedomain.spindle_speed.step was stored
     with units "1" (UNITS.get(key, "1")); it is in rpm."""
@@ -536,3 +578,4 @@ def test_the_samples_a_study_is_told_it_needs_are_a_count_it_accepts():
     assert study.min_study_samples(64, "sobol", False) == 64 and study.min_study_samples(64, "x", True) == 32
     cfg = with_study(make_cfg("stage=study", "study=uncertainty"), sampling="sobol", samples=128)
     study.check(cfg)  # accepted
+

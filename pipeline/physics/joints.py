@@ -4,7 +4,9 @@ Every law is one class deriving from ``JointLaw`` (SI units: deflection in m,
 force in N) and registers itself by its ``name``. A law carries:
 
 - ``Config``: the schema of its configuration group (``conf/joint/<name>.yaml``
-  names it in its defaults list); only the keys this law uses;
+  names it in its defaults list); only the keys this law uses, each numeric one
+  with its units and its domain as field metadata (``{"units": "N", "domain":
+  "(0, inf)"}``: an interval, read by pipeline.config and a study's check);
 - ``from_config(values)``: the law from its configuration values (a plain dict,
   SI already), checking its own parameters (``ParameterError`` names the key);
 - ``identity(values)``: what a cache key is made of (the table's content, not
@@ -124,7 +126,7 @@ class LinearJoint(JointLaw):
     @dataclass
     class Config:
         law: str = "linear"
-        stiffness: float = field(default=5.995083e7, metadata={"units": "N/m"})
+        stiffness: float = field(default=5.995083e7, metadata={"units": "N/m", "domain": "(0, inf)"})
 
     k: float  # N/m
     monotonic: bool = True
@@ -166,8 +168,8 @@ class HertzJoint(JointLaw):
     @dataclass
     class Config:
         law: str = "hertz"
-        k: float = field(default=7.55e9, metadata={"units": "N/m^1.5"})
-        preload: float = field(default=140.0, metadata={"units": "N"})
+        k: float = field(default=7.55e9, metadata={"units": "N/m^1.5", "domain": "(0, inf)"})
+        preload: float = field(default=140.0, metadata={"units": "N", "domain": "(0, inf)"})
 
     k: float  # N/m^1.5
     preload: float  # N
