@@ -1086,8 +1086,9 @@ def gc(root=None, *, remove=(), older_than_days: float | None = None, dry_run: b
 def sweep_leftovers(root, *, dry_run: bool = False, echo=print) -> list[Path]:
     """Remove (``dry_run``: only name) the temporary files of writes killed
     before their rename anywhere under the store root (``store.leftovers_under``;
-    a write in progress keeps its own), saying so for each."""
-    found = store.leftovers_under(find_root(root), remove=not dry_run)
+    a write in progress keeps its own, and a dry run does not name it: its
+    writer's lock is tried as the real gc tries it), saying so for each."""
+    found = store.leftovers_under(find_root(root), remove=True, dry_run=dry_run)
     for path in found:
         echo(f"{'would remove' if dry_run else 'removed'} {path}: the temporary file of a write killed before its "
              "rename (never read as data)")

@@ -745,12 +745,13 @@ def _temporary_lock(path: Path):
     return FileLock(str(path), thread_local=False)
 
 
-def remove_leftovers(folder: Path, prefix: str = ".") -> list[Path]:
+def remove_leftovers(folder: Path, prefix: str = ".", *, dry_run: bool = False) -> list[Path]:
     """Remove the temporary files (``is_temporary``) in ``folder`` whose names
     start with ``prefix`` and whose writer is gone: their lock (``write_text``)
     is free, so the process that made them died before its rename. A write
     in progress keeps its own; on Windows nothing is removed. Returns the
-    files removed."""
+    files removed; ``dry_run``: those it would remove, by the same test of
+    their lock, removing none (``gc --dry-run`` says what ``gc`` would do)."""
     from filelock import Timeout
 
     removed = []
@@ -770,7 +771,8 @@ def remove_leftovers(folder: Path, prefix: str = ".") -> list[Path]:
             continue  # a write in progress (or not ours to remove)
         try:
             leftover = os.stat(entry.path, follow_symlinks=False).st_ino == entry.inode()
-            os.unlink(entry.path)  # the leftover, or (renamed into place meanwhile) the empty file the lock made
+            if not (dry_run and leftover):  # the leftover, or (renamed into place meanwhile) the empty file
+                os.unlink(entry.path)  # the lock made: that one goes also in a dry run, it was never there
             if leftover:
                 removed.append(Path(entry.path))
         except OSError:
@@ -780,18 +782,19 @@ def remove_leftovers(folder: Path, prefix: str = ".") -> list[Path]:
     return removed
 
 
-def leftovers_under(root: Path, *, remove: bool) -> list[Path]:
+def leftovers_under(root: Path, *, remove: bool, dry_run: bool = False) -> list[Path]:
     """The temporary files of atomic writes under ``root`` (``is_temporary``);
     ``remove``: remove those whose writer is gone (``remove_leftovers``) and
-    return them; else only find them, changing nothing (``check``, which may
-    read a store it cannot write)."""
+    return them (``dry_run``: return those, removing none; a write in progress
+    is left out as ``remove`` leaves it); else find them all, changing nothing
+    (``check``, which may read a store it cannot write)."""
     found = []
     for here, dirs, names in os.walk(root):
         dirs[:] = [d for d in dirs if d != ".locks"]
         if not any(is_temporary(n) for n in names):
             continue
         if remove:
-            found += remove_leftovers(Path(here))
+            found += remove_leftovers(Path(here), dry_run=dry_run)
         else:
             found += [Path(here) / n for n in names if is_temporary(n) and (Path(here) / n).is_file()]
     return sorted(found)

@@ -1028,6 +1028,32 @@ def test_a_text_write_killed_before_its_rename_leaves_a_leftover_that_is_said_an
     assert not list(root.rglob("*.tmp-*"))
 
 
+def test_gc_dry_run_names_only_the_leftovers_gc_would_remove(tmp_path):
+    """``gc --dry-run`` said "would remove" of every temporary file, also of a write in progress whose
+    writer holds its lock, which the real gc leaves alone: the dry run now tries the lock as gc does,
+    names only the leftovers, and removes nothing."""
+    root = tmp_path / "data"
+    store.write_text(root / "catalog.json", "{}")
+    dead = killed_write(root / "feed-0.04" / "report.html")
+    live = root / ".catalog.json.tmp-inprogress"
+    live.write_text("a write in progress")
+    held = store._temporary_lock(live)
+    held.acquire()  # as write_text holds it until its rename
+    try:
+        said = []
+        gc(root, remove=[], dry_run=True, echo=said.append)
+        assert said == [f"would remove {dead}: the temporary file of a write killed before its rename (never read "
+                        "as data)"], said
+        assert dead.exists() and live.read_text() == "a write in progress"  # the dry run removed nothing
+        said = []
+        gc(root, remove=[], echo=said.append)
+        assert said == [f"removed {dead}: the temporary file of a write killed before its rename (never read "
+                        "as data)"], said
+        assert not dead.exists() and live.read_text() == "a write in progress"
+    finally:
+        held.release()
+
+
 def test_no_cleanup_removes_the_temporary_file_of_a_write_in_progress(tmp_path, monkeypatch):
     """The cleaners tell a leftover from a live write by its writer's lock on it: a gc (or another write of
     the file) while a write is between its temporary file and its rename leaves it alone; one that came
