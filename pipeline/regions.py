@@ -147,6 +147,19 @@ def data_variables(group) -> list[str]:
                   if name != "done" and arr.shape == done.shape and arr.chunks == done.chunks)
 
 
+def point_variables(group) -> list[str]:
+    """The variables written by regions of a study (point by point): every array whose
+    leading dims are shaped and chunked like ``done``, its trailing ones one chunk (but ``done``
+    and the points' coordinates, written with the template: one equal to its fill value, as a
+    single sample's 0, has no chunk file)."""
+    done = group["done"]
+    nd = len(done.shape)
+    dims = set(done.metadata.dimension_names or ())
+    return sorted(name for name, arr in group.arrays()
+                  if name != "done" and name not in dims and tuple(arr.shape[:nd]) == tuple(done.shape)
+                  and tuple(arr.chunks[:nd]) == tuple(done.chunks) and tuple(arr.chunks[nd:]) == tuple(arr.shape[nd:]))
+
+
 def state(path: Path, variables=None, *, repair: bool = True, data: bool = True) -> RegionState:
     """Check an existing store and read its state (the module docstring, step
     3): ``DamagedStore`` for damaged metadata or coordinates (any file of the

@@ -578,22 +578,39 @@ def open_zarr(path: Path, manifest: dict | None = None, **kwargs):
         expected = ()
     elif _is_sweep(manifest):
         expected = _done_chunks(Path(path))
+    elif manifest.get("study_regions") and not manifest.get("whole"):  # a study's, written point by point: its
+        expected = {*manifest.get("files", {}), *_done_chunks(Path(path), points=True)}  # no data chunk listed yet
     else:
         expected = manifest.get("files", {}).keys()
     kwargs.setdefault("consolidated", None)
     return xr.open_zarr(_checked_store_class()(Path(path), expected=expected), **kwargs)
 
 
-def _done_chunks(path: Path) -> frozenset[str]:
+def open_array(path: Path, name: str):
+    """Array ``name`` of a sweep store (zarr, no xarray) through ``CheckedStore``, as
+    ``open_zarr`` opens the store: each chunk checked against its CRC-32C as it is read,
+    a chunk of a block marked done that is gone refused (``DamagedStore``)."""
+    import zarr
+
+    checked = _checked_store_class()(Path(path), expected=_done_chunks(Path(path)))
+    return zarr.open_array(checked, path=name, mode="r", zarr_format=3)
+
+
+def _done_chunks(path: Path, *, points: bool = False) -> frozenset[str]:
     """The chunk files a sweep store (written block by block, its data chunks
-    not in its manifest) must hold: every chunk, of ``done`` and of each
+    not in its manifest; a study's until it is finished) must hold: every chunk, of ``done`` and of each
     variable written by regions, of the blocks marked done (a finished block
     writes all of them: ``write_empty_chunks``). One that is gone when it is
     read lost its data; zarr would read it as the fill value (``stable``
     False: unstable)."""
     from . import regions
 
-    st = regions.state(path, None, repair=False, data=False)
+    variables = None
+    if points:  # a study's point variables carry the map's dims after the points'
+        import zarr
+
+        variables = regions.point_variables(zarr.open_group(str(path), mode="r", zarr_format=3))
+    st = regions.state(path, variables, repair=False, data=False)
     out = set()
     for region in regions.regions(st.done.shape, st.chunks):
         if st.done[region].all():

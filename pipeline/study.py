@@ -1495,9 +1495,13 @@ def _with_value(cfg, key, value):
 
 
 def _open(path: Path):
-    import xarray as xr
+    """The study's store, loaded, through ``store.open_zarr`` with its manifest: a chunk
+    of a point marked done that is gone since the regions were checked (or damaged) is
+    ``DamagedStore`` naming the store and the chunk; a plain ``xr.open_zarr`` read a gone
+    one as the fill value (``stable`` False, ``b_crit`` NaN) into the statistics."""
+    from . import store
 
-    return xr.open_zarr(path, consolidated=False, chunks=None).load()
+    return store.open_zarr(path, store.read_manifest(path), consolidated=False, chunks=None).load()
 
 
 def _describe(cfg, des: Design, batch: int) -> dict:

@@ -145,9 +145,14 @@ def finish(path: Path, **attrs) -> None:
 
 
 def read(path: Path, name: str) -> np.ndarray:
-    import zarr
+    """Variable ``name`` of a sweep store, through ``store.open_array`` (``open_zarr``'s
+    checked store, without xarray: a sweep's process imports none): a chunk of a block
+    marked done that is gone (or damaged) since the sweep checked it is ``DamagedStore``
+    naming the store and the chunk; a plain ``zarr.open_array`` read a gone one as the
+    fill value (``stable`` False: unstable, ``zone`` -1) and the stage went on with exit 0."""
+    from . import store
 
-    return np.asarray(zarr.open_array(str(path / name), mode="r", zarr_format=3)[...])
+    return np.asarray(store.open_array(Path(path), name)[...])
 
 
 # ---------------------------------------------------------------------------

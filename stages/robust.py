@@ -148,8 +148,6 @@ def run(ctx) -> StageResult:
     if not r["complete"]:
         return StageResult(f"{feed_label(ctx.feed)}: {r['n_done']} of {r['n_total']} cuts done{r['note']}", [path],
                            numbers)
-    import xarray as xr
-
     zone = sweep.read(path, "zone")
     local = sweep.read(path, "local_stable")
     shares = [float(np.mean(zone == z)) for z in range(3)]
@@ -163,7 +161,9 @@ def run(ctx) -> StageResult:
                 "differences_off_the_boundary": int((differ & ~near).sum()),
                 "unsafe_share_of_slop_stable": unsafe_of_slop}
     sweep.finish_stage(path, headline)
-    ds = xr.open_zarr(path, consolidated=True, chunks=None).load()
+    from pipeline import store  # every chunk checked: one gone since the sweep's check is DamagedStore, not -1
+
+    ds = store.open_zarr(path, store.read_manifest(path), chunks=None).load()
     recs = recommendations(ctx, ds, slop_grid)
     csv = ctx.feed_dir() / "robust.csv"
     write_csv(csv, recs, ctx.feed, margins_text(cfg))

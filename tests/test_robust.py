@@ -719,3 +719,27 @@ def test_a_robust_map_damaged_after_its_check_is_not_read_by_a_study(tmp_path, m
     notes = []
     assert study.robust_zone_map(Path(cfg.store.root), cfg, notes) is None
     assert len(notes) == 1 and "zone/c/0/0" in notes[0], notes
+
+
+def test_the_robust_stage_refuses_a_chunk_of_its_map_gone_after_the_sweep(tmp_path, monkeypatch):
+    """The robust stage read its own finished store with a plain ``xr.open_zarr`` for its recommendations and
+    figures: a chunk of zone gone after the sweep was read as the fill value -1 (no cut of it robust) with
+    exit 0. Through ``store.open_zarr`` the chunks of the blocks marked done are expected: ``DamagedStore``
+    names the chunk."""
+    from pipeline import store, sweep
+
+    cfg = make_cfg(f"store.root={tmp_path / 'data'}", "stage=robust", "figures.dpi=40",
+                   "timedomain.spindle_speed.start=4500", "timedomain.spindle_speed.stop=4600",
+                   "timedomain.spindle_speed.step=100", "timedomain.chip_width.start=3",
+                   "timedomain.chip_width.stop=3.5", "timedomain.chip_width.step=0.5",
+                   "robust.width_margin=0", "robust.speed_margin=0")
+    path = store_path(cfg, "robust")
+    real = sweep.finish_stage
+
+    def finished_then_damaged(p, headline):
+        real(p, headline)
+        (path / "zone" / "c" / "0" / "0").unlink()
+
+    monkeypatch.setattr(sweep, "finish_stage", finished_then_damaged)
+    with pytest.raises(store.DamagedStore, match=r"zone/c/0/0"):
+        quiet(cfg)

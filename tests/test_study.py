@@ -579,3 +579,24 @@ def test_the_samples_a_study_is_told_it_needs_are_a_count_it_accepts():
     cfg = with_study(make_cfg("stage=study", "study=uncertainty"), sampling="sobol", samples=128)
     study.check(cfg)  # accepted
 
+
+def test_a_study_chunk_gone_after_its_check_is_refused_not_read_as_the_fill_value(tmp_path, monkeypatch):
+    """The study stage read its own store with a plain ``xr.open_zarr`` after checking its regions (``state(...,
+    data=False)``): a chunk of b_crit gone in between was read as NaN (no unstable width) into the headline and the
+    finished store's manifest, exit 0. Through ``store.open_zarr`` the chunks of the points marked done are
+    expected: ``DamagedStore`` names the store and the chunk."""
+    from pipeline import store
+
+    root = tmp_path / "data"
+    args = [f"store.root={root}", *SMALL, "stage=study", "study=preload", "study.parameters.joint.preload.values=[80.0,140.0]"]
+    real = study.state
+
+    def checked_then_damaged(path, **kw):
+        st = real(path, **kw)
+        if kw.get("data") is False:
+            (path / "b_crit" / "c" / "0" / "0").unlink()
+        return st
+
+    monkeypatch.setattr(study, "state", checked_then_damaged)
+    with pytest.raises(store.DamagedStore, match=r"b_crit/c/0/0"):
+        quiet(make_cfg(*args))
