@@ -612,22 +612,24 @@ def _is_numeric(hint) -> bool:
     return hint in (int, float)
 
 
-def _law_units(law: str) -> dict[str, str]:
-    """{key: units} of the numeric keys of joint law ``law`` (without ``joint.``), from its
-    Config's field metadata (``field(metadata={"units": ...})``); a numeric key without is absent."""
+def _law_meta(law: str, attr: str) -> dict:
+    """{key: its field's metadata ``attr``} of the numeric keys of joint law ``law`` (without
+    ``joint.``), from its Config's fields (``field(metadata={"units": ..., "domain": ...})``); a
+    numeric key without is absent."""
     import typing
 
     from .physics.joints import LAWS
 
     cls = LAWS[law].Config
     hints = typing.get_type_hints(cls)
-    return {f.name: f.metadata["units"] for f in fields(cls) if _is_numeric(hints[f.name]) and "units" in f.metadata}
+    return {f.name: f.metadata[attr] for f in fields(cls) if _is_numeric(hints[f.name]) and attr in f.metadata}
 
 
-def schema_units(law: str | None = None) -> dict[str, str]:
-    """{dotted key: units} of every numeric key of the schema, derived from its fields
-    (``with_units``): the one registry of units, read by listings, stacked datasets and
-    studies. ``joint.*``: the keys of ``law`` (None: of every registered law)."""
+def _schema_meta(attr: str, law: str | None) -> dict:
+    """{dotted key: its field's metadata ``attr``} of every numeric key of the schema that declares
+    it (a group's field gives it to the group's keys: a range's ``start``, ``stop``, ``step``);
+    ``joint.*``: the keys of ``law`` (None: of every registered law, the first law's where they
+    differ)."""
     import typing
 
     from .physics.joints import LAWS
@@ -637,17 +639,45 @@ def schema_units(law: str | None = None) -> dict[str, str]:
     def walk(dc, prefix, inherited):
         hints = typing.get_type_hints(dc)
         for f in fields(dc):
-            units = f.metadata.get("units", inherited)
+            value = f.metadata.get(attr, inherited)
             if is_dataclass(hints[f.name]):
-                walk(hints[f.name], f"{prefix}{f.name}.", units)
-            elif _is_numeric(hints[f.name]) and units is not None:
-                out[f"{prefix}{f.name}"] = units
+                walk(hints[f.name], f"{prefix}{f.name}.", value)
+            elif _is_numeric(hints[f.name]) and value is not None:
+                out[f"{prefix}{f.name}"] = value
 
     walk(Config, "", None)
     for name in ([law] if law is not None else sorted(LAWS)):
         if name in LAWS:
-            out.update({f"joint.{k}": u for k, u in _law_units(name).items()})
+            for k, v in _law_meta(name, attr).items():
+                out.setdefault(f"joint.{k}", v)
     return out
+
+
+def _law_units(law: str) -> dict[str, str]:
+    """{key: units} of the numeric keys of joint law ``law`` (without ``joint.``)."""
+    return _law_meta(law, "units")
+
+
+def schema_units(law: str | None = None) -> dict[str, str]:
+    """{dotted key: units} of every numeric key of the schema, derived from its fields
+    (``with_units``): the one registry of units, read by listings, stacked datasets and
+    studies. ``joint.*``: the keys of ``law`` (None: of every registered law)."""
+    return _schema_meta("units", law)
+
+
+def _agreed(key: str, declared: dict, what: str, example: str, text):
+    """The one ``what`` (units, domain) the joint laws having ``key`` (``joint.<name>``) declare for
+    it, {law: value or None} in ``declared``; refused, naming the laws, where one declares none or
+    two differ (``text``: a value as the refusal and the comparison write it)."""
+    plural = what.endswith("s")  # units are, a domain is
+    if None in declared.values():
+        raise ConfigError(f"{key}: a numeric key of joint={'|'.join(n for n, v in declared.items() if v is None)} "
+                          f"whose {what} {'are' if plural else 'is'} not declared (field(metadata={{'{what}': "
+                          f"{example}}}) on the law's Config field)")
+    if len({text(v) for v in declared.values()}) > 1:
+        raise ConfigError(f"{key}: its {what} differ{'' if plural else 's'} between the joint laws ("
+                          + ", ".join(f"{n}: {text(v)}" for n, v in declared.items()) + "); name the law")
+    return next(iter(declared.values()))
 
 
 def key_units(key: str, law: str | None = None) -> str:
@@ -669,15 +699,8 @@ def key_units(key: str, law: str | None = None) -> str:
             raise ConfigError(f"{key}: not a key of joint={law or '|'.join(sorted(LAWS))}")
         if not any(_is_numeric(h) for h in held.values()):
             return "1"
-        declared = {n: _law_units(n).get(parts[1]) for n, h in held.items() if _is_numeric(h)}
-        if None in declared.values():
-            raise ConfigError(f"{key}: a numeric key of joint={'|'.join(n for n, u in declared.items() if u is None)} "
-                              "whose units are not declared (field(metadata={'units': ...}) on the law's "
-                              "Config field)")
-        if len(set(declared.values())) > 1:
-            raise ConfigError(f"{key}: its units differ between the joint laws ("
-                              + ", ".join(f"{n}: {u}" for n, u in declared.items()) + "); name the law")
-        return next(iter(declared.values()))
+        return _agreed(key, {n: _law_units(n).get(parts[1]) for n, h in held.items() if _is_numeric(h)},
+                       "units", "'N/m'", str)
     units = schema_units(law)
     if key in units:
         return units[key]
@@ -699,14 +722,7 @@ def key_units(key: str, law: str | None = None) -> str:
 def _law_domains(law: str) -> dict[str, Domain]:
     """{key: Domain} of the numeric keys of joint law ``law`` (without ``joint.``), from its Config's
     field metadata (``field(metadata={"domain": "(0, inf)"})``); a numeric key without is absent."""
-    import typing
-
-    from .physics.joints import LAWS
-
-    cls = LAWS[law].Config
-    hints = typing.get_type_hints(cls)
-    return {f.name: Domain.of(f.metadata["domain"]) for f in fields(cls)
-            if _is_numeric(hints[f.name]) and "domain" in f.metadata}
+    return {k: Domain.of(v) for k, v in _law_meta(law, "domain").items()}
 
 
 def schema_domains(law: str | None = None) -> dict[str, Domain]:
@@ -714,27 +730,7 @@ def schema_domains(law: str | None = None) -> dict[str, Domain]:
     domain=...)``; a range's keys on ``RangeConf``'s fields): the one registry of the keys' bounds,
     read by ``check_values`` and by a study (``key_domain``). ``joint.*``: the keys of ``law``
     (None: of every registered law, the first law's where they differ)."""
-    import typing
-
-    from .physics.joints import LAWS
-
-    out = {}
-
-    def walk(dc, prefix, inherited):
-        hints = typing.get_type_hints(dc)
-        for f in fields(dc):
-            dom = f.metadata.get("domain", inherited)
-            if is_dataclass(hints[f.name]):
-                walk(hints[f.name], f"{prefix}{f.name}.", dom)
-            elif _is_numeric(hints[f.name]) and dom is not None:
-                out[f"{prefix}{f.name}"] = Domain.of(dom)
-
-    walk(Config, "", None)
-    for name in ([law] if law is not None else sorted(LAWS)):
-        if name in LAWS:
-            for k, d in _law_domains(name).items():
-                out.setdefault(f"joint.{k}", d)
-    return out
+    return {k: Domain.of(v) for k, v in _schema_meta("domain", law).items()}
 
 
 def key_domain(key: str, law: str | None = None) -> Domain:
@@ -749,15 +745,8 @@ def key_domain(key: str, law: str | None = None) -> Domain:
         key_units(key, law)  # refuses a key of no law, and a numeric key without units
         laws = [n for n in ([law] if law is not None else sorted(LAWS)) if n in LAWS
                 and parts[1] in {f.name for f in fields(LAWS[n].Config)}]
-        declared = {n: _law_domains(n).get(parts[1]) for n in laws}
-        if None in declared.values():
-            raise ConfigError(f"{key}: a numeric key of joint={'|'.join(n for n, d in declared.items() if d is None)} "
-                              "whose domain is not declared (field(metadata={'domain': '(0, inf)'}) on the law's "
-                              "Config field)")
-        if len({(d.lo, d.hi, d.lo_open, d.hi_open) for d in declared.values()}) > 1:
-            raise ConfigError(f"{key}: its domain differs between the joint laws ("
-                              + ", ".join(f"{n}: {d.text()}" for n, d in declared.items()) + "); name the law")
-        return next(iter(declared.values()))
+        return _agreed(key, {n: _law_domains(n).get(parts[1]) for n in laws}, "domain", "'(0, inf)'",
+                       lambda d: d.text())
     domains = schema_domains(law)
     if key in domains:
         return domains[key]
