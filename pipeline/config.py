@@ -742,9 +742,16 @@ def key_domain(key: str, law: str | None = None) -> Domain:
 
     parts = key.split(".")
     if parts[0] == "joint" and len(parts) == 2:
-        key_units(key, law)  # refuses a key of no law, and a numeric key without units
+        import typing
+
+        units = key_units(key, law)  # refuses a key of no law, and a numeric key without units
+        # the laws where the key is numeric (key_units' own choice): a flag or a name (joint.law, joint.mirror,
+        # joint.table) has no domain, and is no "numeric key whose domain is not declared"
         laws = [n for n in ([law] if law is not None else sorted(LAWS)) if n in LAWS
-                and parts[1] in {f.name for f in fields(LAWS[n].Config)}]
+                and parts[1] in {f.name for f in fields(LAWS[n].Config)}
+                and _is_numeric(typing.get_type_hints(LAWS[n].Config)[parts[1]])]
+        if not laws:
+            raise ConfigError(f"{key}: not a numeric key ({units!r}); it has no domain")
         return _agreed(key, {n: _law_domains(n).get(parts[1]) for n in laws}, "domain", "'(0, inf)'",
                        lambda d: d.text())
     domains = schema_domains(law)

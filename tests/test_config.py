@@ -1,4 +1,5 @@
 """Every bad value stops the run before any computation, names the key, writes nothing."""
+import re
 import subprocess
 import sys
 
@@ -663,6 +664,21 @@ def test_every_numeric_key_of_the_schema_declares_its_domain():
     assert key_domain("timedomain.chip_width.step").text("mm") == "> 0 mm"
     assert key_domain("cutting.angle").text("deg") == "from 1 to 89 deg"
     assert key_domain("joint.preload", "hertz") == key_domain("structure.mass")  # "(0, inf)" as POSITIVE
+
+
+def test_a_flag_or_name_of_a_joint_law_has_no_domain_and_is_not_called_numeric():
+    """key_domain of a joint law's flag or name (joint.law, joint.mirror, joint.table: key_units' "1") said "a
+    numeric key of joint=... whose domain is not declared", sending whoever asked to declare a domain on a bool
+    or a path; it is refused as any group's flag is: not a numeric key."""
+    from pipeline.config import key_domain
+
+    for key, law in (("joint.law", None), ("joint.mirror", "tabulated"), ("joint.table", None)):
+        with pytest.raises(ConfigError, match=rf"^{re.escape(key)}: not a numeric key \('1'\); it has no domain$"):
+            key_domain(key, law)
+    with pytest.raises(ConfigError, match=r"^timedomain\.start: not a numeric key \('1'\); it has no domain$"):
+        key_domain("timedomain.start")
+    with pytest.raises(ConfigError, match=r"joint\.k: not a key of joint=linear"):
+        key_domain("joint.k", "linear")
 
 
 def test_check_values_refuses_a_value_just_outside_each_declared_domain(tmp_path):
