@@ -20,6 +20,7 @@ This module imports nothing else of the package but the joint-law registry.
 """
 from __future__ import annotations
 
+import functools
 import math
 import re
 from dataclasses import MISSING as _NO_DEFAULT, dataclass, field, fields, is_dataclass, make_dataclass
@@ -630,9 +631,24 @@ def _schema_meta(attr: str, law: str | None) -> dict:
     it (a group's field gives it to the group's keys: a range's ``start``, ``stop``, ``step``);
     ``joint.*``: the keys of ``law`` (None: of every registered law, the first law's where they
     differ)."""
-    import typing
-
     from .physics.joints import LAWS
+
+    out = dict(_config_meta(attr))
+    for name in ([law] if law is not None else sorted(LAWS)):
+        if name in LAWS:
+            for k, v in _law_meta(name, attr).items():
+                out.setdefault(f"joint.{k}", v)
+    return out
+
+
+@functools.cache
+def _config_meta(attr: str) -> dict:
+    """``_schema_meta`` of ``Config``'s own fields, walked once per ``attr``: the schema is fixed
+    at import, and ``check_values`` asks for a key's units and domain (``key_units``,
+    ``key_domain``) once per key, each a walk with ``typing.get_type_hints`` of every group
+    (120 walks, 0.1 s a call, and a study calls it for every value of its grid). The joint
+    laws' keys are not cached: a law may be registered later. Callers copy it."""
+    import typing
 
     out = {}
 
@@ -646,10 +662,6 @@ def _schema_meta(attr: str, law: str | None) -> dict:
                 out[f"{prefix}{f.name}"] = value
 
     walk(Config, "", None)
-    for name in ([law] if law is not None else sorted(LAWS)):
-        if name in LAWS:
-            for k, v in _law_meta(name, attr).items():
-                out.setdefault(f"joint.{k}", v)
     return out
 
 

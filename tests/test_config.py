@@ -706,3 +706,30 @@ def test_check_values_refuses_a_value_just_outside_each_declared_domain(tmp_path
         OmegaConf.update(cfg, key, [outside] * len(value) if isinstance(value, ListConfig) else outside)
         with pytest.raises(ConfigError, match=re.escape(key)):
             check_values(cfg, [])
+
+
+def test_check_values_walks_the_schema_once_not_once_per_key(monkeypatch, tmp_path):
+    """check_values reads each key's domain and units (key_domain, key_units); each lookup walked the whole
+    schema with typing.get_type_hints (some 120 walks, a 40-fold slower check), and a grid study runs
+    check_values for every value of its grid (up to 100 a key) before any work. The schema is fixed at
+    import: it is walked once per kind of metadata (units, domain), whatever the number of keys and calls."""
+    import typing
+
+    from pipeline import config
+    from pipeline.config import Config, check_values
+
+    cache = getattr(config, "_config_meta", None)
+    if cache is not None:
+        cache.cache_clear()
+    real, walks = typing.get_type_hints, []
+
+    def counting(obj, *args, **kwargs):
+        if obj is Config:
+            walks.append(obj)
+        return real(obj, *args, **kwargs)
+
+    monkeypatch.setattr(typing, "get_type_hints", counting)
+    cfg = make_cfg(f"store.root={tmp_path}")
+    for _ in range(3):
+        check_values(cfg, ["slop"])
+    assert len(walks) <= 2, f"the schema was walked {len(walks)} times by 3 checks"
