@@ -242,6 +242,13 @@ def _envelope_kernel(G, freq, ks, n0, dn, best, best_f, best_n):
                         best_n[r, j] = lobe
 
 
+def phase_fraction(G) -> np.ndarray:
+    """eps / 2 pi in [0, 1) of the receptance G: the phase eps = 2 arg(G) - pi (mod 2 pi) of
+    docs/model.md section 5, as ``_envelope_kernel`` computes it sample by sample."""
+    G = np.asarray(G)
+    return np.mod(2.0 * np.arctan2(G.imag, G.real) - np.pi, 2 * np.pi) / (2 * np.pi)
+
+
 def individual_lobes(G: np.ndarray, freq_hz: np.ndarray, ks: float, speed_range) -> list:
     """Lobes N = 0, 1, ... of one linearization as ``(N, speed rpm, b_lim m)``
     curves over the frequency grid (the same formulas as the envelope), only
@@ -251,7 +258,7 @@ def individual_lobes(G: np.ndarray, freq_hz: np.ndarray, ks: float, speed_range)
     freq = np.asarray(freq_hz, dtype=float)
     with np.errstate(divide="ignore"):
         b = np.where(G.real < 0, -1.0 / (2 * ks * G.real), np.nan)
-    frac = np.mod(2.0 * np.arctan2(G.imag, G.real) - np.pi, 2 * np.pi) / (2 * np.pi)
+    frac = phase_fraction(G)
     b[np.r_[False, np.abs(np.diff(frac)) > 0.5]] = np.nan
     lo, hi = speed_range
     out = []
@@ -281,7 +288,7 @@ def lobe_crossings(G: np.ndarray, freq_hz: np.ndarray, ks: float, speeds_rpm) ->
     freq = np.asarray(freq_hz, dtype=float)
     speeds = np.atleast_1d(np.asarray(speeds_rpm, dtype=float))
     a = -2.0 * ks * G.real  # 1 / b_lim, > 0 in a band
-    frac = np.mod(2.0 * np.arctan2(G.imag, G.real) - np.pi, 2 * np.pi) / (2 * np.pi)
+    frac = phase_fraction(G)
     inside = a > 0
     starts = np.flatnonzero(inside & ~np.r_[False, inside[:-1]])
     stops = np.flatnonzero(inside & ~np.r_[inside[1:], False])  # inclusive
