@@ -792,7 +792,8 @@ def path_in(root: Path, entry: dict, name: str, feed: float | None, study: str |
         raise ValueError(f"load({name!r}) needs the feed, e.g. feed={feeds[0] if feeds else 0.04}"
                          + (f" (this experiment has feeds {', '.join(f'{f:g}' for f in feeds)} mm/rev)"
                             if feeds else ""))
-    low, high = key_domain("feed").lo, key_domain("feed").hi
+    feeds_allowed = key_domain("feed")
+    low, high = feeds_allowed.lo, feeds_allowed.hi
     if not low <= float(feed) <= high:  # a feed no run makes: the run it would suggest is refused
         h = float(feed)
         in_mm = f"; {h:g} m/rev is feed={h * 1000:g} mm/rev" if low <= h * 1000 <= high else ""
