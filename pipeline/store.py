@@ -586,14 +586,14 @@ def open_zarr(path: Path, manifest: dict | None = None, **kwargs):
     return xr.open_zarr(_checked_store_class()(Path(path), expected=expected), **kwargs)
 
 
-def open_array(path: Path, name: str):
-    """Array ``name`` of a sweep store (zarr, no xarray) through ``CheckedStore``, as
+def open_arrays(path: Path, names) -> dict:
+    """Arrays ``names`` of a sweep store (zarr, no xarray) through one ``CheckedStore``, as
     ``open_zarr`` opens the store: each chunk checked against its CRC-32C as it is read,
     a chunk of a block marked done that is gone refused (``DamagedStore``)."""
     import zarr
 
     checked = _checked_store_class()(Path(path), expected=_done_chunks(Path(path)))
-    return zarr.open_array(checked, path=name, mode="r", zarr_format=3)
+    return {name: zarr.open_array(checked, path=name, mode="r", zarr_format=3) for name in names}
 
 
 def _done_chunks(path: Path, *, points: bool = False) -> frozenset[str]:

@@ -144,15 +144,16 @@ def finish(path: Path, **attrs) -> None:
     regions.consolidate(path, **attrs)
 
 
-def read(path: Path, name: str) -> np.ndarray:
-    """Variable ``name`` of a sweep store, through ``store.open_array`` (``open_zarr``'s
-    checked store, without xarray: a sweep's process imports none): a chunk of a block
-    marked done that is gone (or damaged) since the sweep checked it is ``DamagedStore``
+def read(path: Path, *names: str) -> dict[str, np.ndarray]:
+    """Variables ``names`` of a sweep store by name, through ``store.open_arrays``
+    (``open_zarr``'s checked store, without xarray: a sweep's process imports none;
+    the store's done chunks listed once for all of them): a chunk of a block marked
+    done that is gone (or damaged) since the sweep checked it is ``DamagedStore``
     naming the store and the chunk; a plain ``zarr.open_array`` read a gone one as the
     fill value (``stable`` False: unstable, ``zone`` -1) and the stage went on with exit 0."""
     from . import store
 
-    return np.asarray(store.open_array(Path(path), name)[...])
+    return {name: np.asarray(a[...]) for name, a in store.open_arrays(Path(path), names).items()}
 
 
 # ---------------------------------------------------------------------------

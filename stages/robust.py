@@ -45,7 +45,7 @@ def _step_verdicts(ctx, chip_width, spindle_speed, prob):
         return None
     if st.damaged or not st.done.all():
         return None
-    return {name: sweep.read(path, name) for name in ("stable", "amplitude", "chatter_frequency")}
+    return sweep.read(path, "stable", "amplitude", "chatter_frequency")
 
 
 def recommendations(ctx, ds, slop_grid) -> list[dict]:
@@ -148,8 +148,8 @@ def run(ctx) -> StageResult:
     if not r["complete"]:
         return StageResult(f"{feed_label(ctx.feed)}: {r['n_done']} of {r['n_total']} cuts done{r['note']}", [path],
                            numbers)
-    zone = sweep.read(path, "zone")
-    local = sweep.read(path, "local_stable")
+    read = sweep.read(path, "zone", "local_stable")
+    zone, local = read["zone"], read["local_stable"]
     shares = [float(np.mean(zone == z)) for z in range(3)]
     slop_stable = slop_grid.stable.values
     agree = float(np.mean(local == slop_stable))

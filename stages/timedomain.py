@@ -56,7 +56,7 @@ def run(ctx) -> StageResult:
                         warm=lambda: warm_kernel(prob, chip_width, spindle_speed),
                         cost=_cost(chip_width, spindle_speed, prob), preload=["pipeline.timedomain"],
                         what="a time-domain sweep")
-    stable = sweep.read(r["path"], "stable")
+    stable = sweep.read(r["path"], "stable")["stable"]
     done = r["done"]
     unstable = float(1.0 - stable[done].mean()) if r["n_done"] else float("nan")
     if r["complete"]:
