@@ -224,7 +224,10 @@ def test_a_killed_study_resumes_to_an_identical_dataset(tmp_path):
     args = [*SMALL, "stage=study", "study=uncertainty", "study.samples=24", "study.seed=5"]
     killed, fresh = tmp_path / "killed", tmp_path / "fresh"
     cmd = [sys.executable, "-m", "pipeline", f"store.root={killed}", *args]
-    env = {**os.environ, study.TEST_SLEEP_ENV: "0.4"}
+    # Each task (3 points) sleeps 2 s: a poller delayed by a loaded machine still sees the first
+    # round done well before the run could finish (at 0.4 s, CI once saw the resumed run end with
+    # exit 0 before its Ctrl-C arrived).
+    env = {**os.environ, study.TEST_SLEEP_ENV: "2.0"}
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     path = None
@@ -419,7 +422,10 @@ def test_ctrl_c_in_a_study_prints_one_message_and_keeps_the_work(tmp_path):
 
     root = tmp_path / "data"
     args = [*SMALL, "stage=study", "study=uncertainty", "study.samples=24", "study.seed=5"]
-    env = {**os.environ, study.TEST_SLEEP_ENV: "0.4"}
+    # Each task (3 points) sleeps 2 s: a poller delayed by a loaded machine still sees the first
+    # round done well before the run could finish (at 0.4 s, CI once saw the resumed run end with
+    # exit 0 before its Ctrl-C arrived).
+    env = {**os.environ, study.TEST_SLEEP_ENV: "2.0"}
 
     def interrupted_after(more_than: int) -> tuple[int, int]:
         """Start the study, Ctrl-C it once more than ``more_than`` points are done: (points done
