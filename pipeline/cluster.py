@@ -64,14 +64,35 @@ def connect(cfg, preload=(), echo=print):
     # the dashboard on any free port (never a clash with another run's); the workers' own logs
     # silenced: a task's error comes back to the client as its exception, and what workers log while
     # the cluster is torn down after Ctrl-C is noise
+    import dask
+
     n = int(cfg.cluster.n_workers)
     if cfg.cluster.processes:
         kwargs = dict(n_workers=n, threads_per_worker=1, processes=True, preload=list(preload))
     else:
         kwargs = dict(n_workers=1, threads_per_worker=n, processes=False)
-    with LocalCluster(dashboard_address=":0", silence_logs=logging.CRITICAL, **kwargs) as cluster:
-        with Client(cluster, set_as_default=False) as client:
-            yield client
+    with dask.config.set(LOCAL_HOUSEKEEPING):
+        with LocalCluster(dashboard_address=":0", silence_logs=logging.CRITICAL, **kwargs) as cluster:
+            with Client(cluster, set_as_default=False) as client:
+                yield client
+
+
+#: distributed's periodic housekeeping in a local cluster, which shares the
+#: machine's cores with the tasks it runs: no statistical profile of the
+#: workers' threads (sampled every 10 ms for the dashboard's profile page),
+#: the event loop's health check every 200 ms instead of 20 ms (it still warns
+#: of a loop blocked for seconds) and the dashboard's system monitor every 2 s
+#: instead of 0.5 s. Idle, a cluster of two worker threads used 4.6 % of a
+#: core with distributed's defaults (0.36-0.37 core-seconds in 8 s), 1.3 %
+#: with these (0.10-0.11), on the 2-core machine of docs/speed.md, where a
+#: sweep's two kernel threads take turns with it. Worker processes
+#: (``cluster.processes``) get the same settings from their nanny; a
+#: scheduler at ``cluster.address`` keeps its own configuration.
+LOCAL_HOUSEKEEPING = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "200ms",
+    "distributed.admin.system-monitor.interval": "2s",
+}
 
 
 def _wait_for_a_worker(client, address, timeout: float, echo) -> None:

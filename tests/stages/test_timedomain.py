@@ -327,6 +327,28 @@ def test_a_failing_task_on_the_thread_workers_is_retried(reference, tmp_path, mo
     assert_same_results(load(cfg), ds)
 
 
+
+def test_the_local_cluster_keeps_its_housekeeping_off_the_kernels_cores(tmp_path):
+    """distributed's defaults sample every worker thread's stack every 10 ms for the dashboard's
+    profile, check the event loop every 20 ms and the system every 0.5 s: 5 % of a core idle, taken
+    from the sweep's kernel threads on a 2-core machine. The local cluster runs without the profile
+    and with the slower checks; the caller's own dask configuration is left as it was."""
+    import dask
+    import distributed  # noqa: F401 - its configuration defaults
+
+    from pipeline.cluster import connect
+
+    before = dask.config.get("distributed.worker.profile.enabled")
+    with connect(cfg_at(tmp_path / "data")) as client:
+        worker = client.run(lambda dask_worker: {k: v.callback_time for k, v in dask_worker.periodic_callbacks.items()})
+        sched = client.run_on_scheduler(lambda dask_scheduler: {k: v.callback_time
+                                                                for k, v in dask_scheduler.periodic_callbacks.items()})
+    (callbacks,) = worker.values()
+    assert "profile" not in callbacks and "heartbeat" in callbacks, callbacks
+    assert callbacks["tick"] >= 200 and callbacks["monitor"] >= 2000, callbacks
+    assert sched["tick"] >= 200 and sched["monitor"] >= 2000, sched
+    assert dask.config.get("distributed.worker.profile.enabled") == before
+
 def ctrl_c_answered():
     """In the child before it starts: Ctrl-C does what it does in a terminal, also when the tests
     themselves run where it is ignored (started with ``&`` by a shell without job control, which
