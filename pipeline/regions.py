@@ -250,7 +250,10 @@ class RegionWriter:
     compares them): what is saved is zarr's round trips through its thread
     pool for each file, a third to a half of the client's CPU per region
     (``benchmarks/bench_writes.py``), which takes turns with the tasks'
-    threads for the cores."""
+    threads for the cores. The chunk files are not flushed to the disk
+    before their rename (``store.write_text(durable=False)``): each carries
+    its CRC-32C, so one a power cut left empty or partial is found damaged
+    (``state``) and its region computed again."""
 
     def __init__(self, path: Path, variables):
         import zarr
@@ -295,7 +298,8 @@ class RegionWriter:
         sync(encode())
         chunks = [key for key in self.held if key not in self.metadata]
         for key in sorted(chunks, key=lambda k: (k.startswith("done/"), k)):  # the done chunk last
-            write_text(self.path / key, self.held.pop(key).to_bytes())
+            # checksummed chunks, checked at every read: renamed into place without a flush to the disk
+            write_text(self.path / key, self.held.pop(key).to_bytes(), durable=False)
 
     def _shaped(self, name: str, value, lead: tuple) -> np.ndarray:
         """``value`` in the region's shape: as it is, or with the region's cells

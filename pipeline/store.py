@@ -693,13 +693,24 @@ def leftover_note(path: Path) -> str:
             f"it now (never read as data; the next write of {target} or `python -m pipeline gc` removes it)")
 
 
-def write_text(path: Path, text: str | bytes) -> Path:
+def write_text(path: Path, text: str | bytes, *, durable: bool = True) -> Path:
     """Write a file atomically (temporary file ``.<name>.tmp-<random>`` beside
     it, flushed to the disk, then renamed over the old one: after a crash or
     a power cut the name holds the old text or the whole new one, never a
     part), with the mode a plain ``open()`` gives a new file (``0o666`` less
     the umask: 0644 under umask 022). The text files (catalogue, CSVs,
     reports, stage logs) carry no checksum, unlike the stores.
+
+    ``durable=False``: not flushed to the disk before the rename, for a file
+    whose every read checks its checksum, a chunk of a region store
+    (``regions.RegionWriter``: CRC-32C per chunk). Readers still see the old
+    file or the whole new one; after a power cut the name may hold an empty
+    or partial file, which its checksum refuses: ``regions.state`` finds the
+    region damaged and the next run computes it again, and a read of a
+    finished store raises ``DamagedStore`` naming the chunk. The flush cost
+    about 0.2 ms of CPU per file (the journal's commit), a sixth of the
+    client's CPU per region written, which takes turns with the sweep's
+    kernel threads for the cores (docs/speed.md).
 
     A writer killed (SIGKILL, a power cut) before its rename leaves its
     temporary file. The writer holds the temporary file's own lock
@@ -722,7 +733,8 @@ def write_text(path: Path, text: str | bytes) -> Path:
                 with os.fdopen(fd, "wb") as fh:
                     fh.write(data)
                     fh.flush()
-                    os.fsync(fh.fileno())
+                    if durable:
+                        os.fsync(fh.fileno())
                 os.replace(tmp, path)
             except BaseException:
                 Path(tmp).unlink(missing_ok=True)
@@ -744,7 +756,8 @@ def write_text(path: Path, text: str | bytes) -> Path:
                     continue
                 fh.write(data)
                 fh.flush()
-                os.fsync(fh.fileno())
+                if durable:
+                    os.fsync(fh.fileno())
                 os.replace(tmp, path)  # still locked: no cleaner takes it for a leftover until it is renamed
             return path
         except BaseException:

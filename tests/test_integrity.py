@@ -837,7 +837,7 @@ def test_the_region_writer_writes_the_done_chunk_after_every_data_chunk(tmp_path
 
     path, writer = _line_store(tmp_path, 8, ("z", "x", "y"))
     real, order = regions.write_text, []
-    monkeypatch.setattr(regions, "write_text", lambda target, data: (order.append(target), real(target, data))[1])
+    monkeypatch.setattr(regions, "write_text", lambda target, data, **kw: (order.append(target), real(target, data, **kw))[1])
     for region in ((slice(4, 8),), (slice(0, 4),)):
         order.clear()
         writer.write({name: np.arange(4.0) for name in ("x", "y", "z")}, region)
@@ -853,11 +853,11 @@ def test_a_region_write_that_failed_leaves_nothing_for_the_next_one(tmp_path, mo
     path, writer = _line_store(tmp_path, 8)
     real, calls = regions.write_text, []
 
-    def failing(target, data):
+    def failing(target, data, **kw):
         calls.append(target)
         if len(calls) == 1:
             raise OSError("disk full")
-        return real(target, data)
+        return real(target, data, **kw)
 
     monkeypatch.setattr(regions, "write_text", failing)
     with pytest.raises(OSError):
@@ -978,6 +978,32 @@ def test_an_atomically_written_text_reaches_the_disk_before_its_rename(tmp_path,
     store.write_text(tmp_path / "catalog.json", '{"experiments": {}}')
     assert events == [("fsync", len('{"experiments": {}}')), ("replace", "catalog.json")]
 
+
+
+def test_region_chunks_skip_the_flush_and_an_emptied_one_is_computed_again(tmp_path, monkeypatch):
+    """A region's chunk files are renamed into place without an fsync (write_text(durable=False):
+    their CRC-32C is checked at every read), while the text files keep it. What a power cut can
+    then leave, a chunk file of a done region empty or cut short, is found damaged and its region
+    marked not done: computed again, never read as data."""
+    from pipeline import regions
+
+    path = tmp_path / "s.zarr"
+    writer = _tiny_region_store(path)
+    synced = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append(os.fstat(fd).st_size), real_fsync(fd)))
+    for start in (0, 2, 4):
+        writer.write({"curve": np.full((2, 3), 1.5)}, (slice(start, start + 2),))
+    assert synced == []
+    store.write_text(tmp_path / "catalog.json", "{}")
+    assert synced == [2]
+    monkeypatch.undo()
+    (path / "curve/c/1/0").write_bytes(b"")  # empty, as a rename that reached the disk before its data
+    data = (path / "curve/c/2/0").read_bytes()
+    (path / "curve/c/2/0").write_bytes(data[:len(data) // 2])  # cut short
+    st = regions.state(path, ["curve"], repair=True)
+    assert st.done.tolist() == [True, True, False, False, False, False]
+    assert regions.state(path, ["curve"], repair=False).done.tolist() == [True, True, False, False, False, False]
 
 #: a process killed (SIGKILL) in store.write_text between writing its temporary file and renaming it
 KILLED_WRITE = """
