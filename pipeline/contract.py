@@ -29,8 +29,16 @@ from pathlib import Path
 from .declared import COORDS
 
 ATTRS = ("config", "pipeline_version", "input", "input_key", "format", "stage", "experiment")
-#: stores written block by block (a sweep): checked by their metadata and done blocks
-SWEEPS = {"timedomain", "robust"}
+
+
+def is_sweep(kind: str) -> bool:
+    """Whether the stores of ``kind`` are written block by block (a sweep,
+    ``pipeline.sweep``): checked by their metadata and done blocks. Derived
+    from the stage's declaration: a sweep's table is ``sweep.table(...)``,
+    whose ``done`` is declared on the sweep's dims."""
+    from .sweep import table
+
+    return stores()[kind]["vars"].get("done") == table({})["done"]
 
 
 @functools.cache
@@ -205,7 +213,7 @@ def check_store(path: Path, kind: str) -> list[str]:
     spec = stores()[kind]
     problems, man = [], None
     try:
-        if kind in SWEEPS:
+        if is_sweep(kind):
             variables = [v for v in spec["vars"] if v != "done"]
             st = sweep.state(path, variables, repair=False)
             for (rows, cols), names in st.damaged:

@@ -300,3 +300,18 @@ def test_the_check_is_not_fooled_by_an_edit_that_keeps_the_manifest_honest(cfg_f
     assert float(pipeline.load("slop", feed=0.04, root=root, **params).feed) == 0.04
     with pytest.raises(store.DamagedStore, match="holds the results of feed 0.04 mm/rev, but is in feed-0.16"):
         pipeline.load("slop", feed=0.16, root=root, **params)
+
+
+def test_the_sweeps_the_check_knows_are_the_stages_that_write_block_by_block():
+    """The check reads a sweep store by its done blocks (``contract.is_sweep``, derived from the
+    stage's table, not a list kept beside it): exactly the stages whose run writes through
+    ``sweep.run_stage``."""
+    import inspect
+
+    from stages import registry
+
+    for st in registry().values():
+        if st.variables:
+            writes_blocks = "sweep.run_stage(" in inspect.getsource(inspect.getmodule(st.run))
+            assert contract.is_sweep(st.store or st.name) == writes_blocks, st.name
+    assert {kind for kind in stores() if contract.is_sweep(kind)} == {"timedomain", "robust"}
