@@ -207,11 +207,16 @@ def open_url(url: str, *, check: bool = True):
     """Open a store at an fsspec URL (``s3://``, ``gs://``, ``memory://``,
     ``file://``...) read-only and lazily, after checking its manifest through
     the same filesystem (a whole store written by this pipeline and copied
-    there). Writing to object storage is not supported: see README."""
+    there). Every chunk read later (``.load()``, ``.values`` of the lazy
+    dataset) is checked too, as ``open_zarr`` checks a local one: a chunk that
+    no longer matches its CRC-32C, or one the store must hold that is gone,
+    raises ``DamagedStore`` naming the URL, the chunk and the variable. Writing
+    to object storage is not supported: see README."""
     import fsspec
     import xarray as xr
 
     fs, root = fsspec.core.url_to_fs(url)
+    expected = set()
     if check:
         try:
             man = json.loads(fs.cat_file(f"{root}/{MANIFEST}"))
@@ -227,23 +232,26 @@ def open_url(url: str, *, check: bool = True):
                 raise DamagedStore(url, rel, "missing") from None
             if not any(len(data) == size and file_hash(data) == h for size, h in options):
                 raise DamagedStore(url, rel, "size or checksum differs from the one written")
+        expected.update(man["files"])
         if _is_sweep(man):  # its data chunks: every chunk of a finished block there and readable
-            ds = xr.open_zarr(url, consolidated=None)
+            from .regions import chunk_file, regions
+
+            ds = xr.open_zarr(_checked_fsspec_store(url), consolidated=None)
             done = np.asarray(ds["done"].values, dtype=bool)
-            chunk = ds["done"].encoding.get("chunks", done.shape)
-            for i in range(0, done.shape[0], chunk[0]):
-                for j in range(0, done.shape[1], chunk[1]):
-                    if not done[i:i + chunk[0], j:j + chunk[1]].any():
-                        continue
-                    for name in ds.data_vars:
-                        rel = f"{name}/c/{i // chunk[0]}/{j // chunk[1]}"
-                        if not fs.exists(f"{root}/{rel}"):
-                            raise DamagedStore(url, rel, "missing chunk of a finished block")
-                        try:
-                            ds[name][i:i + chunk[0], j:j + chunk[1]].values
-                        except ValueError as exc:
-                            raise DamagedStore(url, rel, f"unreadable ({exc})") from None
-    return xr.open_zarr(url, consolidated=None)
+            chunks = tuple(ds["done"].encoding.get("chunks", done.shape))
+            for region in regions(done.shape, chunks):
+                if not done[region].any():
+                    continue
+                for name in dict.fromkeys((*ds.data_vars, "done")):
+                    rel = chunk_file(name, region, chunks, ds[name].ndim)
+                    if not fs.exists(f"{root}/{rel}"):
+                        raise DamagedStore(url, rel, "missing chunk of a finished block")
+                    expected.add(rel)
+                    try:
+                        ds[name][region].values
+                    except ValueError as exc:
+                        raise DamagedStore(url, rel, f"unreadable ({exc})") from None
+    return xr.open_zarr(_checked_fsspec_store(url, expected=expected), consolidated=None)
 
 
 def write_atomic(ds, path: Path) -> Path:
@@ -470,16 +478,9 @@ def checksummed_arrays(path: Path) -> frozenset[str]:
     with ``crc32c``: ``checksummed_codecs``), read from the root's consolidated
     metadata (what xarray reads), else from each array's ``zarr.json``."""
     path = Path(path)
-
-    def crc_last(node) -> bool:
-        codecs = node.get("codecs") if isinstance(node, dict) and node.get("node_type") == "array" else None
-        return (isinstance(codecs, list) and bool(codecs) and isinstance(codecs[-1], dict)
-                and codecs[-1].get("name") == "crc32c")
-
     try:
-        root = json.loads((path / "zarr.json").read_text(encoding="utf-8"))
-        nodes = ((root.get("consolidated_metadata") or {}).get("metadata") or {}) if isinstance(root, dict) else {}
-    except (OSError, ValueError, UnicodeDecodeError):
+        nodes = _consolidated_nodes((path / "zarr.json").read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError):
         nodes = {}  # reported by verify, or by zarr when the store is opened
     if not nodes:
         for meta in path.glob("*/zarr.json"):  # the pipeline's stores are flat groups
@@ -487,6 +488,26 @@ def checksummed_arrays(path: Path) -> frozenset[str]:
                 nodes[meta.parent.name] = json.loads(meta.read_text(encoding="utf-8"))
             except (OSError, ValueError, UnicodeDecodeError):
                 continue
+    return _crc_last(nodes)
+
+
+def _consolidated_nodes(root_json: str | bytes) -> dict:
+    """The nodes of a root ``zarr.json``'s consolidated metadata ({} when it has
+    none or is not JSON)."""
+    try:
+        root = json.loads(root_json)
+    except ValueError:
+        return {}
+    return ((root.get("consolidated_metadata") or {}).get("metadata") or {}) if isinstance(root, dict) else {}
+
+
+def _crc_last(nodes: dict) -> frozenset[str]:
+    """The arrays among metadata ``nodes`` whose codecs end with ``crc32c``."""
+    def crc_last(node) -> bool:
+        codecs = node.get("codecs") if isinstance(node, dict) and node.get("node_type") == "array" else None
+        return (isinstance(codecs, list) and bool(codecs) and isinstance(codecs[-1], dict)
+                and codecs[-1].get("name") == "crc32c")
+
     return frozenset(name for name, node in nodes.items() if crc_last(node))
 
 
@@ -497,7 +518,7 @@ def _checked_store_class():
         return CheckedStore
     from zarr.storage import LocalStore
 
-    class _CheckedStore(LocalStore):
+    class _CheckedStore(_checking(), LocalStore):
         """A local zarr store, read-only, that checks every chunk as zarr reads it:
         a chunk of a checksummed array (``checked``) whose CRC-32C does not match
         its bytes, or a chunk the store's manifest lists (``expected``) that is
@@ -514,6 +535,7 @@ def _checked_store_class():
             self.checked = checksummed_arrays(self.root) if checked is None else frozenset(checked)
             self.expected = frozenset(expected)
             self.stage = stage if stage is not None else root_attrs(self.root).get("stage")
+            self.where, self.local = self.root, True
 
         def with_read_only(self, read_only: bool = False):
             return type(self)(self.root, read_only=read_only, checked=self.checked, expected=self.expected,
@@ -522,6 +544,24 @@ def _checked_store_class():
         def __reduce__(self):  # a lazy dataset's tasks on a dask cluster carry it
             return _checked_store, (str(self.root), self.read_only, self.checked, self.expected, self.stage)
 
+    CheckedStore = _CheckedStore
+    return CheckedStore
+
+
+_CHECKING = None
+
+
+def _checking():
+    """The check of ``CheckedStore`` and ``CheckedFsspecStore``, a mixin before
+    their zarr store class: ``get`` of a chunk of an array in ``self.checked``
+    verifies its CRC-32C, and a chunk in ``self.expected`` that is gone is
+    refused, each as ``DamagedStore`` naming ``self.where`` (the store's folder
+    or URL), the chunk and the variable."""
+    global _CHECKING
+    if _CHECKING is not None:
+        return _CHECKING
+
+    class _Checking:
         def _array_of(self, key: str) -> tuple[str, str] | None:
             parts = key.split("/")
             for i, part in enumerate(parts):
@@ -531,9 +571,11 @@ def _checked_store_class():
 
         def _damaged(self, key: str, array: str, chunk: str, what: str) -> DamagedStore:
             stage = f" ({self.stage})" if isinstance(self.stage, str) and self.stage else ""
-            return DamagedStore(self.root, key, f"chunk ({chunk}) of the variable {array!r} {what}, so its values are "
-                                                f"not read; the next run of its stage{stage} computes the store "
-                                                "again (`python -m pipeline check` names every damaged store)")
+            remedy = (f"the next run of its stage{stage} computes the store again (`python -m pipeline check` "
+                      "names every damaged store)") if self.local else \
+                "copy it there again from the whole store (`python -m pipeline check` checks the original)"
+            return DamagedStore(self.where, key, f"chunk ({chunk}) of the variable {array!r} {what}, so its values "
+                                                 f"are not read; {remedy}")
 
         async def get(self, key, prototype=None, byte_range=None):
             buf = await super().get(key, prototype, byte_range)
@@ -554,8 +596,47 @@ def _checked_store_class():
                                                       "after it was written: a flipped bit, a partial copy)")
             return buf
 
-    CheckedStore = _CheckedStore
-    return CheckedStore
+    _CHECKING = _Checking
+    return _CHECKING
+
+
+def _checked_fsspec_store(url: str, *, expected=()):
+    """A read-only zarr ``FsspecStore`` of ``url`` that checks every chunk as
+    ``CheckedStore`` does (``open_url``): the checksummed arrays from the
+    store's consolidated metadata there, ``expected`` the chunks it must hold."""
+    import fsspec
+    from zarr.storage import FsspecStore
+
+    class CheckedFsspecStore(_checking(), FsspecStore):
+        def __init__(self, fs, read_only: bool = True, path: str = "/", *args, checked=frozenset(), expected=(),
+                     stage=None, where=url, **kwargs):
+            super().__init__(fs, read_only, path, *args, **kwargs)
+            self.checked, self.expected, self.stage, self.where = frozenset(checked), frozenset(expected), stage, where
+            self.local = False
+
+        def with_read_only(self, read_only: bool = False):
+            return type(self)(self.fs, read_only, self.path, allowed_exceptions=self.allowed_exceptions,
+                              checked=self.checked, expected=self.expected, stage=self.stage, where=self.where)
+
+    plain = FsspecStore.from_url(url, read_only=True)
+    sync_fs, root = fsspec.core.url_to_fs(url)
+    try:
+        root_json = sync_fs.cat_file(f"{root}/zarr.json")
+    except FileNotFoundError:
+        root_json = b""
+    try:
+        attrs = json.loads(root_json).get("attributes", {}) if root_json else {}
+    except (ValueError, AttributeError):
+        attrs = {}  # zarr refuses it when the store is opened
+    nodes = _consolidated_nodes(root_json) if root_json else {}
+    if not nodes:  # not consolidated (a sweep being written when it was copied): each array's own metadata
+        for meta in sync_fs.glob(f"{root}/*/zarr.json"):
+            try:
+                nodes[meta.rstrip("/").split("/")[-2]] = json.loads(sync_fs.cat_file(meta))
+            except (OSError, ValueError):
+                continue
+    return CheckedFsspecStore(plain.fs, True, plain.path, allowed_exceptions=plain.allowed_exceptions,
+                              checked=_crc_last(nodes), expected=expected, stage=attrs.get("stage"))
 
 
 CheckedStore = None

@@ -280,6 +280,20 @@ def test_store_roots_as_urls(tmp_path):
         pipeline.open_remote("memory://copies/slop.zarr")
     from pipeline.config import ConfigError
 
+    # damaged after it was opened (lazily, as a notebook does): the later read names the chunk and the
+    # variable, where zarr said only "Stored and computed checksum do not match"; a chunk gone since is
+    # refused, not read as the fill value
+    mem.pipe_file(chunk, bytes(data[:-1]) + bytes([data[-1] ^ 1]))  # whole again
+    lazy = pipeline.open_remote("memory://copies/slop.zarr").chunk()
+    mem.pipe_file(chunk, bytes(data))
+    with pytest.raises(pipeline.store.DamagedStore, match=r"memory://copies/slop.zarr.*stable/c/.*'stable'.*CRC-32C"):
+        lazy.stable.values
+    mem.pipe_file(chunk, bytes(data[:-1]) + bytes([data[-1] ^ 1]))
+    lazy = pipeline.open_remote("memory://copies/slop.zarr").chunk()
+    mem.rm_file(chunk)
+    with pytest.raises(pipeline.store.DamagedStore, match=r"stable/c/.*is missing"):
+        lazy.stable.values
+
     with pytest.raises(ConfigError, match="only local folders"):
         quiet(make_cfg("store.root=s3://bucket/data", *QUICK, "stage=slop"))
 

@@ -1167,3 +1167,25 @@ def test_an_incomplete_sweep_opened_lazily_is_masked_by_what_was_done_when_opene
     assert got.stable.isel(chip_width=first[0], spindle_speed=first[1]).notnull().all()
     assert got.stable.isel(chip_width=second[0], spindle_speed=second[1]).isnull().all()
     assert int(got.done.sum()) == int(np.prod([s.stop - s.start for s in first]))
+
+
+def test_a_sweep_copied_to_object_storage_refuses_a_chunk_gone_after_it_was_opened(tmp_path):
+    """pipeline.open_remote of a sweep store (its manifest lists no data chunk): the chunks of the
+    blocks marked done are checked when it is opened and required at every later read, so a chunk
+    deleted after a lazy open is refused by name, not read as its fill value (NaN here; False,
+    "unstable", for a sweep's ``stable``)."""
+    import fsspec
+
+    path = tmp_path / "s.zarr"
+    writer = _tiny_region_store(path)
+    for start in (0, 2):
+        writer.write({"curve": np.full((2, 3), 2.5)}, (slice(start, start + 2),))
+    mem = fsspec.filesystem("memory")
+    mem.put(str(path), "/sweeps/s.zarr", recursive=True)
+    lazy = pipeline.open_remote("memory://sweeps/s.zarr")
+    assert lazy.done.values.tolist() == [True] * 4 + [False] * 2
+    mem.rm_file("/sweeps/s.zarr/curve/c/1/0")
+    with pytest.raises(DamagedStore, match=r"memory://sweeps/s.zarr.*curve/c/1/0.*is missing.*copy it there again"):
+        lazy.curve.values
+    with pytest.raises(DamagedStore, match="curve/c/1/0"):
+        pipeline.open_remote("memory://sweeps/s.zarr")
