@@ -600,7 +600,7 @@ def _checking():
     return _CHECKING
 
 
-def _checked_fsspec_store(url: str, *, expected=()):
+def _checked_fsspec_store(url: str, expected=()):
     """A read-only zarr ``FsspecStore`` of ``url`` that checks every chunk as
     ``CheckedStore`` does (``open_url``): the checksummed arrays from the
     store's consolidated metadata there, ``expected`` the chunks it must hold."""
@@ -617,6 +617,12 @@ def _checked_fsspec_store(url: str, *, expected=()):
         def with_read_only(self, read_only: bool = False):
             return type(self)(self.fs, read_only, self.path, allowed_exceptions=self.allowed_exceptions,
                               checked=self.checked, expected=self.expected, stage=self.stage, where=self.where)
+
+        def __reduce__(self):  # a lazy dataset's tasks on a dask cluster carry it: made again there
+            return _checked_fsspec_store, (self.where,), {"expected": self.expected}
+
+        def __setstate__(self, state):
+            self.expected = frozenset(state["expected"])
 
     plain = FsspecStore.from_url(url, read_only=True)
     sync_fs, root = fsspec.core.url_to_fs(url)
