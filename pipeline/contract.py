@@ -46,7 +46,8 @@ def stores() -> dict[str, dict]:
     """The contract, by kind of store, derived from the stage declarations
     (``stages/*.py``; nothing of it is kept here): each stage's store (a study's:
     ``study``), its table of variables (``Stage.variables``: the table its
-    writer reads, ``pipeline.declared``), the dims they use, the stage that
+    writer reads, ``pipeline.declared``), the dims its stores all have (those
+    of the variables declared without a ``when``), the stage that
     writes it and where (its ``scope``)."""
     from stages import registry
 
@@ -54,7 +55,8 @@ def stores() -> dict[str, dict]:
     for st in registry().values():
         if st.variables:
             out[st.store or st.name] = {"stage": st.name, "scope": st.scope, "vars": dict(st.variables),
-                                        "dims": set().union(*(v.dims for v in st.variables.values()))}
+                                        # the dims every such store has: those of the variables it always holds
+                                        "dims": set().union(*(v.dims for v in st.variables.values() if v.when is None))}
     return out
 
 
@@ -258,10 +260,9 @@ def check_store(path: Path, kind: str) -> list[str]:
                             + (f" after any of {sorted(lead)}" if lead else ""))
         if ds[name].attrs.get("units") != var.units:
             problems.append(f"{path}: {name} units {ds[name].attrs.get('units')!r}, expected {var.units!r}")
-    if kind != "study":  # a study's kind (grid, montecarlo) adds variables of its own (docs/contract.md)
-        for name in ds.data_vars:
-            if name not in spec["vars"]:
-                problems.append(f"{path}: variable {name} is not one of a {kind} store's (docs/contract.md)")
+    for name in ds.data_vars:
+        if name not in spec["vars"]:
+            problems.append(f"{path}: variable {name} is not one of a {kind} store's (docs/contract.md)")
     for name, var in ds.variables.items():
         for attr in ("units", "long_name"):
             if not isinstance(var.attrs.get(attr), str) or not var.attrs[attr].strip():

@@ -776,14 +776,80 @@ POINT_VARIABLES = {
 POINT_DONE = ("bool", "1", "the point is computed and its values are written (elsewhere: fill values NaN, False)", ())
 
 
+_G, _S, _P, _Q = ("chip_width", "spindle_speed"), ("spindle_speed",), ("parameter",), ("quantile",)
+_ROBUST = "of the robust stage's map (zone 0, robustly stable) with margins, where robust_map"
+_GRID = "a grid study"
+_MC, _MC_DONE = "a montecarlo study", "a finished montecarlo study"
+_AT_CUT, _SOBOL = "a finished montecarlo study with a cut to report", "a finished montecarlo study with study.sensitivity"
+_WHAT = ("of b_crit at each speed (NaN b_crit: one step above the grid; NaN index: b_crit does not vary in the rows "
+         "A and B)")
+#: what a study's kind adds to the per-point variables: (dims, units, long_name, when); a grid study's after its
+#: point dims (``robust_cuts``), a montecarlo study's on their own dims (``template``: the base configuration's
+#: map; ``statistics``: once every point is done). A long_name's ``{fields}`` are filled in by its writer.
+KIND_VARIABLES = {
+    "robust_map": ((), "1", "the store holds the robust stage's map of this point's configuration (complete, same "
+                   "inputs)", _GRID),
+    "robust_best_chip_width": ((), "mm", f"chip width of the most productive cut {_ROBUST}", _GRID),
+    "robust_best_spindle_speed": ((), "rpm", f"spindle speed of the most productive cut {_ROBUST}", _GRID),
+    "robust_best_removal_rate": ((), "cm3/min", f"removal rate b h v_c of the most productive cut {_ROBUST}", _GRID),
+    "deterministic_stable": (_G, "1", "SLOP map of the base configuration", _MC),
+    "deterministic_b_crit": (_S, "mm", "b_crit of the base configuration", _MC),
+    **{f"deterministic_{name}": ((), POINT_VARIABLES[name][1], f"{POINT_VARIABLES[name][2]}, base configuration",
+                                 _MC) for name in ("best_chip_width", "best_spindle_speed", "best_removal_rate")},
+    "probability_stable": (_G, "1", "probability that the cut is SLOP-stable ({samples} samples)", _MC_DONE),
+    "probability_stable_low": (_G, "1", "lower end of the 95 % {method} interval of probability_stable", _MC_DONE),
+    "probability_stable_high": (_G, "1", "upper end of the 95 % {method} interval of probability_stable", _MC_DONE),
+    "b_crit_quantile": (_Q + _S, "mm", "quantiles of b_crit over the samples (NaN: the quantile lies above the grid)",
+                        _MC_DONE),
+    "recommended_chip_width": ((), "mm", "chip width of the most productive cut stable with probability >= "
+                               "{confidence:g} (the lower end of its 95 % interval, probability_stable_low), with "
+                               "margins (NaN: none; fewer than {need} samples can show none)", _MC_DONE),
+    "recommended_spindle_speed": ((), "rpm", "spindle speed of the recommended cut", _MC_DONE),
+    "recommended_removal_rate": ((), "cm3/min", "removal rate b h v_c of the recommended cut", _MC_DONE),
+    "cut_chip_width": ((), "mm", "the cut whose probability is reported (study.cut_chip_width or the base "
+                       "configuration's best cut)", _AT_CUT),
+    "cut_spindle_speed": ((), "rpm", "speed of the cut whose probability is reported", _AT_CUT),
+    "probability_at_cut": ((), "1", "probability that that cut is SLOP-stable", _AT_CUT),
+    "S1_b_crit": (_P + _S, "1", f"first-order Sobol index {_WHAT}", _SOBOL),
+    "S1_b_crit_conf": (_P + _S, "1", "half width of the 95 % bootstrap interval of S1_b_crit", _SOBOL),
+    "ST_b_crit": (_P + _S, "1", f"total Sobol index {_WHAT}", _SOBOL),
+    "ST_b_crit_conf": (_P + _S, "1", "half width of the 95 % bootstrap interval of ST_b_crit", _SOBOL),
+    "S1_b_crit_mean": (_P, "1", "S1_b_crit averaged over the speeds, weighted by the variance of b_crit there",
+                       _SOBOL),
+    "S1_b_crit_mean_conf": (_P, "1", "half width of the 95 % bootstrap interval of S1_b_crit_mean (the speeds "
+                            "resampled together)", _SOBOL),
+    "ST_b_crit_mean": (_P, "1", "ST_b_crit averaged over the speeds, weighted by the variance of b_crit there",
+                       _SOBOL),
+    "ST_b_crit_mean_conf": (_P, "1", "half width of the 95 % bootstrap interval of ST_b_crit_mean (the speeds "
+                            "resampled together)", _SOBOL),
+    "S1_stable_share": (_P, "1", "first-order Sobol index of the stable share", _SOBOL),
+    "S1_stable_share_conf": (_P, "1", "half width of the 95 % bootstrap interval of S1_stable_share", _SOBOL),
+    "ST_stable_share": (_P, "1", "total Sobol index of the stable share", _SOBOL),
+    "ST_stable_share_conf": (_P, "1", "half width of the 95 % bootstrap interval of ST_stable_share", _SOBOL),
+}
+
+
 def table() -> dict:
     """The table of a study store's variables its stage declares and the
     contract checks (``declared.Var`` by name, the dims after the point dims):
-    ``POINT_VARIABLES`` and ``done``, what ``template`` writes; a grid or a
-    montecarlo study adds variables of its own (docs/contract.md)."""
-    from .declared import of_dtypes
+    ``POINT_VARIABLES`` and ``done``, what ``template`` writes, and what a
+    grid or a montecarlo study adds (``KIND_VARIABLES``, each with the
+    ``when`` of its kind). The writers build these variables from it
+    (``kind_vars``)."""
+    from .declared import Var, of_dtypes
 
-    return of_dtypes({**POINT_VARIABLES, "done": POINT_DONE})
+    return {**of_dtypes({**POINT_VARIABLES, "done": POINT_DONE}),
+            **{name: Var(*entry) for name, entry in KIND_VARIABLES.items()}}
+
+
+def kind_vars(values: dict, *, lead: tuple = (), attrs: dict | None = None, **fields) -> dict:
+    """The variables ``values`` (by name) that a study's kind adds, with their
+    declared dims (after ``lead``), units and long_name (``KIND_VARIABLES``,
+    its ``{fields}`` filled in): ``declared.data_vars`` of that table."""
+    from .declared import Var, data_vars
+
+    return data_vars({name: Var(*entry) for name, entry in KIND_VARIABLES.items()}, values, lead=lead,
+                     attrs=attrs, **fields)
 
 
 def _test_sleep():
@@ -994,24 +1060,10 @@ def statistics(ds, des: Design, cfg, base: dict) -> tuple:
     rb, rn, rq = recommend(lo, chip, speeds, h, vc, float(s.confidence), margins(cfg))
     need = min_samples(float(s.confidence), str(s.interval))
     cut = _cut(cfg) or (base["best_chip_width"], base["best_spindle_speed"])
-    G, S = ("chip_width", "spindle_speed"), ("spindle_speed",)
     method = "Wilson score" if s.interval == "wilson" else "Clopper-Pearson"
-    data = {
-        "probability_stable": variable(G, p, "1", f"probability that the cut is SLOP-stable ({n} samples)",
-                                       samples=int(n)),
-        "probability_stable_low": variable(G, lo, "1", f"lower end of the 95 % {method} interval of "
-                                                       "probability_stable"),
-        "probability_stable_high": variable(G, hi, "1", f"upper end of the 95 % {method} interval of "
-                                                        "probability_stable"),
-        "b_crit_quantile": variable(("quantile",) + S, q, "mm", "quantiles of b_crit over the samples (NaN: the "
-                                                                 "quantile lies above the grid)"),
-        "recommended_chip_width": variable((), rb, "mm", f"chip width of the most productive cut stable with "
-                                                         f"probability >= {float(s.confidence):g} (the lower end of "
-                                                         "its 95 % interval, probability_stable_low), with margins "
-                                                         f"(NaN: none; fewer than {need} samples can show none)"),
-        "recommended_spindle_speed": variable((), rn, "rpm", "spindle speed of the recommended cut"),
-        "recommended_removal_rate": variable((), rq, "cm3/min", "removal rate b h v_c of the recommended cut"),
-    }
+    values = {"probability_stable": p, "probability_stable_low": lo, "probability_stable_high": hi,
+              "b_crit_quantile": q, "recommended_chip_width": rb, "recommended_spindle_speed": rn,
+              "recommended_removal_rate": rq}
     coords = {"quantile": variable(("quantile",), np.asarray(QUANTILES), "1", "quantile of the samples")}
     heads = {"samples": int(n), "study_samples": int(s.samples), "recommended_chip_width_mm": rb,
              "recommended_spindle_speed_rpm": rn,
@@ -1022,12 +1074,7 @@ def statistics(ds, des: Design, cfg, base: dict) -> tuple:
         i = int(np.argmin(np.abs(chip - cut[0])))
         j = int(np.argmin(np.abs(speeds - cut[1])))
         pc, (lc, hc) = float(p[i, j]), (float(lo[i, j]), float(hi[i, j]))
-        data.update({
-            "cut_chip_width": variable((), chip[i], "mm", "the cut whose probability is reported (study.cut_chip_width "
-                                                          "or the base configuration's best cut)"),
-            "cut_spindle_speed": variable((), speeds[j], "rpm", "speed of the cut whose probability is reported"),
-            "probability_at_cut": variable((), pc, "1", "probability that that cut is SLOP-stable"),
-        })
+        values.update({"cut_chip_width": chip[i], "cut_spindle_speed": speeds[j], "probability_at_cut": pc})
         heads.update({"cut_chip_width_mm": float(chip[i]), "cut_spindle_speed_rpm": float(speeds[j]),
                       "probability_at_cut": pc, "probability_at_cut_low": lc, "probability_at_cut_high": hc})
     if des.base_n:
@@ -1043,28 +1090,10 @@ def statistics(ds, des: Design, cfg, base: dict) -> tuple:
         stm, stmc = weighted_index(st, st_boot, w)
 
         P = ("parameter",)
-        what = ("of b_crit at each speed (NaN b_crit: one step above the grid; NaN index: b_crit does not vary in "
-                "the rows A and B)")
-        data.update({
-            "S1_b_crit": variable(P + S, s1, "1", f"first-order Sobol index {what}"),
-            "S1_b_crit_conf": variable(P + S, s1c, "1", "half width of the 95 % bootstrap interval of S1_b_crit"),
-            "ST_b_crit": variable(P + S, st, "1", f"total Sobol index {what}"),
-            "ST_b_crit_conf": variable(P + S, stc, "1", "half width of the 95 % bootstrap interval of ST_b_crit"),
-            "S1_b_crit_mean": variable(P, s1m, "1", "S1_b_crit averaged over the speeds, weighted by the "
-                                                    "variance of b_crit there"),
-            "S1_b_crit_mean_conf": variable(P, s1mc, "1", "half width of the 95 % bootstrap interval of "
-                                                          "S1_b_crit_mean (the speeds resampled together)"),
-            "ST_b_crit_mean": variable(P, stm, "1", "ST_b_crit averaged over the speeds, weighted by the "
-                                                    "variance of b_crit there"),
-            "ST_b_crit_mean_conf": variable(P, stmc, "1", "half width of the 95 % bootstrap interval of "
-                                                          "ST_b_crit_mean (the speeds resampled together)"),
-            "S1_stable_share": variable(P, a1, "1", "first-order Sobol index of the stable share"),
-            "S1_stable_share_conf": variable(P, a1c, "1", "half width of the 95 % bootstrap interval of "
-                                                          "S1_stable_share"),
-            "ST_stable_share": variable(P, at, "1", "total Sobol index of the stable share"),
-            "ST_stable_share_conf": variable(P, atc, "1", "half width of the 95 % bootstrap interval of "
-                                                          "ST_stable_share"),
-        })
+        values.update({"S1_b_crit": s1, "S1_b_crit_conf": s1c, "ST_b_crit": st, "ST_b_crit_conf": stc,
+                       "S1_b_crit_mean": s1m, "S1_b_crit_mean_conf": s1mc, "ST_b_crit_mean": stm,
+                       "ST_b_crit_mean_conf": stmc, "S1_stable_share": a1, "S1_stable_share_conf": a1c,
+                       "ST_stable_share": at, "ST_stable_share_conf": atc})
         keys = des.keys
         coords["parameter"] = variable(P, np.arange(d), "1", "uncertain parameter: " + "; ".join(
             f"{i} {key}" for i, key in enumerate(keys)), flag_values=np.arange(d), flag_meanings=" ".join(keys))
@@ -1074,6 +1103,8 @@ def statistics(ds, des: Design, cfg, base: dict) -> tuple:
         heads["ST_stable_share_conf"] = {keys[i]: float(atc[i]) for i in range(d)}
         heads["ST_b_crit_mean"] = {keys[i]: float(v) for i, v in enumerate(stm)}
         heads["ST_b_crit_mean_conf"] = {keys[i]: float(v) for i, v in enumerate(stmc)}
+    data = kind_vars(values, attrs={"probability_stable": {"samples": int(n)}}, samples=int(n), method=method,
+                     confidence=float(s.confidence), need=need)
     return xr.Dataset(data, coords=coords), heads
 
 
@@ -1137,17 +1168,9 @@ def robust_cuts(root: Path, cfg, des: Design, notes: list | None = None) -> "xr.
         found[k] = True
         best[:, k] = best_cut(zone == 0, chip, speeds, float(pcfg.feed), cutting_speed(pcfg, speeds), margins(pcfg))
     shape, dims = des.shape, des.dims
-    text = "of the robust stage's map (zone 0, robustly stable) with margins, where robust_map"
-    return xr.Dataset({
-        "robust_map": (dims, found.reshape(shape), {"units": "1", "long_name": "the store holds the robust stage's "
-                                                    "map of this point's configuration (complete, same inputs)"}),
-        "robust_best_chip_width": (dims, best[0].reshape(shape), {"units": "mm", "long_name": f"chip width of the "
-                                                                   f"most productive cut {text}"}),
-        "robust_best_spindle_speed": (dims, best[1].reshape(shape), {"units": "rpm", "long_name": f"spindle speed "
-                                                                      f"of the most productive cut {text}"}),
-        "robust_best_removal_rate": (dims, best[2].reshape(shape), {"units": "cm3/min", "long_name": f"removal "
-                                                                     f"rate b h v_c of the most productive cut {text}"}),
-    })
+    return xr.Dataset(kind_vars({"robust_map": found.reshape(shape), "robust_best_chip_width": best[0].reshape(shape),
+                                 "robust_best_spindle_speed": best[1].reshape(shape),
+                                 "robust_best_removal_rate": best[2].reshape(shape)}, lead=tuple(dims)))
 
 
 def _same_robust(ds, extra) -> bool:
@@ -1234,12 +1257,8 @@ def template(des: Design, chip_width, spindle_speed, feed: float | None, base: d
         data[name] = variable(pdims + trail, np.full(shape, fill, dtype=dtype), units, long_name)
     data["done"] = variable(pdims, np.zeros(pshape, dtype=bool), *POINT_DONE[1:3])
     if base is not None and des.kind == "montecarlo":
-        G, S = ("chip_width", "spindle_speed"), ("spindle_speed",)
-        data["deterministic_stable"] = variable(G, base["stable"], "1", "SLOP map of the base configuration")
-        data["deterministic_b_crit"] = variable(S, base["b_crit"], "mm", "b_crit of the base configuration")
-        for name in ("best_chip_width", "best_spindle_speed", "best_removal_rate"):
-            _, units, long_name, _ = POINT_VARIABLES[name]
-            data[f"deterministic_{name}"] = variable((), base[name], units, f"{long_name}, base configuration")
+        data.update(kind_vars({f"deterministic_{name}": base[name] for name in (
+            "stable", "b_crit", "best_chip_width", "best_spindle_speed", "best_removal_rate")}))
     return xr.Dataset(data, coords=coords)
 
 

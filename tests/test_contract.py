@@ -36,7 +36,7 @@ def test_the_documented_stores_are_the_declared_ones():
     which is what the stages declare and write: a row per kind of store; each
     declared variable as `name(dims)` unit with its declared dims (G for
     chip_width, spindle_speed; a study's point dims P before them) and units,
-    and (but in a study's row, whose kinds add variables) no other; the dims
+    and no other (a study's row too: what its kinds add is declared with them); the dims
     of each store, and the shared coordinates' units where the row gives them."""
     rows = _documented_stores()
     kinds = stores()
@@ -52,9 +52,8 @@ def test_the_documented_stores_are_the_declared_ones():
         for name, var in spec["vars"].items():
             assert documented.get(name) == [(tuple(var.dims), var.units)], \
                 f"{kind}: {name}({', '.join(var.dims)}) {var.units} is documented as {documented.get(name)}"
-        if kind != "study":
-            assert set(documented) <= set(spec["vars"]), \
-                f"{kind}: documented but not declared: {sorted(set(documented) - set(spec['vars']))}"
+        assert set(documented) <= set(spec["vars"]), \
+            f"{kind}: documented but not declared: {sorted(set(documented) - set(spec['vars']))}"
         named = dict(re.findall(r"`(\w+)`(?:\s*\(([^,;)\s]+))?", dims_cell))
         assert spec["dims"] <= set(named), f"{kind}: dims {sorted(spec['dims'] - set(named))} not documented"
         if kind != "study":

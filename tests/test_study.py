@@ -179,6 +179,28 @@ def test_a_key_slop_does_not_depend_on_gets_sobol_indices_of_zero(base):
     assert (study.figures_dir(context(cfg)) / "figU2_sobol_indices.png").is_file()
     # 2 x 16 independent draws cannot show P(stable) >= 0.95 (73 needed): the base N it needs, a power of 2
     assert json.loads(ds.attrs["headline"])["min_study_samples_for_confidence"] == 64
+    # every variable the study wrote is declared (study.KIND_VARIABLES) and the contract checks it: its dims and
+    # units, and no undeclared one
+    from pipeline import contract
+
+    path = next(root.glob("experiments/*/studies/dummy.zarr"))
+    assert {"S1_b_crit", "ST_stable_share_conf", "probability_stable", "deterministic_b_crit",
+            "b_crit_quantile"} <= set(ds.data_vars)
+    assert contract.check_store(path, "study") == []
+    from pipeline import declared
+
+    table = dict(study.table())
+    table["ST_b_crit"] = declared.Var(("parameter",), "1", "changed")
+    table["S1_stable_share"] = declared.Var(("parameter",), "mm", "changed")
+    del table["probability_stable_low"]
+    spec = {**contract.stores()["study"], "vars": table}
+    import unittest.mock
+
+    with unittest.mock.patch.dict(contract.stores(), {"study": spec}):
+        problems = contract.check_store(path, "study")
+    assert any("ST_b_crit has dims" in p for p in problems), problems
+    assert any("S1_stable_share units '1', expected 'mm'" in p for p in problems), problems
+    assert any("probability_stable_low is not one of a study store's" in p for p in problems), problems
 
 
 # --------------------------------------------------------------------------- probabilities
