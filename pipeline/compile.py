@@ -323,7 +323,8 @@ def build_lanes(prob: dict, chip_width_mm, spindle_speed_rpm) -> Path:
             "hann": numba.types.none(*map(numba.typeof, seen["hann"]))}
     CACHE.mkdir(parents=True, exist_ok=True)
     name = path.name[:-len(_EXT)]
-    with tempfile.TemporaryDirectory(dir=CACHE, prefix=".build-") as tmp, _temporary_files_in(tmp):
+    remove_dead_builds()
+    with tempfile.TemporaryDirectory(dir=CACHE, prefix=_BUILD) as tmp, _build_held(tmp), _temporary_files_in(tmp):
         cc = CC(name)
         cc.output_dir = tmp
         cc.target_cpu = numba.config.CPU_NAME or llvm.get_host_cpu_name()  # as numba's JIT chooses it
@@ -363,6 +364,52 @@ def build_lanes(prob: dict, chip_width_mm, spindle_speed_rpm) -> Path:
         os.replace(built, path)
     _remove_older(path, code, early)
     return path
+
+
+#: the temporary folders of the builds (``build_lanes``) in ``CACHE``, and the file in each that its build locks
+_BUILD, _BUILD_LOCK = ".build-", ".lock"
+#: a build folder is at least this old (s) before it can be taken for a dead build's: its builder locks it a moment
+#: after creating it
+_BUILD_GRACE_S = 60.0
+
+
+@contextmanager
+def _build_held(folder):
+    """Hold the lock of the build folder ``folder`` (``filelock``, on its file
+    ``.lock``) while it builds: the system releases it when the builder dies,
+    so ``remove_dead_builds`` tells a live build from a killed one's folder."""
+    from filelock import FileLock
+
+    with FileLock(str(Path(folder) / _BUILD_LOCK), thread_local=False):
+        yield
+
+
+def remove_dead_builds(cache: Path | None = None) -> list[Path]:
+    """Remove the build folders (``.build-*`` in ``cache``, default ``CACHE``)
+    that a builder killed before its end left (SIGKILL, a power cut: its
+    ``TemporaryDirectory`` never cleaned up, a few MB of object files each):
+    those older than ``_BUILD_GRACE_S`` whose lock is free. A build in progress
+    holds its own (``_build_held``). Returns the folders removed."""
+    import shutil
+    import time
+
+    from filelock import FileLock, Timeout
+
+    removed = []
+    for folder in sorted(Path(CACHE if cache is None else cache).glob(f"{_BUILD}*")):
+        try:
+            if not folder.is_dir() or folder.is_symlink() or time.time() - folder.stat().st_mtime < _BUILD_GRACE_S:
+                continue
+            lock = FileLock(str(folder / _BUILD_LOCK), thread_local=False)
+            lock.acquire(timeout=0)
+        except (Timeout, OSError):
+            continue  # a build in progress (or gone meanwhile)
+        try:
+            shutil.rmtree(folder, ignore_errors=True)
+            removed.append(folder)
+        finally:
+            lock.release()
+    return removed
 
 
 def _unoptimized_wrappers(cc) -> None:

@@ -445,3 +445,37 @@ def test_pycc_s_c_sources_are_compiled_without_optimization(tmp_path, compiler_c
     for cmd in commands:
         assert [a for a in cmd if a.startswith("-O")][-1] == "-O0", cmd
         assert [a for a in cmd if a.startswith("-g")][-1] == "-g0", cmd
+
+
+def test_a_killed_builds_folder_is_removed_and_a_live_one_kept(tmp_path):
+    """A build killed before its end (SIGKILL: its TemporaryDirectory is never cleaned up) left its
+    ``.build-*`` folder of object files in the cache for good. The next build removes such folders:
+    those whose lock (held by their builder for the whole build) is free, once older than a minute;
+    one whose builder still runs, and a folder just made, are kept."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    from pipeline import compile as aot
+
+    dead, young, live = (tmp_path / f".build-{n}" for n in ("dead", "young", "live"))
+    for folder in (dead, young, live):
+        folder.mkdir()
+        (folder / "kernel.o").write_bytes(b"\0" * 1000)
+    old = time.time() - 3600
+    for folder in (dead, live):
+        os.utime(folder, (old, old))
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from filelock import FileLock; "
+                               f"held = FileLock({str(live / '.lock')!r}); held.acquire(); print('held', flush=True); "
+                               "time.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        os.utime(live, (old, old))  # (its lock file made it young): kept for its lock alone
+        assert aot.remove_dead_builds(tmp_path) == [dead]
+        assert not dead.exists() and young.is_dir() and live.is_dir() and (live / "kernel.o").is_file()
+    finally:
+        holder.kill()
+        holder.wait()
+    assert aot.remove_dead_builds(tmp_path) == [live]  # its builder is gone
+    assert young.is_dir()
