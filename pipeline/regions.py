@@ -268,6 +268,9 @@ class RegionWriter:
             key = f"{name}/zarr.json" if name else "zarr.json"
             self.held[key] = buffer.from_bytes((self.path / key).read_bytes())
         self.metadata = set(self.held)
+        # the chunk files the manifest records (a study's done chunks, with their two legal contents): a power cut
+        # that empties one of those makes the whole store refused by its manifest check, so they are flushed
+        self.listed = {rel for rel in read_manifest(self.path)["files"] if "/c/" in rel}
         group = zarr.open_group(MemoryStore(self.held), mode="r+", zarr_format=3)
         self.arrays = {name: group[name].with_config({"write_empty_chunks": True}) for name in (*self.names, "done")}
         self.chunks = tuple(self.arrays["done"].chunks)
@@ -299,7 +302,7 @@ class RegionWriter:
         chunks = [key for key in self.held if key not in self.metadata]
         for key in sorted(chunks, key=lambda k: (k.startswith("done/"), k)):  # the done chunk last
             # checksummed chunks, checked at every read: renamed into place without a flush to the disk
-            write_text(self.path / key, self.held.pop(key).to_bytes(), durable=False)
+            write_text(self.path / key, self.held.pop(key).to_bytes(), durable=key in self.listed)
 
     def _shaped(self, name: str, value, lead: tuple) -> np.ndarray:
         """``value`` in the region's shape: as it is, or with the region's cells

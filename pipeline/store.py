@@ -66,10 +66,11 @@ class DamagedStore(RuntimeError):
 
     def __init__(self, path, file: str, reason: str):
         self.path, self.file, self.reason = Path(path), file, reason
+        self.where = str(path)  # as given: a URL (s3://...) would lose a slash as a Path
         super().__init__(f"{path} is damaged: {file}: {reason}")
 
     def __reduce__(self):  # raised in a dask worker (a lazy dataset computed on a cluster): pickled whole
-        return type(self), (self.path, self.file, self.reason)
+        return type(self), (self.where, self.file, self.reason)
 
 
 class StoreBusy(RuntimeError):
@@ -233,6 +234,22 @@ def open_url(url: str, *, check: bool = True):
             if not any(len(data) == size and file_hash(data) == h for size, h in options):
                 raise DamagedStore(url, rel, "size or checksum differs from the one written")
         expected.update(man["files"])
+        if man.get("study_regions") and not man.get("whole"):  # a study's, copied before it finished: the
+            import zarr  # data chunks of its done regions are listed nowhere, but required (as open_zarr's)
+
+            from .regions import chunk_file, point_variables, regions
+
+            group = zarr.open_group(_checked_fsspec_store(url), mode="r", zarr_format=3)
+            done = np.asarray(group["done"][...], dtype=bool)
+            chunks = tuple(group["done"].chunks)
+            ndims = {"done": done.ndim, **{n: group[n].ndim for n in point_variables(group)}}
+            for region in regions(done.shape, chunks):
+                if done[region].all():
+                    for name, ndim in ndims.items():
+                        rel = chunk_file(name, region, chunks, ndim)
+                        if not fs.exists(f"{root}/{rel}"):
+                            raise DamagedStore(url, rel, "missing chunk of a finished region")
+                        expected.add(rel)
         if _is_sweep(man):  # its data chunks: every chunk of a finished block there and readable
             from .regions import chunk_file, regions
 
@@ -600,7 +617,7 @@ def _checking():
     return _CHECKING
 
 
-def _checked_fsspec_store(url: str, expected=()):
+def _checked_fsspec_store(url: str, expected=(), checked=None, stage=None):
     """A read-only zarr ``FsspecStore`` of ``url`` that checks every chunk as
     ``CheckedStore`` does (``open_url``): the checksummed arrays from the
     store's consolidated metadata there, ``expected`` the chunks it must hold."""
@@ -618,13 +635,15 @@ def _checked_fsspec_store(url: str, expected=()):
             return type(self)(self.fs, read_only, self.path, allowed_exceptions=self.allowed_exceptions,
                               checked=self.checked, expected=self.expected, stage=self.stage, where=self.where)
 
-        def __reduce__(self):  # a lazy dataset's tasks on a dask cluster carry it: made again there
-            return _checked_fsspec_store, (self.where,), {"expected": self.expected}
-
-        def __setstate__(self, state):
-            self.expected = frozenset(state["expected"])
+        def __reduce__(self):  # a lazy dataset's tasks on a dask cluster carry it: made again there, with what
+            # was checked here (not read again from the URL per task, where a failed read of an array's metadata
+            # would leave its chunks unchecked)
+            return _checked_fsspec_store, (self.where, self.expected, self.checked, self.stage)
 
     plain = FsspecStore.from_url(url, read_only=True)
+    if checked is not None:  # unpickled: as checked where it was made
+        return CheckedFsspecStore(plain.fs, True, plain.path, allowed_exceptions=plain.allowed_exceptions,
+                                  checked=checked, expected=expected, stage=stage)
     sync_fs, root = fsspec.core.url_to_fs(url)
     try:
         root_json = sync_fs.cat_file(f"{root}/zarr.json")
@@ -681,6 +700,19 @@ def open_arrays(path: Path, names) -> dict:
 
     checked = _checked_store_class()(Path(path), expected=_done_chunks(Path(path)))
     return {name: zarr.open_array(checked, path=name, mode="r", zarr_format=3) for name in names}
+
+
+def flush_files(paths) -> None:
+    """Flush files to the disk (``fsync``): the chunk files ``RegionWriter`` renamed
+    into place unflushed, before a manifest that records their hashes is written
+    (a study made whole): a chunk a power cut then empties would make that store
+    refused, never recomputed."""
+    for p in paths:
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
 
 def _done_chunks(path: Path, *, points: bool = False) -> frozenset[str]:

@@ -1317,6 +1317,9 @@ def finish(path: Path, stats, **attrs) -> None:
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
     regions.consolidate(path, **attrs)
+    from .store import _files, flush_files
+
+    flush_files(_files(path))  # the chunks written unflushed (RegionWriter), on the disk before the manifest records them
     write_manifest(path, None, study_regions=True, whole=True)
 
 

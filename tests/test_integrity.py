@@ -1189,3 +1189,102 @@ def test_a_sweep_copied_to_object_storage_refuses_a_chunk_gone_after_it_was_open
         lazy.curve.values
     with pytest.raises(DamagedStore, match="curve/c/1/0"):
         pipeline.open_remote("memory://sweeps/s.zarr")
+
+
+def _tiny_study_store(path):
+    """``_tiny_region_store`` as a study's: its ``done`` chunks in the manifest with their two legal
+    contents (``study.write_template``'s entries), data chunks listed only once it is whole."""
+    import zarr
+
+    from pipeline import regions
+
+    ds = xr.Dataset({"curve": (("point", "speed"), np.full((6, 3), np.nan), {"units": "mm", "long_name": "c"}),
+                     "done": (("point",), np.zeros(6, bool), {"units": "1", "long_name": "done"})},
+                    coords={"point": ("point", np.arange(6.0), {"units": "1", "long_name": "point"}),
+                            "speed": ("speed", np.arange(3.0), {"units": "rpm", "long_name": "speed"})})
+
+    def entries(tmp, files):
+        out = store.manifest_entries(tmp, [p for p in files if not p.relative_to(tmp).as_posix().startswith("done/c/")])
+        done = zarr.open_group(str(tmp), mode="r+", zarr_format=3)["done"].with_config({"write_empty_chunks": True})
+        for value in (True, False):
+            done[...] = np.full(tuple(done.shape), value)
+            for p in (tmp / "done" / "c").rglob("*"):
+                if p.is_file():
+                    rel = p.relative_to(tmp).as_posix()
+                    out.setdefault(rel, []).append(store.manifest_entries(tmp, [p])[rel])
+        return out
+
+    regions.write_template(ds, path, {"curve": (2, 3), "done": (2,)}, entries=entries, study_regions=True)
+    return regions.RegionWriter(path, ["curve"])
+
+
+def _fsynced(monkeypatch):
+    synced = []
+    real = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append(os.readlink(f"/proc/self/fd/{fd}")), real(fd))[1])
+    return synced
+
+
+@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="names an fd's file through /proc")
+def test_a_study_flushes_what_its_manifest_records_before_a_power_cut_can_empty_it(tmp_path, monkeypatch):
+    """A study's manifest records its done chunks (and, once whole, every chunk): one of those a power cut
+    empties fails the manifest check, which refuses the whole store (its stage can never recompute it), so
+    they reach the disk before the manifest trusts them; the data chunks of an unfinished study need not
+    (an emptied one marks its region not done)."""
+    from pipeline import regions, study
+
+    path = tmp_path / "st.zarr"
+    writer = _tiny_study_store(path)
+    synced = _fsynced(monkeypatch)
+    for start in (0, 2, 4):
+        writer.write({"curve": np.full((2, 3), 1.5)}, (slice(start, start + 2),))
+    names = [Path(p).relative_to(path).as_posix() for p in synced]
+    # (fsync'd as their temporary files .<name>.tmp-<random>, before the rename)
+    assert sorted(n.replace("/.", "/").split(".tmp-")[0] for n in names) == ["done/c/0", "done/c/1", "done/c/2"], names
+    synced.clear()
+    study.finish(path, None, complete=True)
+    flushed = {Path(p).relative_to(path).as_posix() for p in synced}
+    assert {f"curve/c/{i}/0" for i in range(3)} <= flushed, flushed
+    monkeypatch.undo()
+    assert regions.state(path, ["curve"], repair=False).done.all()
+
+
+def test_an_unfinished_study_copied_to_object_storage_refuses_a_done_regions_chunk_gone(tmp_path):
+    """open_remote of a study store copied before it finished (its data chunks in no manifest): the chunks
+    of its done regions are required, at the open and at every later read, as ``open_zarr`` requires them
+    locally, not read as the fill value (NaN)."""
+    import fsspec
+
+    path = tmp_path / "st.zarr"
+    writer = _tiny_study_store(path)
+    for start in (0, 2):
+        writer.write({"curve": np.full((2, 3), 2.5)}, (slice(start, start + 2),))
+    mem = fsspec.filesystem("memory")
+    mem.put(str(path), "/studies/st.zarr", recursive=True)
+    lazy = pipeline.open_remote("memory://studies/st.zarr")
+    assert lazy.done.values.tolist() == [True] * 4 + [False] * 2
+    mem.rm_file("/studies/st.zarr/curve/c/1/0")
+    with pytest.raises(DamagedStore, match=r"memory://studies/st.zarr.*curve/c/1/0.*is missing"):
+        lazy.curve.values
+    with pytest.raises(DamagedStore, match="curve/c/1/0"):
+        pipeline.open_remote("memory://studies/st.zarr")
+
+
+def test_a_remote_store_and_its_damage_pickle_with_their_url(tmp_path):
+    """A lazy remote dataset's tasks carry its CheckedFsspecStore to the workers, and a DamagedStore raised
+    there comes back pickled: the store keeps what it checks, the error its URL (a Path made s3:/...)."""
+    import pickle
+
+    import fsspec
+
+    ds = xr.Dataset({"stable": (("w",), np.arange(4.0), {"units": "1", "long_name": "x"})},
+                    coords={"w": ("w", np.arange(4.0), {"units": "1", "long_name": "w"})})
+    store.write_atomic(ds, tmp_path / "w.zarr")
+    fsspec.filesystem("memory").put(str(tmp_path / "w.zarr"), "/pk/w.zarr", recursive=True)
+    pipeline.open_remote("memory://pk/w.zarr")
+    s = store._checked_fsspec_store("memory://pk/w.zarr", expected={"stable/c/0"})
+    again = pickle.loads(pickle.dumps(s))
+    assert (again.where, again.checked, again.expected, again.read_only) == (s.where, s.checked, s.expected, True)
+    assert "stable" in again.checked
+    err = pickle.loads(pickle.dumps(DamagedStore("s3://bucket/w.zarr", "stable/c/0", "is missing")))
+    assert str(err).startswith("s3://bucket/w.zarr is damaged")
