@@ -71,10 +71,11 @@ def connect(cfg, preload=(), echo=print):
         kwargs = dict(n_workers=n, threads_per_worker=1, processes=True, preload=list(preload))
     else:
         kwargs = dict(n_workers=1, threads_per_worker=n, processes=False)
-    with dask.config.set(LOCAL_HOUSEKEEPING):
-        with LocalCluster(dashboard_address=":0", silence_logs=logging.CRITICAL, **kwargs) as cluster:
-            with Client(cluster, set_as_default=False) as client:
-                yield client
+    with dask.config.set(LOCAL_HOUSEKEEPING):  # read as the scheduler and workers are made: set only meanwhile
+        cluster = LocalCluster(dashboard_address=":0", silence_logs=logging.CRITICAL, **kwargs)
+    with cluster:
+        with Client(cluster, set_as_default=False) as client:
+            yield client
 
 
 #: distributed's periodic housekeeping in a local cluster, which shares the
@@ -86,8 +87,10 @@ def connect(cfg, preload=(), echo=print):
 #: core with distributed's defaults (0.36-0.37 core-seconds in 8 s), 1.3 %
 #: with these (0.10-0.11), on the 2-core machine of docs/speed.md, where a
 #: sweep's two kernel threads take turns with it. Worker processes
-#: (``cluster.processes``) get the same settings from their nanny; a
-#: scheduler at ``cluster.address`` keeps its own configuration.
+#: (``cluster.processes``) get the same settings from their nanny. They are
+#: set only while the cluster is made (its scheduler and workers read them
+#: then), so the caller's dask configuration is its own again while the
+#: cluster runs; a scheduler at ``cluster.address`` keeps its own.
 LOCAL_HOUSEKEEPING = {
     "distributed.worker.profile.enabled": False,
     "distributed.admin.tick.interval": "200ms",

@@ -332,7 +332,8 @@ def test_the_local_cluster_keeps_its_housekeeping_off_the_kernels_cores(tmp_path
     """distributed's defaults sample every worker thread's stack every 10 ms for the dashboard's
     profile, check the event loop every 20 ms and the system every 0.5 s: 5 % of a core idle, taken
     from the sweep's kernel threads on a 2-core machine. The local cluster runs without the profile
-    and with the slower checks; the caller's own dask configuration is left as it was."""
+    and with the slower checks; the caller's own dask configuration is left as it was, also while the
+    cluster runs."""
     import dask
     import distributed  # noqa: F401 - its configuration defaults
 
@@ -340,6 +341,7 @@ def test_the_local_cluster_keeps_its_housekeeping_off_the_kernels_cores(tmp_path
 
     before = dask.config.get("distributed.worker.profile.enabled")
     with connect(cfg_at(tmp_path / "data")) as client:
+        assert dask.config.get("distributed.worker.profile.enabled") == before  # set only while it was made
         worker = client.run(lambda dask_worker: {k: v.callback_time for k, v in dask_worker.periodic_callbacks.items()})
         sched = client.run_on_scheduler(lambda dask_scheduler: {k: v.callback_time
                                                                 for k, v in dask_scheduler.periodic_callbacks.items()})
