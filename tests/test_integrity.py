@@ -1169,28 +1169,6 @@ def test_an_incomplete_sweep_opened_lazily_is_masked_by_what_was_done_when_opene
     assert int(got.done.sum()) == int(np.prod([s.stop - s.start for s in first]))
 
 
-def test_a_sweep_copied_to_object_storage_refuses_a_chunk_gone_after_it_was_opened(tmp_path):
-    """pipeline.open_remote of a sweep store (its manifest lists no data chunk): the chunks of the
-    blocks marked done are checked when it is opened and required at every later read, so a chunk
-    deleted after a lazy open is refused by name, not read as its fill value (NaN here; False,
-    "unstable", for a sweep's ``stable``)."""
-    import fsspec
-
-    path = tmp_path / "s.zarr"
-    writer = _tiny_region_store(path)
-    for start in (0, 2):
-        writer.write({"curve": np.full((2, 3), 2.5)}, (slice(start, start + 2),))
-    mem = fsspec.filesystem("memory")
-    mem.put(str(path), "/sweeps/s.zarr", recursive=True)
-    lazy = pipeline.open_remote("memory://sweeps/s.zarr")
-    assert lazy.done.values.tolist() == [True] * 4 + [False] * 2
-    mem.rm_file("/sweeps/s.zarr/curve/c/1/0")
-    with pytest.raises(DamagedStore, match=r"memory://sweeps/s.zarr.*curve/c/1/0.*is missing.*copy it there again"):
-        lazy.curve.values
-    with pytest.raises(DamagedStore, match="curve/c/1/0"):
-        pipeline.open_remote("memory://sweeps/s.zarr")
-
-
 def _tiny_study_store(path):
     """``_tiny_region_store`` as a study's: its ``done`` chunks in the manifest with their two legal
     contents (``study.write_template``'s entries), data chunks listed only once it is whole."""
@@ -1249,25 +1227,29 @@ def test_a_study_flushes_what_its_manifest_records_before_a_power_cut_can_empty_
     assert regions.state(path, ["curve"], repair=False).done.all()
 
 
-def test_an_unfinished_study_copied_to_object_storage_refuses_a_done_regions_chunk_gone(tmp_path):
-    """open_remote of a study store copied before it finished (its data chunks in no manifest): the chunks
-    of its done regions are required, at the open and at every later read, as ``open_zarr`` requires them
-    locally, not read as the fill value (NaN)."""
+@pytest.mark.parametrize("kind", ["sweep", "unfinished study"])
+def test_a_region_store_copied_to_object_storage_refuses_a_done_regions_chunk_gone(tmp_path, kind):
+    """pipeline.open_remote of a store written region by region: a sweep (its manifest lists no data chunk)
+    or a study copied before it finished (its data chunks in no manifest yet). The chunks of the regions
+    marked done are checked when it is opened and required at every later read, as ``open_zarr`` requires
+    them locally, so a chunk deleted after a lazy open is refused by name, not read as its fill value (NaN
+    here; False, "unstable", for a sweep's ``stable``)."""
     import fsspec
 
-    path = tmp_path / "st.zarr"
-    writer = _tiny_study_store(path)
+    path = tmp_path / "s.zarr"
+    writer = (_tiny_region_store if kind == "sweep" else _tiny_study_store)(path)
     for start in (0, 2):
         writer.write({"curve": np.full((2, 3), 2.5)}, (slice(start, start + 2),))
     mem = fsspec.filesystem("memory")
-    mem.put(str(path), "/studies/st.zarr", recursive=True)
-    lazy = pipeline.open_remote("memory://studies/st.zarr")
+    mem.put(str(path), f"/{kind[:5]}/s.zarr", recursive=True)
+    url = f"memory://{kind[:5]}/s.zarr"
+    lazy = pipeline.open_remote(url)
     assert lazy.done.values.tolist() == [True] * 4 + [False] * 2
-    mem.rm_file("/studies/st.zarr/curve/c/1/0")
-    with pytest.raises(DamagedStore, match=r"memory://studies/st.zarr.*curve/c/1/0.*is missing"):
+    mem.rm_file(f"/{kind[:5]}/s.zarr/curve/c/1/0")
+    with pytest.raises(DamagedStore, match=rf"{url}.*curve/c/1/0.*is missing.*copy it there again"):
         lazy.curve.values
     with pytest.raises(DamagedStore, match="curve/c/1/0"):
-        pipeline.open_remote("memory://studies/st.zarr")
+        pipeline.open_remote(url)
 
 
 def test_a_remote_store_and_its_damage_pickle_with_their_url(tmp_path):
