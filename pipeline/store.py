@@ -535,7 +535,7 @@ def _checked_store_class():
         return CheckedStore
     from zarr.storage import LocalStore
 
-    class _CheckedStore(_checking(), LocalStore):
+    class _CheckedStore(_Checking, LocalStore):
         """A local zarr store, read-only, that checks every chunk as zarr reads it:
         a chunk of a checksummed array (``checked``) whose CRC-32C does not match
         its bytes, or a chunk the store's manifest lists (``expected``) that is
@@ -565,56 +565,47 @@ def _checked_store_class():
     return CheckedStore
 
 
-_CHECKING = None
-
-
-def _checking():
+class _Checking:
     """The check of ``CheckedStore`` and ``CheckedFsspecStore``, a mixin before
     their zarr store class: ``get`` of a chunk of an array in ``self.checked``
     verifies its CRC-32C, and a chunk in ``self.expected`` that is gone is
     refused, each as ``DamagedStore`` naming ``self.where`` (the store's folder
-    or URL), the chunk and the variable."""
-    global _CHECKING
-    if _CHECKING is not None:
-        return _CHECKING
+    or URL), the chunk and the variable, with the remedy for a local store
+    (``self.local``: its stage computes it again) or a copy."""
 
-    class _Checking:
-        def _array_of(self, key: str) -> tuple[str, str] | None:
-            parts = key.split("/")
-            for i, part in enumerate(parts):
-                if part == "c" and "/".join(parts[:i]) in self.checked:
-                    return "/".join(parts[:i]), ", ".join(parts[i + 1:]) or "0"
-            return None
+    def _array_of(self, key: str) -> tuple[str, str] | None:
+        parts = key.split("/")
+        for i, part in enumerate(parts):
+            if part == "c" and "/".join(parts[:i]) in self.checked:
+                return "/".join(parts[:i]), ", ".join(parts[i + 1:]) or "0"
+        return None
 
-        def _damaged(self, key: str, array: str, chunk: str, what: str) -> DamagedStore:
-            stage = f" ({self.stage})" if isinstance(self.stage, str) and self.stage else ""
-            remedy = (f"the next run of its stage{stage} computes the store again (`python -m pipeline check` "
-                      "names every damaged store)") if self.local else \
-                "copy it there again from the whole store (`python -m pipeline check` checks the original)"
-            return DamagedStore(self.where, key, f"chunk ({chunk}) of the variable {array!r} {what}, so its values "
-                                                 f"are not read; {remedy}")
+    def _damaged(self, key: str, array: str, chunk: str, what: str) -> DamagedStore:
+        stage = f" ({self.stage})" if isinstance(self.stage, str) and self.stage else ""
+        remedy = (f"the next run of its stage{stage} computes the store again (`python -m pipeline check` "
+                  "names every damaged store)") if self.local else \
+            "copy it there again from the whole store (`python -m pipeline check` checks the original)"
+        return DamagedStore(self.where, key, f"chunk ({chunk}) of the variable {array!r} {what}, so its values "
+                                             f"are not read; {remedy}")
 
-        async def get(self, key, prototype=None, byte_range=None):
-            buf = await super().get(key, prototype, byte_range)
-            where = self._array_of(key)
-            if where is None:
-                return buf
-            if buf is None:
-                if key in self.expected:
-                    raise self._damaged(key, *where, "is missing (deleted since the store was written; zarr would "
-                                                      "read it as the fill value)")
-                return buf
-            if byte_range is None:
-                import google_crc32c
-
-                data = buf.to_bytes()
-                if len(data) < 4 or google_crc32c.value(data[:-4]) != int.from_bytes(data[-4:], "little"):
-                    raise self._damaged(key, *where, "does not match its CRC-32C checksum (the file was changed "
-                                                      "after it was written: a flipped bit, a partial copy)")
+    async def get(self, key, prototype=None, byte_range=None):
+        buf = await super().get(key, prototype, byte_range)
+        where = self._array_of(key)
+        if where is None:
             return buf
+        if buf is None:
+            if key in self.expected:
+                raise self._damaged(key, *where, "is missing (deleted since the store was written; zarr would "
+                                                  "read it as the fill value)")
+            return buf
+        if byte_range is None:
+            import google_crc32c
 
-    _CHECKING = _Checking
-    return _CHECKING
+            data = buf.to_bytes()
+            if len(data) < 4 or google_crc32c.value(data[:-4]) != int.from_bytes(data[-4:], "little"):
+                raise self._damaged(key, *where, "does not match its CRC-32C checksum (the file was changed "
+                                                  "after it was written: a flipped bit, a partial copy)")
+        return buf
 
 
 def _checked_fsspec_store(url: str, expected=(), checked=None, stage=None):
@@ -624,7 +615,7 @@ def _checked_fsspec_store(url: str, expected=(), checked=None, stage=None):
     import fsspec
     from zarr.storage import FsspecStore
 
-    class CheckedFsspecStore(_checking(), FsspecStore):
+    class CheckedFsspecStore(_Checking, FsspecStore):
         def __init__(self, fs, read_only: bool = True, path: str = "/", *args, checked=frozenset(), expected=(),
                      stage=None, where=url, **kwargs):
             super().__init__(fs, read_only, path, *args, **kwargs)
