@@ -253,7 +253,9 @@ class RegionWriter:
     threads for the cores. The chunk files are not flushed to the disk
     before their rename (``store.write_text(durable=False)``): each carries
     its CRC-32C, so one a power cut left empty or partial is found damaged
-    (``state``) and its region computed again."""
+    (``state``) and its region computed again; but those the store's
+    manifest records (a study's ``done`` chunks) are, since the manifest
+    check would refuse the whole store instead."""
 
     def __init__(self, path: Path, variables):
         import zarr
