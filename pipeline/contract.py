@@ -255,7 +255,13 @@ def check_store(path: Path, kind: str) -> list[str]:
             continue
         got = ds[name].dims
         own, before = got[len(got) - len(var.dims):], got[:len(got) - len(var.dims)]
-        if own != tuple(var.dims) or not set(before) <= lead:
+        if kind == "study" and "done" in ds.variables:  # exactly: the point dims (all of them) or none
+            from .study import POINT_LED
+
+            full = (tuple(ds["done"].dims) if name in POINT_LED else ()) + tuple(var.dims)
+            if got != full:
+                problems.append(f"{path}: {name} has dims {got}, expected {full}")
+        elif own != tuple(var.dims) or not set(before) <= lead:
             problems.append(f"{path}: {name} has dims {got}, expected {tuple(var.dims)}"
                             + (f" after any of {sorted(lead)}" if lead else ""))
         if ds[name].attrs.get("units") != var.units:

@@ -42,8 +42,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .store import (DamagedStore, check_file, encode, fresh_dir, manifest_entries, manifest_entry,
-                    read_manifest, write_manifest, write_text)
+from .store import (DamagedStore, _files, check_file, encode, flush_files, fresh_dir, manifest_entries,
+                    manifest_entry, read_manifest, write_manifest, write_text)
 
 
 #: a variable up to this size is checked by one read of all its chunks, a larger one region by region
@@ -104,6 +104,9 @@ def write_files(path: Path, data: dict, *, entries=None, **manifest) -> None:
         files.append(tmp / rel)
     write_manifest(tmp, {rel: manifest_entry(blob) for rel, blob in data.items()} if entries is None
                    else entries(tmp, files), **manifest)
+    # every file the manifest records (``entries`` may write more: a study's done chunks) on the disk before the
+    # folder is renamed into place: one a power cut emptied would make the whole store refused by its manifest
+    flush_files(_files(tmp))
     tmp.rename(path)
 
 
@@ -229,9 +232,23 @@ def state(path: Path, variables=None, *, repair: bool = True, data: bool = True)
             damaged.append((region, bad or ["done"]))
             done[region] = False
     if damaged and repair:
-        arr = zarr.open_group(str(path), mode="r+", zarr_format=3)["done"].with_config({"write_empty_chunks": True})
+        # encoded in memory, then each chunk written atomically (write_text): not zarr's own write (its temporary
+        # ``<chunk>.<uuid>.partial``, never flushed, is left by a killed write where a study's manifest refuses an
+        # unlisted file); the done chunks a study's manifest records are flushed before their rename, as
+        # RegionWriter's (one a power cut emptied would make the whole store refused)
+        from zarr.core.buffer import default_buffer_prototype
+        from zarr.storage import MemoryStore
+
+        buffer = default_buffer_prototype().buffer
+        held = {key: buffer.from_bytes((path / key).read_bytes()) for key in ("zarr.json", "done/zarr.json")}
+        metadata = set(held)
+        arr = zarr.open_group(MemoryStore(held), mode="r+", zarr_format=3)["done"].with_config(
+            {"write_empty_chunks": True})
         for region, _ in damaged:
             arr[region] = np.zeros(tuple(s.stop - s.start for s in region), dtype=bool)
+        listed = set(read_manifest(path)["files"])
+        for key in sorted(k for k in held if k not in metadata):
+            write_text(path / key, held[key].to_bytes(), durable=key in listed)
     return RegionState(dict(group.attrs), done, chunks, damaged, whole, ndims)
 
 

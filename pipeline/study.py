@@ -828,6 +828,11 @@ KIND_VARIABLES = {
     "ST_stable_share_conf": (_P, "1", "half width of the 95 % bootstrap interval of ST_stable_share", _SOBOL),
 }
 
+#: the variables of a study store that lead their own dims with the point dims (every per-point variable and
+#: ``done``, a grid study's robust_*); a montecarlo study's others are on their own dims only (the contract checks
+#: both exactly: a point dim missing or added is a writer's mistake)
+POINT_LED = frozenset({*POINT_VARIABLES, "done", *(n for n, e in KIND_VARIABLES.items() if e[3] == _GRID)})
+
 
 def table() -> dict:
     """The table of a study store's variables its stage declares and the

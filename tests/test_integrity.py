@@ -1227,6 +1227,29 @@ def test_a_study_flushes_what_its_manifest_records_before_a_power_cut_can_empty_
     assert regions.state(path, ["curve"], repair=False).done.all()
 
 
+@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="names an fd's file through /proc")
+def test_a_study_repair_and_template_flush_the_done_chunks_their_manifest_records(tmp_path, monkeypatch):
+    """The template's files (a study's done chunks among them, in its manifest) reach the disk before the
+    folder is renamed into place, and a damaged region's done chunk the repair rewrites is flushed before its
+    rename too, written as write_text does (never zarr's own ``<chunk>.<uuid>.partial``, which a killed
+    write would leave where the study's manifest refuses an unlisted file)."""
+    from pipeline import regions
+
+    synced = _fsynced(monkeypatch)
+    path = tmp_path / "st.zarr"
+    writer = _tiny_study_store(path)
+    assert {"done/c/0", "done/c/1", "done/c/2"} <= {"/".join(Path(p).parts[-3:]) for p in synced}, synced
+    for start in (0, 2, 4):
+        writer.write({"curve": np.full((2, 3), 1.5)}, (slice(start, start + 2),))
+    (path / "curve/c/1/0").write_bytes(b"")
+    synced.clear()
+    assert regions.state(path, ["curve"], repair=True).done.tolist() == [True, True, False, False, True, True]
+    assert [Path(p).relative_to(path).as_posix().split(".tmp-")[0] for p in synced] == ["done/c/.1"], synced
+    monkeypatch.undo()
+    assert not list(path.rglob("*.partial"))
+    assert regions.state(path, ["curve"], repair=False).done.tolist() == [True, True, False, False, True, True]
+
+
 @pytest.mark.parametrize("kind", ["sweep", "unfinished study"])
 def test_a_region_store_copied_to_object_storage_refuses_a_done_regions_chunk_gone(tmp_path, kind):
     """pipeline.open_remote of a store written region by region: a sweep (its manifest lists no data chunk)

@@ -201,6 +201,23 @@ def test_a_key_slop_does_not_depend_on_gets_sobol_indices_of_zero(base):
     assert any("ST_b_crit has dims" in p for p in problems), problems
     assert any("S1_stable_share units '1', expected 'mm'" in p for p in problems), problems
     assert any("probability_stable_low is not one of a study store's" in p for p in problems), problems
+    # the dims exactly: a per-point variable without its point dim, a montecarlo statistic with one
+    from pipeline import store
+
+    real = store.open_zarr
+
+    def wrong(*args, **kwargs):
+        ds = real(*args, **kwargs).copy()
+        ds["stable"] = ds.stable.isel(sample=0, drop=True)
+        ds["S1_b_crit_mean"] = ds.S1_b_crit_mean.expand_dims(sample=ds.sample.size)
+        return ds
+
+    with unittest.mock.patch.object(store, "open_zarr", wrong):
+        problems = contract.check_store(path, "study")
+    assert any("stable has dims ('chip_width', 'spindle_speed'), expected ('sample', 'chip_width'" in p
+               for p in problems), problems
+    assert any("S1_b_crit_mean has dims ('sample', 'parameter'), expected ('parameter',)" in p for p in problems), \
+        problems
 
 
 # --------------------------------------------------------------------------- probabilities
