@@ -363,6 +363,7 @@ def build_lanes(prob: dict, chip_width_mm, spindle_speed_rpm) -> Path:
         os.replace(tmp_json, sidecar)
         os.replace(built, path)
     _remove_older(path, code, early)
+    remove_dead_builds()  # again: one killed less than a minute before this build began is older now
     return path
 
 
