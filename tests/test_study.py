@@ -263,9 +263,8 @@ def test_a_killed_study_resumes_to_an_identical_dataset(tmp_path):
     args = [*SMALL, "stage=study", "study=uncertainty", "study.samples=24", "study.seed=5"]
     killed, fresh = tmp_path / "killed", tmp_path / "fresh"
     cmd = [sys.executable, "-m", "pipeline", f"store.root={killed}", *args]
-    # Each task (3 points) sleeps 2 s: a poller delayed by a loaded machine still sees the first
-    # round done well before the run could finish (at 0.4 s, CI once saw the resumed run end with
-    # exit 0 before its Ctrl-C arrived).
+    # each task (3 points) sleeps 2 s, as in the Ctrl-C test below: a poller delayed by a loaded
+    # machine still kills the run with some but not all of its points done
     env = {**os.environ, study.TEST_SLEEP_ENV: "2.0"}
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
