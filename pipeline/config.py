@@ -1053,6 +1053,31 @@ def feed_label(feed: float) -> str:
     return f"feed-{float(feed)!r}"
 
 
+def feed_of_label(label: str) -> float | None:
+    """The feed (mm/rev) a folder's name ``feed-<h>`` labels (``feed_label``'s
+    inverse), None for any other name."""
+    if not label.startswith("feed-"):
+        return None
+    try:
+        return float(label[len("feed-"):])
+    except ValueError:
+        return None
+
+
+def stored_feeds(ds) -> dict[str, float]:
+    """The feeds (mm/rev) a per-feed store says it holds: its attribute
+    ``feed`` and its scalar coordinate ``feed``, by what says it (either may
+    be missing). The store's folder must label the same feed: one copied or
+    moved into another feed's folder would be read as that feed's results
+    (``experiment_store._open`` refuses it, ``contract`` reports it)."""
+    out = {}
+    if ds.attrs.get("feed") is not None:
+        out["attribute feed"] = ds.attrs["feed"]
+    if "feed" in ds.coords and ds["feed"].ndim == 0:
+        out["coordinate feed"] = ds["feed"].values.item()
+    return out
+
+
 def resolved(cfg: DictConfig) -> dict:
     """The configuration as plain, resolved Python (dicts, lists, scalars):
     what a run reads many times, converted once (``Context.tree``)."""

@@ -304,18 +304,14 @@ def _feed_agrees(path: Path, ds) -> list[str]:
             problems.append(f"{path}: no {attr!r} attribute")
     if ds.attrs.get("feed_units", "mm/rev") != "mm/rev":
         problems.append(f"{path}: attribute 'feed_units' is {ds.attrs['feed_units']!r}, expected 'mm/rev'")
+    from .config import feed_of_label, stored_feeds
+
     folder = path.parent.name
-    try:
-        expected = float(folder[len("feed-"):]) if folder.startswith("feed-") else None
-    except ValueError:
-        expected = None
+    expected = feed_of_label(folder)
     if expected is None:
         return problems + [f"{path}: a per-feed store outside a feed-<h> folder"]
-    values = [("attribute feed", ds.attrs.get("feed"))]
-    if "feed" in ds.coords and ds["feed"].ndim == 0:
-        values.append(("coordinate feed", ds["feed"].values.item()))
-    for what, value in values:
-        if value is not None and value != expected:
+    for what, value in stored_feeds(ds).items():
+        if value != expected:
             problems.append(f"{path}: {what} is {value!r}, but the store is in {folder}: it holds another "
                             "feed's results (copied or moved); load would give them for this feed")
     return problems

@@ -53,7 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from . import store
-from .config import ConfigError, feed_label, key_domain, key_units
+from .config import ConfigError, feed_label, feed_of_label, key_domain, key_units, stored_feeds
 
 CATALOG = "catalog.json"
 EXPERIMENT = "experiment.json"
@@ -842,11 +842,11 @@ def _open(root: Path, entry: dict, path: Path, *, incomplete: bool = False):
                 f"{k}={_text(theirs)}" for k, _, theirs in wrong) + f", but its experiment ({root / entry['dir']}) "
                 "records " + ", ".join(f"{k}={_text(mine)}" for k, mine, _ in wrong) + "; not opened")
     folder = Path(path).parent.name
-    if folder.startswith("feed-") and Path(path).parent.parent == root / entry["dir"]:
+    labelled = feed_of_label(folder)
+    if labelled is not None and Path(path).parent.parent == root / entry["dir"]:
         # a store copied or moved into another feed's folder: never its results as this feed's
-        held = {ds.attrs.get("feed"), ds["feed"].values.item() if "feed" in ds.coords and ds["feed"].ndim == 0
-                else None} - {None}
-        if held != {float(folder[len("feed-"):])}:
+        held = set(stored_feeds(ds).values())
+        if held != {labelled}:
             raise store.DamagedStore(path, "zarr.json", f"holds the results of feed {', '.join(map(repr, held)) or 'none'}"
                                      f" mm/rev, but is in {folder}: copied or moved from another feed's folder; "
                                      "not opened (remove it; a run of this feed computes it again)")
