@@ -319,7 +319,7 @@ def test_the_sweeps_the_check_knows_are_the_stages_that_write_block_by_block():
 def test_a_feed_folders_label_is_read_in_one_place():
     """The feed a folder's name labels, as check and load both read it (``config.feed_of_label``,
     ``feed_label``'s inverse): every feed round-trips, and another name (``feed-abc``: a folder
-    made by hand) labels none, where load's own parsing raised a bare ValueError."""
+    made by hand) labels none (experiment_store._open's own parse would have raised a bare ValueError)."""
     from pipeline.config import feed_label, feed_of_label
 
     for feed in (0.04, 0.16, 0.1 + 0.2, 1e-5, 2.0):
