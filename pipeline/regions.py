@@ -231,24 +231,10 @@ def state(path: Path, variables=None, *, repair: bool = True, data: bool = True)
         if bad or not done[region].all():
             damaged.append((region, bad or ["done"]))
             done[region] = False
-    if damaged and repair:
-        # encoded in memory, then each chunk written atomically (write_text): not zarr's own write (its temporary
-        # ``<chunk>.<uuid>.partial``, never flushed, is left by a killed write where a study's manifest refuses an
-        # unlisted file); the done chunks a study's manifest records are flushed before their rename, as
-        # RegionWriter's (one a power cut emptied would make the whole store refused)
-        from zarr.core.buffer import default_buffer_prototype
-        from zarr.storage import MemoryStore
-
-        buffer = default_buffer_prototype().buffer
-        held = {key: buffer.from_bytes((path / key).read_bytes()) for key in ("zarr.json", "done/zarr.json")}
-        metadata = set(held)
-        arr = zarr.open_group(MemoryStore(held), mode="r+", zarr_format=3)["done"].with_config(
-            {"write_empty_chunks": True})
-        for region, _ in damaged:
-            arr[region] = np.zeros(tuple(s.stop - s.start for s in region), dtype=bool)
-        listed = set(read_manifest(path)["files"])
-        for key in sorted(k for k in held if k not in metadata):
-            write_text(path / key, held[key].to_bytes(), durable=key in listed)
+    if damaged and repair:  # written as a region's chunks are (RegionWriter): never zarr's own unflushed
+        writer = RegionWriter(path, ())  # ``<chunk>.<uuid>.partial``, which a killed write leaves where a study's
+        for region, _ in damaged:        # manifest refuses an unlisted file; flushed where the manifest lists it
+            writer.mark_not_done(region)
     return RegionState(dict(group.attrs), done, chunks, damaged, whole, ndims)
 
 
@@ -299,22 +285,37 @@ class RegionWriter:
                                    f"{self.chunks} first, like done")
 
     def write(self, res: dict, region) -> None:
-        import asyncio
+        """Write the result ``res`` of ``region`` (one chunk of ``done``): its variables' chunks, then
+        ``done`` true."""
+        lead = self._lead(region)
+        values = {name: self._shaped(name, res[name], lead) for name in self.names}
+        values["done"] = np.ones(lead, dtype=bool)
+        self._write(values, region)
 
-        from zarr.core.sync import sync
+    def mark_not_done(self, region) -> None:
+        """Mark ``region`` not done (``state``'s repair of a damaged region): its ``done`` chunk all
+        false, written as ``write`` writes chunks; its data chunks are left, to be computed again."""
+        self._write({"done": np.zeros(self._lead(region), dtype=bool)}, region)
 
+    def _lead(self, region) -> tuple:
+        """The shape of ``region``, refused unless it is one chunk of ``done``."""
         shape = self.arrays["done"].shape
         if any(s.start % c or s.stop != min(s.start + c, n) for s, c, n in zip(region, self.chunks, shape)):
             raise ValueError(f"region {region} is not one chunk of the chunks {self.chunks} (a region is "
                              "written whole: its chunks are encoded from the region alone)")
-        lead = tuple(s.stop - s.start for s in region)
-        values = {name: self._shaped(name, res[name], lead) for name in self.names}
+        return tuple(s.stop - s.start for s in region)
+
+    def _write(self, values: dict, region) -> None:
+        """Encode ``values`` (by variable) of ``region`` into memory, then write their chunk files,
+        ``done``'s last."""
+        import asyncio
+
+        from zarr.core.sync import sync
 
         async def encode():
-            await asyncio.gather(*(self.arrays[name].async_array.setitem(region, values[name])
-                                   for name in (*self.names, "done")))
+            await asyncio.gather(*(self.arrays[name].async_array.setitem(region, value)
+                                   for name, value in values.items()))
 
-        values["done"] = np.ones(lead, dtype=bool)
         for key in [k for k in self.held if k not in self.metadata]:  # what a failed write left
             del self.held[key]
         sync(encode())
