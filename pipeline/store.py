@@ -234,40 +234,31 @@ def open_url(url: str, *, check: bool = True):
             if not any(len(data) == size and file_hash(data) == h for size, h in options):
                 raise DamagedStore(url, rel, "size or checksum differs from the one written")
         expected.update(man["files"])
-        if man.get("study_regions") and not man.get("whole"):  # a study's, copied before it finished: the
-            import zarr  # data chunks of its done regions are listed nowhere, but required (as open_zarr's)
+        sweep = _is_sweep(man)
+        if sweep or (man.get("study_regions") and not man.get("whole")):
+            # written region by region (a sweep, or a study copied before it finished): the data chunks of its
+            # done regions are listed nowhere, but required (as open_zarr's); a sweep's also read here
+            import zarr
 
             from .regions import chunk_file, point_variables, regions
 
             group = zarr.open_group(_checked_fsspec_store(url), mode="r", zarr_format=3)
             done = np.asarray(group["done"][...], dtype=bool)
             chunks = tuple(group["done"].chunks)
-            ndims = {"done": done.ndim, **{n: group[n].ndim for n in point_variables(group)}}
-            for region in regions(done.shape, chunks):
-                if done[region].all():
-                    for name, ndim in ndims.items():
-                        rel = chunk_file(name, region, chunks, ndim)
-                        if not fs.exists(f"{root}/{rel}"):
-                            raise DamagedStore(url, rel, "missing chunk of a finished region")
-                        expected.add(rel)
-        if _is_sweep(man):  # its data chunks: every chunk of a finished block there and readable
-            from .regions import chunk_file, regions
-
-            ds = xr.open_zarr(_checked_fsspec_store(url), consolidated=None)
-            done = np.asarray(ds["done"].values, dtype=bool)
-            chunks = tuple(ds["done"].encoding.get("chunks", done.shape))
+            names = ("done", *point_variables(group))  # (a sweep's: shaped like done)
             for region in regions(done.shape, chunks):
                 if not done[region].any():
                     continue
-                for name in dict.fromkeys((*ds.data_vars, "done")):
-                    rel = chunk_file(name, region, chunks, ds[name].ndim)
+                for name in names:
+                    rel = chunk_file(name, region, chunks, group[name].ndim)
                     if not fs.exists(f"{root}/{rel}"):
-                        raise DamagedStore(url, rel, "missing chunk of a finished block")
+                        raise DamagedStore(url, rel, f"missing chunk of a finished {'block' if sweep else 'region'}")
                     expected.add(rel)
-                    try:
-                        ds[name][region].values
-                    except ValueError as exc:
-                        raise DamagedStore(url, rel, f"unreadable ({exc})") from None
+                    if sweep:  # its CRC-32C checked as it is read (the checked store)
+                        try:
+                            group[name][region]
+                        except ValueError as exc:
+                            raise DamagedStore(url, rel, f"unreadable ({exc})") from None
     return xr.open_zarr(_checked_fsspec_store(url, expected=expected), consolidated=None)
 
 
