@@ -244,25 +244,21 @@ def check_store(path: Path, kind: str) -> list[str]:
     for name, unit in COORD_UNITS.items():
         if name in ds.coords and ds[name].attrs.get("units") != unit:
             problems.append(f"{path}: coordinate {name} units {ds[name].attrs.get('units')!r}, expected {unit!r}")
-    # each variable's dims: its declared dims, after the point dims (a study's, the dims of its done) or, in a
-    # cache, the branch dim (a joint law with several stable static branches); units as declared
-    lead = set(ds["done"].dims) if kind == "study" and "done" in ds.variables else \
-        {"branch"} if spec["scope"] == "cache" else set()
+    # each variable's dims: its declared dims, after all of the point dims where it declares them to lead (a
+    # study's, the dims of its done) or, in a cache, after an optional branch dim (a joint law with several
+    # stable static branches); units as declared
+    lead = {"branch"} if spec["scope"] == "cache" else set()
+    points = tuple(ds["done"].dims) if "done" in ds.variables else ()
     for name, var in spec["vars"].items():
         if name not in ds.variables:
             if var.when is None:
                 problems.append(f"{path}: missing variable {name}")
             continue
         got = ds[name].dims
+        need = points if var.lead == "points" else ()
         own, before = got[len(got) - len(var.dims):], got[:len(got) - len(var.dims)]
-        if kind == "study" and "done" in ds.variables:  # exactly: the point dims (all of them) or none
-            from .study import POINT_LED
-
-            full = (tuple(ds["done"].dims) if name in POINT_LED else ()) + tuple(var.dims)
-            if got != full:
-                problems.append(f"{path}: {name} has dims {got}, expected {full}")
-        elif own != tuple(var.dims) or not set(before) <= lead:
-            problems.append(f"{path}: {name} has dims {got}, expected {tuple(var.dims)}"
+        if own != tuple(var.dims) or before[:len(need)] != need or not set(before[len(need):]) <= lead:
+            problems.append(f"{path}: {name} has dims {got}, expected {need + tuple(var.dims)}"
                             + (f" after any of {sorted(lead)}" if lead else ""))
         if ds[name].attrs.get("units") != var.units:
             problems.append(f"{path}: {name} units {ds[name].attrs.get('units')!r}, expected {var.units!r}")

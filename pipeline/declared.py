@@ -9,7 +9,8 @@ names its store's table in its declaration (``Stage.variables``,
 (``data_vars``), which refuses a variable the table does not declare and a
 declared one missing. ``dims`` are the variable's own: a cache store
 (linearization, lobes) leads them with ``branch`` when a joint law gives
-several stable static branches, a study with its point dims. ``long_name`` may
+several stable static branches, a study's per-point ones with all of its
+point dims (``lead="points"``). ``long_name`` may
 hold ``{fields}`` the writer fills in. ``when`` says in words when a store
 holds the variable (None: always).
 
@@ -26,6 +27,9 @@ class Var(NamedTuple):
     long_name: str
     #: when the store holds the variable, in words (None: always)
     when: str | None = None
+    #: "points": its dims are led by all of the store's point dims (a study's, those of its ``done``);
+    #: None: by none (but a cache's optional ``branch``)
+    lead: str | None = None
 
 
 #: the coordinates the stores share: name -> (units, long_name); the contract checks their units in every store

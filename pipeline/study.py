@@ -783,15 +783,17 @@ _MC, _MC_DONE = "a montecarlo study", "a finished montecarlo study"
 _AT_CUT, _SOBOL = "a finished montecarlo study with a cut to report", "a finished montecarlo study with study.sensitivity"
 _WHAT = ("of b_crit at each speed (NaN b_crit: one step above the grid; NaN index: b_crit does not vary in the rows "
          "A and B)")
-#: what a study's kind adds to the per-point variables: (dims, units, long_name, when); a grid study's after its
-#: point dims (``robust_cuts``), a montecarlo study's on their own dims (``template``: the base configuration's
-#: map; ``statistics``: once every point is done). A long_name's ``{fields}`` are filled in by its writer.
+#: what a study's kind adds to the per-point variables: (dims, units, long_name, when[, lead]); a grid study's
+#: after all of its point dims (lead "points": ``robust_cuts``), a montecarlo study's on their own dims
+#: (``template``: the base configuration's map; ``statistics``: once every point is done). A long_name's
+#: ``{fields}`` are filled in by its writer.
 KIND_VARIABLES = {
     "robust_map": ((), "1", "the store holds the robust stage's map of this point's configuration (complete, same "
-                   "inputs)", _GRID),
-    "robust_best_chip_width": ((), "mm", f"chip width of the most productive cut {_ROBUST}", _GRID),
-    "robust_best_spindle_speed": ((), "rpm", f"spindle speed of the most productive cut {_ROBUST}", _GRID),
-    "robust_best_removal_rate": ((), "cm3/min", f"removal rate b h v_c of the most productive cut {_ROBUST}", _GRID),
+                   "inputs)", _GRID, "points"),
+    "robust_best_chip_width": ((), "mm", f"chip width of the most productive cut {_ROBUST}", _GRID, "points"),
+    "robust_best_spindle_speed": ((), "rpm", f"spindle speed of the most productive cut {_ROBUST}", _GRID, "points"),
+    "robust_best_removal_rate": ((), "cm3/min", f"removal rate b h v_c of the most productive cut {_ROBUST}", _GRID,
+                                 "points"),
     "deterministic_stable": (_G, "1", "SLOP map of the base configuration", _MC),
     "deterministic_b_crit": (_S, "mm", "b_crit of the base configuration", _MC),
     **{f"deterministic_{name}": ((), POINT_VARIABLES[name][1], f"{POINT_VARIABLES[name][2]}, base configuration",
@@ -828,11 +830,6 @@ KIND_VARIABLES = {
     "ST_stable_share_conf": (_P, "1", "half width of the 95 % bootstrap interval of ST_stable_share", _SOBOL),
 }
 
-#: the variables of a study store that lead their own dims with the point dims (every per-point variable and
-#: ``done``, a grid study's robust_*); a montecarlo study's others are on their own dims only (the contract checks
-#: both exactly: a point dim missing or added is a writer's mistake)
-POINT_LED = frozenset({*POINT_VARIABLES, "done", *(n for n, e in KIND_VARIABLES.items() if e[3] == _GRID)})
-
 
 def table() -> dict:
     """The table of a study store's variables its stage declares and the
@@ -843,7 +840,8 @@ def table() -> dict:
     (``kind_vars``)."""
     from .declared import Var, of_dtypes
 
-    return {**of_dtypes({**POINT_VARIABLES, "done": POINT_DONE}),
+    per_point = of_dtypes({**POINT_VARIABLES, "done": POINT_DONE})
+    return {**{name: var._replace(lead="points") for name, var in per_point.items()},
             **{name: Var(*entry) for name, entry in KIND_VARIABLES.items()}}
 
 
