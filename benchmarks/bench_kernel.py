@@ -19,7 +19,8 @@ includes everything ``simulate_cuts*`` does (static equilibria of the static
 start, verdicts, spectra, FFTs). The last column says whether the two engines
 gave bit-identical outputs. Under the table, for the tabulated laws, the
 forms the lane engine's block steps took (``lanes.TALLY``: fast steps
-without table reads, missed fast tries, window steps, lane steps redone by
+without table reads, missed fast tries, window steps and how many of them
+``window.window_step`` did as vector code, lane steps redone by
 bisection). Then the Hertz / step row at twice the groove
 depth, which splits its time into the step loop and what each cut costs
 once (setup, spectrum, verdict). A last line shows what ``early_stop=True``
@@ -186,7 +187,8 @@ def main(argv=None):
         blocks = n["fast"] + n["window"]
         print(f"{law}, {start}: of {blocks:,} block steps ({BLOCK} lanes) {n['fast'] / blocks:.1%} fast (no table "
               f"reads), {n['window'] / blocks:.1%} with the window's reads ({n['missed'] / blocks:.1%} after a "
-              f"missed fast try); {n['redone'] / (BLOCK * blocks):.2%} of the lane steps redone by bisection")
+              f"missed fast try; {n['vector'] / max(n['window'], 1):.0%} of these as vector code, the rest by "
+              f"the lane loops); {n['redone'] / (BLOCK * blocks):.2%} of the lane steps redone by bisection")
 
     if full is not None:
         # where the time of a cut goes: the step loop against what a cut costs once (setup, the

@@ -177,7 +177,7 @@ def evaluate_kernel_law(code: int, params: np.ndarray, d: float) -> tuple[float,
 # the lane engine's form of the same laws (pipeline/physics/lanes.py)
 # ---------------------------------------------------------------------------
 #: PPOLY evaluated by bisection (the lane engine's fallback when a deflection
-#: left its window of three intervals within a step; lane_window)
+#: left its window of three intervals within a step; window.window_step)
 PPOLY_BISECT = 3
 #: PPOLY on the interval of the previous evaluation, with its coefficients
 #: kept by the lane (no table read; the lane engine's fast step)
@@ -207,10 +207,12 @@ def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf, win):
     for finite t; at d = x_first, interval 0 gives e, as the scalar left
     extension does).
 
-    PPOLY: the interval of d among the three of the window ``win`` (read
-    by ``lane_window`` before the step; ``lo``, ``xl``, ``xh``, ``cf`` are
-    not used): two comparisons with its inner bounds choose the row, with
-    selects, and the bracket lb <= d < ub verifies it (a deflection outside
+    PPOLY: the interval of d among the three of the window ``win`` (the 4
+    bounds in increasing order, (a, b, c, e) of each interval, the first
+    interval; read by ``window.window_rows`` before the step; ``lo``,
+    ``xl``, ``xh``, ``cf`` are not used): two comparisons with its inner
+    bounds choose the row, with selects, and the bracket lb <= d < ub
+    verifies it (a deflection outside
     the window, an infinite or a NaN one fails it: the caller redoes the step
     with PPOLY_BISECT). Since the window's bounds w0 < w1 < w2 < w3
     increase, that bracket holds exactly when w0 <= d < w3, the form
@@ -236,7 +238,7 @@ def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf, win):
         ok = (xl <= d) & (d < xh) & (d > -np.inf)
         return ((a * t + b) * t + c) * t + e, lo, xl, xh, ok, cf
     n, x_first, x_last, f_l, s_l, f_r, s_r, nit = pc
-    if code == PPOLY:  # the row of d among the three of the window (lane_window)
+    if code == PPOLY:  # the row of d among the three of the window (window.window_rows)
         w0, w1, w2, w3, a0, b0, c0, e0, a1, b1, c1, e1, a2, b2, c2, e2, first = win
         up1 = d >= w1  # d in the second interval of the window or above
         up2 = d >= w2  # in the third
@@ -275,37 +277,9 @@ def lane_force(code, k0, k1, tab, pc, d, lo, xl, xh, cf, win):
     return f, i, tab[o], tab[o + 1], True, (tab[o + 2], tab[o + 3], tab[o + 4], tab[o + 5], tab[o + 6])
 
 
-#: lane_window's size: what lane_force's ``win`` is for the other codes and forms (zeros)
+#: the size of a window (``lane_force``'s ``win``: 4 bounds, 12 coefficients,
+#: the first interval; ``window.window_rows``): zeros for the other codes and forms
 NO_WINDOW = (0.0,) * 17
-
-
-@njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, no_cpython_wrapper=True,
-      no_cfunc_wrapper=True)  # called by the lane kernels only (lanes._INNER)
-def lane_window(tab, pc, lo, rate):
-    """The window of a piecewise-cubic step (``lane_force``'s ``win``): three
-    consecutive intervals of the table that hold the lane's kept interval
-    ``lo``, read from the table. From ``lo`` on where the deflection's
-    ``rate`` at the start of the step is >= 0 (``lo`` and the next two up),
-    else ending at ``lo`` (the two below and ``lo``), so the deflection can
-    move by two intervals in the direction it starts in; shifted inwards at
-    the ends of the table (-1..n), where fewer intervals lie ahead. As 17
-    doubles: the 4 bounds of the three intervals in increasing order (a row's
-    upper bound is the next row's lower bound, ``lane_table``), (a, b, c, e)
-    of each, the first interval. One index per lane: 16 loads at fixed
-    offsets of the first row. The loads depend on lo and the rate's sign
-    only, not on the deflections of the step's stages: they are off the
-    chain of dependent operations from stage to stage, which the old form (a
-    row read at every stage, its index from the previous stage's interval)
-    lengthened by an index extraction and a load."""
-    always_inline()
-    n = pc[0]
-    base = lo if rate >= 0.0 else lo - 2  # the first of the three, clamped to the table's -1..n
-    base = -1 if base < -1 else (n - 2 if base > n - 2 else base)
-    o = (8 * (base + 1)) & LANE_IDX
-    return (tab[o], tab[o + 8], tab[o + 16], tab[o + 17],
-            tab[o + 2], tab[o + 3], tab[o + 4], tab[o + 5],
-            tab[o + 10], tab[o + 11], tab[o + 12], tab[o + 13],
-            tab[o + 18], tab[o + 19], tab[o + 20], tab[o + 21], float(base))
 
 
 def lane_table(code, lp):

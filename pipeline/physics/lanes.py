@@ -71,13 +71,17 @@ bisection finds, and its coefficients are the table's). Otherwise the
 block's step is done again from the state kept before it (``PPOLY``), on a
 *window* of three consecutive intervals per lane and joint: the kept one
 and the next two in the direction the deflection moves at the start of the
-step (shifted inwards at the ends of the table), their bounds and
-coefficients read from the table before the step, 16 loads at fixed offsets
-of one row index (``kernel_laws.lane_window``; the linear extensions beyond
-the table are two more intervals). Each evaluation chooses its interval
-among the three by two comparisons and selects, and checks the bracket; and
-the block's next try of the fast step waits 1, 2, 4, ... up to
-``_STAY_WAIT`` steps (a chattering block leaves its intervals at most
+step (shifted inwards at the ends of the table; the linear extensions
+beyond the table are two more intervals). Each evaluation chooses its
+interval among the three by two comparisons, and checks the bracket. That
+window step is ``window.window_step``, written as vector code: where, per
+joint, the 8 lanes' windows lie among 16 (or 32) consecutive table rows
+(88 % of the window steps on bench_kernel's slice from the step start) it
+steps the block itself, each evaluation looking its interval's coefficients
+up in registers (``vpermt2pd``); otherwise it writes each lane's window
+(bounds and coefficients) to rows of ``S`` and the block is stepped by the
+lane loops, which choose among the three by selects. And the block's next
+try of the fast step waits 1, 2, 4, ... up to ``_STAY_WAIT`` steps (a chattering block leaves its intervals at most
 steps). A lane whose deflection left its window within the step (moved by
 three intervals or more ahead, violent chatter, or, in under 0.1 % of
 these, by one against the direction it started in; 0.84 % of the
@@ -88,8 +92,8 @@ with the scalar law from the state kept before the step. On that slice the fast 
 56 % of the block steps from the step start and in 78 % from the static
 start.
 
-The window's reads depend on the interval and the direction at the start
-of the step only, so they are not on the chain of dependent operations from
+The window depends on the interval and the direction at the start of the
+step only, so its reads are not on the chain of dependent operations from
 stage to stage. The form before it (until 2026-12-21) read at every stage
 the row its previous stage's interval pointed to, so each of the 8
 evaluations of a step waited for an index extraction and a load; and it
@@ -101,20 +105,26 @@ static start, in one process alternating with the old kernel
 three consecutive table rows, one index per lane and joint (a second
 change of 2026-12-21): the form before it read the two rows ahead by
 direction and put them and the kept interval in increasing order by
-selects; this one is simpler and 1.00-1.07x as fast. The blocks' step is
-written out in the kernel, not a function: numba increfs a function's
-array arguments at every call.
+selects; this one is simpler and 1.00-1.07x as fast. Since the ninth
+session (docs/speed.md) the window step is ``window.window_step``'s vector
+code: 1.10-1.12x as fast from the step start. The blocks' step is written
+out in the kernel, not a function: numba increfs a function's array
+arguments at every call.
 
 Machine code
 ------------
 On AVX-512 the step loop is vectorized 8 doubles wide (zmm): 16 ``vsqrtpd``
 per 8 lanes for the Hertz law (2 joints x 2 rows x 4 stages), no ``vfmadd``
 (checked with ``dispatcher.inspect_asm``). A tabulated-law step with table
-reads takes 32 table entries per lane (per joint the window's 4 bounds
-and 12 coefficients), a fast step none; the kernels are compiled with
-LLVM's ``prefer-no-gather`` (``simd.vector_hints``), so these are scalar
-loads inserted into the vectors rather than ``vgatherqpd``, which are
-microcoded and slower. The Hertz
+reads looks each evaluation's 5 values (a, b, c, e, origin) up with
+``vpermt2pd`` from the 16 or 32 table rows that hold the block's windows
+(``window.window_step``), a fast step reads none. A window that the lane
+loops step is 32 table entries per lane (per joint the window's 4 bounds
+and 12 coefficients), looked up by permutes in a table of up to 64 rows;
+in longer tables, or without AVX-512, they are scalar loads inserted into
+the vectors rather than ``vgatherqpd``, which are microcoded and slower
+(the kernels are compiled with LLVM's ``prefer-no-gather``,
+``simd.vector_hints``). The Hertz
 kernel is bound by the divider: 16 square roots per step at about 0.9 ns per
 zmm element on the development machine, i.e. about 14.4 ns per step; the
 kernel runs within a few per cent of that.
@@ -166,9 +176,9 @@ import numpy as np
 from .cut import CutProblem, criterion, empty_outputs, peak_frequency
 from .integrator import lagrange4
 from .jit import njit
-from .kernel_laws import (CODES, LANE_IDX as _IDX, NO_WINDOW, PPOLY, PPOLY_BISECT, PPOLY_STAY, lane_force, lane_table,
-                          lane_window)
+from .kernel_laws import CODES, LANE_IDX as _IDX, NO_WINDOW, PPOLY, PPOLY_BISECT, PPOLY_STAY, lane_force, lane_table
 from .simd import always_inline, vector_hints
+from .window import columns as window_columns, window_step
 
 __all__ = ["run_lanes", "LANES", "BLOCK", "TALLY"]
 
@@ -195,7 +205,9 @@ _NL, _W1, _IAP, _IAE = 39, 40, 41, 42        # per-lane sample bounds (as double
 _ACC, _SY, _YM, _ST, _P2P, _DONE = 43, 44, 45, 46, 47, 48  # spectral windows
 _CUT, _PH, _RLO, _RHI, _RLOST, _NG, _THR, _QLO, _QHI, _DEC = 49, 50, 51, 52, 53, 54, 55, 56, 57, 58  # early stop
 _CF1, _CF2 = 59, 64                          # coefficients of the law intervals (5 rows each)
-_NROWS = 69
+_WF = 69                                     # first interval of each joint's window (2 rows)
+_WIN = 71                                    # each joint's window (window.window_step: 16 rows each)
+_NROWS = 103
 #: early stop: a lane is decided unstable after this many consecutive revolutions
 #: with lost contact and half peak-to-peak > _EARLY_GAIN * r1 * A_first
 _EARLY_REVS = 5
@@ -209,10 +221,11 @@ _STAY_WAIT = 16
 BLOCK = LANES // 2
 #: the kernels' ``tally`` (tabulated law; zeros for the others): block steps
 #: taken as fast steps, fast steps tried and missed (then taken as window
-#: steps), block steps taken as window steps, lane steps redone by bisection;
-#: the kernels' indices into it follow from these names
-TALLY = ("fast", "missed", "window", "redone")
-_T_FAST, _T_MISS, _T_WINDOW, _T_REDO = range(len(TALLY))
+#: steps), block steps taken as window steps, lane steps redone by bisection,
+#: window steps done as vector code (window.window_step); the kernels'
+#: indices into it follow from these names
+TALLY = ("fast", "missed", "window", "redone", "vector")
+_T_FAST, _T_MISS, _T_WINDOW, _T_REDO, _T_VECTOR = range(len(TALLY))
 #: groups per compiled call of run_lanes (their spectral rows go to one FFT)
 _PER_CALL = 32
 #: the ``win`` of lane_force for the laws and forms that have none (two joints)
@@ -303,6 +316,19 @@ def _advance(st, code, k0, k1, tab, pc, h0, dt, S, R, l, s0, s1, s2, s3, s4, win
                               S[_Q1 * L + l], S[_Q2 * L + l], S[_V1 * L + l], S[_V2 * L + l],
                               dt, S[_GAIN * L + l], h0, S[_RD * L + l], rdb, rdc, _load_j(S, l), win)
     return q1, q2, v1, v2, rdb, rdc, j
+
+
+@njit(**_INNER)
+def _window_of(S, l, jt):
+    """Joint jt's window of lane l (``kernel_laws.lane_force``'s ``win``, 17
+    values), from the rows ``window.window_rows`` wrote."""
+    always_inline()
+    L = _L
+    o = (_WIN + 16 * jt) * L + l
+    return (S[o], S[o + L], S[o + 2 * L], S[o + 3 * L],
+            S[o + 4 * L], S[o + 5 * L], S[o + 6 * L], S[o + 7 * L],
+            S[o + 8 * L], S[o + 9 * L], S[o + 10 * L], S[o + 11 * L],
+            S[o + 12 * L], S[o + 13 * L], S[o + 14 * L], S[o + 15 * L], S[(_WF + jt) * L + l])
 
 
 @njit(**_INNER)
@@ -665,7 +691,7 @@ def _kernel(code, early):
     done. ``code`` and ``early`` are constants of the closure (module
     docstring, "Compiling"); the array arguments must be distinct buffers
     (noalias, ``simd.vector_hints``)."""
-    def groups_kernel(st, k0, k1, tab, pc, h0, dt, groups, delays, nsteps, gains, q0, r_init,
+    def groups_kernel(st, k0, k1, tab, cols, pc, h0, dt, groups, delays, nsteps, gains, q0, r_init,
                       n_dec, m_dec, r1, r0, flat_tol, S, R, X, Y, OFF, wins, win_of,
                       d_l, n_l, g_l, q_l, r_l, max_defl, amp, a_first, a_prev, lost, stable, flat, spec, n_out, tally):
         vector_hints()
@@ -673,6 +699,7 @@ def _kernel(code, early):
         pm = (R.shape[0] // L - 1) & _IDX
         p0 = st[8]
         p1 = st[9]
+        last = float(pc[0]) - 2.0  # the last first interval of a window
         done = 0
         for g in range(groups.shape[0]):
             lane = groups[g]
@@ -741,18 +768,17 @@ def _kernel(code, early):
                                 wait = min(2 * wait, _STAY_WAIT)
                         if not stay:  # each lane's window of three intervals read, then the step
                             tally[_T_WINDOW] += 1
-                            for l in range(lh, lh + BLOCK):
-                                j = _load_j(S, l)
-                                v1 = S[_V1 * L + l]
-                                v2 = S[_V2 * L + l]
-                                win = (lane_window(tab, pc, j[0], st[4] * v1 + st[5] * v2),
-                                       lane_window(tab, pc, j[3], st[6] * v1 + st[7] * v2))
-                                q1, q2, v1, v2, rdb, rdc, j = _advance(st, PPOLY, k0, k1, tab, pc, h0, dt, S, R, l,
-                                                                       s0, s1, s2, s3, s4, win)
-                                _keep(S, l, q1, q2, v1, v2)
-                                S[_RDB * L + l] = rdb
-                                S[_RDC * L + l] = rdc
-                                _store_j(S, l, j)
+                            if window_step(st, cols, S, R, h0, dt, last, (s0, s1, s2, s3, s4), L, lh):
+                                tally[_T_VECTOR] += 1
+                            else:
+                                for l in range(lh, lh + BLOCK):  # the windows are in rows of S
+                                    win = (_window_of(S, l, 0), _window_of(S, l, 1))
+                                    q1, q2, v1, v2, rdb, rdc, j = _advance(st, PPOLY, k0, k1, tab, pc, h0, dt, S, R,
+                                                                           l, s0, s1, s2, s3, s4, win)
+                                    _keep(S, l, q1, q2, v1, v2)
+                                    S[_RDB * L + l] = rdb
+                                    S[_RDC * L + l] = rdc
+                                    _store_j(S, l, j)
                             for l in range(lh, lh + BLOCK):  # a deflection left its window: redo by bisection
                                 if S[_OK * L + l] == 0.0:
                                     tally[_T_REDO] += 1
@@ -890,8 +916,9 @@ def run_lanes(prob: CutProblem, *, early_stop: bool = False, kernels=None, tally
     its counts of the tabulated law's steps, in the order of ``TALLY``: block
     steps (8 lanes) taken as fast steps, fast steps tried and missed (then
     done again as window steps), block steps taken as window steps (missed
-    ones included), lane steps redone by bisection (zeros for the other
-    laws). Every block step is a fast or a window step: fast + window = 2
+    ones included), lane steps redone by bisection, window steps that
+    ``window.window_step`` did as vector code (the others were stepped by
+    the lane loops; zeros for the other laws). Every block step is a fast or a window step: fast + window = 2
     per step each group ran (to the step count of its longest cut, or fewer
     with ``early_stop``); the lane steps counted include padding lanes and
     lanes past their own last step."""
@@ -903,6 +930,7 @@ def run_lanes(prob: CutProblem, *, early_stop: bool = False, kernels=None, tally
         raise ValueError(f"dt={prob.dt!r}: {int(nsteps.max())} steps per cut, too many for the lane engine's indices")
     m_dec = prob.m_dec
     tab, pc = lane_table(prob.code, prob.lp)
+    cols = window_columns(tab)
     out = empty_outputs(prob)
     L = _L
     ahead = kernels(prob.code, bool(early_stop)) if kernels is not None else None
@@ -932,7 +960,7 @@ def run_lanes(prob: CutProblem, *, early_stop: bool = False, kernels=None, tally
     groups = groups.reshape(n_groups, L)
     per_call = _PER_CALL
     spec = np.zeros((per_call * L, int(nfft_cut.max())))
-    args = (prob.st, prob.k0, prob.k1, tab, pc, prob.h0, prob.dt)
+    args = (prob.st, prob.k0, prob.k1, tab, cols, pc, prob.h0, prob.dt)
     gains, q0, r_init, r1, r0 = prob.gains, prob.q0, prob.r_init, prob.r1, prob.r0
     for g0 in range(0, n_groups, per_call):
         gs = np.ascontiguousarray(groups[g0:g0 + per_call])

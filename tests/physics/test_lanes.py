@@ -78,6 +78,16 @@ def _block_steps(slide, law, args):
     return 2 * sum(int(prob.nsteps[order[g:g + LANES]].max()) for g in range(0, order.size, LANES))
 
 
+def _has_avx512():
+    """Whether numba compiles the kernels with AVX-512 on this machine."""
+    from pipeline.physics import jit
+    from pipeline.physics.window import has_avx512
+
+    jit.materialize()
+    from numba.core.registry import cpu_target
+    return has_avx512(cpu_target.target_context.codegen())
+
+
 def _tallied(slide, law, args):
     tally = np.zeros(len(lanes.TALLY), dtype=np.int64)
     out = simulate_cuts_lanes(slide, law, tally=tally, **args)
@@ -95,6 +105,10 @@ def test_tabulated_bit_identical(slide, table_law, start):
     assert tally["fast"] + tally["window"] == _block_steps(slide, table_law, args)
     assert 0 < tally["missed"] <= tally["window"]
     assert tally["fast"] > 0.2 * (tally["fast"] + tally["window"])  # 56 % / 78 % on bench_kernel's slice
+    if _has_avx512():  # window steps as vector code (window.window_step) and by the lane loops
+        assert 0.5 * tally["window"] < tally["vector"] < tally["window"]  # 88 % / 85 % on bench_kernel's slice
+    else:
+        assert tally["vector"] == 0
 
 
 def test_fine_table_falls_back_to_bisection(slide):
@@ -147,7 +161,8 @@ def test_the_tally_adds_over_the_compiled_calls(slide, monkeypatch):
     (dict(tally=np.zeros(len(lanes.TALLY))), r"tally: .*not ndarray float64"),
     (dict(tally=np.zeros(3, dtype=np.int64)), r"tally: .*not ndarray int64 \(3,\)"),
     (dict(tally=[0] * len(lanes.TALLY)), r"tally: .*not list$"),
-    (dict(tally=np.broadcast_to(np.zeros(1, dtype=np.int64), (len(lanes.TALLY),))), r"tally: .*not ndarray int64 \(4,\) read-only$"),
+    (dict(tally=np.broadcast_to(np.zeros(1, dtype=np.int64), (len(lanes.TALLY),))),
+     rf"tally: .*not ndarray int64 \({len(lanes.TALLY)},\) read-only$"),
     (dict(engine="scalar", tally=np.zeros(len(lanes.TALLY), dtype=np.int64)), "tally: only the lane engine"),
     (dict(engine="scalar", early_stop=True), "early_stop: only the lane engine"),
     (dict(engine="gpu"), "engine='gpu': allowed are 'lanes', 'scalar'"),
@@ -163,51 +178,81 @@ def test_bad_engine_options_are_refused_before_the_work(slide, hertz, monkeypatc
 
 def _window_probe():
     """An njit caller of the lane engine's piecewise-cubic helpers (they have
-    no Python entry points): PPOLY on the window of (lo, rate) at d, and
-    PPOLY_BISECT at d, each as (force, interval, lb, ub, verified, cf)."""
+    no Python entry points): the windows ``window.window_rows`` writes for 8
+    lanes of the kept intervals ``los`` and deflection rates ``rates`` (joint
+    1; joint 2 the same intervals, the opposite rates), each lane's 2 x 17
+    values as ``lanes._window_of`` reads them; and PPOLY on lane k's window
+    of joint 1 at d beside PPOLY_BISECT at d, each as (force, interval, lb,
+    ub, verified, cf)."""
     from numba import njit
 
-    from pipeline.physics.kernel_laws import NO_WINDOW, lane_force, lane_window
+    from pipeline.physics.kernel_laws import NO_WINDOW, lane_force
+    from pipeline.physics.lanes import _LO1, _LO2, _NROWS, _V1, _V2, _window_of
+    from pipeline.physics.window import window_rows
+
+    # st[4:8] = (1, 0, 0, -1): joint 1's rate is v1, joint 2's -v2
+    st = (0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0)
 
     @njit(cache=False)
-    def probe(tab, pc, lo, rate, d):
+    def windows(tab, cols, pc, los, rates):
+        S = np.zeros(_NROWS * LANES)
+        for k in range(8):
+            S[_LO1 * LANES + k] = los[k]
+            S[_LO2 * LANES + k] = los[k]
+            S[_V1 * LANES + k] = rates[k]
+            S[_V2 * LANES + k] = rates[k]
+        window_rows(st, cols, S, float(pc[0]) - 2.0, LANES, 0)
+        return [(_window_of(S, k, 0), _window_of(S, k, 1)) for k in range(8)]
+
+    @njit(cache=False)
+    def probe(tab, cols, pc, los, rates, k, d):
+        win = windows(tab, cols, pc, los, rates)[k][0]
+        lo = int(los[k])
         o = 8 * (lo + 1)
         cf = (tab[o + 2], tab[o + 3], tab[o + 4], tab[o + 5], tab[o + 6])
-        win = lane_window(tab, pc, lo, rate)
         return (lane_force(PPOLY, 0.0, 0.0, tab, pc, d, lo, 0.0, 0.0, cf, win),
                 lane_force(PPOLY_BISECT, 0.0, 0.0, tab, pc, d, 0, 0.0, 0.0, cf, NO_WINDOW))
-    return probe
+    return windows, probe
+
+
+def _table(n, seed=7):
+    """lane_table and columns of a table of n unequal pieces."""
+    from pipeline.physics.kernel_laws import lane_table
+    from pipeline.physics.window import columns
+
+    rng = np.random.default_rng(seed)
+    x = np.cumsum(rng.uniform(0.25, 2.5, n + 1)) * 1e-6
+    x -= x[n // 2]
+    coef = rng.normal(size=(n, 4)) * np.array([1e15, 1e9, 1e7, 1.0])
+    tab, pc = lane_table(PPOLY, np.concatenate([[n], x, coef.ravel()]))
+    return x, tab, columns(tab), pc
 
 
 @pytest.mark.parametrize("n", [1, 2, 5])
 def test_the_window_gives_the_bisection_interval_or_refuses(n):
-    """kernel_laws.lane_window / lane_force(PPOLY): on tables of 1, 2 and 5
-    unequal pieces, from every kept interval lo = -1..n in both directions
-    and at deflections on and between all breaks, beyond both ends, +-inf
-    and NaN. Where d lies in one of the window's three intervals (lo and the
-    next two in the direction of the rate, shifted inwards at the ends of
-    the table) the step is verified and gives bisection's force bit for bit,
-    with that interval's bounds and coefficients; anywhere else it refuses
-    (and the kernel redoes the step by bisection)."""
-    from pipeline.physics.kernel_laws import lane_table
-
-    x = np.array([-3.0, -1.5, -0.25, 0.5, 2.0, 4.5])[:n + 1] * 1e-6
-    rng = np.random.default_rng(7)
-    coef = rng.normal(size=(n, 4)) * np.array([1e15, 1e9, 1e7, 1.0])
-    lp = np.concatenate([[n], x, coef.ravel()])
-    tab, pc = lane_table(PPOLY, lp)
+    """window.window_rows / kernel_laws.lane_force(PPOLY): on tables of 1, 2
+    and 5 unequal pieces, from every kept interval lo = -1..n in both
+    directions and at deflections on and between all breaks, beyond both
+    ends, +-inf and NaN. Where d lies in one of the window's three intervals
+    (lo and the next two in the direction of the rate, shifted inwards at
+    the ends of the table) the step is verified and gives bisection's force
+    bit for bit, with that interval's bounds and coefficients; anywhere else
+    it refuses (and the kernel redoes the step by bisection)."""
+    x, tab, cols, pc = _table(n)
     rows = tab.reshape(n + 2, 8)
-    probe = _window_probe()
+    _, probe = _window_probe()
     mids = (x[:-1] + x[1:]) / 2
-    ds = np.concatenate([x, mids, np.nextafter(x, -np.inf), [-9e-6, 9e-6, -np.inf, np.inf, np.nan, 0.0]])
+    ds = np.concatenate([x, mids, np.nextafter(x, -np.inf), [-9e-4, 9e-4, -np.inf, np.inf, np.nan, 0.0]])
     verified = refused = 0
     for lo in range(-1, n + 1):
         for rate in (1.0, -1.0, 0.0):
             base = min(max(lo if rate >= 0.0 else lo - 2, -1), n - 2)  # three consecutive intervals, lo among them
             window = {base, base + 1, base + 2}
             assert lo in window
+            los = np.full(8, float(lo))
+            rates = np.full(8, rate)
             for d in ds:
-                (f, i, lb, ub, ok, cf), (fb, ib, lbb, ubb, _, cfb) = probe(tab, pc, lo, rate, d)
+                (f, i, lb, ub, ok, cf), (fb, ib, lbb, ubb, _, cfb) = probe(tab, cols, pc, los, rates, 3, d)
                 inside = [r for r in range(-1, n + 1) if rows[r + 1, 0] <= d < rows[r + 1, 1] and d > -np.inf]
                 if inside and inside[0] in window:
                     r = inside[0]
@@ -220,6 +265,101 @@ def test_the_window_gives_the_bisection_interval_or_refuses(n):
                     assert not ok, (lo, rate, d, i)
                     refused += 1
     assert verified > 10 * n and refused > 10 * n  # both outcomes exercised
+
+
+@pytest.mark.parametrize("n, spread", [(5, 6), (40, 6), (40, 41), (100, 6), (100, 101)])
+def test_the_window_rows_are_the_tables_values(n, spread):
+    """window.window_rows writes, for every lane and joint, its window's first
+    interval, the 4 bounds and the 12 coefficients of the table's three
+    rows from it, bit for bit, whichever way it looks them up: 8 lanes whose
+    kept intervals lie within ``spread`` consecutive intervals (a few: the
+    16 rows from the lowest; far apart in a table of up to 64 rows: the
+    permutes of the whole table; in a longer one: loads), in random
+    directions, the ends of the table included."""
+    x, tab, cols, pc = _table(n, seed=n + spread)
+    rows = tab.reshape(n + 2, 8)
+    windows, _ = _window_probe()
+    rng = np.random.default_rng(spread)
+    for trial in range(40):
+        lo0 = rng.integers(-1, n + 2 - min(spread, n + 1))
+        los = (lo0 + rng.integers(0, min(spread, n + 2), 8)).astype(float)
+        los[trial % 8] = [-1, n, lo0][trial % 3]  # the ends of the table
+        rates = rng.choice([-1.0, 0.0, 1.0], 8)
+        got = windows(tab, cols, pc, los, rates)
+        for k in range(8):
+            for jt, rate in enumerate((rates[k], -rates[k])):
+                lo = int(los[k])
+                i = min(max(lo if rate >= 0.0 else lo - 2, -1), n - 2)
+                want = ([rows[i + 1, 0], rows[i + 2, 0], rows[i + 3, 0], rows[i + 3, 1]]
+                        + [rows[i + 1 + r, c] for r in range(3) for c in (2, 3, 4, 5)] + [float(i)])
+                assert np.array(got[k][jt]).tobytes() == np.array(want).tobytes(), (trial, k, jt, lo, rate)
+
+
+@pytest.mark.parametrize("spread_um, vector", [(3.0, True), (20.0, True), (46.0, False)])
+def test_the_vector_window_step_is_the_lane_loops_step(slide, table_law, spread_um, vector):
+    """window.window_step against the lane loops' window step (window_rows,
+    then lanes._advance per lane): 8 lanes with random states whose joint
+    deflections spread over ``spread_um`` of the 1 um table: within 16 rows
+    (one permute per value) and within 32 (two and a select) the vector step
+    runs and writes every row the lane loops write bit for bit (the new
+    state, the delayed surfaces, the intervals, their bounds and
+    coefficients, the verdict of the window); farther apart it leaves the
+    step to the lane loops."""
+    from numba import njit
+
+    from pipeline.physics import lanes as ln, window as wi
+    from pipeline.physics.kernel_laws import lane_table
+
+    if not _has_avx512():
+        pytest.skip("the vector step needs AVX-512 (without it window_step always leaves the step to the loops)")
+    prob = cut.prepare(slide, table_law, **_args([4000.0], [2e-3], 0.04, "step"))
+    tab, pc = lane_table(prob.code, prob.lp)
+    cols = wi.columns(tab)
+    L = LANES
+    kept = [ln._N1, ln._N2, ln._N3, ln._N4, ln._RDB, ln._RDC, ln._LO1, ln._XL1, ln._XH1, ln._LO2, ln._XL2,
+            ln._XH2, ln._OK] + list(range(ln._CF1, ln._CF1 + 5)) + list(range(ln._CF2, ln._CF2 + 5))
+
+    @njit(cache=False)
+    def both(st, k0, k1, tab, cols, pc, h0, dt, S, R):
+        last = float(pc[0]) - 2.0
+        S2 = S.copy()
+        stepped = wi.window_step(st, cols, S, R, h0, dt, last, (0, L, 2 * L, 3 * L, 4 * L), L, 0)
+        wi.window_rows(st, cols, S2, last, L, 0)
+        for l in range(8):
+            win = (ln._window_of(S2, l, 0), ln._window_of(S2, l, 1))
+            q1, q2, v1, v2, rdb, rdc, j = ln._advance(st, PPOLY, k0, k1, tab, pc, h0, dt, S2, R, l,
+                                                      0, L, 2 * L, 3 * L, 4 * L, win)
+            ln._keep(S2, l, q1, q2, v1, v2)
+            S2[ln._RDB * L + l] = rdb
+            S2[ln._RDC * L + l] = rdc
+            ln._store_j(S2, l, j)
+        return stepped, S, S2
+
+    st = np.array(prob.st)
+    A = st[4:8].reshape(2, 2)
+    rng = np.random.default_rng(int(spread_um))
+    x = tab.reshape(-1, 8)[1:-1, 0]  # the table's breaks
+    ok_lanes = 0
+    for trial in range(20):
+        S = np.zeros(ln._NROWS * L)
+        d = rng.uniform(-spread_um / 2, spread_um / 2, (8, 2)) * 1e-6 + rng.uniform(-2e-6, 2e-6)
+        q = np.linalg.solve(A, d.T).T  # the state whose joint deflections are d
+        for row, v in ((ln._Q1, q[:, 0]), (ln._Q2, q[:, 1]), (ln._V1, rng.normal(0, 1e-3, 8)),
+                       (ln._V2, rng.normal(0, 1e-3, 8)), (ln._GAIN, rng.uniform(0, 1e7, 8)),
+                       (ln._RD, rng.normal(0, 1e-6, 8)), (ln._SH, rng.integers(0, 2, 8))):
+            S[row * L:row * L + 8] = v
+        for row in (ln._WB0, ln._WB1, ln._WB2, ln._WB3, ln._WC0, ln._WC1, ln._WC2, ln._WC3):
+            S[row * L:row * L + 8] = rng.uniform(-0.2, 1.0, 8)
+        for jt, row in enumerate((ln._LO1, ln._LO2)):  # the kept intervals: those of d, or one off
+            S[row * L:row * L + 8] = np.searchsorted(x, d[:, jt], side="right") - 1 + rng.integers(-1, 2, 8)
+        R = rng.normal(0, 1e-6, 5 * L)
+        stepped, S1, S2 = both(prob.st, prob.k0, prob.k1, tab, cols, pc, prob.h0, prob.dt, S, R)
+        assert stepped == vector, trial
+        if vector:
+            for row in kept:
+                assert S1[row * L:row * L + 8].tobytes() == S2[row * L:row * L + 8].tobytes(), (trial, row)
+            ok_lanes += int(S1[ln._OK * L:ln._OK * L + 8].sum())
+    assert not vector or 0 < ok_lanes < 20 * 8  # both verdicts of the window exercised
 
 
 def test_linear_bit_identical(slide):
@@ -369,7 +509,7 @@ def test_a_kernel_types_each_function_once_and_only_what_it_uses(tmp_path):
     _verdicts, _spectra and _accel twice, about 3 s of a 15 s build), never
     the tabulated law's start (_start_intervals) nor its law codes, and
     early_stop's bookkeeping (_early_lane) only in early_stop's kernel; nor
-    the table's window (lane_window)."""
+    the table's window (_window_of)."""
     import json
     import os
     import subprocess
@@ -386,8 +526,56 @@ def test_a_kernel_types_each_function_once_and_only_what_it_uses(tmp_path):
         keys = [sig[params.index("code")] if "code" in params else None for sig in sigs]
         assert len(set(keys)) == len(keys), f"{name} typed {len(sigs)} times: {sigs}"
         assert not any(t in table_codes for sig in sigs for t in sig), f"{name} typed for the table law: {sigs}"
-    assert not early["_start_intervals"][0] and not early["lane_window"][0]
+    assert not early["_start_intervals"][0] and not early["_window_of"][0]
     assert not plain["_early_lane"][0] and early["_early_lane"][0]
+
+
+_NO_AVX512 = r"""
+import json
+import numpy as np
+from pipeline.physics import cut, jit, lanes
+from pipeline.physics.joints import HertzJoint, TabulatedJoint
+from pipeline.physics.structure import Slide
+from pipeline.physics.window import has_avx512
+jit.materialize()
+from numba.core.registry import cpu_target
+hz = HertzJoint(k=7.55e9, preload=140.0)
+d = np.linspace(-20e-6, 20e-6, 41)
+law = TabulatedJoint(d, hz.force(d))
+slide = Slide(mass=85.0, inertia=6.0, l1=0.21, l2=0.02, l3=0.14, b1=6e3, b2=6e3)
+speeds, widths = np.repeat([3000.0, 4470.0], 24), np.tile(np.linspace(1e-3, 5e-3, 24), 2)
+args = dict(ks=3500e6, direction=0.5, feed=0.04e-3, speeds_rpm=speeds, chip_widths=widths, dt=1e-4,
+            groove_depth=2.4e-3, start="step")
+tally = np.zeros(len(lanes.TALLY), dtype=np.int64)
+ref = cut.simulate_cuts(slide, law, engine="scalar", **args)
+out = cut.simulate_cuts(slide, law, engine="lanes", tally=tally, **args)
+same = all(np.array_equal(ref[k], out[k], equal_nan=True) for k in ref)
+print(json.dumps(dict(avx512=has_avx512(cpu_target.target_context.codegen()), same=same,
+                      tally=dict(zip(lanes.TALLY, tally.tolist())))))
+"""
+
+
+def test_without_avx512_the_windows_are_loaded_and_bit_identical(tmp_path):
+    """On a machine without AVX-512 (here: numba told to compile without it,
+    NUMBA_CPU_FEATURES) window.window_step never steps a block itself and
+    writes the windows by loads and inserts; the tabulated law's lane engine
+    stays bit-identical to the scalar engine."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    import llvmlite.binding as llvm
+
+    features = ",".join(("-" + f[1:]) if f[1:].startswith("avx512") else f
+                        for f in llvm.get_host_cpu_features().flatten().split(","))
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path), NUMBA_CPU_FEATURES=features)
+    run = subprocess.run([sys.executable, "-c", _NO_AVX512], capture_output=True, text=True, timeout=900, env=env,
+                         cwd=Path(__file__).resolve().parents[2])
+    assert run.returncode == 0, run.stderr[-3000:]
+    got = json.loads(run.stdout.strip().splitlines()[-1])
+    assert got["avx512"] is False and got["same"] is True
+    assert got["tally"]["window"] > 0 and got["tally"]["vector"] == 0
 
 
 def test_each_kernel_has_its_own_name_and_pickles_by_it():
