@@ -211,6 +211,7 @@ stages:
       - pipeline/physics/simd.py
       - pipeline/physics/static.py
       - pipeline/physics/structure.py
+      - pipeline/physics/window.py
       - pipeline/regions.py
       - pipeline/store.py
       - pipeline/sweep.py
@@ -273,6 +274,7 @@ stages:
       - pipeline/physics/slop.py
       - pipeline/physics/static.py
       - pipeline/physics/structure.py
+      - pipeline/physics/window.py
       - pipeline/plotting/__init__.py
       - pipeline/plotting/validation.py
       - pipeline/regions.py
@@ -371,6 +373,7 @@ stages:
       - pipeline/physics/slop.py
       - pipeline/physics/static.py
       - pipeline/physics/structure.py
+      - pipeline/physics/window.py
       - pipeline/plotting/__init__.py
       - pipeline/plotting/robust.py
       - pipeline/regions.py
@@ -454,6 +457,7 @@ stages:
       - pipeline/physics/slop.py
       - pipeline/physics/static.py
       - pipeline/physics/structure.py
+      - pipeline/physics/window.py
       - pipeline/plotting/__init__.py
       - pipeline/plotting/study.py
       - pipeline/regions.py

@@ -186,10 +186,10 @@ class _Gen:
         return self.b.select(m, x, y)
 
     # -- memory -------------------------------------------------------------
-    def row_ptr(self, row, arr=None):
+    def row_ptr(self, row):  # lanes l0..l0+7 of the lane state's row
         b = self.b
         at = b.add(b.mul(self.k(row), self.stride), self.l0)
-        return b.bitcast(b.gep((arr or self.s_a).data, [at]), self.vec.as_pointer())
+        return b.bitcast(b.gep(self.s_a.data, [at]), self.vec.as_pointer())
 
     def load_row(self, row):
         return self.b.load(self.row_ptr(row), align=8)
