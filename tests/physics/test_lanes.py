@@ -187,8 +187,8 @@ def _window_probe():
     from numba import njit
 
     from pipeline.physics.kernel_laws import NO_WINDOW, lane_force
+    from pipeline.physics import window as wi  # an intrinsic is typed as a module's attribute, not a closure's
     from pipeline.physics.lanes import _LO1, _LO2, _NROWS, _V1, _V2, _window_of
-    from pipeline.physics.window import window_rows
 
     # st[4:8] = (1, 0, 0, -1): joint 1's rate is v1, joint 2's -v2
     st = (0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0)
@@ -201,7 +201,7 @@ def _window_probe():
             S[_LO2 * LANES + k] = los[k]
             S[_V1 * LANES + k] = rates[k]
             S[_V2 * LANES + k] = rates[k]
-        window_rows(st, cols, S, float(pc[0]) - 2.0, LANES, 0)
+        wi.window_rows(st, cols, S, float(pc[0]) - 2.0, LANES, 0)
         return [(_window_of(S, k, 0), _window_of(S, k, 1)) for k in range(8)]
 
     @njit(cache=False)
