@@ -40,7 +40,7 @@ def test_dvc_repro(tmp_path):
     assert all(s in rob.read_text() for s in ("width_margin: 0.15 ", "speed_margin: 0.06 "))
     td = work / "conf" / "timedomain" / "paper.yaml"
     td.write_text(td.read_text().replace("step: 30.0}", "step: 300.0}").replace("step: 0.05}", "step: 0.5}")
-                  .replace("dt: 5.0e-5", "dt: 2.0e-4").replace("chunk: 32", "chunk: 4"))
+                  .replace("dt: 5.0e-5", "dt: 2.0e-4").replace("chunk: 48", "chunk: 4"))
     assert all(s in td.read_text() for s in ("step: 300.0}", "step: 0.5}", "dt: 2.0e-4", "chunk: 4"))
     imp = work / "conf" / "impact" / "hammer.yaml"
     imp.write_text(imp.read_text().replace("length: 1.0", "length: 0.5"))
