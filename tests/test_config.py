@@ -169,7 +169,7 @@ def test_a_long_run_says_what_it_expects_and_the_limit_can_be_raised(tmp_path):
     from pipeline import cost
     from pipeline.model import build
 
-    cfg = make_cfg(f"store.root={tmp_path}", "timedomain.dt=1e-7", "stage=timedomain")
+    cfg = make_cfg(f"store.root={tmp_path}", "timedomain.dt=2e-7", "stage=timedomain")
     said = []
     cost.check(cfg, ["timedomain"], build(cfg), echo=said.append)
     assert said and "this run will take about" in said[0] and "timedomain" in said[0]
