@@ -295,7 +295,8 @@ def test_the_window_rows_are_the_tables_values(n, spread):
                 assert np.array(got[k][jt]).tobytes() == np.array(want).tobytes(), (trial, k, jt, lo, rate)
 
 
-@pytest.mark.parametrize("spread_um, vector", [(3.0, True), (20.0, True), (46.0, False)])
+@pytest.mark.parametrize("spread_um, vector", [(3.0, True), (20.0, True), (46.0, False), ((3.0, 46.0), False),
+                                               ((20.0, 46.0), False)])
 def test_the_vector_window_step_is_the_lane_loops_step(slide, table_law, spread_um, vector):
     """window.window_step against the lane loops' window step (window_rows,
     then lanes._advance per lane): 8 lanes with random states whose joint
@@ -303,8 +304,12 @@ def test_the_vector_window_step_is_the_lane_loops_step(slide, table_law, spread_
     (one permute per value) and within 32 (two and a select) the vector step
     runs and writes every row the lane loops write bit for bit (the new
     state, the delayed surfaces, the intervals, their bounds and
-    coefficients, the verdict of the window); farther apart it leaves the
-    step to the lane loops."""
+    coefficients, the verdict of the window); farther apart (for either
+    joint; ``spread_um`` per joint where it is a pair) it leaves the step to
+    the lane loops, and has written each lane's windows to the rows they
+    read as ``window_rows`` writes them (not checked by the engines'
+    comparisons: a wrong window fails its bracket and the step is redone
+    by bisection, bit-identical)."""
     from numba import njit
 
     from pipeline.physics import lanes as ln, window as wi
@@ -337,12 +342,15 @@ def test_the_vector_window_step_is_the_lane_loops_step(slide, table_law, spread_
 
     st = np.array(prob.st)
     A = st[4:8].reshape(2, 2)
-    rng = np.random.default_rng(int(spread_um))
+    half = np.asarray(spread_um) / 2  # per joint, or both
+    rng = np.random.default_rng(int(np.sum(spread_um)))
     x = tab.reshape(-1, 8)[1:-1, 0]  # the table's breaks
     ok_lanes = 0
     for trial in range(20):
         S = np.zeros(ln._NROWS * L)
-        d = rng.uniform(-spread_um / 2, spread_um / 2, (8, 2)) * 1e-6 + rng.uniform(-2e-6, 2e-6)
+        d = rng.uniform(-half, half, (8, 2)) * 1e-6 + rng.uniform(-2e-6, 2e-6)
+        if np.ndim(spread_um):  # joint 2's windows far apart: lanes 0 and 1 beyond the two ends of the table
+            d[:2, 1] = np.array([-half[1], half[1]]) * 1e-6
         q = np.linalg.solve(A, d.T).T  # the state whose joint deflections are d
         for row, v in ((ln._Q1, q[:, 0]), (ln._Q2, q[:, 1]), (ln._V1, rng.normal(0, 1e-3, 8)),
                        (ln._V2, rng.normal(0, 1e-3, 8)), (ln._GAIN, rng.uniform(0, 1e7, 8)),
@@ -351,7 +359,8 @@ def test_the_vector_window_step_is_the_lane_loops_step(slide, table_law, spread_
         for row in (ln._WB0, ln._WB1, ln._WB2, ln._WB3, ln._WC0, ln._WC1, ln._WC2, ln._WC3):
             S[row * L:row * L + 8] = rng.uniform(-0.2, 1.0, 8)
         for jt, row in enumerate((ln._LO1, ln._LO2)):  # the kept intervals: those of d, or one off
-            S[row * L:row * L + 8] = np.searchsorted(x, d[:, jt], side="right") - 1 + rng.integers(-1, 2, 8)
+            S[row * L:row * L + 8] = np.clip(np.searchsorted(x, d[:, jt], side="right") - 1 + rng.integers(-1, 2, 8),
+                                             -1, pc[0])
         R = rng.normal(0, 1e-6, 5 * L)
         stepped, S1, S2 = both(prob.st, prob.k0, prob.k1, tab, cols, pc, prob.h0, prob.dt, S, R)
         assert stepped == vector, trial
@@ -359,6 +368,9 @@ def test_the_vector_window_step_is_the_lane_loops_step(slide, table_law, spread_
             for row in kept:
                 assert S1[row * L:row * L + 8].tobytes() == S2[row * L:row * L + 8].tobytes(), (trial, row)
             ok_lanes += int(S1[ln._OK * L:ln._OK * L + 8].sum())
+        else:  # the windows the lane loops read
+            for row in [ln._WF, ln._WF + 1] + list(range(ln._WIN, ln._WIN + 32)):
+                assert S1[row * L:row * L + 8].tobytes() == S2[row * L:row * L + 8].tobytes(), (trial, row)
     assert not vector or 0 < ok_lanes < 20 * 8  # both verdicts of the window exercised
 
 
