@@ -295,9 +295,10 @@ def test_the_window_rows_are_the_tables_values(n, spread):
                 assert np.array(got[k][jt]).tobytes() == np.array(want).tobytes(), (trial, k, jt, lo, rate)
 
 
-@pytest.mark.parametrize("spread_um, vector", [(3.0, True), (20.0, True), (46.0, False), ((3.0, 46.0), False),
-                                               ((20.0, 46.0), False)])
-def test_the_vector_window_step_is_the_lane_loops_step(slide, table_law, spread_um, vector):
+@pytest.mark.parametrize("spread_um, vector, edge", [(3.0, True, False), (20.0, True, False), (46.0, False, False),
+                                                     ((3.0, 46.0), False, False), ((20.0, 46.0), False, False),
+                                                     (3.0, True, True)])
+def test_the_vector_window_step_is_the_lane_loops_step(slide, table_law, spread_um, vector, edge):
     """window.window_step against the lane loops' window step (window_rows,
     then lanes._advance per lane): 8 lanes with random states whose joint
     deflections spread over ``spread_um`` of the 1 um table: within 16 rows
@@ -309,7 +310,10 @@ def test_the_vector_window_step_is_the_lane_loops_step(slide, table_law, spread_
     the lane loops, and has written each lane's windows to the rows they
     read as ``window_rows`` writes them (not checked by the engines'
     comparisons: a wrong window fails its bracket and the step is redone
-    by bisection, bit-identical)."""
+    by bisection, bit-identical). ``edge``: the lanes at the table's lower
+    end, where the left extension's origin is its upper bound, not its
+    lower one (-inf), and lanes 0..3 with a deflection of -inf, NaN, a NaN
+    rate and an overflow (NaN fails every comparison: the window refuses)."""
     from numba import njit
 
     from pipeline.physics import lanes as ln, window as wi
@@ -348,7 +352,7 @@ def test_the_vector_window_step_is_the_lane_loops_step(slide, table_law, spread_
     ok_lanes = 0
     for trial in range(20):
         S = np.zeros(ln._NROWS * L)
-        d = rng.uniform(-half, half, (8, 2)) * 1e-6 + rng.uniform(-2e-6, 2e-6)
+        d = rng.uniform(-half, half, (8, 2)) * 1e-6 + (rng.uniform(-2e-6, 2e-6) if not edge else x[0] + 0.5e-6)
         if np.ndim(spread_um):  # joint 2's windows far apart: lanes 0 and 1 beyond the two ends of the table
             d[:2, 1] = np.array([-half[1], half[1]]) * 1e-6
         q = np.linalg.solve(A, d.T).T  # the state whose joint deflections are d
@@ -361,6 +365,10 @@ def test_the_vector_window_step_is_the_lane_loops_step(slide, table_law, spread_
         for jt, row in enumerate((ln._LO1, ln._LO2)):  # the kept intervals: those of d, or one off
             S[row * L:row * L + 8] = np.clip(np.searchsorted(x, d[:, jt], side="right") - 1 + rng.integers(-1, 2, 8),
                                              -1, pc[0])
+        if edge:  # d = -inf at both joints (st[4] = st[6] = 1 > 0), NaN, a NaN rate, an overflow
+            for row, lane, v in ((ln._Q1, 0, -np.inf), (ln._Q2, 0, 0.0), (ln._Q1, 1, np.nan), (ln._V1, 2, np.nan),
+                                 (ln._Q1, 3, -1e308), (ln._LO1, 0, -1.0), (ln._LO2, 0, -1.0)):
+                S[row * L + lane] = v
         R = rng.normal(0, 1e-6, 5 * L)
         stepped, S1, S2 = both(prob.st, prob.k0, prob.k1, tab, cols, pc, prob.h0, prob.dt, S, R)
         assert stepped == vector, trial
