@@ -918,8 +918,8 @@ def run_lanes(prob: CutProblem, *, early_stop: bool = False, kernels=None, tally
     done again as window steps), block steps taken as window steps (missed
     ones included), lane steps redone by bisection, window steps that
     ``window.window_step`` did as vector code (the others were stepped by
-    the lane loops; zeros for the other laws). Every block step is a fast or a window step: fast + window = 2
-    per step each group ran (to the step count of its longest cut, or fewer
+    the lane loops; zeros for the other laws). Every block step is a fast
+    or a window step: fast + window = 2 per step each group ran (to the step count of its longest cut, or fewer
     with ``early_stop``); the lane steps counted include padding lanes and
     lanes past their own last step."""
     check_tally(tally)
