@@ -237,6 +237,33 @@ class _Gen:
                                              fnty=ir.FunctionType(self.ix, [self.ivec]))
         return self.b.call(fn, [iv])
 
+    def _spreads(self):
+        """Per joint: m, the lowest first row of the 8 lanes, and how far
+        above it the highest lies (each lane's rows are its first and the
+        next two, so they lie among the ``w`` from m when the spread is at
+        most w - 3)."""
+        m = [self._reduce("smin", self.idx[j][0]) for j in range(2)]
+        return m, [self.b.sub(self._reduce("smax", self.idx[j][0]), m[j]) for j in range(2)]
+
+    def _from_m(self, c, j, rel, m, width, parts=None):
+        """Column c at the rows m[j] + rel among the ``width`` (16 or 32) from
+        m[j]: one permute of two loads, or two and a select of four. ``parts``:
+        a dict that keeps each column's loads for the next lookups (where
+        stores in between would make LLVM load them again)."""
+        b = self.b
+        z = parts.get((c, j)) if parts is not None else None
+        if z is None:
+            at = self.column_at(c, m[j])
+            z = [self.vload(b.add(at, self.k(8 * q))) for q in range(width // 8)]
+            if parts is not None:
+                parts[c, j] = z
+        p = [self.permute(z[2 * h], rel, z[2 * h + 1]) for h in range(width // 16)]
+        return p[0] if width == 16 else b.select(self.bit(rel, 16), p[1], p[0])
+
+    def _rel(self, j, m):
+        """Each lane's rows i + 1 + r, r = 0..2, counted from m[j]."""
+        return [self.b.sub(self.idx[j][r], self.splat(m[j])) for r in range(3)]
+
     def rows(self, near=None, m=None):
         """``window_rows``: joint by joint, column by column (a column's
         registers are dead after its lookups). With AVX-512: the 16 rows
@@ -268,20 +295,13 @@ class _Gen:
                 by_loads(j)
             return
         if m is None:
-            m = [self._reduce("smin", self.idx[j][0]) for j in range(2)]
-            near = [b.icmp_signed("<=", b.sub(self._reduce("smax", self.idx[j][0]), m[j]), self.k(13))
-                    for j in range(2)]
+            m, spread = self._spreads()
+            near = [b.icmp_signed("<=", spread[j], self.k(16 - 3)) for j in range(2)]
 
         def near_rows(j):
-            rel = [b.sub(self.idx[j][r], self.splat(m[j])) for r in range(3)]
+            rel = self._rel(j, m)
             parts = {}
-
-            def look(c, r):
-                if c not in parts:
-                    at = self.column_at(c, m[j])
-                    parts[c] = (self.vload(at), self.vload(b.add(at, self.k(8))))
-                return self.permute(parts[c][0], rel[r], parts[c][1])
-            store_joint(j, look)
+            store_joint(j, lambda c, r: self._from_m(c, j, rel[r], m, 16, parts))
 
         def by_permutes(j):
             parts = {}
@@ -317,8 +337,7 @@ class _Gen:
         if not self.avx512:
             self.rows()
             return ir.Constant(ir.IntType(1), 0)
-        m = [self._reduce("smin", self.idx[j][0]) for j in range(2)]
-        spread = [b.sub(self._reduce("smax", self.idx[j][0]), m[j]) for j in range(2)]
+        m, spread = self._spreads()
         near = [b.icmp_signed("<=", spread[j], self.k(16 - 3)) for j in range(2)]
         within = b.and_(*[b.icmp_signed("<=", spread[j], self.k(32 - 3)) for j in range(2)])
         stepped = cgutils.alloca_once(b, ir.IntType(1))  # in the entry block (not once per step)
@@ -345,15 +364,12 @@ class _Gen:
         results to the rows of the lane state."""
         ir, b, ln, st = self.ir, self.b, self.ln, self.st
 
-        def lookup(c, j, rel):  # column c at the rows m[j] + rel
-            at = self.column_at(c, m[j])
-            z = [self.vload(b.add(at, self.k(8 * q))) for q in range(width // 8)]
-            p = [self.permute(z[2 * h], rel, z[2 * h + 1]) for h in range(width // 16)]
-            return p[0] if width == 16 else b.select(self.bit(rel, 16), p[1], p[0])
+        def lookup(c, j, rel):  # column c at the rows m[j] + rel (no stores until the end: LLVM shares the loads)
+            return self._from_m(c, j, rel, m, width)
 
         rel0, bounds = [], []  # per joint: the first interval's row among those from m, the window's bounds
         for j in range(2):
-            rel = [b.sub(self.idx[j][r], self.splat(m[j])) for r in range(3)]
+            rel = self._rel(j, m)
             rel0.append(rel[0])
             bounds.append([lookup(0, j, rel[0]), lookup(0, j, rel[1]), lookup(0, j, rel[2]), lookup(1, j, rel[2])])
         one, zero = self.iconst(1), self.iconst(0)
